@@ -1,0 +1,1 @@
+"""Blender layer of PBVR (engine, properties, panels, API) and, in ``core``, the bpy-free numerics."""

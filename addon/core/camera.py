@@ -1,0 +1,218 @@
+"""Camera model shared by the GPU renderer, the reference renderer and the command line.
+
+View space is OpenGL's: the camera looks down −Z, +Y is up, +X right. ``fov_deg`` and
+``ortho_scale`` are measured along the image width (as Blender does for landscape images).
+Pixel (row i, column j), row 0 at the top, has its centre at (j + ½, i + ½); its centre ray is
+what both renderers evaluate (PBVR.md §2).
+
+All maths is float64. Coordinates are taken relative to a ``center`` (the volume's) before
+anything goes to float32 (PBVR.md §7).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+
+class CameraError(ValueError):
+    pass
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v)
+    if not n > 0:
+        raise CameraError("degenerate camera vector")
+    return v / n
+
+
+@dataclass
+class Camera:
+    type: str = "persp"  # "persp" | "ortho"
+    position: np.ndarray = field(default_factory=lambda: np.array([0.0, -5.0, 0.0]))
+    target: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    fov_deg: float = 30.0
+    ortho_scale: float = 2.0
+    width: int = 256
+    height: int = 256
+
+    def __post_init__(self):
+        self.position = np.asarray(self.position, dtype=np.float64).reshape(3)
+        self.target = np.asarray(self.target, dtype=np.float64).reshape(3)
+        self.up = np.asarray(self.up, dtype=np.float64).reshape(3)
+        if self.type not in ("persp", "ortho"):
+            raise CameraError(f"camera type must be 'persp' or 'ortho', not {self.type!r}")
+        if not np.all(np.isfinite(np.concatenate([self.position, self.target, self.up]))):
+            raise CameraError("camera position, target and up must be finite")
+        if self.type == "persp" and not 0.0 < self.fov_deg < 179.0:
+            raise CameraError(f"fov_deg must be in (0, 179), not {self.fov_deg}")
+        if self.type == "ortho" and not self.ortho_scale > 0:
+            raise CameraError(f"ortho_scale must be positive, not {self.ortho_scale}")
+        if int(self.width) < 1 or int(self.height) < 1:
+            raise CameraError(f"image size must be positive, not {self.width}x{self.height}")
+        self.width, self.height = int(self.width), int(self.height)
+        f = _unit(self.target - self.position)
+        r = np.cross(f, self.up)
+        if np.linalg.norm(r) < 1e-12:
+            raise CameraError("camera 'up' is parallel to the viewing direction")
+        r = _unit(r)
+        self._basis = (r, np.cross(r, f), f)  # right, up, forward
+
+    # -- basis and matrices -------------------------------------------------------------------
+    @property
+    def right(self) -> np.ndarray:
+        return self._basis[0]
+
+    @property
+    def true_up(self) -> np.ndarray:
+        return self._basis[1]
+
+    @property
+    def forward(self) -> np.ndarray:
+        return self._basis[2]
+
+    @property
+    def aspect(self) -> float:
+        return self.height / self.width
+
+    @property
+    def tan_half_x(self) -> float:
+        return math.tan(math.radians(self.fov_deg) / 2.0)
+
+    @property
+    def half_extent(self) -> tuple[float, float]:
+        """Half width and height of the image plane: at unit distance (persp) or in world units (ortho)."""
+        hx = self.tan_half_x if self.type == "persp" else self.ortho_scale / 2.0
+        return hx, hx * self.aspect
+
+    def view_matrix(self, center: np.ndarray | None = None) -> np.ndarray:
+        """World (minus ``center``) to view space, 4×4 float64."""
+        c = np.zeros(3) if center is None else np.asarray(center, dtype=np.float64)
+        r, u, f = self._basis
+        m = np.eye(4)
+        m[0, :3], m[1, :3], m[2, :3] = r, u, -f
+        m[:3, 3] = -m[:3, :3] @ (self.position - c)
+        return m
+
+    def projection_matrix(self, near: float, far: float) -> np.ndarray:
+        """OpenGL clip-space projection for this camera (depth −1..1 between near and far)."""
+        hx, hy = self.half_extent
+        p = np.zeros((4, 4))
+        if self.type == "persp":
+            p[0, 0], p[1, 1] = 1.0 / hx, 1.0 / hy
+            p[2, 2] = -(far + near) / (far - near)
+            p[2, 3] = -2.0 * far * near / (far - near)
+            p[3, 2] = -1.0
+        else:
+            p[0, 0], p[1, 1] = 1.0 / hx, 1.0 / hy
+            p[2, 2] = -2.0 / (far - near)
+            p[2, 3] = -(far + near) / (far - near)
+            p[3, 3] = 1.0
+        return p
+
+    def clip_range(self, bounds: np.ndarray) -> tuple[float, float]:
+        """Near and far planes that enclose ``bounds`` ((2, 3) box), safe when inside the box."""
+        corners = np.array([[bounds[i][0], bounds[j][1], bounds[k][2]]
+                            for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        depth = (corners - self.position) @ self.forward
+        span = max(float(depth.max() - depth.min()), 1e-300)
+        far = float(depth.max()) + 0.01 * span
+        if self.type == "persp":
+            far = max(far, 1e-300)
+            near = max(float(depth.min()) - 0.01 * span, far * 1e-5)
+        else:
+            near = float(depth.min()) - 0.01 * span
+        return near, far
+
+    # -- rays ---------------------------------------------------------------------------------
+    def pixel_rays(self, rows: np.ndarray | None = None, cols: np.ndarray | None = None,
+                   center: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Origins and unit directions of pixel-centre rays, (h, w, 3) each, row 0 at the top."""
+        if rows is None:
+            rows = np.arange(self.height)
+        if cols is None:
+            cols = np.arange(self.width)
+        hx, hy = self.half_extent
+        nx = (np.asarray(cols, dtype=np.float64) + 0.5) / self.width * 2.0 - 1.0
+        ny = 1.0 - (np.asarray(rows, dtype=np.float64) + 0.5) / self.height * 2.0
+        X, Y = np.meshgrid(nx * hx, ny * hy)
+        r, u, f = self._basis
+        pos = self.position - (np.zeros(3) if center is None else np.asarray(center, dtype=np.float64))
+        if self.type == "persp":
+            d = X[..., None] * r + Y[..., None] * u + f
+            d /= np.linalg.norm(d, axis=-1, keepdims=True)
+            o = np.broadcast_to(pos, d.shape).copy()
+        else:
+            o = pos + X[..., None] * r + Y[..., None] * u
+            d = np.broadcast_to(f, o.shape).copy()
+        return o, d
+
+    def footprint(self, depth: float, subpixel_level: int = 1) -> float:
+        """World size of one (sub)pixel at view depth ``depth`` (along the viewing axis)."""
+        hx, _ = self.half_extent
+        w = 2.0 * hx / (self.width * subpixel_level)
+        return w * depth if self.type == "persp" else w
+
+    # -- I/O and helpers ----------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return {"type": self.type, "position": self.position.tolist(), "target": self.target.tolist(),
+                "up": self.up.tolist(), "fov_deg": self.fov_deg, "ortho_scale": self.ortho_scale}
+
+    @classmethod
+    def from_dict(cls, d: dict, width: int = 256, height: int = 256) -> "Camera":
+        try:
+            return cls(type=str(d.get("type", "persp")), position=d["position"], target=d["target"],
+                       up=d.get("up", [0.0, 0.0, 1.0]), fov_deg=float(d.get("fov_deg", 30.0)),
+                       ortho_scale=float(d.get("ortho_scale", 2.0)), width=width, height=height)
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, CameraError):
+                raise
+            raise CameraError(f"bad camera description ({type(exc).__name__}: {exc})") from None
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, width: int = 256, height: int = 256) -> "Camera":
+        try:
+            with open(path) as f:
+                d = json.load(f)
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CameraError(f"{path}: cannot read camera ({exc})") from None
+        return cls.from_dict(d, width, height)
+
+    def with_size(self, width: int, height: int) -> "Camera":
+        return replace(self, width=width, height=height)
+
+
+DEFAULT_VIEW_DIRECTION = np.array([0.62, -0.74, 0.36])  # oblique: no ray runs along a mesh axis
+
+
+def frame_bounds(bounds: np.ndarray, width: int = 256, height: int = 256, fov_deg: float = 30.0,
+                 direction: np.ndarray = DEFAULT_VIEW_DIRECTION) -> Camera:
+    """A perspective camera looking at the box centre that fits its bounding sphere."""
+    bounds = np.asarray(bounds, dtype=np.float64)
+    c = 0.5 * (bounds[0] + bounds[1])
+    radius = 0.5 * float(np.linalg.norm(bounds[1] - bounds[0]))
+    radius = radius if radius > 0 else 1.0
+    half = math.radians(fov_deg) / 2.0
+    half_min = min(half, math.atan(math.tan(half) * height / width))
+    dist = radius / math.sin(half_min) * 1.02
+    d = _unit(np.asarray(direction, dtype=np.float64))
+    return Camera("persp", position=c + d * dist, target=c, up=[0.0, 0.0, 1.0], fov_deg=fov_deg,
+                  width=width, height=height)
+
+
+def auto_radius(camera: Camera, bounds: np.ndarray, subpixel_level: int = 1) -> float:
+    """Particle radius r: half a subpixel's footprint at the volume (its diameter is one subpixel).
+
+    The coverage test makes the image unbiased for any r; r only sets the particle count
+    (∝ 1/r²) and how many subpixels one particle covers. The footprint is taken at the depth of the
+    box centre, or at a quarter of the box's radius when the camera is inside or very close.
+    """
+    bounds = np.asarray(bounds, dtype=np.float64)
+    c = 0.5 * (bounds[0] + bounds[1])
+    radius = 0.5 * float(np.linalg.norm(bounds[1] - bounds[0]))
+    depth = max(float((c - camera.position) @ camera.forward), 0.25 * radius, 1e-300)
+    return 0.5 * camera.footprint(depth, subpixel_level)

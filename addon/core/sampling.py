@@ -1,0 +1,247 @@
+"""Particle density and object-space particle generation (PBVR.md §2 and §4).
+
+Number density of opaque particles of radius r for a TF opacity α(s) per ``unit_length`` u:
+
+    ρ(s) = −ln(1 − α(s)) / (π r² u)
+
+Generation is exact Poisson thinning, all cells of a type at once:
+
+1. per cell, ρ_max from the TF's maximum opacity over the cell's scalar range (for linear cells
+   the range is spanned by the nodal values, so the bound is exact);
+2. Poisson(ρ_max·V) candidates uniform in the cell;
+3. keep each with probability ρ(s(x))/ρ_max.
+
+The kept points are a Poisson process of intensity ρ(s(x)) exactly (no centroid density, no
+Metropolis correlation). Cells with ρ_max = 0 or V = 0 are dropped once, up front, and cost
+nothing afterwards. Repetition k draws from its own stream,
+``SeedSequence(seed, spawn_key=(k,))``: repetitions never share random numbers, and the same seed
+gives the same particles bit for bit, whatever range of repetitions is asked for.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import cells as cellmod
+from .mesh import MeshError, ScalarField, VolumeMesh
+from .transfer_function import TransferFunction
+
+CANDIDATES_PER_CHUNK = 2_000_000  # bounds the transient memory of one generation step
+
+
+class ParticleBudgetError(ValueError):
+    """The particle count would exceed the budget; raised before anything large is allocated."""
+
+    def __init__(self, expected: int, budget: int, repetitions: int, radius: float):
+        self.expected, self.budget = int(expected), int(budget)
+        super().__init__(
+            f"about {self.expected:,} particles would be generated ({repetitions} repetitions at "
+            f"radius {radius:.4g}), over the budget of {self.budget:,}; raise the particle radius, "
+            f"lower the repetition level or the opacity, or raise max particles"
+        )
+
+
+def density_scale(radius: float) -> float:
+    """1/(π r²): multiplies the extinction τ(s) into the particle density ρ(s)."""
+    if not (math.isfinite(radius) and radius > 0):
+        raise ValueError(f"particle radius must be positive, not {radius}")
+    return 1.0 / (math.pi * radius * radius)
+
+
+@dataclass
+class Particles:
+    positions: np.ndarray  # (n, 3) float32, relative to ``center``
+    values: np.ndarray  # (n,) float32 scalar at the particle
+    colors: np.ndarray  # (n, 3) float32 TF colour, evaluated in float64
+    normals: np.ndarray  # (n, 3) float32 unit gradient direction, 0 where the gradient is 0
+    offsets: np.ndarray  # (Lr + 1,) int64; repetition k is [offsets[k], offsets[k+1])
+    radius: float
+    center: np.ndarray  # (3,) float64
+    seed: int
+    first_repetition: int = 0
+
+    @property
+    def count(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def repetition_level(self) -> int:
+        return len(self.offsets) - 1
+
+    @property
+    def repetition(self) -> np.ndarray:
+        counts = np.diff(self.offsets)
+        return np.repeat(np.arange(self.first_repetition, self.first_repetition + len(counts),
+                                   dtype=np.int32), counts)
+
+    def nbytes_per_particle(self) -> int:
+        return 12 + 4 + 12 + 12
+
+    @classmethod
+    def concatenate(cls, parts: list["Particles"]) -> "Particles":
+        p0 = parts[0]
+        counts = np.concatenate([np.diff(p.offsets) for p in parts])
+        return cls(
+            positions=np.concatenate([p.positions for p in parts]),
+            values=np.concatenate([p.values for p in parts]),
+            colors=np.concatenate([p.colors for p in parts]),
+            normals=np.concatenate([p.normals for p in parts]),
+            offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+            radius=p0.radius, center=p0.center, seed=p0.seed, first_repetition=p0.first_repetition,
+        )
+
+
+@dataclass
+class _CellBatch:
+    """The active cells of one type, prepared once: everything generation needs per cell."""
+
+    ctype: type
+    xyz: np.ndarray  # (n, k, 3) float64 relative to center
+    values: np.ndarray  # (n, k) nodal values, or (n, 1) for cell data
+    volume: np.ndarray  # (n,)
+    rho_max: np.ndarray  # (n,)
+    normal: np.ndarray  # (n, 3) for linear cells (constant gradient)
+    cum_lambda: np.ndarray | None = None  # cumulative ρ_max·V, built on first use
+
+
+class ParticleSampler:
+    """Builds the per-cell bounds once; :meth:`generate` then draws any range of repetitions."""
+
+    def __init__(self, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction, radius: float,
+                 center: np.ndarray | None = None):
+        self.tf = tf
+        self.radius = float(radius)
+        self.scale = density_scale(self.radius)
+        self.center = mesh.center if center is None else np.asarray(center, dtype=np.float64)
+        self.batches: list[_CellBatch] = []
+        self.n_cells = mesh.n_cells
+        self.n_degenerate = 0
+        self.n_inverted = 0
+        for vtk_type, conn in mesh.cells.items():
+            ctype = cellmod.CELL_TYPES[vtk_type]
+            xyz = mesh.points[conn] - self.center
+            if field.association == "point":
+                vals = field.values[conn]
+            else:
+                vals = field.values[mesh.cell_ids[vtk_type]][:, None]
+            signed = ctype.signed_volume(xyz)
+            vol = np.abs(signed)
+            scale = np.maximum(np.ptp(xyz, axis=1).max(axis=1), 1e-300) ** 3
+            degenerate = vol <= 1e-12 * scale
+            self.n_degenerate += int(degenerate.sum())
+            self.n_inverted += int(((signed < 0) & ~degenerate).sum())
+            finite = np.all(np.isfinite(vals), axis=1)
+            lo, hi = vals.min(axis=1), vals.max(axis=1)
+            rho_max = tf.extinction_from_alpha(tf.max_alpha(lo, hi)) * self.scale
+            active = (rho_max > 0) & ~degenerate & finite
+            if not active.any():
+                continue
+            xyz, vals, vol, rho_max = xyz[active], vals[active], vol[active], rho_max[active]
+            if vals.shape[1] == ctype.n_nodes:
+                g = ctype.gradient(xyz, vals)
+            else:
+                g = np.zeros((len(xyz), 3))
+            gn = np.linalg.norm(g, axis=1, keepdims=True)
+            normal = np.where(gn > 0, g / np.where(gn > 0, gn, 1.0), 0.0)
+            self.batches.append(_CellBatch(ctype, xyz, vals, vol, rho_max, normal))
+
+    @property
+    def n_active_cells(self) -> int:
+        return sum(len(b.volume) for b in self.batches)
+
+    def expected_per_repetition(self) -> float:
+        """E[particles per repetition] = Σ ∫ρ dV, by a 5-point rule per cell (vertices + centroid)."""
+        total = 0.0
+        for b in self.batches:
+            v = b.values
+            if v.shape[1] == 1:
+                tau = self.tf.extinction(v[:, 0])
+            else:
+                tau = 0.2 * self.tf.extinction(v).mean(axis=1) + 0.8 * self.tf.extinction(v.mean(axis=1))
+            total += float(np.sum(tau * b.volume)) * self.scale
+        return total
+
+    def candidate_bound_per_repetition(self) -> float:
+        return float(sum(np.sum(b.rho_max * b.volume) for b in self.batches))
+
+    def check_budget(self, repetitions: int, max_particles: int) -> int:
+        expected = int(math.ceil(self.expected_per_repetition() * repetitions))
+        if max_particles and expected > max_particles:
+            raise ParticleBudgetError(expected, max_particles, repetitions, self.radius)
+        return expected
+
+    def generate(self, repetitions: range | int, seed: int = 0, progress=None) -> Particles:
+        if isinstance(repetitions, int):
+            repetitions = range(repetitions)
+        pos, val, col, nor, counts = [], [], [], [], []
+        for i, k in enumerate(repetitions):
+            rng = np.random.default_rng(np.random.SeedSequence(entropy=int(seed), spawn_key=(int(k),)))
+            n0 = sum(len(v) for v in val)
+            for b in self.batches:
+                for p, s, n in self._generate_batch(b, rng):
+                    pos.append(p), val.append(s), nor.append(n)
+            counts.append(sum(len(v) for v in val) - n0)
+            if progress is not None:
+                progress((i + 1) / len(repetitions))
+        if val:
+            values64 = np.concatenate(val)
+            positions = np.concatenate(pos).astype(np.float32)
+            normals = np.concatenate(nor).astype(np.float32)
+        else:
+            values64, positions, normals = np.zeros(0), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+        return Particles(
+            positions=positions,
+            values=values64.astype(np.float32),
+            colors=self.tf.color(values64).astype(np.float32).reshape(-1, 3),
+            normals=normals,
+            offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+            radius=self.radius, center=self.center, seed=int(seed),
+            first_repetition=repetitions.start if len(repetitions) else 0,
+        )
+
+    def _generate_batch(self, b: _CellBatch, rng: np.random.Generator):
+        """Thinning over one cell batch, in chunks that bound the candidate memory.
+
+        Independent Poisson(λ_c) counts per cell are drawn as their superposition: one
+        Poisson(Λ = Σλ_c) total, each candidate's cell chosen with probability λ_c/Λ (the same
+        process exactly). The cost per repetition is O(N log n_cells) in the candidate count N,
+        not O(n_cells): a repetition with few particles on a huge mesh stays cheap.
+        """
+        lam = b.rho_max * b.volume
+        if b.cum_lambda is None:
+            b.cum_lambda = np.cumsum(lam)
+        total = float(b.cum_lambda[-1])
+        if total > len(lam):
+            # dense: per-cell counts and a repeat are O(n_cells + N), cheaper than N searches
+            cells = np.repeat(np.arange(len(lam)), rng.poisson(lam))
+            chunks = [cells[i:i + CANDIDATES_PER_CHUNK] for i in range(0, len(cells), CANDIDATES_PER_CHUNK)]
+        else:
+            chunks = None
+            remaining = int(rng.poisson(total))
+        while True:
+            if chunks is not None:
+                if not chunks:
+                    return
+                cell = chunks.pop(0)
+            else:
+                if remaining <= 0:
+                    return
+                n = min(remaining, CANDIDATES_PER_CHUNK)
+                remaining -= n
+                cell = np.searchsorted(b.cum_lambda, rng.random(n) * total, side="right")
+                np.minimum(cell, len(lam) - 1, out=cell)
+            n = len(cell)
+            xyz = b.xyz[cell]
+            w, inside = b.ctype.random_weights(xyz, rng)
+            p = np.einsum("nk,nkd->nd", w, xyz)
+            u = rng.random(n)
+            if b.values.shape[1] == 1:
+                s = b.values[cell, 0]
+                keep = inside
+            else:
+                s = np.einsum("nk,nk->n", w, b.values[cell])
+                rho = self.tf.extinction(s) * self.scale
+                keep = inside & (u * b.rho_max[cell] < rho)
+            yield p[keep], s[keep], b.normal[cell[keep]]
