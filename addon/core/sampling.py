@@ -43,6 +43,30 @@ class ParticleBudgetError(ValueError):
         )
 
 
+BYTES_PER_PARTICLE_BUDGET = 160  # CPU arrays, GPU buffer and the transient generation arrays
+
+
+def default_particle_budget() -> int:
+    """The budget without an explicit one: a quarter of the available memory at ~160 B/particle."""
+    avail = None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+    except OSError:
+        pass
+    if avail is None:
+        try:
+            import os
+
+            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            avail = 4 << 30
+    return max(1_000_000, avail // 4 // BYTES_PER_PARTICLE_BUDGET)
+
+
 def density_scale(radius: float) -> float:
     """1/(π r²): multiplies the extinction τ(s) into the particle density ρ(s)."""
     if not (math.isfinite(radius) and radius > 0):

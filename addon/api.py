@@ -1,0 +1,446 @@
+"""The scripting API: plain functions over Blender data, used by the operators, the render engine
+and the command line alike (operators stay thin; scripts call these directly).
+
+    import bpy, pbvr
+    pbvr.register()                         # once per process, outside an installed extension
+    from pbvr.addon import api
+    vol = api.import_volume("mesh.vtu", field="Density", colormap="plasma", opacity=0.2)
+    api.generate_particles(vol)             # optional: rendering makes them when missing
+    image = api.render()                    # EnsembleImage: rgba, error, depth
+    api.export_exr("out.exr", png="out.png")
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+
+import bpy
+import numpy as np
+
+from .core import camera as camera_mod
+from .core import mesh as mesh_mod
+from .core import sampling
+from .core.accumulation import EnsembleImage
+from .core.colormaps import COLORMAPS
+from .core.transfer_function import TransferFunction, TransferFunctionError, check_range
+
+_PARTICLES: dict[str, sampling.Particles] = {}
+_PARTICLE_CACHE_LIMIT = 4
+LAST_RESULT: dict[str, EnsembleImage] = {}  # scene name -> last PBVR render of that scene
+
+
+class PBVRError(ValueError):
+    """A user-facing error: operators report it, the command line prints it and exits 2."""
+
+
+def _abspath(path: str) -> str:
+    return os.path.abspath(bpy.path.abspath(path)) if path else ""
+
+
+# -- volumes ------------------------------------------------------------------------------------
+def is_volume(obj) -> bool:
+    return obj is not None and getattr(obj, "pbvr_volume", None) is not None and obj.pbvr_volume.enabled
+
+
+def volumes(scene=None, render_only=True) -> list:
+    scene = scene or bpy.context.scene
+    return [o for o in scene.objects if is_volume(o) and not (render_only and o.hide_render)]
+
+
+def volume_mesh(settings) -> mesh_mod.VolumeMesh:
+    return mesh_mod.read_mesh(_abspath(settings.filepath))
+
+
+def volume_field(settings, mesh=None) -> mesh_mod.ScalarField:
+    mesh = mesh or volume_mesh(settings)
+    return mesh.scalar_field(settings.field, settings.component)
+
+
+def transfer_function(settings, mesh=None) -> TransferFunction:
+    """The TF of a volume from its properties: colour knots and opacity curve on [min, max]."""
+    if settings.use_auto_range:
+        lo, hi = volume_field(settings, mesh).range
+        if not hi > lo:
+            raise PBVRError(f"field {settings.field!r} is constant ({lo}); set a range by hand")
+    else:
+        lo, hi = check_range((settings.range_min, settings.range_max))
+    if settings.colormap == "CUSTOM" and settings.custom_colors:
+        knots = np.asarray(json.loads(settings.custom_colors), dtype=np.float64).reshape(-1, 4)
+        cx, rgb = lo + (hi - lo) * knots[:, 0], knots[:, 1:]
+    else:
+        name = settings.colormap if settings.colormap in COLORMAPS else "viridis"
+        rgb = np.asarray(COLORMAPS[name], dtype=np.float64)
+        cx = lo + (hi - lo) * np.linspace(0.0, 1.0, len(rgb))
+    pts = sorted((p.position, p.alpha) for p in settings.opacity_points)
+    if not pts:
+        pts = [(0.0, 0.0), (1.0, 0.1)]
+    ox = lo + (hi - lo) * np.array([p[0] for p in pts])
+    oa = np.array([p[1] for p in pts])
+    return TransferFunction(cx, rgb, ox, oa, unit_length=settings.unit_length, name=settings.colormap)
+
+
+def set_transfer_function(obj, tf: TransferFunction, colormap: str | None = None) -> None:
+    """Store a TF on a volume object (range, colour knots, opacity curve, unit length)."""
+    s = obj.pbvr_volume
+    lo, hi = tf.scalar_range
+    if not hi > lo:
+        raise PBVRError("the transfer function's range has zero width")
+    s.use_auto_range = False
+    s.range_min, s.range_max = lo, hi
+    if colormap in COLORMAPS:
+        s.colormap = colormap
+        s.custom_colors = ""
+    else:
+        knots = np.column_stack([(tf.color_x - lo) / (hi - lo), tf.color_rgb])
+        s.custom_colors = json.dumps(knots.ravel().round(7).tolist())
+        s.colormap = "CUSTOM"
+    s.opacity_points.clear()
+    for x, a in zip(tf.opacity_x, tf.opacity_a):
+        p = s.opacity_points.add()
+        p.position, p.alpha = float((x - lo) / (hi - lo)), float(a)
+    s.unit_length = tf.unit_length
+
+
+def default_unit_length(mesh: mesh_mod.VolumeMesh) -> float:
+    """About one cell: the box diagonal over the cube root of the cell count (like ParaView's
+    default scalar opacity unit distance, which follows the mean cell size)."""
+    b = mesh.bounds
+    diag = float(np.linalg.norm(b[1] - b[0])) or 1.0
+    return diag / max(mesh.n_cells, 1) ** (1.0 / 3.0)
+
+
+def _box_mesh(name: str, lo: np.ndarray, hi: np.ndarray):
+    corners = [(x, y, z) for z in (lo[2], hi[2]) for y in (lo[1], hi[1]) for x in (lo[0], hi[0])]
+    edges = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(corners, edges, [])
+    return me
+
+
+def import_volume(filepath: str, field: str | None = None, component: str | None = None,
+                  colormap: str = "viridis", opacity: float | None = None,
+                  opacity_points: list[tuple[float, float]] | None = None,
+                  scalar_range: tuple[float, float] | None = None, unit_length: float | None = None,
+                  tf: TransferFunction | None = None, recenter: bool = False, name: str | None = None,
+                  collection=None):
+    """Read a volume mesh and create the object that stands for it (a bounding-box wireframe).
+
+    The cells stay in the in-memory mesh cache (keyed by file and modification time), not in
+    Blender. The object sits at the mesh centre and its local coordinates are relative to it;
+    with ``recenter`` it sits at the world origin instead (for meshes far from the origin, whose
+    world coordinates float32 cannot hold), and ``offset`` records the removed translation.
+    ``opacity_points`` are (s, α) in data units; everything is validated before anything is
+    created, so a failure leaves the scene as it was.
+    """
+    path = os.path.abspath(filepath)
+    try:
+        mesh = mesh_mod.read_mesh(path)
+        field = field or mesh.default_field()
+        sf = mesh.scalar_field(field, component)
+        lo, hi = scalar_range if scalar_range is not None else sf.range
+        if scalar_range is None and not hi > lo:
+            lo, hi = lo - 0.5, hi + 0.5
+        lo, hi = check_range((lo, hi))
+        ul = unit_length if unit_length is not None else (tf.unit_length if tf else default_unit_length(mesh))
+        if tf is None:
+            if colormap not in COLORMAPS:
+                raise PBVRError(f"unknown colour map {colormap!r}; built in: {', '.join(sorted(COLORMAPS))}")
+            tf = TransferFunction.from_colormap(colormap, (lo, hi), opacity_points=opacity_points,
+                                                opacity=opacity, unit_length=ul)
+        else:
+            tf = TransferFunction(tf.color_x, tf.color_rgb, tf.opacity_x, tf.opacity_a, unit_length=ul, name=tf.name)
+    except (mesh_mod.MeshError, TransferFunctionError) as exc:
+        raise PBVRError(str(exc)) from None
+    center = mesh.center
+    b = mesh.bounds - center
+    name = name or os.path.splitext(os.path.basename(path))[0]
+    obj = bpy.data.objects.new(name, _box_mesh(name, b[0], b[1]))
+    obj.display_type = "WIRE"
+    obj.hide_render = False
+    if not recenter:
+        obj.location = center.tolist()
+    s = obj.pbvr_volume
+    s.enabled = True
+    s.filepath = path
+    s.field = field
+    s.component = sf.component if sf.component else "magnitude"
+    s.center = center.tolist()
+    s.offset = center.tolist() if recenter else (0.0, 0.0, 0.0)
+    set_transfer_function(obj, tf, colormap if tf.name == colormap else None)
+    if scalar_range is None and tf.name == colormap and opacity_points is None:
+        s.use_auto_range = True
+    (collection or bpy.context.scene.collection).objects.link(obj)
+    return obj
+
+
+# -- camera and light ---------------------------------------------------------------------------
+def render_size(scene) -> tuple[int, int]:
+    r = scene.render
+    return (max(1, int(r.resolution_x * r.resolution_percentage / 100)),
+            max(1, int(r.resolution_y * r.resolution_percentage / 100)))
+
+
+def camera_from_blender(scene, width: int | None = None, height: int | None = None) -> camera_mod.Camera:
+    """The scene camera as a core Camera (world space; fov and ortho scale along the width)."""
+    cam = scene.camera
+    if cam is None:
+        raise PBVRError("the scene has no camera")
+    w0, h0 = render_size(scene)
+    w, h = width or w0, height or h0
+    m = np.array(cam.matrix_world, dtype=np.float64)
+    pos = m[:3, 3]
+    forward = -m[:3, 2] / np.linalg.norm(m[:3, 2])
+    up = m[:3, 1] / np.linalg.norm(m[:3, 1])
+    d = cam.data
+    aspect = (h * scene.render.pixel_aspect_y) / (w * scene.render.pixel_aspect_x)
+    fit = d.sensor_fit
+    horizontal = fit == "HORIZONTAL" or (fit == "AUTO" and aspect <= 1.0)
+    if d.type == "ORTHO":
+        scale = d.ortho_scale if horizontal else d.ortho_scale / aspect
+        return camera_mod.Camera("ortho", pos, pos + forward, up, ortho_scale=scale, width=w, height=h)
+    sensor = d.sensor_height if fit == "VERTICAL" else d.sensor_width
+    tan_half = sensor / (2.0 * d.lens)
+    if not horizontal:
+        tan_half /= aspect
+    fov = math.degrees(2.0 * math.atan(tan_half))
+    return camera_mod.Camera("persp", pos, pos + forward, up, fov_deg=fov, width=w, height=h)
+
+
+def set_scene_camera(scene, cam: camera_mod.Camera, offset=None):
+    """Create (or reuse) the scene camera from a core Camera; ``offset`` is subtracted (recentring)."""
+    from mathutils import Matrix
+
+    off = np.zeros(3) if offset is None else np.asarray(offset, dtype=np.float64)
+    obj = scene.camera
+    if obj is None or obj.type != "CAMERA":
+        data = bpy.data.cameras.new("PBVR Camera")
+        obj = bpy.data.objects.new("PBVR Camera", data)
+        scene.collection.objects.link(obj)
+        scene.camera = obj
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2] = cam.right, cam.true_up, -cam.forward
+    m[:3, 3] = cam.position - off
+    obj.matrix_world = Matrix(m.tolist())
+    d = obj.data
+    d.sensor_fit = "HORIZONTAL"
+    if cam.type == "ortho":
+        d.type = "ORTHO"
+        d.ortho_scale = cam.ortho_scale
+    else:
+        d.type = "PERSP"
+        d.angle = math.radians(cam.fov_deg)
+    scene.render.resolution_x, scene.render.resolution_y = cam.width, cam.height
+    scene.render.resolution_percentage = 100
+    scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
+    return obj
+
+
+def light_direction(scene, cam: camera_mod.Camera) -> np.ndarray:
+    """Unit vector towards the light: the first visible sun, else a headlight from the camera."""
+    for o in scene.objects:
+        if o.type == "LIGHT" and o.data.type == "SUN" and not o.hide_render:
+            z = np.array(o.matrix_world, dtype=np.float64)[:3, 2]
+            return z / np.linalg.norm(z)
+    return -cam.forward
+
+
+# -- particles ----------------------------------------------------------------------------------
+def volume_radius(obj, scene, cam: camera_mod.Camera) -> float:
+    """The particle radius r in the volume's local units: the scene's setting, or automatic.
+
+    Automatic r is half a subpixel at the volume (camera.auto_radius), rounded to a power of √2
+    so that small camera moves keep the same r and reuse the particles already made.
+    """
+    r = scene.pbvr.particle_radius
+    if r > 0:
+        return float(r)
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    mesh = volume_mesh(obj.pbvr_volume)
+    local = mesh.bounds - mesh.center
+    corners = np.array([[local[i][0], local[j][1], local[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    world = corners @ m[:3, :3].T + m[:3, 3]
+    r_world = camera_mod.auto_radius(cam, np.array([world.min(0), world.max(0)]), scene.pbvr.subpixel_level)
+    scale = float(np.cbrt(abs(np.linalg.det(m[:3, :3])))) or 1.0
+    r_local = r_world / scale
+    return float(2.0 ** (round(2.0 * math.log2(r_local)) / 2.0))
+
+
+def particle_key(obj, tf: TransferFunction, radius: float, repetitions: int, seed: int) -> str:
+    s = obj.pbvr_volume
+    path = _abspath(s.filepath)
+    st = os.stat(path) if os.path.exists(path) else None
+    d = {"path": path, "mtime": st.st_mtime if st else 0, "size": st.st_size if st else 0,
+         "field": s.field, "component": s.component, "tf": tf.to_paraview(), "radius": repr(float(radius)),
+         "repetitions": int(repetitions), "seed": int(seed)}
+    return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+def volume_inputs(obj) -> tuple[mesh_mod.VolumeMesh, mesh_mod.ScalarField, TransferFunction]:
+    s = obj.pbvr_volume
+    try:
+        mesh = volume_mesh(s)
+        field = volume_field(s, mesh)
+        tf = transfer_function(s, mesh)
+    except (mesh_mod.MeshError, TransferFunctionError) as exc:
+        raise PBVRError(f"{obj.name}: {exc}") from None
+    return mesh, field, tf
+
+
+def particles_for(obj, scene, cam: camera_mod.Camera, repetitions: int | None = None,
+                  progress=None) -> tuple[sampling.Particles, sampling.ParticleSampler, float]:
+    """The particles of a volume for this scene's settings: from the in-memory cache, from the
+    volume's point cloud when its key matches (e.g. after reopening a .blend), or generated.
+
+    Returns the particles, the sampler (for further repetitions) and the generation time.
+    """
+    settings = scene.pbvr
+    lr = int(repetitions or settings.repetition_level)
+    mesh, field, tf = volume_inputs(obj)
+    radius = volume_radius(obj, scene, cam)
+    key = particle_key(obj, tf, radius, lr, settings.seed)
+    sampler = None
+    t0 = time.perf_counter()
+    p = _PARTICLES.get(key)
+    if p is None and obj.pbvr_volume.particles_key == key and obj.pbvr_volume.particles is not None:
+        p = _particles_from_pointcloud(obj.pbvr_volume.particles, mesh.center, radius, settings.seed)
+    if p is None:
+        sampler = sampling.ParticleSampler(mesh, field, tf, radius)
+        sampler.check_budget(lr, settings.max_particles or sampling.default_particle_budget())
+        p = sampler.generate(lr, seed=settings.seed, progress=progress)
+    _PARTICLES[key] = p
+    while len(_PARTICLES) > _PARTICLE_CACHE_LIMIT:
+        del _PARTICLES[next(iter(_PARTICLES))]
+    if sampler is None:
+        sampler = _LazySampler(mesh, field, tf, radius)
+    return p, sampler, time.perf_counter() - t0
+
+
+class _LazySampler:
+    """Builds the sampler only when more repetitions are needed (error-driven rendering)."""
+
+    def __init__(self, *args):
+        self._args, self._sampler = args, None
+
+    def generate(self, *a, **kw):
+        if self._sampler is None:
+            self._sampler = sampling.ParticleSampler(*self._args)
+        return self._sampler.generate(*a, **kw)
+
+
+def _pointcloud_from_arrays(name: str, positions: np.ndarray, collection):
+    """A PointCloud object from numpy positions (mesh + convert: no PointCloud resize in the API)."""
+    me = bpy.data.meshes.new(name)
+    me.vertices.add(len(positions))
+    me.vertices.foreach_set("co", np.ascontiguousarray(positions, dtype=np.float32).ravel())
+    obj = bpy.data.objects.new(name, me)
+    collection.objects.link(obj)
+    view_layer = bpy.context.view_layer
+    with bpy.context.temp_override(active_object=obj, object=obj, selected_objects=[obj],
+                                   selected_editable_objects=[obj]):
+        prev = view_layer.objects.active
+        view_layer.objects.active = obj
+        bpy.ops.object.convert(target="POINTCLOUD")
+        view_layer.objects.active = prev
+    if me.users == 0:
+        bpy.data.meshes.remove(me)
+    return obj
+
+
+def _set_attr(pc, name: str, kind: str, values: np.ndarray) -> None:
+    attr = pc.attributes.get(name) or pc.attributes.new(name, kind, "POINT")
+    key = {"FLOAT": "value", "INT": "value", "FLOAT_VECTOR": "vector", "FLOAT_COLOR": "color"}[kind]
+    attr.data.foreach_set(key, np.ascontiguousarray(values).ravel())
+
+
+def generate_particles(obj, scene=None, progress=None):
+    """Generate the volume's particles and store them as a PointCloud object (child of the volume,
+    hidden from other renderers), with attributes ``value``, ``normal``, ``color``, ``repetition``
+    and ``radius``. Returns the point cloud object."""
+    scene = scene or bpy.context.scene
+    if not is_volume(obj):
+        raise PBVRError(f"{getattr(obj, 'name', obj)!r} is not a PBVR volume")
+    cam = camera_from_blender(scene) if scene.camera else None
+    if cam is None and scene.pbvr.particle_radius <= 0:
+        raise PBVRError("no scene camera to choose the particle radius from; add a camera or set a radius")
+    if cam is None:
+        cam = camera_mod.frame_bounds(volume_mesh(obj.pbvr_volume).bounds)
+    p, _, _ = particles_for(obj, scene, cam, progress=progress)
+    mesh, field, tf = volume_inputs(obj)
+    key = particle_key(obj, tf, p.radius, p.repetition_level, scene.pbvr.seed)
+    old = obj.pbvr_volume.particles
+    name = f"{obj.name} particles"
+    pc_obj = _pointcloud_from_arrays(name, p.positions if p.count else np.zeros((0, 3)), scene.collection)
+    pc = pc_obj.data
+    if p.count:
+        _set_attr(pc, "value", "FLOAT", p.values)
+        _set_attr(pc, "normal", "FLOAT_VECTOR", p.normals)
+        _set_attr(pc, "color", "FLOAT_COLOR", np.column_stack([p.colors, np.ones(p.count, np.float32)]))
+        _set_attr(pc, "repetition", "INT", p.repetition.astype(np.int32))
+        _set_attr(pc, "radius", "FLOAT", np.full(p.count, p.radius, np.float32))
+    pc_obj["pbvr_radius"] = float(p.radius)
+    pc_obj["pbvr_repetition_level"] = int(p.repetition_level)
+    pc_obj.parent = obj
+    pc_obj.hide_render = True
+    if old is not None and old.name in bpy.data.objects and old != pc_obj:
+        data = old.data
+        bpy.data.objects.remove(old)
+        if data is not None and data.users == 0:
+            bpy.data.pointclouds.remove(data)
+    obj.pbvr_volume.particles = pc_obj
+    obj.pbvr_volume.particles_key = key
+    return pc_obj
+
+
+def _particles_from_pointcloud(pc_obj, center, radius: float, seed: int) -> sampling.Particles | None:
+    pc = pc_obj.data
+    if not hasattr(pc, "points") or "repetition" not in pc.attributes:
+        return None
+    n = len(pc.points)
+    pos = np.empty(n * 3, np.float32)
+    pc.attributes["position"].data.foreach_get("vector", pos)
+    vals = np.empty(n, np.float32)
+    pc.attributes["value"].data.foreach_get("value", vals)
+    nor = np.empty(n * 3, np.float32)
+    pc.attributes["normal"].data.foreach_get("vector", nor)
+    col = np.empty(n * 4, np.float32)
+    pc.attributes["color"].data.foreach_get("color", col)
+    rep = np.empty(n, np.int32)
+    pc.attributes["repetition"].data.foreach_get("value", rep)
+    lr = int(pc_obj.get("pbvr_repetition_level", rep.max() + 1 if n else 1))
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(rep, minlength=lr))]).astype(np.int64)
+    return sampling.Particles(pos.reshape(-1, 3), vals, col.reshape(-1, 4)[:, :3].copy(), nor.reshape(-1, 3),
+                              offsets, float(radius), np.asarray(center), int(seed))
+
+
+# -- rendering and output -----------------------------------------------------------------------
+def render(scene=None) -> EnsembleImage:
+    """Render the scene with the PBVR engine (as F12 does) and return the ensemble image."""
+    scene = scene or bpy.context.scene
+    scene.render.engine = "PBVR"
+    LAST_RESULT.pop(scene.name, None)
+    bpy.ops.render.render(scene=scene.name)
+    if scene.name not in LAST_RESULT:
+        err = LAST_ERROR.pop(scene.name, None)
+        raise PBVRError(err or "the PBVR render produced no image")
+    return LAST_RESULT[scene.name]
+
+
+LAST_ERROR: dict[str, str] = {}
+
+
+def export_exr(filepath: str, scene=None, png: str | None = None) -> EnsembleImage:
+    """Write the scene's last PBVR render (rendering first if there is none) to OpenEXR."""
+    from .core import exr
+
+    scene = scene or bpy.context.scene
+    image = LAST_RESULT.get(scene.name) or render(scene)
+    try:
+        exr.write_exr(_abspath(filepath), image)
+        if png:
+            exr.write_png(_abspath(png), image.rgba)
+    except OSError as exc:
+        raise PBVRError(str(exc)) from None
+    return image

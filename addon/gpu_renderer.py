@@ -1,0 +1,254 @@
+"""The PBVR repetition loop on the GPU, with Blender's ``gpu`` module (PBVR.md §2–§3).
+
+Per repetition k: clear the (Ls·w)×(Ls·h) float colour, hit-depth and depth buffers, draw
+repetition k of every volume as opaque, depth-tested point sprites (exact coverage test in the
+fragment shader), then one compute dispatch box-filters the subpixels and folds the result into
+the running mean / M2 (Welford) images. Nothing is read back until the end (or at the few
+checkpoints of error-driven rendering), so the per-repetition cost is one clear, one ranged draw
+per volume and one dispatch.
+
+Particles are uploaded once per block of repetitions and each repetition is drawn as a range
+(``GPUBatch.draw_range``) of that block's vertex buffer.
+
+This module needs a GPU context: call it from ``RenderEngine.render()`` of an engine with
+``bl_use_gpu_context = True`` (or from a viewport draw callback).
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .core.accumulation import EnsembleImage, rms_error, standard_error
+from .core.camera import Camera
+from .core.sampling import Particles
+
+SHADER_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "gpu_shaders")
+NO_HIT_DEPTH = 3.0e38
+AMBIENT = 0.25
+GROUP = 8
+
+
+class RenderCancelled(Exception):
+    pass
+
+
+def _source(name: str) -> str:
+    with open(os.path.join(SHADER_DIR, name)) as f:
+        return f.read()
+
+
+def _particle_shader():
+    import gpu
+
+    iface = gpu.types.GPUStageInterfaceInfo("pbvr_particle_iface")
+    iface.flat("VEC3", "v_center")
+    iface.flat("VEC3", "v_color")
+    info = gpu.types.GPUShaderCreateInfo()
+    info.define("AMBIENT", f"{AMBIENT:.6f}")
+    info.push_constant("MAT4", "ModelView")
+    info.push_constant("VEC4", "ProjParams")
+    info.push_constant("VEC4", "ViewParams")
+    info.push_constant("VEC4", "LightParams")
+    info.vertex_in(0, "VEC3", "pos")
+    info.vertex_in(1, "VEC3", "color")
+    info.vertex_in(2, "VEC3", "normal")
+    info.vertex_out(iface)
+    info.fragment_out(0, "VEC4", "out_color")
+    info.fragment_out(1, "VEC4", "out_depth")
+    info.vertex_source(_source("particle_vert.glsl"))
+    info.fragment_source(_source("particle_frag.glsl"))
+    return gpu.shader.create_from_info(info)
+
+
+def _accumulate_shader():
+    import gpu
+
+    info = gpu.types.GPUShaderCreateInfo()
+    info.define("NO_HIT_DEPTH", f"{NO_HIT_DEPTH:.1e}")
+    info.image(0, "RGBA32F", "FLOAT_2D", "img_mean", qualifiers={"READ", "WRITE"})
+    info.image(1, "RGBA32F", "FLOAT_2D", "img_m2", qualifiers={"READ", "WRITE"})
+    info.image(2, "RGBA32F", "FLOAT_2D", "img_aux", qualifiers={"READ", "WRITE"})
+    info.image(3, "RGBA32F", "FLOAT_2D", "img_subvar", qualifiers={"WRITE"})
+    info.sampler(0, "FLOAT_2D", "sub_color")
+    info.sampler(1, "FLOAT_2D", "sub_depth")
+    info.push_constant("IVEC4", "Params")
+    info.local_group_size(GROUP, GROUP, 1)
+    info.compute_source(_source("accumulate_comp.glsl"))
+    return gpu.shader.create_from_info(info)
+
+
+def _read_texture(tex, w: int, h: int) -> np.ndarray:
+    """RGBA32F texture to a (h, w, 4) array, rows flipped to top-down."""
+    buf = tex.read()
+    buf.dimensions = w * h * 4  # a flat buffer: multi-dimensional views are wrongly strided here
+    return np.asarray(buf, dtype=np.float32).reshape(h, w, 4)[::-1].copy()
+
+
+@dataclass
+class VolumeDraw:
+    """One volume to draw: its particles and transforms.
+
+    ``more`` is called with a repetition index k beyond the generated ones (error-driven
+    rendering) and returns the particles of repetitions [k, k + n) for some n ≥ 1.
+    """
+
+    particles: Particles
+    model_view: np.ndarray  # (4, 4) float64: object space (relative to the volume centre) -> view
+    light_object: np.ndarray  # (3,) unit light direction in object space
+    more: Callable[[int], Particles] | None = None
+    blocks: list = field(default_factory=list)  # [(first_rep, n_reps, batch, offsets)]
+
+    def upload(self, particles: Particles) -> None:
+        import gpu
+
+        fmt = gpu.types.GPUVertFormat()
+        fmt.attr_add(id="pos", comp_type="F32", len=3, fetch_mode="FLOAT")
+        fmt.attr_add(id="color", comp_type="F32", len=3, fetch_mode="FLOAT")
+        fmt.attr_add(id="normal", comp_type="F32", len=3, fetch_mode="FLOAT")
+        n = max(particles.count, 1)
+        vbo = gpu.types.GPUVertBuf(fmt, n)
+        pad = (lambda a: a) if particles.count else (lambda a: np.zeros((1, 3), np.float32))
+        vbo.attr_fill("pos", np.ascontiguousarray(pad(particles.positions), dtype=np.float32))
+        vbo.attr_fill("color", np.ascontiguousarray(pad(particles.colors), dtype=np.float32))
+        vbo.attr_fill("normal", np.ascontiguousarray(pad(particles.normals), dtype=np.float32))
+        batch = gpu.types.GPUBatch(type="POINTS", buf=vbo)
+        self.blocks.append((particles.first_repetition, particles.repetition_level, batch, particles.offsets))
+
+    def range_for(self, k: int):
+        for first, n, batch, offsets in self.blocks:
+            if first <= k < first + n:
+                i = k - first
+                return batch, int(offsets[i]), int(offsets[i + 1] - offsets[i])
+        if self.more is None:
+            return None
+        self.upload(self.more(k))
+        return self.range_for(k)
+
+
+@dataclass
+class RenderStats:
+    repetitions: int = 0
+    particles_drawn: int = 0
+    render_s: float = 0.0
+    per_repetition_s: float = 0.0
+    rms_error: float = float("nan")
+    reached_target: bool = False
+
+
+def render_ensemble(
+    volumes: list[VolumeDraw],
+    camera: Camera,
+    near: float,
+    far: float,
+    repetition_level: int,
+    subpixel_level: int,
+    radius: float,
+    shading: str = "lambert",
+    target_error: float = 0.0,
+    max_repetitions: int = 1024,
+    progress: Callable[[float], None] | None = None,
+    cancelled: Callable[[], bool] | None = None,
+) -> tuple[EnsembleImage, RenderStats]:
+    """Run the repetition loop and return the ensemble image (mean, standard error, depth).
+
+    With ``target_error`` > 0 repetitions continue past ``repetition_level`` until the image-wide
+    RMS of the estimated standard error is ≤ target_error, or ``max_repetitions`` is reached.
+    """
+    import gpu
+    import mathutils
+
+    t0 = time.perf_counter()
+    w, h, ls = camera.width, camera.height, int(subpixel_level)
+    W, H = w * ls, h * ls
+    pshader = _particle_shader()
+    cshader = _accumulate_shader()
+    sub_color = gpu.types.GPUTexture((W, H), format="RGBA32F")
+    sub_hit = gpu.types.GPUTexture((W, H), format="RGBA32F")
+    sub_depth = gpu.types.GPUTexture((W, H), format="DEPTH_COMPONENT32F")
+    fb = gpu.types.GPUFrameBuffer(depth_slot=sub_depth, color_slots=(sub_color, sub_hit))
+    img_mean = gpu.types.GPUTexture((w, h), format="RGBA32F")
+    img_m2 = gpu.types.GPUTexture((w, h), format="RGBA32F")
+    img_aux = gpu.types.GPUTexture((w, h), format="RGBA32F")
+    img_subvar = gpu.types.GPUTexture((w, h), format="RGBA32F")
+    img_subvar.clear(format="FLOAT", value=(0.0, 0.0, 0.0, 0.0))
+
+    hx, hy = camera.half_extent
+    proj = (hx, hy, near, far)
+    view = (float(W), float(H), float(radius), 1.0 if camera.type == "ortho" else 0.0)
+    lambert = 1.0 if shading == "lambert" else 0.0
+    mvs = [mathutils.Matrix(v.model_view.tolist()) for v in volumes]
+    lights = [tuple(float(x) for x in v.light_object) + (lambert,) for v in volumes]
+
+    target = float(target_error) if target_error and target_error > 0 else 0.0
+    cap = max(int(max_repetitions), int(repetition_level)) if target else int(repetition_level)
+    next_check = int(repetition_level)
+    stats = RenderStats()
+    k = 0
+    while k < cap:
+        if cancelled is not None and cancelled():
+            raise RenderCancelled()
+        with fb.bind():
+            gpu.state.viewport_set(0, 0, W, H)
+            fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+            gpu.state.depth_test_set("LESS")
+            gpu.state.depth_mask_set(True)
+            gpu.state.blend_set("NONE")
+            gpu.state.program_point_size_set(True)
+            pshader.bind()
+            pshader.uniform_float("ProjParams", proj)
+            pshader.uniform_float("ViewParams", view)
+            for v, mv, light in zip(volumes, mvs, lights):
+                rng = v.range_for(k)
+                if rng is None or rng[2] == 0:
+                    continue
+                batch, start, count = rng
+                pshader.uniform_float("ModelView", mv)
+                pshader.uniform_float("LightParams", light)
+                batch.draw_range(pshader, elem_start=start, elem_count=count)
+                stats.particles_drawn += count
+            gpu.state.program_point_size_set(False)
+            gpu.state.depth_test_set("NONE")
+        k += 1
+        cshader.bind()
+        cshader.image("img_mean", img_mean)
+        cshader.image("img_m2", img_m2)
+        cshader.image("img_aux", img_aux)
+        cshader.image("img_subvar", img_subvar)
+        cshader.uniform_sampler("sub_color", sub_color)
+        cshader.uniform_sampler("sub_depth", sub_hit)
+        cshader.uniform_int("Params", (ls, k, w, h))
+        gpu.compute.dispatch(cshader, math.ceil(w / GROUP), math.ceil(h / GROUP), 1)
+        if progress is not None:
+            progress(k / (cap if target else repetition_level))
+        if target and k >= next_check:
+            m2 = _read_texture(img_m2, w, h)
+            sv = _read_texture(img_subvar, w, h) if k == 1 else np.zeros_like(m2)
+            stats.rms_error = rms_error(standard_error(m2, sv, k, ls))
+            if stats.rms_error <= target:
+                stats.reached_target = True
+                break
+            # predict the repetitions still needed from σ/√k, and check again there
+            need = int(math.ceil(k * (stats.rms_error / target) ** 2))
+            next_check = min(cap, max(k + 1, min(2 * k, need)))
+    gpu.state.depth_mask_set(False)
+
+    mean = _read_texture(img_mean, w, h)
+    m2 = _read_texture(img_m2, w, h)
+    aux = _read_texture(img_aux, w, h)
+    subvar = _read_texture(img_subvar, w, h)
+    err = standard_error(m2, subvar, k, ls)
+    depth = aux[..., 0].copy()
+    depth[depth >= NO_HIT_DEPTH * 0.5] = np.inf
+    stats.repetitions = k
+    stats.render_s = time.perf_counter() - t0
+    stats.per_repetition_s = stats.render_s / max(k, 1)
+    stats.rms_error = rms_error(err)
+    if target:
+        stats.reached_target = stats.rms_error <= target
+    image = EnsembleImage(rgba=mean, error=err, depth=depth, meta={})
+    return image, stats

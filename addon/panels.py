@@ -1,0 +1,102 @@
+"""UI: render settings (Properties > Render), volume settings (Properties > Object) and a
+PBVR tab in the 3D view's sidebar."""
+import bpy
+
+from . import api
+
+
+class PBVR_PT_render(bpy.types.Panel):
+    bl_label = "PBVR"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "render"
+    COMPAT_ENGINES = {"PBVR"}
+
+    @classmethod
+    def poll(cls, context):
+        return context.engine in cls.COMPAT_ENGINES
+
+    def draw(self, context):
+        s = context.scene.pbvr
+        col = self.layout.column(align=True)
+        col.use_property_split = True
+        col.prop(s, "repetition_level")
+        col.prop(s, "subpixel_level")
+        col.label(text=f"Samples per pixel M = Lr·Ls² = {s.repetition_level * s.subpixel_level ** 2}")
+        col.prop(s, "particle_radius")
+        col.prop(s, "seed")
+        col.prop(s, "shading")
+        col.separator()
+        col.prop(s, "target_error")
+        sub = col.column()
+        sub.enabled = s.target_error > 0
+        sub.prop(s, "max_repetitions")
+        col.prop(s, "max_particles")
+
+
+def draw_volume_settings(layout, obj):
+    s = obj.pbvr_volume
+    col = layout.column()
+    col.use_property_split = True
+    col.prop(s, "filepath")
+    col.prop(s, "field")
+    col.prop(s, "component")
+    col.prop(s, "unit_length")
+    box = layout.box()
+    box.label(text="Transfer Function")
+    box.prop(s, "colormap")
+    row = box.row(align=True)
+    row.prop(s, "use_auto_range")
+    sub = row.row(align=True)
+    sub.enabled = not s.use_auto_range
+    sub.prop(s, "range_min")
+    sub.prop(s, "range_max")
+    box.label(text="Opacity curve (position in range, opacity per unit length):")
+    for p in s.opacity_points:
+        r = box.row(align=True)
+        r.prop(p, "position", text="")
+        r.prop(p, "alpha", text="")
+    r = box.row(align=True)
+    r.operator("pbvr.opacity_point_add", icon="ADD", text="")
+    r.operator("pbvr.opacity_point_remove", icon="REMOVE", text="")
+    r = box.row(align=True)
+    r.operator("pbvr.load_preset", icon="IMPORT")
+    r.operator("pbvr.save_preset", icon="EXPORT")
+    layout.operator("pbvr.generate_particles", icon="PARTICLES")
+    if s.particles is not None:
+        layout.label(text=f"Particles: {s.particles.name}")
+
+
+class PBVR_PT_volume(bpy.types.Panel):
+    bl_label = "PBVR Volume"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "object"
+
+    @classmethod
+    def poll(cls, context):
+        return api.is_volume(context.object)
+
+    def draw(self, context):
+        draw_volume_settings(self.layout, context.object)
+
+
+class PBVR_PT_sidebar(bpy.types.Panel):
+    bl_label = "PBVR"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "PBVR"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.operator("pbvr.import_volume", icon="IMPORT")
+        obj = context.active_object
+        if api.is_volume(obj):
+            draw_volume_settings(layout, obj)
+        layout.separator()
+        layout.operator("pbvr.export_exr", icon="IMAGE_DATA")
+        if context.engine != "PBVR":
+            layout.label(text="Set Render Engine to PBVR to render volumes", icon="INFO")
+
+
+CLASSES = (PBVR_PT_render, PBVR_PT_volume, PBVR_PT_sidebar)

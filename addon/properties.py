@@ -1,0 +1,100 @@
+"""Settings saved in the .blend: per volume object (``Object.pbvr_volume``) and per scene
+(``Scene.pbvr``). Names follow PBVR.md (repetition_level, subpixel_level, particle_radius,
+unit_length); every one can be keyframed or driven like any Blender property."""
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
+                       PointerProperty, StringProperty)
+
+from .core.colormaps import COLORMAPS
+
+COLORMAP_ITEMS = [(name, name.capitalize(), f"Built-in {name} colour map") for name in COLORMAPS] + [
+    ("CUSTOM", "Custom", "Colour knots loaded from a ParaView preset")
+]
+COMPONENT_ITEMS = [("magnitude", "Magnitude", "Euclidean norm of a vector or tensor array")] + [
+    (str(i), str(i), f"Component {i}") for i in range(9)
+]
+
+
+def _field_search(self, context, edit_text):
+    from . import api
+
+    try:
+        mesh = api.volume_mesh(self)
+    except Exception:
+        return []
+    return [n for n in mesh.field_names() if edit_text.lower() in n.lower()]
+
+
+class PBVROpacityPoint(bpy.types.PropertyGroup):
+    position: FloatProperty(name="Position", description="Place in the scalar range, 0 = min, 1 = max",
+                            default=0.0, min=0.0, max=1.0)
+    alpha: FloatProperty(name="Opacity", description="Opacity of a slab of one unit length",
+                         default=0.0, min=0.0, max=1.0)
+
+
+class PBVRVolumeSettings(bpy.types.PropertyGroup):
+    enabled: BoolProperty(name="PBVR Volume", description="This object stands for a PBVR volume",
+                          default=False)
+    filepath: StringProperty(name="Mesh File", subtype="FILE_PATH",
+                             description="Unstructured volume mesh (.vtu, .vtk, ...) read with pyvista")
+    field: StringProperty(name="Field", description="Scalar field to render", search=_field_search)
+    component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude",
+                            description="Component of a vector or tensor field, or its magnitude")
+    use_auto_range: BoolProperty(name="Auto Range", default=True,
+                                 description="Use the field's data range for the transfer function")
+    range_min: FloatProperty(name="Min", default=0.0, description="Scalar mapped to the start of the TF")
+    range_max: FloatProperty(name="Max", default=1.0, description="Scalar mapped to the end of the TF")
+    colormap: EnumProperty(name="Colour Map", items=COLORMAP_ITEMS, default="viridis")
+    custom_colors: StringProperty(name="Custom Colours", default="",
+                                  description="JSON [x, r, g, b, ...] on [0, 1] from a loaded preset")
+    opacity_points: CollectionProperty(type=PBVROpacityPoint, name="Opacity Curve")
+    unit_length: FloatProperty(name="Unit Length", default=1.0, min=1e-30, soft_min=1e-6,
+                               precision=5,
+                               description="Thickness (world units) of the slab the opacity is given for")
+    center: bpy.props.FloatVectorProperty(name="Centre", size=3, default=(0.0, 0.0, 0.0),
+                                          description="Mesh centre the object's local coordinates start from")
+    offset: bpy.props.FloatVectorProperty(name="Offset", size=3, default=(0.0, 0.0, 0.0),
+                                          description="World offset removed on import (recentred imports)")
+    particles: PointerProperty(name="Particles", type=bpy.types.Object,
+                               description="Point cloud holding the generated particles")
+    particles_key: StringProperty(name="Particle Key", default="",
+                                  description="Settings the point cloud's particles were made with")
+
+
+class PBVRRenderSettings(bpy.types.PropertyGroup):
+    repetition_level: IntProperty(name="Repetition Level", default=32, min=1, soft_max=1024,
+                                  description="Lr: independent particle sets averaged per image")
+    subpixel_level: IntProperty(name="Subpixel Level", default=2, min=1, max=8,
+                                description="Ls: each pixel is averaged over Ls×Ls subpixels")
+    particle_radius: FloatProperty(name="Particle Radius", default=0.0, min=0.0, precision=6,
+                                   description="World radius r of a particle; 0 = half a subpixel at the volume")
+    seed: IntProperty(name="Seed", default=0, min=0, description="The same seed gives the same image")
+    shading: EnumProperty(name="Shading", default="LAMBERT", items=[
+        ("NONE", "None", "Transfer-function colour only"),
+        ("LAMBERT", "Lambert", "Diffuse shading from the field gradient and the scene's sun"),
+    ])
+    max_particles: IntProperty(name="Max Particles", default=0, min=0,
+                               description="Particle budget, checked before anything is allocated; 0 = tied to free memory")
+    target_error: FloatProperty(name="Target Error", default=0.0, min=0.0, precision=5,
+                                description="Add repetitions until the RMS standard error is at most this; 0 = off")
+    max_repetitions: IntProperty(name="Max Repetitions", default=1024, min=1,
+                                 description="Cap on repetitions when a target error is set")
+
+
+CLASSES = (PBVROpacityPoint, PBVRVolumeSettings, PBVRRenderSettings)
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Object.pbvr_volume = PointerProperty(type=PBVRVolumeSettings)
+    bpy.types.Scene.pbvr = PointerProperty(type=PBVRRenderSettings)
+
+
+def unregister():
+    del bpy.types.Scene.pbvr
+    del bpy.types.Object.pbvr_volume
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

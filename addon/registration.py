@@ -1,0 +1,32 @@
+"""Register and unregister every Blender class of the extension, in dependency order."""
+import bpy
+
+from .. import operators
+from . import engine, panels, properties
+from ..operators import import_volume
+
+_registered = False
+
+
+def register():
+    global _registered
+    if _registered:
+        return
+    properties.register()
+    for cls in operators.CLASSES + panels.CLASSES:
+        bpy.utils.register_class(cls)
+    engine.register()
+    bpy.types.TOPBAR_MT_file_import.append(import_volume.menu_func)
+    _registered = True
+
+
+def unregister():
+    global _registered
+    if not _registered:
+        return
+    bpy.types.TOPBAR_MT_file_import.remove(import_volume.menu_func)
+    engine.unregister()
+    for cls in reversed(operators.CLASSES + panels.CLASSES):
+        bpy.utils.unregister_class(cls)
+    properties.unregister()
+    _registered = False

@@ -1,0 +1,33 @@
+"""PBVR > Export EXR: the last PBVR render (mean, depth, standard error) as OpenEXR."""
+import bpy
+from bpy.props import BoolProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper
+
+from ..addon import api
+from .common import reports_errors
+
+
+class PBVR_OT_export_exr(bpy.types.Operator, ExportHelper):
+    """Write the last PBVR render to OpenEXR (R G B A Z error.*), rendering first if needed"""
+
+    bl_idname = "pbvr.export_exr"
+    bl_label = "Export EXR"
+    bl_options = {"REGISTER"}
+
+    filename_ext = ".exr"
+    filter_glob: StringProperty(default="*.exr", options={"HIDDEN"})
+    png: BoolProperty(name="PNG Preview", default=False, description="Also write an 8-bit PNG beside it")
+    rerender: BoolProperty(name="Render Again", default=False, description="Render now even if a result exists")
+
+    @reports_errors
+    def execute(self, context):
+        if self.rerender:
+            api.LAST_RESULT.pop(context.scene.name, None)
+        png = self.filepath[:-4] + ".png" if self.png and self.filepath.lower().endswith(".exr") else None
+        image = api.export_exr(self.filepath, context.scene, png=png)
+        self.report({"INFO"}, f"wrote {self.filepath} ({image.width}x{image.height}, "
+                    f"{image.meta.get('repetition_level')} repetitions)")
+        return {"FINISHED"}
+
+
+CLASSES = (PBVR_OT_export_exr,)

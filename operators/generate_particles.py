@@ -1,0 +1,38 @@
+"""PBVR > Generate Particles: the volume's particles as a point cloud object."""
+import bpy
+from bpy.props import BoolProperty
+
+from ..addon import api
+from .common import ProgressBar, reports_errors
+
+
+class PBVR_OT_generate_particles(bpy.types.Operator):
+    """Generate the particles of the active PBVR volume (or of all volumes) into point clouds"""
+
+    bl_idname = "pbvr.generate_particles"
+    bl_label = "Generate Particles"
+    bl_options = {"REGISTER", "UNDO"}
+
+    all_volumes: BoolProperty(name="All Volumes", default=False,
+                              description="Generate for every PBVR volume in the scene")
+
+    @reports_errors
+    def execute(self, context):
+        scene = context.scene
+        if self.all_volumes or not api.is_volume(context.active_object):
+            targets = api.volumes(scene, render_only=False)
+        else:
+            targets = [context.active_object]
+        if not targets:
+            self.report({"ERROR"}, "no PBVR volume: import one first")
+            return {"CANCELLED"}
+        total = 0
+        with ProgressBar(context) as bar:
+            for i, obj in enumerate(targets):
+                pc = api.generate_particles(obj, scene, progress=lambda f, i=i: bar((i + f) / len(targets)))
+                total += len(pc.data.points)
+        self.report({"INFO"}, f"{total:,} particles in {len(targets)} point cloud(s)")
+        return {"FINISHED"}
+
+
+CLASSES = (PBVR_OT_generate_particles,)

@@ -1,0 +1,88 @@
+"""Transfer-function presets in ParaView's JSON format, both ways."""
+import bpy
+from bpy.props import StringProperty
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+
+from ..addon import api
+from ..addon.core.transfer_function import TransferFunction, TransferFunctionError
+from .common import reports_errors
+
+
+def _active_volume(context):
+    obj = context.active_object
+    if not api.is_volume(obj):
+        raise api.PBVRError("select a PBVR volume first")
+    return obj
+
+
+class PBVR_OT_load_preset(bpy.types.Operator, ImportHelper):
+    """Load a ParaView colour/opacity preset (JSON) into the active volume's transfer function"""
+
+    bl_idname = "pbvr.load_preset"
+    bl_label = "Load ParaView Preset"
+    bl_options = {"REGISTER", "UNDO"}
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    @reports_errors
+    def execute(self, context):
+        obj = _active_volume(context)
+        s = obj.pbvr_volume
+        try:
+            lo, hi = api.transfer_function(s).scalar_range
+            tf = TransferFunction.load_paraview(self.filepath, unit_length=s.unit_length, scalar_range=(lo, hi))
+        except TransferFunctionError as exc:
+            raise api.PBVRError(str(exc)) from None
+        auto = s.use_auto_range
+        api.set_transfer_function(obj, tf)
+        s.use_auto_range = auto
+        self.report({"INFO"}, f"loaded preset {tf.name!r}")
+        return {"FINISHED"}
+
+
+class PBVR_OT_save_preset(bpy.types.Operator, ExportHelper):
+    """Save the active volume's transfer function as a ParaView preset (JSON)"""
+
+    bl_idname = "pbvr.save_preset"
+    bl_label = "Save ParaView Preset"
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    @reports_errors
+    def execute(self, context):
+        obj = _active_volume(context)
+        api.transfer_function(obj.pbvr_volume).save_paraview(self.filepath)
+        self.report({"INFO"}, f"saved {self.filepath}")
+        return {"FINISHED"}
+
+
+class PBVR_OT_opacity_point_add(bpy.types.Operator):
+    """Add a point to the opacity curve"""
+
+    bl_idname = "pbvr.opacity_point_add"
+    bl_label = "Add Opacity Point"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @reports_errors
+    def execute(self, context):
+        s = _active_volume(context).pbvr_volume
+        p = s.opacity_points.add()
+        p.position, p.alpha = 0.5, 0.05
+        return {"FINISHED"}
+
+
+class PBVR_OT_opacity_point_remove(bpy.types.Operator):
+    """Remove the last point of the opacity curve"""
+
+    bl_idname = "pbvr.opacity_point_remove"
+    bl_label = "Remove Opacity Point"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @reports_errors
+    def execute(self, context):
+        s = _active_volume(context).pbvr_volume
+        if len(s.opacity_points) > 1:
+            s.opacity_points.remove(len(s.opacity_points) - 1)
+        return {"FINISHED"}
+
+
+CLASSES = (PBVR_OT_load_preset, PBVR_OT_save_preset, PBVR_OT_opacity_point_add, PBVR_OT_opacity_point_remove)
