@@ -7,7 +7,7 @@ extension CLI):
   wheels    download the wheels that blender_manifest.toml lists into ./wheels/ (only the
             missing ones) with ``pip download``, and check that the files agree with the list
   build     ``wheels``, then Blender's ``blender_ext.py build`` and ``validate``; prints the zip
-  validate  ``blender_ext.py validate ZIP``
+  validate  ``blender_ext.py validate ZIP`` (default: dist/<id>-<version>.zip)
   closure   print the wheel list for the manifest, computed from the packages installed in the
             running Python (runtime dependencies of pyvista and OpenEXR, less what Blender ships)
 
@@ -202,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     b = sub.add_parser("build")
     b.add_argument("--output-dir", type=Path, default=ROOT / "dist")
     v = sub.add_parser("validate")
-    v.add_argument("zip", type=Path)
+    v.add_argument("zip", type=Path, nargs="?", help="default: OUTPUT_DIR/<id>-<version>.zip")
+    v.add_argument("--output-dir", type=Path, default=ROOT / "dist")
     sub.add_parser("closure")
     args = ap.parse_args(argv)
 
@@ -212,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.cmd == "build":
         build(args.output_dir.resolve())
     elif args.cmd == "validate":
-        validate(args.zip)
+        validate(args.zip if args.zip is not None else args.output_dir / zip_name())
     elif args.cmd == "closure":
         reqs = closure()
         with tempfile.TemporaryDirectory() as tmp:

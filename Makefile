@@ -1,0 +1,46 @@
+# PBVR: developer commands. Everything runs in .venv (created by `make setup`).
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+PY := .venv/bin/python
+PYTEST_FLAGS ?= -q -p no:cacheprovider --durations=15 --junitxml=out/junit.xml
+EXT_OUT ?= dist
+
+.PHONY: help setup test demo wheels extension validate clean
+
+help:
+	@echo "make setup      system libraries (apt, only if missing), .venv with pinned packages, pbvr link"
+	@echo "make test       setup, then the whole test suite (pytest)"
+	@echo "make demo       setup, then render the demo data set to out/demo.exr and out/demo.png"
+	@echo "make wheels     download the wheels that blender_manifest.toml lists into wheels/"
+	@echo "make extension  wheels, then build and validate $(EXT_OUT)/pbvr-<version>.zip"
+	@echo "make clean      remove dist/, out/, wheels/ and caches (keeps .venv)"
+
+setup:
+	@bash .ci/setup.sh
+
+# pytest's exit status is also written to out/pytest.rc (make itself exits 2 on any failure);
+# exit status 5 (no tests collected) is reported as an error.
+test: setup
+	@mkdir -p out; rm -f out/pytest.rc
+	@set -o pipefail; rc=0; $(PY) -m pytest $(PYTEST_FLAGS) tests || rc=$$?; \
+	  echo $$rc > out/pytest.rc; \
+	  if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests (exit code 5)" >&2; fi; \
+	  exit $$rc
+
+demo: setup
+	@mkdir -p out
+	$(PY) -m pbvr demo
+
+wheels: setup
+	$(PY) .ci/extension.py wheels
+
+extension: setup
+	$(PY) .ci/extension.py build --output-dir $(EXT_OUT)
+
+validate: setup
+	$(PY) .ci/extension.py validate --output-dir $(EXT_OUT)
+
+clean:
+	rm -rf dist out wheels .hypothesis .pytest_cache
+	find . -path ./.venv -prune -o -name __pycache__ -type d -exec rm -rf {} +
