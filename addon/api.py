@@ -32,8 +32,7 @@ _PARTICLE_CACHE_LIMIT = 4
 LAST_RESULT: dict[str, EnsembleImage] = {}  # scene name -> last PBVR render of that scene
 
 
-class PBVRError(ValueError):
-    """A user-facing error: operators report it, the command line prints it and exits 2."""
+from .core.errors import PBVRError  # noqa: E402  (re-exported: api.PBVRError)
 
 
 def _abspath(path: str) -> str:
@@ -104,14 +103,6 @@ def set_transfer_function(obj, tf: TransferFunction, colormap: str | None = None
     s.unit_length = tf.unit_length
 
 
-def default_unit_length(mesh: mesh_mod.VolumeMesh) -> float:
-    """About one cell: the box diagonal over the cube root of the cell count (like ParaView's
-    default scalar opacity unit distance, which follows the mean cell size)."""
-    b = mesh.bounds
-    diag = float(np.linalg.norm(b[1] - b[0])) or 1.0
-    return diag / max(mesh.n_cells, 1) ** (1.0 / 3.0)
-
-
 def _box_mesh(name: str, lo: np.ndarray, hi: np.ndarray):
     corners = [(x, y, z) for z in (lo[2], hi[2]) for y in (lo[1], hi[1]) for x in (lo[0], hi[0])]
     edges = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
@@ -144,7 +135,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
         if scalar_range is None and not hi > lo:
             lo, hi = lo - 0.5, hi + 0.5
         lo, hi = check_range((lo, hi))
-        ul = unit_length if unit_length is not None else (tf.unit_length if tf else default_unit_length(mesh))
+        ul = unit_length if unit_length is not None else (tf.unit_length if tf else mesh.default_unit_length())
         if tf is None:
             if colormap not in COLORMAPS:
                 raise PBVRError(f"unknown colour map {colormap!r}; built in: {', '.join(sorted(COLORMAPS))}")
@@ -252,7 +243,7 @@ def volume_radius(obj, scene, cam: camera_mod.Camera) -> float:
     """The particle radius r in the volume's local units: the scene's setting, or automatic.
 
     Automatic r is half a subpixel at the volume (camera.auto_radius), rounded to a power of √2
-    so that small camera moves keep the same r and reuse the particles already made.
+    (camera.quantize_radius) so that small camera moves reuse the particles already made.
     """
     r = scene.pbvr.particle_radius
     if r > 0:
@@ -264,8 +255,7 @@ def volume_radius(obj, scene, cam: camera_mod.Camera) -> float:
     world = corners @ m[:3, :3].T + m[:3, 3]
     r_world = camera_mod.auto_radius(cam, np.array([world.min(0), world.max(0)]), scene.pbvr.subpixel_level)
     scale = float(np.cbrt(abs(np.linalg.det(m[:3, :3])))) or 1.0
-    r_local = r_world / scale
-    return float(2.0 ** (round(2.0 * math.log2(r_local)) / 2.0))
+    return camera_mod.quantize_radius(r_world / scale)
 
 
 def particle_key(obj, tf: TransferFunction, radius: float, repetitions: int, seed: int) -> str:

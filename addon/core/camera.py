@@ -216,3 +216,9 @@ def auto_radius(camera: Camera, bounds: np.ndarray, subpixel_level: int = 1) -> 
     radius = 0.5 * float(np.linalg.norm(bounds[1] - bounds[0]))
     depth = max(float((c - camera.position) @ camera.forward), 0.25 * radius, 1e-300)
     return 0.5 * camera.footprint(depth, subpixel_level)
+
+
+def quantize_radius(radius: float) -> float:
+    """Round an automatic radius to a power of √2, so that small camera moves keep the same r
+    (and the particles already generated for it)."""
+    return float(2.0 ** (round(2.0 * math.log2(radius)) / 2.0))

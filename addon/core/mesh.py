@@ -64,6 +64,13 @@ class VolumeMesh:
         b = self.bounds
         return 0.5 * (b[0] + b[1])
 
+    def default_unit_length(self) -> float:
+        """About one cell: the box diagonal over the cube root of the cell count (like ParaView's
+        default scalar opacity unit distance, which follows the mean cell size)."""
+        b = self.bounds
+        diag = float(np.linalg.norm(b[1] - b[0])) or 1.0
+        return diag / max(self.n_cells, 1) ** (1.0 / 3.0)
+
     def field_names(self) -> list[str]:
         return sorted(set(self.point_data) | set(self.cell_data))
 

@@ -1,0 +1,6 @@
+"""``python -m pbvr``: the command line (see addon/cli.py)."""
+import sys
+
+from .addon.cli import main
+
+sys.exit(main())

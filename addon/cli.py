@@ -1,0 +1,259 @@
+"""Command line: ``python -m pbvr render|reference|demo|info ...``.
+
+``render`` builds the same Blender scene the UI would (a volume object, a camera, the PBVR
+render settings) in the ``bpy`` module, renders it with the PBVR engine and writes the EXR;
+``reference`` runs the exact renderer of the numerical core (no Blender). Both print, as their last
+line, one JSON object with the run's numbers. Every user error is one line ``pbvr: error: ...``
+and exit code 2; inputs are checked before Blender is even imported.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+EXIT_USAGE = 2
+
+
+class CLIError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's own prints the whole usage)
+        raise CLIError(message)
+
+
+def _add_scene_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", help="volume mesh file (.vtu, .vtk, ... anything pyvista reads)")
+    p.add_argument("--field", help="scalar field (default: the first array)")
+    p.add_argument("--component", default=None, help="magnitude, or a component index 0, 1, 2, ...")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--tf", metavar="PRESET.json", help="ParaView colour/opacity preset (rescaled to the range)")
+    g.add_argument("--colormap", default="viridis", help="built-in colour map (default viridis)")
+    o = p.add_mutually_exclusive_group()
+    o.add_argument("--opacity", type=float, help="constant opacity per unit length")
+    o.add_argument("--opacity-points", metavar="s0,a0,s1,a1,...",
+                   help="opacity curve knots: scalar value, opacity (data units)")
+    p.add_argument("--range", nargs=2, type=float, metavar=("MIN", "MAX"), help="scalar range of the TF")
+    p.add_argument("--unit-length", type=float, help="opacity unit length (default: about one cell)")
+    p.add_argument("--camera", metavar="CAMERA.json", help="camera description (default: frame the volume)")
+    p.add_argument("--size", nargs=2, type=int, default=[256, 256], metavar=("W", "H"))
+    p.add_argument("--out", required=True, metavar="OUT.exr")
+    p.add_argument("--png", metavar="OUT.png", help="also write an 8-bit preview")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="pbvr", description="Particle-based volume rendering of unstructured meshes")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    r = sub.add_parser("render", help="render with the PBVR engine (Blender, GPU module)")
+    _add_scene_options(r)
+    r.add_argument("--lr", type=int, default=32, help="repetition level Lr")
+    r.add_argument("--ls", type=int, default=2, help="subpixel level Ls")
+    r.add_argument("--radius", type=float, default=0.0, help="particle radius (default: half a subpixel)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--shading", choices=("none", "lambert"), default="lambert")
+    r.add_argument("--max-particles", type=int, default=0, help="particle budget (default: tied to free memory)")
+    r.add_argument("--target-error", type=float, default=0.0,
+                   help="add repetitions until the RMS standard error is at most this")
+    r.add_argument("--max-repetitions", type=int, default=1024, help="cap for --target-error")
+    f = sub.add_parser("reference", help="exact emission-absorption reference (no Blender)")
+    _add_scene_options(f)
+    d = sub.add_parser("demo", help="render the bundled demo to out/demo.exr and out/demo.png")
+    d.add_argument("--out-dir", default="out")
+    d.add_argument("--size", nargs=2, type=int, default=[512, 512], metavar=("W", "H"))
+    i = sub.add_parser("info", help="list a mesh's cells and fields")
+    i.add_argument("input")
+    return parser
+
+
+# -- shared set-up (no bpy) ---------------------------------------------------------------------
+def _parse_points(text: str) -> list[tuple[float, float]]:
+    try:
+        vals = [float(v) for v in text.replace(";", ",").split(",") if v.strip()]
+    except ValueError:
+        raise CLIError(f"--opacity-points must be numbers s0,a0,s1,a1,...: {text!r}") from None
+    if len(vals) < 2 or len(vals) % 2:
+        raise CLIError("--opacity-points needs pairs s,a (an even count of numbers)")
+    return list(zip(vals[0::2], vals[1::2]))
+
+
+def prepare(args):
+    """Mesh, field, transfer function and camera from the arguments, all validated."""
+    from .core import camera as cam_mod
+    from .core.mesh import read_mesh
+    from .core.transfer_function import TransferFunction, check_range
+
+    w, h = args.size
+    if w < 1 or h < 1 or w > 16384 or h > 16384:
+        raise CLIError(f"--size must be between 1 and 16384, not {w} {h}")
+    _check_output(args.out)
+    if args.png:
+        _check_output(args.png)
+    mesh = read_mesh(args.input)
+    field = mesh.scalar_field(args.field or mesh.default_field(), args.component)
+    if args.range:
+        lo, hi = check_range(args.range)
+    else:
+        lo, hi = field.range
+        if not hi > lo:
+            raise CLIError(f"field {field.name!r} is constant ({lo}): give --range MIN MAX")
+    ul = args.unit_length if args.unit_length is not None else mesh.default_unit_length()
+    if not ul > 0:
+        raise CLIError(f"--unit-length must be positive, not {ul}")
+    if args.tf:
+        tf = TransferFunction.load_paraview(args.tf, unit_length=ul, scalar_range=(lo, hi))
+    else:
+        points = _parse_points(args.opacity_points) if args.opacity_points else None
+        if args.opacity is not None and not 0.0 <= args.opacity <= 1.0:
+            raise CLIError(f"--opacity must be in [0, 1], not {args.opacity}")
+        tf = TransferFunction.from_colormap(args.colormap, (lo, hi), opacity_points=points,
+                                            opacity=args.opacity, unit_length=ul)
+    if args.camera:
+        cam = cam_mod.Camera.load(args.camera, w, h)
+    else:
+        cam = cam_mod.frame_bounds(mesh.bounds, w, h)
+    return mesh, field, tf, cam
+
+
+def _check_output(path: str) -> None:
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise CLIError(f"{path}: the output folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise CLIError(f"{path}: the output folder {folder} is not writable")
+    if os.path.isdir(path):
+        raise CLIError(f"{path}: is a directory")
+
+
+# -- commands -----------------------------------------------------------------------------------
+def cmd_render(args) -> dict:
+    from .core import camera as cam_mod
+    from .core import sampling
+
+    if args.lr < 1 or args.ls < 1 or args.ls > 8:
+        raise CLIError("--lr must be ≥ 1 and --ls in 1..8")
+    mesh, field, tf, cam = prepare(args)
+    radius = args.radius or cam_mod.quantize_radius(cam_mod.auto_radius(cam, mesh.bounds, args.ls))
+    sampler = sampling.ParticleSampler(mesh, field, tf, radius)
+    budget = args.max_particles or sampling.default_particle_budget()
+    sampler.check_budget(args.lr, budget)  # before Blender, before any particle is allocated
+    del sampler
+
+    import bpy
+
+    from .. import register
+    from . import api
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    register()
+    scene = bpy.context.scene
+    api.import_volume(args.input, field=field.name, component=field.component or None, tf=tf,
+                      unit_length=tf.unit_length, recenter=True)
+    api.set_scene_camera(scene, cam, offset=mesh.center)
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.particle_radius = args.lr, args.ls, radius
+    s.seed, s.shading, s.max_particles = args.seed, args.shading.upper(), budget
+    s.target_error, s.max_repetitions = args.target_error, args.max_repetitions
+    image = api.render(scene)
+    from .core import exr
+
+    exr.write_exr(args.out, image)
+    if args.png:
+        exr.write_png(args.png, image.rgba)
+    m = image.meta
+    return {"command": "render", "input": os.path.abspath(args.input), "out": os.path.abspath(args.out),
+            "png": os.path.abspath(args.png) if args.png else None,
+            "particles": m["particles"], "generate_s": round(m["generate_s"], 4),
+            "render_s": round(m["render_s"], 4), "lr": m["repetition_level"], "ls": m["subpixel_level"],
+            "radius": m["particle_radius"], "width": image.width, "height": image.height,
+            "per_repetition_s": round(m["per_repetition_s"], 6), "rms_error": m["rms_error"],
+            "target_error": args.target_error or None, "reached_target": m["reached_target"],
+            "seed": args.seed, "field": field.name, "alpha_mean": float(image.rgba[..., 3].mean())}
+
+
+def cmd_reference(args) -> dict:
+    from .core import exr
+    from .core.reference import render_reference
+
+    mesh, field, tf, cam = prepare(args)
+    t0 = time.perf_counter()
+    image = render_reference(mesh, field, tf, cam)
+    dt = time.perf_counter() - t0
+    image.meta.setdefault("renderer", "reference")
+    image.meta["render_s"] = dt
+    exr.write_exr(args.out, image)
+    if args.png:
+        exr.write_png(args.png, image.rgba)
+    return {"command": "reference", "input": os.path.abspath(args.input), "out": os.path.abspath(args.out),
+            "render_s": round(dt, 4), "width": image.width, "height": image.height, "field": field.name,
+            "alpha_mean": float(image.rgba[..., 3].mean())}
+
+
+def demo_path() -> str:
+    return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "demo.vtu")
+
+
+def demo_camera_json(out_dir: str) -> str:
+    path = os.path.join(out_dir, "demo_camera.json")
+    with open(path, "w") as f:
+        json.dump({"type": "persp", "position": [3.4, -4.2, 2.4], "target": [0.0, 0.0, 0.0],
+                   "up": [0.0, 0.0, 1.0], "fov_deg": 32.0}, f)
+    return path
+
+
+def cmd_demo(args) -> dict:
+    os.makedirs(args.out_dir, exist_ok=True)
+    argv = ["render", demo_path(), "--field", "density", "--colormap", "plasma",
+            "--opacity-points", "0.05,0,0.4,0.35,1.2,0.8", "--unit-length", "0.1",
+            "--camera", demo_camera_json(args.out_dir), "--size", str(args.size[0]), str(args.size[1]),
+            "--lr", "64", "--ls", "2", "--out", os.path.join(args.out_dir, "demo.exr"),
+            "--png", os.path.join(args.out_dir, "demo.png")]
+    return cmd_render(build_parser().parse_args(argv))
+
+
+def cmd_info(args) -> dict:
+    from .core.cells import vtk_type_name
+    from .core.mesh import read_mesh
+
+    mesh = read_mesh(args.input)
+    b = mesh.bounds
+    return {"command": "info", "input": os.path.abspath(args.input), "points": len(mesh.points),
+            "cells": {vtk_type_name(t): len(c) for t, c in mesh.cells.items()},
+            "ignored_cells": mesh.ignored_cells, "bounds": b.tolist(),
+            "point_fields": {k: list(np.shape(v)[1:]) for k, v in mesh.point_data.items()},
+            "cell_fields": {k: list(np.shape(v)[1:]) for k, v in mesh.cell_data.items()}}
+
+
+COMMANDS = {"render": cmd_render, "reference": cmd_reference, "demo": cmd_demo, "info": cmd_info}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .core.camera import CameraError
+    from .core.exr import OutputError
+    from .core.mesh import MeshError
+    from .core.sampling import ParticleBudgetError
+    from .core.transfer_function import TransferFunctionError
+
+    from .core.errors import PBVRError
+
+    user_errors = (CLIError, MeshError, TransferFunctionError, CameraError, ParticleBudgetError,
+                   OutputError, PBVRError, OSError)
+    try:
+        args = build_parser().parse_args(argv)
+        summary = COMMANDS[args.command](args)
+    except user_errors as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"pbvr: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("pbvr: error: interrupted", file=sys.stderr)
+        return 130
+    sys.stdout.flush()
+    print(json.dumps(summary))
+    sys.stdout.flush()
+    return 0

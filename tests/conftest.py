@@ -1,0 +1,104 @@
+"""Shared fixtures: paths, real data (skipped with the reason when missing), synthetic meshes, and
+a Blender session reset to a factory scene around each test that uses it."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REAL = os.path.join(os.path.dirname(ROOT), "shared", "data", "real")
+DEMO = os.path.join(ROOT, "assets", "demo.vtu")
+
+
+def real_file(name: str) -> str:
+    path = os.path.join(REAL, name)
+    if not os.path.exists(path):
+        pytest.skip(f"real data file {path} is missing (../shared/data/real is not laid out here)")
+    return path
+
+
+@pytest.fixture
+def real():
+    return real_file
+
+
+def box_tets(lo, hi, n=(4, 4, 4), jitter=0.0, seed=0):
+    """A box split into tetrahedra (6 per hexahedron, conformal), optional interior jitter.
+
+    Returns (points (m, 3), tets (k, 4)) with every tetrahedron positively oriented.
+    """
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    axes = [np.linspace(lo[d], hi[d], n[d] + 1) for d in range(3)]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    pts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+    if jitter:
+        h = (hi - lo) / np.asarray(n)
+        inner = np.all((pts > lo + 1e-9) & (pts < hi - 1e-9), axis=1)
+        rng = np.random.default_rng(seed)
+        pts[inner] += rng.uniform(-jitter, jitter, (inner.sum(), 3)) * h
+    i, j, k = np.meshgrid(*[np.arange(m) for m in n], indexing="ij")
+    base = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1)
+
+    def node(ijk):
+        return (ijk[:, 0] * (n[1] + 1) + ijk[:, 1]) * (n[2] + 1) + ijk[:, 2]
+
+    tets = []
+    for perm in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)):
+        cur = base.copy()
+        ids = [node(cur)]
+        for axis in perm:
+            cur = cur.copy()
+            cur[:, axis] += 1
+            ids.append(node(cur))
+        tets.append(np.stack(ids, axis=1))
+    tets = np.concatenate(tets)
+    e = pts[tets[:, 1:]] - pts[tets[:, :1]]
+    neg = np.linalg.det(e) < 0
+    tets[neg, 2], tets[neg, 3] = tets[neg, 3], tets[neg, 2].copy()
+    return pts, tets
+
+
+def save_tets(path, pts, tets, point_data=None, cell_data=None):
+    import pyvista as pv
+
+    cells = np.column_stack([np.full(len(tets), 4), tets]).ravel()
+    grid = pv.UnstructuredGrid(cells, np.full(len(tets), 10, np.uint8), pts)
+    for k, v in (point_data or {}).items():
+        grid.point_data[k] = v
+    for k, v in (cell_data or {}).items():
+        grid.cell_data[k] = v
+    grid.save(str(path))
+    return str(path)
+
+
+@pytest.fixture(scope="session")
+def blender():
+    """The bpy module with PBVR registered (one Blender per test session)."""
+    bpy = pytest.importorskip("bpy", reason="bpy (Blender as a module) is not installed")
+    import pbvr
+
+    pbvr.register()
+    return bpy
+
+
+@pytest.fixture
+def scene(blender):
+    """A factory-empty scene around each test (like Molecular Nodes' test fixture)."""
+    from pbvr.addon import api
+
+    blender.ops.wm.read_factory_settings(use_empty=True)
+    api.LAST_RESULT.clear()
+    yield blender.context.scene
+    blender.ops.wm.read_factory_settings(use_empty=True)
+
+
+def run_cli(*args, timeout=600):
+    """Run ``python -m pbvr ARGS`` in a fresh process: (returncode, stdout, stderr)."""
+    env = dict(os.environ)
+    p = subprocess.run([sys.executable, "-m", "pbvr", *map(str, args)], capture_output=True, text=True,
+                       timeout=timeout, env=env)
+    return p.returncode, p.stdout, p.stderr
