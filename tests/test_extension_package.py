@@ -1,0 +1,308 @@
+"""The Blender extension package: manifest, build, validation, install into a scratch Blender
+user folder, and a render of the demo through the *installed* add-on.
+
+The zip is built once per test session (``.ci/extension.py build``, the same code as
+``make extension``: the pinned wheels are downloaded into ./wheels/ on first use). Blender
+runs in fresh subprocesses of the venv's Python, with ``BLENDER_USER_RESOURCES`` pointing to a
+temporary folder, so the developer's own Blender settings are never touched and the installed
+package (``bl_ext.user_default.pbvr``) is a different module from the venv's ``pbvr`` link.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import tomllib
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+MANIFEST_PATH = ROOT / "blender_manifest.toml"
+DEMO = ROOT / "assets" / "demo.vtu"
+EXR_CHANNELS = {"R", "G", "B", "A", "Z", "error.R", "error.G", "error.B", "error.A"}
+BLENDER_BUNDLED = {"numpy", "requests", "certifi", "urllib3", "idna", "charset-normalizer", "charset_normalizer",
+                   "zstandard", "cython"}
+
+
+def _load_extension_tools():
+    spec = importlib.util.spec_from_file_location("pbvr_ci_extension", ROOT / ".ci" / "extension.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+ext = _load_extension_tools()
+
+
+@pytest.fixture(scope="session")
+def manifest() -> dict:
+    with open(MANIFEST_PATH, "rb") as fh:
+        return tomllib.load(fh)
+
+
+@pytest.fixture(scope="session")
+def extension_zip(tmp_path_factory) -> Path:
+    """Build (and validate) the extension once per session into a temporary folder."""
+    out = tmp_path_factory.mktemp("extension-dist")
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / ".ci" / "extension.py"), "build", "--output-dir", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=1200,
+    )
+    assert proc.returncode == 0, f"extension build failed:\n{proc.stdout}\n{proc.stderr}"
+    zip_path = out / ext.zip_name()
+    assert zip_path.is_file(), proc.stdout
+    return zip_path
+
+
+def _run_blender_script(script: str, *args: str, cwd: Path, timeout: int = 900) -> tuple[dict, str]:
+    """Run ``script`` in a fresh Python of the venv; it prints one JSON line prefixed RESULT:.
+
+    ``cwd`` is a scratch folder, so that nothing is imported from the repository by accident."""
+    env = dict(os.environ)
+    env.pop("BLENDER_USER_RESOURCES", None)
+    env["PYTHONDONTWRITEBYTECODE"] = "1"
+    proc = subprocess.run(
+        [sys.executable, "-c", script, *args], cwd=cwd,
+        capture_output=True, text=True, timeout=timeout, env=env,
+    )
+    log = f"--- stdout\n{proc.stdout[-20000:]}\n--- stderr\n{proc.stderr[-20000:]}"
+    results = [line[len("RESULT:"):] for line in proc.stdout.splitlines() if line.startswith("RESULT:")]
+    assert proc.returncode == 0 and results, f"Blender subprocess failed (exit {proc.returncode})\n{log}"
+    return json.loads(results[-1]), log
+
+
+# -- manifest (no build needed) -----------------------------------------------------------------
+def test_manifest_fields(manifest):
+    assert manifest["schema_version"] == "1.0.0"
+    assert manifest["id"] == "pbvr"
+    assert manifest["name"] == "PBVR"
+    assert manifest["type"] == "add-on"
+    assert manifest["version"] == "0.1.0"
+    assert manifest["blender_version_min"] == "4.2.0"
+    assert manifest["license"] == ["SPDX:GPL-3.0-or-later"]
+    assert manifest["platforms"] == ["linux-x64"]
+    assert manifest["permissions"]["files"]
+    assert manifest["tagline"] and len(manifest["tagline"]) <= 64
+
+
+def test_manifest_wheels_are_cp311_linux_x64_and_not_blender_bundled(manifest):
+    wheels = ext.manifest_wheels(manifest)
+    assert wheels, "no wheels listed"
+    assert len(set(wheels)) == len(wheels)
+    names = set()
+    for w in wheels:
+        m = ext.WHEEL_RE.match(w)
+        assert m, w
+        names.add(ext.norm_name(m["name"]))
+        assert m["py"] in {"py3", "py2.py3", "cp311", "cp310", "cp39", "cp38"} or m["py"].startswith("cp3"), w
+        assert m["abi"] in {"none", "cp311", "abi3"}, w
+        assert m["plat"] == "any" or ("x86_64" in m["plat"] and "linux" in m["plat"]), w
+    assert not names & {ext.norm_name(n) for n in BLENDER_BUNDLED}, "Blender ships these already"
+    assert {"pyvista", "vtk", "openexr"} <= names
+
+
+def test_manifest_wheels_match_the_runtime_closure_of_the_venv(manifest):
+    """The bundled wheels are exactly pyvista's and OpenEXR's installed dependency closure (less
+    Blender's own modules), at the installed versions; a dependency bump must update both."""
+    listed = {ext.norm_name(r.split("==")[0]): r.split("==")[1]
+              for r in map(ext.requirement_of, ext.manifest_wheels(manifest))}
+    installed = {ext.norm_name(r.split("==")[0]): r.split("==")[1] for r in ext.closure()}
+    assert listed == installed
+
+
+def test_build_excludes_development_folders(manifest):
+    patterns = manifest["build"]["paths_exclude_pattern"]
+    for p in ("/tests/", "/bench/", "/.ci/", "/.venv/", "/out/", "/dist/", "__pycache__/", "/.git/", "/.github/",
+              "/wheels/"):
+        assert p in patterns, p
+
+
+# -- the built zip ------------------------------------------------------------------------------
+def test_zip_validates_with_blender_cli(extension_zip):
+    proc = subprocess.run(
+        [sys.executable, str(ext.blender_ext_cli()), "validate", "--valid-tags", str(ext.blender_valid_tags()),
+         str(extension_zip)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_zip_contents(extension_zip, manifest):
+    with zipfile.ZipFile(extension_zip) as zf:
+        names = set(zf.namelist())
+        packed_manifest = tomllib.loads(zf.read("blender_manifest.toml").decode())
+    assert "blender_manifest.toml" in names, "the manifest must be at the top of the zip"
+    assert "__init__.py" in names
+    assert packed_manifest["id"] == manifest["id"] and packed_manifest["version"] == manifest["version"]
+    for wheel in manifest["wheels"]:
+        assert wheel.removeprefix("./") in names, wheel
+    packed_wheels = {n for n in names if n.endswith(".whl")}
+    assert packed_wheels == {w.removeprefix("./") for w in manifest["wheels"]}
+    shaders = sorted(p.name for p in (ROOT / "gpu_shaders").glob("*.glsl"))
+    assert shaders, "no gpu_shaders/*.glsl in the repository"
+    for s in shaders:
+        assert f"gpu_shaders/{s}" in names, s
+    for n in names:
+        top = n.split("/", 1)[0]
+        assert top not in {"tests", "bench", ".ci", ".venv", ".git", ".github", "out", "dist", "build"}, n
+        assert "__pycache__" not in n and not n.endswith(".pyc"), n
+        assert not n.endswith(".zip"), n
+    assert any(n.startswith("addon/") for n in names)
+    assert any(n.startswith("operators/") for n in names)
+
+
+# -- install into a scratch Blender user folder and render through it ---------------------------
+INSTALL_AND_RENDER = textwrap.dedent(r'''
+    import json, math, os, sys, tempfile, time
+    repo, zip_path, demo, work = sys.argv[1:5]
+    user = os.path.join(work, "blender-user")
+    os.makedirs(user, exist_ok=True)
+    os.environ["BLENDER_USER_RESOURCES"] = user     # before bpy is imported
+    result = {}
+    t0 = time.perf_counter()
+    import bpy
+    result["bpy_import_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    ret = bpy.ops.extensions.package_install_files(
+        filepath=zip_path, repo="user_default", enable_on_install=True)
+    result["install_s"] = time.perf_counter() - t0
+    result["install_ret"] = sorted(ret)
+
+    import importlib
+    mod = importlib.import_module("bl_ext.user_default.pbvr")
+    result["module_file"] = os.path.realpath(mod.__file__)
+    result["user_dir"] = os.path.realpath(user)
+    result["enabled"] = "bl_ext.user_default.pbvr" in bpy.context.preferences.addons.keys()
+    result["has_import_volume"] = hasattr(bpy.ops.pbvr, "import_volume")
+    result["has_export_exr"] = hasattr(bpy.ops.pbvr, "export_exr")
+    # Which module the registered operators come from (the installed copy, not the venv's link).
+    ops = {c.bl_idname: c.__module__ for c in bpy.types.Operator.__subclasses__()
+           if getattr(c, "bl_idname", "").startswith("pbvr.")}
+    result["operator_modules"] = ops
+    site = os.path.join(user, "extensions", ".local", "lib",
+                        "python%d.%d" % sys.version_info[:2], "site-packages")
+    result["wheel_site"] = sorted(os.listdir(site)) if os.path.isdir(site) else None
+
+    # Render the demo through the installed add-on.
+    scene = bpy.context.scene
+    for name in ("Cube",):
+        if name in bpy.data.objects:
+            bpy.data.objects.remove(bpy.data.objects[name])
+    bpy.ops.pbvr.import_volume(filepath=demo)
+    vol = bpy.context.view_layer.objects.active
+    # Frame the volume with the scene camera (plain Blender API: works whatever the add-on does).
+    from mathutils import Vector
+    corners = [vol.matrix_world @ Vector(c) for c in vol.bound_box]
+    center = sum(corners, Vector()) / 8
+    radius = max((c - center).length for c in corners)
+    cam = scene.camera
+    if cam is None:
+        cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+        scene.collection.objects.link(cam)
+        scene.camera = cam
+    cam.data.type = "PERSP"
+    fov = cam.data.angle
+    direction = Vector((1.0, -1.0, 0.7)).normalized()
+    cam.location = center + direction * (radius / math.sin(fov / 2) * 1.05)
+    cam.rotation_mode = "QUATERNION"
+    cam.rotation_quaternion = (center - cam.location).to_track_quat("-Z", "Y")
+    cam.data.clip_start = radius * 0.01
+    cam.data.clip_end = radius * 100
+    scene.render.engine = "PBVR"
+    scene.render.resolution_x = 64
+    scene.render.resolution_y = 64
+    scene.render.resolution_percentage = 100
+    t0 = time.perf_counter()
+    bpy.ops.render.render()
+    result["render_s"] = time.perf_counter() - t0
+    exr_path = os.path.join(work, "x.exr")
+    bpy.ops.pbvr.export_exr(filepath=exr_path)
+    result["exr"] = exr_path
+    result["pbvr_in_sys_modules"] = "pbvr" in sys.modules
+    result["wheel_site_path"] = site
+    result["pyvista_file"] = getattr(sys.modules.get("pyvista"), "__file__", None)
+    print("RESULT:" + json.dumps(result), flush=True)
+''')
+
+
+@pytest.fixture(scope="session")
+def installed_render(extension_zip, tmp_path_factory):
+    assert DEMO.is_file(), f"{DEMO} is missing"
+    work = tmp_path_factory.mktemp("blender-install")
+    result, log = _run_blender_script(INSTALL_AND_RENDER, str(ROOT), str(extension_zip), str(DEMO), str(work),
+                                      cwd=work)
+    return result, log
+
+
+def test_zip_installs_into_scratch_user_folder(installed_render):
+    result, log = installed_render
+    assert result["install_ret"] == ["FINISHED"], log
+    assert result["module_file"].startswith(result["user_dir"] + os.sep), result
+    assert result["enabled"], log
+    assert result["has_import_volume"] and result["has_export_exr"], log
+    assert result["operator_modules"], log
+    for idname, module in result["operator_modules"].items():
+        assert module.startswith("bl_ext.user_default.pbvr."), (idname, module)
+    site = result["wheel_site"]
+    assert site is not None, "the extension's wheels were not installed"
+    for top in ("pyvista", "vtkmodules", "matplotlib"):
+        assert top in site, (top, site)
+    assert any(n.startswith("OpenEXR") for n in site), site
+    assert not result["pbvr_in_sys_modules"], "the venv's pbvr link was imported next to the installed add-on"
+
+
+# What Blender itself ships in its Python (the bpy wheel gets them from pip instead).
+BLENDER_SHIPPED_MODULES = ("numpy", "numpy.libs", "requests", "certifi", "urllib3", "idna", "charset_normalizer",
+                           "zstandard", "Cython", "cython.py")
+
+
+def test_bundled_wheels_work_with_only_what_blender_ships(installed_render, tmp_path):
+    """The wheels unpacked by the install, plus only Blender's own bundled modules (none of the
+    venv's pyvista/vtk/OpenEXR), import and read the demo mesh: the wheel list is complete."""
+    result, log = installed_render
+    site = result["wheel_site_path"]
+    import numpy
+
+    venv_site = Path(numpy.__file__).resolve().parent.parent
+    shim = tmp_path / "blender-python"
+    shim.mkdir()
+    for name in BLENDER_SHIPPED_MODULES:
+        if (venv_site / name).exists():
+            (shim / name).symlink_to(venv_site / name)
+    code = textwrap.dedent("""
+        import sys
+        sys.path[:0] = [sys.argv[1], sys.argv[2]]
+        import OpenEXR, pyvista, vtkmodules
+        for m in (OpenEXR, pyvista, vtkmodules):
+            assert m.__file__.startswith(sys.argv[1]), m.__file__
+        grid = pyvista.read(sys.argv[3])
+        print("cells", grid.n_cells, "arrays", list(grid.point_data.keys()))
+    """)
+    # -S: no site-packages of the venv; -I: isolated from PYTHON* variables and the cwd.
+    proc = subprocess.run([sys.executable, "-S", "-I", "-c", code, site, str(shim), str(DEMO)],
+                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "cells" in proc.stdout
+
+
+def test_installed_addon_renders_demo_to_exr(installed_render):
+    import numpy as np
+    import OpenEXR
+
+    result, log = installed_render
+    exr_path = result["exr"]
+    assert os.path.isfile(exr_path), log
+    with OpenEXR.File(exr_path, separate_channels=True) as f:
+        channels = {k: np.asarray(v.pixels) for k, v in f.channels().items()}
+    assert EXR_CHANNELS <= set(channels), sorted(channels)
+    alpha = channels["A"]
+    assert alpha.shape == (64, 64)
+    assert np.isfinite(alpha).all()
+    assert float(alpha.mean()) > 0.01, f"alpha mean {alpha.mean()}"
+    assert 0.0 <= float(alpha.min()) and float(alpha.max()) <= 1.0 + 1e-4
