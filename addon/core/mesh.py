@@ -167,6 +167,37 @@ def from_pyvista(grid, source: str = "") -> VolumeMesh:
     )
 
 
+def _read_quietly(path: str):
+    """pv.read with VTK's errors caught instead of printed: a broken file is one MeshError
+    naming the file and VTK's first complaint (truncated XML, bad header, ...)."""
+    import logging
+    import warnings
+
+    import pyvista as pv
+    from pyvista.core.utilities.observers import VtkErrorCatcher
+    from vtkmodules.vtkCommonCore import vtkLogger
+
+    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_OFF)
+    logging.disable(logging.CRITICAL)  # pyvista's readers log VTK errors to the root logger
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with VtkErrorCatcher(raise_errors=False, send_to_logging=False) as catcher:
+                try:
+                    grid = pv.read(path)
+                except Exception as exc:  # pyvista/VTK raise many kinds; say which file and why
+                    raise MeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from None
+    finally:
+        logging.disable(logging.NOTSET)
+    errors = [str(e) for e in catcher.events if "ERROR" in str(e).upper()]
+    if errors:
+        detail = errors[0].strip().splitlines()[-1].split("): ", 1)[-1].strip()
+        raise MeshError(f"{path}: cannot read mesh (VTK: {detail})")
+    if grid is None:
+        raise MeshError(f"{path}: cannot read mesh (the reader returned nothing)")
+    return grid
+
+
 _CACHE: dict[tuple[str, float, int], VolumeMesh] = {}
 _CACHE_LIMIT = 4
 
@@ -182,14 +213,7 @@ def read_mesh(path: str | os.PathLike) -> VolumeMesh:
     key = (path, st.st_mtime, st.st_size)
     if key in _CACHE:
         return _CACHE[key]
-    import pyvista as pv
-
-    try:
-        grid = pv.read(path)
-    except Exception as exc:  # pyvista/VTK raise many kinds; the user needs the file and the cause
-        raise MeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from None
-    if grid is None:
-        raise MeshError(f"{path}: cannot read mesh (reader returned nothing)")
+    grid = _read_quietly(path)
     mesh = from_pyvista(grid, source=path)
     for old in [k for k in _CACHE if k[0] == path]:
         del _CACHE[old]
