@@ -164,6 +164,8 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     if scalar_range is None and tf.name == colormap and opacity_points is None:
         s.use_auto_range = True
     (collection or bpy.context.scene.collection).objects.link(obj)
+    for layer in bpy.context.scene.view_layers:
+        layer.use_pass_z = True  # the Depth pass, for depth compositing with other renders
     return obj
 
 
