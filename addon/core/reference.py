@@ -1,0 +1,697 @@
+"""The exact emission–absorption reference renderer (PBVR.md §1).
+
+For the centre ray of every pixel it evaluates, with a transparent background,
+
+    RGB = ∫₀ᴰ c(s(t)) τ(s(t)) T(t) dt,    A = 1 − T(D),    T(t) = exp(−∫₀ᵗ τ),
+
+exactly for a piecewise-linear field on linear tetrahedra (the premultiplied RGBA every PBVR image is
+measured against). Nothing here imports ``bpy``; everything is float64 numpy, vectorised over
+candidate (tetrahedron, pixel) pairs and ray segments, with loops only over chunks, image bands, the
+4 faces of a tetrahedron and Gauss–Legendre nodes.
+
+Algorithm
+---------
+1. Coordinates are taken relative to ``center`` (default ``mesh.center``) in float64. Every pixel ray
+   is written x(t) = O + t·D with D = X·right + Y·up + forward (perspective, O = camera) or
+   O = camera + X·right + Y·up, D = forward (orthographic), (X, Y) the pixel centre on the image
+   plane exactly as :meth:`Camera.pixel_rays`. Then t *is* the view depth and |D| dt the length.
+2. Each tetrahedron is projected to the screen (perspective: its part in front of a near plane at a
+   tiny depth), giving a pixel bounding box. Cells whose TF opacity is 0 over their scalar range,
+   degenerate (zero-volume) cells and cells with non-finite data are dropped first: they add no
+   colour, no opacity and no depth.
+3. Rows are grouped into bands whose candidate count (Σ bounding-box areas) is bounded; the cells of
+   a band are processed in chunks of bounded candidate count, so memory stays bounded.
+4. Per candidate pair the ray is clipped exactly against the 4 face planes (t ≥ 0 as well: a camera
+   inside the mesh sees only what lies in front). Face planes are *canonical*: the cell's vertices
+   are sorted lexicographically by coordinates, a face's normal is computed from its vertices in
+   that order, and only its sign is flipped to point outward. Two cells sharing a face therefore
+   compute bit-identical plane values of opposite sign: their segments meet at exactly the same t,
+   and a ray lying exactly in a shared face is given to exactly one of the two cells (no double
+   counting on axis-aligned meshes, no gaps).
+5. Along a segment s is linear in t (for cell data, constant). The segment is split at the TF
+   breakpoints (colour and opacity knots, and where α crosses the cap 1 − ε), so c and α are linear
+   in t on each piece. On a piece:
+
+   * the optical depth is analytic: with β = 1 − α linear, ∫τ = ℓ/u · mean(−ln β), evaluated
+     without cancellation (``_od_mean``);
+   * integration by parts gives ∫ c τ T = c_a (1 − T̄) + c_b (T̄ − T_ℓ) exactly, T̄ the mean of T
+     over the piece, so A and the end colours are exact and only T̄ needs quadrature;
+   * T̄ is analytic for constant α; otherwise composite Gauss–Legendre (``GL_ORDER`` nodes) on
+     sub-pieces of optical depth ≤ ``OD_PER_SUBPIECE``, the piece being truncated where its optical
+     depth passes ``OD_TRUNCATE`` (beyond, T < e⁻⁴⁰ and nothing is visible).
+
+   The test suite proves the result against independent fine quadrature to better than 1e-4.
+6. Pieces are composited into segments and segments, sorted by (pixel, t_in), into pixels front to
+   back with segmented cumulative sums of optical depth: I = Σ T_before·I_seg, A = 1 − exp(−Σ OD).
+   The depth channel is the view depth of the first point with non-zero extinction (+inf if none).
+
+Other cell types enter the same path through :data:`TETRAHEDRALIZE` (a split of each cell into
+tetrahedra on the same points) or :func:`render_tetrahedra` ((n, 4, 3) coordinates and (n, 4) nodal
+or (n,) cell values).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import cells as cellmod
+from .accumulation import EnsembleImage
+from .camera import Camera
+from .mesh import MeshError, ScalarField, VolumeMesh
+from .transfer_function import MAX_OPACITY, TransferFunction
+
+GL_ORDER = 6  # Gauss–Legendre nodes per sub-piece for the mean transmittance
+OD_PER_SUBPIECE = 1.0  # upper bound of the optical depth of one quadrature sub-piece
+OD_TRUNCATE = 40.0  # a piece is integrated only up to this optical depth (T < 4.3e-18 beyond)
+OD_CAP = 100.0  # optical depths are capped here before cumulative sums (exp(−100) ≈ 0)
+MAX_SUBPIECES = 4096
+CANDIDATES_PER_CHUNK = 300_000  # (cell, pixel) pairs clipped at once: ~100 MB of temporaries
+CANDIDATES_PER_BAND = 3_000_000  # bounds the segments kept per image band before compositing
+CELLS_PER_PREP_CHUNK = 100_000  # cells projected at once in the bounding-box pass
+PIXEL_MARGIN = 1e-7  # bounding boxes are widened by this (pixels) so edge-on pixels are kept
+
+_FACES = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])  # face k is opposite vertex k
+_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+
+
+class ReferenceError(MeshError):
+    """The mesh cannot be rendered by the reference (e.g. a cell type with no tetra split)."""
+
+
+def _split_tetra(conn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return conn, np.arange(len(conn))
+
+
+# VTK cell type -> split(conn (n, k)) -> (tet connectivity (m, 4) on the same points, parent (m,)).
+# A new linear cell type only needs an entry here (the field is then linear per tetrahedron).
+TETRAHEDRALIZE = {cellmod.VTK_TETRA: _split_tetra}
+
+
+@dataclass
+class _TetSource:
+    """Tetrahedra as connectivity into a float64 point array (relative to the centre)."""
+
+    points: np.ndarray  # (P, 3)
+    conn: np.ndarray  # (n, 4)
+    point_values: np.ndarray | None  # (P,) nodal scalar, or None
+    cell_values: np.ndarray | None  # (n,) per-cell scalar, or None
+
+    def __len__(self) -> int:
+        return len(self.conn)
+
+    def gather(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self.conn[idx]
+        xyz = self.points[c]
+        if self.point_values is not None:
+            vals = self.point_values[c]
+        else:
+            vals = np.repeat(self.cell_values[idx][:, None], 4, axis=1)
+        return xyz, vals
+
+
+# ---------------------------------------------------------------------------------------------
+# public API
+# ---------------------------------------------------------------------------------------------
+def render_reference(mesh: VolumeMesh, field: ScalarField, tf: TransferFunction, camera: Camera,
+                     center=None, progress=None) -> EnsembleImage:
+    """Exact emission–absorption image of ``field`` on ``mesh`` (premultiplied RGBA, transparent
+    background), the depth of the first non-zero extinction, zero error channels.
+
+    ``progress``, if given, is called with the fraction done (0..1) after each chunk.
+    """
+    center = mesh.center if center is None else np.asarray(center, dtype=np.float64).reshape(3)
+    conns, cvals = [], []
+    n_expected = mesh.n_cells if field.association == "cell" else len(mesh.points)
+    if len(field.values) < n_expected:
+        raise ReferenceError(f"field {field.name!r} has {len(field.values)} values; the mesh needs "
+                             f"{n_expected} ({field.association} data)")
+    for vtk_type, conn in mesh.cells.items():
+        split = TETRAHEDRALIZE.get(int(vtk_type))
+        if split is None:
+            raise ReferenceError(
+                f"the reference renderer has no tetrahedral split for {cellmod.vtk_type_name(vtk_type)} "
+                f"cells yet (supported: {', '.join(cellmod.vtk_type_name(t) for t in TETRAHEDRALIZE)})")
+        tets, parent = split(np.asarray(conn))
+        conns.append(np.asarray(tets, dtype=np.int64))
+        if field.association == "cell":
+            cvals.append(np.asarray(field.values, dtype=np.float64)[mesh.cell_ids[vtk_type][parent]])
+    conn = np.concatenate(conns) if conns else np.zeros((0, 4), np.int64)
+    src = _TetSource(
+        points=np.asarray(mesh.points, dtype=np.float64) - center,
+        conn=conn,
+        point_values=np.asarray(field.values, dtype=np.float64) if field.association == "point" else None,
+        cell_values=np.concatenate(cvals) if field.association == "cell" else None,
+    )
+    image = _render(src, tf, camera, center, progress)
+    image.meta["field"] = field.name + (f"[{field.component}]" if field.component else "")
+    image.meta["association"] = field.association
+    return image
+
+
+def render_tetrahedra(xyz: np.ndarray, values: np.ndarray, tf: TransferFunction, camera: Camera,
+                      center=None, progress=None) -> EnsembleImage:
+    """The reference for explicit tetrahedra: ``xyz`` (n, 4, 3) world coordinates, ``values`` (n, 4)
+    nodal scalars (linear in each tetrahedron) or (n,) per-cell scalars. ``center`` defaults to the
+    centre of the coordinates' bounding box. Shared faces must have bit-identical vertex coordinates
+    for exact watertightness (as they do when split from a common point array)."""
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 4, 3)
+    values = np.asarray(values, dtype=np.float64)
+    n = len(xyz)
+    if center is None:
+        flat = xyz.reshape(-1, 3)
+        center = 0.5 * (flat.min(axis=0) + flat.max(axis=0)) if n else np.zeros(3)
+    center = np.asarray(center, dtype=np.float64).reshape(3)
+    if values.shape == (n, 4):
+        pv, cv = values.reshape(-1), None
+    elif values.shape in ((n,), (n, 1)):
+        pv, cv = None, values.reshape(-1)
+    else:
+        raise ReferenceError(f"values must be (n, 4) or (n,) for n = {n} tetrahedra, not {values.shape}")
+    src = _TetSource(xyz.reshape(-1, 3) - center, np.arange(4 * n, dtype=np.int64).reshape(n, 4), pv, cv)
+    return _render(src, tf, camera, center, progress)
+
+
+# ---------------------------------------------------------------------------------------------
+# transfer function, prepared for piecewise integration
+# ---------------------------------------------------------------------------------------------
+def _one_sided(xp: np.ndarray, fp: np.ndarray, x: np.ndarray, side: str) -> np.ndarray:
+    """Left or right limit at x of the clamped piecewise-linear function through (xp, fp);
+    repeated knots are jumps (first occurrence = value from the left)."""
+    x = np.asarray(x, dtype=np.float64)
+    n = len(xp)
+    if side == "left":
+        hi = np.searchsorted(xp, x, side="left")  # first knot >= x
+        lo = hi - 1
+    else:
+        lo = np.searchsorted(xp, x, side="right") - 1  # last knot <= x
+        hi = lo + 1
+    out = np.empty(x.shape + fp.shape[1:])
+    below, above = lo < 0, hi >= n
+    out[below] = fp[0]
+    out[above & ~below] = fp[-1]
+    mid = ~below & ~above
+    lo_m, hi_m = lo[mid], hi[mid]
+    span = xp[hi_m] - xp[lo_m]
+    w = np.where(span > 0, (x[mid] - xp[lo_m]) / np.where(span > 0, span, 1.0), 0.0)
+    if side == "left":
+        w = np.where(xp[hi_m] == x[mid], 1.0, w)  # exactly on a knot: the knot's first value
+    else:
+        w = np.where(xp[lo_m] == x[mid], 0.0, w)
+    w = w.reshape(w.shape + (1,) * (fp.ndim - 1))
+    out[mid] = fp[lo_m] * (1.0 - w) + fp[hi_m] * w
+    return out
+
+
+@dataclass
+class _PiecewiseTF:
+    """The TF as intervals between refined knots K (colour knots, opacity knots, cap crossings).
+
+    Interval j in 0..k: 0 is (−inf, K₀), k is (K_{k−1}, inf), j is [K_{j−1}, K_j] otherwise; on each,
+    c and the capped α are linear (constant on the outer two). ``xa/xb`` are the interval ends,
+    ``aa/ab`` and ``ca/cb`` the one-sided limits of α and c there.
+    """
+
+    knots: np.ndarray
+    xa: np.ndarray
+    xb: np.ndarray
+    aa: np.ndarray
+    ab: np.ndarray
+    ca: np.ndarray
+    cb: np.ndarray
+    unit_length: float
+
+    @classmethod
+    def build(cls, tf: TransferFunction) -> "_PiecewiseTF":
+        ox, oa = tf.opacity_x, tf.opacity_a
+        extra = []  # knots where α crosses the cap 1 − ε (the capped α has a kink there)
+        a0, a1, x0, x1 = oa[:-1], oa[1:], ox[:-1], ox[1:]
+        cross = ((a0 - MAX_OPACITY) * (a1 - MAX_OPACITY) < 0) & (x1 > x0)
+        if np.any(cross):
+            w = (MAX_OPACITY - a0[cross]) / (a1[cross] - a0[cross])
+            extra.append(x0[cross] + w * (x1[cross] - x0[cross]))
+        K = np.unique(np.concatenate([tf.color_x, ox] + extra))
+        k = len(K)
+        xa = np.concatenate([[K[0]], K])
+        xb = np.concatenate([K, [K[-1]]])
+        alpha_r = np.minimum(_one_sided(ox, oa, K, "right"), MAX_OPACITY)
+        alpha_l = np.minimum(_one_sided(ox, oa, K, "left"), MAX_OPACITY)
+        col_r = _one_sided(tf.color_x, tf.color_rgb, K, "right")
+        col_l = _one_sided(tf.color_x, tf.color_rgb, K, "left")
+        aa = np.concatenate([[alpha_l[0]], alpha_r])  # value at the left end of each interval
+        ab = np.concatenate([alpha_l, [alpha_r[-1]]])  # value at the right end
+        ca = np.concatenate([col_l[:1], col_r])
+        cb = np.concatenate([col_l, col_r[-1:]])
+        assert len(aa) == k + 1
+        return cls(K, xa, xb, aa, ab, ca, cb, float(tf.unit_length))
+
+    def interval(self, s_mid: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.knots, s_mid, side="right")
+
+    def evaluate(self, j: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """α and colour at s, linear within interval j (clamped to it)."""
+        xa, xb = self.xa[j], self.xb[j]
+        span = xb - xa
+        w = np.where(span > 0, (s - xa) / np.where(span > 0, span, 1.0), 0.0)
+        np.clip(w, 0.0, 1.0, out=w)
+        a = self.aa[j] * (1.0 - w) + self.ab[j] * w
+        c = self.ca[j] * (1.0 - w)[:, None] + self.cb[j] * w[:, None]
+        return a, c
+
+
+# ---------------------------------------------------------------------------------------------
+# exact piece integration
+# ---------------------------------------------------------------------------------------------
+def _g(q: np.ndarray) -> np.ndarray:
+    """g(q) = 1 − (1 + q) ln(1 + q) / q, with its series near 0 (no cancellation)."""
+    small = np.abs(q) < 1e-3
+    qs = np.where(small, 1.0, q)
+    direct = 1.0 - (1.0 + qs) * np.log1p(qs) / qs
+    series = q * (-1.0 / 2 + q * (1.0 / 6 + q * (-1.0 / 12 + q * (1.0 / 20 - q / 30))))
+    return np.where(small, series, direct)
+
+
+def _od(ell_u: np.ndarray, la: np.ndarray, da: np.ndarray, ba: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Optical depth from the piece start to fraction x of the piece.
+
+    α = α_a + dα·x (linear on the piece), τ = −ln(1 − α)/u, ``ell_u`` = ℓ/u, ``la`` = −ln(1 − α_a),
+    ``ba`` = 1 − α_a. With β = 1 − α = β_a(1 + q), q = −dα·x/β_a, the mean of −ln β over the part is
+    −ln β_a + g(q), so the optical depth is (ℓ/u)·x·(−ln β_a + g(q)).
+    """
+    q = -da * x / ba
+    return ell_u * x * (la + _g(q))
+
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(GL_ORDER)
+_GL_X = 0.5 * (_GL_X + 1.0)
+_GL_W = 0.5 * _GL_W
+
+
+def _integrate_pieces(ell: np.ndarray, a0: np.ndarray, a1: np.ndarray, c0: np.ndarray, c1: np.ndarray,
+                      unit_length: float) -> tuple[np.ndarray, np.ndarray]:
+    """Optical depth and premultiplied colour ∫cτT of pieces with α, c linear from (a0, c0) to (a1, c1)
+    over a length ℓ (T = 1 at the piece start). Exact up to the quadrature of the mean transmittance.
+    """
+    n = len(ell)
+    ell_u = ell / unit_length
+    la = -np.log1p(-a0)
+    lb = -np.log1p(-a1)
+    da = a1 - a0
+    ba = 1.0 - a0
+    od1 = _od(ell_u, la, da, ba, np.ones(n))
+    u1 = -np.expm1(-od1)  # 1 − T_ℓ
+    mean_u = np.empty(n)  # mean of 1 − T over the piece
+
+    const = da == 0.0
+    if np.any(const):  # T = exp(−τt): mean(1 − T) = 1 − (1 − e^{−OD})/OD
+        o = od1[const]
+        tiny = o < 1e-4
+        os_ = np.where(tiny, 1.0, o)
+        mean_u[const] = np.where(tiny, o * (0.5 - o * (1.0 / 6 - o / 24)), 1.0 + np.expm1(-os_) / os_)
+
+    var = np.nonzero(~const)[0]
+    if var.size:
+        eu, lav, dav, bav = ell_u[var], la[var], da[var], ba[var]
+        xs = np.ones(var.size)
+        deep = od1[var] > OD_TRUNCATE
+        if np.any(deep):  # truncate where the optical depth reaches OD_TRUNCATE (bisection)
+            d = np.nonzero(deep)[0]
+            lo, hi = np.zeros(d.size), np.ones(d.size)
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                over = _od(eu[d], lav[d], dav[d], bav[d], mid) > OD_TRUNCATE
+                hi = np.where(over, mid, hi)
+                lo = np.where(over, lo, mid)
+            xs[d] = hi
+        l_end = -np.log1p(-(a0[var] + dav * xs))
+        tau_len = np.maximum(lav, l_end) * eu * xs  # τ_max · (truncated length)
+        m = np.clip(np.ceil(tau_len / OD_PER_SUBPIECE), 1, MAX_SUBPIECES).astype(np.int64)
+        piece = np.repeat(np.arange(var.size), m)
+        first = np.concatenate([[0], np.cumsum(m)[:-1]])
+        sub = np.arange(piece.size) - first[piece]
+        mm = m[piece].astype(np.float64)
+        x = ((sub[:, None] + _GL_X[None, :]) / mm[:, None]) * xs[piece][:, None]
+        u = -np.expm1(-_od(eu[piece][:, None], lav[piece][:, None], dav[piece][:, None],
+                           bav[piece][:, None], x))
+        per_sub = (u @ _GL_W) / mm
+        mu_trunc = np.bincount(piece, weights=per_sub, minlength=var.size)
+        mean_u[var] = (1.0 - xs) + xs * mu_trunc
+    np.clip(mean_u, 0.0, u1, out=mean_u)
+    rgb = c0 * mean_u[:, None] + c1 * (u1 - mean_u)[:, None]
+    return od1, rgb
+
+
+def _segmented_composite(group: np.ndarray, starts: np.ndarray, od: np.ndarray, rgb: np.ndarray,
+                         n_groups: int) -> tuple[np.ndarray, np.ndarray]:
+    """Front-to-back compositing of items sorted within contiguous groups: (Σ OD, Σ T_before·rgb)."""
+    odc = np.minimum(od, OD_CAP)
+    cs = np.cumsum(odc)
+    excl = cs - odc
+    excl -= excl[starts][group]
+    w = np.exp(-np.maximum(excl, 0.0))
+    tot = np.bincount(group, weights=odc, minlength=n_groups)
+    out = np.stack([np.bincount(group, weights=w * rgb[:, c], minlength=n_groups) for c in range(3)], axis=1)
+    return tot, out
+
+
+def _integrate_segments(ptf: _PiecewiseTF, t_in, t_out, s_in, s_out, dlen):
+    """Split segments at the TF knots, integrate the pieces and composite them per segment.
+
+    Returns (mask of segments with non-zero extinction, their optical depth, rgb (n, 3), and the view
+    depth of their first point with non-zero extinction)."""
+    ns = len(t_in)
+    K = ptf.knots
+    lo, hi = np.minimum(s_in, s_out), np.maximum(s_in, s_out)
+    i0 = np.searchsorted(K, lo, side="right")
+    i1 = np.searchsorted(K, hi, side="left")
+    cnt = np.maximum(i1 - i0, 0)
+    npc = cnt + 1
+    seg = np.repeat(np.arange(ns), npc)
+    seg_first = np.concatenate([[0], np.cumsum(npc)[:-1]])
+    kk = np.arange(seg.size) - seg_first[seg]
+    asc = (s_out >= s_in)[seg]
+    c_seg, i0s, i1s = cnt[seg], i0[seg], i1[seg]
+
+    def boundary(k):
+        inner = np.clip(np.where(asc, i0s + k - 1, i1s - k), 0, len(K) - 1)
+        v = K[inner]
+        v = np.where(k == 0, s_in[seg], v)
+        return np.where(k == c_seg + 1, s_out[seg], v)
+
+    sa, sb = boundary(kk), boundary(kk + 1)
+    ds = (s_out - s_in)[seg]
+    nz = ds != 0
+    dss = np.where(nz, ds, 1.0)
+    fa = np.where(kk == 0, 0.0, np.where(nz, (sa - s_in[seg]) / dss, 0.0))
+    fb = np.where(kk == c_seg, 1.0, np.where(nz, (sb - s_in[seg]) / dss, 1.0))
+    dt = (t_out - t_in)[seg]
+    ell = np.maximum(fb - fa, 0.0) * dt * dlen[seg]
+    t_start = t_in[seg] + fa * dt
+    j = ptf.interval(0.5 * (sa + sb))
+    a0, c0 = ptf.evaluate(j, sa)
+    a1, c1 = ptf.evaluate(j, sb)
+
+    live = (a0 > 0) | (a1 > 0)
+    od = np.zeros(seg.size)
+    rgb = np.zeros((seg.size, 3))
+    idx = np.nonzero(live)[0]
+    if idx.size:
+        od[idx], rgb[idx] = _integrate_pieces(ell[idx], a0[idx], a1[idx], c0[idx], c1[idx], ptf.unit_length)
+    z = np.where(live, t_start, np.inf)
+    seg_od, seg_rgb = _segmented_composite(seg, seg_first, od, rgb, ns)
+    seg_z = np.minimum.reduceat(z, seg_first) if ns else np.zeros(0)
+    keep = np.isfinite(seg_z)
+    return keep, seg_od, seg_rgb, seg_z
+
+
+# ---------------------------------------------------------------------------------------------
+# geometry
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class _View:
+    persp: bool
+    cam: np.ndarray  # camera position relative to the centre
+    r: np.ndarray
+    u: np.ndarray
+    f: np.ndarray
+    hx: float
+    hy: float
+    width: int
+    height: int
+    xs: np.ndarray  # (w,) image-plane X of the pixel centres
+    ys: np.ndarray  # (h,) image-plane Y, row 0 at the top
+    z_near: float
+
+    @classmethod
+    def build(cls, camera: Camera, center: np.ndarray, scale: float) -> "_View":
+        hx, hy = camera.half_extent
+        w, h = camera.width, camera.height
+        nx = (np.arange(w, dtype=np.float64) + 0.5) / w * 2.0 - 1.0
+        ny = 1.0 - (np.arange(h, dtype=np.float64) + 0.5) / h * 2.0
+        cam = camera.position - center
+        z_near = 1e-10 * max(scale, float(np.linalg.norm(cam)), 1e-300)
+        return cls(camera.type == "persp", cam, camera.right.copy(), camera.true_up.copy(),
+                   camera.forward.copy(), hx, hy, w, h, nx * hx, ny * hy, z_near)
+
+
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot product over the last axis, written out (the same rounding for a and −a)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _bbox(view: _View, xyz: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Pixel bounding boxes (i0, i1, j0, j1), inclusive, and a mask of cells that may be on screen."""
+    rel = xyz - view.cam
+    xv, yv, zv = _dot3(rel, view.r), _dot3(rel, view.u), _dot3(rel, view.f)
+    if view.persp:
+        zn = view.z_near
+        front = zv > zn
+        zs = np.where(front, zv, 1.0)
+        X = np.where(front, xv / zs, np.nan)
+        Y = np.where(front, yv / zs, np.nan)
+        a, b = _EDGES[:, 0], _EDGES[:, 1]
+        za, zb = zv[:, a], zv[:, b]
+        crossing = front[:, a] != front[:, b]
+        dz = np.where(crossing, zb - za, 1.0)
+        w = (zn - za) / dz
+        ex = np.where(crossing, (xv[:, a] + w * (xv[:, b] - xv[:, a])) / zn, np.nan)
+        ey = np.where(crossing, (yv[:, a] + w * (yv[:, b] - yv[:, a])) / zn, np.nan)
+        X = np.concatenate([X, ex], axis=1)
+        Y = np.concatenate([Y, ey], axis=1)
+        on = front.any(axis=1)
+    else:
+        X, Y = xv, yv
+        on = zv.max(axis=1) >= 0.0
+    with np.errstate(invalid="ignore"):
+        xmin, xmax = np.nanmin(np.where(on[:, None], X, 0.0), axis=1), np.nanmax(np.where(on[:, None], X, 0.0), axis=1)
+        ymin, ymax = np.nanmin(np.where(on[:, None], Y, 0.0), axis=1), np.nanmax(np.where(on[:, None], Y, 0.0), axis=1)
+    W, H = view.width, view.height
+    jlo = np.clip((xmin / view.hx + 1.0) * (W / 2.0) - 0.5 - PIXEL_MARGIN, -2.0, W + 1.0)
+    jhi = np.clip((xmax / view.hx + 1.0) * (W / 2.0) - 0.5 + PIXEL_MARGIN, -2.0, W + 1.0)
+    ilo = np.clip((1.0 - ymax / view.hy) * (H / 2.0) - 0.5 - PIXEL_MARGIN, -2.0, H + 1.0)
+    ihi = np.clip((1.0 - ymin / view.hy) * (H / 2.0) - 0.5 + PIXEL_MARGIN, -2.0, H + 1.0)
+    j0 = np.maximum(np.ceil(jlo), 0).astype(np.int64)
+    j1 = np.minimum(np.floor(jhi), W - 1).astype(np.int64)
+    i0 = np.maximum(np.ceil(ilo), 0).astype(np.int64)
+    i1 = np.minimum(np.floor(ihi), H - 1).astype(np.int64)
+    on &= (j0 <= j1) & (i0 <= i1)
+    return i0, i1, j0, j1, on
+
+
+def _canonical(xyz: np.ndarray, vals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices of each cell sorted lexicographically by (x, y, z): shared faces get the same order."""
+    n = len(xyz)
+    flat = xyz.reshape(-1, 3)
+    order = np.lexsort((flat[:, 2], flat[:, 1], flat[:, 0], np.repeat(np.arange(n), 4))).reshape(n, 4)
+    order -= 4 * np.arange(n)[:, None]
+    rows = np.arange(n)[:, None]
+    return xyz[rows, order], vals[rows, order]
+
+
+def _prepare(view: _View, xyz: np.ndarray, vals: np.ndarray) -> dict:
+    """Per-cell coefficients of the face-plane tests and of s(t) along the rays."""
+    xyz, vals = _canonical(xyz, vals)
+    a = xyz[:, _FACES[:, 0]]  # (k, 4, 3): canonical base vertex of each face
+    n = np.cross(xyz[:, _FACES[:, 1]] - a, xyz[:, _FACES[:, 2]] - a)
+    side = _dot3(n, xyz - a)  # opposite vertex k against face k
+    flip = side > 0  # normal points inward: flip (exact negation)
+    n = np.where(flip[..., None], -n, n)
+    cam_a = view.cam - a
+    coef = {
+        "A0": _dot3(n, cam_a),
+        "Nf": _dot3(n, view.f),
+        "Nr": _dot3(n, view.r),
+        "Nu": _dot3(n, view.u),
+        "tie": flip,  # a ray exactly in a face plane belongs to the cell whose normal was flipped
+    }
+    grad = cellmod.Tetra.gradient(xyz, vals)
+    const = np.all(vals == vals[:, :1], axis=1)
+    grad[const] = 0.0
+    coef["S0"] = vals[:, 0] + _dot3(grad, view.cam - xyz[:, 0])
+    coef["Gf"], coef["Gr"], coef["Gu"] = _dot3(grad, view.f), _dot3(grad, view.r), _dot3(grad, view.u)
+    coef["vmin"], coef["vmax"] = vals.min(axis=1), vals.max(axis=1)
+    return coef
+
+
+def _clip_candidates(view: _View, coef: dict, cell: np.ndarray, row: np.ndarray, col: np.ndarray):
+    """Exact ray/tetrahedron clipping of candidate (cell, pixel) pairs: (valid, t_in, t_out, s_in, s_out)."""
+    X, Y = view.xs[col], view.ys[row]
+    m = len(cell)
+    t_lo = np.zeros(m)
+    t_hi = np.full(m, np.inf)
+    empty = np.zeros(m, dtype=bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(4):
+            if view.persp:
+                num = coef["A0"][cell, k]
+                den = coef["Nf"][cell, k] + coef["Nr"][cell, k] * X + coef["Nu"][cell, k] * Y
+            else:
+                num = coef["A0"][cell, k] + coef["Nr"][cell, k] * X + coef["Nu"][cell, k] * Y
+                den = coef["Nf"][cell, k]
+            t = -num / den
+            enter, leave = den < 0, den > 0
+            t_lo = np.where(enter & (t > t_lo), t, t_lo)
+            t_hi = np.where(leave & (t < t_hi), t, t_hi)
+            par = den == 0
+            empty |= par & ((num > 0) | ((num == 0) & ~coef["tie"][cell, k]))
+    valid = ~empty & (t_hi > t_lo)
+    if view.persp:
+        slope = coef["Gf"][cell] + coef["Gr"][cell] * X + coef["Gu"][cell] * Y
+        base = coef["S0"][cell]
+    else:
+        slope = coef["Gf"][cell]
+        base = coef["S0"][cell] + coef["Gr"][cell] * X + coef["Gu"][cell] * Y
+    vmin, vmax = coef["vmin"][cell], coef["vmax"][cell]
+    s_in = np.clip(base + t_lo * slope, vmin, vmax)
+    s_out = np.clip(base + np.where(valid, t_hi, t_lo) * slope, vmin, vmax)
+    return valid, t_lo, t_hi, s_in, s_out
+
+
+def _expand(i0, i1, j0, j1):
+    """Candidate pairs of the cells' (clipped) bounding boxes: (local cell index, row, col)."""
+    wid = j1 - j0 + 1
+    area = (i1 - i0 + 1) * wid
+    cell = np.repeat(np.arange(len(area)), area)
+    first = np.concatenate([[0], np.cumsum(area)[:-1]])
+    off = np.arange(cell.size) - first[cell]
+    di = off // wid[cell]
+    return cell, i0[cell] + di, j0[cell] + (off - di * wid[cell])
+
+
+# ---------------------------------------------------------------------------------------------
+# driver
+# ---------------------------------------------------------------------------------------------
+def _render(src: _TetSource, tf: TransferFunction, camera: Camera, center: np.ndarray, progress) -> EnsembleImage:
+    t_start = time.perf_counter()
+    H, W = camera.height, camera.width
+    pts = src.points
+    scale = float(np.abs(pts).max()) if len(pts) else 1.0
+    view = _View.build(camera, center, scale)
+    ptf = _PiecewiseTF.build(tf)
+
+    # pass 1: active cells and their pixel bounding boxes
+    n = len(src)
+    keep_idx, boxes = [], []
+    n_degenerate = n_nonfinite = n_transparent = 0
+    for c0 in range(0, n, CELLS_PER_PREP_CHUNK):
+        idx = np.arange(c0, min(n, c0 + CELLS_PER_PREP_CHUNK))
+        xyz, vals = src.gather(idx)
+        finite = np.all(np.isfinite(vals), axis=1) & np.all(np.isfinite(xyz), axis=(1, 2))
+        vol = np.abs(cellmod.Tetra.signed_volume(np.where(finite[:, None, None], xyz, 0.0)))
+        ext = np.maximum(np.ptp(np.where(finite[:, None, None], xyz, 0.0), axis=1).max(axis=1), 1e-300)
+        degenerate = finite & (vol <= 1e-12 * ext ** 3)
+        vmin = np.where(finite, vals.min(axis=1), 0.0)
+        vmax = np.where(finite, vals.max(axis=1), 0.0)
+        opaque = tf.max_alpha(vmin, vmax) > 0
+        act = finite & ~degenerate & opaque
+        n_nonfinite += int((~finite).sum())
+        n_degenerate += int(degenerate.sum())
+        n_transparent += int((finite & ~degenerate & ~opaque).sum())
+        if not act.any():
+            continue
+        idx, xyz = idx[act], xyz[act]
+        i0, i1, j0, j1, on = _bbox(view, xyz)
+        keep_idx.append(idx[on])
+        boxes.append(np.stack([i0[on], i1[on], j0[on], j1[on]], axis=1))
+    if keep_idx:
+        cells = np.concatenate(keep_idx)
+        box = np.concatenate(boxes)
+    else:
+        cells, box = np.zeros(0, np.int64), np.zeros((0, 4), np.int64)
+
+    # bands of rows with a bounded number of candidates
+    wid = box[:, 3] - box[:, 2] + 1
+    diff = (np.bincount(box[:, 0], weights=wid, minlength=H + 1)
+            - np.bincount(box[:, 1] + 1, weights=wid, minlength=H + 1))
+    per_row = np.cumsum(diff)[:H]
+    cum = np.cumsum(per_row)
+    total = float(cum[-1]) if H else 0.0
+    bands = []
+    start = 0
+    while start < H:
+        base = cum[start - 1] if start else 0.0
+        end = int(np.searchsorted(cum, base + CANDIDATES_PER_BAND, side="right"))
+        end = min(max(end, start + 1), H)
+        bands.append((start, end - 1))
+        start = end
+
+    rgba = np.zeros((H * W, 4))
+    depth = np.full(H * W, np.inf)
+    n_segments = 0
+    done = 0.0
+    for b0, b1 in bands:
+        sel = np.nonzero((box[:, 0] <= b1) & (box[:, 1] >= b0))[0]
+        if sel.size == 0:
+            continue
+        ci0 = np.maximum(box[sel, 0], b0)
+        ci1 = np.minimum(box[sel, 1], b1)
+        cj0, cj1 = box[sel, 2], box[sel, 3]
+        area = (ci1 - ci0 + 1) * (cj1 - cj0 + 1)
+        cuma = np.cumsum(area)
+        parts = {"pix": [], "t": [], "od": [], "rgb": [], "z": []}
+        p = 0
+        while p < sel.size:
+            q = int(np.searchsorted(cuma, (cuma[p - 1] if p else 0) + CANDIDATES_PER_CHUNK, side="right"))
+            q = min(max(q, p + 1), sel.size)
+            chunk = slice(p, q)
+            xyz, vals = src.gather(cells[sel[chunk]])
+            coef = _prepare(view, xyz, vals)
+            cell, row, col = _expand(ci0[chunk], ci1[chunk], cj0[chunk], cj1[chunk])
+            valid, t_in, t_out, s_in, s_out = _clip_candidates(view, coef, cell, row, col)
+            v = np.nonzero(valid)[0]
+            row, col = row[v], col[v]
+            dlen = np.sqrt(1.0 + view.xs[col] ** 2 + view.ys[row] ** 2) if view.persp else np.ones(v.size)
+            keep, od, rgb, z = _integrate_segments(ptf, t_in[v], t_out[v], s_in[v], s_out[v], dlen)
+            parts["pix"].append((row * W + col)[keep])
+            parts["t"].append(t_in[v][keep])
+            parts["od"].append(od[keep])
+            parts["rgb"].append(rgb[keep])
+            parts["z"].append(z[keep])
+            done += float(area[chunk].sum())
+            if progress is not None:
+                progress(min(done / total, 1.0) if total else 1.0)
+            p = q
+        pix = np.concatenate(parts["pix"])
+        if pix.size == 0:
+            continue
+        t_in = np.concatenate(parts["t"])
+        order = np.lexsort((t_in, pix))
+        pix = pix[order]
+        od = np.concatenate(parts["od"])[order]
+        rgb = np.concatenate(parts["rgb"])[order]
+        z = np.concatenate(parts["z"])[order]
+        n_segments += pix.size
+        starts = np.concatenate([[0], np.nonzero(np.diff(pix))[0] + 1])
+        group = np.repeat(np.arange(starts.size), np.diff(np.concatenate([starts, [pix.size]])))
+        tot, col_sum = _segmented_composite(group, starts, od, rgb, starts.size)
+        up = pix[starts]
+        rgba[up, :3] = col_sum
+        rgba[up, 3] = -np.expm1(-tot)
+        depth[up] = np.minimum.reduceat(z, starts)
+    if progress is not None:
+        progress(1.0)
+
+    rgba = rgba.reshape(H, W, 4).astype(np.float32)
+    meta = {
+        "renderer": "reference",
+        "integration": (f"exact pieces between TF knots: analytic optical depth, Gauss-Legendre "
+                        f"{GL_ORDER} on mean transmittance, sub-piece optical depth <= {OD_PER_SUBPIECE}"),
+        "camera_type": camera.type,
+        "width": W,
+        "height": H,
+        "cells": n,
+        "active_cells": int(cells.size),
+        "degenerate_cells": n_degenerate,
+        "nonfinite_cells": n_nonfinite,
+        "transparent_cells": n_transparent,
+        "segments": int(n_segments),
+        "candidates": int(total),
+        "bands": len(bands),
+        "center": " ".join(f"{v:.17g}" for v in center),
+        "unit_length": float(tf.unit_length),
+        "render_s": time.perf_counter() - t_start,
+    }
+    return EnsembleImage(rgba=rgba, error=np.zeros((H, W, 4), np.float32),
+                         depth=depth.reshape(H, W).astype(np.float32), meta=meta)
