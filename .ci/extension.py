@@ -108,7 +108,7 @@ def pip_download(requirements: list[str], dest: Path) -> None:
         "--python-version", PYTHON_VERSION, "--implementation", "cp", "--abi", ABI,
         "-d", str(dest), *requirements,
     ]
-    print("+", " ".join(cmd), flush=True)
+    print("+", " ".join(cmd), file=sys.stderr, flush=True)
     subprocess.run(cmd, check=True)
 
 
@@ -144,7 +144,7 @@ def fetch_wheels(wheel_dir: Path = WHEEL_DIR) -> list[Path]:
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, str(blender_ext_cli()), *args]
-    print("+", " ".join(cmd), flush=True)
+    print("+", " ".join(cmd), file=sys.stderr, flush=True)
     return subprocess.run(cmd, text=True, capture_output=True)
 
 
