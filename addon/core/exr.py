@@ -34,6 +34,9 @@ def _atomic_target(path: str, suffix: str) -> tuple[str, str]:
         raise OutputError(f"{path}: the folder {folder} is not writable")
     fd, tmp = tempfile.mkstemp(prefix=".pbvr-", suffix=suffix, dir=folder)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a finished image gets the usual mode
     return path, tmp
 
 
