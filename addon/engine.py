@@ -35,7 +35,7 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
         scene = depsgraph.scene.original if hasattr(depsgraph.scene, "original") else depsgraph.scene
         api.LAST_ERROR.pop(scene.name, None)
         try:
-            image = render_scene(scene, progress=self.update_progress, cancelled=self.test_break,
+            image = render_scene(scene, depsgraph, progress=self.update_progress, cancelled=self.test_break,
                                  status=lambda msg: self.update_stats("PBVR", msg))
         except (api.PBVRError, sampling.ParticleBudgetError) as exc:
             api.LAST_ERROR[scene.name] = str(exc)
@@ -62,14 +62,18 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
         self.end_result(result)
 
 
-def render_scene(scene, progress=None, cancelled=None, status=None):
+def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=None):
     """Everything one render does, in a GPU context: particles, the GPU loop, the EnsembleImage."""
+    from . import scene_geometry
+
     settings = scene.pbvr
     vols = api.volumes(scene)
-    if not vols:
-        raise api.PBVRError("no PBVR volume in the scene: import one first (PBVR > Import Volume)")
     cam = api.camera_from_blender(scene)
     view = cam.view_matrix()
+    depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()
+    surfaces, counts = scene_geometry.collect(depsgraph, scene, cam, view, settings.subpixel_level)
+    if not vols and not surfaces:
+        raise api.PBVRError("nothing to render: import a volume first (PBVR > Import Volume)")
     light_world = api.light_direction(scene, cam)
     draws, gen_s, n_particles, radii = [], 0.0, 0, []
     near_far = []
@@ -98,8 +102,19 @@ def render_scene(scene, progress=None, cancelled=None, status=None):
         corners = np.array([[local[a][0], local[b][1], local[c][2]] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
         world = corners @ m[:3, :3].T + m[:3, 3]
         near_far.append(cam.clip_range(np.array([world.min(0), world.max(0)])))
+    for sf in surfaces:
+        p = sf.positions @ sf.model_view[:3, :3].T + sf.model_view[:3, 3]  # view space
+        depth = -p[:, 2]
+        near_far.append((float(depth.min()), float(depth.max())))
     near = min(n for n, _ in near_far)
     far = max(f for _, f in near_far)
+    far = far + 0.01 * abs(far) + 1e-9
+    if cam.type == "persp":
+        near = max(near - 0.01 * abs(near), far * 1e-5)
+    else:  # nothing behind the camera plane is seen, as for the reference's rays (t ≥ 0)
+        near = max(near - 0.01 * (far - near), 0.0)
+    if not radii:
+        radii = [1.0]
     if len(set(radii)) > 1:
         # one radius per draw call would be easy; one uniform keeps the shader state minimal
         raise api.PBVRError("volumes with different particle radii: set one Particle Radius for the scene")
@@ -110,7 +125,8 @@ def render_scene(scene, progress=None, cancelled=None, status=None):
         draws, cam, near, far, settings.repetition_level, settings.subpixel_level, radii[0],
         shading=settings.shading.lower(), target_error=settings.target_error,
         max_repetitions=settings.max_repetitions,
-        progress=(lambda f: progress(0.5 + 0.5 * f)) if progress else None, cancelled=cancelled)
+        progress=(lambda f: progress(0.5 + 0.5 * f)) if progress else None, cancelled=cancelled,
+        surfaces=surfaces, light_view=view[:3, :3] @ light_world, seed=settings.seed)
     render_s = time.perf_counter() - t0
     image.meta.update({
         "renderer": "pbvr", "repetition_level": stats.repetitions, "subpixel_level": settings.subpixel_level,
@@ -118,7 +134,7 @@ def render_scene(scene, progress=None, cancelled=None, status=None):
         "generate_s": gen_s, "render_s": render_s, "per_repetition_s": stats.per_repetition_s,
         "rms_error": stats.rms_error, "target_error": settings.target_error,
         "reached_target": bool(stats.reached_target), "shading": settings.shading.lower(),
-        "depth": "view z (distance along the camera axis)",
+        "depth": "view z (distance along the camera axis)", **counts,
     })
     if progress:
         progress(1.0)

@@ -65,6 +65,31 @@ def _particle_shader():
     return gpu.shader.create_from_info(info)
 
 
+def _surface_shader():
+    import gpu
+
+    iface = gpu.types.GPUStageInterfaceInfo("pbvr_surface_iface")
+    iface.smooth("VEC3", "v_normal")
+    iface.smooth("VEC4", "v_color")
+    iface.smooth("FLOAT", "v_depth")
+    info = gpu.types.GPUShaderCreateInfo()
+    info.define("AMBIENT", f"{AMBIENT:.6f}")
+    info.push_constant("MAT4", "ModelView")
+    info.push_constant("VEC4", "ProjParams")
+    info.push_constant("VEC4", "ViewParams")
+    info.push_constant("VEC4", "LightParams")
+    info.push_constant("IVEC4", "SurfParams")
+    info.vertex_in(0, "VEC3", "pos")
+    info.vertex_in(1, "VEC3", "nor")
+    info.vertex_in(2, "VEC4", "col")
+    info.vertex_out(iface)
+    info.fragment_out(0, "VEC4", "out_color")
+    info.fragment_out(1, "VEC4", "out_depth")
+    info.vertex_source(_source("surface_vert.glsl"))
+    info.fragment_source(_source("surface_frag.glsl"))
+    return gpu.shader.create_from_info(info)
+
+
 def _accumulate_shader():
     import gpu
 
@@ -131,6 +156,34 @@ class VolumeDraw:
 
 
 @dataclass
+class SurfaceDraw:
+    """Triangles drawn in every repetition: opaque, or kept per fragment with probability
+    ``colors[:, 3]`` (stochastic transparency). Lines arrive here as camera-facing ribbons."""
+
+    positions: np.ndarray  # (n, 3) object space
+    normals: np.ndarray  # (n, 3); zero = unshaded
+    colors: np.ndarray  # (n, 4) linear RGB + opacity
+    triangles: np.ndarray  # (m, 3) int
+    model_view: np.ndarray  # (4, 4)
+    object_id: int = 0
+    batch: object = None
+
+    def upload(self) -> None:
+        import gpu
+
+        fmt = gpu.types.GPUVertFormat()
+        fmt.attr_add(id="pos", comp_type="F32", len=3, fetch_mode="FLOAT")
+        fmt.attr_add(id="nor", comp_type="F32", len=3, fetch_mode="FLOAT")
+        fmt.attr_add(id="col", comp_type="F32", len=4, fetch_mode="FLOAT")
+        vbo = gpu.types.GPUVertBuf(fmt, len(self.positions))
+        vbo.attr_fill("pos", np.ascontiguousarray(self.positions, dtype=np.float32))
+        vbo.attr_fill("nor", np.ascontiguousarray(self.normals, dtype=np.float32))
+        vbo.attr_fill("col", np.ascontiguousarray(self.colors, dtype=np.float32))
+        ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=np.ascontiguousarray(self.triangles, dtype=np.int32))
+        self.batch = gpu.types.GPUBatch(type="TRIS", buf=vbo, elem=ibo)
+
+
+@dataclass
 class RenderStats:
     repetitions: int = 0
     particles_drawn: int = 0
@@ -153,6 +206,9 @@ def render_ensemble(
     max_repetitions: int = 1024,
     progress: Callable[[float], None] | None = None,
     cancelled: Callable[[], bool] | None = None,
+    surfaces: list[SurfaceDraw] | None = None,
+    light_view: np.ndarray | None = None,
+    seed: int = 0,
 ) -> tuple[EnsembleImage, RenderStats]:
     """Run the repetition loop and return the ensemble image (mean, standard error, depth).
 
@@ -167,6 +223,13 @@ def render_ensemble(
     W, H = w * ls, h * ls
     pshader = _particle_shader()
     cshader = _accumulate_shader()
+    surfaces = [sf for sf in (surfaces or []) if len(sf.triangles)]
+    sshader = _surface_shader() if surfaces else None
+    for sf in surfaces:
+        sf.upload()
+    smvs = [mathutils.Matrix(sf.model_view.tolist()) for sf in surfaces]
+    lv = np.asarray(light_view if light_view is not None else (0.0, 0.0, 1.0), dtype=np.float64)
+    slight = tuple(float(x) for x in lv / (np.linalg.norm(lv) or 1.0)) + (1.0 if shading == "lambert" else 0.0,)
     sub_color = gpu.types.GPUTexture((W, H), format="RGBA32F")
     sub_hit = gpu.types.GPUTexture((W, H), format="RGBA32F")
     sub_depth = gpu.types.GPUTexture((W, H), format="DEPTH_COMPONENT32F")
@@ -212,6 +275,16 @@ def render_ensemble(
                 batch.draw_range(pshader, elem_start=start, elem_count=count)
                 stats.particles_drawn += count
             gpu.state.program_point_size_set(False)
+            if surfaces:
+                gpu.state.face_culling_set("NONE")
+                sshader.bind()
+                sshader.uniform_float("ProjParams", proj)
+                sshader.uniform_float("ViewParams", view)
+                sshader.uniform_float("LightParams", slight)
+                for sf, mv in zip(surfaces, smvs):
+                    sshader.uniform_float("ModelView", mv)
+                    sshader.uniform_int("SurfParams", (k, sf.object_id, int(seed) & 0x7FFFFFFF, 0))
+                    sf.batch.draw(sshader)
             gpu.state.depth_test_set("NONE")
         k += 1
         cshader.bind()

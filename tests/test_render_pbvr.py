@@ -204,3 +204,52 @@ def test_import_errors_leave_scene_unchanged(scene, tmp_path):
         with pytest.raises(RuntimeError):
             bpy.ops.pbvr.import_volume(**kwargs)
         assert set(bpy.data.objects.keys()) == before
+
+
+# -- mixing with surfaces (PBVR.md §6) ----------------------------------------------------------
+def _plane(z, color, opacity, half=0.7):
+    import bpy
+
+    me = bpy.data.meshes.new("plane")
+    me.from_pydata([(-half, -half, z), (half, -half, z), (half, half, z), (-half, half, z)], [], [(0, 1, 2, 3)])
+    obj = bpy.data.objects.new("plane", me)
+    obj["pbvr_color"] = color
+    obj["pbvr_opacity"] = opacity
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+@pytest.mark.parametrize("where", ["front", "behind"])
+def test_semi_transparent_plane_composites_like_sorted_blending(scene, slab_file, where):
+    """A red plane of opacity a in front of / behind the grey slab (colour 0.5, alpha A):
+    front:  alpha = a + (1 − a)A,  R = a + (1 − a)·0.5A,  G = (1 − a)·0.5A
+    behind: alpha = A + (1 − A)a,  R = 0.5A + (1 − A)a,   G = 0.5A"""
+    a = 0.4
+    # slab spans z in [0, 0.5] (recentred to [-0.25, 0.25]); camera looks down from +z
+    _plane(0.6 if where == "front" else -0.6, (1.0, 0.0, 0.0), a)
+    cam = ortho_down(size=32)
+    image = render_file(slab_file, cam, lr=64, ls=2)
+    A = 1.0 - (1.0 - ALPHA) ** (THICK / UNIT)
+    if where == "front":
+        exp = (a + (1 - a) * A, a + (1 - a) * 0.5 * A, (1 - a) * 0.5 * A)
+    else:
+        exp = (A + (1 - A) * a, 0.5 * A + (1 - A) * a, 0.5 * A)
+    got = image.rgba[..., 3].mean(), image.rgba[..., 0].mean(), image.rgba[..., 1].mean()
+    se = [math.sqrt(np.mean(image.error[..., c] ** 2) / image.error[..., c].size) for c in (3, 0, 1)]
+    for g, e, s in zip(got, exp, se):
+        assert abs(g - e) < 5 * s + 2e-3, (where, got, exp, se)
+    assert image.meta["surfaces"] == 1 and image.meta["triangles"] == 2
+
+
+def test_opaque_plane_occludes_exactly_the_particles_behind(scene, slab_file):
+    """An opaque red plane through the middle of the slab: only the upper half of the slab is seen,
+    alpha = 1, R = A_top·0.5 + (1 − A_top), G = 0.5·A_top with A_top = 1 − (1 − α)^(L/2u)."""
+    _plane(0.0, (1.0, 0.0, 0.0), 1.0)  # recentred slab: z in [-0.25, 0.25]
+    cam = ortho_down(size=32)
+    image = render_file(slab_file, cam, lr=32, ls=2)
+    a_top = 1.0 - (1.0 - ALPHA) ** (0.5 * THICK / UNIT)
+    assert np.all(image.rgba[..., 3] == 1.0)
+    g = image.rgba[..., 1].mean()
+    se = math.sqrt(np.mean(image.error[..., 1] ** 2) / image.error[..., 1].size)
+    assert abs(g - 0.5 * a_top) < 5 * se + 1e-3
+    assert abs(image.rgba[..., 0].mean() - (0.5 * a_top + 1 - a_top)) < 5 * se + 1e-3

@@ -124,8 +124,8 @@ class Camera:
         if self.type == "persp":
             far = max(far, 1e-300)
             near = max(float(depth.min()) - 0.01 * span, far * 1e-5)
-        else:
-            near = float(depth.min()) - 0.01 * span
+        else:  # nothing behind the camera plane is seen (rays start at t = 0)
+            near = max(float(depth.min()) - 0.01 * span, 0.0)
         return near, far
 
     # -- rays ---------------------------------------------------------------------------------
