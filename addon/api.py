@@ -54,8 +54,12 @@ def volume_mesh(settings) -> mesh_mod.VolumeMesh:
 
 
 def volume_field(settings, mesh=None) -> mesh_mod.ScalarField:
+    from .core.validation import check_field
+
     mesh = mesh or volume_mesh(settings)
-    return mesh.scalar_field(settings.field, settings.component)
+    f = mesh.scalar_field(settings.field, settings.component)
+    check_field(mesh, f, settings.nan_policy)
+    return f
 
 
 def transfer_function(settings, mesh=None) -> TransferFunction:
@@ -116,7 +120,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
                   opacity_points: list[tuple[float, float]] | None = None,
                   scalar_range: tuple[float, float] | None = None, unit_length: float | None = None,
                   tf: TransferFunction | None = None, recenter: bool = False, name: str | None = None,
-                  collection=None):
+                  collection=None, nan_policy: str = "error"):
     """Read a volume mesh and create the object that stands for it (a bounding-box wireframe).
 
     The cells stay in the in-memory mesh cache (keyed by file and modification time), not in
@@ -131,6 +135,9 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
         mesh = mesh_mod.read_mesh(path)
         field = field or mesh.default_field()
         sf = mesh.scalar_field(field, component)
+        from .core.validation import mesh_report
+
+        report = mesh_report(mesh, sf, nan_policy)
         lo, hi = scalar_range if scalar_range is not None else sf.range
         if scalar_range is None and not hi > lo:
             lo, hi = lo - 0.5, hi + 0.5
@@ -158,6 +165,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     s.filepath = path
     s.field = field
     s.component = sf.component if sf.component else "magnitude"
+    s.nan_policy = nan_policy
     s.center = center.tolist()
     s.offset = center.tolist() if recenter else (0.0, 0.0, 0.0)
     set_transfer_function(obj, tf, colormap if tf.name == colormap else None)
@@ -166,6 +174,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     (collection or bpy.context.scene.collection).objects.link(obj)
     for layer in bpy.context.scene.view_layers:
         layer.use_pass_z = True  # the Depth pass, for depth compositing with other renders
+    obj["pbvr_import_report"] = report.summary()
     return obj
 
 

@@ -43,6 +43,8 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--unit-length", type=float, help="opacity unit length (default: about one cell)")
     p.add_argument("--camera", metavar="CAMERA.json", help="camera description (default: frame the volume)")
     p.add_argument("--size", nargs=2, type=int, default=[256, 256], metavar=("W", "H"))
+    p.add_argument("--nan-policy", choices=("error", "skip"), default="error",
+                   help="non-finite field values: an error (default), or skip the cells touching them")
     p.add_argument("--out", required=True, metavar="OUT.exr")
     p.add_argument("--png", metavar="OUT.png", help="also write an 8-bit preview")
 
@@ -94,8 +96,11 @@ def prepare(args):
     _check_output(args.out)
     if args.png:
         _check_output(args.png)
+    from .core.validation import mesh_report
+
     mesh = read_mesh(args.input)
     field = mesh.scalar_field(args.field or mesh.default_field(), args.component)
+    args.report = mesh_report(mesh, field, args.nan_policy)
     if args.range:
         lo, hi = check_range(args.range)
     else:
@@ -153,7 +158,7 @@ def cmd_render(args) -> dict:
     register()
     scene = bpy.context.scene
     api.import_volume(args.input, field=field.name, component=field.component or None, tf=tf,
-                      unit_length=tf.unit_length, recenter=True)
+                      unit_length=tf.unit_length, recenter=True, nan_policy=args.nan_policy)
     api.set_scene_camera(scene, cam, offset=mesh.center)
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.particle_radius = args.lr, args.ls, radius
@@ -173,7 +178,9 @@ def cmd_render(args) -> dict:
             "radius": m["particle_radius"], "width": image.width, "height": image.height,
             "per_repetition_s": round(m["per_repetition_s"], 6), "rms_error": m["rms_error"],
             "target_error": args.target_error or None, "reached_target": m["reached_target"],
-            "seed": args.seed, "field": field.name, "alpha_mean": float(image.rgba[..., 3].mean())}
+            "seed": args.seed, "field": field.name, "alpha_mean": float(image.rgba[..., 3].mean()),
+            "mesh": args.report.as_dict(), "surfaces": m.get("surfaces", 0), "triangles": m.get("triangles", 0),
+            "lines": m.get("lines", 0)}
 
 
 def cmd_reference(args) -> dict:
@@ -191,7 +198,7 @@ def cmd_reference(args) -> dict:
         exr.write_png(args.png, image.rgba)
     return {"command": "reference", "input": os.path.abspath(args.input), "out": os.path.abspath(args.out),
             "render_s": round(dt, 4), "width": image.width, "height": image.height, "field": field.name,
-            "alpha_mean": float(image.rgba[..., 3].mean())}
+            "alpha_mean": float(image.rgba[..., 3].mean()), "mesh": args.report.as_dict()}
 
 
 def demo_path() -> str:

@@ -57,6 +57,10 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
                                           description="Mesh centre the object's local coordinates start from")
     offset: bpy.props.FloatVectorProperty(name="Offset", size=3, default=(0.0, 0.0, 0.0),
                                           description="World offset removed on import (recentred imports)")
+    nan_policy: EnumProperty(name="Non-finite Values", default="error", items=[
+        ("error", "Error", "A field with NaN or inf values is an error naming the field and the count"),
+        ("skip", "Skip Cells", "Leave out the cells touching non-finite values (they are counted)"),
+    ])
     particles: PointerProperty(name="Particles", type=bpy.types.Object,
                                description="Point cloud holding the generated particles")
     particles_key: StringProperty(name="Particle Key", default="",

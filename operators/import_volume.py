@@ -25,12 +25,17 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
                            description="The opacity ramp rises linearly from 0 to this over the range")
     unit_length: FloatProperty(name="Unit Length", default=0.0, min=0.0,
                                description="Opacity unit length; 0 = about one cell")
+    nan_policy: EnumProperty(name="Non-finite Values", default="error", items=[
+        ("error", "Error", "Refuse a field with NaN or inf values"),
+        ("skip", "Skip Cells", "Leave out the cells touching non-finite values"),
+    ])
 
     @reports_errors
     def execute(self, context):
         obj = api.import_volume(
             self.filepath, field=self.field or None, component=self.component,
-            colormap=self.colormap, opacity_points=None, unit_length=self.unit_length or None)
+            colormap=self.colormap, opacity_points=None, unit_length=self.unit_length or None,
+            nan_policy=self.nan_policy)
         s = obj.pbvr_volume
         s.opacity_points.clear()
         for x, a in ((0.0, 0.0), (1.0, self.opacity)):
@@ -40,10 +45,7 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
             o.select_set(False)
         obj.select_set(True)
         context.view_layer.objects.active = obj
-        mesh = api.volume_mesh(s)
-        ignored = ", ".join(f"{n} {t}" for t, n in mesh.ignored_cells.items())
-        self.report({"INFO"}, f"imported {mesh.n_cells:,} cells from {obj.name}"
-                    + (f"; ignored {ignored}" if ignored else ""))
+        self.report({"INFO"}, f"imported {obj.name}: {obj['pbvr_import_report']}")
         return {"FINISHED"}
 
 
