@@ -25,9 +25,10 @@ Algorithm
    inside the mesh sees only what lies in front). Face planes are *canonical*: the cell's vertices
    are sorted lexicographically by coordinates, a face's normal is computed from its vertices in
    that order, and only its sign is flipped to point outward. Two cells sharing a face therefore
-   compute bit-identical plane values of opposite sign: their segments meet at exactly the same t,
-   and a ray lying exactly in a shared face is given to exactly one of the two cells (no double
-   counting on axis-aligned meshes, no gaps).
+   compute bit-identical plane values of opposite sign: their segments meet at exactly the same t.
+   A ray lying exactly in a face plane is decided as if displaced by a fixed infinitesimal vector,
+   so it is given to exactly one of the two cells, and a ray along an edge to exactly one cell of
+   the ring around it (no double counting or gaps on axis-aligned meshes and views).
 5. Along a segment s is linear in t (for cell data, constant). The segment is split at the TF
    breakpoints (colour and opacity knots, and where α crosses the cap 1 − ε), so c and α are linear
    in t on each piece. On a piece:
@@ -51,7 +52,6 @@ or (n,) cell values).
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -68,9 +68,10 @@ OD_PER_SUBPIECE = 1.0  # upper bound of the optical depth of one quadrature sub-
 OD_TRUNCATE = 40.0  # a piece is integrated only up to this optical depth (T < 4.3e-18 beyond)
 OD_CAP = 100.0  # optical depths are capped here before cumulative sums (exp(−100) ≈ 0)
 MAX_SUBPIECES = 4096
-CANDIDATES_PER_CHUNK = 300_000  # (cell, pixel) pairs clipped at once: ~100 MB of temporaries
-CANDIDATES_PER_BAND = 3_000_000  # bounds the segments kept per image band before compositing
-CELLS_PER_PREP_CHUNK = 100_000  # cells projected at once in the bounding-box pass
+CANDIDATES_PER_CHUNK = 200_000  # (cell, pixel) pairs clipped at once: ~60 MB of temporaries
+CANDIDATES_PER_BAND = 2_000_000  # bounds the segments kept per image band before compositing
+CELLS_PER_PREP_CHUNK = 50_000  # cells projected at once in the bounding-box pass
+TIE_KAPPA = 0.7548776662466927  # generic slope of the tie-breaking displacement
 PIXEL_MARGIN = 1e-7  # bounding boxes are widened by this (pixels) so edge-on pixels are kept
 
 _FACES = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])  # face k is opposite vertex k
@@ -233,7 +234,6 @@ class _PiecewiseTF:
             w = (MAX_OPACITY - a0[cross]) / (a1[cross] - a0[cross])
             extra.append(x0[cross] + w * (x1[cross] - x0[cross]))
         K = np.unique(np.concatenate([tf.color_x, ox] + extra))
-        k = len(K)
         xa = np.concatenate([[K[0]], K])
         xb = np.concatenate([K, [K[-1]]])
         alpha_r = np.minimum(_one_sided(ox, oa, K, "right"), MAX_OPACITY)
@@ -244,7 +244,6 @@ class _PiecewiseTF:
         ab = np.concatenate([alpha_l, [alpha_r[-1]]])  # value at the right end
         ca = np.concatenate([col_l[:1], col_r])
         cb = np.concatenate([col_l, col_r[-1:]])
-        assert len(aa) == k + 1
         return cls(K, xa, xb, aa, ab, ca, cb, float(tf.unit_length))
 
     def interval(self, s_mid: np.ndarray) -> np.ndarray:
@@ -499,13 +498,13 @@ def _prepare(view: _View, xyz: np.ndarray, vals: np.ndarray) -> dict:
     flip = side > 0  # normal points inward: flip (exact negation)
     n = np.where(flip[..., None], -n, n)
     cam_a = view.cam - a
-    coef = {
-        "A0": _dot3(n, cam_a),
-        "Nf": _dot3(n, view.f),
-        "Nr": _dot3(n, view.r),
-        "Nu": _dot3(n, view.u),
-        "tie": flip,  # a ray exactly in a face plane belongs to the cell whose normal was flipped
-    }
+    coef = {"A0": _dot3(n, cam_a), "Nf": _dot3(n, view.f), "Nr": _dot3(n, view.r), "Nu": _dot3(n, view.u)}
+    # A ray lying exactly in a face plane is decided as if it were displaced by ε·(right + κ·up)
+    # + ε²·up (origin for ortho, direction for persp): inside iff n·(that) < 0. The neighbour across
+    # the face has the exact negative normal, so exactly one of the two takes it, and since it is
+    # one global displacement, exactly one cell of the ring around an edge takes a ray along it.
+    key = coef["Nr"] + TIE_KAPPA * coef["Nu"]
+    coef["tie"] = np.where(key == 0, coef["Nu"], key) < 0
     grad = cellmod.Tetra.gradient(xyz, vals)
     const = np.all(vals == vals[:, :1], axis=1)
     grad[const] = 0.0
@@ -594,12 +593,12 @@ def _render(src: _TetSource, tf: TransferFunction, camera: Camera, center: np.nd
         idx, xyz = idx[act], xyz[act]
         i0, i1, j0, j1, on = _bbox(view, xyz)
         keep_idx.append(idx[on])
-        boxes.append(np.stack([i0[on], i1[on], j0[on], j1[on]], axis=1))
+        boxes.append(np.stack([i0[on], i1[on], j0[on], j1[on]], axis=1).astype(np.int32))
     if keep_idx:
         cells = np.concatenate(keep_idx)
         box = np.concatenate(boxes)
     else:
-        cells, box = np.zeros(0, np.int64), np.zeros((0, 4), np.int64)
+        cells, box = np.zeros(0, np.int64), np.zeros((0, 4), np.int32)
 
     # bands of rows with a bounded number of candidates
     wid = box[:, 3] - box[:, 2] + 1
@@ -625,9 +624,9 @@ def _render(src: _TetSource, tf: TransferFunction, camera: Camera, center: np.nd
         sel = np.nonzero((box[:, 0] <= b1) & (box[:, 1] >= b0))[0]
         if sel.size == 0:
             continue
-        ci0 = np.maximum(box[sel, 0], b0)
-        ci1 = np.minimum(box[sel, 1], b1)
-        cj0, cj1 = box[sel, 2], box[sel, 3]
+        ci0 = np.maximum(box[sel, 0], b0).astype(np.int64)
+        ci1 = np.minimum(box[sel, 1], b1).astype(np.int64)
+        cj0, cj1 = box[sel, 2].astype(np.int64), box[sel, 3].astype(np.int64)
         area = (ci1 - ci0 + 1) * (cj1 - cj0 + 1)
         cuma = np.cumsum(area)
         parts = {"pix": [], "t": [], "od": [], "rgb": [], "z": []}
