@@ -14,7 +14,7 @@ from conftest import box_tets
 from pbvr.addon.core import reference as ref
 from pbvr.addon.core.camera import Camera, frame_bounds
 from pbvr.addon.core.mesh import VolumeMesh, read_mesh
-from pbvr.addon.core.reference import ReferenceError, render_reference, render_tetrahedra
+from pbvr.addon.core.reference import ReferenceRenderError, render_reference, render_tetrahedra
 from pbvr.addon.core.transfer_function import MAX_OPACITY, TransferFunction
 
 F32 = 2e-7  # the image is stored in float32
@@ -376,7 +376,7 @@ def test_depth_is_first_nonzero_extinction(slab):
 def test_unsupported_cell_type_is_a_clear_error():
     mesh = VolumeMesh(points=np.zeros((8, 3)), cells={12: np.arange(8)[None]}, cell_ids={12: np.arange(1)},
                       point_data={"s": np.zeros(8)})
-    with pytest.raises(ReferenceError, match="HEXAHEDRON"):
+    with pytest.raises(ReferenceRenderError, match="HEXAHEDRON"):
         render_reference(mesh, mesh.scalar_field("s"), const_tf(0.5), Camera(width=8, height=8))
 
 

@@ -78,7 +78,7 @@ _FACES = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])  # face k is opp
 _EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 
 
-class ReferenceError(MeshError):
+class ReferenceRenderError(MeshError):
     """The mesh cannot be rendered by the reference (e.g. a cell type with no tetra split)."""
 
 
@@ -87,7 +87,10 @@ def _split_tetra(conn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # VTK cell type -> split(conn (n, k)) -> (tet connectivity (m, 4) on the same points, parent (m,)).
-# A new linear cell type only needs an entry here (the field is then linear per tetrahedron).
+# Another cell type only needs an entry here. The field is then linear per tetrahedron: exact for
+# linear cells, an approximation of trilinear/quadratic ones (subdivide first to bound it). Split
+# neighbouring cells with matching face diagonals (e.g. chosen by global point index), or shared
+# faces no longer coincide and the result is not watertight there.
 TETRAHEDRALIZE = {cellmod.VTK_TETRA: _split_tetra}
 
 
@@ -127,12 +130,12 @@ def render_reference(mesh: VolumeMesh, field: ScalarField, tf: TransferFunction,
     conns, cvals = [], []
     n_expected = mesh.n_cells if field.association == "cell" else len(mesh.points)
     if len(field.values) < n_expected:
-        raise ReferenceError(f"field {field.name!r} has {len(field.values)} values; the mesh needs "
+        raise ReferenceRenderError(f"field {field.name!r} has {len(field.values)} values; the mesh needs "
                              f"{n_expected} ({field.association} data)")
     for vtk_type, conn in mesh.cells.items():
         split = TETRAHEDRALIZE.get(int(vtk_type))
         if split is None:
-            raise ReferenceError(
+            raise ReferenceRenderError(
                 f"the reference renderer has no tetrahedral split for {cellmod.vtk_type_name(vtk_type)} "
                 f"cells yet (supported: {', '.join(cellmod.vtk_type_name(t) for t in TETRAHEDRALIZE)})")
         tets, parent = split(np.asarray(conn))
@@ -170,7 +173,7 @@ def render_tetrahedra(xyz: np.ndarray, values: np.ndarray, tf: TransferFunction,
     elif values.shape in ((n,), (n, 1)):
         pv, cv = None, values.reshape(-1)
     else:
-        raise ReferenceError(f"values must be (n, 4) or (n,) for n = {n} tetrahedra, not {values.shape}")
+        raise ReferenceRenderError(f"values must be (n, 4) or (n,) for n = {n} tetrahedra, not {values.shape}")
     src = _TetSource(xyz.reshape(-1, 3) - center, np.arange(4 * n, dtype=np.int64).reshape(n, 4), pv, cv)
     return _render(src, tf, camera, center, progress)
 
