@@ -77,7 +77,8 @@ def transfer_function(settings, mesh=None) -> TransferFunction:
         name = settings.colormap if settings.colormap in COLORMAPS else "viridis"
         rgb = np.asarray(COLORMAPS[name], dtype=np.float64)
         cx = lo + (hi - lo) * np.linspace(0.0, 1.0, len(rgb))
-    pts = sorted((p.position, p.alpha) for p in settings.opacity_points)
+    # stable sort by position only: equal positions keep their order (a step in the curve)
+    pts = sorted(((p.position, p.alpha) for p in settings.opacity_points), key=lambda pa: pa[0])
     if not pts:
         pts = [(0.0, 0.0), (1.0, 0.1)]
     ox = lo + (hi - lo) * np.array([p[0] for p in pts])
@@ -143,6 +144,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
             lo, hi = lo - 0.5, hi + 0.5
         lo, hi = check_range((lo, hi))
         ul = unit_length if unit_length is not None else (tf.unit_length if tf else mesh.default_unit_length())
+        built_here = tf is None
         if tf is None:
             if colormap not in COLORMAPS:
                 raise PBVRError(f"unknown colour map {colormap!r}; built in: {', '.join(sorted(COLORMAPS))}")
@@ -169,8 +171,8 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     s.center = center.tolist()
     s.offset = center.tolist() if recenter else (0.0, 0.0, 0.0)
     set_transfer_function(obj, tf, colormap if tf.name == colormap else None)
-    if scalar_range is None and tf.name == colormap and opacity_points is None:
-        s.use_auto_range = True
+    if built_here and scalar_range is None and opacity_points is None and hi > lo:
+        s.use_auto_range = True  # follows the data range, as ParaView does by default
     (collection or bpy.context.scene.collection).objects.link(obj)
     for layer in bpy.context.scene.view_layers:
         layer.use_pass_z = True  # the Depth pass, for depth compositing with other renders

@@ -31,6 +31,10 @@ SHADER_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 NO_HIT_DEPTH = 3.0e38
 AMBIENT = 0.25
 GROUP = 8
+# Largest point sprite drawn (pixels). llvmpipe's limit is 255; a particle needing more (it lies
+# within a few radii of the eye) covers only a 255-pixel square of its disc. Such particles are a
+# vanishing fraction at any sensible radius; the limit is stated in the README.
+MAX_POINT_SIZE = 255.0
 
 
 class RenderCancelled(Exception):
@@ -50,6 +54,7 @@ def _particle_shader():
     iface.flat("VEC3", "v_color")
     info = gpu.types.GPUShaderCreateInfo()
     info.define("AMBIENT", f"{AMBIENT:.6f}")
+    info.define("MAX_POINT_SIZE", f"{MAX_POINT_SIZE:.1f}")
     info.push_constant("MAT4", "ModelView")
     info.push_constant("VEC4", "ProjParams")
     info.push_constant("VEC4", "ViewParams")

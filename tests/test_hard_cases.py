@@ -1,0 +1,282 @@
+"""Hard cases (issue 5): numerics that break naive renderers, each compared with the exact
+reference (or with the easy case) within the ensemble's own statistical error."""
+from __future__ import annotations
+
+import math
+import time
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from conftest import box_tets, save_tets
+
+
+def _mesh(pts, tets, values):
+    from pbvr.addon.core.mesh import VolumeMesh
+
+    return VolumeMesh(points=np.asarray(pts, float), cells={10: np.asarray(tets)}, cell_ids={10: np.arange(len(tets))},
+                      point_data={"s": np.asarray(values)})
+
+
+def _tf(lo=0.0, hi=1.0, points=None, unit=0.5, colormap="viridis"):
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    points = points or [(lo, 0.05), (hi, 0.6)]
+    return TransferFunction.from_colormap(colormap, (lo, hi), opacity_points=points, unit_length=unit)
+
+
+def pbvr_render(path, field, tf, cam, lr=64, ls=2, seed=1, shading="NONE", nan_policy="error", radius=0.0):
+    import bpy
+
+    from pbvr.addon import api
+    from pbvr.addon.core.mesh import read_mesh
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    mesh = read_mesh(path)
+    api.import_volume(path, field=field, tf=tf, unit_length=tf.unit_length, recenter=True, nan_policy=nan_policy)
+    api.set_scene_camera(scene, cam, offset=mesh.center)
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed, s.shading = lr, ls, seed, shading
+    s.particle_radius = radius
+    return api.render(scene)
+
+
+def reference(path, field, tf, cam, ls=2):
+    """The exact image PBVR estimates: the reference at the Ls×Ls subpixel centres, box-filtered
+    (with Ls = 1 it is the pixel-centre reference itself)."""
+    from pbvr.addon.core.accumulation import box_filter
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.reference import render_reference
+
+    mesh = read_mesh(path)
+    ref = render_reference(mesh, mesh.scalar_field(field), tf, cam.with_size(cam.width * ls, cam.height * ls))
+    ref.rgba = box_filter(ref.rgba, ls)
+    return ref
+
+
+def radius_bias(img, ref, cam, center=np.zeros(3)):
+    """Per-pixel bound of PBVR's finite-radius bias: a particle is seen by every ray passing within
+    r of its centre, so the image is the exact image of a density blurred laterally by r. That is
+    second order in r where the image is smooth and first order, ≤ r·|∇I|, at discontinuities
+    (silhouettes of opaque parts, opacity steps). r in pixels at the volume's depth."""
+    depth = max(float((center - cam.position) @ cam.forward), 1e-9)
+    r_px = img.meta["particle_radius"] / cam.footprint(depth, 1)
+    grad = np.zeros_like(ref.rgba)
+    for c in range(4):
+        gy, gx = np.gradient(ref.rgba[..., c].astype(np.float64))
+        grad[..., c] = np.hypot(gx, gy)
+    return 1.5 * r_px * grad
+
+
+def assert_agrees(img, ref, bias=None, sigmas=4.0):
+    """Mean per channel within `sigmas` standard errors plus the finite-radius bias bound, and
+    per-pixel calibration (|d| ≤ 2.5 σ + bias for 85% of the covered pixels)."""
+    assert np.all(np.isfinite(img.rgba)) and np.all(np.isfinite(img.error))
+    bias = np.zeros_like(ref.rgba) if bias is None else bias
+    d = img.rgba.astype(np.float64) - ref.rgba
+    se = img.error.astype(np.float64)
+    for c in range(4):
+        se_mean = math.sqrt(np.mean(se[..., c] ** 2) / se[..., c].size)
+        assert abs(d[..., c].mean()) < sigmas * se_mean + bias[..., c].mean() + 1e-4, \
+            (c, d[..., c].mean(), se_mean, bias[..., c].mean())
+    covered = (ref.rgba[..., 3] > 1e-3) & (se[..., 3] > 0)
+    if covered.sum() > 50:
+        ok = np.abs(d[covered]) <= 2.5 * se[covered] + bias[covered] + 1e-6
+        assert np.mean(ok) > 0.85, np.mean(ok)
+
+
+def cam_persp(pos, target=(0, 0, 0), fov=35.0, size=24):
+    from pbvr.addon.core.camera import Camera
+
+    return Camera("persp", position=pos, target=target, up=[0, 0, 1], fov_deg=fov, width=size, height=size)
+
+
+@pytest.fixture(scope="module")
+def box(tmp_path_factory):
+    """A jittered box of tets on [-1, 1]³ with a smooth field s = 0.5 + 0.25(x + y z)."""
+    pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(5, 5, 5), jitter=0.3, seed=3)
+    s = 0.5 + 0.25 * (pts[:, 0] + pts[:, 1] * pts[:, 2])
+    path = save_tets(tmp_path_factory.mktemp("box") / "box.vtu", pts, tets, point_data={"s": s})
+    return path, pts, tets, s
+
+
+# -- opacity near and at 1 ----------------------------------------------------------------------
+@pytest.mark.parametrize("alpha", [0.999999, 1.0])
+def test_opacity_near_and_at_one_is_finite_and_matches_reference(scene, box, alpha):
+    """Opaque inside part of the range: finite everywhere, within the finite-radius bias of the
+    reference, and that bias halves with the radius (it is the radius, not a leak)."""
+    from pbvr.addon.core.camera import auto_radius
+
+    path = box[0]
+    tf = _tf(points=[(0.0, 0.0), (0.55, 0.0), (0.6, alpha), (1.0, alpha)], unit=0.5)
+    cam = cam_persp([3.0, -3.6, 2.2])
+    ref = reference(path, "s", tf, cam)
+    r0 = auto_radius(cam, np.array([[-1.0, -1, -1], [1, 1, 1]]), 2)
+    errs = []
+    for r in (r0, r0 / 2):
+        img = pbvr_render(path, "s", tf, cam, lr=16, ls=2, radius=r)
+        assert np.all(np.isfinite(img.depth[np.isfinite(img.depth)]))
+        assert img.meta["particles"] < 20_000_000
+        assert_agrees(img, ref, bias=radius_bias(img, ref, cam))
+        errs.append(np.abs(img.rgba[..., 3].astype(np.float64) - ref.rgba[..., 3]).mean())
+    assert errs[1] < 0.75 * errs[0], errs
+
+
+# -- degenerate, sliver, inverted and duplicate cells ------------------------------------------
+def test_degenerate_slivers_inverted_duplicates(scene, tmp_path, box):
+    from pbvr.addon.core import validation
+    from pbvr.addon.core.mesh import read_mesh
+
+    _, pts, tets, s = box
+    pts2 = np.vstack([pts, pts[:5]])  # duplicate points (unused copies and used ones)
+    s2 = np.concatenate([s, s[:5]])
+    flat = np.array([[0, 1, 2, len(pts)]])  # duplicate of node 0 as 4th node: zero volume
+    line = np.array([[0, 1, 1, 2]])  # repeated node: zero volume
+    c = pts.mean(0)
+    sliver_pts = np.array([c, c + [1e-3, 0, 0], c + [0, 1e-3, 0], c + [5e-4, 5e-4, 1e-9]])
+    pts3 = np.vstack([pts2, sliver_pts])
+    s3 = np.concatenate([s2, [0.5] * 4])
+    sliver = np.array([[len(pts2), len(pts2) + 1, len(pts2) + 2, len(pts2) + 3]])
+    good = tets.copy()
+    inverted = good.copy()
+    inverted[:, [2, 3]] = inverted[:, [3, 2]]  # every cell negatively oriented
+    path_bad = save_tets(tmp_path / "bad.vtu", pts3, np.vstack([good, flat, line, sliver]), point_data={"s": s3})
+    path_inv = save_tets(tmp_path / "inv.vtu", pts, inverted, point_data={"s": s})
+    rep = validation.mesh_report(read_mesh(path_bad))
+    assert rep.degenerate >= 2 and rep.duplicate_points >= 1
+    assert validation.mesh_report(read_mesh(path_inv)).inverted == len(tets)
+    tf = _tf()
+    cam = cam_persp([3.0, -3.6, 2.2])
+    ref = reference(box[0], "s", tf, cam)
+    for p in (path_bad, path_inv):
+        img = pbvr_render(p, "s", tf, cam, lr=32, ls=2)
+        assert_agrees(img, ref)
+    # zero-volume cells get no particles
+    from pbvr.addon.core import sampling
+
+    m = read_mesh(path_bad)
+    sampler = sampling.ParticleSampler(m, m.scalar_field("s"), tf, 0.02)
+    assert sampler.n_degenerate >= 2 and sampler.n_active_cells <= len(good) + 1
+
+
+# -- far from the origin and extreme scales -----------------------------------------------------
+@pytest.mark.parametrize("shift,scale", [(1e7, 1.0), (0.0, 1e-6), (0.0, 1e6), (-3e6, 1e3)])
+def test_translated_and_scaled_mesh_renders_the_same_image(scene, tmp_path, box, shift, scale):
+    _, pts, tets, s = box
+    tf = _tf(unit=0.5)
+    cam = cam_persp([3.0, -3.6, 2.2])
+    base = pbvr_render(box[0], "s", tf, cam, lr=32, ls=2, seed=7)
+    moved = pts * scale + shift
+    path = save_tets(tmp_path / "moved.vtu", moved, tets, point_data={"s": s})
+    tf2 = _tf(unit=0.5 * scale)
+    cam2 = cam_persp(np.array([3.0, -3.6, 2.2]) * scale + shift, target=np.zeros(3) + shift)
+    img = pbvr_render(path, "s", tf2, cam2, lr=32, ls=2, seed=7)
+    assert np.all(np.isfinite(img.rgba))
+    # same seed, same relative geometry: the images agree within the ensemble error
+    d = img.rgba.astype(np.float64) - base.rgba
+    se = np.sqrt(img.error.astype(np.float64) ** 2 + base.error ** 2)
+    for c in range(4):
+        assert abs(d[..., c].mean()) < 4 * math.sqrt(np.mean(se[..., c] ** 2) / se[..., c].size) + 1e-3
+    assert np.mean(np.abs(d[..., 3]) <= 3 * se[..., 3] + 1e-6) > 0.95
+
+
+# -- fields -------------------------------------------------------------------------------------
+def test_constant_field_with_lambert_shading_has_no_nan(scene, tmp_path, box):
+    _, pts, tets, _ = box
+    path = save_tets(tmp_path / "const.vtu", pts, tets, point_data={"s": np.full(len(pts), 0.7)})
+    img = pbvr_render(path, "s", _tf(), cam_persp([3.0, -3.6, 2.2]), lr=8, ls=1, shading="LAMBERT")
+    assert np.all(np.isfinite(img.rgba)) and img.rgba[..., 3].mean() > 0.05
+
+
+@pytest.mark.parametrize("kind", ["huge_range", "int32", "float64"])
+def test_field_dtypes_and_dynamic_range(scene, tmp_path, box, kind):
+    _, pts, tets, s = box
+    if kind == "huge_range":
+        vals = 10.0 ** (60 * s - 30)  # 1e-30 .. 1e30 across the box
+        lo, hi = 1e-30, 1e30
+        points = [(lo, 0.0), (1e25, 0.3), (hi, 0.6)]
+    elif kind == "int32":
+        vals = np.round(s * 100).astype(np.int32)
+        lo, hi, points = 0.0, 100.0, None
+    else:
+        vals = s.astype(np.float64)
+        lo, hi, points = 0.0, 1.0, None
+    path = save_tets(tmp_path / f"{kind}.vtu", pts, tets, point_data={"s": vals})
+    tf = _tf(lo, hi, points)
+    cam = cam_persp([3.0, -3.6, 2.2])
+    img = pbvr_render(path, "s", tf, cam, lr=32, ls=2)
+    assert_agrees(img, reference(path, "s", tf, cam))
+
+
+def test_non_finite_values_error_by_default_and_skip_counts(scene, tmp_path, box):
+    import bpy
+
+    from pbvr.addon import api
+
+    _, pts, tets, s = box
+    bad = s.copy()
+    bad[[3, 50, 60]] = [np.nan, np.inf, -np.inf]
+    path = save_tets(tmp_path / "nan.vtu", pts, tets, point_data={"s": bad})
+    with pytest.raises(api.PBVRError, match=r"'s' has 3 non-finite values"):
+        api.import_volume(path, field="s", scalar_range=(0, 1))
+    assert not api.volumes(scene)
+    with pytest.raises(RuntimeError):
+        bpy.ops.pbvr.import_volume(filepath=path, field="s")
+    obj = api.import_volume(path, field="s", scalar_range=(0, 1), nan_policy="skip")
+    assert "skipped cells" in obj["pbvr_import_report"]
+    img = pbvr_render(path, "s", _tf(), cam_persp([3.0, -3.6, 2.2]), lr=8, ls=1, nan_policy="skip")
+    assert np.all(np.isfinite(img.rgba)) and np.all(np.isfinite(img.error))
+
+
+# -- transfer-function edges --------------------------------------------------------------------
+def test_step_opacity_curve_matches_reference(scene, box):
+    path = box[0]
+    tf = _tf(points=[(0.0, 0.0), (0.45, 0.0), (0.45, 0.5), (0.6, 0.5), (0.6, 0.05), (1.0, 0.05)])
+    cam = cam_persp([3.0, -3.6, 2.2])
+    img = pbvr_render(path, "s", tf, cam, lr=64, ls=2)
+    ref = reference(path, "s", tf, cam)
+    assert_agrees(img, ref, bias=radius_bias(img, ref, cam))
+
+
+# -- cameras ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("case", ["inside", "near_plane_cuts", "ortho", "wide_fov", "narrow_fov"])
+def test_cameras_match_reference(scene, box, case):
+    from pbvr.addon.core.camera import Camera
+
+    path = box[0]
+    tf = _tf(unit=1.0)
+    cam = {
+        "inside": cam_persp([0.1, -0.2, 0.05], target=[1, 1, 0.3], fov=70.0),
+        "near_plane_cuts": cam_persp([0.0, -0.95, 0.1], target=[0.2, 0, 0], fov=50.0),
+        "ortho": Camera("ortho", position=[3.0, -3.6, 2.2], target=[0, 0, 0], up=[0, 0, 1], ortho_scale=3.2,
+                        width=24, height=24),
+        "wide_fov": cam_persp([1.05, -1.2, 0.8], fov=150.0),
+        "narrow_fov": cam_persp([60.0, -72.0, 44.0], target=[0.1, 0.1, 0], fov=0.5),
+    }[case]
+    img = pbvr_render(path, "s", tf, cam, lr=48, ls=2)
+    ref = reference(path, "s", tf, cam)
+    assert ref.rgba[..., 3].mean() > 0.01
+    assert_agrees(img, ref, bias=radius_bias(img, ref, cam))
+
+
+# -- particle budget ------------------------------------------------------------------------------
+def test_budget_check_is_fast_and_allocates_nothing_large(real):
+    from pbvr.addon.core import sampling
+    from pbvr.addon.core.mesh import read_mesh
+
+    mesh = read_mesh(real("bluntfin_tet.vtu"))
+    f = mesh.scalar_field("Density")
+    tf = _tf(*f.range)
+    sampler = sampling.ParticleSampler(mesh, f, tf, 1e-4)
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    with pytest.raises(sampling.ParticleBudgetError) as e:
+        sampler.check_budget(4096, 50_000_000)
+    dt = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert dt < 0.5 and peak < 64 * 2**20, (dt, peak)
+    assert e.value.expected > 10**9
+    assert sampling.default_particle_budget() >= 1_000_000
