@@ -1,0 +1,852 @@
+"""Speed against error (issue 3 §2–§3): PBVR through Blender and VTK's volume mappers, all measured
+against the exact reference renderer, with the same camera, transfer function and image size.
+
+For each data set (a fixed oblique perspective camera, a fixed TF whose colour function has a knot
+at every opacity knot, 256² unless stated):
+
+1. the exact reference (``addon/core/reference.py``) at the pixel centres, timed; and, for the
+   subpixel levels Ls = 2, 3, the reference at (Ls·256)² box-filtered, which is what PBVR with
+   subpixels converges to (the mean over each pixel's Ls×Ls subpixel-centre rays);
+2. PBVR: Lr ∈ {1, 2, 4, …, 256} × Ls ∈ {1, 2, 3}, shading NONE. Particles are generated once per Ls
+   for the largest Lr (Poisson thinning, ``ParticleSampler.generate``, timed per repetition) and
+   the first Lr repetitions handed to the renderer (repetition k has its own random stream, so
+   they are bit for bit what ``generate(Lr)`` gives), then rendered through ``api.render``
+   (Blender's render pipeline, the PBVR engine, the GPU loop on llvmpipe);
+3. the VTK peers (``bench/peers_vtk.py``, in a subprocess per data set), after a camera check and a
+   slab calibration of each mapper's opacity convention.
+
+Errors are over RGBA (premultiplied, transparent background), over all pixels and over the covered
+pixels (reference alpha > 1e-3): mean absolute, RMSE, max, PSNR = 20 log10(1/RMSE). Fits: the
+slope of log RMSE on log M (M = Lr·Ls²), the bias floor b of RMSE² = a/M + b², the seed's cost model
+T = Lr(a·n_p + b·w·h·Ls²) (+ a fixed cost), the calibration of the per-pixel standard errors, and
+the time PBVR needs to reach each peer's RMSE.
+
+Writes bench/results/report.md, report.json and error_vs_time_<data>.png; intermediate images go
+to bench/out/ (not committed). Run: ``.venv/bin/python bench/bench_report.py`` (about 25–35 min on
+the 2-core llvmpipe machine; ``--quick`` for a smoke run at 64² and Lr ≤ 8, ``--data NAME`` for one
+data set, ``--no-peers`` to skip VTK).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import REAL, RESULTS, ROOT, machine, table  # noqa: E402
+
+OUT = os.path.join(ROOT, "bench", "out")
+SEED = 1
+LR_LEVELS = [1, 2, 4, 8, 16, 32, 64, 128, 256]
+LS_LEVELS = [1, 2, 3]
+SIZE = 256
+COVERED = 1e-3  # a pixel is covered when the reference alpha exceeds this
+# the sweep's caps (so that the whole report stays under ~40 min on the 2-core llvmpipe machine):
+PARTICLE_CAP = 12_000_000  # particles generated per (data set, Ls): Lr stops at the last power of 2 below
+RENDER_CAP_S = 40.0  # a render predicted (from the ones before) to take longer than this is skipped
+SEED_A_MS, SEED_B_MS = 9.96e-7, 1.47e-5  # the seed's cost model, ms (PBVR.md §3)
+SEED_MEM = (22.0, 6.86)  # bytes per particle, per subpixel
+GPU_BYTES_PER_PARTICLE = 36  # position, colour, normal: 3 × vec3 float32 in the vertex buffer
+CPU_BYTES_PER_PARTICLE = 40  # Particles arrays: positions, values, colours, normals (float32)
+GPU_BYTES_PER_SUBPIXEL = 36  # RGBA32F colour + RGBA32F hit/depth target + DEPTH32F
+GPU_BYTES_PER_PIXEL = 64  # mean, M2, aux, subpixel variance: 4 × RGBA32F
+
+# name, path, field, colour map, opacity knots (s, α) in data units, unit length (None: the mesh's
+# default), camera: view direction and distance factor relative to frame_bounds (oblique, PEERS 3)
+CASES = [
+    dict(name="demo", path=os.path.join(ROOT, "assets", "demo.vtu"), field="density", colormap="plasma",
+         opacity=[(0.05, 0.0), (0.4, 0.3), (1.1, 0.6)], unit=0.1, direction=(0.62, -0.74, 0.36), zoom=0.62),
+    dict(name="bluntfin_tet", path=os.path.join(REAL, "bluntfin_tet.vtu"), field="Density", colormap="viridis",
+         opacity=[(0.19, 0.0), (1.2, 0.03), (2.5, 0.15), (4.98, 0.5)], unit=None,
+         direction=(0.55, -0.72, 0.42), zoom=0.72),
+    dict(name="post", path=os.path.join(REAL, "post.vtk"), field="Pressure", colormap="viridis",
+         opacity=[(0.355, 0.0), (0.9, 0.08), (1.3, 0.25), (1.65, 0.5)], unit=None,
+         direction=(0.48, -0.70, 0.53), zoom=0.8),
+    dict(name="hexa", path=os.path.join(REAL, "hexa.vtk"), field="scalars", colormap="viridis",
+         opacity=None, unit=None, direction=(0.6, -0.7, 0.39), zoom=0.8, needs_cell_type=12),
+]
+
+
+def commit() -> str:
+    """The commit measured: bench/.commit (a snapshot made by git archive), else git's HEAD (+dirty)."""
+    path = os.path.join(ROOT, "bench", ".commit")
+    if os.path.exists(path):
+        with open(path) as f:
+            return f.read().strip() + " (clean snapshot)"
+    try:
+        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True).stdout.strip()
+        return head + (" + uncommitted changes" if dirty else "")
+    except OSError:
+        return "unknown"
+
+
+def load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+# ---------------------------------------------------------------------------------------------
+# errors
+# ---------------------------------------------------------------------------------------------
+def error_stats(img: np.ndarray, ref: np.ndarray, covered: np.ndarray) -> dict:
+    d = img.astype(np.float64) - ref.astype(np.float64)
+    out = {}
+    for tag, sel in (("all", np.ones(covered.shape, bool)), ("cov", covered)):
+        x = d[sel]
+        if x.size == 0:
+            continue
+        rmse = float(np.sqrt(np.mean(x ** 2)))
+        out[f"mae_{tag}"] = float(np.mean(np.abs(x)))
+        out[f"rmse_{tag}"] = rmse
+        out[f"max_{tag}"] = float(np.max(np.abs(x)))
+        out[f"psnr_{tag}"] = 20.0 * math.log10(1.0 / rmse) if rmse > 0 else math.inf
+    return out
+
+
+def t_within(dof: int, k: float = 2.0) -> float:
+    """P(|T| ≤ k) for Student's t with ``dof`` degrees of freedom (numerical integration)."""
+    if dof <= 0:
+        return math.nan
+    x = np.linspace(0.0, k, 4001)
+    c = math.gamma((dof + 1) / 2) / (math.sqrt(dof * math.pi) * math.gamma(dof / 2))
+    pdf = c * (1 + x ** 2 / dof) ** (-(dof + 1) / 2)
+    return float(2.0 * np.trapz(pdf, x))
+
+
+def box(img: np.ndarray, ls: int) -> np.ndarray:
+    H, W = img.shape[:2]
+    return img.reshape(H // ls, ls, W // ls, ls, -1).astype(np.float64).mean(axis=(1, 3)).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# fits
+# ---------------------------------------------------------------------------------------------
+def fit_slope(M, rmse) -> float:
+    M, rmse = np.asarray(M, float), np.asarray(rmse, float)
+    ok = (M > 0) & (rmse > 0)
+    if ok.sum() < 2:
+        return math.nan
+    return float(np.polyfit(np.log(M[ok]), np.log(rmse[ok]), 1)[0])
+
+
+def fit_floor(M, rmse) -> tuple[float, float]:
+    """RMSE² = a/M + b², least squares in relative terms; returns (a, b) with b ≥ 0."""
+    M, y = np.asarray(M, float), np.asarray(rmse, float) ** 2
+    if len(M) < 2:
+        return math.nan, math.nan
+    A = np.column_stack([1.0 / M, np.ones_like(M)]) / y[:, None]
+    coef, *_ = np.linalg.lstsq(A, np.ones_like(y), rcond=None)
+    a, c = coef
+    if c < 0:  # no floor resolvable: refit with b = 0
+        a = float(np.sum((1.0 / M) / y) / np.sum((1.0 / M) ** 2 / y ** 2))
+        c = 0.0
+    return float(a), float(math.sqrt(c))
+
+
+def fit_cost(rows) -> dict:
+    """T_render = c0 + Lr·(a·n_p + b·w·h·Ls²) by relative least squares (with and without c0)."""
+    lr = np.array([r["Lr"] for r in rows], float)
+    npp = np.array([r["particles"] / r["Lr"] for r in rows], float)
+    pix = np.array([r["w"] * r["h"] * r["Ls"] ** 2 for r in rows], float)
+    T = np.array([r["render_s"] for r in rows], float)
+    out = {}
+    for tag, cols in (("with_fixed", [lr * npp, lr * pix, np.ones_like(T)]), ("no_fixed", [lr * npp, lr * pix])):
+        A = np.column_stack(cols) / T[:, None]
+        coef, *_ = np.linalg.lstsq(A, np.ones_like(T), rcond=None)
+        pred = np.column_stack(cols) @ coef
+        out[tag] = {"a_ms": coef[0] * 1e3, "b_ms": coef[1] * 1e3,
+                    "fixed_s": float(coef[2]) if len(coef) > 2 else 0.0,
+                    "rel_rms_residual": float(np.sqrt(np.mean((pred / T - 1) ** 2)))}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the data set set-up
+# ---------------------------------------------------------------------------------------------
+def case_camera(case, mesh, size):
+    from pbvr.addon.core import camera as C
+
+    base = C.frame_bounds(mesh.bounds, size, size, fov_deg=30.0, direction=np.array(case["direction"]))
+    pos = base.target + case["zoom"] * (base.position - base.target)
+    return C.Camera("persp", position=pos, target=base.target, up=[0.0, 0.0, 1.0], fov_deg=30.0,
+                    width=size, height=size)
+
+
+def case_tf(case, mesh, field):
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    lo, hi = field.range
+    pts = case["opacity"] or [(lo, 0.0), (lo + 0.5 * (hi - lo), 0.1), (hi, 0.4)]
+    ul = case["unit"] or mesh.default_unit_length()
+    tf = TransferFunction.from_colormap(case["colormap"], (lo, hi), opacity_points=pts, unit_length=ul)
+    # PEERS trap 2: a colour knot at every opacity knot (same colours: the function is unchanged)
+    cx = np.unique(np.concatenate([tf.color_x, tf.opacity_x]))
+    return TransferFunction(cx, tf.color(cx), tf.opacity_x, tf.opacity_a, unit_length=ul, name=tf.name)
+
+
+def slice_particles(p, lr: int):
+    from pbvr.addon.core.sampling import Particles
+
+    n = int(p.offsets[lr])
+    return Particles(p.positions[:n], p.values[:n], p.colors[:n], p.normals[:n], p.offsets[:lr + 1].copy(),
+                     p.radius, p.center, p.seed, 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# PBVR
+# ---------------------------------------------------------------------------------------------
+def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> tuple[list, dict]:
+    import bpy
+
+    from pbvr.addon import api
+    from pbvr.addon.core import camera as C
+    from pbvr.addon.core.sampling import ParticleSampler
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    obj = api.import_volume(case["path"], field=case["field"], tf=tf, unit_length=tf.unit_length, recenter=True)
+    api.set_scene_camera(scene, cam, offset=mesh.center)
+    s = scene.pbvr
+    s.shading, s.seed, s.target_error, s.max_particles = "NONE", SEED, 0.0, 0
+    mesh_e, field_e, tf_e = api.volume_inputs(obj)  # exactly what the engine will use
+    rows, info = [], {"generation": {}}
+    ref_c, covered = refs[1], refs[1][..., 3] > COVERED
+    warm = False
+    for ls in ls_levels:
+        s.subpixel_level = ls
+        s.particle_radius = C.quantize_radius(C.auto_radius(cam, mesh.bounds, ls))
+        r = float(s.particle_radius)  # float32 property: the radius the engine keys its cache on
+        t0 = time.perf_counter()
+        sampler = ParticleSampler(mesh_e, field_e, tf_e, r)
+        prep = time.perf_counter() - t0
+        per_rep = sampler.expected_per_repetition()
+        lr_max = max(l for l in lr_levels if l == lr_levels[0] or l * per_rep <= PARTICLE_CAP)
+        stamps = []
+        t0 = time.perf_counter()
+        parts = sampler.generate(lr_max, seed=SEED, progress=lambda f: stamps.append(time.perf_counter() - t0))
+        gen_total = time.perf_counter() - t0
+        gen_load = load()
+        scale = gen_total / stamps[-1] if stamps and stamps[-1] > 0 else 1.0  # + concatenation, colours
+        info["generation"][ls] = {"radius": r, "prepare_s": prep, "expected_per_rep": per_rep, "lr_max": lr_max,
+                                  "particles": parts.count, "generate_s": gen_total, "load": gen_load,
+                                  "particles_per_s": parts.count / gen_total if gen_total > 0 else math.nan}
+        log(f"  Ls={ls}: r={r:.4g}, {per_rep:,.0f} particles/rep expected, Lr ≤ {lr_max}: {parts.count:,} "
+            f"particles in {gen_total:.1f} s (load {gen_load})")
+        if not warm:  # shaders, GPU context, first-render set-up
+            api._PARTICLES[api.particle_key(obj, tf_e, r, 1, SEED)] = slice_particles(parts, 1)
+            s.repetition_level = 1
+            api.render(scene)
+            warm = True
+        ref_m = refs[ls]
+        last = None
+        for lr in [l for l in lr_levels if l <= lr_max]:
+            if last is not None:
+                pred = last["render_s"] * (lr / last["Lr"])
+                if pred > RENDER_CAP_S:
+                    log(f"    Lr={lr}: skipped (predicted {pred:.0f} s > {RENDER_CAP_S:.0f} s)")
+                    info.setdefault("skipped", []).append({"Ls": ls, "Lr": lr, "predicted_s": pred})
+                    break
+            sub = slice_particles(parts, lr)
+            api._PARTICLES[api.particle_key(obj, tf_e, r, lr, SEED)] = sub
+            s.repetition_level = lr
+            times, loads = [], []
+            for rep in range(3):
+                img = api.render(scene)
+                times.append(img.meta["render_s"])
+                loads.append(load())
+                if img.meta["render_s"] > 1.0 or rep == 2:
+                    break
+            assert img.meta["particles"] == sub.count, (img.meta["particles"], sub.count)
+            assert img.meta["generate_s"] < 0.5, "particles were regenerated: the cache key did not match"
+            M = lr * ls * ls
+            err_c = error_stats(img.rgba, ref_c, covered)
+            err_m = error_stats(img.rgba, ref_m, covered)
+            d = np.abs(img.rgba.astype(np.float64) - ref_m)[covered]
+            se = img.error.astype(np.float64)[covered]
+            noise2 = float(np.mean(se ** 2))  # the image's own estimate of its variance
+            da = (img.rgba[..., 3].astype(np.float64) - ref_m[..., 3])[covered]
+            sa = img.error[..., 3].astype(np.float64)[covered]
+            row = {"data": case["name"], "Ls": ls, "Lr": lr, "M": M, "w": cam.width, "h": cam.height,
+                   "radius": r, "particles": sub.count,
+                   "generate_s": (stamps[lr - 1] * scale) if stamps else math.nan,
+                   "render_s": float(np.median(times)), "render_runs": len(times), "load": float(np.max(loads)),
+                   "per_repetition_s": img.meta["per_repetition_s"],
+                   "gpu_bytes": GPU_BYTES_PER_PARTICLE * sub.count + GPU_BYTES_PER_SUBPIXEL * cam.width
+                   * cam.height * ls * ls + GPU_BYTES_PER_PIXEL * cam.width * cam.height,
+                   "cpu_bytes": CPU_BYTES_PER_PARTICLE * sub.count,
+                   **{k + "_c": v for k, v in err_c.items()}, **{k + "_m": v for k, v in err_m.items()},
+                   "calib_2se": float(np.mean(d <= 2.0 * se)),
+                   "calib_2se_nonzero": float(np.mean((d <= 2.0 * se)[se > 0])) if np.any(se > 0) else math.nan,
+                   "zero_se_fraction": float(np.mean(se == 0)),
+                   "calib_expected": t_within(lr - 1) if lr >= 2 else math.nan,
+                   "noise_rms_est": math.sqrt(noise2),
+                   "alpha_bias": float(da.mean()),
+                   "alpha_bias_z": float(da.mean() / math.sqrt(np.mean(sa ** 2) / da.size)) if lr >= 2 else math.nan,
+                   "bias_rms_est": math.sqrt(max(err_m["rmse_cov"] ** 2 - noise2, 0.0)) if lr >= 8 else math.nan}
+            rows.append(row)
+            last = row
+            log(f"    Lr={lr:3d} M={M:4d}: {sub.count:>10,} particles, render {row['render_s']:.3f} s, "
+                f"RMSE cov {err_c['rmse_cov']:.5f} (centre) {err_m['rmse_cov']:.5f} (matched), "
+                f"2SE {row['calib_2se']:.3f}, load {row['load']}")
+        del parts
+        api._PARTICLES.clear()
+        # cost only: Lr repetitions with no particles at all (clear + accumulate per repetition)
+        from pbvr.addon.core.sampling import Particles
+
+        for lr in [l for l in (16, 64) if l <= max(lr_levels)]:
+            empty = Particles(np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32),
+                              np.zeros((0, 3), np.float32), np.zeros(lr + 1, np.int64), r, mesh_e.center, SEED)
+            s.seed = SEED + 1000
+            api._PARTICLES[api.particle_key(obj, tf_e, r, lr, SEED + 1000)] = empty
+            s.repetition_level = lr
+            times = [api.render(scene).meta["render_s"] for _ in range(3)]
+            s.seed = SEED
+            info.setdefault("cost_rows", []).append({"kind": "empty", "Ls": ls, "Lr": lr, "particles": 0,
+                                                     "w": cam.width, "h": cam.height, "radius": r,
+                                                     "render_s": float(np.median(times)), "load": load()})
+            log(f"    empty Lr={lr}: render {np.median(times):.3f} s")
+        api._PARTICLES.clear()
+    # cost and unbiasedness for any radius: Ls = 1, Lr = 32, radius × √2 and × 2 (fewer, larger sprites)
+    ls = ls_levels[0]
+    lr = min(32, max(lr_levels))
+    s.subpixel_level = ls
+    r0 = C.quantize_radius(C.auto_radius(cam, mesh.bounds, ls))
+    for factor in (math.sqrt(2.0), 2.0):
+        s.particle_radius = r0 * factor
+        r = float(s.particle_radius)
+        sampler = ParticleSampler(mesh_e, field_e, tf_e, r)
+        t0 = time.perf_counter()
+        parts = sampler.generate(lr, seed=SEED)
+        gen = time.perf_counter() - t0
+        api._PARTICLES[api.particle_key(obj, tf_e, r, lr, SEED)] = parts
+        s.repetition_level = lr
+        times = []
+        for _ in range(3):
+            img = api.render(scene)
+            times.append(img.meta["render_s"])
+        err_m = error_stats(img.rgba, refs[ls], covered)
+        row = {"kind": "radius", "Ls": ls, "Lr": lr, "M": lr * ls * ls, "radius": r, "radius_factor": factor,
+               "particles": parts.count, "w": cam.width, "h": cam.height, "generate_s": gen,
+               "render_s": float(np.median(times)), "load": load(), "rmse_cov_m": err_m["rmse_cov"]}
+        info.setdefault("cost_rows", []).append(row)
+        log(f"  radius x{factor:.3g}: {parts.count:,} particles, render {row['render_s']:.3f} s, "
+            f"RMSE {err_m['rmse_cov']:.5f}")
+        api._PARTICLES.clear()
+    return rows, info
+
+
+# ---------------------------------------------------------------------------------------------
+# peers
+# ---------------------------------------------------------------------------------------------
+def run_peer_check(log) -> dict:
+    path = os.path.join(OUT, "peers_check.json")
+    cmd = [sys.executable, os.path.join(ROOT, "bench", "peers_vtk.py"), "--check", "--check-out", path]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    log(f"peer checks: {time.perf_counter() - t0:.1f} s")
+    with open(path) as f:
+        return json.load(f)
+
+
+def run_peers(case, mesh, tf, cam, ref, tau_linear, log) -> list:
+    spec = {"path": case["path"], "field": case["field"], "center": mesh.center.tolist(),
+            "camera": cam.to_dict(), "width": cam.width, "height": cam.height,
+            "tf": tf.to_paraview(), "tau_linear": tau_linear}
+    spec_path = os.path.join(OUT, f"peers_{case['name']}_spec.json")
+    out_path = os.path.join(OUT, f"peers_{case['name']}.npz")
+    with open(spec_path, "w") as f:
+        json.dump(spec, f)
+    cmd = [sys.executable, os.path.join(ROOT, "bench", "peers_vtk.py"), "--spec", spec_path, "--out", out_path]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    for line in proc.stdout.splitlines():
+        log(line)
+    if proc.returncode != 0:
+        log(f"  peers failed (exit {proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}")
+        return []
+    with open(os.path.splitext(out_path)[0] + ".json") as f:
+        res = json.load(f)
+    imgs = np.load(out_path)
+    covered = ref[..., 3] > COVERED
+    rows = []
+    from peers_vtk import LABELS
+
+    for name, r in res.items():
+        row = {"data": case["name"], "peer": name, "label": LABELS.get(name, name), **r}
+        if name in imgs.files:
+            row.update(error_stats(imgs[name], ref, covered))
+            # PBVR.md §1: alpha must stay in [0, 1] and colours premultiplied (≤ alpha for grey ≤ 1)
+            row["alpha_max"] = float(imgs[name][..., 3].max())
+        rows.append(row)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# equal error
+# ---------------------------------------------------------------------------------------------
+def pbvr_time_model(rows, cost, ls):
+    """Render seconds for M at subpixel level ls, from the fitted cost model and the particles per
+    repetition measured at that level."""
+    sel = [r for r in rows if r["Ls"] == ls]
+    npp = np.mean([r["particles"] / r["Lr"] for r in sel])
+    c = cost["with_fixed"]
+    w, h = sel[0]["w"], sel[0]["h"]
+
+    def T(M):
+        lr = M / ls ** 2
+        return c["fixed_s"] + lr * (c["a_ms"] * 1e-3 * npp + c["b_ms"] * 1e-3 * w * h * ls * ls)
+
+    gen = [r["generate_s"] / r["Lr"] for r in sel if r["Lr"] >= 8] or [sel[-1]["generate_s"] / sel[-1]["Lr"]]
+    return T, float(np.median(gen))
+
+
+def equal_error(rows, peers, cost, fits) -> list:
+    out = []
+    for p in peers:
+        if "rmse_cov" not in p:
+            continue
+        target = p["rmse_cov"]
+        best = None
+        for ls, f in fits["per_ls_centre"].items():
+            a, b = f["a"], f["b"]
+            if not (a > 0) or target <= b:
+                continue
+            M = a / (target ** 2 - b ** 2)
+            T, gen_per_rep = pbvr_time_model(rows, cost, int(ls))
+            t = T(M)
+            measured = [r for r in rows if r["Ls"] == int(ls)]
+            cand = {"Ls": int(ls), "M": M, "Lr": M / int(ls) ** 2, "render_s": t,
+                    "first_s": t + gen_per_rep * M / int(ls) ** 2,
+                    "extrapolated": bool(M > max(r["M"] for r in measured))}
+            if best is None or t < best["render_s"]:
+                best = cand
+        row = {"data": p["data"], "peer": p["peer"], "label": p["label"], "peer_rmse_cov": target,
+               "peer_next_s": p.get("next_s"), "peer_first_s": p.get("first_s")}
+        if best is None:
+            row["pbvr"] = "unreachable (below PBVR's bias floor at every Ls)"
+        else:
+            row.update({f"pbvr_{k}": v for k, v in best.items()})
+            row["speedup_next"] = p["next_s"] / best["render_s"]
+            row["speedup_first"] = p["first_s"] / best["first_s"]
+        out.append(row)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the plot
+# ---------------------------------------------------------------------------------------------
+def plot(case_name, rows, peers, fits, cost, path, size_note):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 5.2), dpi=110)
+    colors = {1: "tab:blue", 2: "tab:orange", 3: "tab:green"}
+    for ls in sorted({r["Ls"] for r in rows}):
+        sel = [r for r in rows if r["Ls"] == ls]
+        t = [r["render_s"] for r in sel]
+        tf_ = [r["render_s"] + r["generate_s"] for r in sel]
+        e = [r["rmse_cov_c"] for r in sel]
+        ax.loglog(t, e, "o-", color=colors.get(ls), label=f"PBVR Ls={ls} (render, particles in memory)")
+        ax.loglog(tf_, e, ":", color=colors.get(ls), alpha=0.6, label=f"PBVR Ls={ls} incl. generation")
+        for r in sel:
+            if r["Lr"] in (1, 16, 256) or r is sel[-1]:
+                ax.annotate(f"{r['Lr']}", (r["render_s"], r["rmse_cov_c"]), fontsize=7,
+                            textcoords="offset points", xytext=(3, 3), color=colors.get(ls))
+    # the fitted model (RMSE² = a/M + b², cost model) beyond the measured M, to the lowest peer RMSE
+    targets = [p["rmse_cov"] for p in peers if "rmse_cov" in p]
+    for ls, f in fits["per_ls_centre"].items():
+        sel = [r for r in rows if r["Ls"] == int(ls)]
+        if not sel or not f["a"] > 0:
+            continue
+        T, _ = pbvr_time_model(rows, cost, int(ls))
+        m0 = max(r["M"] for r in sel)
+        m1 = m0 * 4
+        if targets and min(targets) > f["b"]:
+            m1 = max(m1, min(1e6, 1.2 * f["a"] / (min(targets) ** 2 - f["b"] ** 2)))
+        Ms = np.geomspace(m0, m1, 50)
+        ax.loglog([T(M) for M in Ms], np.sqrt(f["a"] / Ms + f["b"] ** 2), "--", lw=0.8, color=colors.get(int(ls)),
+                  alpha=0.7)
+    markers = ["s", "D", "^", "v", "P", "X"]
+    for i, p in enumerate([p for p in peers if "rmse_cov" in p]):
+        m = markers[i % len(markers)]
+        ax.loglog([p["next_s"]], [p["rmse_cov"]], m, color="k", ms=8, label=f"{p['label']} (next frame)")
+        ax.loglog([p["first_s"]], [p["rmse_cov"]], m, mfc="none", color="k", ms=8, alpha=0.6)
+    ax.axhline(1 / 255, color="grey", lw=0.8, ls="--")
+    ax.text(ax.get_xlim()[0] * 1.05, 1 / 255 * 1.05, "1/255", fontsize=7, color="grey")
+    ax.set_xlabel("seconds per frame (llvmpipe, 2 cores); hollow markers: first frame")
+    ax.set_ylabel("RMSE over RGBA, covered pixels, vs exact reference")
+    ax.set_title(f"{case_name}: error against time ({size_note}); labels = Lr; dashed = fitted model")
+    ax.grid(True, which="both", alpha=0.25)
+    ax.legend(fontsize=6.5, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------
+# main
+# ---------------------------------------------------------------------------------------------
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="PBVR speed against error, with VTK peers")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 64², Lr ≤ 8, Ls ≤ 2, no files in results/")
+    ap.add_argument("--data", nargs="*", help="only these data sets")
+    ap.add_argument("--no-peers", action="store_true")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    os.makedirs(OUT, exist_ok=True)
+    size = 64 if args.quick else SIZE
+    lr_levels = [1, 2, 4, 8] if args.quick else LR_LEVELS
+    ls_levels = [1, 2] if args.quick else LS_LEVELS
+    logf = open(os.path.join(OUT, "report_quick.log" if args.quick else "report.log"), "w")
+
+    def log(msg):
+        print(msg, flush=True)
+        logf.write(msg + "\n")
+        logf.flush()
+
+    import bpy  # noqa: F401
+
+    import pbvr
+    from pbvr.addon.core import cells
+    from pbvr.addon.core.exr import write_png
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.reference import TETRAHEDRALIZE, render_reference
+
+    pbvr.register()
+    m0 = machine()
+    log(f"start {m0['date']}, load {os.getloadavg()}")
+    check = None
+    if not args.no_peers:
+        check = run_peer_check(log)
+    tau_linear = (check or {}).get("slab", {}).get("tau_linear", {})
+    report = {"machine": m0, "gpu": "llvmpipe (Mesa, OpenGL 4.5 core, through EGL)", "size": size,
+              "lr_levels": lr_levels, "ls_levels": ls_levels, "seed": SEED, "covered_alpha": COVERED,
+              "particle_cap": PARTICLE_CAP, "render_cap_s": RENDER_CAP_S, "peer_check": check, "cases": {},
+              "load_start": os.getloadavg(), "commit": commit()}
+    for case in CASES:
+        if args.data and case["name"] not in args.data:
+            continue
+        if not os.path.exists(case["path"]):
+            log(f"{case['name']}: skipped, {case['path']} missing")
+            report["cases"][case["name"]] = {"skipped": f"{case['path']} missing"}
+            continue
+        need = case.get("needs_cell_type")
+        if need is not None and (need not in cells.CELL_TYPES or need not in TETRAHEDRALIZE):
+            why = (f"{cells.vtk_type_name(need)} cells are not supported yet by the "
+                   + " and ".join(w for w, ok in (("sampler", need in cells.CELL_TYPES),
+                                                  ("reference", need in TETRAHEDRALIZE)) if not ok))
+            log(f"{case['name']}: skipped, {why}")
+            report["cases"][case["name"]] = {"skipped": why}
+            continue
+        t_case = time.perf_counter()
+        mesh = read_mesh(case["path"])
+        field = mesh.scalar_field(case["field"])
+        tf = case_tf(case, mesh, field)
+        cam = case_camera(case, mesh, size)
+        log(f"{case['name']}: {mesh.n_cells:,} cells, unit length {tf.unit_length:.4g}, load {load()}")
+        # the engine rebuilds the TF from Blender properties (float32): use that one everywhere
+        import bpy as _bpy
+        from pbvr.addon import api
+
+        _bpy.ops.wm.read_factory_settings(use_empty=True)
+        obj = api.import_volume(case["path"], field=case["field"], tf=tf, unit_length=tf.unit_length, recenter=True)
+        tf = api.volume_inputs(obj)[2]
+        refs, ref_info = {}, {}
+        for ls in ls_levels:
+            t0 = time.perf_counter()
+            img = render_reference(mesh, field, tf, cam.with_size(size * ls, size * ls))
+            dt = time.perf_counter() - t0
+            refs[ls] = img.rgba if ls == 1 else box(img.rgba, ls)
+            ref_info[ls] = {"size": size * ls, "seconds": dt, "load": load(), "segments": img.meta["segments"],
+                            "active_cells": img.meta["active_cells"]}
+            log(f"  reference {size * ls}²: {dt:.2f} s (load {load()})")
+        covered = refs[1][..., 3] > COVERED
+        write_png(os.path.join(OUT, f"reference_{case['name']}.png"), refs[1])
+        filt = {ls: error_stats(refs[ls], refs[1], covered) for ls in ls_levels if ls > 1}
+        peers = []
+        if not args.no_peers:
+            peers = run_peers(case, mesh, tf, cam, refs[1], tau_linear, log)
+        rows, info = pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log)
+        # fits
+        fits = {"slope_matched": fit_slope([r["M"] for r in rows], [r["rmse_cov_m"] for r in rows]),
+                "slope_centre": fit_slope([r["M"] for r in rows], [r["rmse_cov_c"] for r in rows]),
+                "per_ls_matched": {}, "per_ls_centre": {}}
+        for ls in ls_levels:
+            sel = [r for r in rows if r["Ls"] == ls]
+            if len(sel) < 2:
+                continue
+            for tag, key in (("matched", "rmse_cov_m"), ("centre", "rmse_cov_c")):
+                a, b = fit_floor([r["M"] for r in sel], [r[key] for r in sel])
+                fits[f"per_ls_{tag}"][ls] = {
+                    "slope": fit_slope([r["M"] for r in sel], [r[key] for r in sel]),
+                    "slope_lr_ge_8": fit_slope([r["M"] for r in sel if r["Lr"] >= 8],
+                                               [r[key] for r in sel if r["Lr"] >= 8]),
+                    "a": a, "b": b}
+        a_all, b_all = fit_floor([r["M"] for r in rows], [r["rmse_cov_m"] for r in rows])
+        fits["floor_matched_all"] = {"a": a_all, "b": b_all}
+        cost = fit_cost(rows + info.get("cost_rows", []))
+        cost["sweep_only"] = fit_cost(rows)["with_fixed"]
+        eq = equal_error(rows, peers, cost, fits)
+        note = f"{size}²"
+        if not args.quick:
+            os.makedirs(RESULTS, exist_ok=True)
+            plot(case["name"], rows, peers, fits, cost, os.path.join(RESULTS, f"error_vs_time_{case['name']}.png"), note)
+        report["cases"][case["name"]] = {
+            "path": os.path.relpath(case["path"], ROOT), "field": case["field"], "cells": mesh.n_cells,
+            "points": len(mesh.points), "camera": cam.to_dict(), "size": size,
+            "tf": {"colormap": case["colormap"], "opacity": [list(map(float, p)) for p in zip(tf.opacity_x, tf.opacity_a)],
+                   "unit_length": tf.unit_length, "colour_knots": len(tf.color_x)},
+            "covered_fraction": float(covered.mean()), "reference": ref_info, "filter_vs_centre": filt,
+            "pbvr": rows, "pbvr_info": info, "peers": peers, "fits": fits, "cost": cost, "equal_error": eq,
+            "seconds": time.perf_counter() - t_case}
+        log(f"  {case['name']} done in {time.perf_counter() - t_case:.0f} s; slope {fits['slope_matched']:.3f}; "
+            f"cost a={cost['with_fixed']['a_ms']:.3g} ms b={cost['with_fixed']['b_ms']:.3g} ms")
+    report["seconds"] = time.perf_counter() - t_start
+    report["load_end"] = os.getloadavg()
+    log(f"total {report['seconds']:.0f} s")
+    if args.quick:
+        with open(os.path.join(OUT, "report_quick.json"), "w") as f:
+            json.dump(report, f, indent=1, default=float)
+        with open(os.path.join(OUT, "report_quick.md"), "w") as f:
+            f.write(markdown(report))
+        return report
+    os.makedirs(RESULTS, exist_ok=True)
+    with open(os.path.join(RESULTS, "report.json"), "w") as f:
+        json.dump(report, f, indent=1, default=float)
+    with open(os.path.join(RESULTS, "report.md"), "w") as f:
+        f.write(markdown(report))
+    return report
+
+
+# ---------------------------------------------------------------------------------------------
+# Markdown
+# ---------------------------------------------------------------------------------------------
+def _g(v, fmt="{:.3g}"):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    return fmt.format(v) if isinstance(v, (int, float)) else str(v)
+
+
+def markdown(rep: dict) -> str:
+    m = rep["machine"]
+    L = []
+    L.append("# Speed against error: PBVR and VTK's unstructured volume mappers vs the exact reference\n")
+    L.append(f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB, no GPU: every renderer draws on "
+             f"{rep['gpu']} (Blender 5.0.1 as a module for PBVR, VTK 9.7.2 for the peers); Python {m['python']}. "
+             f"Run {m['date']}, {rep['seconds'] / 60:.1f} min in all; load average (1/5/15 min) "
+             f"{', '.join(f'{x:.2f}' for x in rep['load_start'])} at the start, "
+             f"{', '.join(f'{x:.2f}' for x in rep['load_end'])} at the end (every timing's load is in "
+             f"report.json). Code measured: commit {rep.get('commit', 'unknown')}. "
+             "Reproduce: `.venv/bin/python bench/bench_report.py`.\n")
+    L.append(_method(rep))
+    chk = rep.get("peer_check")
+    if chk:
+        L.append(_checks(chk))
+    for name, c in rep["cases"].items():
+        L.append(f"\n## {name}\n")
+        if "skipped" in c:
+            L.append(f"Skipped: {c['skipped']}.\n")
+            continue
+        L.append(_case(name, c, rep))
+    L.append(_summary(rep))
+    return "\n".join(L) + "\n"
+
+
+def _method(rep):
+    return (
+        "## Method\n\n"
+        f"- Image {rep['size']}², a fixed oblique perspective camera per data set (fov 30° along the width, "
+        "looking at the box centre from a direction off every mesh axis), a fixed transfer function whose "
+        "colour function has a knot at every opacity knot; α is the opacity of a slab of `unit_length` "
+        "(τ = −ln(1 − α)/u), premultiplied RGBA over a transparent background, shading off.\n"
+        "- Reference: `render_reference` (exact emission–absorption per pixel-centre ray). PBVR with Ls > 1 "
+        "converges to the mean over the Ls×Ls subpixel-centre rays, i.e. to the reference rendered at "
+        "(Ls·w)² and box-filtered: errors are given against both, *centre* (the one reference every "
+        "renderer is judged by, as a user sees it) and *matched* (isolates PBVR's own noise and bias).\n"
+        f"- PBVR: seed {rep['seed']}, Lr ∈ {rep['lr_levels']}, Ls ∈ {rep['ls_levels']}, automatic radius (half a "
+        "subpixel at the volume centre, rounded to a power of √2). Particles are generated once per Ls for "
+        f"the largest Lr, capped where Lr·n_p would exceed {rep['particle_cap']:,} particles, and a render "
+        f"predicted to exceed {rep['render_cap_s']:.0f} s is skipped (both listed per data set). Render "
+        "time is `img.meta['render_s']` of `api.render` (particles already in memory: the GPU loop, shader "
+        "set-up and read-back), median of up to 3 runs when a run takes < 1 s; generation time is the "
+        "cumulative time of the first Lr repetitions of `ParticleSampler.generate`.\n"
+        f"- Errors over RGBA, over all pixels and over the covered pixels (reference alpha > {rep['covered_alpha']:g}); "
+        "PSNR = 20 log10(1/RMSE). Calibration: the fraction of covered pixel channels with |PBVR − matched "
+        "reference| ≤ 2 estimated standard errors, next to P(|t| ≤ 2) for Student's t with Lr − 1 degrees "
+        "of freedom (the standard error comes from Lr repetitions; 95.4% only for large Lr).\n"
+        "- Memory: GPU bytes = 36 per particle (3 × vec3 float32) + 36 per subpixel (RGBA32F colour, RGBA32F "
+        "hit, DEPTH32F) + 64 per pixel (4 RGBA32F accumulation images); CPU 40 bytes per particle. The seed's "
+        "model: 22.0 n_p + 6.86 w h Ls² bytes.\n")
+
+
+def _checks(chk):
+    L = ["## Checks of the peers\n"]
+    cc = chk["camera_check"]
+    L.append(f"**Camera.** Four small opaque cubes at off-centre points, a {cc['width']}×{cc['height']} "
+             f"(non-square) oblique perspective view, fov {cc['fov_deg']}° along the width: the alpha-weighted "
+             "centroid of the covered pixels against the analytic projection of each cube centre (pixels; "
+             "rows down, columns right).\n")
+    rows = [{"renderer": k, "mean Δrow": v["mean_drow"], "mean Δcol": v["mean_dcol"], "max |Δ| px": v["max_px"]}
+            for k, v in cc["offsets"].items()]
+    L.append(table(rows, ["renderer", "mean Δrow", "mean Δcol", "max |Δ| px"]) + "\n")
+    L.append("The reference and a plain VTK surface render of the cube agree with the analytic projection "
+             "(a cube's centroid is not exactly its projected centre: ~0.1 px), so the camera conversion "
+             "(position, focal point, view up, vertical view angle 2·atan(tan(fov/2)·h/w)) is exact; "
+             "an offset of a mapper beyond that is the mapper's own pixel convention.\n")
+    sl = chk["slab"]
+    L.append(f"**Opacity convention.** A jittered tetrahedral slab of constant α (u = {sl['unit_length']}), oblique "
+             "view; median ratio of each mapper's optical depth −ln(1 − A) to the reference's over the pixels "
+             "whose rays cross top and bottom: 1 means τ = −ln(1 − α)/u, "
+             + ", ".join(f"{v:.3f} at α = {k}" for k, v in sl["tau_linear_prediction"].items())
+             + " means τ = α/u. Mappers found to use τ = α/u get α' = −ln(1 − α) on 16× subdivided knots "
+             "(the *corrected* column is the same slab rendered that way).\n")
+    rows = []
+    for name, p in sl["peers"].items():
+        row = {"mapper": name, "τ = α/u?": "yes" if p["tau_linear"] else "no"}
+        for a, v in p["raw"].items():
+            row[f"raw α={a}"] = v["od_ratio"]
+            if "corrected" in p:
+                row[f"corrected α={a}"] = p["corrected"][a]["od_ratio"]
+            row[f"rgb/A/c α={a}"] = " ".join(f"{x:.3f}" for x in v["rgb_over_a"])
+        rows.append(row)
+    cols = list(rows[0].keys()) if rows else []
+    for r in rows:
+        for k in r:
+            if k not in cols:
+                cols.append(k)
+    L.append(table(rows, cols) + "\n")
+    return "\n".join(L)
+
+
+def _case(name, c, rep):
+    L = []
+    cam = c["camera"]
+    L.append(f"`{c['path']}`, field {c['field']}, {c['cells']:,} tetrahedra, {c['points']:,} points. Camera "
+             f"position {np.round(cam['position'], 3).tolist()}, target {np.round(cam['target'], 3).tolist()}, "
+             f"up z, fov {cam['fov_deg']}°; {c['size']}², {100 * c['covered_fraction']:.1f}% of the pixels covered. "
+             f"TF: {c['tf']['colormap']} ({c['tf']['colour_knots']} colour knots), opacity knots (s, α) "
+             + ", ".join(f"({x:.4g}, {a:.3g})" for x, a in c["tf"]["opacity"])
+             + f", unit length {c['tf']['unit_length']:.4g}.\n")
+    ref = c["reference"]
+    L.append("Reference: " + "; ".join(f"{v['size']}² in {v['seconds']:.2f} s (load {v['load']})" for v in ref.values())
+             + ". The box filter's own effect (the matched references against the centre one, covered pixels): "
+             + "; ".join(f"Ls = {ls}: RMSE {v['rmse_cov']:.2e}, max {v['max_cov']:.2e}"
+                         for ls, v in c["filter_vs_centre"].items()) + ".\n")
+    info = c["pbvr_info"]
+    L.append("Particle generation (Poisson thinning, one process): " + "; ".join(
+        f"Ls = {ls}: r = {g['radius']:.4g}, {g['expected_per_rep']:,.0f} particles/repetition, Lr ≤ {g['lr_max']} "
+        f"({g['particles']:,} particles in {g['generate_s']:.1f} s, {g['particles_per_s'] / 1e6:.2f} M/s)"
+        for ls, g in info["generation"].items()) + ".")
+    if info.get("skipped"):
+        L.append(" Skipped as too slow: " + ", ".join(f"Ls = {s['Ls']} Lr = {s['Lr']} (~{s['predicted_s']:.0f} s)"
+                                                      for s in info["skipped"]) + ".")
+    L.append("\n")
+    rows, rows2 = [], []
+    for r in c["pbvr"]:
+        rows.append({"Ls": r["Ls"], "Lr": r["Lr"], "M": r["M"], "particles": r["particles"],
+                     "gen s": r["generate_s"], "render s": r["render_s"], "load": r["load"],
+                     "ms/rep": 1e3 * r["render_s"] / r["Lr"],
+                     "GPU MB": r["gpu_bytes"] / 1e6, "CPU MB": r["cpu_bytes"] / 1e6,
+                     "seed model MB": (SEED_MEM[0] * r["particles"] / r["Lr"]
+                                       + SEED_MEM[1] * r["w"] * r["h"] * r["Ls"] ** 2) / 1e6})
+        rows2.append({"Ls": r["Ls"], "Lr": r["Lr"], "M": r["M"],
+                      "MAE": r["mae_cov_c"], "RMSE": r["rmse_cov_c"], "max": r["max_cov_c"], "PSNR": r["psnr_cov_c"],
+                      "RMSE all px": r["rmse_all_c"], "PSNR all px": r["psnr_all_c"],
+                      "RMSE matched": r["rmse_cov_m"], "RMSE·√M": r["rmse_cov_m"] * math.sqrt(r["M"]),
+                      "bias est.": r["bias_rms_est"], "mean Δα": r["alpha_bias"], "z(Δα)": r["alpha_bias_z"],
+                      "≤2SE": r["calib_2se"], "≤2SE (se>0)": r["calib_2se_nonzero"], "se=0": r["zero_se_fraction"],
+                      "t-expected": r["calib_expected"]})
+    L.append("PBVR, time and memory (*seed model MB* = 22.0 n_p + 6.86 w h Ls², n_p the particles of one "
+             "repetition, against this renderer's GPU MB for all Lr repetitions resident):\n")
+    L.append(table(rows, list(rows[0].keys())) + "\n")
+    L.append("PBVR, error (covered pixels against the centre reference unless marked; *matched* = against the "
+             "box-filtered reference; *bias est.* = √(RMSE matched² − mean estimated variance), Lr ≥ 8; *mean Δα* "
+             "= mean signed alpha error against the matched reference and *z* its size in standard errors of that "
+             "mean (|z| ≫ 3: a bias in alpha); *se=0*: fraction of covered pixel channels whose estimated standard "
+             "error is 0 (every repetition gave the same value, typically all missed), which count as outside 2 SE "
+             "whenever the reference differs):\n")
+    L.append(table(rows2, list(rows2[0].keys())) + "\n")
+    f = c["fits"]
+    L.append(f"**Convergence.** Slope of log RMSE on log M over all (Lr, Ls): {f['slope_matched']:.3f} against the "
+             f"matched references, {f['slope_centre']:.3f} against the centre one. Per Ls, RMSE² = a/M + b² "
+             "(b = the bias floor as M → ∞):\n")
+    rows = []
+    for ls in f["per_ls_matched"]:
+        fm, fc = f["per_ls_matched"][ls], f["per_ls_centre"][ls]
+        rows.append({"Ls": ls, "slope (matched)": fm["slope"], "slope Lr≥8": fm["slope_lr_ge_8"],
+                     "√a (matched)": math.sqrt(fm["a"]) if fm["a"] > 0 else math.nan, "b floor (matched)": fm["b"],
+                     "slope (centre)": fc["slope"], "b floor (centre)": fc["b"]})
+    L.append(table(rows, list(rows[0].keys())) + "\n")
+    co = c["cost"]
+    L.append(f"**Cost model** T_render = c0 + Lr (a·n_p + b·w·h·Ls²), relative least squares over the sweep: "
+             f"a = {co['with_fixed']['a_ms']:.3g} ms/particle, b = {co['with_fixed']['b_ms']:.3g} ms/subpixel, "
+             f"c0 = {co['with_fixed']['fixed_s']:.3g} s (relative rms residual {co['with_fixed']['rel_rms_residual']:.2f}); "
+             f"without c0: a = {co['no_fixed']['a_ms']:.3g}, b = {co['no_fixed']['b_ms']:.3g} ms (residual "
+             f"{co['no_fixed']['rel_rms_residual']:.2f}). The seed's: a = {SEED_A_MS} ms, b = {SEED_B_MS} ms "
+             "(a real GPU; here llvmpipe on 2 CPU cores). Within the sweep the automatic radius makes n_p ∝ Ls², "
+             "so n_p and w·h·Ls² are collinear; the fit also uses renders with no particles (b alone) and "
+             f"renders at 1.41× and 2× the radius (n_p alone); the sweep alone gives a = {co['sweep_only']['a_ms']:.3g}, "
+             f"b = {co['sweep_only']['b_ms']:.3g} ms. Those extra renders:\n")
+    extra = [{"kind": r["kind"], "Ls": r["Ls"], "Lr": r["Lr"], "radius": r["radius"], "particles": r["particles"],
+              "render s": r["render_s"], "load": r["load"], "ms/rep": 1e3 * r["render_s"] / r["Lr"],
+              "RMSE matched": r.get("rmse_cov_m", math.nan)} for r in c["pbvr_info"].get("cost_rows", [])]
+    if extra:
+        L.append(table(extra, list(extra[0].keys())) + "\n")
+    if c["peers"]:
+        rows = []
+        for p in c["peers"]:
+            if "rmse_cov" not in p:
+                rows.append({"peer": p["label"], "first s": p.get("skipped") or p.get("failed", "–")})
+                continue
+            rows.append({"peer": p["label"], "first s": p["first_s"], "next s": p["next_s"], "load": p["load"],
+                         "MAE": p["mae_cov"], "RMSE": p["rmse_cov"], "max": p["max_cov"], "PSNR": p["psnr_cov"],
+                         "RMSE all px": p["rmse_all"], "1st-frame Δrms": p["first_frame_rms_change"]})
+        L.append("VTK peers (same reference, covered pixels; *next* = a second frame of the same view; the "
+                 "error is of the second frame; *1st-frame Δrms* = how much the first frame differed):\n")
+        L.append(table(rows, ["peer", "first s", "next s", "load", "MAE", "RMSE", "max", "PSNR", "RMSE all px",
+                              "1st-frame Δrms"]) + "\n")
+    if c["equal_error"]:
+        rows = []
+        for e in c["equal_error"]:
+            if "pbvr_M" not in e:
+                rows.append({"peer": e["label"], "peer RMSE": e["peer_rmse_cov"], "PBVR": e["pbvr"]})
+                continue
+            rows.append({"peer": e["label"], "peer RMSE": e["peer_rmse_cov"], "peer next s": e["peer_next_s"],
+                         "PBVR Ls": e["pbvr_Ls"], "PBVR M": e["pbvr_M"],
+                         "PBVR render s": e["pbvr_render_s"], "PBVR first s": e["pbvr_first_s"],
+                         "next: peer/PBVR": e["speedup_next"], "first: peer/PBVR": e["speedup_first"],
+                         "extrapolated": "yes" if e["pbvr_extrapolated"] else "no"})
+        L.append("**At equal error** (PBVR's M for the peer's RMSE from RMSE² = a/M + b² against the centre "
+                 "reference, its time from the cost model; the cheapest Ls; ratio > 1: PBVR faster):\n")
+        L.append(table(rows, list(dict.fromkeys(k for r in rows for k in r))) + "\n")
+    L.append(f"![error against time](error_vs_time_{name}.png)\n")
+    return "\n".join(L)
+
+
+def _summary(rep):
+    L = ["\n## Summary\n"]
+    rows = []
+    for name, c in rep["cases"].items():
+        if "skipped" in c:
+            continue
+        f = c["fits"]
+        for ls, fm in f["per_ls_matched"].items():
+            big = [r for r in c["pbvr"] if r["Ls"] == int(ls) and r["Lr"] >= 16]
+            rows.append({"data": name, "Ls": ls, "slope": fm["slope"], "bias floor b": fm["b"],
+                         "≤2SE (Lr≥16)": float(np.mean([r["calib_2se"] for r in big])) if big else math.nan,
+                         "a ms": c["cost"]["with_fixed"]["a_ms"], "b ms": c["cost"]["with_fixed"]["b_ms"]})
+    if rows:
+        L.append(table(rows, list(rows[0].keys())) + "\n")
+    return "\n".join(L)
+
+
+if __name__ == "__main__":
+    main()
