@@ -427,6 +427,8 @@ def render(scene=None) -> EnsembleImage:
     bpy.ops.render.render(scene=scene.name)
     if scene.name not in LAST_RESULT:
         err = LAST_ERROR.pop(scene.name, None)
+        if err == "interrupted":
+            raise KeyboardInterrupt  # Ctrl-C in a background render: hand it back to the script
         raise PBVRError(err or "the PBVR render produced no image")
     return LAST_RESULT[scene.name]
 

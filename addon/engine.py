@@ -41,8 +41,9 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
             api.LAST_ERROR[scene.name] = str(exc)
             self.report({"ERROR"}, str(exc))
             return
-        except gpu_renderer.RenderCancelled:
-            api.LAST_ERROR[scene.name] = "render cancelled"
+        except (gpu_renderer.RenderCancelled, KeyboardInterrupt) as exc:
+            # nothing was written to the scene: particles live in the cache, results only on success
+            api.LAST_ERROR[scene.name] = "interrupted" if isinstance(exc, KeyboardInterrupt) else "render cancelled"
             return
         api.LAST_RESULT[scene.name] = image
         h, w = image.height, image.width

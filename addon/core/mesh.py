@@ -118,17 +118,26 @@ class VolumeMesh:
 
 def from_pyvista(grid, source: str = "") -> VolumeMesh:
     """Split a pyvista/VTK dataset into per-type connectivity arrays (vectorised, no cell loop)."""
-    import pyvista as pv
+    from .vtk_read import grid_arrays
 
-    if isinstance(grid, pv.MultiBlock):
-        grid = grid.combine(merge_points=False)
-    if not isinstance(grid, pv.UnstructuredGrid):
-        grid = grid.cast_to_unstructured_grid()
-    if grid.n_cells == 0:
-        raise MeshError(f"{source or 'mesh'}: the mesh is empty (no cells)")
-    types = np.asarray(grid.celltypes)
-    offsets = np.asarray(grid.cell_offsets if hasattr(grid, "cell_offsets") else grid.offset)
-    conn = np.asarray(grid.cell_connectivity)
+    return from_arrays(grid_arrays(grid), source)
+
+
+def from_arrays(arrays: dict, source: str = "") -> VolumeMesh:
+    """A VolumeMesh from the plain arrays of :func:`vtk_read.grid_arrays`, validated: corrupted
+    connectivity (indices out of range, bad offsets) is a MeshError, never an IndexError."""
+    name = source or "mesh"
+    points = np.asarray(arrays["points"], dtype=np.float64).reshape(-1, 3)
+    types = np.asarray(arrays["celltypes"])
+    offsets = np.asarray(arrays["offsets"], dtype=np.int64)
+    conn = np.asarray(arrays["connectivity"], dtype=np.int64)
+    if len(types) == 0:
+        raise MeshError(f"{name}: the mesh is empty (no cells)")
+    if (len(offsets) != len(types) + 1 or offsets[0] != 0 or offsets[-1] != len(conn)
+            or np.any(np.diff(offsets) < 0)):
+        raise MeshError(f"{name}: corrupted cell offsets")
+    if len(conn) and (conn.min() < 0 or conn.max() >= len(points)):
+        raise MeshError(f"{name}: corrupted connectivity (point index out of range 0..{len(points) - 1})")
     cells: dict[int, np.ndarray] = {}
     cell_ids: dict[int, np.ndarray] = {}
     ignored: dict[str, int] = {}
@@ -143,59 +152,58 @@ def from_pyvista(grid, source: str = "") -> VolumeMesh:
         if np.any(offsets[idx + 1] - starts != ctype.n_nodes):
             ignored[cellmod.vtk_type_name(t)] = int(idx.size)
             continue
-        cells[t] = conn[starts[:, None] + np.arange(ctype.n_nodes)[None, :]].astype(np.int64)
+        cells[t] = conn[starts[:, None] + np.arange(ctype.n_nodes)[None, :]]
         cell_ids[t] = idx
     if not cells:
         found = ", ".join(f"{k} ({v})" for k, v in sorted(ignored.items()))
         raise MeshError(
-            f"{source or 'mesh'}: no supported volume cells; found {found}; "
+            f"{name}: no supported volume cells; found {found}; "
             f"supported: {', '.join(c.name for c in cellmod.CELL_TYPES.values())}"
         )
-    point_data = {k: np.asarray(grid.point_data[k]) for k in grid.point_data.keys()}
-    cell_data = {k: np.asarray(grid.cell_data[k]) for k in grid.cell_data.keys()}
-    for d in (point_data, cell_data):
-        for k in [k for k, v in d.items() if not np.issubdtype(v.dtype, np.number) or v.ndim > 2]:
-            del d[k]
-    return VolumeMesh(
-        points=np.asarray(grid.points, dtype=np.float64),
-        cells=cells,
-        cell_ids=cell_ids,
-        point_data=point_data,
-        cell_data=cell_data,
-        ignored_cells=ignored,
-        source=source,
-    )
+    point_data, cell_data = {}, {}
+    for k, v in arrays.items():
+        kind, _, field_name = k.partition("/")
+        if kind == "point_data" and len(v) == len(points):
+            point_data[field_name] = v
+        elif kind == "cell_data" and len(v) == len(types):
+            cell_data[field_name] = v
+    return VolumeMesh(points=points, cells=cells, cell_ids=cell_ids, point_data=point_data,
+                      cell_data=cell_data, ignored_cells=ignored, source=source)
 
 
-def _read_quietly(path: str):
-    """pv.read with VTK's errors caught instead of printed: a broken file is one MeshError
-    naming the file and VTK's first complaint (truncated XML, bad header, ...)."""
-    import logging
-    import warnings
+def _read_in_child(path: str) -> dict:
+    """Run vtk_read.py in a child process (see its docstring): a VTK crash is the child's alone."""
+    import subprocess
+    import sys
+    import tempfile
 
-    import pyvista as pv
-    from pyvista.core.utilities.observers import VtkErrorCatcher
-    from vtkmodules.vtkCommonCore import vtkLogger
+    from . import vtk_read
 
-    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_OFF)
-    logging.disable(logging.CRITICAL)  # pyvista's readers log VTK errors to the root logger
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            with VtkErrorCatcher(raise_errors=False, send_to_logging=False) as catcher:
-                try:
-                    grid = pv.read(path)
-                except Exception as exc:  # pyvista/VTK raise many kinds; say which file and why
-                    raise MeshError(f"{path}: cannot read mesh ({type(exc).__name__}: {exc})") from None
-    finally:
-        logging.disable(logging.NOTSET)
-    errors = [str(e) for e in catcher.events if "ERROR" in str(e).upper()]
-    if errors:
-        detail = errors[0].strip().splitlines()[-1].split("): ", 1)[-1].strip()
-        raise MeshError(f"{path}: cannot read mesh (VTK: {detail})")
-    if grid is None:
-        raise MeshError(f"{path}: cannot read mesh (the reader returned nothing)")
-    return grid
+    with tempfile.TemporaryDirectory(prefix="pbvr-read-") as folder:
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        proc = subprocess.run([_python(), vtk_read.__file__, path, folder], capture_output=True, text=True,
+                              env=env)
+        if proc.returncode == vtk_read.EXIT_REFUSED:
+            msg = (proc.stderr.strip().splitlines() or ["unreadable"])[-1]
+            raise MeshError(f"{path}: cannot read mesh ({msg})")
+        if proc.returncode != 0:
+            how = f"signal {-proc.returncode}" if proc.returncode < 0 else f"exit code {proc.returncode}"
+            raise MeshError(f"{path}: the mesh reader crashed on this file ({how}): it is corrupted "
+                            f"or not the format its extension says")
+        return vtk_read.load_arrays(folder)
+
+
+def _python() -> str:
+    """The Python to run the child with: Blender's bundled interpreter inside Blender."""
+    import sys
+
+    exe = sys.executable
+    if os.path.basename(exe).lower().startswith("blender"):  # old Blenders: sys.executable is Blender
+        import glob
+
+        found = glob.glob(os.path.join(sys.prefix, "bin", "python3*"))
+        exe = found[0] if found else exe
+    return exe
 
 
 _CACHE: dict[tuple[str, float, int], VolumeMesh] = {}
@@ -213,8 +221,16 @@ def read_mesh(path: str | os.PathLike) -> VolumeMesh:
     key = (path, st.st_mtime, st.st_size)
     if key in _CACHE:
         return _CACHE[key]
-    grid = _read_quietly(path)
-    mesh = from_pyvista(grid, source=path)
+    if os.environ.get("PBVR_READ_IN_PROCESS") == "1":  # trusted files, no child process
+        from .vtk_read import ReadError, grid_arrays, read_grid
+
+        try:
+            arrays = grid_arrays(read_grid(path))
+        except ReadError as exc:
+            raise MeshError(f"{path}: cannot read mesh ({exc})") from None
+    else:
+        arrays = _read_in_child(path)
+    mesh = from_arrays(arrays, source=path)
     for old in [k for k in _CACHE if k[0] == path]:
         del _CACHE[old]
     while len(_CACHE) >= _CACHE_LIMIT:

@@ -1,0 +1,105 @@
+"""Read a mesh file with pyvista into plain arrays, quietly; runnable as a child process.
+
+VTK's readers can crash the whole process on corrupted input (a bit-flipped binary legacy file
+segfaults vtkUnstructuredGridReader; see tests/test_bad_input.py). A crash inside Blender loses
+the user's scene, so :func:`pbvr.addon.core.mesh.read_mesh` runs this file as a child process by
+default, ``python vtk_read.py MESH OUTDIR``: the child writes the arrays as ``.npy`` files and exits
+0, or prints one line and exits 3 for a file VTK refuses. A crash is then only the child's.
+
+This module imports nothing from the package (the child may run outside it): numpy and pyvista.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import numpy as np
+
+EXIT_REFUSED = 3
+
+
+class ReadError(ValueError):
+    pass
+
+
+def read_grid(path: str):
+    """pv.read with VTK's errors caught instead of printed: one ReadError with VTK's complaint."""
+    import logging
+    import warnings
+
+    import pyvista as pv
+    from pyvista.core.utilities.observers import VtkErrorCatcher
+    from vtkmodules.vtkCommonCore import vtkLogger
+
+    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_OFF)
+    logging.disable(logging.CRITICAL)  # pyvista's readers log VTK errors to the root logger
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with VtkErrorCatcher(raise_errors=False, send_to_logging=False) as catcher:
+                try:
+                    grid = pv.read(path)
+                except Exception as exc:  # pyvista/VTK raise many kinds; say which file and why
+                    raise ReadError(f"{type(exc).__name__}: {exc}") from None
+    finally:
+        logging.disable(logging.NOTSET)
+    errors = [str(e) for e in catcher.events if "ERROR" in str(e).upper()]
+    if errors:
+        raise ReadError("VTK: " + errors[0].strip().splitlines()[-1].split("): ", 1)[-1].strip())
+    if grid is None:
+        raise ReadError("the reader returned nothing")
+    return grid
+
+
+def grid_arrays(grid) -> dict:
+    """The arrays a VolumeMesh is built from: points, cell types, offsets, connectivity, data."""
+    import pyvista as pv
+
+    if isinstance(grid, pv.MultiBlock):
+        grid = grid.combine(merge_points=False)
+    if not isinstance(grid, pv.UnstructuredGrid):
+        grid = grid.cast_to_unstructured_grid()
+    out = {
+        "points": np.asarray(grid.points, dtype=np.float64),
+        "celltypes": np.asarray(grid.celltypes),
+        "offsets": np.asarray(grid.cell_offsets if hasattr(grid, "cell_offsets") else grid.offset),
+        "connectivity": np.asarray(grid.cell_connectivity),
+    }
+    for prefix, data in (("point_data", grid.point_data), ("cell_data", grid.cell_data)):
+        for k in data.keys():
+            v = np.asarray(data[k])
+            if np.issubdtype(v.dtype, np.number) and v.ndim <= 2:
+                out[f"{prefix}/{k}"] = v
+    return out
+
+
+def save_arrays(arrays: dict, folder: str) -> None:
+    names = {}
+    for i, (k, v) in enumerate(arrays.items()):
+        fn = f"a{i}.npy"
+        np.save(os.path.join(folder, fn), np.ascontiguousarray(v))
+        names[fn] = k
+    with open(os.path.join(folder, "index.json"), "w") as f:
+        json.dump(names, f)
+
+
+def load_arrays(folder: str) -> dict:
+    with open(os.path.join(folder, "index.json")) as f:
+        names = json.load(f)
+    return {k: np.load(os.path.join(folder, fn)) for fn, k in names.items()}
+
+
+def main(argv) -> int:
+    path, folder = argv[1], argv[2]
+    try:
+        arrays = grid_arrays(read_grid(path))
+    except ReadError as exc:
+        print(str(exc).splitlines()[0] if str(exc) else "unreadable", file=sys.stderr)
+        return EXIT_REFUSED
+    save_arrays(arrays, folder)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))
