@@ -49,8 +49,41 @@ def volumes(scene=None, render_only=True) -> list:
     return [o for o in scene.objects if is_volume(o) and not (render_only and o.hide_render)]
 
 
-def volume_mesh(settings) -> mesh_mod.VolumeMesh:
-    return mesh_mod.read_mesh(_abspath(settings.filepath))
+def volume_step(settings, frame: int | None = None) -> int | None:
+    """The time step a scene frame shows (None for a file without time steps)."""
+    first = mesh_mod.read_mesh(_abspath(settings.filepath), step=None, block=settings.block or None,
+                               keep_steps=settings.keep_steps)
+    times = first.time_values
+    if len(times) <= 1:
+        return None
+    n = len(times)
+    if settings.time_mapping == "FIXED":
+        return int(min(settings.time_step, n - 1))
+    if frame is None:
+        frame = bpy.context.scene.frame_current
+    f = frame - settings.frame_offset
+    if settings.time_per_frame <= 0:
+        return int(np.clip(f, 0, n - 1))
+    t = times[0] + f * settings.time_per_frame
+    tv = np.asarray(times)
+    if settings.time_mapping == "NEAREST":
+        return int(np.argmin(np.abs(tv - t)))
+    return int(np.clip(np.searchsorted(tv, t + 1e-12 * max(1.0, abs(t)), side="right") - 1, 0, n - 1))
+
+
+def volume_mesh(settings, frame: int | None = None) -> mesh_mod.VolumeMesh:
+    """The volume's mesh at a scene frame: time steps are loaded lazily, at most
+    ``keep_steps`` of one file stay in memory."""
+    step = volume_step(settings, frame)
+    return mesh_mod.read_mesh(_abspath(settings.filepath), step=step, block=settings.block or None,
+                              keep_steps=settings.keep_steps)
+
+
+def volume_center(settings, mesh=None) -> np.ndarray:
+    """The float64 origin of the volume's local coordinates (fixed at import, so a moving mesh moves)."""
+    if settings.center_exact:
+        return np.asarray(json.loads(settings.center_exact), dtype=np.float64)
+    return (mesh or volume_mesh(settings)).center
 
 
 def volume_field(settings, mesh=None) -> mesh_mod.ScalarField:
@@ -121,7 +154,8 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
                   opacity_points: list[tuple[float, float]] | None = None,
                   scalar_range: tuple[float, float] | None = None, unit_length: float | None = None,
                   tf: TransferFunction | None = None, recenter: bool = False, name: str | None = None,
-                  collection=None, nan_policy: str = "error"):
+                  collection=None, nan_policy: str = "error", block: str | None = None,
+                  step: int | None = None):
     """Read a volume mesh and create the object that stands for it (a bounding-box wireframe).
 
     The cells stay in the in-memory mesh cache (keyed by file and modification time), not in
@@ -133,7 +167,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     """
     path = os.path.abspath(filepath)
     try:
-        mesh = mesh_mod.read_mesh(path)
+        mesh = mesh_mod.read_mesh(path, step=step, block=block)
         field = field or mesh.default_field()
         sf = mesh.scalar_field(field, component)
         from .core.validation import mesh_report
@@ -168,7 +202,11 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     s.field = field
     s.component = sf.component if sf.component else "magnitude"
     s.nan_policy = nan_policy
+    s.block = block or ""
+    if step is not None:
+        s.time_mapping, s.time_step = "FIXED", int(step)
     s.center = center.tolist()
+    s.center_exact = json.dumps(center.tolist())
     s.offset = center.tolist() if recenter else (0.0, 0.0, 0.0)
     set_transfer_function(obj, tf, colormap if tf.name == colormap else None)
     if built_here and scalar_range is None and opacity_points is None and hi > lo:
@@ -262,8 +300,8 @@ def volume_radius(obj, scene, cam: camera_mod.Camera) -> float:
     if r > 0:
         return float(r)
     m = np.array(obj.matrix_world, dtype=np.float64)
-    mesh = volume_mesh(obj.pbvr_volume)
-    local = mesh.bounds - mesh.center
+    mesh = volume_mesh(obj.pbvr_volume, scene.frame_current)
+    local = mesh.bounds - volume_center(obj.pbvr_volume, mesh)
     corners = np.array([[local[i][0], local[j][1], local[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
     world = corners @ m[:3, :3].T + m[:3, 3]
     r_world = camera_mod.auto_radius(cam, np.array([world.min(0), world.max(0)]), scene.pbvr.subpixel_level)
@@ -271,20 +309,20 @@ def volume_radius(obj, scene, cam: camera_mod.Camera) -> float:
     return camera_mod.quantize_radius(r_world / scale)
 
 
-def particle_key(obj, tf: TransferFunction, radius: float, repetitions: int, seed: int) -> str:
+def particle_key(obj, tf: TransferFunction, radius: float, repetitions: int, seed: int, step=0) -> str:
     s = obj.pbvr_volume
     path = _abspath(s.filepath)
     st = os.stat(path) if os.path.exists(path) else None
     d = {"path": path, "mtime": st.st_mtime if st else 0, "size": st.st_size if st else 0,
          "field": s.field, "component": s.component, "tf": tf.to_paraview(), "radius": repr(float(radius)),
-         "repetitions": int(repetitions), "seed": int(seed)}
+         "repetitions": int(repetitions), "seed": int(seed), "step": step, "block": s.block}
     return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
-def volume_inputs(obj) -> tuple[mesh_mod.VolumeMesh, mesh_mod.ScalarField, TransferFunction]:
+def volume_inputs(obj, frame: int | None = None) -> tuple[mesh_mod.VolumeMesh, mesh_mod.ScalarField, TransferFunction]:
     s = obj.pbvr_volume
     try:
-        mesh = volume_mesh(s)
+        mesh = volume_mesh(s, frame)
         field = volume_field(s, mesh)
         tf = transfer_function(s, mesh)
     except (mesh_mod.MeshError, TransferFunctionError) as exc:
@@ -301,23 +339,24 @@ def particles_for(obj, scene, cam: camera_mod.Camera, repetitions: int | None = 
     """
     settings = scene.pbvr
     lr = int(repetitions or settings.repetition_level)
-    mesh, field, tf = volume_inputs(obj)
+    mesh, field, tf = volume_inputs(obj, scene.frame_current)
+    center = volume_center(obj.pbvr_volume, mesh)
     radius = volume_radius(obj, scene, cam)
-    key = particle_key(obj, tf, radius, lr, settings.seed)
+    key = particle_key(obj, tf, radius, lr, settings.seed, mesh.step)
     sampler = None
     t0 = time.perf_counter()
     p = _PARTICLES.get(key)
     if p is None and obj.pbvr_volume.particles_key == key and obj.pbvr_volume.particles is not None:
-        p = _particles_from_pointcloud(obj.pbvr_volume.particles, mesh.center, radius, settings.seed)
+        p = _particles_from_pointcloud(obj.pbvr_volume.particles, center, radius, settings.seed)
     if p is None:
-        sampler = sampling.ParticleSampler(mesh, field, tf, radius)
+        sampler = sampling.ParticleSampler(mesh, field, tf, radius, center=center)
         sampler.check_budget(lr, settings.max_particles or sampling.default_particle_budget())
         p = sampler.generate(lr, seed=settings.seed, progress=progress)
     _PARTICLES[key] = p
     while len(_PARTICLES) > _PARTICLE_CACHE_LIMIT:
         del _PARTICLES[next(iter(_PARTICLES))]
     if sampler is None:
-        sampler = _LazySampler(mesh, field, tf, radius)
+        sampler = _LazySampler(mesh, field, tf, radius, center)
     return p, sampler, time.perf_counter() - t0
 
 
@@ -371,8 +410,8 @@ def generate_particles(obj, scene=None, progress=None):
     if cam is None:
         cam = camera_mod.frame_bounds(volume_mesh(obj.pbvr_volume).bounds)
     p, _, _ = particles_for(obj, scene, cam, progress=progress)
-    mesh, field, tf = volume_inputs(obj)
-    key = particle_key(obj, tf, p.radius, p.repetition_level, scene.pbvr.seed)
+    mesh, field, tf = volume_inputs(obj, scene.frame_current)
+    key = particle_key(obj, tf, p.radius, p.repetition_level, scene.pbvr.seed, mesh.step)
     old = obj.pbvr_volume.particles
     name = f"{obj.name} particles"
     pc_obj = _pointcloud_from_arrays(name, p.positions if p.count else np.zeros((0, 3)), scene.collection)

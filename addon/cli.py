@@ -31,7 +31,9 @@ class _Parser(argparse.ArgumentParser):
 def _add_scene_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="volume mesh file (.vtu, .vtk, ... anything pyvista reads)")
     p.add_argument("--field", help="scalar field (default: the first array)")
-    p.add_argument("--component", default=None, help="magnitude, or a component index 0, 1, 2, ...")
+    p.add_argument("--component", default=None,
+                   help="magnitude, a component index 0, 1, 2, ..., or for tensors von_mises, eigen_max, "
+                        "eigen_mid, eigen_min")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--tf", metavar="PRESET.json", help="ParaView colour/opacity preset (rescaled to the range)")
     g.add_argument("--colormap", default="viridis", help="built-in colour map (default viridis)")
@@ -43,6 +45,9 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--unit-length", type=float, help="opacity unit length (default: about one cell)")
     p.add_argument("--camera", metavar="CAMERA.json", help="camera description (default: frame the volume)")
     p.add_argument("--size", nargs=2, type=int, default=[256, 256], metavar=("W", "H"))
+    p.add_argument("--step", type=int, help="time step index (PVD, Exodus, OpenFOAM, numbered series name_#.vtu)")
+    p.add_argument("--time", type=float, help="time value: the nearest time step")
+    p.add_argument("--block", help="block of a multi-block file ('/'-separated names)")
     p.add_argument("--nan-policy", choices=("error", "skip"), default="error",
                    help="non-finite field values: an error (default), or skip the cells touching them")
     p.add_argument("--out", required=True, metavar="OUT.exr")
@@ -98,7 +103,9 @@ def prepare(args):
         _check_output(args.png)
     from .core.validation import mesh_report
 
-    mesh = read_mesh(args.input)
+    if args.step is not None and args.time is not None:
+        raise CLIError("give --step or --time, not both")
+    mesh = read_mesh(args.input, step=args.step, time=args.time, block=args.block)
     field = mesh.scalar_field(args.field or mesh.default_field(), args.component)
     args.report = mesh_report(mesh, field, args.nan_policy)
     if args.range:
@@ -158,7 +165,8 @@ def cmd_render(args) -> dict:
     register()
     scene = bpy.context.scene
     api.import_volume(args.input, field=field.name, component=field.component or None, tf=tf,
-                      unit_length=tf.unit_length, recenter=True, nan_policy=args.nan_policy)
+                      unit_length=tf.unit_length, recenter=True, nan_policy=args.nan_policy,
+                      block=args.block, step=mesh.step if mesh.time_values else None)
     api.set_scene_camera(scene, cam, offset=mesh.center)
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.particle_radius = args.lr, args.ls, radius
@@ -179,7 +187,8 @@ def cmd_render(args) -> dict:
             "per_repetition_s": round(m["per_repetition_s"], 6), "rms_error": m["rms_error"],
             "target_error": args.target_error or None, "reached_target": m["reached_target"],
             "seed": args.seed, "field": field.name, "alpha_mean": float(image.rgba[..., 3].mean()),
-            "mesh": args.report.as_dict(), "surfaces": m.get("surfaces", 0), "triangles": m.get("triangles", 0),
+            "mesh": args.report.as_dict(), "step": mesh.step, "time_steps": len(mesh.time_values),
+            "surfaces": m.get("surfaces", 0), "triangles": m.get("triangles", 0),
             "lines": m.get("lines", 0)}
 
 

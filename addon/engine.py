@@ -98,8 +98,8 @@ def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=No
 
         draws.append(gpu_renderer.VolumeDraw(p, view @ m, light_obj, more=more))
         draws[-1].upload(p)
-        mesh = api.volume_mesh(obj.pbvr_volume)
-        local = mesh.bounds - mesh.center
+        mesh = api.volume_mesh(obj.pbvr_volume, scene.frame_current)
+        local = mesh.bounds - api.volume_center(obj.pbvr_volume, mesh)
         corners = np.array([[local[a][0], local[b][1], local[c][2]] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
         world = corners @ m[:3, :3].T + m[:3, 3]
         near_far.append(cam.clip_range(np.array([world.min(0), world.max(0)])))

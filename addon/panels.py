@@ -42,6 +42,22 @@ def draw_volume_settings(layout, obj):
     col.prop(s, "field")
     col.prop(s, "component")
     col.prop(s, "unit_length")
+    col.prop(s, "nan_policy")
+    col.prop(s, "block")
+    try:
+        n_steps = len(api.volume_mesh(s).time_values)
+    except Exception:  # an unreadable file is reported by the operators, not by drawing
+        n_steps = 0
+    if n_steps > 1:
+        tbox = layout.box()
+        tbox.label(text=f"Time series: {n_steps} steps")
+        tbox.prop(s, "time_mapping")
+        if s.time_mapping == "FIXED":
+            tbox.prop(s, "time_step")
+        else:
+            tbox.prop(s, "frame_offset")
+            tbox.prop(s, "time_per_frame")
+        tbox.prop(s, "keep_steps")
     box = layout.box()
     box.label(text="Transfer Function")
     box.prop(s, "colormap")

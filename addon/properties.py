@@ -12,8 +12,13 @@ from .core.colormaps import COLORMAPS
 COLORMAP_ITEMS = [(name, name.capitalize(), f"Built-in {name} colour map") for name in COLORMAPS] + [
     ("CUSTOM", "Custom", "Colour knots loaded from a ParaView preset")
 ]
-COMPONENT_ITEMS = [("magnitude", "Magnitude", "Euclidean norm of a vector or tensor array")] + [
+COMPONENT_ITEMS = [("magnitude", "Magnitude", "Euclidean norm of a vector, Frobenius norm of a tensor")] + [
     (str(i), str(i), f"Component {i}") for i in range(9)
+] + [
+    ("von_mises", "von Mises", "von Mises equivalent stress of a symmetric tensor"),
+    ("eigen_max", "Max Eigenvalue", "Largest eigenvalue of a symmetric tensor"),
+    ("eigen_mid", "Mid Eigenvalue", "Middle eigenvalue of a symmetric tensor"),
+    ("eigen_min", "Min Eigenvalue", "Smallest eigenvalue of a symmetric tensor"),
 ]
 
 
@@ -61,6 +66,22 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
         ("error", "Error", "A field with NaN or inf values is an error naming the field and the count"),
         ("skip", "Skip Cells", "Leave out the cells touching non-finite values (they are counted)"),
     ])
+    block: StringProperty(name="Block", default="",
+                          description="Block of a multi-block file ('/'-separated names); empty: the volume blocks")
+    time_mapping: EnumProperty(name="Time Steps", default="HOLD", items=[
+        ("FIXED", "Fixed", "Always the time step given below"),
+        ("HOLD", "Hold", "Each frame shows the latest time step at or before its time"),
+        ("NEAREST", "Nearest", "Each frame shows the time step nearest to its time"),
+    ], description="How scene frames map to the file's time steps")
+    time_step: IntProperty(name="Step", default=0, min=0, description="Time step shown with Fixed mapping")
+    frame_offset: IntProperty(name="First Frame", default=1,
+                              description="Scene frame that shows the first time step")
+    time_per_frame: FloatProperty(name="Time per Frame", default=0.0, min=0.0, precision=6,
+                                  description="Data time per scene frame; 0 = one time step per frame")
+    keep_steps: IntProperty(name="Steps in Memory", default=2, min=1,
+                            description="Most time steps of this file kept in memory (loaded lazily)")
+    center_exact: StringProperty(name="Centre (exact)", default="",
+                                 description="float64 centre of the local coordinates, as JSON")
     particles: PointerProperty(name="Particles", type=bpy.types.Object,
                                description="Point cloud holding the generated particles")
     particles_key: StringProperty(name="Particle Key", default="",

@@ -35,6 +35,38 @@ class ScalarField:
         return float(finite.min()), float(finite.max())
 
 
+TENSOR_SCALARS = ("von_mises", "eigen_max", "eigen_mid", "eigen_min")
+
+
+def tensor_matrices(arr: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) symmetric matrices from VTK tensor arrays.
+
+    6 components are VTK's symmetric-tensor order (XX, YY, ZZ, XY, YZ, XZ); 9 components are a
+    row-major 3×3 matrix, symmetrised (its eigenvalues are those of the symmetric part).
+    """
+    arr = np.asarray(arr, dtype=np.float64)
+    if arr.shape[1] == 6:
+        xx, yy, zz, xy, yz, xz = arr.T
+        m = np.stack([np.stack([xx, xy, xz], -1), np.stack([xy, yy, yz], -1), np.stack([xz, yz, zz], -1)], 1)
+        return m
+    m = arr.reshape(-1, 3, 3)
+    return 0.5 * (m + m.transpose(0, 2, 1))
+
+
+def tensor_scalar(arr: np.ndarray, which: str) -> np.ndarray:
+    """von Mises stress √(½[(σ₁₁−σ₂₂)² + (σ₂₂−σ₃₃)² + (σ₃₃−σ₁₁)²] + 3(σ₁₂² + σ₂₃² + σ₁₃²)), or an
+    eigenvalue (max ≥ mid ≥ min) of the symmetric tensor, per point or cell."""
+    m = tensor_matrices(arr)
+    if which == "von_mises":
+        d = m[:, [0, 1, 2], [0, 1, 2]]
+        return np.sqrt(0.5 * ((d[:, 0] - d[:, 1]) ** 2 + (d[:, 1] - d[:, 2]) ** 2 + (d[:, 2] - d[:, 0]) ** 2)
+                       + 3.0 * (m[:, 0, 1] ** 2 + m[:, 1, 2] ** 2 + m[:, 0, 2] ** 2))
+    ok = np.all(np.isfinite(m), axis=(1, 2))
+    ev = np.full((len(m), 3), np.nan)
+    ev[ok] = np.linalg.eigvalsh(m[ok])  # ascending
+    return ev[:, {"eigen_min": 0, "eigen_mid": 1, "eigen_max": 2}[which]]
+
+
 @dataclass
 class VolumeMesh:
     """An unstructured volume mesh: float64 points, cells grouped by VTK type, data arrays."""
@@ -46,6 +78,8 @@ class VolumeMesh:
     cell_data: dict[str, np.ndarray] = field(default_factory=dict)
     ignored_cells: dict[str, int] = field(default_factory=dict)  # type name -> count
     source: str = ""
+    time_values: list = field(default_factory=list)  # of the file, when it has time steps
+    step: int = 0  # the time step these arrays are
 
     @property
     def n_cells(self) -> int:
@@ -102,10 +136,19 @@ class VolumeMesh:
             return ScalarField(name, "", assoc, arr)
         ncomp = arr.shape[1]
         if comp in ("", "magnitude"):
-            return ScalarField(name, "magnitude", assoc, np.linalg.norm(arr, axis=1))
+            if ncomp == 6:  # Frobenius norm of the symmetric tensor: off-diagonals count twice
+                mag = np.sqrt(np.sum(arr[:, :3] ** 2, axis=1) + 2.0 * np.sum(arr[:, 3:] ** 2, axis=1))
+            else:
+                mag = np.linalg.norm(arr, axis=1)
+            return ScalarField(name, "magnitude", assoc, mag)
+        if comp in TENSOR_SCALARS:
+            if ncomp not in (6, 9):
+                raise MeshError(f"{comp} needs a tensor field (6 or 9 components); {name!r} has {ncomp}")
+            return ScalarField(name, comp, assoc, tensor_scalar(arr, comp))
         if not comp.lstrip("-").isdigit() or not 0 <= int(comp) < ncomp:
+            extra = f", {', '.join(TENSOR_SCALARS)}" if ncomp in (6, 9) else ""
             raise MeshError(
-                f"field {name!r} has {ncomp} components; use magnitude or 0..{ncomp - 1}, not {comp!r}"
+                f"field {name!r} has {ncomp} components; use magnitude{extra} or 0..{ncomp - 1}, not {comp!r}"
             )
         return ScalarField(name, comp, assoc, np.ascontiguousarray(arr[:, int(comp)]))
 
@@ -171,7 +214,7 @@ def from_arrays(arrays: dict, source: str = "") -> VolumeMesh:
                       cell_data=cell_data, ignored_cells=ignored, source=source)
 
 
-def _read_in_child(path: str) -> dict:
+def _read_in_child(path: str, step=None, time=None, block=None) -> dict:
     """Run vtk_read.py in a child process (see its docstring): a VTK crash is the child's alone."""
     import subprocess
     import sys
@@ -181,8 +224,11 @@ def _read_in_child(path: str) -> dict:
 
     with tempfile.TemporaryDirectory(prefix="pbvr-read-") as folder:
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
-        proc = subprocess.run([_python(), vtk_read.__file__, path, folder], capture_output=True, text=True,
-                              env=env)
+        args = [_python(), vtk_read.__file__, path, folder]
+        for flag, value in (("--step", step), ("--time", time), ("--block", block)):
+            if value is not None:
+                args += [flag, str(value)]
+        proc = subprocess.run(args, capture_output=True, text=True, env=env)
         if proc.returncode == vtk_read.EXIT_REFUSED:
             msg = (proc.stderr.strip().splitlines() or ["unreadable"])[-1]
             raise MeshError(f"{path}: cannot read mesh ({msg})")
@@ -206,34 +252,97 @@ def _python() -> str:
     return exe
 
 
-_CACHE: dict[tuple[str, float, int], VolumeMesh] = {}
+_CACHE: dict[tuple, VolumeMesh] = {}
+_TIMES: dict[tuple, list] = {}  # (path, mtime, size, block) -> time values, once a step was read
 _CACHE_LIMIT = 4
 
 
-def read_mesh(path: str | os.PathLike) -> VolumeMesh:
-    """Read a volume mesh with pyvista, cached in memory by (absolute path, mtime, size)."""
+def series_files(pattern: str) -> list[str]:
+    """The files of a numbered series: ``name_#.vtu`` (or ``*``) matches name_0.vtu, name_1.vtu, ...,
+    sorted by the number."""
+    import glob
+    import re
+
+    folder, base = os.path.split(pattern)
+    token = "#" if "#" in base else "*"
+    head, _, tail = base.partition(token)
+    tail = tail.lstrip(token)
+    rx = re.compile(re.escape(head) + r"(\d+)" + re.escape(tail) + "$")
+    found = []
+    for f in glob.glob(os.path.join(glob.escape(folder), glob.escape(head) + "*" + glob.escape(tail))):
+        m = rx.match(os.path.basename(f))
+        if m:
+            found.append((int(m.group(1)), f))
+    return [f for _, f in sorted(found)]
+
+
+def read_mesh(path: str | os.PathLike, step: int | None = None, time: float | None = None,
+              block: str | None = None, keep_steps: int | None = None) -> VolumeMesh:
+    """Read a volume mesh (one time step of it) with pyvista, in a child process (see
+    :mod:`vtk_read`), cached in memory by (path, mtime, size, step, block).
+
+    Time series: files with time steps (PVD collections, Exodus, OpenFOAM) take ``step`` (an index)
+    or ``time`` (the nearest time value); a numbered series is named with ``#`` or ``*`` in place of
+    the number (``can_#.vtu``). ``keep_steps`` bounds how many steps of this path stay cached.
+    """
     path = os.path.abspath(os.fspath(path))
-    if not os.path.exists(path):
-        raise MeshError(f"{path}: no such file")
-    if os.path.isdir(path):
-        raise MeshError(f"{path}: is a directory, not a mesh file")
-    st = os.stat(path)
-    key = (path, st.st_mtime, st.st_size)
+    series = None
+    if any(t in os.path.basename(path) for t in "#*") and not os.path.exists(path):
+        series = series_files(path)
+        if not series:
+            raise MeshError(f"{path}: no files match this numbered series")
+        k = step if step is not None else 0
+        if time is not None:
+            k = int(np.clip(round(time), 0, len(series) - 1))
+        if not 0 <= k < len(series):
+            raise MeshError(f"{path}: time step {k} does not exist; the series has {len(series)} (0..{len(series) - 1})")
+        file, step, time = series[k], k, None
+    else:
+        file = path
+    if not os.path.exists(file):
+        raise MeshError(f"{file}: no such file")
+    if os.path.isdir(file):
+        raise MeshError(f"{file}: is a directory, not a mesh file")
+    st = os.stat(file)
+    tkey = (path, st.st_mtime, st.st_size, block)
+    known = _TIMES.get(tkey)
+    if known and series is None:  # normalise the key: None -> step 0, a time -> its nearest step
+        if time is not None:
+            step, time = int(np.argmin(np.abs(np.asarray(known) - time))), None
+        elif step is None:
+            step = 0
+    key = (path, st.st_mtime, st.st_size, step, time, block)
     if key in _CACHE:
         return _CACHE[key]
+    child_step = None if series else step
     if os.environ.get("PBVR_READ_IN_PROCESS") == "1":  # trusted files, no child process
-        from .vtk_read import ReadError, grid_arrays, read_grid
+        from .vtk_read import ReadError, read_arrays
 
         try:
-            arrays = grid_arrays(read_grid(path))
+            arrays = read_arrays(file, child_step, time, block)
         except ReadError as exc:
-            raise MeshError(f"{path}: cannot read mesh ({exc})") from None
+            raise MeshError(f"{file}: cannot read mesh ({exc})") from None
     else:
-        arrays = _read_in_child(path)
-    mesh = from_arrays(arrays, source=path)
-    for old in [k for k in _CACHE if k[0] == path]:
+        arrays = _read_in_child(file, child_step, time, block)
+    mesh = from_arrays(arrays, source=file)
+    times = arrays.get("meta/time_values")
+    mesh.time_values = [float(t) for t in times] if times is not None and len(times) else []
+    if series:
+        mesh.time_values = [float(i) for i in range(len(series))]
+    if series is None and mesh.time_values and step is None:
+        k = 0 if time is None else int(np.argmin(np.abs(np.asarray(mesh.time_values) - time)))
+        step, time = k, None
+        key = (path, st.st_mtime, st.st_size, step, None, block)
+    mesh.step = step if step is not None else 0
+    _TIMES[tkey] = mesh.time_values
+    same = [k for k in _CACHE if k[0] == path and k[1:3] != key[1:3]]  # the file changed on disk
+    for old in same:
         del _CACHE[old]
-    while len(_CACHE) >= _CACHE_LIMIT:
+    limit = keep_steps if keep_steps else _CACHE_LIMIT
+    mine = [k for k in _CACHE if k[0] == path]
+    while len(mine) >= limit:
+        del _CACHE[mine.pop(0)]
+    while len(_CACHE) >= max(_CACHE_LIMIT, limit):
         del _CACHE[next(iter(_CACHE))]
     _CACHE[key] = mesh
     return mesh
@@ -241,3 +350,10 @@ def read_mesh(path: str | os.PathLike) -> VolumeMesh:
 
 def clear_cache() -> None:
     _CACHE.clear()
+    _TIMES.clear()
+
+
+def cached_steps(path: str) -> list:
+    """The time steps of ``path`` held in memory now (for tests and the UI)."""
+    path = os.path.abspath(path)
+    return sorted(k[3] for k in _CACHE if k[0] == path and k[3] is not None)

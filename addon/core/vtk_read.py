@@ -23,8 +23,33 @@ class ReadError(ValueError):
     pass
 
 
-def read_grid(path: str):
-    """pv.read with VTK's errors caught instead of printed: one ReadError with VTK's complaint."""
+def _select_block(data, block: str | None):
+    """One volume out of a multi-block file: the named block (a '/'-separated path of block
+    names), else Exodus' "Element Blocks" or OpenFOAM's "internalMesh" (side sets and boundary
+    patches are surfaces), else everything, merged."""
+    import pyvista as pv
+
+    if not isinstance(data, pv.MultiBlock):
+        if block:
+            raise ReadError(f"block {block!r} asked for, but the file has no blocks")
+        return data
+    if block:
+        node = data
+        for part in block.split("/"):
+            keys = list(node.keys()) if isinstance(node, pv.MultiBlock) else []
+            if part not in keys:
+                raise ReadError(f"no block {part!r}; blocks here: {', '.join(map(str, keys)) or 'none'}")
+            node = node[part]
+        return node
+    for name in ("Element Blocks", "internalMesh"):
+        if name in data.keys() and data[name] is not None:
+            return data[name]
+    return data
+
+
+def read_grid(path: str, step: int | None = None, time: float | None = None, block: str | None = None):
+    """Read one time step of a file quietly: (dataset, time values). VTK's errors become one
+    ReadError with VTK's complaint."""
     import logging
     import warnings
 
@@ -34,12 +59,31 @@ def read_grid(path: str):
 
     vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_OFF)
     logging.disable(logging.CRITICAL)  # pyvista's readers log VTK errors to the root logger
+    times: list[float] = []
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             with VtkErrorCatcher(raise_errors=False, send_to_logging=False) as catcher:
                 try:
-                    grid = pv.read(path)
+                    try:
+                        reader = pv.get_reader(path)
+                    except ValueError:
+                        reader = None
+                    if reader is None:
+                        grid = pv.read(path)
+                    else:
+                        times = [float(t) for t in (getattr(reader, "time_values", None) or [])]
+                        if times and (step is not None or time is not None):
+                            k = step if step is not None else int(np.argmin(np.abs(np.asarray(times) - time)))
+                            if not 0 <= k < len(times):
+                                raise ReadError(f"time step {k} does not exist; the file has {len(times)} (0..{len(times) - 1})")
+                            reader.set_active_time_value(times[k])
+                        elif step not in (None, 0):
+                            raise ReadError(f"time step {step} does not exist; the file has no time steps")
+                        grid = reader.read()
+                    grid = _select_block(grid, block)
+                except ReadError:
+                    raise
                 except Exception as exc:  # pyvista/VTK raise many kinds; say which file and why
                     raise ReadError(f"{type(exc).__name__}: {exc}") from None
     finally:
@@ -49,7 +93,7 @@ def read_grid(path: str):
         raise ReadError("VTK: " + errors[0].strip().splitlines()[-1].split("): ", 1)[-1].strip())
     if grid is None:
         raise ReadError("the reader returned nothing")
-    return grid
+    return grid, times
 
 
 def grid_arrays(grid) -> dict:
@@ -90,14 +134,29 @@ def load_arrays(folder: str) -> dict:
     return {k: np.load(os.path.join(folder, fn)) for fn, k in names.items()}
 
 
+def read_arrays(path: str, step: int | None = None, time: float | None = None, block: str | None = None) -> dict:
+    grid, times = read_grid(path, step, time, block)
+    arrays = grid_arrays(grid)
+    arrays["meta/time_values"] = np.asarray(times, dtype=np.float64)
+    return arrays
+
+
 def main(argv) -> int:
-    path, folder = argv[1], argv[2]
+    import argparse
+
+    p = argparse.ArgumentParser()
+    p.add_argument("path")
+    p.add_argument("folder")
+    p.add_argument("--step", type=int)
+    p.add_argument("--time", type=float)
+    p.add_argument("--block")
+    a = p.parse_args(argv[1:])
     try:
-        arrays = grid_arrays(read_grid(path))
+        arrays = read_arrays(a.path, a.step, a.time, a.block)
     except ReadError as exc:
         print(str(exc).splitlines()[0] if str(exc) else "unreadable", file=sys.stderr)
         return EXIT_REFUSED
-    save_arrays(arrays, folder)
+    save_arrays(arrays, a.folder)
     return 0
 
 
