@@ -45,6 +45,13 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
             # nothing was written to the scene: particles live in the cache, results only on success
             api.LAST_ERROR[scene.name] = "interrupted" if isinstance(exc, KeyboardInterrupt) else "render cancelled"
             return
+        except Exception as exc:  # a bug, not a user error: say so instead of "no image"
+            import traceback
+
+            traceback.print_exc()
+            api.LAST_ERROR[scene.name] = f"internal error in the PBVR render: {type(exc).__name__}: {exc}"
+            self.report({"ERROR"}, api.LAST_ERROR[scene.name])
+            return
         api.LAST_RESULT[scene.name] = image
         h, w = image.height, image.width
         result = self.begin_result(0, 0, w, h)
