@@ -68,6 +68,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--target-error", type=float, default=0.0,
                    help="add repetitions until the RMS standard error is at most this")
     r.add_argument("--max-repetitions", type=int, default=1024, help="cap for --target-error")
+    g = r.add_argument_group("surfaces and lines, drawn in the same passes (stochastic transparency)")
+    g.add_argument("--surface", action="append", default=[], metavar="FILE",
+                   help="a surface mesh file (anything pyvista reads), in the volume's coordinates; repeatable")
+    g.add_argument("--surface-opacity", type=float, default=1.0, metavar="A")
+    g.add_argument("--surface-color", nargs=3, type=float, default=[0.8, 0.8, 0.8], metavar=("R", "G", "B"))
+    g.add_argument("--boundary", type=float, metavar="A", help="the volume's external faces at opacity A")
+    g.add_argument("--isosurface", metavar="VALUE[,VALUE]", help="isosurfaces of the field (TF colours)")
+    g.add_argument("--streamlines", action="store_true", help="streamlines of a vector field")
+    g.add_argument("--seeds", type=int, default=100, help="seed count for streamlines (random cell centres)")
+    g.add_argument("--vector", help="vector field for --streamlines (default: the first 3-component one)")
+    g.add_argument("--hyperstreamlines", metavar="TENSOR", help="hyperstreamlines of a symmetric tensor field")
+    g.add_argument("--eigen", choices=("major", "medium", "minor"), default="major")
+    g.add_argument("--line-width", type=float, default=2.0, help="line width in pixels")
+    g.add_argument("--line-opacity", type=float, default=1.0)
     f = sub.add_parser("reference", help="exact emission-absorption reference (no Blender)")
     _add_scene_options(f)
     d = sub.add_parser("demo", help="render the bundled demo to out/demo.exr and out/demo.png")
@@ -168,6 +182,8 @@ def cmd_render(args) -> dict:
                       unit_length=tf.unit_length, recenter=True, nan_policy=args.nan_policy,
                       block=args.block, step=mesh.step if mesh.time_values else None)
     api.set_scene_camera(scene, cam, offset=mesh.center)
+    vol = api.volumes(scene)[0]
+    add_geometry(args, vol, mesh, field)
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.particle_radius = args.lr, args.ls, radius
     s.seed, s.shading, s.max_particles = args.seed, args.shading.upper(), budget
@@ -190,6 +206,39 @@ def cmd_render(args) -> dict:
             "mesh": args.report.as_dict(), "step": mesh.step, "time_steps": len(mesh.time_values),
             "surfaces": m.get("surfaces", 0), "triangles": m.get("triangles", 0),
             "lines": m.get("lines", 0)}
+
+
+def add_geometry(args, vol, mesh, field) -> None:
+    """The --surface/--boundary/--isosurface/--streamlines/--hyperstreamlines objects, made with the
+    same functions as the operators (children of the volume, in its local coordinates)."""
+    from ..operators import surfaces
+    from .core import geometry
+
+    for a in [args.surface_opacity, args.line_opacity] + ([args.boundary] if args.boundary is not None else []):
+        if not 0.0 <= a <= 1.0:
+            raise CLIError(f"opacities must be in [0, 1], not {a}")
+    for path in args.surface:
+        if not os.path.exists(path):
+            raise CLIError(f"{path}: no such surface file")
+        try:
+            tm = geometry.surface_from_file(path)
+        except (geometry.GeometryError, ValueError) as exc:
+            raise CLIError(f"{path}: cannot read surface ({exc})") from None
+        colors = np.tile(np.asarray(list(args.surface_color) + [1.0], dtype=np.float32), (tm.n_vertices, 1))
+        obj = surfaces.add_surface_object(vol, tm, os.path.basename(path), colors, args.surface_opacity)
+        obj["pbvr_color"] = [float(c) for c in args.surface_color]
+    if args.boundary is not None:
+        surfaces.boundary_surface_object(vol, opacity=args.boundary)
+    if args.isosurface:
+        surfaces.isosurface_object(vol, surfaces.parse_values(args.isosurface), opacity=args.surface_opacity)
+    if args.streamlines or args.hyperstreamlines:
+        seeds = geometry.cell_seeds(mesh, args.seeds, seed=args.seed)
+        if args.streamlines:
+            surfaces.streamlines_object(vol, args.vector or "", seeds, line_width=args.line_width,
+                                        opacity=args.line_opacity)
+        if args.hyperstreamlines:
+            surfaces.hyperstreamlines_object(vol, args.hyperstreamlines, seeds, args.eigen,
+                                             line_width=args.line_width, opacity=args.line_opacity)
 
 
 def cmd_reference(args) -> dict:

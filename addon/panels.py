@@ -79,6 +79,14 @@ def draw_volume_settings(layout, obj):
     r.operator("pbvr.load_preset", icon="IMPORT")
     r.operator("pbvr.save_preset", icon="EXPORT")
     layout.operator("pbvr.generate_particles", icon="PARTICLES")
+    geo = layout.box()
+    geo.label(text="Surfaces and Lines")
+    row = geo.row(align=True)
+    row.operator("pbvr.boundary_surface", icon="MESH_CUBE", text="Boundary")
+    row.operator("pbvr.isosurface", icon="SURFACE_DATA", text="Isosurface")
+    row = geo.row(align=True)
+    row.operator("pbvr.streamlines", icon="FORCE_WIND", text="Streamlines")
+    row.operator("pbvr.hyperstreamlines", icon="OUTLINER_DATA_CURVES", text="Hyperstreamlines")
     if s.particles is not None:
         layout.label(text=f"Particles: {s.particles.name}")
 

@@ -123,7 +123,8 @@ def collect(depsgraph, scene, cam: Camera, view: np.ndarray, subpixel_level: int
                 width = float(obj.get("pbvr_line_width", DEFAULT_LINE_WIDTH)) * subpixel_level
                 verts, col, tris = _ribbons(p_view, edges, rgba, cam, width, fb_width)
                 draws.append(SurfaceDraw(verts, np.zeros_like(verts), col, tris, np.eye(4), object_id=inst_id))
-                counts["lines"] += 1
+                splines = getattr(obj.data, "splines", None)
+                counts["lines"] += len(splines) if splines is not None else 1
                 counts["line_segments"] += ne
         finally:
             obj_eval.to_mesh_clear()

@@ -73,7 +73,7 @@ def volume_grid(volume):
 
 
 def _center(volume) -> np.ndarray:
-    return np.array(volume.pbvr_volume.center, dtype=np.float64)
+    return api.volume_center(volume.pbvr_volume)  # the exact float64 origin of local coordinates
 
 
 def _finite_range(values: np.ndarray, name: str) -> tuple[float, float]:

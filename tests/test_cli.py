@@ -93,3 +93,30 @@ def test_reference_command_writes_same_layout(tmp_path):
     chans, _ = exr.read_exr(str(out))
     assert set(chans) >= {"R", "G", "B", "A", "Z", "error.A"}
     assert np.allclose(chans["A"], 1 - 0.7 ** 2, atol=1e-4)
+
+
+def test_render_with_surfaces_and_lines_counts_them(tmp_path):
+    import pyvista as pv
+
+    plane = tmp_path / "plane.vtk"
+    pv.Plane(center=(0, 0, 0.2), direction=(0, 0, 1), i_size=1.5, j_size=1.5, i_resolution=4,
+             j_resolution=4).save(str(plane))
+    out = tmp_path / "mix.exr"
+    rc, stdout, stderr = run_cli("render", DEMO, "--field", "density", "--size", 48, 48, "--lr", 4,
+                                 "--surface", plane, "--surface-opacity", 0.5, "--surface-color", 1, 0, 0,
+                                 "--boundary", 0.2, "--isosurface", "0.5", "--streamlines", "--seeds", 12,
+                                 "--vector", "gradient", "--line-width", 2, "--out", out)
+    assert rc == 0, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["surfaces"] == 3 and summary["triangles"] > 32 + 1000  # plane + boundary + isosurface
+    assert summary["lines"] >= 6
+    from pbvr.addon.core import exr
+
+    chans, _ = exr.read_exr(str(out))
+    plain = tmp_path / "plain.exr"
+    rc, _, stderr = run_cli("render", DEMO, "--field", "density", "--size", 48, 48, "--lr", 4, "--out", plain)
+    assert rc == 0, stderr
+    # the semi-transparent boundary (two faces of 0.2 at least) adds at least 1 − 0.8² over the cube
+    assert chans["A"].mean() > exr.read_exr(str(plain))[0]["A"].mean() + 0.1
+    rc, _, stderr = run_cli("render", DEMO, "--surface", tmp_path / "missing.vtk", "--out", out)
+    assert rc == 2 and "missing.vtk" in stderr

@@ -921,3 +921,20 @@ def hyperstreamlines(mesh, tensor_name: str, seeds, eigen_vector: str = "major",
     for n in names:
         lines.attributes[n] = values[n]
     return lines
+
+
+def surface_from_file(path: str) -> TriangleMesh:
+    """A triangle surface from any file pyvista reads (its surface, triangulated), for
+    ``python -m pbvr render --surface FILE``: vertices in the file's coordinates, area-weighted
+    vertex normals."""
+    data = _read_file(path)
+    import pyvista as pv
+
+    if isinstance(data, pv.MultiBlock):
+        data = data.combine(merge_points=False)
+    poly = data.extract_surface() if not isinstance(data, pv.PolyData) else data
+    tri, poly = _triangles_of(poly)
+    if len(tri) == 0:
+        raise GeometryError(f"{path}: no surface triangles")
+    v = np.asarray(poly.points, dtype=np.float64)
+    return TriangleMesh(vertices=v, triangles=tri, normals=_vertex_normals(v, tri))
