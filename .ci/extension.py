@@ -38,7 +38,7 @@ ABI = "cp311"
 PIP_PLATFORMS = ("manylinux_2_28_x86_64", "manylinux2014_x86_64")
 
 # Top-level runtime requirements of the add-on that Blender does not provide.
-RUNTIME_ROOTS = ("pyvista", "OpenEXR")
+RUNTIME_ROOTS = ("pyvista", "OpenEXR", "meshio")
 
 # Modules that Blender bundles in its own Python (so never as wheels of an extension).
 BLENDER_BUNDLED = {

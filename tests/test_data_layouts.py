@@ -129,3 +129,24 @@ def test_scene_frames_map_to_time_steps_lazily(scene):
     s.time_mapping = "HOLD"
     assert [api.volume_step(s, f) for f in (1, 2, 3, 4)] == [0, 0, 1, 2]
     assert mesh0.step == 0
+
+
+def test_meshio_formats_and_coordinate_field(tmp_path):
+    """meshio's formats come through pyvista (Gmsh here); every mesh has a 'Coordinates' field, so
+    files with ids only (AngularSector.vtk, mesh_fs8.exo) can be rendered by position."""
+    import meshio
+
+    from conftest import box_tets
+    from pbvr.addon.core.mesh import read_mesh
+
+    pts, tets = box_tets((0, 0, 0), (1, 2, 3), n=(2, 2, 2))
+    path = tmp_path / "box.msh"
+    meshio.Mesh(pts, [("tetra", tets)], point_data={"s": pts[:, 0]}).write(str(path), file_format="gmsh22",
+                                                                           binary=False)
+    mesh = read_mesh(path)
+    assert mesh.n_cells == len(tets) and np.allclose(mesh.scalar_field("s").values, mesh.points[:, 0])
+    z = mesh.scalar_field("Coordinates", "2").values
+    assert np.allclose(z, mesh.points[:, 2]) and mesh.default_field() != "Coordinates"
+    ids_only = read_mesh(real_file("mesh_fs8.exo"))
+    r = ids_only.scalar_field(ids_only.default_field() if ids_only.field_names() != ["Coordinates"] else "Coordinates")
+    assert np.all(np.isfinite(r.values))

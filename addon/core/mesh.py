@@ -36,6 +36,7 @@ class ScalarField:
 
 
 TENSOR_SCALARS = ("von_mises", "eigen_max", "eigen_mid", "eigen_min")
+COORDINATES = "Coordinates"  # a point field every mesh has: the node positions
 
 
 def tensor_matrices(arr: np.ndarray) -> np.ndarray:
@@ -153,7 +154,7 @@ class VolumeMesh:
         return ScalarField(name, comp, assoc, np.ascontiguousarray(arr[:, int(comp)]))
 
     def default_field(self) -> str:
-        names = list(self.point_data) + list(self.cell_data)
+        names = [n for n in list(self.point_data) + list(self.cell_data) if n != COORDINATES] or [COORDINATES]
         if not names:
             raise MeshError("the mesh has no data arrays to render")
         return names[0]
@@ -210,6 +211,9 @@ def from_arrays(arrays: dict, source: str = "") -> VolumeMesh:
             point_data[field_name] = v
         elif kind == "cell_data" and len(v) == len(types):
             cell_data[field_name] = v
+    # the node coordinates are always a field, for files with ids only (components x, y, z; the
+    # magnitude is the distance from the origin)
+    point_data.setdefault(COORDINATES, points)
     return VolumeMesh(points=points, cells=cells, cell_ids=cell_ids, point_data=point_data,
                       cell_data=cell_data, ignored_cells=ignored, source=source)
 
