@@ -25,7 +25,7 @@ from .core import mesh as mesh_mod
 from .core import sampling
 from .core.accumulation import EnsembleImage
 from .core.colormaps import COLORMAPS
-from .core.transfer_function import TransferFunction, TransferFunctionError, check_range
+from .core.transfer_function import TransferFunction, TransferFunctionError, check_range, data_range
 
 _PARTICLES: dict[str, sampling.Particles] = {}
 _PARTICLE_CACHE_LIMIT = 4
@@ -98,9 +98,7 @@ def volume_field(settings, mesh=None) -> mesh_mod.ScalarField:
 def transfer_function(settings, mesh=None) -> TransferFunction:
     """The TF of a volume from its properties: colour knots and opacity curve on [min, max]."""
     if settings.use_auto_range:
-        lo, hi = volume_field(settings, mesh).range
-        if not hi > lo:
-            raise PBVRError(f"field {settings.field!r} is constant ({lo}); set a range by hand")
+        lo, hi = data_range(*volume_field(settings, mesh).range)
     else:
         lo, hi = check_range((settings.range_min, settings.range_max))
     if settings.colormap == "CUSTOM" and settings.custom_colors:
@@ -173,10 +171,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
         from .core.validation import mesh_report
 
         report = mesh_report(mesh, sf, nan_policy)
-        lo, hi = scalar_range if scalar_range is not None else sf.range
-        if scalar_range is None and not hi > lo:
-            lo, hi = lo - 0.5, hi + 0.5
-        lo, hi = check_range((lo, hi))
+        lo, hi = check_range(scalar_range if scalar_range is not None else data_range(*sf.range))
         ul = unit_length if unit_length is not None else (tf.unit_length if tf else mesh.default_unit_length())
         built_here = tf is None
         if tf is None:
@@ -209,7 +204,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     s.center_exact = json.dumps(center.tolist())
     s.offset = center.tolist() if recenter else (0.0, 0.0, 0.0)
     set_transfer_function(obj, tf, colormap if tf.name == colormap else None)
-    if built_here and scalar_range is None and opacity_points is None and hi > lo:
+    if built_here and scalar_range is None and opacity_points is None:
         s.use_auto_range = True  # follows the data range, as ParaView does by default
     (collection or bpy.context.scene.collection).objects.link(obj)
     for layer in bpy.context.scene.view_layers:

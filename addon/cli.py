@@ -107,7 +107,7 @@ def prepare(args):
     """Mesh, field, transfer function and camera from the arguments, all validated."""
     from .core import camera as cam_mod
     from .core.mesh import read_mesh
-    from .core.transfer_function import TransferFunction, check_range
+    from .core.transfer_function import TransferFunction, check_range, data_range
 
     w, h = args.size
     if w < 1 or h < 1 or w > 16384 or h > 16384:
@@ -125,9 +125,7 @@ def prepare(args):
     if args.range:
         lo, hi = check_range(args.range)
     else:
-        lo, hi = field.range
-        if not hi > lo:
-            raise CLIError(f"field {field.name!r} is constant ({lo}): give --range MIN MAX")
+        lo, hi = data_range(*field.range)  # a constant field v renders over [v − d, v + d]
     ul = args.unit_length if args.unit_length is not None else mesh.default_unit_length()
     if not ul > 0:
         raise CLIError(f"--unit-length must be positive, not {ul}")

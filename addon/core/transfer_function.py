@@ -225,6 +225,16 @@ class TransferFunction:
         return cls.from_paraview(data, **kw)
 
 
+def data_range(lo: float, hi: float) -> tuple[float, float]:
+    """A usable TF range from a field's data range: a constant field v gets [v − d, v + d] with
+    d = ½·max(|v|, 1), so it renders in the colour of the range's centre instead of failing."""
+    lo, hi = float(lo), float(hi)
+    if hi > lo:
+        return lo, hi
+    d = 0.5 * max(abs(lo), 1.0)
+    return lo - d, lo + d
+
+
 def check_range(scalar_range) -> tuple[float, float]:
     lo, hi = (float(v) for v in scalar_range)
     if not (math.isfinite(lo) and math.isfinite(hi)):
