@@ -46,6 +46,22 @@ Algorithm
    back with segmented cumulative sums of optical depth: I = Σ T_before·I_seg, A = 1 − exp(−Σ OD).
    The depth channel is the view depth of the first point with non-zero extinction (+inf if none).
 
+7. Triangle surfaces (``surfaces=``, PBVR.md §6) are composited with the volume exactly and in
+   depth order. Triangles are projected to pixel bounding boxes like the cells (their own pass 1,
+   sharing the bands); per candidate (triangle, pixel) pair the hit is found in float64 with edge
+   functions linear in the pixel position (two-sided; computed on canonically ordered edge
+   endpoints, so triangles sharing an edge get exactly opposite values, and zeros are decided by
+   the same fixed infinitesimal ray displacement as for faces: a ray along a shared edge or through
+   a shared vertex hits exactly one triangle) and the plane equation (t ≥ 0). The per-vertex RGBA
+   is interpolated barycentrically at the hit (the edge functions are proportional to the
+   barycentric coordinates, in perspective too). Volume segments are split at every hit strictly
+   inside them (s is linear in t, so it is interpolated there exactly). A hit of opacity a is an
+   event of colour a·c and optical depth −ln(1 − a) (``OD_CAP`` for a = 1), sorted with the pieces
+   by (pixel, t), a hit before a segment starting at the same t; then step 6 composites them:
+   I = Σ T_before · (contribution), A = 1 − Π(1 − a)·exp(−Σ OD). The depth is the nearest of the
+   first non-zero extinction and the first hit (hits of opacity 0 are dropped). With no surfaces
+   nothing of this runs and the volume path is unchanged.
+
 Other cell types enter the same path through :data:`TETRAHEDRALIZE` (a split of each cell into
 tetrahedra on the same points) or :func:`render_tetrahedra` ((n, 4, 3) coordinates and (n, 4) nodal
 or (n,) cell values).
@@ -119,14 +135,35 @@ class _TetSource:
 # ---------------------------------------------------------------------------------------------
 # public API
 # ---------------------------------------------------------------------------------------------
-def render_reference(mesh: VolumeMesh, field: ScalarField, tf: TransferFunction, camera: Camera,
-                     center=None, progress=None) -> EnsembleImage:
+def render_reference(mesh: VolumeMesh | None, field: ScalarField | None, tf: TransferFunction | None,
+                     camera: Camera, center=None, progress=None, surfaces=None) -> EnsembleImage:
     """Exact emission–absorption image of ``field`` on ``mesh`` (premultiplied RGBA, transparent
     background), the depth of the first non-zero extinction, zero error channels.
 
+    ``surfaces``, if given, is a list of triangle surfaces composited with the volume, exactly and
+    in depth order (see :func:`_surface_source`): objects or dicts with ``vertices`` (n, 3) world
+    coordinates (the mesh's frame), ``triangles`` (m, 3) and ``colors`` (n, 4) linear RGB and
+    opacity per vertex. ``mesh``/``field`` may be None for surfaces only (then ``tf`` may be None
+    too and ``center`` defaults to the centre of the surfaces' bounding box).
+
     ``progress``, if given, is called with the fraction done (0..1) after each chunk.
     """
+    if mesh is None:
+        if field is not None:
+            raise ReferenceRenderError("a field was given without a mesh")
+        surf_src = _surface_source(surfaces, None)
+        if center is None:
+            center = surf_src.bbox_center() if surf_src is not None else np.zeros(3)
+        center = np.asarray(center, dtype=np.float64).reshape(3)
+        if surf_src is not None:
+            surf_src = surf_src.recentred(center)
+        src = _TetSource(np.zeros((0, 3)), np.zeros((0, 4), np.int64), np.zeros(0), None)
+        return _render(src, tf, camera, center, progress, surf_src)
     center = mesh.center if center is None else np.asarray(center, dtype=np.float64).reshape(3)
+    surf_src = _surface_source(surfaces, center)
+    if field is None:  # the mesh only sets the centre: surfaces only
+        src = _TetSource(np.zeros((0, 3)), np.zeros((0, 4), np.int64), np.zeros(0), None)
+        return _render(src, tf, camera, center, progress, surf_src)
     conns, cvals = [], []
     n_expected = mesh.n_cells if field.association == "cell" else len(mesh.points)
     if len(field.values) < n_expected:
@@ -149,25 +186,32 @@ def render_reference(mesh: VolumeMesh, field: ScalarField, tf: TransferFunction,
         point_values=np.asarray(field.values, dtype=np.float64) if field.association == "point" else None,
         cell_values=np.concatenate(cvals) if field.association == "cell" else None,
     )
-    image = _render(src, tf, camera, center, progress)
+    image = _render(src, tf, camera, center, progress, surf_src)
     image.meta["field"] = field.name + (f"[{field.component}]" if field.component else "")
     image.meta["association"] = field.association
     return image
 
 
-def render_tetrahedra(xyz: np.ndarray, values: np.ndarray, tf: TransferFunction, camera: Camera,
-                      center=None, progress=None) -> EnsembleImage:
+def render_tetrahedra(xyz: np.ndarray, values: np.ndarray, tf: TransferFunction | None, camera: Camera,
+                      center=None, progress=None, surfaces=None) -> EnsembleImage:
     """The reference for explicit tetrahedra: ``xyz`` (n, 4, 3) world coordinates, ``values`` (n, 4)
     nodal scalars (linear in each tetrahedron) or (n,) per-cell scalars. ``center`` defaults to the
-    centre of the coordinates' bounding box. Shared faces must have bit-identical vertex coordinates
-    for exact watertightness (as they do when split from a common point array)."""
+    centre of the coordinates' bounding box (of the surfaces' when there are no tetrahedra). Shared
+    faces must have bit-identical vertex coordinates for exact watertightness (as they do when split
+    from a common point array). ``surfaces``: as for :func:`render_reference`."""
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 4, 3)
     values = np.asarray(values, dtype=np.float64)
     n = len(xyz)
+    surf_src = _surface_source(surfaces, None)
     if center is None:
         flat = xyz.reshape(-1, 3)
-        center = 0.5 * (flat.min(axis=0) + flat.max(axis=0)) if n else np.zeros(3)
+        if n:
+            center = 0.5 * (flat.min(axis=0) + flat.max(axis=0))
+        else:
+            center = surf_src.bbox_center() if surf_src is not None else np.zeros(3)
     center = np.asarray(center, dtype=np.float64).reshape(3)
+    if surf_src is not None:
+        surf_src = surf_src.recentred(center)
     if values.shape == (n, 4):
         pv, cv = values.reshape(-1), None
     elif values.shape in ((n,), (n, 1)):
@@ -175,7 +219,89 @@ def render_tetrahedra(xyz: np.ndarray, values: np.ndarray, tf: TransferFunction,
     else:
         raise ReferenceRenderError(f"values must be (n, 4) or (n,) for n = {n} tetrahedra, not {values.shape}")
     src = _TetSource(xyz.reshape(-1, 3) - center, np.arange(4 * n, dtype=np.int64).reshape(n, 4), pv, cv)
-    return _render(src, tf, camera, center, progress)
+    return _render(src, tf, camera, center, progress, surf_src)
+
+
+# ---------------------------------------------------------------------------------------------
+# triangle surfaces
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class _TriSource:
+    """Triangle surfaces, concatenated: vertices relative to the centre, per-vertex RGBA."""
+
+    points: np.ndarray  # (V, 3) float64 (world until :meth:`recentred`)
+    tris: np.ndarray  # (M, 3) int64 into points
+    colors: np.ndarray  # (V, 4) float64: linear RGB, opacity in [0, 1]
+
+    def __len__(self) -> int:
+        return len(self.tris)
+
+    def bbox_center(self) -> np.ndarray:
+        p = self.points[self.tris.reshape(-1)] if len(self.tris) else self.points
+        p = p[np.all(np.isfinite(p), axis=1)]
+        return 0.5 * (p.min(axis=0) + p.max(axis=0)) if len(p) else np.zeros(3)
+
+    def recentred(self, center: np.ndarray) -> "_TriSource":
+        return _TriSource(self.points - center, self.tris, self.colors)
+
+    def gather(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = self.tris[idx]
+        return self.points[t], self.colors[t]
+
+
+def _field_of(obj, name: str):
+    if isinstance(obj, dict):
+        if name not in obj:
+            raise ReferenceRenderError(f"a surface needs {name!r} (got keys {sorted(obj)})")
+        return obj[name]
+    if not hasattr(obj, name):
+        raise ReferenceRenderError(f"a surface needs {name!r} ({type(obj).__name__} has none)")
+    return getattr(obj, name)
+
+
+def _surface_source(surfaces, center) -> _TriSource | None:
+    """Validate and concatenate ``surfaces`` (a list of surfaces, or one) into a :class:`_TriSource`
+    (relative to ``center`` unless it is None). Each surface has ``vertices`` (n, 3), ``triangles``
+    (m, 3) integer indices into them and ``colors``: (n, 4) linear RGB + opacity per vertex, (n, 3)
+    for opaque, or one (4,)/(3,) colour for the whole surface. Opacities are clipped to [0, 1]."""
+    if surfaces is None:
+        return None
+    if isinstance(surfaces, dict) or hasattr(surfaces, "vertices"):
+        surfaces = [surfaces]
+    pts, tris, cols = [], [], []
+    base = 0
+    for k, srf in enumerate(surfaces):
+        v = np.asarray(_field_of(srf, "vertices"), dtype=np.float64)
+        t = np.asarray(_field_of(srf, "triangles"))
+        c = np.asarray(_field_of(srf, "colors"), dtype=np.float64)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ReferenceRenderError(f"surface {k}: vertices must be (n, 3), not {v.shape}")
+        n = len(v)
+        if t.size == 0:
+            t = np.zeros((0, 3), np.int64)
+        if t.ndim != 2 or t.shape[1] != 3 or not np.issubdtype(t.dtype, np.integer):
+            raise ReferenceRenderError(f"surface {k}: triangles must be (m, 3) integers, not {t.shape} {t.dtype}")
+        t = t.astype(np.int64)
+        if t.size and (t.min() < 0 or t.max() >= n):
+            raise ReferenceRenderError(f"surface {k}: triangle indices must be in [0, {n}), "
+                                       f"got [{t.min()}, {t.max()}]")
+        if c.ndim == 1 and c.shape[0] in (3, 4):
+            c = np.broadcast_to(c, (n, c.shape[0]))
+        if c.ndim != 2 or c.shape[0] != n or c.shape[1] not in (3, 4):
+            raise ReferenceRenderError(f"surface {k}: colors must be (n, 4) RGBA (or (n, 3), (4,), (3,)) "
+                                       f"for n = {n} vertices, not {c.shape}")
+        if c.shape[1] == 3:
+            c = np.concatenate([c, np.ones((n, 1))], axis=1)
+        c = c.copy()
+        c[:, 3] = np.clip(c[:, 3], 0.0, 1.0)  # NaN stays NaN: such triangles are dropped
+        pts.append(v)
+        tris.append(t + base)
+        cols.append(c)
+        base += n
+    if not pts:
+        return None
+    src = _TriSource(np.concatenate(pts), np.concatenate(tris), np.concatenate(cols))
+    return src.recentred(center) if center is not None else src
 
 
 # ---------------------------------------------------------------------------------------------
@@ -443,8 +569,10 @@ def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
-def _bbox(view: _View, xyz: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Pixel bounding boxes (i0, i1, j0, j1), inclusive, and a mask of cells that may be on screen."""
+def _bbox(view: _View, xyz: np.ndarray, edges: np.ndarray = _EDGES) -> tuple[np.ndarray, ...]:
+    """Pixel bounding boxes (i0, i1, j0, j1), inclusive, and a mask of cells that may be on screen.
+    ``xyz`` (n, k, 3): the k vertices of each cell (4 for tetrahedra, 3 for triangles), ``edges``
+    its edges (clipped at the near plane in perspective)."""
     rel = xyz - view.cam
     xv, yv, zv = _dot3(rel, view.r), _dot3(rel, view.u), _dot3(rel, view.f)
     if view.persp:
@@ -453,7 +581,7 @@ def _bbox(view: _View, xyz: np.ndarray) -> tuple[np.ndarray, ...]:
         zs = np.where(front, zv, 1.0)
         X = np.where(front, xv / zs, np.nan)
         Y = np.where(front, yv / zs, np.nan)
-        a, b = _EDGES[:, 0], _EDGES[:, 1]
+        a, b = edges[:, 0], edges[:, 1]
         za, zb = zv[:, a], zv[:, b]
         crossing = front[:, a] != front[:, b]
         dz = np.where(crossing, zb - za, 1.0)
@@ -563,18 +691,213 @@ def _expand(i0, i1, j0, j1):
 
 
 # ---------------------------------------------------------------------------------------------
+# ray/triangle hits and splitting volume segments at them
+# ---------------------------------------------------------------------------------------------
+_TRI_EDGES = np.array([[0, 1], [1, 2], [2, 0]])  # edge k is opposite vertex (k + 2) % 3
+
+
+def _prepare_tri(view: _View, xyz: np.ndarray) -> dict:
+    """Per-triangle coefficients of the edge functions and of the hit depth along the rays.
+
+    Edge function of edge (a, b), linear in the image-plane pixel position (X, Y):
+    perspective E = ((a − O) × (b − O))·D, orthographic E = ((b − a) × f)·(O − a), with
+    D = X r + Y u + f resp. O = camera + X r + Y u. Computed with the edge's endpoints in canonical
+    (lexicographic) order and then negated if the triangle runs the other way, so two triangles
+    sharing an edge get bit-identical values of opposite sign. Inside (two-sided): all three
+    oriented edge functions have the same sign; a zero is decided as for tetrahedron faces, by a
+    fixed infinitesimal displacement of the ray, so a ray along a shared edge (or through a shared
+    vertex) hits exactly one triangle of a fan.
+    """
+    k = len(xyz)
+    pa = xyz[:, _TRI_EDGES[:, 0]]  # (k, 3, 3)
+    pb = xyz[:, _TRI_EDGES[:, 1]]
+    # lexicographic a < b per edge
+    swap = (pa[..., 0] > pb[..., 0]) | ((pa[..., 0] == pb[..., 0]) & (
+        (pa[..., 1] > pb[..., 1]) | ((pa[..., 1] == pb[..., 1]) & (pa[..., 2] > pb[..., 2]))))
+    a = np.where(swap[..., None], pb, pa)
+    b = np.where(swap[..., None], pa, pb)
+    if view.persp:
+        n = np.cross(a - view.cam, b - view.cam)
+        e0 = _dot3(n, view.f)
+    else:
+        n = np.cross(b - a, np.broadcast_to(view.f, a.shape))
+        e0 = _dot3(n, view.cam - a)
+    er, eu = _dot3(n, view.r), _dot3(n, view.u)
+    sgn = np.where(swap, -1.0, 1.0)
+    e0, er, eu = e0 * sgn, er * sgn, eu * sgn
+    key = er + TIE_KAPPA * eu
+    tie = np.sign(np.where(key == 0, eu, key))
+    N = np.cross(xyz[:, 1] - xyz[:, 0], xyz[:, 2] - xyz[:, 0])
+    return {"E0": e0, "Er": er, "Eu": eu, "tie": tie, "P0": _dot3(N, xyz[:, 0] - view.cam),
+            "Pr": _dot3(N, view.r), "Pu": _dot3(N, view.u), "Pf": _dot3(N, view.f), "n": k}
+
+
+def _hit_candidates(view: _View, coef: dict, cols: np.ndarray, tri: np.ndarray, row: np.ndarray,
+                    col: np.ndarray):
+    """Ray/triangle hits of candidate (triangle, pixel) pairs: (valid, t, opacity, rgb).
+
+    ``cols`` (k, 3, 4) the triangles' vertex RGBA, interpolated barycentrically at the hit (the
+    oriented edge functions are proportional to the barycentric coordinates, in perspective too)."""
+    X, Y = view.xs[col], view.ys[row]
+    E = [coef["E0"][tri, k] + coef["Er"][tri, k] * X + coef["Eu"][tri, k] * Y for k in range(3)]
+    S = [np.where(e != 0, np.sign(e), coef["tie"][tri, k]) for k, e in enumerate(E)]
+    inside = (S[0] != 0) & (S[0] == S[1]) & (S[1] == S[2])
+    P0, Pr, Pu, Pf = coef["P0"][tri], coef["Pr"][tri], coef["Pu"][tri], coef["Pf"][tri]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if view.persp:
+            t = P0 / (Pf + Pr * X + Pu * Y)
+        else:
+            t = (P0 - Pr * X - Pu * Y) / Pf
+        tot = E[0] + E[1] + E[2]
+        valid = inside & np.isfinite(t) & (t >= 0.0) & (tot != 0)
+        v = np.nonzero(valid)[0]
+        lam = np.stack([E[1][v], E[2][v], E[0][v]], axis=1) / tot[v, None]  # λ_k ∝ E of the opposite edge
+    np.clip(lam, 0.0, 1.0, out=lam)
+    lam /= lam.sum(axis=1, keepdims=True)
+    rgba = np.einsum("nk,nkc->nc", lam, cols[tri[v]])
+    a = np.clip(rgba[:, 3], 0.0, 1.0)
+    return v, t[v], a, rgba[:, :3]
+
+
+def _first_index(vals: np.ndarray, lo: np.ndarray, hi: np.ndarray, x: np.ndarray, right: bool) -> np.ndarray:
+    """Vectorised binary search in the sorted runs vals[lo:hi]: the first index whose value is > x
+    (``right``) or >= x; hi if there is none."""
+    lo, hi = lo.copy(), hi.copy()
+    last = len(vals) - 1
+    while True:
+        act = lo < hi
+        if not act.any():
+            return lo
+        mid = (lo + hi) >> 1
+        v = vals[np.minimum(mid, last)]
+        go = act & ((v <= x) if right else (v < x))
+        lo = np.where(go, mid + 1, lo)
+        hi = np.where(act & ~go, mid, hi)
+
+
+def _split_at_hits(t_in, t_out, s_in, s_out, first, count, ht):
+    """Split segments at the surface hits strictly inside them (the hits of the segment's pixel are
+    ht[first:first + count], sorted by t). Returns (parent index, t_in, t_out, s_in, s_out) of the
+    pieces; s is linear in t along a segment, so it is interpolated at the split points."""
+    n = len(t_in)
+    cnt = np.zeros(n, np.int64)
+    lo = np.zeros(n, np.int64)
+    has = np.nonzero(count > 0)[0]
+    if has.size:
+        f, e = first[has], first[has] + count[has]
+        lo_h = _first_index(ht, f, e, t_in[has], right=True)
+        hi_h = _first_index(ht, f, e, t_out[has], right=False)
+        lo[has] = lo_h
+        cnt[has] = np.maximum(hi_h - lo_h, 0)
+    if not cnt.any():
+        return np.arange(n), t_in, t_out, s_in, s_out
+    npc = cnt + 1
+    seg = np.repeat(np.arange(n), npc)
+    seg_first = np.concatenate([[0], np.cumsum(npc)[:-1]])
+    k = np.arange(seg.size) - seg_first[seg]
+    c, l0 = cnt[seg], lo[seg]
+    last = len(ht) - 1
+    ta = np.where(k == 0, t_in[seg], ht[np.clip(l0 + k - 1, 0, last)])
+    tb = np.where(k == c, t_out[seg], ht[np.clip(l0 + k, 0, last)])
+    dt = (t_out - t_in)[seg]
+    ds = (s_out - s_in)[seg]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        wa = np.where(dt > 0, (ta - t_in[seg]) / dt, 0.0)
+        wb = np.where(dt > 0, (tb - t_in[seg]) / dt, 1.0)
+    sa = np.where(k == 0, s_in[seg], s_in[seg] + wa * ds)
+    sb = np.where(k == c, s_out[seg], s_in[seg] + wb * ds)
+    return seg, ta, tb, sa, sb
+
+
+def _surface_od(a: np.ndarray) -> np.ndarray:
+    """Optical depth −ln(1 − a) of a surface of opacity a, OD_CAP for a = 1 (no inf)."""
+    with np.errstate(divide="ignore"):
+        return np.where(a < 1.0, np.minimum(-np.log1p(-np.minimum(a, 1.0)), OD_CAP), OD_CAP)
+
+
+# ---------------------------------------------------------------------------------------------
 # driver
 # ---------------------------------------------------------------------------------------------
-def _render(src: _TetSource, tf: TransferFunction, camera: Camera, center: np.ndarray, progress) -> EnsembleImage:
+def _surface_boxes(view: _View, surf: _TriSource) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Pass 1 for triangles: indices of the triangles that may show and their pixel boxes."""
+    keep_idx, boxes = [], []
+    counts = {"nonfinite": 0, "degenerate": 0, "transparent": 0}
+    m = len(surf)
+    for c0 in range(0, m, CELLS_PER_PREP_CHUNK):
+        idx = np.arange(c0, min(m, c0 + CELLS_PER_PREP_CHUNK))
+        xyz, cols = surf.gather(idx)
+        finite = np.all(np.isfinite(xyz), axis=(1, 2)) & np.all(np.isfinite(cols), axis=(1, 2))
+        N = np.cross(xyz[:, 1] - xyz[:, 0], xyz[:, 2] - xyz[:, 0])
+        degenerate = finite & ~np.any(N != 0, axis=1)
+        transparent = finite & ~degenerate & ~np.any(cols[..., 3] > 0, axis=1)
+        act = finite & ~degenerate & ~transparent
+        counts["nonfinite"] += int((~finite).sum())
+        counts["degenerate"] += int(degenerate.sum())
+        counts["transparent"] += int(transparent.sum())
+        if not act.any():
+            continue
+        idx, xyz = idx[act], xyz[act]
+        i0, i1, j0, j1, on = _bbox(view, xyz, _TRI_EDGES)
+        keep_idx.append(idx[on])
+        boxes.append(np.stack([i0[on], i1[on], j0[on], j1[on]], axis=1).astype(np.int32))
+    if keep_idx:
+        return np.concatenate(keep_idx), np.concatenate(boxes), counts
+    return np.zeros(0, np.int64), np.zeros((0, 4), np.int32), counts
+
+
+def _band_hits(view: _View, surf: _TriSource, tris: np.ndarray, tbox: np.ndarray, b0: int, b1: int,
+               on_chunk) -> tuple[np.ndarray, ...]:
+    """All ray/triangle hits (t >= 0, opacity > 0) of the pixels in rows b0..b1: (pixel, t, a, rgb),
+    sorted by (pixel, t); ties keep the order of the triangles (surface by surface)."""
+    W = view.width
+    sel = np.nonzero((tbox[:, 0] <= b1) & (tbox[:, 1] >= b0))[0]
+    out = {"pix": [], "t": [], "a": [], "rgb": []}
+    if sel.size:
+        ci0 = np.maximum(tbox[sel, 0], b0).astype(np.int64)
+        ci1 = np.minimum(tbox[sel, 1], b1).astype(np.int64)
+        cj0, cj1 = tbox[sel, 2].astype(np.int64), tbox[sel, 3].astype(np.int64)
+        area = (ci1 - ci0 + 1) * (cj1 - cj0 + 1)
+        cuma = np.cumsum(area)
+        p = 0
+        while p < sel.size:
+            q = int(np.searchsorted(cuma, (cuma[p - 1] if p else 0) + CANDIDATES_PER_CHUNK, side="right"))
+            q = min(max(q, p + 1), sel.size)
+            chunk = slice(p, q)
+            xyz, cols = surf.gather(tris[sel[chunk]])
+            coef = _prepare_tri(view, xyz)
+            tri, row, col = _expand(ci0[chunk], ci1[chunk], cj0[chunk], cj1[chunk])
+            v, t, a, rgb = _hit_candidates(view, coef, cols, tri, row, col)
+            live = a > 0
+            out["pix"].append((row[v] * W + col[v])[live])
+            out["t"].append(t[live])
+            out["a"].append(a[live])
+            out["rgb"].append(rgb[live])
+            on_chunk(float(area[chunk].sum()))
+            p = q
+    if not out["pix"]:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros((0, 3))
+    pix, t = np.concatenate(out["pix"]), np.concatenate(out["t"])
+    order = np.lexsort((t, pix))  # stable: equal (pixel, t) keep the triangle order
+    return pix[order], t[order], np.concatenate(out["a"])[order], np.concatenate(out["rgb"])[order]
+
+
+def _render(src: _TetSource, tf: TransferFunction | None, camera: Camera, center: np.ndarray, progress,
+            surf: _TriSource | None = None) -> EnsembleImage:
     t_start = time.perf_counter()
     H, W = camera.height, camera.width
     pts = src.points
     scale = float(np.abs(pts).max()) if len(pts) else 1.0
+    if surf is not None and len(surf):
+        sp = surf.points[np.all(np.isfinite(surf.points), axis=1)]
+        if len(sp):
+            scale = max(scale if len(pts) else 0.0, float(np.abs(sp).max()))
     view = _View.build(camera, center, scale)
-    ptf = _PiecewiseTF.build(tf)
+    n = len(src)
+    if n and tf is None:
+        raise ReferenceRenderError("a transfer function is needed to render a volume")
+    ptf = _PiecewiseTF.build(tf) if tf is not None else None
 
     # pass 1: active cells and their pixel bounding boxes
-    n = len(src)
     keep_idx, boxes = [], []
     n_degenerate = n_nonfinite = n_transparent = 0
     for c0 in range(0, n, CELLS_PER_PREP_CHUNK):
@@ -602,11 +925,17 @@ def _render(src: _TetSource, tf: TransferFunction, camera: Camera, center: np.nd
         box = np.concatenate(boxes)
     else:
         cells, box = np.zeros(0, np.int64), np.zeros((0, 4), np.int32)
+    with_surfaces = surf is not None
+    if with_surfaces:
+        tris, tbox, tri_counts = _surface_boxes(view, surf)
+        all_box = np.concatenate([box, tbox]) if len(tbox) else box
+    else:
+        all_box = box
 
-    # bands of rows with a bounded number of candidates
-    wid = box[:, 3] - box[:, 2] + 1
-    diff = (np.bincount(box[:, 0], weights=wid, minlength=H + 1)
-            - np.bincount(box[:, 1] + 1, weights=wid, minlength=H + 1))
+    # bands of rows with a bounded number of candidates (volume and surface candidates together)
+    wid = all_box[:, 3] - all_box[:, 2] + 1
+    diff = (np.bincount(all_box[:, 0], weights=wid, minlength=H + 1)
+            - np.bincount(all_box[:, 1] + 1, weights=wid, minlength=H + 1))
     per_row = np.cumsum(diff)[:H]
     cum = np.cumsum(per_row)
     total = float(cum[-1]) if H else 0.0
@@ -621,18 +950,33 @@ def _render(src: _TetSource, tf: TransferFunction, camera: Camera, center: np.nd
 
     rgba = np.zeros((H * W, 4))
     depth = np.full(H * W, np.inf)
-    n_segments = 0
+    n_segments = n_hits = 0
     done = 0.0
+
+    def advance(amount: float) -> None:
+        nonlocal done
+        done += amount
+        if progress is not None:
+            progress(min(done / total, 1.0) if total else 1.0)
+
     for b0, b1 in bands:
         sel = np.nonzero((box[:, 0] <= b1) & (box[:, 1] >= b0))[0]
-        if sel.size == 0:
+        hp = np.zeros(0, np.int64)
+        if with_surfaces:
+            hp, ht, ha, hrgb = _band_hits(view, surf, tris, tbox, b0, b1, advance)
+            n_hits += hp.size
+        if sel.size == 0 and hp.size == 0:
             continue
-        ci0 = np.maximum(box[sel, 0], b0).astype(np.int64)
-        ci1 = np.minimum(box[sel, 1], b1).astype(np.int64)
-        cj0, cj1 = box[sel, 2].astype(np.int64), box[sel, 3].astype(np.int64)
-        area = (ci1 - ci0 + 1) * (cj1 - cj0 + 1)
-        cuma = np.cumsum(area)
+        if hp.size:  # the hits of each pixel of the band: ht[hfirst[p]:hfirst[p] + hcount[p]]
+            hcount = np.bincount(hp - b0 * W, minlength=(b1 - b0 + 1) * W)
+            hfirst = np.concatenate([[0], np.cumsum(hcount)[:-1]])
         parts = {"pix": [], "t": [], "od": [], "rgb": [], "z": []}
+        if sel.size:
+            ci0 = np.maximum(box[sel, 0], b0).astype(np.int64)
+            ci1 = np.minimum(box[sel, 1], b1).astype(np.int64)
+            cj0, cj1 = box[sel, 2].astype(np.int64), box[sel, 3].astype(np.int64)
+            area = (ci1 - ci0 + 1) * (cj1 - cj0 + 1)
+            cuma = np.cumsum(area)
         p = 0
         while p < sel.size:
             q = int(np.searchsorted(cuma, (cuma[p - 1] if p else 0) + CANDIDATES_PER_CHUNK, side="right"))
@@ -644,27 +988,42 @@ def _render(src: _TetSource, tf: TransferFunction, camera: Camera, center: np.nd
             valid, t_in, t_out, s_in, s_out = _clip_candidates(view, coef, cell, row, col)
             v = np.nonzero(valid)[0]
             row, col = row[v], col[v]
-            dlen = np.sqrt(1.0 + view.xs[col] ** 2 + view.ys[row] ** 2) if view.persp else np.ones(v.size)
-            keep, od, rgb, z = _integrate_segments(ptf, t_in[v], t_out[v], s_in[v], s_out[v], dlen)
+            t_in, t_out, s_in, s_out = t_in[v], t_out[v], s_in[v], s_out[v]
+            if hp.size:  # split the segments at the surface hits inside them
+                loc = (row - b0) * W + col
+                parent, t_in, t_out, s_in, s_out = _split_at_hits(t_in, t_out, s_in, s_out, hfirst[loc],
+                                                                  hcount[loc], ht)
+                row, col = row[parent], col[parent]
+            dlen = np.sqrt(1.0 + view.xs[col] ** 2 + view.ys[row] ** 2) if view.persp else np.ones(row.size)
+            keep, od, rgb, z = _integrate_segments(ptf, t_in, t_out, s_in, s_out, dlen)
             parts["pix"].append((row * W + col)[keep])
-            parts["t"].append(t_in[v][keep])
+            parts["t"].append(t_in[keep])
             parts["od"].append(od[keep])
             parts["rgb"].append(rgb[keep])
             parts["z"].append(z[keep])
-            done += float(area[chunk].sum())
-            if progress is not None:
-                progress(min(done / total, 1.0) if total else 1.0)
+            advance(float(area[chunk].sum()))
             p = q
-        pix = np.concatenate(parts["pix"])
+        n_vol = int(sum(x.size for x in parts["pix"]))
+        if hp.size:  # surface events: colour a·c, transmittance × (1 − a), at depth t
+            parts["pix"].append(hp)
+            parts["t"].append(ht)
+            parts["od"].append(_surface_od(ha))
+            parts["rgb"].append(ha[:, None] * hrgb)
+            parts["z"].append(ht)
+        pix = np.concatenate(parts["pix"]) if parts["pix"] else np.zeros(0, np.int64)
         if pix.size == 0:
             continue
         t_in = np.concatenate(parts["t"])
-        order = np.lexsort((t_in, pix))
+        if hp.size:  # a hit sorts before a segment starting at the same t (it ends the one before)
+            kind = np.concatenate([np.ones(n_vol, np.int8), np.zeros(hp.size, np.int8)])
+            order = np.lexsort((kind, t_in, pix))
+        else:
+            order = np.lexsort((t_in, pix))
         pix = pix[order]
         od = np.concatenate(parts["od"])[order]
         rgb = np.concatenate(parts["rgb"])[order]
         z = np.concatenate(parts["z"])[order]
-        n_segments += pix.size
+        n_segments += n_vol
         starts = np.concatenate([[0], np.nonzero(np.diff(pix))[0] + 1])
         group = np.repeat(np.arange(starts.size), np.diff(np.concatenate([starts, [pix.size]])))
         tot, col_sum = _segmented_composite(group, starts, od, rgb, starts.size)
@@ -692,8 +1051,13 @@ def _render(src: _TetSource, tf: TransferFunction, camera: Camera, center: np.nd
         "candidates": int(total),
         "bands": len(bands),
         "center": " ".join(f"{v:.17g}" for v in center),
-        "unit_length": float(tf.unit_length),
+        "unit_length": float(tf.unit_length) if tf is not None else None,
         "render_s": time.perf_counter() - t_start,
     }
+    if with_surfaces:
+        meta.update({"surface_triangles": len(surf), "active_triangles": int(tris.size),
+                     "degenerate_triangles": tri_counts["degenerate"],
+                     "nonfinite_triangles": tri_counts["nonfinite"],
+                     "transparent_triangles": tri_counts["transparent"], "surface_hits": int(n_hits)})
     return EnsembleImage(rgba=rgba, error=np.zeros((H, W, 4), np.float32),
                          depth=depth.reshape(H, W).astype(np.float32), meta=meta)
