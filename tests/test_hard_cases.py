@@ -280,3 +280,54 @@ def test_budget_check_is_fast_and_allocates_nothing_large(real):
     assert dt < 0.5 and peak < 64 * 2**20, (dt, peak)
     assert e.value.expected > 10**9
     assert sampling.default_particle_budget() >= 1_000_000
+
+
+# -- mixing against the exact reference (issue 6) ------------------------------------------------
+def test_mixed_volume_and_surfaces_match_the_sorted_reference(scene, box):
+    """A semi-transparent quad cutting through the volume and an opaque one behind it: PBVR's
+    stochastic transparency against the reference compositing the same surfaces exactly, sorted."""
+    import bpy
+
+    from pbvr.addon.core.accumulation import box_filter
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.reference import render_reference
+
+    path = box[0]
+    tf = _tf(unit=0.5)
+    cam = cam_persp([3.0, -3.6, 2.2])
+    quads = [((0.0, 0.0, 0.15), 1.3, (0.9, 0.1, 0.1), 0.5), ((0.0, 0.0, -0.9), 1.8, (0.1, 0.2, 0.9), 1.0)]
+    surfaces = []
+    for (cx, cy, cz), h, col, a in quads:
+        v = np.array([[cx - h, cy - h, cz], [cx + h, cy - h, cz], [cx + h, cy + h, cz], [cx - h, cy + h, cz]])
+        surfaces.append({"vertices": v, "triangles": np.array([[0, 1, 2], [0, 2, 3]]),
+                         "colors": np.tile([*col, a], (4, 1))})
+    mesh = read_mesh(path)
+    ls = 2
+    ref = render_reference(mesh, mesh.scalar_field("s"), tf, cam.with_size(cam.width * ls, cam.height * ls),
+                           surfaces=surfaces)
+    ref.rgba = box_filter(ref.rgba, ls)
+
+    def add_quads():
+        for k, ((cx, cy, cz), h, col, a) in enumerate(quads):
+            me = bpy.data.meshes.new(f"q{k}")
+            c = mesh.center  # the PBVR scene is recentred on the mesh
+            me.from_pydata([(cx - h - c[0], cy - h - c[1], cz - c[2]), (cx + h - c[0], cy - h - c[1], cz - c[2]),
+                            (cx + h - c[0], cy + h - c[1], cz - c[2]), (cx - h - c[0], cy + h - c[1], cz - c[2])],
+                           [], [(0, 1, 2, 3)])
+            obj = bpy.data.objects.new(f"q{k}", me)
+            obj["pbvr_color"], obj["pbvr_opacity"] = list(col), a
+            bpy.context.scene.collection.objects.link(obj)
+
+    from pbvr.addon import api
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    api.import_volume(path, field="s", tf=tf, unit_length=tf.unit_length, recenter=True)
+    api.set_scene_camera(scene, cam, offset=mesh.center)
+    add_quads()
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed, s.shading = 64, ls, 1, "NONE"
+    img = api.render(scene)
+    assert img.meta["surfaces"] == 2
+    assert ref.rgba[..., 3].mean() > 0.3
+    assert_agrees(img, ref, bias=radius_bias(img, ref, cam))
