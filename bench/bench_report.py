@@ -50,6 +50,7 @@ COVERED = 1e-3  # a pixel is covered when the reference alpha exceeds this
 # the sweep's caps (so that the whole report stays under ~40 min on the 2-core llvmpipe machine):
 PARTICLE_CAP = 12_000_000  # particles generated per (data set, Ls): Lr stops at the last power of 2 below
 RENDER_CAP_S = 40.0  # a render predicted (from the ones before) to take longer than this is skipped
+REF_SUPER_CAP_S = 100.0  # a supersampled (Ls·w)² reference predicted to take longer is not made
 SEED_A_MS, SEED_B_MS = 9.96e-7, 1.47e-5  # the seed's cost model, ms (PBVR.md §3)
 SEED_MEM = (22.0, 6.86)  # bytes per particle, per subpixel
 GPU_BYTES_PER_PARTICLE = 36  # position, colour, normal: 3 × vec3 float32 in the vertex buffer
@@ -61,7 +62,7 @@ GPU_BYTES_PER_PIXEL = 64  # mean, M2, aux, subpixel variance: 4 × RGBA32F
 # default), camera: view direction and distance factor relative to frame_bounds (oblique, PEERS 3)
 CASES = [
     dict(name="demo", path=os.path.join(ROOT, "assets", "demo.vtu"), field="density", colormap="plasma",
-         opacity=[(0.05, 0.0), (0.4, 0.3), (1.1, 0.6)], unit=0.1, direction=(0.62, -0.74, 0.36), zoom=0.62),
+         opacity=[(0.05, 0.0), (0.4, 0.25), (1.1, 0.45)], unit=0.1, direction=(0.62, -0.74, 0.36), zoom=0.8),
     dict(name="bluntfin_tet", path=os.path.join(REAL, "bluntfin_tet.vtu"), field="Density", colormap="viridis",
          opacity=[(0.19, 0.0), (1.2, 0.03), (2.5, 0.15), (4.98, 0.5)], unit=None,
          direction=(0.55, -0.72, 0.42), zoom=0.72),
@@ -136,18 +137,24 @@ def fit_slope(M, rmse) -> float:
     return float(np.polyfit(np.log(M[ok]), np.log(rmse[ok]), 1)[0])
 
 
-def fit_floor(M, rmse) -> tuple[float, float]:
-    """RMSE² = a/M + b², least squares in relative terms; returns (a, b) with b ≥ 0."""
+def fit_floor(M, rmse) -> tuple[float, float, float]:
+    """RMSE² = a/M + b², least squares in relative terms; returns (a, b, b95) with b ≥ 0 and b95 the
+    upper end of a 2σ interval of b² (from the fit's residual scatter): a floor below b95 is not
+    resolved by this sweep."""
     M, y = np.asarray(M, float), np.asarray(rmse, float) ** 2
-    if len(M) < 2:
-        return math.nan, math.nan
-    A = np.column_stack([1.0 / M, np.ones_like(M)]) / y[:, None]
-    coef, *_ = np.linalg.lstsq(A, np.ones_like(y), rcond=None)
+    if len(M) < 3:
+        return math.nan, math.nan, math.nan
+    X = np.column_stack([1.0 / M, np.ones_like(M)]) / y[:, None]
+    coef, *_ = np.linalg.lstsq(X, np.ones_like(y), rcond=None)
     a, c = coef
+    res = X @ coef - 1.0
+    s2 = float(res @ res) / max(len(M) - 2, 1)
+    cov = s2 * np.linalg.inv(X.T @ X)
+    c_hi = c + 2.0 * math.sqrt(max(cov[1, 1], 0.0))
     if c < 0:  # no floor resolvable: refit with b = 0
         a = float(np.sum((1.0 / M) / y) / np.sum((1.0 / M) ** 2 / y ** 2))
         c = 0.0
-    return float(a), float(math.sqrt(c))
+    return float(a), float(math.sqrt(c)), float(math.sqrt(max(c_hi, 0.0)))
 
 
 def fit_cost(rows) -> dict:
@@ -391,18 +398,24 @@ def run_peers(case, mesh, tf, cam, ref, tau_linear, log) -> list:
 # equal error
 # ---------------------------------------------------------------------------------------------
 def pbvr_time_model(rows, cost, ls):
-    """Render seconds for M at subpixel level ls, from the fitted cost model and the particles per
-    repetition measured at that level."""
-    sel = [r for r in rows if r["Ls"] == ls]
-    npp = np.mean([r["particles"] / r["Lr"] for r in sel])
-    c = cost["with_fixed"]
-    w, h = sel[0]["w"], sel[0]["h"]
+    """Render seconds for M at subpixel level ls, from the measured renders: log-log interpolation
+    within the sweep, and beyond its largest M, proportional to M from the largest render (the time
+    of a frame is linear in M there; the fitted cost model is reported, not used, since a noisy
+    machine makes its two coefficients uncertain). Also the generation seconds per repetition."""
+    sel = sorted((r for r in rows if r["Ls"] == ls), key=lambda r: r["M"])
+    Ms = np.array([r["M"] for r in sel], float)
+    Ts = np.array([r["render_s"] for r in sel], float)
+    top = sel[-1]
+    per_M = top["render_s"] / top["M"]
 
     def T(M):
-        lr = M / ls ** 2
-        return c["fixed_s"] + lr * (c["a_ms"] * 1e-3 * npp + c["b_ms"] * 1e-3 * w * h * ls * ls)
+        if M >= Ms[-1]:
+            return float(per_M * M)
+        if M <= Ms[0]:
+            return float(Ts[0])
+        return float(np.exp(np.interp(np.log(M), np.log(Ms), np.log(Ts))))
 
-    gen = [r["generate_s"] / r["Lr"] for r in sel if r["Lr"] >= 8] or [sel[-1]["generate_s"] / sel[-1]["Lr"]]
+    gen = [r["generate_s"] / r["Lr"] for r in sel if r["Lr"] >= 8] or [top["generate_s"] / top["Lr"]]
     return T, float(np.median(gen))
 
 
@@ -499,7 +512,22 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smoke run: 64², Lr ≤ 8, Ls ≤ 2, no files in results/")
     ap.add_argument("--data", nargs="*", help="only these data sets")
     ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--from-json", help="rewrite the Markdown (and the equal-error rows, plots) from a report.json")
     args = ap.parse_args(argv)
+    if args.from_json:
+        with open(args.from_json) as f:
+            report = json.load(f)
+        for name, c in report["cases"].items():
+            if "skipped" in c:
+                continue
+            c["equal_error"] = equal_error(c["pbvr"], c["peers"], c["cost"], c["fits"])
+            plot(name, c["pbvr"], c["peers"], c["fits"], c["cost"], os.path.join(OUT, f"error_vs_time_{name}.png"),
+                 f"{c['size']}²")
+        with open(os.path.join(OUT, "report_from_json.md"), "w") as f:
+            f.write(markdown(report))
+        with open(os.path.join(OUT, "readme_summary.md"), "w") as f:
+            f.write(readme_summary(report))
+        return report
     t_start = time.perf_counter()
     os.makedirs(OUT, exist_ok=True)
     size = 64 if args.quick else SIZE
@@ -561,6 +589,14 @@ def main(argv=None):
         tf = api.volume_inputs(obj)[2]
         refs, ref_info = {}, {}
         for ls in ls_levels:
+            if ls > 1:
+                pred = ref_info[1]["seconds"] * ls * ls * 1.15
+                if pred > REF_SUPER_CAP_S:
+                    refs[ls] = refs[1]
+                    ref_info[ls] = {"size": size * ls, "skipped": f"predicted {pred:.0f} s > {REF_SUPER_CAP_S:.0f} s: "
+                                    "the centre reference stands in for the matched one"}
+                    log(f"  reference {size * ls}²: skipped (predicted {pred:.0f} s)")
+                    continue
             t0 = time.perf_counter()
             img = render_reference(mesh, field, tf, cam.with_size(size * ls, size * ls))
             dt = time.perf_counter() - t0
@@ -570,7 +606,9 @@ def main(argv=None):
             log(f"  reference {size * ls}²: {dt:.2f} s (load {load()})")
         covered = refs[1][..., 3] > COVERED
         write_png(os.path.join(OUT, f"reference_{case['name']}.png"), refs[1])
-        filt = {ls: error_stats(refs[ls], refs[1], covered) for ls in ls_levels if ls > 1}
+        np.savez_compressed(os.path.join(OUT, f"reference_{case['name']}.npz"), **{f"ls{k}": v for k, v in refs.items()})
+        filt = {ls: error_stats(refs[ls], refs[1], covered) for ls in ls_levels
+                if ls > 1 and "skipped" not in ref_info[ls]}
         peers = []
         if not args.no_peers:
             peers = run_peers(case, mesh, tf, cam, refs[1], tau_linear, log)
@@ -584,14 +622,14 @@ def main(argv=None):
             if len(sel) < 2:
                 continue
             for tag, key in (("matched", "rmse_cov_m"), ("centre", "rmse_cov_c")):
-                a, b = fit_floor([r["M"] for r in sel], [r[key] for r in sel])
-                fits[f"per_ls_{tag}"][ls] = {
+                a, b, b95 = fit_floor([r["M"] for r in sel], [r[key] for r in sel])
+                fits[f"per_ls_{tag}"][ls] = {"b95": b95,
                     "slope": fit_slope([r["M"] for r in sel], [r[key] for r in sel]),
                     "slope_lr_ge_8": fit_slope([r["M"] for r in sel if r["Lr"] >= 8],
                                                [r[key] for r in sel if r["Lr"] >= 8]),
                     "a": a, "b": b}
-        a_all, b_all = fit_floor([r["M"] for r in rows], [r["rmse_cov_m"] for r in rows])
-        fits["floor_matched_all"] = {"a": a_all, "b": b_all}
+        a_all, b_all, b95_all = fit_floor([r["M"] for r in rows], [r["rmse_cov_m"] for r in rows])
+        fits["floor_matched_all"] = {"a": a_all, "b": b_all, "b95": b95_all}
         cost = fit_cost(rows + info.get("cost_rows", []))
         cost["sweep_only"] = fit_cost(rows)["with_fixed"]
         eq = equal_error(rows, peers, cost, fits)
@@ -623,6 +661,8 @@ def main(argv=None):
         json.dump(report, f, indent=1, default=float)
     with open(os.path.join(RESULTS, "report.md"), "w") as f:
         f.write(markdown(report))
+    with open(os.path.join(OUT, "readme_summary.md"), "w") as f:
+        f.write(readme_summary(report))
     return report
 
 
@@ -736,7 +776,8 @@ def _case(name, c, rep):
              + ", ".join(f"({x:.4g}, {a:.3g})" for x, a in c["tf"]["opacity"])
              + f", unit length {c['tf']['unit_length']:.4g}.\n")
     ref = c["reference"]
-    L.append("Reference: " + "; ".join(f"{v['size']}² in {v['seconds']:.2f} s (load {v['load']})" for v in ref.values())
+    L.append("Reference: " + "; ".join(f"{v['size']}² in {v['seconds']:.2f} s (load {v['load']})" if "seconds" in v
+                                       else f"{v['size']}² not made ({v['skipped']})" for v in ref.values())
              + ". The box filter's own effect (the matched references against the centre one, covered pixels): "
              + "; ".join(f"Ls = {ls}: RMSE {v['rmse_cov']:.2e}, max {v['max_cov']:.2e}"
                          for ls, v in c["filter_vs_centre"].items()) + ".\n")
@@ -783,6 +824,7 @@ def _case(name, c, rep):
         fm, fc = f["per_ls_matched"][ls], f["per_ls_centre"][ls]
         rows.append({"Ls": ls, "slope (matched)": fm["slope"], "slope Lr≥8": fm["slope_lr_ge_8"],
                      "√a (matched)": math.sqrt(fm["a"]) if fm["a"] > 0 else math.nan, "b floor (matched)": fm["b"],
+                     "b 2σ upper": fm.get("b95", math.nan),
                      "slope (centre)": fc["slope"], "b floor (centre)": fc["b"]})
     L.append(table(rows, list(rows[0].keys())) + "\n")
     co = c["cost"]
@@ -824,11 +866,40 @@ def _case(name, c, rep):
                          "PBVR render s": e["pbvr_render_s"], "PBVR first s": e["pbvr_first_s"],
                          "next: peer/PBVR": e["speedup_next"], "first: peer/PBVR": e["speedup_first"],
                          "extrapolated": "yes" if e["pbvr_extrapolated"] else "no"})
-        L.append("**At equal error** (PBVR's M for the peer's RMSE from RMSE² = a/M + b² against the centre "
-                 "reference, its time from the cost model; the cheapest Ls; ratio > 1: PBVR faster):\n")
+        L.append("**At equal error** (PBVR's M for the peer's RMSE from RMSE² = a/M + b² fitted against the centre "
+                 "reference; its render time interpolated between the measured renders, or beyond the largest one "
+                 "proportional to M from it; *first* adds generation at the measured seconds per repetition; the "
+                 "cheapest Ls; ratio > 1: PBVR faster):\n")
         L.append(table(rows, list(dict.fromkeys(k for r in rows for k in r))) + "\n")
     L.append(f"![error against time](error_vs_time_{name}.png)\n")
     return "\n".join(L)
+
+
+def readme_summary(rep) -> str:
+    """The short table for README.md's "Speed against error" section (pasted by hand)."""
+    rows = []
+    for name, c in rep["cases"].items():
+        if "skipped" in c:
+            rows.append({"data": name, "tets": "–", "reference s": "–", "PBVR slope": "skipped: " + c["skipped"]})
+            continue
+        f = c["fits"]
+        big = [r for r in c["pbvr"] if r["Lr"] >= 32]
+        row = {"data": name, "tets": f"{c['cells']:,}", "reference s": next(iter(c["reference"].values()))["seconds"],
+               "PBVR slope": f["slope_matched"],
+               "RMSE·√M": float(np.median([r["rmse_cov_m"] * math.sqrt(r["M"]) for r in c["pbvr"]])),
+               "bias floor": max(v["b"] for v in f["per_ls_matched"].values()),
+               "≤2SE, Lr≥32": float(np.mean([r["calib_2se_nonzero"] for r in big])) if big else math.nan}
+        eq = [e for e in c["equal_error"] if "pbvr_M" in e]
+        if eq:
+            best = min(eq, key=lambda e: e["peer_rmse_cov"])
+            fastest = min(eq, key=lambda e: e["peer_next_s"])
+            row["most accurate peer (RMSE, s)"] = f"{best['label'].replace('VTK ', '')} ({best['peer_rmse_cov']:.4f}, {best['peer_next_s']:.2f})"
+            row["PBVR at that RMSE: M, s"] = f"{best['pbvr_M']:.0f}, {best['pbvr_render_s']:.1f}"
+            row["fastest peer (RMSE, s)"] = f"{fastest['label'].replace('VTK ', '')} ({fastest['peer_rmse_cov']:.4f}, {fastest['peer_next_s']:.2f})"
+            row["PBVR at that RMSE: M, s "] = f"{fastest['pbvr_M']:.0f}, {fastest['pbvr_render_s']:.1f}"
+        rows.append(row)
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    return table(rows, cols) + "\n"
 
 
 def _summary(rep):
@@ -839,12 +910,36 @@ def _summary(rep):
             continue
         f = c["fits"]
         for ls, fm in f["per_ls_matched"].items():
-            big = [r for r in c["pbvr"] if r["Ls"] == int(ls) and r["Lr"] >= 16]
-            rows.append({"data": name, "Ls": ls, "slope": fm["slope"], "bias floor b": fm["b"],
-                         "≤2SE (Lr≥16)": float(np.mean([r["calib_2se"] for r in big])) if big else math.nan,
+            big = [r for r in c["pbvr"] if r["Ls"] == int(ls) and r["Lr"] >= 32]
+            rows.append({"data": name, "Ls": ls, "max M": max(r["M"] for r in c["pbvr"] if r["Ls"] == int(ls)),
+                         "slope": fm["slope"], "RMSE·√M": float(np.median(
+                             [r["rmse_cov_m"] * math.sqrt(r["M"]) for r in c["pbvr"] if r["Ls"] == int(ls)])),
+                         "bias floor b": fm["b"], "b 2σ upper": fm.get("b95", math.nan),
+                         "max |z(Δα)|": float(np.nanmax([abs(r["alpha_bias_z"]) for r in c["pbvr"]
+                                                        if r["Ls"] == int(ls)])),
+                         "≤2SE (se>0), Lr≥32": float(np.mean([r["calib_2se_nonzero"] for r in big])) if big else math.nan,
+                         "t-expected": float(np.mean([r["calib_expected"] for r in big])) if big else math.nan,
                          "a ms": c["cost"]["with_fixed"]["a_ms"], "b ms": c["cost"]["with_fixed"]["b_ms"]})
     if rows:
         L.append(table(rows, list(rows[0].keys())) + "\n")
+    L.append("Where PBVR stands at equal error (render time with the particles in memory against each peer's "
+             "next frame; ratio = peer time / PBVR time, > 1 means PBVR is faster):\n")
+    for name, c in rep["cases"].items():
+        if "skipped" in c:
+            L.append(f"- **{name}**: not measured ({c['skipped']}).")
+            continue
+        parts = []
+        for e in c["equal_error"]:
+            if "pbvr_M" not in e:
+                parts.append(f"{e['label']}: {e['pbvr']}")
+                continue
+            verdict = "ahead" if e["speedup_next"] > 1 else "behind"
+            parts.append(f"{e['label'].replace('VTK ', '')} (RMSE {e['peer_rmse_cov']:.4f} in {e['peer_next_s']:.2f} s): "
+                         f"PBVR needs M ≈ {e['pbvr_M']:.0f}, {e['pbvr_render_s']:.1f} s, {verdict} ×"
+                         f"{max(e['speedup_next'], 1 / e['speedup_next']):.3g}"
+                         + (" (extrapolated)" if e["pbvr_extrapolated"] else ""))
+        L.append(f"- **{name}** ({c['cells']:,} tetrahedra): " + "; ".join(parts) + ".")
+    L.append("")
     return "\n".join(L)
 
 

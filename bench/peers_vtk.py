@@ -79,11 +79,13 @@ def _quiet_vtk():
     vtkObject.GlobalWarningDisplayOff()
 
 
-def vtk_grid(points: np.ndarray, tets: np.ndarray, values: np.ndarray):
-    """A vtkUnstructuredGrid of tetrahedra with the active point scalar ``s`` (float64 points)."""
+def vtk_grid(points: np.ndarray, tets, values: np.ndarray):
+    """A vtkUnstructuredGrid with the active point scalar ``s`` (float64 points); ``tets`` is an
+    (n, 4) tetrahedron connectivity or a {VTK cell type: connectivity} dict."""
     import pyvista as pv
 
-    grid = pv.UnstructuredGrid({pv.CellType.TETRA: np.asarray(tets, dtype=np.int64)},
+    cells = tets if isinstance(tets, dict) else {pv.CellType.TETRA: tets}
+    grid = pv.UnstructuredGrid({int(k): np.asarray(v, dtype=np.int64) for k, v in cells.items()},
                                np.asarray(points, dtype=np.float64))
     grid.point_data["s"] = np.asarray(values, dtype=np.float64)
     grid.set_active_scalars("s")
@@ -464,8 +466,18 @@ def run_spec(spec: dict, out_path: str, peers=None) -> dict:
     cam = Camera.from_dict(spec["camera"], spec["width"], spec["height"])
     tf = TransferFunction.from_paraview(spec["tf"], unit_length=spec["tf"]["pbvr_unit_length"])
     TAU_LINEAR.update(spec.get("tau_linear", {}))
-    tets = mesh.cells[10]
-    grid = vtk_grid(mesh.points - center, tets, f.values)
+    grid = vtk_grid(mesh.points - center, mesh.cells, f.values)
+    tet_grid = grid
+    if set(mesh.cells) != {10}:
+        # projected tetrahedra and the Bunyk caster take tetrahedra only: split as ParaView does
+        import pyvista as pv
+        from vtkmodules.vtkFiltersGeneral import vtkDataSetTriangleFilter
+
+        tri = vtkDataSetTriangleFilter()
+        tri.SetInputData(grid)
+        tri.Update()
+        tet_grid = pv.wrap(tri.GetOutput())
+        tet_grid.set_active_scalars("s")
     results, arrays = {}, {}
     for name in peers or PEERS:
         limit = spec.get("skip", {}).get(name)
@@ -474,7 +486,8 @@ def run_spec(spec: dict, out_path: str, peers=None) -> dict:
             continue
         t0 = time.perf_counter()
         try:
-            r = render_peer(name, grid, tf, cam, center, mesh.bounds)
+            g = tet_grid if name in ("projected_tetrahedra", "raycast_preintegration", "raycast_linear") else grid
+            r = render_peer(name, g, tf, cam, center, mesh.bounds)
         except Exception as exc:  # a peer that fails is reported, not fatal
             results[name] = {"failed": f"{type(exc).__name__}: {exc}"}
             continue
