@@ -3,13 +3,63 @@
 Every method takes the node coordinates of a batch of cells, ``xyz`` of shape ``(n, k, 3)``
 (k nodes per cell, VTK node order), and works on whole arrays. Samplers and the reference
 renderer are written against this interface only (the KVS design: one class per cell type).
+
+Parametric coordinates ξ = (r, s, t) are VTK's: the unit cube [0, 1]³ for hexahedra, voxels and
+pyramids (a VTK pyramid is a cube whose top face t = 1 collapses onto the apex), the unit simplex
+r, s, t ≥ 0, r + s + t ≤ 1 for tetrahedra, the unit triangle × [0, 1] for wedges.
+
+Isoparametric cells
+-------------------
+A cell maps ξ to x(ξ) = Σᵢ Nᵢ(ξ) xᵢ and carries the field s(ξ) = Σᵢ Nᵢ(ξ) sᵢ with the same shape
+functions Nᵢ. Every Nᵢ is a polynomial, stored as coefficients over a monomial basis rᵃ sᵇ tᶜ of the
+cell's polynomial space (``exponents``): Q1 for the hexahedron, the 20-monomial serendipity space for
+the 20-node hexahedron, Q2 for the 27-node one, P1/P2 for tetrahedra, P ⊗ P for wedges. For a
+Lagrange space the coefficients come from inverting the monomial Vandermonde matrix at the nodes
+(N_i(node_j) = δ_ij, which is what VTK's functions are); the pyramids' functions are written out.
+
+Uniform points in physical space
+--------------------------------
+A candidate ξ is drawn from a fixed density q(ξ) on the reference cell (uniform; for pyramids
+q = 3(1 − t)², which is the uniform density of the reference pyramid seen through the collapsed
+cube) and accepted with probability h(ξ)/H, with h = |det J(ξ)|/q(ξ) and H ≥ max h a per-cell bound
+(:meth:`IsoCell.jacobian_bound`). Accepted points have density ∝ |det J(ξ)| in ξ, i.e. uniform in
+x. The sampler folds this into its Poisson thinning: Poisson(ρ_max·H) candidates per cell, kept
+with probability h·ρ(s)/(H·ρ_max), give a Poisson process of intensity ρ(s(x)) per physical volume
+exactly (∫ h q dξ = V).
+
+Bounds, all proven (convex-hull property of Bernstein polynomials: a polynomial lies between the
+smallest and largest of its Bernstein coefficients on the reference cell, and a vector polynomial
+inside the convex hull of its vector coefficients):
+
+* scalar range (for ρ_max): the Bernstein coefficients of s. For linear cells they are the nodal
+  values; for quadratic cells the nodal values do not bound the field, and the coefficients are a
+  fixed linear map of them (Lagrange → Bernstein; for the serendipity hexahedron and wedge via the
+  values of the interpolant on the Q2 / P2 ⊗ P2 lattice; the quadratic pyramid's functions are
+  polynomials in Q2 of VTK's parametric cube, which the cube maps onto the whole cell, so the cube's
+  Q2 Bernstein coefficients bound the field over the whole cell).
+* |det J|/q: the Bernstein coefficients of det J/q where det J has few terms (hexahedron, voxel,
+  wedge, pyramid: degree ≤ 2 per direction; quadratic tetrahedron: total degree 3), and always
+  Hadamard's inequality |det J| ≤ ‖J₁‖‖J₂‖‖J₃‖ with each column's norm bounded by its largest
+  vector Bernstein coefficient; the bound used is the smaller of the two.
 """
 from __future__ import annotations
+
+import itertools
+import math
 
 import numpy as np
 
 # VTK cell type ids (vtkCellType.h)
 VTK_TETRA = 10
+VTK_VOXEL = 11
+VTK_HEXAHEDRON = 12
+VTK_WEDGE = 13
+VTK_PYRAMID = 14
+VTK_QUADRATIC_TETRA = 24
+VTK_QUADRATIC_HEXAHEDRON = 25
+VTK_QUADRATIC_WEDGE = 26
+VTK_QUADRATIC_PYRAMID = 27
+VTK_TRIQUADRATIC_HEXAHEDRON = 29
 VTK_NAMES = {
     1: "VERTEX", 2: "POLY_VERTEX", 3: "LINE", 4: "POLY_LINE", 5: "TRIANGLE", 6: "TRIANGLE_STRIP",
     7: "POLYGON", 8: "PIXEL", 9: "QUAD", 10: "TETRA", 11: "VOXEL", 12: "HEXAHEDRON", 13: "WEDGE",
@@ -19,6 +69,11 @@ VTK_NAMES = {
     29: "TRIQUADRATIC_HEXAHEDRON", 42: "POLYHEDRON",
 }
 
+BOUND_SAFETY = 1.0 + 1e-7  # covers the rounding of the Bernstein coefficient transforms
+DET_BERNSTEIN_MAX_POINTS = 40  # det J's own Bernstein bound only where it has few terms
+LOOSE_HADAMARD = 1.25  # above this ratio to the sampled max, also compute det J's Bernstein bound
+PREP_CHUNK = 16384  # cells per chunk in the bound/volume passes (bounds transient memory)
+
 
 def vtk_type_name(t: int) -> str:
     return VTK_NAMES.get(int(t), f"VTK type {int(t)}")
@@ -26,34 +81,683 @@ def vtk_type_name(t: int) -> str:
 
 def det3(m: np.ndarray) -> np.ndarray:
     """Determinants of a stack of 3×3 matrices (explicit: far faster than LAPACK per tiny matrix)."""
-    return (m[:, 0, 0] * (m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1])
-            - m[:, 0, 1] * (m[:, 1, 0] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 0])
-            + m[:, 0, 2] * (m[:, 1, 0] * m[:, 2, 1] - m[:, 1, 1] * m[:, 2, 0]))
+    return (m[..., 0, 0] * (m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1])
+            - m[..., 0, 1] * (m[..., 1, 0] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 0])
+            + m[..., 0, 2] * (m[..., 1, 0] * m[..., 2, 1] - m[..., 1, 1] * m[..., 2, 0]))
 
 
 def adjugate3(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Adjugates and determinants of a stack of 3×3 matrices: inv(m) = adj / det."""
     a = np.empty_like(m)
-    a[:, 0, 0] = m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1]
-    a[:, 0, 1] = m[:, 0, 2] * m[:, 2, 1] - m[:, 0, 1] * m[:, 2, 2]
-    a[:, 0, 2] = m[:, 0, 1] * m[:, 1, 2] - m[:, 0, 2] * m[:, 1, 1]
-    a[:, 1, 0] = m[:, 1, 2] * m[:, 2, 0] - m[:, 1, 0] * m[:, 2, 2]
-    a[:, 1, 1] = m[:, 0, 0] * m[:, 2, 2] - m[:, 0, 2] * m[:, 2, 0]
-    a[:, 1, 2] = m[:, 0, 2] * m[:, 1, 0] - m[:, 0, 0] * m[:, 1, 2]
-    a[:, 2, 0] = m[:, 1, 0] * m[:, 2, 1] - m[:, 1, 1] * m[:, 2, 0]
-    a[:, 2, 1] = m[:, 0, 1] * m[:, 2, 0] - m[:, 0, 0] * m[:, 2, 1]
-    a[:, 2, 2] = m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
-    det = m[:, 0, 0] * a[:, 0, 0] + m[:, 0, 1] * a[:, 1, 0] + m[:, 0, 2] * a[:, 2, 0]
+    a[..., 0, 0] = m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1]
+    a[..., 0, 1] = m[..., 0, 2] * m[..., 2, 1] - m[..., 0, 1] * m[..., 2, 2]
+    a[..., 0, 2] = m[..., 0, 1] * m[..., 1, 2] - m[..., 0, 2] * m[..., 1, 1]
+    a[..., 1, 0] = m[..., 1, 2] * m[..., 2, 0] - m[..., 1, 0] * m[..., 2, 2]
+    a[..., 1, 1] = m[..., 0, 0] * m[..., 2, 2] - m[..., 0, 2] * m[..., 2, 0]
+    a[..., 1, 2] = m[..., 0, 2] * m[..., 1, 0] - m[..., 0, 0] * m[..., 1, 2]
+    a[..., 2, 0] = m[..., 1, 0] * m[..., 2, 1] - m[..., 1, 1] * m[..., 2, 0]
+    a[..., 2, 1] = m[..., 0, 1] * m[..., 2, 0] - m[..., 0, 0] * m[..., 2, 1]
+    a[..., 2, 2] = m[..., 0, 0] * m[..., 1, 1] - m[..., 0, 1] * m[..., 1, 0]
+    det = m[..., 0, 0] * a[..., 0, 0] + m[..., 0, 1] * a[..., 1, 0] + m[..., 0, 2] * a[..., 2, 0]
     return a, det
 
 
-class Tetra:
+# ---------------------------------------------------------------------------------------------
+# Bernstein polynomials and quadrature on the three reference domains
+# ---------------------------------------------------------------------------------------------
+def _bernstein_1d(p: int, x: np.ndarray) -> np.ndarray:
+    """(n, p+1): the degree-p Bernstein basis on [0, 1]."""
+    x = np.asarray(x, dtype=np.float64)[:, None]
+    j = np.arange(p + 1)
+    c = np.array([math.comb(p, i) for i in range(p + 1)], dtype=np.float64)
+    return c * x ** j * (1.0 - x) ** (p - j)
+
+
+def _simplex_indices(d: int, nbary: int) -> np.ndarray:
+    return np.array([a for a in itertools.product(range(d + 1), repeat=nbary) if sum(a) == d], dtype=np.int64)
+
+
+def _bernstein_simplex(d: int, lam: np.ndarray) -> np.ndarray:
+    """(n, C(d+b-1, b-1)): the degree-d Bernstein basis in barycentric coordinates lam (n, b)."""
+    idx = _simplex_indices(d, lam.shape[1])
+    coef = np.array([math.factorial(d) / math.prod(math.factorial(a) for a in al) for al in idx])
+    out = np.broadcast_to(coef, (len(lam), len(idx))).copy()
+    for j in range(lam.shape[1]):
+        out *= lam[:, j:j + 1] ** idx[:, j]
+    return out
+
+
+def _points_1d(p: int) -> np.ndarray:
+    """p+1 interior collocation points on [0, 1] (interior: never on a pyramid's collapsed face)."""
+    return (np.arange(p + 1) + 0.5) / (p + 1)
+
+
+def _simplex_lattice(d: int, dim: int) -> np.ndarray:
+    if d == 0:
+        return np.full((1, dim), 1.0 / (dim + 1))
+    idx = _simplex_indices(d, dim + 1)
+    return idx[:, 1:] / d
+
+
+def bernstein_basis(domain: str, degree, xi: np.ndarray) -> np.ndarray:
+    """(n, m) Bernstein basis of ``degree`` on ``domain`` at parametric points xi (n, 3).
+
+    cube: degree (p, q, r), tensor product; tet: total degree d in (1−r−s−t, r, s, t);
+    wedge: (d, e): total degree d on the triangle (1−r−s, r, s) times degree e in t."""
+    xi = np.asarray(xi, dtype=np.float64).reshape(-1, 3)
+    if domain == "cube":
+        p, q, r = degree
+        a, b, c = _bernstein_1d(p, xi[:, 0]), _bernstein_1d(q, xi[:, 1]), _bernstein_1d(r, xi[:, 2])
+        return (a[:, :, None, None] * b[:, None, :, None] * c[:, None, None, :]).reshape(len(xi), -1)
+    if domain == "tet":
+        lam = np.column_stack([1.0 - xi.sum(axis=1), xi])
+        return _bernstein_simplex(int(degree), lam)
+    if domain == "wedge":
+        d, e = degree
+        lam = np.column_stack([1.0 - xi[:, 0] - xi[:, 1], xi[:, 0], xi[:, 1]])
+        tri = _bernstein_simplex(d, lam)
+        return (tri[:, :, None] * _bernstein_1d(e, xi[:, 2])[:, None, :]).reshape(len(xi), -1)
+    raise ValueError(domain)
+
+
+_OPERATORS: dict = {}
+
+
+def bernstein_operator(domain: str, degree) -> tuple[np.ndarray, np.ndarray]:
+    """Collocation points P (p, 3) and the matrix M (m, p) that maps a polynomial's values at P to
+    its Bernstein coefficients (exact for any polynomial of that space: M = B(P)⁻¹)."""
+    key = (domain, degree if np.isscalar(degree) else tuple(degree))
+    if key not in _OPERATORS:
+        if domain == "cube":
+            axes = [_points_1d(p) for p in degree]
+            P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        elif domain == "tet":
+            P = _simplex_lattice(int(degree), 3)
+        else:
+            d, e = degree
+            tri = _simplex_lattice(d, 2)
+            tt = _points_1d(e)
+            P = np.column_stack([np.repeat(tri, len(tt), axis=0), np.tile(tt, len(tri))])
+        M = np.linalg.inv(bernstein_basis(domain, degree, P))
+        _OPERATORS[key] = (P, M)
+    return _OPERATORS[key]
+
+
+def _gauss_01(n: int) -> tuple[np.ndarray, np.ndarray]:
+    x, w = np.polynomial.legendre.leggauss(n)
+    return 0.5 * (x + 1.0), 0.5 * w
+
+
+def quadrature(domain: str, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points (q, 3) and weights (q,) on the reference domain, n Gauss points per direction
+    (collapsed-coordinate rules for the simplices): exact for polynomials of degree 2n − 1 per
+    direction on the cube, of total degree 2n − 3 on the tetrahedron."""
+    x, w = _gauss_01(n)
+    U, V, W = np.meshgrid(x, x, x, indexing="ij")
+    WU, WV, WW = np.meshgrid(w, w, w, indexing="ij")
+    u, v, z = U.ravel(), V.ravel(), W.ravel()
+    wt = (WU * WV * WW).ravel()
+    if domain == "cube":
+        return np.column_stack([u, v, z]), wt
+    if domain == "tet":  # Duffy: r = u, s = v(1−u), t = z(1−u)(1−v)
+        return np.column_stack([u, v * (1 - u), z * (1 - u) * (1 - v)]), wt * (1 - u) ** 2 * (1 - v)
+    if domain == "wedge":
+        return np.column_stack([u, v * (1 - u), z]), wt * (1 - u)
+    raise ValueError(domain)
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers for tetrahedralisation
+# ---------------------------------------------------------------------------------------------
+def _lex_less(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """p < q lexicographically (x, then y, then z), over the leading axes."""
+    return (p[..., 0] < q[..., 0]) | ((p[..., 0] == q[..., 0]) & (
+        (p[..., 1] < q[..., 1]) | ((p[..., 1] == q[..., 1]) & (p[..., 2] < q[..., 2]))))
+
+
+def _canonical_sum(p: np.ndarray, v: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Sum of the points p (n, j, 3) (and their values v (n, j)) in lexicographic order of the
+    points: the same set of points gives the same bits whatever order a cell lists them in."""
+    p = p.copy()
+    v = None if v is None else v.copy()
+    j = p.shape[1]
+    for i in range(j):  # odd-even transposition sort (j passes of compare-and-swap)
+        for a in range(i % 2, j - 1, 2):
+            swap = _lex_less(p[:, a + 1], p[:, a])
+            pa, pb = p[:, a].copy(), p[:, a + 1].copy()
+            p[:, a] = np.where(swap[:, None], pb, pa)
+            p[:, a + 1] = np.where(swap[:, None], pa, pb)
+            if v is not None:
+                va, vb = v[:, a].copy(), v[:, a + 1].copy()
+                v[:, a] = np.where(swap, vb, va)
+                v[:, a + 1] = np.where(swap, va, vb)
+    sp = p[:, 0].copy()
+    sv = None if v is None else v[:, 0].copy()
+    for a in range(1, j):
+        sp = sp + p[:, a]
+        if v is not None:
+            sv = sv + v[:, a]
+    return sp, sv
+
+
+# outward-oriented faces of the linear sub-cells (VTK node order)
+_FACES = {
+    "hex": ([], [[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]]),
+    "wedge": ([[0, 2, 1], [3, 4, 5]], [[0, 1, 4, 3], [1, 2, 5, 4], [2, 0, 3, 5]]),
+    "pyr": ([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]], [[0, 3, 2, 1]]),
+}
+_SUB_NODES = {"tet": 4, "pyr": 5, "wedge": 6, "hex": 8}
+
+
+def _fan_tets(p: np.ndarray, v: np.ndarray, cp: np.ndarray, cv: np.ndarray, kind: str):
+    """Split linear sub-cells p (n, nv, 3) into tetrahedra fanned from an interior point cp (n, 3):
+    one tetrahedron per boundary triangle; each quadrilateral face is cut along the diagonal
+    through its lexicographically smallest vertex, so two cells sharing the face cut it alike."""
+    tris, quads = _FACES[kind]
+    faces_p, faces_v = [], []
+    for f in tris:
+        faces_p.append(p[:, f])
+        faces_v.append(v[:, f])
+    for f in quads:
+        q = p[:, f]  # (n, 4, 3)
+        best = q[:, 0]
+        arg = np.zeros(len(q), dtype=np.int64)
+        for j in (1, 2, 3):
+            better = _lex_less(q[:, j], best)
+            best = np.where(better[:, None], q[:, j], best)
+            arg = np.where(better, j, arg)
+        ac = (arg % 2 == 0)[:, None]  # diagonal 0–2 when the smallest vertex is 0 or 2
+        t1 = np.where(ac, np.array([0, 1, 2]), np.array([0, 1, 3]))
+        t2 = np.where(ac, np.array([0, 2, 3]), np.array([1, 2, 3]))
+        idx = np.asarray(f)
+        for t in (t1, t2):
+            sel = idx[t]  # (n, 3)
+            faces_p.append(np.take_along_axis(p, sel[:, :, None], axis=1))
+            faces_v.append(np.take_along_axis(v, sel, axis=1))
+    fp = np.stack(faces_p, axis=1)  # (n, F, 3, 3) outward triangles
+    fv = np.stack(faces_v, axis=1)
+    F = fp.shape[1]
+    tp = np.concatenate([fp[:, :, [0, 2, 1]], np.broadcast_to(cp[:, None, None, :], (len(p), F, 1, 3))], axis=2)
+    tv = np.concatenate([fv[:, :, [0, 2, 1]], np.broadcast_to(cv[:, None, None], (len(p), F, 1))], axis=2)
+    return tp, tv
+
+
+# ---------------------------------------------------------------------------------------------
+# the generic isoparametric cell
+# ---------------------------------------------------------------------------------------------
+class IsoCell:
+    """An isoparametric cell type. Subclasses set the class attributes below; everything else
+    (shape functions, Jacobians, bounds, volumes, sampling, tetrahedralisation) is generic."""
+
+    vtk_type: int = -1
+    name: str = ""
+    n_nodes: int = 0
+    linear: bool = True  # the field's range over the cell is spanned by the nodal values
+    affine: bool = False  # constant Jacobian (only the linear tetrahedron)
+    domain: str = "cube"  # "cube" | "tet" | "wedge"
+    collapsed: bool = False  # pyramids: the cube's face t = 1 collapses onto the apex
+    node_pcoords: np.ndarray = np.zeros((0, 3))
+    exponents: np.ndarray = np.zeros((0, 3), dtype=np.int64)  # monomial basis of the cell's space
+    field_degree = None  # Bernstein degree of the field (the space of the shape functions)
+    det_degree = None  # Bernstein degree of det J / (1 − t)² (pyramids) or det J
+    column_degrees = None  # Bernstein degrees of the (reduced) Jacobian columns
+    quad_order = 2  # Gauss points per direction: exact for the signed det J
+    # tetrahedralisation: lattice of parametric points (the nodes first), extra points as
+    # serendipity face centres (corner node ids, mid-edge node ids), linear sub-cells
+    sub_lattice: np.ndarray | None = None
+    sub_face_centres: list = []
+    sub_cells: dict = {}
+
+    def __init_subclass__(cls, **kw):
+        super().__init_subclass__(**kw)
+        cls._cache = {}
+
+    # -- shape functions --------------------------------------------------------------------
+    @classmethod
+    def _explicit_shape(cls, xi: np.ndarray) -> np.ndarray:
+        """Shape functions written out, for the types that are not a Lagrange space (pyramids)."""
+        raise NotImplementedError
+
+    @classmethod
+    def coefficient_matrix(cls) -> np.ndarray:
+        """A (m, k): N(ξ) = monomials(ξ) @ A."""
+        if "A" not in cls._cache:
+            E = np.asarray(cls.exponents)
+            if len(E) == cls.n_nodes:
+                A = np.linalg.inv(cls.monomials(cls.node_pcoords))
+            else:  # fit the written-out functions on points unisolvent for the monomial space
+                deg = E.max(axis=0)
+                axes = [np.linspace(0.0, 1.0, d + 1) for d in deg]
+                P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+                A = np.linalg.solve(cls.monomials(P), cls._explicit_shape(P))
+            A[np.abs(A) < 1e-12] = 0.0
+            cls._cache["A"] = A
+        return cls._cache["A"]
+
+    @classmethod
+    def monomials(cls, xi: np.ndarray) -> np.ndarray:
+        xi = np.asarray(xi, dtype=np.float64).reshape(-1, 3)
+        E = np.asarray(cls.exponents)
+        P = cls._powers(xi, int(E.max()))
+        return P[:, 0, E[:, 0]] * P[:, 1, E[:, 1]] * P[:, 2, E[:, 2]]
+
+    @staticmethod
+    def _powers(xi: np.ndarray, dmax: int) -> np.ndarray:
+        P = np.empty((len(xi), 3, dmax + 1))
+        P[:, :, 0] = 1.0
+        for d in range(1, dmax + 1):
+            P[:, :, d] = P[:, :, d - 1] * xi
+        return P
+
+    @classmethod
+    def _recipe(cls):
+        """Per entry (row, monomial) of :meth:`monomials_and_derivatives`: a constant and the
+        (axis, power) factors; row 0 the monomial, rows 1-3 its derivatives."""
+        if "recipe" not in cls._cache:
+            rec = []
+            for j, e in enumerate(np.asarray(cls.exponents)):
+                for row in range(4):
+                    ee = list(e)
+                    c = 1.0
+                    if row:
+                        a = row - 1
+                        c = float(ee[a])
+                        ee[a] = max(ee[a] - 1, 0)
+                    if c != 0.0:
+                        rec.append((row, j, c, [(a, int(p)) for a, p in enumerate(ee) if p > 0]))
+            cls._cache["recipe"] = rec
+        return cls._cache["recipe"]
+
+    @classmethod
+    def monomials_and_derivatives(cls, xi: np.ndarray) -> np.ndarray:
+        """(n, 4, m): the monomials and their ∂/∂r, ∂/∂s, ∂/∂t at xi (n, 3).
+
+        Written one (n,)-vector at a time (numpy is slow on short inner loops, fast on long
+        ones); for up to 12 monomials into a (4, m, n) array returned as a transposed view
+        (contiguous writes, and matmul takes the view at full speed), else into (n, 4, m)."""
+        xi = np.asarray(xi, dtype=np.float64)
+        n = len(xi)
+        m = len(cls.exponents)
+        dmax = int(np.asarray(cls.exponents).max())
+        pw = {}
+        for a in range(3):
+            v = np.ascontiguousarray(xi[:, a])
+            pw[a, 1] = v
+            for p in range(2, dmax + 1):
+                pw[a, p] = pw[a, p - 1] * v
+        small = m <= 12
+        buf = np.zeros((4, m, n)) if small else np.zeros((n, 4, m))
+        for row, j, c, fac in cls._recipe():
+            dst = buf[row, j] if small else buf[:, row, j]
+            if not fac:
+                dst[...] = c
+            elif len(fac) == 1:
+                if c != 1.0:
+                    np.multiply(pw[fac[0]], c, out=dst)
+                else:
+                    np.copyto(dst, pw[fac[0]])
+            else:
+                np.multiply(pw[fac[0]], pw[fac[1]], out=dst)
+                for f in fac[2:]:
+                    dst *= pw[f]
+                if c != 1.0:
+                    dst *= c
+        return buf.transpose(2, 0, 1) if small else buf
+
+    @classmethod
+    def shape(cls, xi: np.ndarray) -> np.ndarray:
+        """(n, k) shape functions N_i(ξ) at parametric points xi (n, 3), VTK node order."""
+        return cls.monomials(xi) @ cls.coefficient_matrix()
+
+    @classmethod
+    def dshape(cls, xi: np.ndarray) -> np.ndarray:
+        """(n, k, 3) derivatives ∂N_i/∂ξ_j."""
+        xi = np.asarray(xi, dtype=np.float64).reshape(-1, 3)
+        md = cls.monomials_and_derivatives(xi)[:, 1:]  # (n, 3, m)
+        return np.matmul(md, cls.coefficient_matrix()).transpose(0, 2, 1)
+
+    # -- per-cell polynomial coefficients ------------------------------------------------------
+    @classmethod
+    def coefficients(cls, nodal: np.ndarray) -> np.ndarray:
+        """Monomial coefficients (n, m, ...) of nodal data (n, k, ...): x(ξ) = monomials(ξ) @ C."""
+        A = cls.coefficient_matrix()
+        n, k = nodal.shape[:2]
+        flat = np.ascontiguousarray(np.swapaxes(nodal.reshape(n, k, -1), 0, 1)).reshape(k, -1)
+        out = (A @ flat).reshape(A.shape[0], n, -1).transpose(1, 0, 2)  # one matrix product
+        return np.ascontiguousarray(out).reshape((n, A.shape[0]) + nodal.shape[2:])
+
+    @classmethod
+    def jacobian(cls, xyz: np.ndarray, xi: np.ndarray) -> np.ndarray:
+        """(n, 3, 3) J[a, b] = ∂x_a/∂ξ_b of cell i at xi[i] (xi (n, 3) or (3,))."""
+        xi = np.broadcast_to(np.asarray(xi, dtype=np.float64), (len(xyz), 3))
+        return np.matmul(np.swapaxes(xyz, 1, 2), cls.dshape(xi))
+
+    @classmethod
+    def evaluate(cls, xyz: np.ndarray, values: np.ndarray | None, xi: np.ndarray):
+        """Position (n, 3) and field value (n,) of cell i at xi[i]."""
+        xi = np.broadcast_to(np.asarray(xi, dtype=np.float64), (len(xyz), 3))
+        N = cls.shape(xi)
+        x = np.matmul(N[:, None, :], xyz)[:, 0]
+        if values is None:
+            return x, None
+        values = np.asarray(values, dtype=np.float64)
+        if values.ndim == 1 or values.shape[1] == 1:
+            return x, values.reshape(-1).copy()
+        return x, np.einsum("nk,nk->n", N, values)
+
+    @classmethod
+    def gradient_at(cls, xyz: np.ndarray, values: np.ndarray, xi: np.ndarray) -> np.ndarray:
+        """(n, 3) physical gradient ∇ₓs = J⁻ᵀ ∇_ξ s at xi[i] (zero where J is singular)."""
+        xi = np.broadcast_to(np.asarray(xi, dtype=np.float64), (len(xyz), 3))
+        dN = cls.dshape(xi)
+        J = np.matmul(np.swapaxes(xyz, 1, 2), dN)
+        gxi = np.matmul(values[:, None, :], dN)[:, 0]
+        adj, det = adjugate3(J)
+        scale = np.maximum(np.abs(J).max(axis=(1, 2)), 1e-300) ** 3
+        ok = np.abs(det) > 1e-14 * scale
+        # J⁻ᵀ = adj(J)ᵀ / det
+        g = np.einsum("nba,nb->na", adj, gxi)
+        return np.where(ok[:, None], g / np.where(ok, det, 1.0)[:, None], 0.0)
+
+    # -- reference-cell sampling ------------------------------------------------------------------
+    @classmethod
+    def random_reference(cls, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """n parametric points from the candidate density q and q at them: (xi (n, 3), q (n,))."""
+        if cls.domain == "cube":
+            xi = rng.random((n, 3))
+            if cls.collapsed:  # t with density 3(1 − t)²: 1 − U^(1/3)
+                xi[:, 2] = 1.0 - np.cbrt(xi[:, 2])
+                return xi, 3.0 * (1.0 - xi[:, 2]) ** 2
+            return xi, np.ones(n)
+        if cls.domain == "tet":
+            e = rng.standard_exponential((n, 4))
+            e /= e.sum(axis=1, keepdims=True)
+            return e[:, 1:].copy(), np.full(n, 6.0)
+        e = rng.standard_exponential((n, 3))
+        e /= e.sum(axis=1, keepdims=True)
+        return np.column_stack([e[:, 1], e[:, 2], rng.random(n)]), np.full(n, 2.0)
+
+    @classmethod
+    def candidate_density(cls, xi: np.ndarray) -> np.ndarray:
+        xi = np.asarray(xi, dtype=np.float64).reshape(-1, 3)
+        if cls.domain == "cube":
+            return 3.0 * (1.0 - xi[:, 2]) ** 2 if cls.collapsed else np.ones(len(xi))
+        return np.full(len(xi), 6.0 if cls.domain == "tet" else 2.0)
+
+    # -- bounds ---------------------------------------------------------------------------------
+    @classmethod
+    def field_bernstein_matrix(cls) -> np.ndarray:
+        """C (b, k): the field's Bernstein coefficients are C @ nodal values."""
+        if "Cf" not in cls._cache:
+            P, M = bernstein_operator(cls.domain, cls.field_degree)
+            cls._cache["Cf"] = M @ cls.shape(P)
+        return cls._cache["Cf"]
+
+    @classmethod
+    def field_bounds(cls, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) with lo ≤ s(x) ≤ hi over each whole cell: nodal min/max for linear cells (the
+        nodal values are then the Bernstein coefficients), Bernstein coefficients otherwise."""
+        values = np.asarray(values, dtype=np.float64)
+        if cls.linear or values.shape[1] == 1:
+            return values.min(axis=1), values.max(axis=1)
+        lo = np.empty(len(values))
+        hi = np.empty(len(values))
+        C = cls.field_bernstein_matrix()
+        for i in range(0, len(values), PREP_CHUNK):
+            b = values[i:i + PREP_CHUNK] @ C.T
+            lo[i:i + PREP_CHUNK] = b.min(axis=1)
+            hi[i:i + PREP_CHUNK] = b.max(axis=1)
+        return lo, hi
+
+    @classmethod
+    def jacobian_entries(cls, coef: np.ndarray, P: np.ndarray, reduced: bool = True) -> np.ndarray:
+        """(3, 3, n, p) contiguous: [a, j] = ∂x_a/∂ξ_j of each cell (coefficients (n, m, ≥3)) at
+        each point of P (p, 3), by one matrix product. With ``reduced``, the collapsed pyramids'
+        r and s columns are divided by (1 − t), so that their determinant is det J / (1 − t)²."""
+        n, m = coef.shape[:2]
+        P = np.asarray(P, dtype=np.float64).reshape(-1, 3)
+        md = cls.monomials_and_derivatives(P)[:, 1:]  # (p, 3, m)
+        A = np.ascontiguousarray(coef[:, :, :3].transpose(2, 0, 1)).reshape(3 * n, m)  # (a, n) × m
+        B = np.ascontiguousarray(md.transpose(2, 1, 0)).reshape(m, 3 * len(P))  # m × (j, p)
+        J = np.empty((3, 3, n, len(P)))
+        J[...] = (A @ B).reshape(3, n, 3, len(P)).transpose(0, 2, 1, 3)  # (a, j, n, p)
+        if reduced and cls.collapsed:
+            J[:, :2] /= (1.0 - P[:, 2])
+        return J
+
+    @staticmethod
+    def det_entries(J: np.ndarray) -> np.ndarray:
+        """Determinants over the leading (3, 3) axes of :meth:`jacobian_entries`."""
+        return (J[0, 0] * (J[1, 1] * J[2, 2] - J[1, 2] * J[2, 1])
+                - J[0, 1] * (J[1, 0] * J[2, 2] - J[1, 2] * J[2, 0])
+                + J[0, 2] * (J[1, 0] * J[2, 1] - J[1, 1] * J[2, 0]))
+
+    @classmethod
+    def _q_constant(cls) -> float:
+        """q(ξ) divided by the factor the reduced columns remove: 1, 6, 2, or 3 for pyramids."""
+        return {"cube": 3.0 if cls.collapsed else 1.0, "tet": 6.0, "wedge": 2.0}[cls.domain]
+
+    @classmethod
+    def det_bernstein(cls, coef: np.ndarray) -> np.ndarray:
+        """(n, b) Bernstein coefficients of det J (÷ (1 − t)² for pyramids) over the cell."""
+        P, M = bernstein_operator(cls.domain, cls.det_degree)
+        return cls.det_entries(cls.jacobian_entries(coef, P)) @ M.T
+
+    @classmethod
+    def jacobian_bound(cls, xyz: np.ndarray, coef: np.ndarray | None = None) -> np.ndarray:
+        """(n,) H ≥ max over the reference cell of h(ξ) = |det J(ξ)| / q(ξ), proven (module notes).
+
+        Always Hadamard's bound (cheap, nearly tight for nearly orthogonal columns). Where det J has
+        few Bernstein terms (≤ DET_BERNSTEIN_MAX_POINTS) also det J's own Bernstein bound, and
+        for the quadratic hexahedra, wedge and pyramid (90–216 terms) only in the cells where
+        Hadamard's bound is loose, i.e. over LOOSE_HADAMARD times the largest h at the Gauss
+        points (a look that only chooses which proven bound to compute). The smaller one is used.
+        """
+        n = len(xyz)
+        out = np.empty(n)
+        qc = cls._q_constant()
+        det_P = None if cls.det_degree is None else bernstein_operator(cls.domain, cls.det_degree)[0]
+        sets = [bernstein_operator(cls.domain, deg) for deg in cls.column_degrees]
+        small_det = det_P is not None and len(det_P) <= DET_BERNSTEIN_MAX_POINTS
+        pts = [P for P, _ in sets]
+        if small_det:
+            pts.append(det_P)
+        elif det_P is not None:
+            pts.append(quadrature(cls.domain, cls.quad_order)[0])
+        cut = np.cumsum([0] + [len(P) for P in pts])
+        P_all = np.concatenate(pts)
+        for i in range(0, n, PREP_CHUNK):
+            c = cls.coefficients(xyz[i:i + PREP_CHUNK]) if coef is None else coef[i:i + PREP_CHUNK, :, :3]
+            J = cls.jacobian_entries(c, P_all)  # all point sets in one product
+            bound = np.ones(len(c))
+            for j, (_, M) in enumerate(sets):
+                bc = J[:, j, :, cut[j]:cut[j + 1]] @ M.T  # (3, n, b) vector coefficients of column j
+                bound *= np.sqrt((bc * bc).sum(axis=0)).max(axis=1)
+            if det_P is not None:
+                d = cls.det_entries(J[:, :, :, cut[3]:cut[4]])
+                if small_det:
+                    bound = np.minimum(bound, np.abs(d @ bernstein_operator(cls.domain, cls.det_degree)[1].T).max(axis=1))
+                else:
+                    sel = np.nonzero(bound > LOOSE_HADAMARD * np.abs(d).max(axis=1))[0]
+                    if len(sel):
+                        bound[sel] = np.minimum(bound[sel], np.abs(cls.det_bernstein(c[sel])).max(axis=1))
+            out[i:i + PREP_CHUNK] = bound / qc
+        return out * BOUND_SAFETY
+
+    # -- volumes --------------------------------------------------------------------------------
+    @classmethod
+    def det_at_quadrature(cls, xyz: np.ndarray, order: int | None = None, coef=None):
+        """det J at the quadrature points (n, q) and the weights (q,)."""
+        Q, w = quadrature(cls.domain, order or cls.quad_order)
+        out = np.empty((len(xyz), len(Q)))
+        for i in range(0, len(xyz), PREP_CHUNK):
+            c = cls.coefficients(xyz[i:i + PREP_CHUNK]) if coef is None else coef[i:i + PREP_CHUNK, :, :3]
+            out[i:i + PREP_CHUNK] = cls.det_entries(cls.jacobian_entries(c, Q, reduced=False))
+        return out, w
+
+    @classmethod
+    def signed_volume(cls, xyz: np.ndarray) -> np.ndarray:
+        """∫ det J dξ (exact: the Gauss rule integrates det J's polynomial exactly)."""
+        d, w = cls.det_at_quadrature(xyz)
+        return d @ w
+
+    @classmethod
+    def volume(cls, xyz: np.ndarray) -> np.ndarray:
+        """∫ |det J| dξ by the same Gauss rule (exact unless det J changes sign in the cell)."""
+        d, w = cls.det_at_quadrature(xyz)
+        return np.abs(d) @ w
+
+    # -- sampling ---------------------------------------------------------------------------------
+    @classmethod
+    def random_weights(cls, xyz: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Interpolation weights (n, k) of one candidate point per given cell, and the mask of
+        accepted ones: accepted points are uniform in physical space (|det J| rejection against
+        :meth:`jacobian_bound`, computed here per call; the sampler keeps its bounds)."""
+        xi, q = cls.random_reference(len(xyz), rng)
+        H = cls.jacobian_bound(xyz)
+        J = cls.jacobian(xyz, xi)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h = np.abs(det3(J)) / q
+        return cls.shape(xi), rng.random(len(xyz)) * H < h
+
+    # -- tetrahedralisation ---------------------------------------------------------------------
+    @classmethod
+    def _geometric(cls, xi: np.ndarray) -> np.ndarray:
+        """Pyramids: cube coordinates → the reference pyramid's ((1 − t) r, (1 − t) s, t)."""
+        if not cls.collapsed:
+            return xi
+        return np.stack([(1 - xi[..., 2]) * xi[..., 0], (1 - xi[..., 2]) * xi[..., 1], xi[..., 2]], axis=-1)
+
+    @classmethod
+    def _parametric(cls, g: np.ndarray) -> np.ndarray:
+        if not cls.collapsed:
+            return g
+        c = 1.0 - g[..., 2]
+        return np.stack([g[..., 0] / c, g[..., 1] / c, g[..., 2]], axis=-1)
+
+    @classmethod
+    def tets_per_cell(cls) -> int:
+        per = {"tet": 1, "hex": 12, "wedge": 8, "pyr": 6}
+        return sum(per[kind] * len(ids) for kind, ids in cls.sub_cells.items())
+
+    @classmethod
+    def tetrahedralize(cls, xyz: np.ndarray, values: np.ndarray | None = None):
+        """Split each cell into linear tetrahedra: (tets (n·T, 4, 3), values (n·T, 4)), T =
+        :meth:`tets_per_cell`; cell i's tetrahedra are rows i·T … (i+1)·T − 1.
+
+        Quadratic cells are first cut into linear sub-cells through their nodes (8 sub-tetrahedra
+        of a 10-node tetrahedron, 8 sub-hexahedra of a 20/27-node hexahedron, 8 sub-wedges of a
+        15-node wedge, 6 pyramids + 4 tetrahedra of a 13-node pyramid; missing face centres of
+        serendipity faces come from the face's own 8 nodes, summed in a canonical order so that
+        neighbours compute the same bits). Each hexahedron, wedge or pyramid is fanned into
+        tetrahedra from the image of its parametric centroid, its quadrilateral faces cut along the
+        diagonal through the lexicographically smallest vertex (the same cut in both neighbours).
+        The tetrahedralised mesh is therefore conforming where the input is.
+
+        Accuracy cost: inside each tetrahedron the field becomes the linear interpolant of the
+        cell's field at the tetrahedron's vertices, and curved faces become flat triangles.
+        Linear tetrahedra are exact. For the trilinear hexahedron (and wedge, pyramid) the field's
+        bilinear/trilinear terms are lost between vertex and centre, an O(h²·|∂²s/∂ξ∂η|) error,
+        and non-planar faces are replaced by two triangles. For quadratic cells the interpolation
+        error is that of linear interpolation on half-size sub-cells, O((h/2)²·max|∇²s|) (a
+        quarter of the error of splitting the corner nodes only), and the volume of a curved cell
+        is off by O((h/2)²·curvature) per face.
+        """
+        xyz = np.asarray(xyz, dtype=np.float64)
+        n = len(xyz)
+        cell_vals = None
+        if values is None:
+            vals = np.zeros((n, cls.n_nodes))
+        else:
+            values = np.asarray(values, dtype=np.float64)
+            if values.ndim == 1 or values.shape[1] == 1:
+                cell_vals = values.reshape(-1)
+                vals = np.zeros((n, cls.n_nodes))
+            else:
+                vals = values
+        lat = cls.sub_lattice if cls.sub_lattice is not None else cls.node_pcoords
+        pts = [xyz[:, i] for i in range(cls.n_nodes)]
+        pv = [vals[:, i] for i in range(cls.n_nodes)]
+        for corners, mids in cls.sub_face_centres:  # serendipity face centre: (2Σmid − Σcorner)/4
+            sc, vc = _canonical_sum(xyz[:, corners], vals[:, corners])
+            sm, vm = _canonical_sum(xyz[:, mids], vals[:, mids])
+            pts.append((2.0 * sm - sc) / 4.0)
+            pv.append((2.0 * vm - vc) / 4.0)
+        P = np.stack(pts, axis=1)  # (n, L, 3)
+        V = np.stack(pv, axis=1)
+        out_p, out_v = [], []
+        for kind, ids in cls.sub_cells.items():
+            ids = np.asarray(ids)
+            sp = P[:, ids]  # (n, S, nv, 3)
+            sv = V[:, ids]
+            S, nv = ids.shape
+            if kind == "tet":
+                out_p.append(sp)
+                out_v.append(sv)
+                continue
+            g = cls._geometric(lat[ids]).mean(axis=1)  # (S, 3) geometric centroid
+            cxi = cls._parametric(g)
+            cp, cv = cls.evaluate(np.repeat(xyz, S, axis=0), np.repeat(vals, S, axis=0), np.tile(cxi, (n, 1)))
+            tp, tv = _fan_tets(sp.reshape(n * S, nv, 3), sv.reshape(n * S, nv), cp, cv, kind)
+            out_p.append(tp.reshape(n, -1, 4, 3))
+            out_v.append(tv.reshape(n, -1, 4))
+        tets = np.concatenate(out_p, axis=1).reshape(-1, 4, 3)
+        tv = np.concatenate(out_v, axis=1).reshape(-1, 4)
+        if cell_vals is not None:
+            tv = np.repeat(cell_vals, tv.shape[0] // max(n, 1))[:, None] * np.ones((1, 4))
+        return tets, tv
+
+
+# ---------------------------------------------------------------------------------------------
+# the cell types
+# ---------------------------------------------------------------------------------------------
+def _tensor_exponents(d: int) -> np.ndarray:
+    return np.array(list(itertools.product(range(d + 1), repeat=3)), dtype=np.int64)
+
+
+def _total_exponents(d: int) -> np.ndarray:
+    return np.array([e for e in itertools.product(range(d + 1), repeat=3) if sum(e) <= d], dtype=np.int64)
+
+
+_HEX_CORNERS = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+_HEX_EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
+_HEX20_PCOORDS = np.concatenate([_HEX_CORNERS, [(_HEX_CORNERS[a] + _HEX_CORNERS[b]) / 2 for a, b in _HEX_EDGES]])
+# VTK's triquadratic face centres: x=0, x=1, y=0, y=1, z=0, z=1, then the body centre
+_HEX27_PCOORDS = np.concatenate([_HEX20_PCOORDS, [[0, .5, .5], [1, .5, .5], [.5, 0, .5], [.5, 1, .5],
+                                                  [.5, .5, 0], [.5, .5, 1], [.5, .5, .5]]])
+
+
+def _q2_lattice_index(pc: np.ndarray) -> np.ndarray:
+    """Index (i·9 + j·3 + k) of parametric points on the 3×3×3 lattice {0, ½, 1}³."""
+    ijk = np.rint(np.asarray(pc) * 2).astype(int)
+    return ijk[:, 0] * 9 + ijk[:, 1] * 3 + ijk[:, 2]
+
+
+def _q2_sub_hexes() -> np.ndarray:
+    """The 8 sub-hexahedra of the 3×3×3 lattice, in lattice indices, VTK hexahedron order."""
+    subs = []
+    for a, b, c in itertools.product((0, 1), repeat=3):
+        corner = _HEX_CORNERS.astype(int) + [a, b, c]
+        subs.append(corner[:, 0] * 9 + corner[:, 1] * 3 + corner[:, 2])
+    return np.array(subs)
+
+
+class Tetra(IsoCell):
     """Linear 4-node tetrahedron: barycentric interpolation, constant gradient."""
 
     vtk_type = VTK_TETRA
     name = "TETRA"
     n_nodes = 4
     linear = True  # the field's range over the cell is spanned by the nodal values
+    affine = True
+    domain = "tet"
+    node_pcoords = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    exponents = _total_exponents(1)
+    field_degree = 1
+    det_degree = 0
+    column_degrees = (0, 0, 0)
+    quad_order = 1
+    sub_cells = {"tet": [[0, 1, 2, 3]]}
 
     @staticmethod
     def edge_matrix(xyz: np.ndarray) -> np.ndarray:
@@ -69,6 +773,10 @@ class Tetra:
         """Unsigned volume: an inverted (negatively oriented) cell holds the same particles."""
         return np.abs(cls.signed_volume(xyz))
 
+    @classmethod
+    def jacobian_bound(cls, xyz: np.ndarray, coef=None) -> np.ndarray:
+        return cls.volume(xyz)  # |det J| / 6 is constant
+
     @staticmethod
     def random_barycentric(n: int, rng: np.random.Generator) -> np.ndarray:
         """(n, 4) barycentric weights uniform over a tetrahedron.
@@ -83,8 +791,7 @@ class Tetra:
     @classmethod
     def random_weights(cls, xyz: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Interpolation weights (n, k) of one point uniform in physical space per given cell,
-        and a mask of accepted points (cells that need |det J| rejection reject some; a
-        tetrahedron is affine, so all are accepted)."""
+        and a mask of accepted points (a tetrahedron is affine, so all are accepted)."""
         return cls.random_barycentric(len(xyz), rng), np.ones(len(xyz), dtype=bool)
 
     @classmethod
@@ -107,5 +814,346 @@ class Tetra:
         ds = values[:, 1:] - values[:, :1]
         return np.einsum("nij,nj->ni", Jinv_T, ds)
 
+    @classmethod
+    def tetrahedralize(cls, xyz: np.ndarray, values: np.ndarray | None = None):
+        xyz = np.asarray(xyz, dtype=np.float64)
+        if values is None:
+            return xyz.copy(), np.zeros((len(xyz), 4))
+        values = np.asarray(values, dtype=np.float64)
+        if values.ndim == 1 or values.shape[1] == 1:
+            return xyz.copy(), np.repeat(values.reshape(-1, 1), 4, axis=1)
+        return xyz.copy(), values.copy()
 
-CELL_TYPES: dict[int, type] = {Tetra.vtk_type: Tetra}
+
+class Hexahedron(IsoCell):
+    """8-node hexahedron, trilinear (general, not necessarily a parallelepiped)."""
+
+    vtk_type = VTK_HEXAHEDRON
+    name = "HEXAHEDRON"
+    n_nodes = 8
+    node_pcoords = _HEX_CORNERS
+    exponents = _tensor_exponents(1)
+    field_degree = (1, 1, 1)
+    det_degree = (2, 2, 2)
+    column_degrees = ((0, 1, 1), (1, 0, 1), (1, 1, 0))
+    quad_order = 2
+    sub_cells = {"hex": [list(range(8))]}
+
+
+class Voxel(Hexahedron):
+    """8-node voxel: a trilinear hexahedron with VTK's voxel node order (x fastest, then y, z)."""
+
+    vtk_type = VTK_VOXEL
+    name = "VOXEL"
+    node_pcoords = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 1]], float)
+    sub_cells = {"hex": [[0, 1, 3, 2, 4, 5, 7, 6]]}
+
+
+class Wedge(IsoCell):
+    """6-node wedge (triangular prism): linear on the triangle times linear in t."""
+
+    vtk_type = VTK_WEDGE
+    name = "WEDGE"
+    n_nodes = 6
+    domain = "wedge"
+    node_pcoords = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1]], float)
+    exponents = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1]])
+    field_degree = (1, 1)
+    det_degree = (1, 2)
+    column_degrees = ((0, 1), (0, 1), (1, 0))
+    quad_order = 2
+    sub_cells = {"wedge": [list(range(6))]}
+
+
+class Pyramid(IsoCell):
+    """5-node pyramid, VTK's form: the unit cube with its top face collapsed onto the apex,
+    N = (1−r)(1−s)(1−t), r(1−s)(1−t), rs(1−t), (1−r)s(1−t), t. det J = (1 − t)² g(r, s)."""
+
+    vtk_type = VTK_PYRAMID
+    name = "PYRAMID"
+    n_nodes = 5
+    collapsed = True
+    node_pcoords = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1]], float)
+    exponents = _tensor_exponents(1)
+    field_degree = (1, 1, 1)
+    det_degree = (2, 2, 0)
+    column_degrees = ((0, 1, 0), (1, 0, 0), (1, 1, 0))
+    quad_order = 2
+    sub_cells = {"pyr": [list(range(5))]}
+
+    @classmethod
+    def _explicit_shape(cls, xi):
+        r, s, t = xi[:, 0], xi[:, 1], xi[:, 2]
+        return np.column_stack([(1 - r) * (1 - s) * (1 - t), r * (1 - s) * (1 - t), r * s * (1 - t),
+                                (1 - r) * s * (1 - t), t])
+
+
+class QuadraticTetra(IsoCell):
+    """10-node tetrahedron (P2): vertices, then mid-edge nodes 01, 12, 20, 03, 13, 23."""
+
+    vtk_type = VTK_QUADRATIC_TETRA
+    name = "QUADRATIC_TETRA"
+    n_nodes = 10
+    linear = False
+    domain = "tet"
+    node_pcoords = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [.5, 0, 0], [.5, .5, 0],
+                             [0, .5, 0], [0, 0, .5], [.5, 0, .5], [0, .5, .5]])
+    exponents = _total_exponents(2)
+    field_degree = 2
+    det_degree = 3
+    column_degrees = (1, 1, 1)
+    quad_order = 3
+    # 4 corner tetrahedra; the inner octahedron is cut along one of its three diagonals
+    sub_cells = {"tet": [[0, 4, 6, 7], [4, 1, 5, 8], [6, 5, 2, 9], [7, 8, 9, 3]]}
+    _OCTA = {  # diagonal → equator in cyclic order
+        (4, 9): (5, 6, 7, 8), (5, 7): (4, 6, 9, 8), (6, 8): (4, 5, 9, 7),
+    }
+
+    @classmethod
+    def tets_per_cell(cls) -> int:
+        return 8
+
+    @classmethod
+    def tetrahedralize(cls, xyz: np.ndarray, values: np.ndarray | None = None):
+        """8 linear sub-tetrahedra through the mid-edge nodes: 4 corner tetrahedra and the inner
+        octahedron cut along its shortest diagonal (see :meth:`IsoCell.tetrahedralize`)."""
+        xyz = np.asarray(xyz, dtype=np.float64)
+        n = len(xyz)
+        diag = list(cls._OCTA)
+        lengths = np.stack([np.linalg.norm(xyz[:, a] - xyz[:, b], axis=1) for a, b in diag], axis=1)
+        pick = np.argmin(lengths, axis=1)
+        if "octa" not in cls._cache:  # the 3 splits of the octahedron, positively oriented
+            table = np.array([[[a, b, eq[i], eq[(i + 1) % 4]] for i in range(4)] for (a, b), eq in cls._OCTA.items()])
+            neg = Tetra.signed_volume(cls.node_pcoords[table.reshape(-1, 4)]).reshape(3, 4) < 0
+            table[neg] = table[neg][:, [0, 1, 3, 2]]
+            cls._cache["octa"] = table
+        table = cls._cache["octa"]
+        ids = np.concatenate([np.broadcast_to(np.array(cls.sub_cells["tet"]), (n, 4, 4)), table[pick]], axis=1)
+        tets = xyz[np.arange(n)[:, None, None], ids]  # (n, 8, 4, 3)
+        if values is None:
+            tv = np.zeros((n, 8, 4))
+        else:
+            values = np.asarray(values, dtype=np.float64)
+            if values.ndim == 1 or values.shape[1] == 1:
+                tv = np.broadcast_to(values.reshape(-1, 1, 1), (n, 8, 4)).copy()
+            else:
+                tv = values[np.arange(n)[:, None, None], ids]
+        return tets.reshape(-1, 4, 3), tv.reshape(-1, 4)
+
+
+def _serendipity_exponents() -> np.ndarray:
+    """The 20 monomials of the 3D quadratic serendipity space: per-direction degree ≤ 2 and
+    superlinear degree (the degree counting only variables of power ≥ 2) ≤ 2:
+    1, r, s, t, rs, rt, st, rst, r², s², t², r²s, r²t, s²r, s²t, t²r, t²s, r²st, rs²t, rst²."""
+    out = []
+    for e in _tensor_exponents(2):
+        sup = sum(a for a in e if a >= 2)
+        if sup <= 2:
+            out.append(e)
+    return np.array(out, dtype=np.int64)
+
+
+class QuadraticHexahedron(IsoCell):
+    """20-node hexahedron (serendipity): corners, then mid-edge nodes of the edges 01 12 23 30,
+    45 56 67 74, 04 15 26 37."""
+
+    vtk_type = VTK_QUADRATIC_HEXAHEDRON
+    name = "QUADRATIC_HEXAHEDRON"
+    n_nodes = 20
+    linear = False
+    node_pcoords = _HEX20_PCOORDS
+    exponents = _serendipity_exponents()
+    field_degree = (2, 2, 2)
+    det_degree = (5, 5, 5)  # 216 terms: left to the Hadamard bound (DET_BERNSTEIN_MAX_POINTS)
+    column_degrees = ((1, 2, 2), (2, 1, 2), (2, 2, 1))
+    quad_order = 3
+    # the 27-point lattice: nodes first, then the 6 face centres (x=0, x=1, y=0, y=1, z=0, z=1)
+    # from each face's 8 nodes, then the body centre
+    sub_lattice = _HEX27_PCOORDS
+    sub_face_centres = [
+        ([0, 3, 7, 4], [11, 19, 15, 16]), ([1, 2, 6, 5], [9, 18, 13, 17]),
+        ([0, 1, 5, 4], [8, 17, 12, 16]), ([3, 2, 6, 7], [10, 18, 14, 19]),
+        ([0, 1, 2, 3], [8, 9, 10, 11]), ([4, 5, 6, 7], [12, 13, 14, 15]),
+    ]
+
+    @classmethod
+    def tets_per_cell(cls) -> int:
+        return 96
+
+    @classmethod
+    def tetrahedralize(cls, xyz: np.ndarray, values: np.ndarray | None = None):
+        """8 sub-hexahedra of the 27-point lattice (face centres from the faces' 8 nodes, the body
+        centre from the interpolant), each fanned into 12 tetrahedra: 96 per cell."""
+        return _tetrahedralize_q2_hex(cls, xyz, values)
+
+
+def _tetrahedralize_q2_hex(cls, xyz, values):
+    xyz = np.asarray(xyz, dtype=np.float64)
+    n = len(xyz)
+    cell_vals = None
+    vals = np.zeros((n, cls.n_nodes))
+    if values is not None:
+        values = np.asarray(values, dtype=np.float64)
+        if values.ndim == 1 or values.shape[1] == 1:
+            cell_vals = values.reshape(-1)
+        else:
+            vals = values
+    L = np.zeros((n, 27, 3))
+    LV = np.zeros((n, 27))
+    lat20 = _q2_lattice_index(cls.node_pcoords[:20])
+    L[:, lat20] = xyz[:, :20]
+    LV[:, lat20] = vals[:, :20]
+    if cls.n_nodes == 27:
+        lat = _q2_lattice_index(cls.node_pcoords[20:])
+        L[:, lat] = xyz[:, 20:]
+        LV[:, lat] = vals[:, 20:]
+    else:
+        fc = _q2_lattice_index(_HEX27_PCOORDS[20:26])
+        for (corners, mids), li in zip(QuadraticHexahedron.sub_face_centres, fc):
+            sc, vc = _canonical_sum(xyz[:, corners], vals[:, corners])
+            sm, vm = _canonical_sum(xyz[:, mids], vals[:, mids])
+            L[:, li] = (2.0 * sm - sc) / 4.0
+            LV[:, li] = (2.0 * vm - vc) / 4.0
+        cp, cv = cls.evaluate(xyz, vals, np.array([0.5, 0.5, 0.5]))
+        L[:, 13], LV[:, 13] = cp, cv
+    subs = _q2_sub_hexes()  # (8, 8)
+    sp = L[:, subs].reshape(n * 8, 8, 3)
+    sv = LV[:, subs].reshape(n * 8, 8)
+    centres = np.array([[a, b, c] for a, b, c in itertools.product((0.25, 0.75), repeat=3)])
+    cp, cv = cls.evaluate(np.repeat(xyz, 8, axis=0), np.repeat(vals, 8, axis=0), np.tile(centres, (n, 1)))
+    tp, tv = _fan_tets(sp, sv, cp, cv, "hex")
+    tets = tp.reshape(-1, 4, 3)
+    tv = tv.reshape(-1, 4)
+    if cell_vals is not None:
+        tv = np.repeat(cell_vals, 96)[:, None] * np.ones((1, 4))
+    return tets, tv
+
+
+class TriQuadraticHexahedron(IsoCell):
+    """27-node hexahedron (Q2): the 20 nodes of the serendipity hexahedron, then the face centres
+    x=0, x=1, y=0, y=1, z=0, z=1 and the body centre."""
+
+    vtk_type = VTK_TRIQUADRATIC_HEXAHEDRON
+    name = "TRIQUADRATIC_HEXAHEDRON"
+    n_nodes = 27
+    linear = False
+    node_pcoords = _HEX27_PCOORDS
+    exponents = _tensor_exponents(2)
+    field_degree = (2, 2, 2)
+    det_degree = (5, 5, 5)
+    column_degrees = ((1, 2, 2), (2, 1, 2), (2, 2, 1))
+    quad_order = 3
+
+    @classmethod
+    def tets_per_cell(cls) -> int:
+        return 96
+
+    @classmethod
+    def tetrahedralize(cls, xyz: np.ndarray, values: np.ndarray | None = None):
+        """8 sub-hexahedra through the 27 nodes, each fanned into 12 tetrahedra: 96 per cell."""
+        return _tetrahedralize_q2_hex(cls, xyz, values)
+
+
+# the 15-node wedge's sub-triangles, and its lattice ids per layer t = 0, ½, 1
+_W_TRI = [(0, 6, 8), (6, 1, 7), (8, 7, 2), (6, 7, 8)]
+_W_LAYERS = ({0: 0, 1: 1, 2: 2, 6: 6, 7: 7, 8: 8}, {0: 12, 1: 13, 2: 14, 6: 15, 7: 16, 8: 17},
+             {0: 3, 1: 4, 2: 5, 6: 9, 7: 10, 8: 11})
+
+
+class QuadraticWedge(IsoCell):
+    """15-node wedge: vertices, mid-edge nodes of the triangles 01 12 20 and 34 45 53, then of the
+    edges 03 14 25. Space: P2(r, s) ⊗ {1, t} ⊕ {t², rt², st²}."""
+
+    vtk_type = VTK_QUADRATIC_WEDGE
+    name = "QUADRATIC_WEDGE"
+    n_nodes = 15
+    linear = False
+    domain = "wedge"
+    node_pcoords = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1],
+                             [.5, 0, 0], [.5, .5, 0], [0, .5, 0], [.5, 0, 1], [.5, .5, 1], [0, .5, 1],
+                             [0, 0, .5], [1, 0, .5], [0, 1, .5]])
+    exponents = np.array([[a, b, c] for c in (0, 1) for a in range(3) for b in range(3) if a + b <= 2]
+                         + [[0, 0, 2], [1, 0, 2], [0, 1, 2]])
+    field_degree = (2, 2)
+    det_degree = (4, 5)
+    column_degrees = ((1, 2), (1, 2), (2, 1))
+    quad_order = 3
+    # lattice: the 15 nodes, then the centres of the quad faces (at t = ½ on the edges 01, 12, 20)
+    sub_lattice = np.concatenate([node_pcoords, [[.5, 0, .5], [.5, .5, .5], [0, .5, .5]]])
+    sub_face_centres = [([0, 1, 4, 3], [6, 13, 9, 12]), ([1, 2, 5, 4], [7, 14, 10, 13]),
+                        ([2, 0, 3, 5], [8, 12, 11, 14])]
+    # 4 sub-triangles × 2 layers
+    sub_cells = {"wedge": [[_W_LAYERS[lv][a] for a in tri] + [_W_LAYERS[lv + 1][a] for a in tri]
+                           for lv in (0, 1) for tri in _W_TRI]}
+
+
+class QuadraticPyramid(IsoCell):
+    """13-node pyramid, VTK's functions: polynomials of Q2 on the parametric cube [0, 1]³ whose top
+    face collapses onto the apex. Nodes: base corners 0–3, apex 4, base mid-edges 01 12 23 30,
+    mid-edges 04 14 24 34.
+
+    Field bound: VTK's 13 shape functions lie in Q2 of the cube (at most quadratic in each of
+    r, s, t), and the cube maps onto the whole cell, so the 27 Q2 Bernstein coefficients of the
+    field on the cube bound it over the cell; they are exact linear functions of the 13 nodal
+    values (the test suite checks the Q2 reconstruction against the functions at random points)."""
+
+    vtk_type = VTK_QUADRATIC_PYRAMID
+    name = "QUADRATIC_PYRAMID"
+    n_nodes = 13
+    linear = False
+    collapsed = True
+    node_pcoords = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [.5, 0, 0], [1, .5, 0],
+                             [.5, 1, 0], [0, .5, 0], [0, 0, .5], [1, 0, .5], [1, 1, .5], [0, 1, .5]])
+    exponents = _tensor_exponents(2)
+    field_degree = (2, 2, 2)
+    det_degree = (5, 5, 3)
+    column_degrees = ((1, 2, 1), (2, 1, 1), (2, 2, 1))
+    quad_order = 3
+    # lattice: the 13 nodes and the base centre (13, from the base's 8 nodes)
+    sub_lattice = np.concatenate([node_pcoords, [[.5, .5, 0]]])
+    sub_face_centres = [([0, 1, 2, 3], [5, 6, 7, 8])]
+    # 4 corner pyramids, the apex pyramid, the inverted middle pyramid, and 4 tetrahedra
+    sub_cells = {
+        "pyr": [[0, 5, 13, 8, 9], [5, 1, 6, 13, 10], [13, 6, 2, 7, 11], [8, 13, 7, 3, 12],
+                [9, 10, 11, 12, 4], [9, 12, 11, 10, 13]],
+        "tet": [[5, 13, 9, 10], [6, 13, 10, 11], [7, 13, 11, 12], [8, 13, 12, 9]],
+    }
+
+    @classmethod
+    def _explicit_shape(cls, xi):
+        # VTK's functions, in its (−1, 1) coordinates a, b, c = 2ξ − 1
+        a, b, c = 2 * xi[:, 0] - 1, 2 * xi[:, 1] - 1, 2 * xi[:, 2] - 1
+        out = np.empty((len(xi), 13))
+        for i, (sa, sb) in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
+            A, B = sa * a, sb * b
+            out[:, i] = -(1 + A) * (1 + B) * (1 - c) * (4 - 3 * A - 3 * B + 2 * A * B + 2 * c - A * c - B * c
+                                                        + 2 * A * B * c) / 16.0
+        out[:, 4] = c * (1 + c) / 2.0
+        out[:, 5] = (1 - a * a) * (1 - b) * (1 - c) * (2 + b + b * c) / 8.0
+        out[:, 6] = (1 + a) * (1 - b * b) * (1 - c) * (2 - a - a * c) / 8.0
+        out[:, 7] = (1 - a * a) * (1 + b) * (1 - c) * (2 - b - b * c) / 8.0
+        out[:, 8] = (1 - a) * (1 - b * b) * (1 - c) * (2 + a + a * c) / 8.0
+        out[:, 9] = (1 - a) * (1 - b) * (1 - c * c) / 4.0
+        out[:, 10] = (1 + a) * (1 - b) * (1 - c * c) / 4.0
+        out[:, 11] = (1 + a) * (1 + b) * (1 - c * c) / 4.0
+        out[:, 12] = (1 - a) * (1 + b) * (1 - c * c) / 4.0
+        return out
+
+
+CELL_TYPES: dict[int, type] = {c.vtk_type: c for c in (
+    Tetra, Voxel, Hexahedron, Wedge, Pyramid, QuadraticTetra, QuadraticHexahedron, QuadraticWedge,
+    QuadraticPyramid, TriQuadraticHexahedron)}
+
+
+def tetrahedralize(vtk_type: int, xyz: np.ndarray, values: np.ndarray | None = None):
+    """Split cells of one VTK type into linear tetrahedra for the reference renderer.
+
+    ``xyz`` (n, k, 3) node coordinates in VTK order, ``values`` (n, k) nodal scalars or (n,) /
+    (n, 1) per-cell scalars. Returns ``(tets (n·T, 4, 3), values (n·T, 4))`` with T =
+    ``CELL_TYPES[vtk_type].tets_per_cell()`` tetrahedra per cell, cell i's in rows i·T … (i+1)·T − 1
+    (so ``parent = repeat(arange(n), T)``). See :meth:`IsoCell.tetrahedralize` for the splits and
+    their accuracy cost."""
+    ctype = CELL_TYPES.get(int(vtk_type))
+    if ctype is None:
+        raise ValueError(f"no tetrahedral split for {vtk_type_name(vtk_type)} cells")
+    return ctype.tetrahedralize(xyz, values)

@@ -12,7 +12,17 @@ Generation is exact Poisson thinning, all cells of a type at once:
 3. keep each with probability ρ(s(x))/ρ_max.
 
 The kept points are a Poisson process of intensity ρ(s(x)) exactly (no centroid density, no
-Metropolis correlation). Cells with ρ_max = 0 or V = 0 are dropped once, up front, and cost
+Metropolis correlation).
+
+Non-affine cells (every type but the linear tetrahedron, see :mod:`cells`) add the Jacobian to the
+same thinning: with a candidate density q(ξ) on the reference cell, h(ξ) = |det J(ξ)|/q(ξ) and a
+proven per-cell bound H ≥ max h, a cell gets Poisson(ρ_max·H) candidates ξ ~ q, each kept with
+probability h(ξ)·ρ(s(ξ))/(H·ρ_max). The kept ξ form a Poisson process of intensity ρ(s)·|det J| in
+ξ, i.e. ρ(s(x)) per physical volume: exact, whatever the distortion or curvature, as long as the
+map is one-to-one (a folded cell, det J changing sign, is counted in ``n_folded``). ρ_max comes from
+a proven bound of the scalar over the cell (nodal min/max for linear cells, Bernstein coefficients
+for quadratic ones), and the normal of each particle is the physical gradient J⁻ᵀ∇_ξ s at that
+particle (per particle, not per cell, for non-affine cells). Cells with ρ_max = 0 or V = 0 are dropped once, up front, and cost
 nothing afterwards. Repetition k draws from its own stream,
 ``SeedSequence(seed, spawn_key=(k,))``: repetitions never share random numbers, and the same seed
 gives the same particles bit for bit, whatever range of repetitions is asked for.
@@ -25,10 +35,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import cells as cellmod
+from .cells import quadrature
 from .mesh import MeshError, ScalarField, VolumeMesh
 from .transfer_function import TransferFunction
 
 CANDIDATES_PER_CHUNK = 2_000_000  # bounds the transient memory of one generation step
+ISO_PIECE = 8192  # candidates per vectorised step for non-affine cells (cache-sized arrays)
 
 
 class ParticleBudgetError(ValueError):
@@ -130,6 +142,20 @@ class _CellBatch:
     cum_lambda: np.ndarray | None = None  # cumulative ρ_max·V, built on first use
 
 
+@dataclass
+class _IsoBatch:
+    """The active cells of one non-affine type: monomial coefficients of position and field."""
+
+    ctype: type
+    coef: np.ndarray  # (n, m, 4): x, y, z and the field (0 for cell data) over the monomials
+    cell_values: np.ndarray | None  # (n,) for cell data, else None
+    volume: np.ndarray  # (n,)
+    rho_max: np.ndarray  # (n,)
+    bound: np.ndarray  # (n,) H ≥ max |det J|/q
+    expected: float  # ∫ρ dV over the batch (Gauss rule), per repetition
+    cum_lambda: np.ndarray | None = None  # cumulative ρ_max·H, built on first use
+
+
 class ParticleSampler:
     """Builds the per-cell bounds once; :meth:`generate` then draws any range of repetitions."""
 
@@ -139,10 +165,13 @@ class ParticleSampler:
         self.radius = float(radius)
         self.scale = density_scale(self.radius)
         self.center = mesh.center if center is None else np.asarray(center, dtype=np.float64)
-        self.batches: list[_CellBatch] = []
+        self.batches: list[_CellBatch | _IsoBatch] = []
         self.n_cells = mesh.n_cells
         self.n_degenerate = 0
         self.n_inverted = 0
+        self.n_folded = 0  # cells whose det J changes sign (not one-to-one; sampled by |det J|)
+        self.n_bound_violations = 0  # candidates with h > H: a bound bug, never expected
+        self._expected: float | None = None
         for vtk_type, conn in mesh.cells.items():
             ctype = cellmod.CELL_TYPES[vtk_type]
             xyz = mesh.points[conn] - self.center
@@ -150,6 +179,9 @@ class ParticleSampler:
                 vals = field.values[conn]
             else:
                 vals = field.values[mesh.cell_ids[vtk_type]][:, None]
+            if not ctype.affine:
+                self._add_iso(ctype, xyz, vals)
+                continue
             signed = ctype.signed_volume(xyz)
             vol = np.abs(signed)
             scale = np.maximum(np.ptp(xyz, axis=1).max(axis=1), 1e-300) ** 3
@@ -171,24 +203,68 @@ class ParticleSampler:
             normal = np.where(gn > 0, g / np.where(gn > 0, gn, 1.0), 0.0)
             self.batches.append(_CellBatch(ctype, xyz, vals, vol, rho_max, normal))
 
+    def _add_iso(self, ctype, xyz: np.ndarray, vals: np.ndarray) -> None:
+        """Prepare a non-affine cell type: volumes, orientation, scalar and Jacobian bounds."""
+        tf = self.tf
+        point = vals.shape[1] == ctype.n_nodes
+        finite = np.all(np.isfinite(vals), axis=1)
+        nodal = np.concatenate([xyz, np.where(finite[:, None], vals, 0.0)[:, :, None] if point
+                                else np.zeros(xyz.shape[:2] + (1,))], axis=2)
+        coef = ctype.coefficients(nodal)  # (n, m, 4): x, y, z, s over the monomials
+        det_q, w = ctype.det_at_quadrature(xyz, coef=coef)
+        signed = det_q @ w
+        vol = np.abs(det_q) @ w
+        scale = np.maximum(np.ptp(xyz, axis=1).max(axis=1), 1e-300) ** 3
+        degenerate = vol <= 1e-12 * scale
+        self.n_degenerate += int(degenerate.sum())
+        self.n_inverted += int(((signed < 0) & ~degenerate).sum())
+        tol = 1e-12 * scale
+        self.n_folded += int(((det_q.max(axis=1) > tol) & (det_q.min(axis=1) < -tol)
+                              & ~degenerate).sum())
+        lo, hi = ctype.field_bounds(np.where(finite[:, None], vals, 0.0))
+        rho_max = tf.extinction_from_alpha(tf.max_alpha(lo, hi)) * self.scale
+        active = (rho_max > 0) & ~degenerate & finite
+        if not active.any():
+            return
+        xyz, vals, vol, rho_max, coef = xyz[active], vals[active], vol[active], rho_max[active], coef[active]
+        bound = ctype.jacobian_bound(xyz, coef)
+        # E[count] = ∫ ρ(s) |det J| dξ, by the same Gauss rule as the volume
+        Q, wq = quadrature(ctype.domain, ctype.quad_order)
+        if point:
+            tau = self.tf.extinction(coef[:, :, 3] @ ctype.monomials(Q).T)
+        else:
+            tau = self.tf.extinction(vals[:, :1])
+        expected = float(np.sum(tau * np.abs(det_q[active]) * wq))
+        self.batches.append(_IsoBatch(ctype, coef, None if point else vals[:, 0].copy(), vol, rho_max,
+                                      bound, expected * self.scale))
+
     @property
     def n_active_cells(self) -> int:
         return sum(len(b.volume) for b in self.batches)
 
     def expected_per_repetition(self) -> float:
-        """E[particles per repetition] = Σ ∫ρ dV, by a 5-point rule per cell (vertices + centroid)."""
+        """E[particles per repetition] = Σ ∫ρ dV: a 5-point rule per tetrahedron (vertices +
+        centroid), a Gauss rule of ρ(s)|det J| for the other cells."""
+        if self._expected is not None:
+            return self._expected
         total = 0.0
         for b in self.batches:
+            if isinstance(b, _IsoBatch):
+                total += b.expected
+                continue
             v = b.values
             if v.shape[1] == 1:
                 tau = self.tf.extinction(v[:, 0])
             else:
                 tau = 0.2 * self.tf.extinction(v).mean(axis=1) + 0.8 * self.tf.extinction(v.mean(axis=1))
             total += float(np.sum(tau * b.volume)) * self.scale
+        self._expected = total
         return total
 
     def candidate_bound_per_repetition(self) -> float:
-        return float(sum(np.sum(b.rho_max * b.volume) for b in self.batches))
+        """E[candidates per repetition]: Σ ρ_max·V (tetrahedra), Σ ρ_max·H (other cells)."""
+        return float(sum(np.sum(b.rho_max * (b.bound if isinstance(b, _IsoBatch) else b.volume))
+                         for b in self.batches))
 
     def check_budget(self, repetitions: int, max_particles: int) -> int:
         expected = int(math.ceil(self.expected_per_repetition() * repetitions))
@@ -204,7 +280,8 @@ class ParticleSampler:
             rng = np.random.default_rng(np.random.SeedSequence(entropy=int(seed), spawn_key=(int(k),)))
             n0 = sum(len(v) for v in val)
             for b in self.batches:
-                for p, s, n in self._generate_batch(b, rng):
+                gen = self._generate_iso if isinstance(b, _IsoBatch) else self._generate_batch
+                for p, s, n in gen(b, rng):
                     pos.append(p), val.append(s), nor.append(n)
             counts.append(sum(len(v) for v in val) - n0)
             if progress is not None:
@@ -224,6 +301,81 @@ class ParticleSampler:
             radius=self.radius, center=self.center, seed=int(seed),
             first_repetition=repetitions.start if len(repetitions) else 0,
         )
+
+    @staticmethod
+    def _candidate_cells(lam: np.ndarray, cum: np.ndarray, rng: np.random.Generator):
+        """Chunks of candidate cell indices: Poisson(λ_c) candidates per cell (see
+        :meth:`_generate_batch`)."""
+        total = float(cum[-1])
+        if total > len(lam):
+            cells = np.repeat(np.arange(len(lam)), rng.poisson(lam))
+            for i in range(0, len(cells), CANDIDATES_PER_CHUNK):
+                yield cells[i:i + CANDIDATES_PER_CHUNK]
+            return
+        remaining = int(rng.poisson(total))
+        while remaining > 0:
+            n = min(remaining, CANDIDATES_PER_CHUNK)
+            remaining -= n
+            cell = np.searchsorted(cum, rng.random(n) * total, side="right")
+            np.minimum(cell, len(lam) - 1, out=cell)
+            yield cell
+
+    def _generate_iso(self, b: _IsoBatch, rng: np.random.Generator):
+        """Thinning with the Jacobian over one non-affine batch: candidates ξ ~ q, kept with
+        probability (|det J|/q)·ρ(s) / (H·ρ_max); per-particle normals J⁻ᵀ∇_ξ s."""
+        lam = b.rho_max * b.bound
+        if b.cum_lambda is None:
+            b.cum_lambda = np.cumsum(lam)
+        ctype = b.ctype
+        for big in self._candidate_cells(lam, b.cum_lambda, rng):
+            # cache-sized pieces: the (n, 4, m) monomial arrays stay in cache
+            ps, ss, ns = [], [], []
+            for i in range(0, len(big), ISO_PIECE):
+                p, s, nrm = self._iso_piece(b, big[i:i + ISO_PIECE], rng)
+                ps.append(p), ss.append(s), ns.append(nrm)
+            yield np.concatenate(ps), np.concatenate(ss), np.concatenate(ns)
+
+    def _iso_piece(self, b: _IsoBatch, cell: np.ndarray, rng: np.random.Generator):
+        """One piece of candidates (cell indices): ξ ~ q, position, field, Jᵀ and ∇_ξ s by one
+        batched product of the monomials and their derivatives with the cells' coefficients."""
+        ctype = b.ctype
+        n = len(cell)
+        xi, q = ctype.random_reference(n, rng)
+        u = rng.random(n)
+        md = ctype.monomials_and_derivatives(xi)  # (n, 4, m)
+        R = np.matmul(md, b.coef[cell])  # (n, 4, 4): row 0 = (x, s), rows 1-3 = (∂x/∂ξ_j, ∂s/∂ξ_j)
+        F = np.ascontiguousarray(R.reshape(n, 16).T)  # (16, n): long contiguous rows from here on
+        x, y, z, s, xr, yr, zr, vr, xs, ys, zs, vs, xt, yt, zt, vt = F
+        c1 = ys * zt - zs * yt  # (∂x/∂s × ∂x/∂t)ₓ
+        c2 = zs * xt - xs * zt
+        c3 = xs * yt - ys * xt
+        det = xr * c1 + yr * c2 + zr * c3
+        h = np.abs(det)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h /= q
+        H = b.bound[cell]
+        self.n_bound_violations += int(np.count_nonzero(h > H))
+        if b.cell_values is None:
+            rho = self.tf.extinction(s)
+            rho *= self.scale
+            keep = u * H * b.rho_max[cell] < h * rho
+        else:
+            s = b.cell_values[cell]
+            keep = u * H < h
+        idx = np.nonzero(keep)[0]
+        p = np.column_stack([x[idx], y[idx], z[idx]])
+        if b.cell_values is not None:
+            return p, s[idx], np.zeros((len(idx), 3))
+        # ∇ₓs = J⁻ᵀ∇_ξ s = (Jᵀ)⁻¹∇_ξ s = [s_r (X_s × X_t) + s_s (X_t × X_r) + s_t (X_r × X_s)] / det;
+        # only its direction is needed
+        F = F[4:, idx]
+        xr, yr, zr, vr, xs, ys, zs, vs, xt, yt, zt, vt = F
+        gx = vr * c1[idx] + vs * (yt * zr - zt * yr) + vt * (yr * zs - zr * ys)
+        gy = vr * c2[idx] + vs * (zt * xr - xt * zr) + vt * (zr * xs - xr * zs)
+        gz = vr * c3[idx] + vs * (xt * yr - yt * xr) + vt * (xr * ys - yr * xs)
+        gn = np.sqrt(gx * gx + gy * gy + gz * gz)
+        sc = np.where(gn > 0, np.sign(det[idx]) / np.where(gn > 0, gn, 1.0), 0.0)
+        return p, s[idx], np.column_stack([gx * sc, gy * sc, gz * sc])
 
     def _generate_batch(self, b: _CellBatch, rng: np.random.Generator):
         """Thinning over one cell batch, in chunks that bound the candidate memory.
