@@ -58,19 +58,22 @@ void main()
     float B = -2.0 * far * near / (far - near);
     z_ndc = (A * c.z + B) / max(depth, 1e-37);
   }
-  /* to pixels, clipped to the viewport, with a one-pixel margin for rasterisation */
+  /* to pixels, clipped to the viewport */
   vec2 size = vec2(W, H);
-  vec2 p0 = clamp((lo / vec2(hx, hy) * 0.5 + 0.5) * size - 1.0, vec2(0.0), size);
-  vec2 p1 = clamp((hi / vec2(hx, hy) * 0.5 + 0.5) * size + 1.0, vec2(0.0), size);
+  vec2 p0 = clamp((lo / vec2(hx, hy) * 0.5 + 0.5) * size, vec2(0.0), size);
+  vec2 p1 = clamp((hi / vec2(hx, hy) * 0.5 + 0.5) * size, vec2(0.0), size);
   vec2 ext = p1 - p0;
-  if (!visible || ext.x <= 0.0 || ext.y <= 0.0) {
+  if (!visible || ext.x < 0.0 || ext.y < 0.0 || p0.x >= size.x || p0.y >= size.y || p1.x <= 0.0 ||
+      p1.y <= 0.0) {
     gl_Position = vec4(2.0, 2.0, 2.0, 1.0); /* outside: culled */
     gl_PointSize = 1.0;
   }
   else {
     vec2 mid = 0.5 * (p0 + p1);
     gl_Position = vec4(mid / size * 2.0 - 1.0, z_ndc, 1.0);
-    gl_PointSize = clamp(ceil(max(ext.x, ext.y)) + 1.0, 1.0, MAX_POINT_SIZE);
+    /* a point of size S covers the pixel centres within S/2 of its centre; every candidate centre
+     * is within ext/2 of it, so an integer S > ext covers them all with the fewest fragments */
+    gl_PointSize = clamp(floor(max(ext.x, ext.y)) + 1.0, 1.0, MAX_POINT_SIZE);
   }
   v_center = c;
   float shade = 1.0;
