@@ -236,7 +236,7 @@ def render_ensemble(
     lv = np.asarray(light_view if light_view is not None else (0.0, 0.0, 1.0), dtype=np.float64)
     slight = tuple(float(x) for x in lv / (np.linalg.norm(lv) or 1.0)) + (1.0 if shading == "lambert" else 0.0,)
     sub_color = gpu.types.GPUTexture((W, H), format="RGBA32F")
-    sub_hit = gpu.types.GPUTexture((W, H), format="RGBA32F")
+    sub_hit = gpu.types.GPUTexture((W, H), format="R32F")  # hit depth, 0 = none
     sub_depth = gpu.types.GPUTexture((W, H), format="DEPTH_COMPONENT32F")
     fb = gpu.types.GPUFrameBuffer(depth_slot=sub_depth, color_slots=(sub_color, sub_hit))
     img_mean = gpu.types.GPUTexture((w, h), format="RGBA32F")

@@ -23,9 +23,9 @@ void main()
       vec4 c = texelFetch(sub_color, q, 0);
       s += c;
       s2 += c * c;
-      vec4 z = texelFetch(sub_depth, q, 0);
-      if (z.y > 0.5) {
-        zmin = min(zmin, z.x);
+      float z = texelFetch(sub_depth, q, 0).r; /* 0 = no hit (hits have depth > 0) */
+      if (z > 0.0) {
+        zmin = min(zmin, z);
       }
     }
   }

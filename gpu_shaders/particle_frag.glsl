@@ -3,7 +3,8 @@
  * not |c|^2 - (c.d)^2, which would lose the disc edge to float32 cancellation at large depth.
  *
  * out_color: shaded particle colour, alpha 1 (opaque particle)
- * out_depth: (view depth of the centre, 1 = hit, 0, 0); the depth test keeps the front-most hit.
+ * out_depth: view depth of the centre (> 0; the attachment is cleared to 0 = no hit); the depth
+ *            test keeps the front-most hit.
  */
 void main()
 {
@@ -29,5 +30,5 @@ void main()
     discard;
   }
   out_color = vec4(v_color, 1.0);
-  out_depth = vec4(-c.z, 1.0, 0.0, 0.0);
+  out_depth = vec4(-c.z, 0.0, 0.0, 0.0);
 }

@@ -26,5 +26,5 @@ void main()
     shade = AMBIENT + (1.0 - AMBIENT) * abs(dot(normalize(v_normal), LightParams.xyz));
   }
   out_color = vec4(v_color.rgb * shade, 1.0);
-  out_depth = vec4(v_depth, 1.0, 0.0, 0.0);
+  out_depth = vec4(v_depth, 0.0, 0.0, 0.0);
 }
