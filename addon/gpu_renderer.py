@@ -46,53 +46,42 @@ def _source(name: str) -> str:
         return f.read()
 
 
-def _particle_shader():
+def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=()):
+    """A shader drawing into the repetition buffers: shared push constants (ModelView, ProjParams,
+    ViewParams, LightParams), outputs out_color and out_depth, GLSL from ``gpu_shaders/NAME_*.glsl``.
+    ``varyings`` are (interpolation, type, name), ``inputs`` (type, name) vertex attributes."""
     import gpu
 
-    iface = gpu.types.GPUStageInterfaceInfo("pbvr_particle_iface")
-    iface.flat("VEC3", "v_center")
-    iface.flat("VEC3", "v_color")
+    iface = gpu.types.GPUStageInterfaceInfo(f"pbvr_{name}_iface")
+    for interp, typ, var in varyings:
+        getattr(iface, interp)(typ, var)
     info = gpu.types.GPUShaderCreateInfo()
     info.define("AMBIENT", f"{AMBIENT:.6f}")
-    info.define("MAX_POINT_SIZE", f"{MAX_POINT_SIZE:.1f}")
-    info.push_constant("MAT4", "ModelView")
-    info.push_constant("VEC4", "ProjParams")
-    info.push_constant("VEC4", "ViewParams")
-    info.push_constant("VEC4", "LightParams")
-    info.vertex_in(0, "VEC3", "pos")
-    info.vertex_in(1, "VEC3", "color")
-    info.vertex_in(2, "VEC3", "normal")
+    for key, value in defines:
+        info.define(key, value)
+    for typ, uniform in (("MAT4", "ModelView"), ("VEC4", "ProjParams"), ("VEC4", "ViewParams"),
+                         ("VEC4", "LightParams")) + tuple(extra_push):
+        info.push_constant(typ, uniform)
+    for slot, (typ, attr) in enumerate(inputs):
+        info.vertex_in(slot, typ, attr)
     info.vertex_out(iface)
     info.fragment_out(0, "VEC4", "out_color")
     info.fragment_out(1, "VEC4", "out_depth")
-    info.vertex_source(_source("particle_vert.glsl"))
-    info.fragment_source(_source("particle_frag.glsl"))
+    info.vertex_source(_source(f"{name}_vert.glsl"))
+    info.fragment_source(_source(f"{name}_frag.glsl"))
     return gpu.shader.create_from_info(info)
+
+
+def _particle_shader():
+    return _pass_shader("particle", [("flat", "VEC3", "v_center"), ("flat", "VEC3", "v_color")],
+                        [("VEC3", "pos"), ("VEC3", "color"), ("VEC3", "normal")],
+                        defines=[("MAX_POINT_SIZE", f"{MAX_POINT_SIZE:.1f}")])
 
 
 def _surface_shader():
-    import gpu
-
-    iface = gpu.types.GPUStageInterfaceInfo("pbvr_surface_iface")
-    iface.smooth("VEC3", "v_normal")
-    iface.smooth("VEC4", "v_color")
-    iface.smooth("FLOAT", "v_depth")
-    info = gpu.types.GPUShaderCreateInfo()
-    info.define("AMBIENT", f"{AMBIENT:.6f}")
-    info.push_constant("MAT4", "ModelView")
-    info.push_constant("VEC4", "ProjParams")
-    info.push_constant("VEC4", "ViewParams")
-    info.push_constant("VEC4", "LightParams")
-    info.push_constant("IVEC4", "SurfParams")
-    info.vertex_in(0, "VEC3", "pos")
-    info.vertex_in(1, "VEC3", "nor")
-    info.vertex_in(2, "VEC4", "col")
-    info.vertex_out(iface)
-    info.fragment_out(0, "VEC4", "out_color")
-    info.fragment_out(1, "VEC4", "out_depth")
-    info.vertex_source(_source("surface_vert.glsl"))
-    info.fragment_source(_source("surface_frag.glsl"))
-    return gpu.shader.create_from_info(info)
+    return _pass_shader("surface", [("smooth", "VEC3", "v_normal"), ("smooth", "VEC4", "v_color"),
+                                    ("smooth", "FLOAT", "v_depth")],
+                        [("VEC3", "pos"), ("VEC3", "nor"), ("VEC4", "col")], extra_push=[("IVEC4", "SurfParams")])
 
 
 def _accumulate_shader():

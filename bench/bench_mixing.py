@@ -12,7 +12,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import REAL, machine, median_time, save, table  # noqa: E402
+from common import pbvr_scene, REAL, machine, median_time, save, table  # noqa: E402
 
 
 def main():
@@ -38,10 +38,7 @@ def main():
     tris = np.asarray(sphere.regular_faces).reshape(-1, 3)
     rows = []
     for case in ("volume only", "+ 1M triangles", "+ 10k line segments", "+ both"):
-        bpy.ops.wm.read_factory_settings(use_empty=True)
-        scene = bpy.context.scene
-        vol = api.import_volume(path, field="Density", tf=tf, unit_length=tf.unit_length, recenter=True)
-        api.set_scene_camera(scene, cam, offset=mesh.center)
+        scene, vol = pbvr_scene(path, "Density", tf, cam, mesh.center, 16, 1, r)
         n_tri = n_seg = 0
         if "triangles" in case or "both" in case:
             me = bpy.data.meshes.new("sphere")
@@ -64,8 +61,6 @@ def main():
             seeds = geometry.cell_seeds(mesh, 100, seed=1)
             lines_obj = surfaces.streamlines_object(vol, "Velocity", seeds, line_width=2.0, opacity=0.8)
             n_seg = sum(max(len(s.points) - 1, 0) for s in lines_obj.data.splines)
-        s = scene.pbvr
-        s.repetition_level, s.subpixel_level, s.particle_radius, s.seed = 16, 1, r, 1
         api.render(scene)
         t, img = median_time(lambda: api.render(scene))
         rows.append({"case": case, "triangles": n_tri, "line segments": n_seg,

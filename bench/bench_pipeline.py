@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import REAL, ROOT, machine, median_time, save, table  # noqa: E402
+from common import pbvr_scene, REAL, ROOT, machine, median_time, save, table  # noqa: E402
 
 CASES = [
     ("demo", os.path.join(ROOT, "assets", "demo.vtu"), "density", [(0.05, 0.0), (0.4, 0.35), (1.2, 0.8)], 0.1),
@@ -61,12 +61,7 @@ def main():
                "bytes/particle": parts.nbytes_per_particle()}
         times = {}
         for lr in (8, 32):
-            bpy.ops.wm.read_factory_settings(use_empty=True)
-            scene = bpy.context.scene
-            api.import_volume(path, field=field, tf=tf, unit_length=ul, recenter=True)
-            api.set_scene_camera(scene, cam, offset=mesh.center)
-            s = scene.pbvr
-            s.repetition_level, s.subpixel_level, s.particle_radius, s.seed = lr, 1, r, 1
+            scene, _ = pbvr_scene(path, field, tf, cam, mesh.center, lr, 1, r)
             api.render(scene)  # warm: particles cached, shaders compiled
             times[lr], img = median_time(lambda: api.render(scene))
         from common import gpu_renderer

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import machine, median_time, save, table  # noqa: E402
+from common import pbvr_scene, machine, median_time, save, table  # noqa: E402
 
 N = 56  # 6·56³ ≈ 1.05M tetrahedra
 
@@ -56,12 +56,7 @@ def main():
                                             unit_length=0.02)
         prep, sampler = median_time(lambda: sampling.ParticleSampler(mesh, f, tf, r), repeat=1)
         gen, parts = median_time(lambda: sampler.generate(16, seed=1))
-        bpy.ops.wm.read_factory_settings(use_empty=True)
-        scene = bpy.context.scene
-        api.import_volume(path, field="s", tf=tf, unit_length=0.02, recenter=True)
-        api.set_scene_camera(scene, cam, offset=mesh.center)
-        s = scene.pbvr
-        s.repetition_level, s.subpixel_level, s.particle_radius, s.seed = 16, 1, r, 1
+        scene, _ = pbvr_scene(path, "s", tf, cam, mesh.center, 16, 1, r)
         api.render(scene)
         rend, img = median_time(lambda: api.render(scene))
         rows.append({"visible fraction": frac, "active cells": sampler.n_active_cells, "particles": parts.count,

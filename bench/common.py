@@ -66,3 +66,20 @@ def save(name: str, data: dict, markdown: str) -> None:
         json.dump(data, f, indent=1, default=float)
     with open(os.path.join(RESULTS, name + ".md"), "w") as f:
         f.write(markdown)
+
+
+def pbvr_scene(path: str, field: str, tf, cam, center, lr: int, ls: int = 1, radius: float = 0.0,
+               seed: int = 1, shading: str = "LAMBERT"):
+    """A fresh Blender scene with one recentred PBVR volume and the camera: what the command line
+    builds. Returns (scene, volume object)."""
+    import bpy
+
+    from pbvr.addon import api
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    vol = api.import_volume(path, field=field, tf=tf, unit_length=tf.unit_length, recenter=True)
+    api.set_scene_camera(scene, cam, offset=center)
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.particle_radius, s.seed, s.shading = lr, ls, radius, seed, shading
+    return scene, vol
