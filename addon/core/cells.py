@@ -296,6 +296,9 @@ class IsoCell:
     affine: bool = False  # constant Jacobian (only the linear tetrahedron)
     domain: str = "cube"  # "cube" | "tet" | "wedge"
     collapsed: bool = False  # pyramids: the cube's face t = 1 collapses onto the apex
+    # sign of det J for a cell in VTK's convention: −1 for wedges, whose base (0, 1, 2) has its
+    # right-hand normal pointing away from the top face (vtkWedge.h), unlike hexahedra/pyramids
+    orientation: int = 1
     node_pcoords: np.ndarray = np.zeros((0, 3))
     exponents: np.ndarray = np.zeros((0, 3), dtype=np.int64)  # monomial basis of the cell's space
     field_degree = None  # Bernstein degree of the field (the space of the shape functions)
@@ -597,9 +600,10 @@ class IsoCell:
 
     @classmethod
     def signed_volume(cls, xyz: np.ndarray) -> np.ndarray:
-        """∫ det J dξ (exact: the Gauss rule integrates det J's polynomial exactly)."""
+        """orientation·∫ det J dξ (exact: the Gauss rule integrates det J's polynomial exactly),
+        positive for a cell in VTK's orientation convention."""
         d, w = cls.det_at_quadrature(xyz)
-        return d @ w
+        return cls.orientation * (d @ w)
 
     @classmethod
     def volume(cls, xyz: np.ndarray) -> np.ndarray:
@@ -703,6 +707,8 @@ class IsoCell:
             out_v.append(tv.reshape(n, -1, 4))
         tets = np.concatenate(out_p, axis=1).reshape(-1, 4, 3)
         tv = np.concatenate(out_v, axis=1).reshape(-1, 4)
+        if cls.orientation < 0:  # positively oriented tetrahedra for cells in VTK's orientation
+            tets, tv = tets[:, [0, 2, 1, 3]], tv[:, [0, 2, 1, 3]]
         if cell_vals is not None:
             tv = np.repeat(cell_vals, tv.shape[0] // max(n, 1))[:, None] * np.ones((1, 4))
         return tets, tv
@@ -856,6 +862,7 @@ class Wedge(IsoCell):
     name = "WEDGE"
     n_nodes = 6
     domain = "wedge"
+    orientation = -1
     node_pcoords = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1]], float)
     exponents = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1]])
     field_degree = (1, 1)
@@ -1069,6 +1076,7 @@ class QuadraticWedge(IsoCell):
     n_nodes = 15
     linear = False
     domain = "wedge"
+    orientation = -1
     node_pcoords = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1],
                              [.5, 0, 0], [.5, .5, 0], [0, .5, 0], [.5, 0, 1], [.5, .5, 1], [0, .5, 1],
                              [0, 0, .5], [1, 0, .5], [0, 1, .5]])

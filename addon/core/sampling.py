@@ -152,7 +152,6 @@ class _IsoBatch:
     volume: np.ndarray  # (n,)
     rho_max: np.ndarray  # (n,)
     bound: np.ndarray  # (n,) H ≥ max |det J|/q
-    expected: float  # ∫ρ dV over the batch (Gauss rule), per repetition
     cum_lambda: np.ndarray | None = None  # cumulative ρ_max·H, built on first use
 
 
@@ -212,7 +211,7 @@ class ParticleSampler:
                                 else np.zeros(xyz.shape[:2] + (1,))], axis=2)
         coef = ctype.coefficients(nodal)  # (n, m, 4): x, y, z, s over the monomials
         det_q, w = ctype.det_at_quadrature(xyz, coef=coef)
-        signed = det_q @ w
+        signed = ctype.orientation * (det_q @ w)
         vol = np.abs(det_q) @ w
         scale = np.maximum(np.ptp(xyz, axis=1).max(axis=1), 1e-300) ** 3
         degenerate = vol <= 1e-12 * scale
@@ -228,15 +227,24 @@ class ParticleSampler:
             return
         xyz, vals, vol, rho_max, coef = xyz[active], vals[active], vol[active], rho_max[active], coef[active]
         bound = ctype.jacobian_bound(xyz, coef)
-        # E[count] = ∫ ρ(s) |det J| dξ, by the same Gauss rule as the volume
-        Q, wq = quadrature(ctype.domain, ctype.quad_order)
-        if point:
-            tau = self.tf.extinction(coef[:, :, 3] @ ctype.monomials(Q).T)
-        else:
-            tau = self.tf.extinction(vals[:, :1])
-        expected = float(np.sum(tau * np.abs(det_q[active]) * wq))
-        self.batches.append(_IsoBatch(ctype, coef, None if point else vals[:, 0].copy(), vol, rho_max,
-                                      bound, expected * self.scale))
+        self.batches.append(_IsoBatch(ctype, coef, None if point else vals[:, 0].copy(), vol, rho_max, bound))
+
+    def _iso_expected(self, b: _IsoBatch) -> float:
+        """∫ρ(s)|det J| dξ over a batch by a Gauss rule one order above the exact-volume one."""
+        ctype = b.ctype
+        order = ctype.quad_order + 1
+        Q, wq = quadrature(ctype.domain, order)
+        mono = ctype.monomials(Q).T
+        total = 0.0
+        for i in range(0, len(b.volume), cellmod.PREP_CHUNK):
+            c = b.coef[i:i + cellmod.PREP_CHUNK]
+            d, _ = ctype.det_at_quadrature(c, order, coef=c)
+            if b.cell_values is None:
+                tau = self.tf.extinction(c[:, :, 3] @ mono)
+            else:
+                tau = self.tf.extinction(b.cell_values[i:i + cellmod.PREP_CHUNK])[:, None]
+            total += float(np.sum(tau * np.abs(d) * wq))
+        return total * self.scale
 
     @property
     def n_active_cells(self) -> int:
@@ -250,7 +258,7 @@ class ParticleSampler:
         total = 0.0
         for b in self.batches:
             if isinstance(b, _IsoBatch):
-                total += b.expected
+                total += self._iso_expected(b)
                 continue
             v = b.values
             if v.shape[1] == 1:
