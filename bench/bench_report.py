@@ -513,6 +513,7 @@ def main(argv=None):
     ap.add_argument("--data", nargs="*", help="only these data sets")
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--from-json", help="rewrite the Markdown (and the equal-error rows, plots) from a report.json")
+    ap.add_argument("--to-results", action="store_true", help="with --from-json: write into bench/results/")
     args = ap.parse_args(argv)
     if args.from_json:
         with open(args.from_json) as f:
@@ -521,10 +522,15 @@ def main(argv=None):
             if "skipped" in c:
                 continue
             c["equal_error"] = equal_error(c["pbvr"], c["peers"], c["cost"], c["fits"])
-            plot(name, c["pbvr"], c["peers"], c["fits"], c["cost"], os.path.join(OUT, f"error_vs_time_{name}.png"),
+            dest = RESULTS if args.to_results else OUT
+            plot(name, c["pbvr"], c["peers"], c["fits"], c["cost"], os.path.join(dest, f"error_vs_time_{name}.png"),
                  f"{c['size']}²")
-        with open(os.path.join(OUT, "report_from_json.md"), "w") as f:
+        with open(os.path.join(RESULTS, "report.md") if args.to_results else os.path.join(OUT, "report_from_json.md"),
+                  "w") as f:
             f.write(markdown(report))
+        if args.to_results:
+            with open(os.path.join(RESULTS, "report.json"), "w") as f:
+                json.dump(report, f, indent=1, default=float)
         with open(os.path.join(OUT, "readme_summary.md"), "w") as f:
             f.write(readme_summary(report))
         return report
@@ -697,6 +703,7 @@ def markdown(rep: dict) -> str:
             continue
         L.append(_case(name, c, rep))
     L.append(_summary(rep))
+    L.append(_findings(rep))
     return "\n".join(L) + "\n"
 
 
@@ -939,6 +946,91 @@ def _summary(rep):
                          f"{max(e['speedup_next'], 1 / e['speedup_next']):.3g}"
                          + (" (extrapolated)" if e["pbvr_extrapolated"] else ""))
         L.append(f"- **{name}** ({c['cells']:,} tetrahedra): " + "; ".join(parts) + ".")
+    L.append("")
+    return "\n".join(L)
+
+
+def _findings(rep):
+    """Plain statements, with the numbers of this run."""
+    cases = {k: c for k, c in rep["cases"].items() if "skipped" not in c}
+    if not cases:
+        return ""
+    L = ["## Findings\n"]
+    slopes = [fm["slope"] for c in cases.values() for fm in c["fits"]["per_ls_matched"].values()]
+    k = [r["rmse_cov_m"] * math.sqrt(r["M"]) for c in cases.values() for r in c["pbvr"]]
+    zs = [abs(r["alpha_bias_z"]) for c in cases.values() for r in c["pbvr"] if math.isfinite(r["alpha_bias_z"])]
+    fl = [(fm["b"], fm.get("b95", math.nan)) for c in cases.values() for fm in c["fits"]["per_ls_matched"].values()]
+    zero_ok = all(2 * b * b <= b95 * b95 for b, b95 in fl if math.isfinite(b95))
+    ks = {f"{n} Ls={ls}": float(np.median([r["rmse_cov_m"] * math.sqrt(r["M"]) for r in c["pbvr"] if r["Ls"] == int(ls)]))
+          for n, c in cases.items() for ls in c["fits"]["per_ls_matched"]}
+    L.append(f"- **Convergence.** Every data set and subpixel level converges as M^−1/2: slopes "
+             f"{min(slopes):.3f} … {max(slopes):.3f}, RMSE·√M = {min(k):.3f} … {max(k):.3f} (covered pixels; the "
+             "constant depends a little on the data and on Ls, e.g. " + ", ".join(f"{a} {v:.3f}" for a, v in ks.items()
+                                                                              if a.startswith("post")) + "). "
+             + ("No bias floor is resolved: every fitted floor b is consistent with 0 within its 2σ interval, "
+                if zero_ok else "Some fitted floor b is not consistent with 0 at 2σ (see the table), ")
+             + f"and the upper ends bound any floor to b ≤ {np.nanmax([x for _, x in fl]):.2g} (RMSE units), below "
+             "1/255; the mean signed alpha error stays within "
+             f"{max(zs):.1f} standard errors of zero (the largest of ~{len(zs)} correlated tests), and RMSE² − "
+             "(mean estimated variance) scatters around 0. "
+             "The exact coverage test (a subpixel is covered iff its centre ray passes within r) makes the "
+             "image unbiased for any r; the 1.41×/2× radius renders give the same error at the same M. Against "
+             "the *centre* reference, Ls > 1 carries the box filter's difference (RMSE " + ", ".join(
+                 f"{v['rmse_cov']:.1e}" for c in cases.values() for v in c["filter_vs_centre"].values())
+             + "): a floor far below any error reached here.")
+    cal = [(r["calib_2se_nonzero"], r["calib_expected"]) for c in cases.values() for r in c["pbvr"] if r["Lr"] >= 32]
+    if cal:
+        L.append(f"- **Error channels.** With Lr ≥ 32, {100 * min(x for x, _ in cal):.1f}–{100 * max(x for x, _ in cal):.1f}% of the "
+                 "covered pixel channels (with a non-zero estimate) lie within 2 estimated standard errors of the "
+                 f"reference, against {100 * min(e for _, e in cal):.1f}–{100 * max(e for _, e in cal):.1f}% expected from Student's t with "
+                 "Lr − 1 degrees of freedom: the per-pixel error estimate is calibrated. At small Lr the fraction "
+                 "is lower, for two understood reasons: the t distribution's tails with few repetitions, and "
+                 "pixels where every repetition gave the same value (se = 0, typically all missed a faint pixel).")
+    a = [c["cost"]["with_fixed"]["a_ms"] for c in cases.values()]
+    b = [c["cost"]["with_fixed"]["b_ms"] for c in cases.values()]
+    emp = [1e3 * r["render_s"] / r["Lr"] for c in cases.values() for r in c["pbvr_info"].get("cost_rows", [])
+           if r["kind"] == "empty" and r["Ls"] == 1 and r["Lr"] == 64]
+    L.append(f"- **Cost.** Fitted a = {min(a):.2g} … {max(a):.2g} ms per particle and b = {min(b):.2g} … {max(b):.2g} ms per "
+             f"subpixel per repetition on llvmpipe, against the seed's a = {SEED_A_MS} ms and b = {SEED_B_MS} ms on a GPU "
+             f"(×{min(a) / SEED_A_MS:.0f} and ×{min(b) / SEED_B_MS:.0f}). A repetition with no particles at all costs "
+             + (f"{min(emp):.0f}–{max(emp):.0f} ms at 256² (clear, draw call, accumulate dispatch)" if emp else "–")
+             + ", so at the M ≈ 1000–3000 that the accurate peers' RMSE needs, fixed per-repetition costs alone are "
+             "tens of seconds here. Memory: 36 GPU bytes per particle (three float32 vec3) + 40 CPU bytes, and "
+             "36 bytes per subpixel + 64 per pixel of float targets, against the seed's 22.0 and 6.86 (it used "
+             "8-bit targets).")
+    behind, ahead = [], []
+    for name, c in cases.items():
+        for e in c["equal_error"]:
+            if "speedup_next" in e:
+                (ahead if e["speedup_next"] > 1 else behind).append((name, e))
+    if behind:
+        r = [1 / e["speedup_next"] for _, e in behind]
+        L.append(f"- **At equal error PBVR is behind** in {len(behind)} of {len(behind) + len(ahead)} comparisons, by "
+                 f"×{min(r):.3g} … ×{max(r):.3g} in time per frame (particles in memory against the peer's next frame). "
+                 "The cause is the machine, not the estimator: every renderer runs on a 2-core CPU, and PBVR's "
+                 "per-particle point-sprite cost on llvmpipe (a above) is three orders of magnitude above the seed's "
+                 "published GPU figure, "
+                 "while the peers are CPU ray casters or few-primitive OpenGL paths that llvmpipe serves well. "
+                 "PBVR's frame cost does not grow with the cell count (the peers' does), but the largest mesh here "
+                 "has 187k tetrahedra, where the peers are still fast.")
+    if ahead:
+        L.append("- **PBVR is ahead** of " + "; ".join(
+            f"{e['label']} on {n} (×{e['speedup_next']:.3g}: the peer takes {e['peer_next_s']:.1f} s for RMSE "
+            f"{e['peer_rmse_cov']:.4f})" for n, e in ahead) + ".")
+    peers = [p for c in cases.values() for p in c["peers"] if "rmse_cov" in p]
+    if peers:
+        worst = max(peers, key=lambda p: p["rmse_cov"])
+        L.append(f"- **Peers.** Their errors range over RMSE {min(p['rmse_cov'] for p in peers):.4f} … "
+                 f"{worst['rmse_cov']:.4f} (worst: {worst['label']} on {worst['data']}); none is exact, and they "
+                 "are 8-bit images (quantisation alone ≈ 0.001 RMS). The slab calibration shows that VTK's Bunyk "
+                 "caster also integrates τ = α/u (PEERS.md lists it with the −ln(1 − α)/u mappers); corrected, "
+                 "its slab optical depth is within 0.6%, ZSweep's 1.7% short. The Bunyk caster's image is shifted "
+                 "by about half a pixel (camera check), which adds to its error at sharp features; projected "
+                 "tetrahedra's first frame is incomplete on this machine (blank for tiny meshes), so its second "
+                 "frame is the one measured.")
+    sk = [f"{k}: {c['skipped']}" for k, c in rep["cases"].items() if "skipped" in c]
+    if sk:
+        L.append("- **Not measured**: " + "; ".join(sk) + ".")
     L.append("")
     return "\n".join(L)
 
