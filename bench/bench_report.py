@@ -55,7 +55,7 @@ SEED_A_MS, SEED_B_MS = 9.96e-7, 1.47e-5  # the seed's cost model, ms (PBVR.md §
 SEED_MEM = (22.0, 6.86)  # bytes per particle, per subpixel
 GPU_BYTES_PER_PARTICLE = 36  # position, colour, normal: 3 × vec3 float32 in the vertex buffer
 CPU_BYTES_PER_PARTICLE = 40  # Particles arrays: positions, values, colours, normals (float32)
-GPU_BYTES_PER_SUBPIXEL = 36  # RGBA32F colour + RGBA32F hit/depth target + DEPTH32F
+GPU_BYTES_PER_SUBPIXEL = 24  # RGBA32F colour + R32F hit depth + DEPTH32F (gpu_renderer.py since 21ff1f7)
 GPU_BYTES_PER_PIXEL = 64  # mean, M2, aux, subpixel variance: 4 × RGBA32F
 
 # name, path, field, colour map, opacity knots (s, α) in data units, unit length (None: the mesh's
@@ -198,6 +198,28 @@ def case_tf(case, mesh, field):
     return TransferFunction(cx, tf.color(cx), tf.opacity_x, tf.opacity_a, unit_length=ul, name=tf.name)
 
 
+def reference_image(mesh, field, tf, cam):
+    """The exact reference; for cell types the reference has no split of its own, the cells are
+    split into tetrahedra by ``cells.tetrahedralize`` first (exact for the split's piecewise-linear
+    field, not for the cell's own interpolation, which PBVR samples: the difference is reported)."""
+    from pbvr.addon.core import cells
+    from pbvr.addon.core.reference import TETRAHEDRALIZE, render_reference, render_tetrahedra
+
+    if all(int(t) in TETRAHEDRALIZE for t in mesh.cells):
+        img = render_reference(mesh, field, tf, cam)
+        img.meta["split"] = "none"
+        return img
+    xyz, vals = [], []
+    for t, conn in mesh.cells.items():
+        v = field.values[conn] if field.association == "point" else field.values[mesh.cell_ids[t]]
+        x, w = cells.tetrahedralize(int(t), mesh.points[conn], v)
+        xyz.append(x)
+        vals.append(np.asarray(w).reshape(len(x), -1))
+    img = render_tetrahedra(np.concatenate(xyz), np.concatenate(vals), tf, cam, center=mesh.center)
+    img.meta["split"] = "cells.tetrahedralize"
+    return img
+
+
 def slice_particles(p, lr: int):
     from pbvr.addon.core.sampling import Particles
 
@@ -223,6 +245,15 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
     s = scene.pbvr
     s.shading, s.seed, s.target_error, s.max_particles = "NONE", SEED, 0.0, 0
     mesh_e, field_e, tf_e = api.volume_inputs(obj)  # exactly what the engine will use
+    step = getattr(mesh_e, "step", 0)
+    center = api.volume_center(obj.pbvr_volume, mesh_e) if hasattr(api, "volume_center") else mesh_e.center
+    import inspect
+
+    with_step = "step" in inspect.signature(api.particle_key).parameters
+
+    def key(r, lr, seed):
+        return api.particle_key(obj, tf_e, r, lr, seed, step) if with_step else api.particle_key(obj, tf_e, r, lr, seed)
+
     rows, info = [], {"generation": {}}
     ref_c, covered = refs[1], refs[1][..., 3] > COVERED
     warm = False
@@ -231,7 +262,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
         s.particle_radius = C.quantize_radius(C.auto_radius(cam, mesh.bounds, ls))
         r = float(s.particle_radius)  # float32 property: the radius the engine keys its cache on
         t0 = time.perf_counter()
-        sampler = ParticleSampler(mesh_e, field_e, tf_e, r)
+        sampler = ParticleSampler(mesh_e, field_e, tf_e, r, center=center)
         prep = time.perf_counter() - t0
         per_rep = sampler.expected_per_repetition()
         lr_max = max(l for l in lr_levels if l == lr_levels[0] or l * per_rep <= PARTICLE_CAP)
@@ -247,7 +278,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
         log(f"  Ls={ls}: r={r:.4g}, {per_rep:,.0f} particles/rep expected, Lr ≤ {lr_max}: {parts.count:,} "
             f"particles in {gen_total:.1f} s (load {gen_load})")
         if not warm:  # shaders, GPU context, first-render set-up
-            api._PARTICLES[api.particle_key(obj, tf_e, r, 1, SEED)] = slice_particles(parts, 1)
+            api._PARTICLES[key(r, 1, SEED)] = slice_particles(parts, 1)
             s.repetition_level = 1
             api.render(scene)
             warm = True
@@ -261,7 +292,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
                     info.setdefault("skipped", []).append({"Ls": ls, "Lr": lr, "predicted_s": pred})
                     break
             sub = slice_particles(parts, lr)
-            api._PARTICLES[api.particle_key(obj, tf_e, r, lr, SEED)] = sub
+            api._PARTICLES[key(r, lr, SEED)] = sub
             s.repetition_level = lr
             times, loads = [], []
             for rep in range(3):
@@ -309,9 +340,9 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
 
         for lr in [l for l in (16, 64) if l <= max(lr_levels)]:
             empty = Particles(np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32),
-                              np.zeros((0, 3), np.float32), np.zeros(lr + 1, np.int64), r, mesh_e.center, SEED)
+                              np.zeros((0, 3), np.float32), np.zeros(lr + 1, np.int64), r, center, SEED)
             s.seed = SEED + 1000
-            api._PARTICLES[api.particle_key(obj, tf_e, r, lr, SEED + 1000)] = empty
+            api._PARTICLES[key(r, lr, SEED + 1000)] = empty
             s.repetition_level = lr
             times = [api.render(scene).meta["render_s"] for _ in range(3)]
             s.seed = SEED
@@ -328,11 +359,11 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
     for factor in (math.sqrt(2.0), 2.0):
         s.particle_radius = r0 * factor
         r = float(s.particle_radius)
-        sampler = ParticleSampler(mesh_e, field_e, tf_e, r)
+        sampler = ParticleSampler(mesh_e, field_e, tf_e, r, center=center)
         t0 = time.perf_counter()
         parts = sampler.generate(lr, seed=SEED)
         gen = time.perf_counter() - t0
-        api._PARTICLES[api.particle_key(obj, tf_e, r, lr, SEED)] = parts
+        api._PARTICLES[key(r, lr, SEED)] = parts
         s.repetition_level = lr
         times = []
         for _ in range(3):
@@ -573,10 +604,11 @@ def main(argv=None):
             report["cases"][case["name"]] = {"skipped": f"{case['path']} missing"}
             continue
         need = case.get("needs_cell_type")
-        if need is not None and (need not in cells.CELL_TYPES or need not in TETRAHEDRALIZE):
+        split = hasattr(cells, "tetrahedralize")
+        if need is not None and (need not in cells.CELL_TYPES or not (need in TETRAHEDRALIZE or split)):
             why = (f"{cells.vtk_type_name(need)} cells are not supported yet by the "
                    + " and ".join(w for w, ok in (("sampler", need in cells.CELL_TYPES),
-                                                  ("reference", need in TETRAHEDRALIZE)) if not ok))
+                                                  ("reference", need in TETRAHEDRALIZE or split)) if not ok))
             log(f"{case['name']}: skipped, {why}")
             report["cases"][case["name"]] = {"skipped": why}
             continue
@@ -604,11 +636,11 @@ def main(argv=None):
                     log(f"  reference {size * ls}²: skipped (predicted {pred:.0f} s)")
                     continue
             t0 = time.perf_counter()
-            img = render_reference(mesh, field, tf, cam.with_size(size * ls, size * ls))
+            img = reference_image(mesh, field, tf, cam.with_size(size * ls, size * ls))
             dt = time.perf_counter() - t0
             refs[ls] = img.rgba if ls == 1 else box(img.rgba, ls)
             ref_info[ls] = {"size": size * ls, "seconds": dt, "load": load(), "segments": img.meta["segments"],
-                            "active_cells": img.meta["active_cells"]}
+                            "active_cells": img.meta["active_cells"], "split": img.meta.get("split", "none")}
             log(f"  reference {size * ls}²: {dt:.2f} s (load {load()})")
         covered = refs[1][..., 3] > COVERED
         write_png(os.path.join(OUT, f"reference_{case['name']}.png"), refs[1])
@@ -645,6 +677,7 @@ def main(argv=None):
             plot(case["name"], rows, peers, fits, cost, os.path.join(RESULTS, f"error_vs_time_{case['name']}.png"), note)
         report["cases"][case["name"]] = {
             "path": os.path.relpath(case["path"], ROOT), "field": case["field"], "cells": mesh.n_cells,
+            "cell_types": {cells.vtk_type_name(t): len(cn) for t, cn in mesh.cells.items()},
             "points": len(mesh.points), "camera": cam.to_dict(), "size": size,
             "tf": {"colormap": case["colormap"], "opacity": [list(map(float, p)) for p in zip(tf.opacity_x, tf.opacity_a)],
                    "unit_length": tf.unit_length, "colour_knots": len(tf.color_x)},
@@ -729,8 +762,8 @@ def _method(rep):
         "PSNR = 20 log10(1/RMSE). Calibration: the fraction of covered pixel channels with |PBVR − matched "
         "reference| ≤ 2 estimated standard errors, next to P(|t| ≤ 2) for Student's t with Lr − 1 degrees "
         "of freedom (the standard error comes from Lr repetitions; 95.4% only for large Lr).\n"
-        "- Memory: GPU bytes = 36 per particle (3 × vec3 float32) + 36 per subpixel (RGBA32F colour, RGBA32F "
-        "hit, DEPTH32F) + 64 per pixel (4 RGBA32F accumulation images); CPU 40 bytes per particle. The seed's "
+        "- Memory: GPU bytes = 36 per particle (3 × vec3 float32) + 24 per subpixel (RGBA32F colour, R32F "
+        "hit depth, DEPTH32F) + 64 per pixel (4 RGBA32F accumulation images); CPU 40 bytes per particle. The seed's "
         "model: 22.0 n_p + 6.86 w h Ls² bytes.\n")
 
 
@@ -773,16 +806,27 @@ def _checks(chk):
     return "\n".join(L)
 
 
+def _cells(c) -> str:
+    types = c.get("cell_types") or {"TETRA": c["cells"]}
+    names = {"TETRA": "tetrahedra", "HEXAHEDRON": "hexahedra"}
+    return ", ".join(f"{n:,} {names.get(t, t + ' cells')}" for t, n in types.items())
+
+
 def _case(name, c, rep):
     L = []
     cam = c["camera"]
-    L.append(f"`{c['path']}`, field {c['field']}, {c['cells']:,} tetrahedra, {c['points']:,} points. Camera "
+    L.append(f"`{c['path']}`, field {c['field']}, {_cells(c)}, {c['points']:,} points. Camera "
              f"position {np.round(cam['position'], 3).tolist()}, target {np.round(cam['target'], 3).tolist()}, "
              f"up z, fov {cam['fov_deg']}°; {c['size']}², {100 * c['covered_fraction']:.1f}% of the pixels covered. "
              f"TF: {c['tf']['colormap']} ({c['tf']['colour_knots']} colour knots), opacity knots (s, α) "
              + ", ".join(f"({x:.4g}, {a:.3g})" for x, a in c["tf"]["opacity"])
              + f", unit length {c['tf']['unit_length']:.4g}.\n")
     ref = c["reference"]
+    if any(v.get("split", "none") != "none" for v in ref.values()):
+        L.append("**The reference here is not exact for PBVR's field**: the reference renderer has no split of its "
+                 "own for these cells, so they were split into tetrahedra by `cells.tetrahedralize` and the reference "
+                 "integrates that piecewise-linear field exactly, while PBVR samples the cells' own (trilinear) "
+                 "interpolation. Their difference appears below as a bias floor that is the reference's, not PBVR's.\n")
     L.append("Reference: " + "; ".join(f"{v['size']}² in {v['seconds']:.2f} s (load {v['load']})" if "seconds" in v
                                        else f"{v['size']}² not made ({v['skipped']})" for v in ref.values())
              + ". The box filter's own effect (the matched references against the centre one, covered pixels): "
@@ -887,11 +931,11 @@ def readme_summary(rep) -> str:
     rows = []
     for name, c in rep["cases"].items():
         if "skipped" in c:
-            rows.append({"data": name, "tets": "–", "reference s": "–", "PBVR slope": "skipped: " + c["skipped"]})
+            rows.append({"data": name, "cells": "–", "reference s": "–", "PBVR slope": "skipped: " + c["skipped"]})
             continue
         f = c["fits"]
         big = [r for r in c["pbvr"] if r["Lr"] >= 32]
-        row = {"data": name, "tets": f"{c['cells']:,}", "reference s": next(iter(c["reference"].values()))["seconds"],
+        row = {"data": name, "cells": _cells(c), "reference s": next(iter(c["reference"].values()))["seconds"],
                "PBVR slope": f["slope_matched"],
                "RMSE·√M": float(np.median([r["rmse_cov_m"] * math.sqrt(r["M"]) for r in c["pbvr"]])),
                "bias floor": max(v["b"] for v in f["per_ls_matched"].values()),
@@ -945,7 +989,7 @@ def _summary(rep):
                          f"PBVR needs M ≈ {e['pbvr_M']:.0f}, {e['pbvr_render_s']:.1f} s, {verdict} ×"
                          f"{max(e['speedup_next'], 1 / e['speedup_next']):.3g}"
                          + (" (extrapolated)" if e["pbvr_extrapolated"] else ""))
-        L.append(f"- **{name}** ({c['cells']:,} tetrahedra): " + "; ".join(parts) + ".")
+        L.append(f"- **{name}** ({_cells(c)}): " + "; ".join(parts) + ".")
     L.append("")
     return "\n".join(L)
 
@@ -996,7 +1040,7 @@ def _findings(rep):
              + (f"{min(emp):.0f}–{max(emp):.0f} ms at 256² (clear, draw call, accumulate dispatch)" if emp else "–")
              + ", so at the M ≈ 1000–3000 that the accurate peers' RMSE needs, fixed per-repetition costs alone are "
              "tens of seconds here. Memory: 36 GPU bytes per particle (three float32 vec3) + 40 CPU bytes, and "
-             "36 bytes per subpixel + 64 per pixel of float targets, against the seed's 22.0 and 6.86 (it used "
+             "24 bytes per subpixel + 64 per pixel of float targets, against the seed's 22.0 and 6.86 (it used "
              "8-bit targets).")
     behind, ahead = [], []
     for name, c in cases.items():
