@@ -72,7 +72,14 @@ VTK_NAMES = {
 BOUND_SAFETY = 1.0 + 1e-7  # covers the rounding of the Bernstein coefficient transforms
 DET_BERNSTEIN_MAX_POINTS = 40  # det J's own Bernstein bound only where it has few terms
 LOOSE_HADAMARD = 1.25  # above this ratio to the sampled max, also compute det J's Bernstein bound
-PREP_CHUNK = 16384  # cells per chunk in the bound/volume passes (bounds transient memory)
+PREP_CHUNK = 4096  # cells per chunk in the bound/volume passes (bounds transient memory)
+
+
+def cell_extent(xyz: np.ndarray) -> np.ndarray:
+    """(n,) the largest side of each cell's bounding box (a reduction over the short node axis is
+    slow in numpy; over a transposed copy it is not)."""
+    xt = np.ascontiguousarray(np.moveaxis(xyz, 0, -1))  # (k, 3, n)
+    return (xt.max(axis=0) - xt.min(axis=0)).max(axis=0)
 
 
 def vtk_type_name(t: int) -> str:
@@ -514,23 +521,24 @@ class IsoCell:
 
     @classmethod
     def jacobian_entries(cls, coef: np.ndarray, P: np.ndarray, reduced: bool = True) -> np.ndarray:
-        """(3, 3, n, p) contiguous: [a, j] = ∂x_a/∂ξ_j of each cell (coefficients (n, m, ≥3)) at
-        each point of P (p, 3), by one matrix product. With ``reduced``, the collapsed pyramids'
-        r and s columns are divided by (1 − t), so that their determinant is det J / (1 − t)²."""
+        """(3, 3, p, n): [a, j] = ∂x_a/∂ξ_j at each point of P (p, 3) of each cell
+        (coefficients (n, m, ≥3)), by one matrix product; cells last, so that every later
+        elementwise pass and reduction runs over long contiguous rows. With ``reduced``, the
+        collapsed pyramids' r and s columns are divided by (1 − t) (their determinant is then
+        det J / (1 − t)²)."""
         n, m = coef.shape[:2]
         P = np.asarray(P, dtype=np.float64).reshape(-1, 3)
         md = cls.monomials_and_derivatives(P)[:, 1:]  # (p, 3, m)
-        A = np.ascontiguousarray(coef[:, :, :3].transpose(2, 0, 1)).reshape(3 * n, m)  # (a, n) × m
-        B = np.ascontiguousarray(md.transpose(2, 1, 0)).reshape(m, 3 * len(P))  # m × (j, p)
-        J = np.empty((3, 3, n, len(P)))
-        J[...] = (A @ B).reshape(3, n, 3, len(P)).transpose(0, 2, 1, 3)  # (a, j, n, p)
+        B = np.ascontiguousarray(md.transpose(1, 0, 2)).reshape(3 * len(P), m)  # (j, p) × m
+        A = np.ascontiguousarray(coef[:, :, :3].transpose(1, 2, 0)).reshape(m, 3 * n)  # m × (a, n)
+        J = (B @ A).reshape(3, len(P), 3, n).transpose(2, 0, 1, 3)  # (a, j, p, n) view, rows contiguous
         if reduced and cls.collapsed:
-            J[:, :2] /= (1.0 - P[:, 2])
+            J[:, :2] /= (1.0 - P[:, 2])[:, None]
         return J
 
     @staticmethod
     def det_entries(J: np.ndarray) -> np.ndarray:
-        """Determinants over the leading (3, 3) axes of :meth:`jacobian_entries`."""
+        """Determinants over the leading (3, 3) axes of :meth:`jacobian_entries`: (p, n)."""
         return (J[0, 0] * (J[1, 1] * J[2, 2] - J[1, 2] * J[2, 1])
                 - J[0, 1] * (J[1, 0] * J[2, 2] - J[1, 2] * J[2, 0])
                 + J[0, 2] * (J[1, 0] * J[2, 1] - J[1, 1] * J[2, 0]))
@@ -544,28 +552,31 @@ class IsoCell:
     def det_bernstein(cls, coef: np.ndarray) -> np.ndarray:
         """(n, b) Bernstein coefficients of det J (÷ (1 − t)² for pyramids) over the cell."""
         P, M = bernstein_operator(cls.domain, cls.det_degree)
-        return cls.det_entries(cls.jacobian_entries(coef, P)) @ M.T
+        return (M @ cls.det_entries(cls.jacobian_entries(coef, P))).T
 
     @classmethod
     def jacobian_bound(cls, xyz: np.ndarray, coef: np.ndarray | None = None) -> np.ndarray:
         """(n,) H ≥ max over the reference cell of h(ξ) = |det J(ξ)| / q(ξ), proven (module notes).
 
-        Always Hadamard's bound (cheap, nearly tight for nearly orthogonal columns). Where det J has
-        few Bernstein terms (≤ DET_BERNSTEIN_MAX_POINTS) also det J's own Bernstein bound, and
-        for the quadratic hexahedra, wedge and pyramid (90–216 terms) only in the cells where
-        Hadamard's bound is loose, i.e. over LOOSE_HADAMARD times the largest h at the Gauss
-        points (a look that only chooses which proven bound to compute). The smaller one is used.
+        Where det J has few Bernstein terms (:meth:`cheap_det`: ≤ DET_BERNSTEIN_MAX_POINTS), det
+        J's own Bernstein bound. Otherwise (the quadratic hexahedra, wedge and pyramid, 90–216
+        terms) Hadamard's bound |det J| ≤ ‖J₁‖‖J₂‖‖J₃‖ (cheap, nearly tight for nearly orthogonal
+        columns), and det J's Bernstein bound too in the cells where Hadamard's is loose, i.e. over
+        LOOSE_HADAMARD times the largest h at the Gauss points (a look that only chooses which
+        proven bound to compute); the smaller one is used.
         """
         n = len(xyz)
         out = np.empty(n)
         qc = cls._q_constant()
-        det_P = None if cls.det_degree is None else bernstein_operator(cls.domain, cls.det_degree)[0]
+        if cls.cheap_det():
+            P, M = bernstein_operator(cls.domain, cls.det_degree)
+            for i in range(0, n, PREP_CHUNK):
+                c = cls.coefficients(xyz[i:i + PREP_CHUNK]) if coef is None else coef[i:i + PREP_CHUNK, :, :3]
+                out[i:i + PREP_CHUNK] = np.abs(M @ cls.det_entries(cls.jacobian_entries(c, P))).max(axis=0) / qc
+            return out * BOUND_SAFETY
         sets = [bernstein_operator(cls.domain, deg) for deg in cls.column_degrees]
-        small_det = det_P is not None and len(det_P) <= DET_BERNSTEIN_MAX_POINTS
         pts = [P for P, _ in sets]
-        if small_det:
-            pts.append(det_P)
-        elif det_P is not None:
+        if cls.det_degree is not None:
             pts.append(quadrature(cls.domain, cls.quad_order)[0])
         cut = np.cumsum([0] + [len(P) for P in pts])
         P_all = np.concatenate(pts)
@@ -574,16 +585,14 @@ class IsoCell:
             J = cls.jacobian_entries(c, P_all)  # all point sets in one product
             bound = np.ones(len(c))
             for j, (_, M) in enumerate(sets):
-                bc = J[:, j, :, cut[j]:cut[j + 1]] @ M.T  # (3, n, b) vector coefficients of column j
-                bound *= np.sqrt((bc * bc).sum(axis=0)).max(axis=1)
-            if det_P is not None:
-                d = cls.det_entries(J[:, :, :, cut[3]:cut[4]])
-                if small_det:
-                    bound = np.minimum(bound, np.abs(d @ bernstein_operator(cls.domain, cls.det_degree)[1].T).max(axis=1))
-                else:
-                    sel = np.nonzero(bound > LOOSE_HADAMARD * np.abs(d).max(axis=1))[0]
-                    if len(sel):
-                        bound[sel] = np.minimum(bound[sel], np.abs(cls.det_bernstein(c[sel])).max(axis=1))
+                col = J[:, j, cut[j]:cut[j + 1]]  # (3, p, n)
+                bc = np.stack([M @ col[a] for a in range(3)])  # (3, b, n) vector coefficients
+                bound *= np.sqrt((bc * bc).sum(axis=0)).max(axis=0)
+            if cls.det_degree is not None:
+                seen = np.abs(cls.det_entries(J[:, :, cut[3]:cut[4]])).max(axis=0)
+                sel = np.nonzero(bound > LOOSE_HADAMARD * seen)[0]
+                if len(sel):
+                    bound[sel] = np.minimum(bound[sel], np.abs(cls.det_bernstein(c[sel])).max(axis=1))
             out[i:i + PREP_CHUNK] = bound / qc
         return out * BOUND_SAFETY
 
@@ -592,11 +601,11 @@ class IsoCell:
     def det_at_quadrature(cls, xyz: np.ndarray, order: int | None = None, coef=None):
         """det J at the quadrature points (n, q) and the weights (q,)."""
         Q, w = quadrature(cls.domain, order or cls.quad_order)
-        out = np.empty((len(xyz), len(Q)))
+        out = np.empty((len(Q), len(xyz)))
         for i in range(0, len(xyz), PREP_CHUNK):
             c = cls.coefficients(xyz[i:i + PREP_CHUNK]) if coef is None else coef[i:i + PREP_CHUNK, :, :3]
-            out[i:i + PREP_CHUNK] = cls.det_entries(cls.jacobian_entries(c, Q, reduced=False))
-        return out, w
+            out[:, i:i + PREP_CHUNK] = cls.det_entries(cls.jacobian_entries(c, Q, reduced=False))
+        return out.T, w
 
     @classmethod
     def signed_volume(cls, xyz: np.ndarray) -> np.ndarray:
@@ -610,6 +619,64 @@ class IsoCell:
         """∫ |det J| dξ by the same Gauss rule (exact unless det J changes sign in the cell)."""
         d, w = cls.det_at_quadrature(xyz)
         return np.abs(d) @ w
+
+    @classmethod
+    def cheap_det(cls) -> bool:
+        """Whether det J's Bernstein form has few terms (hexahedra, voxels, wedges, pyramids and
+        quadratic tetrahedra): then one evaluation of det J per cell gives bound, volume and sign."""
+        return cls.det_degree is not None and len(bernstein_operator(cls.domain, cls.det_degree)[0]) <= DET_BERNSTEIN_MAX_POINTS
+
+    @classmethod
+    def det_integral_weights(cls) -> np.ndarray:
+        """(b,) ∫ B_b(ξ) ω(ξ) dξ for det J's Bernstein basis, ω = (1 − t)² for pyramids, else 1:
+        ∫ det J dξ = Σ_b coef_b · weight_b."""
+        if "wint" not in cls._cache:
+            Q, w = quadrature(cls.domain, 8)
+            om = (1.0 - Q[:, 2]) ** 2 if cls.collapsed else 1.0
+            cls._cache["wint"] = (bernstein_basis(cls.domain, cls.det_degree, Q) * (w * om)[:, None]).sum(axis=0)
+        return cls._cache["wint"]
+
+    @classmethod
+    def geometry(cls, coef: np.ndarray, Q: np.ndarray | None = None):
+        """For :meth:`cheap_det` types, from one evaluation of det J per cell at its Bernstein
+        collocation points: signed volume (VTK orientation), volume, folded mask (det J takes both
+        signs at the collocation points: proven), the bound H of :meth:`jacobian_bound` (here det J's
+        own Bernstein bound) and, with Q, |det J| at the points Q (n, q).
+
+        The volume is |signed volume| where all Bernstein coefficients of det J have one sign (then
+        det J has one sign over the cell, proven); elsewhere a Gauss rule of |det J|."""
+        n = len(coef)
+        P, M = bernstein_operator(cls.domain, cls.det_degree)
+        wint = cls.det_integral_weights()
+        BQ = None
+        if Q is not None:
+            BQ = bernstein_basis(cls.domain, cls.det_degree, Q).T  # (b, q)
+            if cls.collapsed:
+                BQ = BQ * (1.0 - Q[:, 2]) ** 2
+        signed, vol, H = np.empty(n), np.empty(n), np.empty(n)
+        folded = np.zeros(n, dtype=bool)
+        detq = None if Q is None else np.empty((len(Q), n))
+        qc = cls._q_constant()
+        for i in range(0, n, PREP_CHUNK):
+            c = coef[i:i + PREP_CHUNK]
+            d = cls.det_entries(cls.jacobian_entries(c, P))  # (p, n), ÷(1 − t)² for pyramids
+            bc = M @ d  # (b, n)
+            sv = wint @ bc
+            signed[i:i + PREP_CHUNK] = cls.orientation * sv
+            vol[i:i + PREP_CHUNK] = np.abs(sv)
+            dmax, dmin = d.max(axis=0), d.min(axis=0)
+            scale = np.maximum(dmax, -dmin) * 1e-12
+            folded[i:i + PREP_CHUNK] = (dmax > scale) & (dmin < -scale)
+            bmax, bmin = bc.max(axis=0), bc.min(axis=0)
+            mixed = np.nonzero((bmax > 0) & (bmin < 0))[0]
+            if len(mixed):
+                dm, w = cls.det_at_quadrature(c[mixed], coef=c[mixed], order=max(cls.quad_order, 4))
+                vol[i + mixed] = np.abs(dm) @ w
+            H[i:i + PREP_CHUNK] = np.maximum(bmax, -bmin) / qc
+            if Q is not None:
+                detq[:, i:i + PREP_CHUNK] = np.abs(BQ.T @ bc)
+        detq = None if detq is None else detq.T
+        return signed, vol, folded, H * BOUND_SAFETY, detq
 
     # -- sampling ---------------------------------------------------------------------------------
     @classmethod

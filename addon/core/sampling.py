@@ -152,6 +152,7 @@ class _IsoBatch:
     volume: np.ndarray  # (n,)
     rho_max: np.ndarray  # (n,)
     bound: np.ndarray  # (n,) H ≥ max |det J|/q
+    expected: float | None = None  # ∫ρ dV over the batch per repetition, once computed
     cum_lambda: np.ndarray | None = None  # cumulative ρ_max·H, built on first use
 
 
@@ -210,24 +211,36 @@ class ParticleSampler:
         nodal = np.concatenate([xyz, np.where(finite[:, None], vals, 0.0)[:, :, None] if point
                                 else np.zeros(xyz.shape[:2] + (1,))], axis=2)
         coef = ctype.coefficients(nodal)  # (n, m, 4): x, y, z, s over the monomials
-        det_q, w = ctype.det_at_quadrature(xyz, coef=coef)
-        signed = ctype.orientation * (det_q @ w)
-        vol = np.abs(det_q) @ w
-        scale = np.maximum(np.ptp(xyz, axis=1).max(axis=1), 1e-300) ** 3
+        scale = np.maximum(cellmod.cell_extent(xyz), 1e-300) ** 3
+        bound = detq = None
+        if ctype.cheap_det():  # one det J evaluation: bound, volume, sign, E[count] weights
+            Qe, we = quadrature(ctype.domain, ctype.quad_order + 1)
+            signed, vol, folded, bound, detq = ctype.geometry(coef, Qe)
+        else:
+            det_q, w = ctype.det_at_quadrature(xyz, coef=coef)
+            signed = ctype.orientation * (det_q @ w)
+            vol = np.abs(det_q) @ w
+            tol = 1e-12 * scale
+            folded = (det_q.max(axis=1) > tol) & (det_q.min(axis=1) < -tol)
         degenerate = vol <= 1e-12 * scale
         self.n_degenerate += int(degenerate.sum())
         self.n_inverted += int(((signed < 0) & ~degenerate).sum())
-        tol = 1e-12 * scale
-        self.n_folded += int(((det_q.max(axis=1) > tol) & (det_q.min(axis=1) < -tol)
-                              & ~degenerate).sum())
+        self.n_folded += int((folded & ~degenerate).sum())
         lo, hi = ctype.field_bounds(np.where(finite[:, None], vals, 0.0))
         rho_max = tf.extinction_from_alpha(tf.max_alpha(lo, hi)) * self.scale
         active = (rho_max > 0) & ~degenerate & finite
         if not active.any():
             return
         xyz, vals, vol, rho_max, coef = xyz[active], vals[active], vol[active], rho_max[active], coef[active]
-        bound = ctype.jacobian_bound(xyz, coef)
-        self.batches.append(_IsoBatch(ctype, coef, None if point else vals[:, 0].copy(), vol, rho_max, bound))
+        bound = ctype.jacobian_bound(xyz, coef) if bound is None else bound[active]
+        batch = _IsoBatch(ctype, coef, None if point else vals[:, 0].copy(), vol, rho_max, bound)
+        if detq is not None:  # E[count] = ∫ρ(s)|det J| dξ by a Gauss rule one order above exact volume
+            if point:
+                tau = tf.extinction(coef[:, :, 3] @ ctype.monomials(Qe).T)
+            else:
+                tau = tf.extinction(vals[:, :1])
+            batch.expected = float(np.sum(tau * detq[active] * we)) * self.scale
+        self.batches.append(batch)
 
     def _iso_expected(self, b: _IsoBatch) -> float:
         """∫ρ(s)|det J| dξ over a batch by a Gauss rule one order above the exact-volume one."""
@@ -258,7 +271,9 @@ class ParticleSampler:
         total = 0.0
         for b in self.batches:
             if isinstance(b, _IsoBatch):
-                total += self._iso_expected(b)
+                if b.expected is None:
+                    b.expected = self._iso_expected(b)
+                total += b.expected
                 continue
             v = b.values
             if v.shape[1] == 1:
