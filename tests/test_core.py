@@ -220,7 +220,7 @@ def test_mesh_errors_name_the_problem(tmp_path):
     with pytest.raises(MeshError, match="no such file"):
         read_mesh(tmp_path / "missing.vtu")
     mesh = read_mesh(DEMO)
-    with pytest.raises(MeshError, match="available: density"):
+    with pytest.raises(MeshError, match="available: .*density"):
         mesh.scalar_field("nope")
     with pytest.raises(MeshError, match="components"):
         mesh.scalar_field("gradient", "7")
