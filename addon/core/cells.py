@@ -504,34 +504,43 @@ class IsoCell:
         return cls._cache["Cf"]
 
     @classmethod
-    def field_bounds(cls, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def field_bounds(cls, values: np.ndarray, transposed: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) with lo ≤ s(x) ≤ hi over each whole cell: nodal min/max for linear cells (the
-        nodal values are then the Bernstein coefficients), Bernstein coefficients otherwise."""
-        values = np.asarray(values, dtype=np.float64)
-        if cls.linear or values.shape[1] == 1:
-            return values.min(axis=1), values.max(axis=1)
-        lo = np.empty(len(values))
-        hi = np.empty(len(values))
+        nodal values are then the Bernstein coefficients), Bernstein coefficients otherwise.
+        ``values`` (n, k), or (k, n) with ``transposed``."""
+        v = np.asarray(values, dtype=np.float64)
+        v = v if transposed else v.T  # (k, n)
+        if cls.linear or v.shape[0] == 1:
+            return v.min(axis=0), v.max(axis=0)
+        n = v.shape[1]
+        lo, hi = np.empty(n), np.empty(n)
         C = cls.field_bernstein_matrix()
-        for i in range(0, len(values), PREP_CHUNK):
-            b = values[i:i + PREP_CHUNK] @ C.T
-            lo[i:i + PREP_CHUNK] = b.min(axis=1)
-            hi[i:i + PREP_CHUNK] = b.max(axis=1)
+        for i in range(0, n, 4 * PREP_CHUNK):
+            b = C @ v[:, i:i + 4 * PREP_CHUNK]
+            lo[i:i + 4 * PREP_CHUNK] = b.min(axis=0)
+            hi[i:i + 4 * PREP_CHUNK] = b.max(axis=0)
         return lo, hi
 
     @classmethod
-    def jacobian_entries(cls, coef: np.ndarray, P: np.ndarray, reduced: bool = True) -> np.ndarray:
+    def jacobian_entries(cls, coef: np.ndarray, P: np.ndarray, reduced: bool = True,
+                         transposed: bool = False) -> np.ndarray:
         """(3, 3, p, n): [a, j] = ∂x_a/∂ξ_j at each point of P (p, 3) of each cell
-        (coefficients (n, m, ≥3)), by one matrix product; cells last, so that every later
+        (coefficients (n, m, ≥3), or (m, 3, n) with ``transposed``), by matrix products; cells last, so that every later
         elementwise pass and reduction runs over long contiguous rows. With ``reduced``, the
         collapsed pyramids' r and s columns are divided by (1 − t) (their determinant is then
         det J / (1 − t)²)."""
-        n, m = coef.shape[:2]
         P = np.asarray(P, dtype=np.float64).reshape(-1, 3)
-        md = cls.monomials_and_derivatives(P)[:, 1:]  # (p, 3, m)
-        B = np.ascontiguousarray(md.transpose(1, 0, 2)).reshape(3 * len(P), m)  # (j, p) × m
-        A = np.ascontiguousarray(coef[:, :, :3].transpose(1, 2, 0)).reshape(m, 3 * n)  # m × (a, n)
-        J = (B @ A).reshape(3, len(P), 3, n).transpose(2, 0, 1, 3)  # (a, j, p, n) view, rows contiguous
+        key = ("B", P.tobytes())
+        if key not in cls._cache:
+            md = cls.monomials_and_derivatives(P)[:, 1:]  # (p, 3, m)
+            cls._cache[key] = np.ascontiguousarray(md.transpose(1, 0, 2)).reshape(3 * len(P), md.shape[2])
+        B = cls._cache[key]  # (j, p) × m
+        if not transposed:  # (n, m, ≥3) → (m, 3, n)
+            coef = np.ascontiguousarray(coef[:, :, :3].transpose(1, 2, 0))
+        n = coef.shape[2]
+        J = np.empty((3, 3, len(P), n))  # (a, j, p, n)
+        for a in range(3):
+            np.matmul(B, coef[:, a], out=J[a].reshape(3 * len(P), n))
         if reduced and cls.collapsed:
             J[:, :2] /= (1.0 - P[:, 2])[:, None]
         return J
@@ -565,14 +574,17 @@ class IsoCell:
         LOOSE_HADAMARD times the largest h at the Gauss points (a look that only chooses which
         proven bound to compute); the smaller one is used.
         """
-        n = len(xyz)
+        if coef is None:
+            coef = cls.coefficients(xyz)
+        n = len(coef)
         out = np.empty(n)
         qc = cls._q_constant()
+        cT = np.ascontiguousarray(coef[:, :, :3].transpose(1, 2, 0))  # (m, 3, n), once
         if cls.cheap_det():
             P, M = bernstein_operator(cls.domain, cls.det_degree)
             for i in range(0, n, PREP_CHUNK):
-                c = cls.coefficients(xyz[i:i + PREP_CHUNK]) if coef is None else coef[i:i + PREP_CHUNK, :, :3]
-                out[i:i + PREP_CHUNK] = np.abs(M @ cls.det_entries(cls.jacobian_entries(c, P))).max(axis=0) / qc
+                J = cls.jacobian_entries(cT[:, :, i:i + PREP_CHUNK], P, transposed=True)
+                out[i:i + PREP_CHUNK] = np.abs(M @ cls.det_entries(J)).max(axis=0) / qc
             return out * BOUND_SAFETY
         sets = [bernstein_operator(cls.domain, deg) for deg in cls.column_degrees]
         pts = [P for P, _ in sets]
@@ -581,8 +593,8 @@ class IsoCell:
         cut = np.cumsum([0] + [len(P) for P in pts])
         P_all = np.concatenate(pts)
         for i in range(0, n, PREP_CHUNK):
-            c = cls.coefficients(xyz[i:i + PREP_CHUNK]) if coef is None else coef[i:i + PREP_CHUNK, :, :3]
-            J = cls.jacobian_entries(c, P_all)  # all point sets in one product
+            c = coef[i:i + PREP_CHUNK]
+            J = cls.jacobian_entries(cT[:, :, i:i + PREP_CHUNK], P_all, transposed=True)  # all point sets at once
             bound = np.ones(len(c))
             for j, (_, M) in enumerate(sets):
                 col = J[:, j, cut[j]:cut[j + 1]]  # (3, p, n)
@@ -598,13 +610,20 @@ class IsoCell:
 
     # -- volumes --------------------------------------------------------------------------------
     @classmethod
-    def det_at_quadrature(cls, xyz: np.ndarray, order: int | None = None, coef=None):
-        """det J at the quadrature points (n, q) and the weights (q,)."""
+    def det_at_quadrature(cls, xyz: np.ndarray | None, order: int | None = None, coef=None, coefT=None):
+        """det J at the quadrature points (n, q) and the weights (q,); from the nodes, the
+        coefficients (n, m, ≥3) or the transposed coefficients (m, ≥3, n)."""
         Q, w = quadrature(cls.domain, order or cls.quad_order)
-        out = np.empty((len(Q), len(xyz)))
-        for i in range(0, len(xyz), PREP_CHUNK):
-            c = cls.coefficients(xyz[i:i + PREP_CHUNK]) if coef is None else coef[i:i + PREP_CHUNK, :, :3]
-            out[:, i:i + PREP_CHUNK] = cls.det_entries(cls.jacobian_entries(c, Q, reduced=False))
+        if coefT is not None:
+            cT = coefT[:, :3]
+        else:
+            if coef is None:
+                coef = cls.coefficients(xyz)
+            cT = np.ascontiguousarray(coef[:, :, :3].transpose(1, 2, 0))  # (m, 3, n), once
+        n = cT.shape[2]
+        out = np.empty((len(Q), n))
+        for i in range(0, n, PREP_CHUNK):
+            out[:, i:i + PREP_CHUNK] = cls.det_entries(cls.jacobian_entries(cT[:, :, i:i + PREP_CHUNK], Q, reduced=False, transposed=True))
         return out.T, w
 
     @classmethod
@@ -637,15 +656,17 @@ class IsoCell:
         return cls._cache["wint"]
 
     @classmethod
-    def geometry(cls, coef: np.ndarray, Q: np.ndarray | None = None):
+    def geometry(cls, coef: np.ndarray, Q: np.ndarray | None = None, transposed: bool = False):
         """For :meth:`cheap_det` types, from one evaluation of det J per cell at its Bernstein
         collocation points: signed volume (VTK orientation), volume, folded mask (det J takes both
         signs at the collocation points: proven), the bound H of :meth:`jacobian_bound` (here det J's
-        own Bernstein bound) and, with Q, |det J| at the points Q (n, q).
+        own Bernstein bound) and, with Q, |det J| at the points Q ((n, q), or (q, n) with
+        ``transposed``, which also takes the coefficients as (m, ≥3, n)).
 
         The volume is |signed volume| where all Bernstein coefficients of det J have one sign (then
         det J has one sign over the cell, proven); elsewhere a Gauss rule of |det J|."""
-        n = len(coef)
+        cT = coef[:, :3] if transposed else np.ascontiguousarray(coef[:, :, :3].transpose(1, 2, 0))  # (m, 3, n)
+        n = cT.shape[2]
         P, M = bernstein_operator(cls.domain, cls.det_degree)
         wint = cls.det_integral_weights()
         BQ = None
@@ -658,8 +679,8 @@ class IsoCell:
         detq = None if Q is None else np.empty((len(Q), n))
         qc = cls._q_constant()
         for i in range(0, n, PREP_CHUNK):
-            c = coef[i:i + PREP_CHUNK]
-            d = cls.det_entries(cls.jacobian_entries(c, P))  # (p, n), ÷(1 − t)² for pyramids
+            c = cT[:, :, i:i + PREP_CHUNK]
+            d = cls.det_entries(cls.jacobian_entries(cT[:, :, i:i + PREP_CHUNK], P, transposed=True))  # (p, n), ÷(1 − t)² for pyramids
             bc = M @ d  # (b, n)
             sv = wint @ bc
             signed[i:i + PREP_CHUNK] = cls.orientation * sv
@@ -670,12 +691,13 @@ class IsoCell:
             bmax, bmin = bc.max(axis=0), bc.min(axis=0)
             mixed = np.nonzero((bmax > 0) & (bmin < 0))[0]
             if len(mixed):
-                dm, w = cls.det_at_quadrature(c[mixed], coef=c[mixed], order=max(cls.quad_order, 4))
+                dm, w = cls.det_at_quadrature(None, coefT=np.ascontiguousarray(c[:, :, mixed]),
+                                              order=max(cls.quad_order, 4))
                 vol[i + mixed] = np.abs(dm) @ w
             H[i:i + PREP_CHUNK] = np.maximum(bmax, -bmin) / qc
             if Q is not None:
                 detq[:, i:i + PREP_CHUNK] = np.abs(BQ.T @ bc)
-        detq = None if detq is None else detq.T
+        detq = None if detq is None or transposed else detq.T
         return signed, vol, folded, H * BOUND_SAFETY, detq
 
     # -- sampling ---------------------------------------------------------------------------------

@@ -172,16 +172,17 @@ class ParticleSampler:
         self.n_folded = 0  # cells whose det J changes sign (not one-to-one; sampled by |det J|)
         self.n_bound_violations = 0  # candidates with h > H: a bound bug, never expected
         self._expected: float | None = None
+        self._points_T = None  # (3, n_points) relative to center, for the non-affine cells
         for vtk_type, conn in mesh.cells.items():
             ctype = cellmod.CELL_TYPES[vtk_type]
+            if not ctype.affine:
+                self._add_iso(ctype, mesh, vtk_type, conn, field)
+                continue
             xyz = mesh.points[conn] - self.center
             if field.association == "point":
                 vals = field.values[conn]
             else:
                 vals = field.values[mesh.cell_ids[vtk_type]][:, None]
-            if not ctype.affine:
-                self._add_iso(ctype, xyz, vals)
-                continue
             signed = ctype.signed_volume(xyz)
             vol = np.abs(signed)
             scale = np.maximum(np.ptp(xyz, axis=1).max(axis=1), 1e-300) ** 3
@@ -203,21 +204,37 @@ class ParticleSampler:
             normal = np.where(gn > 0, g / np.where(gn > 0, gn, 1.0), 0.0)
             self.batches.append(_CellBatch(ctype, xyz, vals, vol, rho_max, normal))
 
-    def _add_iso(self, ctype, xyz: np.ndarray, vals: np.ndarray) -> None:
-        """Prepare a non-affine cell type: volumes, orientation, scalar and Jacobian bounds."""
+    def _add_iso(self, ctype, mesh: VolumeMesh, vtk_type: int, conn: np.ndarray, field: ScalarField) -> None:
+        """Prepare a non-affine cell type: volumes, orientation, scalar and Jacobian bounds.
+
+        Works on node-major, cells-last arrays (k, ·, n): long contiguous rows for numpy."""
         tf = self.tf
-        point = vals.shape[1] == ctype.n_nodes
-        finite = np.all(np.isfinite(vals), axis=1)
-        nodal = np.concatenate([xyz, np.where(finite[:, None], vals, 0.0)[:, :, None] if point
-                                else np.zeros(xyz.shape[:2] + (1,))], axis=2)
-        coef = ctype.coefficients(nodal)  # (n, m, 4): x, y, z, s over the monomials
-        scale = np.maximum(cellmod.cell_extent(xyz), 1e-300) ** 3
+        n, k = conn.shape
+        if self._points_T is None:
+            self._points_T = np.ascontiguousarray((mesh.points - self.center).T)
+        point = field.association == "point"
+        nodalT = np.empty((k, 4, n))
+        nodalT[:, :3] = self._points_T[:, conn.T].transpose(1, 0, 2)  # (k, 3, n)
+        if point:
+            valsT = field.values[conn.T]  # (k, n)
+            finite = np.all(np.isfinite(valsT), axis=0)
+            nodalT[:, 3] = valsT if finite.all() else np.where(finite, valsT, 0.0)
+        else:
+            cvals = np.asarray(field.values, dtype=np.float64)[mesh.cell_ids[vtk_type]]
+            finite = np.isfinite(cvals)
+            nodalT[:, 3] = 0.0
+        xyzT = nodalT[:, :3]
+        ext = (xyzT.max(axis=0) - xyzT.min(axis=0)).max(axis=0)
+        scale = np.maximum(ext, 1e-300) ** 3
+        A = ctype.coefficient_matrix()
+        coefT = (A @ nodalT.reshape(k, 4 * n)).reshape(len(A), 4, n)  # x, y, z, s over the monomials
         bound = detq = None
         if ctype.cheap_det():  # one det J evaluation: bound, volume, sign, E[count] weights
-            Qe, we = quadrature(ctype.domain, ctype.quad_order + 1)
-            signed, vol, folded, bound, detq = ctype.geometry(coef, Qe)
+            # E[count] by the exact-volume Gauss rule, one order higher for quadratic fields
+            Qe, we = quadrature(ctype.domain, ctype.quad_order + (0 if ctype.linear else 1))
+            signed, vol, folded, bound, detq = ctype.geometry(coefT, Qe, transposed=True)
         else:
-            det_q, w = ctype.det_at_quadrature(xyz, coef=coef)
+            det_q, w = ctype.det_at_quadrature(None, coefT=coefT)
             signed = ctype.orientation * (det_q @ w)
             vol = np.abs(det_q) @ w
             tol = 1e-12 * scale
@@ -226,20 +243,24 @@ class ParticleSampler:
         self.n_degenerate += int(degenerate.sum())
         self.n_inverted += int(((signed < 0) & ~degenerate).sum())
         self.n_folded += int((folded & ~degenerate).sum())
-        lo, hi = ctype.field_bounds(np.where(finite[:, None], vals, 0.0))
+        if point:
+            lo, hi = ctype.field_bounds(nodalT[:, 3], transposed=True)
+        else:
+            lo = hi = np.where(finite, cvals, 0.0)
         rho_max = tf.extinction_from_alpha(tf.max_alpha(lo, hi)) * self.scale
         active = (rho_max > 0) & ~degenerate & finite
         if not active.any():
             return
-        xyz, vals, vol, rho_max, coef = xyz[active], vals[active], vol[active], rho_max[active], coef[active]
-        bound = ctype.jacobian_bound(xyz, coef) if bound is None else bound[active]
-        batch = _IsoBatch(ctype, coef, None if point else vals[:, 0].copy(), vol, rho_max, bound)
-        if detq is not None:  # E[count] = ∫ρ(s)|det J| dξ by a Gauss rule one order above exact volume
+        idx = np.nonzero(active)[0]
+        coef = np.ascontiguousarray(coefT[:, :, idx].transpose(2, 0, 1))  # (n, m, 4): gathers per candidate
+        bound = ctype.jacobian_bound(None, coef) if bound is None else bound[idx]
+        batch = _IsoBatch(ctype, coef, None if point else cvals[idx].copy(), vol[idx], rho_max[idx], bound)
+        if detq is not None:  # E[count] = ∫ρ(s)|det J| dξ
             if point:
-                tau = tf.extinction(coef[:, :, 3] @ ctype.monomials(Qe).T)
+                tau = tf.extinction(ctype.monomials(Qe) @ coefT[:, 3, idx])  # (q, n)
             else:
-                tau = tf.extinction(vals[:, :1])
-            batch.expected = float(np.sum(tau * detq[active] * we)) * self.scale
+                tau = tf.extinction(cvals[idx])[None, :]
+            batch.expected = float(np.sum(tau * detq[:, idx] * we[:, None])) * self.scale
         self.batches.append(batch)
 
     def _iso_expected(self, b: _IsoBatch) -> float:
