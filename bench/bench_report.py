@@ -48,9 +48,9 @@ LS_LEVELS = [1, 2, 3]
 SIZE = 256
 COVERED = 1e-3  # a pixel is covered when the reference alpha exceeds this
 # the sweep's caps (so that the whole report stays under ~40 min on the 2-core llvmpipe machine):
-PARTICLE_CAP = 12_000_000  # particles generated per (data set, Ls): Lr stops at the last power of 2 below
+PARTICLE_CAP = 24_000_000  # particles generated per (data set, Ls): Lr stops at the last power of 2 below
 RENDER_CAP_S = 40.0  # a render predicted (from the ones before) to take longer than this is skipped
-REF_SUPER_CAP_S = 100.0  # a supersampled (Ls·w)² reference predicted to take longer is not made
+REF_SUPER_CAP_S = 200.0  # a supersampled (Ls·w)² reference predicted to take longer is not made
 SEED_A_MS, SEED_B_MS = 9.96e-7, 1.47e-5  # the seed's cost model, ms (PBVR.md §3)
 SEED_MEM = (22.0, 6.86)  # bytes per particle, per subpixel
 GPU_BYTES_PER_PARTICLE = 36  # position, colour, normal: 3 × vec3 float32 in the vertex buffer
@@ -450,7 +450,7 @@ def pbvr_time_model(rows, cost, ls):
     return T, float(np.median(gen))
 
 
-def equal_error(rows, peers, cost, fits) -> list:
+def equal_error(rows, peers, cost, fits, generation=None) -> list:
     out = []
     for p in peers:
         if "rmse_cov" not in p:
@@ -465,8 +465,9 @@ def equal_error(rows, peers, cost, fits) -> list:
             T, gen_per_rep = pbvr_time_model(rows, cost, int(ls))
             t = T(M)
             measured = [r for r in rows if r["Ls"] == int(ls)]
+            g = (generation or {}).get(ls) or (generation or {}).get(str(ls)) or {}
             cand = {"Ls": int(ls), "M": M, "Lr": M / int(ls) ** 2, "render_s": t,
-                    "first_s": t + gen_per_rep * M / int(ls) ** 2,
+                    "first_s": t + gen_per_rep * M / int(ls) ** 2 + g.get("prepare_s", 0.0),
                     "extrapolated": bool(M > max(r["M"] for r in measured))}
             if best is None or t < best["render_s"]:
                 best = cand
@@ -552,7 +553,7 @@ def main(argv=None):
         for name, c in report["cases"].items():
             if "skipped" in c:
                 continue
-            c["equal_error"] = equal_error(c["pbvr"], c["peers"], c["cost"], c["fits"])
+            c["equal_error"] = equal_error(c["pbvr"], c["peers"], c["cost"], c["fits"], c["pbvr_info"]["generation"])
             dest = RESULTS if args.to_results else OUT
             plot(name, c["pbvr"], c["peers"], c["fits"], c["cost"], os.path.join(dest, f"error_vs_time_{name}.png"),
                  f"{c['size']}²")
@@ -670,7 +671,7 @@ def main(argv=None):
         fits["floor_matched_all"] = {"a": a_all, "b": b_all, "b95": b95_all}
         cost = fit_cost(rows + info.get("cost_rows", []))
         cost["sweep_only"] = fit_cost(rows)["with_fixed"]
-        eq = equal_error(rows, peers, cost, fits)
+        eq = equal_error(rows, peers, cost, fits, info["generation"])
         note = f"{size}²"
         if not args.quick:
             os.makedirs(RESULTS, exist_ok=True)
@@ -919,7 +920,8 @@ def _case(name, c, rep):
                          "extrapolated": "yes" if e["pbvr_extrapolated"] else "no"})
         L.append("**At equal error** (PBVR's M for the peer's RMSE from RMSE² = a/M + b² fitted against the centre "
                  "reference; its render time interpolated between the measured renders, or beyond the largest one "
-                 "proportional to M from it; *first* adds generation at the measured seconds per repetition; the "
+                 "proportional to M from it; *first* adds the sampler's preparation and generation at the measured "
+                 "seconds per repetition; the "
                  "cheapest Ls; ratio > 1: PBVR faster):\n")
         L.append(table(rows, list(dict.fromkeys(k for r in rows for k in r))) + "\n")
     L.append(f"![error against time](error_vs_time_{name}.png)\n")
@@ -1012,7 +1014,12 @@ def _findings(rep):
              "constant depends a little on the data and on Ls, e.g. " + ", ".join(f"{a} {v:.3f}" for a, v in ks.items()
                                                                               if a.startswith("post")) + "). "
              + ("No bias floor is resolved: every fitted floor b is consistent with 0 within its 2σ interval, "
-                if zero_ok else "Some fitted floor b is not consistent with 0 at 2σ (see the table), ")
+                if zero_ok else "Fitted floors b beyond their nominal 2σ interval: " + ", ".join(
+                    f"{n} Ls={ls} b = {fm['b']:.2g}" for n, c in cases.items()
+                    for ls, fm in c["fits"]["per_ls_matched"].items()
+                    if math.isfinite(fm.get("b95", math.nan)) and 2 * fm["b"] ** 2 > fm["b95"] ** 2)
+                + " (the interval assumes independent points, but the sweep's images are nested subsets of one "
+                "particle set, so it is too narrow: these are at the edge of detection, not a resolved bias), ")
              + f"and the upper ends bound any floor to b ≤ {np.nanmax([x for _, x in fl]):.2g} (RMSE units), below "
              "1/255; the mean signed alpha error stays within "
              f"{max(zs):.1f} standard errors of zero (the largest of ~{len(zs)} correlated tests), and RMSE² − "
@@ -1036,10 +1043,10 @@ def _findings(rep):
            if r["kind"] == "empty" and r["Ls"] == 1 and r["Lr"] == 64]
     L.append(f"- **Cost.** Fitted a = {min(a):.2g} … {max(a):.2g} ms per particle and b = {min(b):.2g} … {max(b):.2g} ms per "
              f"subpixel per repetition on llvmpipe, against the seed's a = {SEED_A_MS} ms and b = {SEED_B_MS} ms on a GPU "
-             f"(×{min(a) / SEED_A_MS:.0f} and ×{min(b) / SEED_B_MS:.0f}). A repetition with no particles at all costs "
+             f"(×{min(a) / SEED_A_MS:.0f}–{max(a) / SEED_A_MS:.0f} and ×{min(b) / SEED_B_MS:.2g}–{max(b) / SEED_B_MS:.2g}). A repetition with no particles at all costs "
              + (f"{min(emp):.0f}–{max(emp):.0f} ms at 256² (clear, draw call, accumulate dispatch)" if emp else "–")
              + ", so at the M ≈ 1000–3000 that the accurate peers' RMSE needs, fixed per-repetition costs alone are "
-             "tens of seconds here. Memory: 36 GPU bytes per particle (three float32 vec3) + 40 CPU bytes, and "
+             "seconds to tens of seconds here. Memory: 36 GPU bytes per particle (three float32 vec3) + 40 CPU bytes, and "
              "24 bytes per subpixel + 64 per pixel of float targets, against the seed's 22.0 and 6.86 (it used "
              "8-bit targets).")
     behind, ahead = [], []
@@ -1052,7 +1059,7 @@ def _findings(rep):
         L.append(f"- **At equal error PBVR is behind** in {len(behind)} of {len(behind) + len(ahead)} comparisons, by "
                  f"×{min(r):.3g} … ×{max(r):.3g} in time per frame (particles in memory against the peer's next frame). "
                  "The cause is the machine, not the estimator: every renderer runs on a 2-core CPU, and PBVR's "
-                 "per-particle point-sprite cost on llvmpipe (a above) is three orders of magnitude above the seed's "
+                 "per-particle point-sprite cost on llvmpipe (a above) is hundreds of times the seed's "
                  "published GPU figure, "
                  "while the peers are CPU ray casters or few-primitive OpenGL paths that llvmpipe serves well. "
                  "PBVR's frame cost does not grow with the cell count (the peers' does), but the largest mesh here "
@@ -1072,6 +1079,13 @@ def _findings(rep):
                  "by about half a pixel (camera check), which adds to its error at sharp features; projected "
                  "tetrahedra's first frame is incomplete on this machine (blank for tiny meshes), so its second "
                  "frame is the one measured.")
+    holes = [(n, p) for n, c in cases.items() for p in c["peers"]
+             if p["peer"].startswith("raycast") and p.get("rmse_cov", 0) > 0.1]
+    if holes:
+        L.append("- **Peer failures.** " + "; ".join(f"{p['label']} on {n} (RMSE {p['rmse_cov']:.3f})" for n, p in holes)
+                 + ": the Bunyk caster leaves a hole in the image (rays entering through some boundary triangles of "
+                 "the tetrahedralised hexahedra return nothing), so this RMSE is that of a failure and PBVR being "
+                 "'ahead' of it there is not a speed result.")
     sk = [f"{k}: {c['skipped']}" for k, c in rep["cases"].items() if "skipped" in c]
     if sk:
         L.append("- **Not measured**: " + "; ".join(sk) + ".")

@@ -469,14 +469,22 @@ def run_spec(spec: dict, out_path: str, peers=None) -> dict:
     grid = vtk_grid(mesh.points - center, mesh.cells, f.values)
     tet_grid = grid
     if set(mesh.cells) != {10}:
-        # projected tetrahedra and the Bunyk caster take tetrahedra only: split as ParaView does
+        # projected tetrahedra and the Bunyk caster take tetrahedra only. They get the project's own
+        # conforming split (cells.tetrahedralize, the one the reference integrates), with coincident
+        # points merged so that neighbouring tetrahedra share faces (the Bunyk caster walks them);
+        # vtkDataSetTriangleFilter's split is not conforming across hexahedra and breaks the caster.
         import pyvista as pv
-        from vtkmodules.vtkFiltersGeneral import vtkDataSetTriangleFilter
 
-        tri = vtkDataSetTriangleFilter()
-        tri.SetInputData(grid)
-        tri.Update()
-        tet_grid = pv.wrap(tri.GetOutput())
+        from pbvr.addon.core import cells as cellmod
+
+        xyz, vals = [], []
+        for t, conn in mesh.cells.items():
+            x, w = cellmod.tetrahedralize(int(t), mesh.points[conn] - center, f.values[conn])
+            xyz.append(np.asarray(x).reshape(-1, 4, 3))
+            vals.append(np.asarray(w).reshape(-1, 4))
+        xyz, vals = np.concatenate(xyz), np.concatenate(vals)
+        g = vtk_grid(xyz.reshape(-1, 3), np.arange(4 * len(xyz)).reshape(-1, 4), vals.reshape(-1))
+        tet_grid = g.clean(tolerance=0.0)
         tet_grid.set_active_scalars("s")
     results, arrays = {}, {}
     for name in peers or PEERS:
