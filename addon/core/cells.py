@@ -185,9 +185,37 @@ def bernstein_operator(domain: str, degree) -> tuple[np.ndarray, np.ndarray]:
             tri = _simplex_lattice(d, 2)
             tt = _points_1d(e)
             P = np.column_stack([np.repeat(tri, len(tt), axis=0), np.tile(tt, len(tri))])
-        M = np.linalg.inv(bernstein_basis(domain, degree, P))
+        if domain == "cube":  # Kronecker product of the 1-D inverses: better conditioned
+            M1 = [np.linalg.inv(_bernstein_1d(int(d), _points_1d(int(d)))) for d in degree]
+            M = np.kron(np.kron(M1[0], M1[1]), M1[2])
+        else:
+            M = np.linalg.inv(bernstein_basis(domain, degree, P))
         _OPERATORS[key] = (P, M)
     return _OPERATORS[key]
+
+
+def to_bernstein(domain: str, degree, values: np.ndarray) -> np.ndarray:
+    """Bernstein coefficients (b, n) from values (p, n) at the points of :func:`bernstein_operator`:
+    M @ values, applied one direction at a time where M is a Kronecker product (the cube: three
+    1-D inverses; the wedge: triangle ⊗ line), which is far cheaper for high degrees."""
+    if domain == "cube":
+        p = tuple(int(d) + 1 for d in degree)
+        v = values.reshape(p + (-1,))
+        for axis, d in enumerate(degree):
+            M1 = np.linalg.inv(_bernstein_1d(int(d), _points_1d(int(d))))
+            v = np.moveaxis(np.tensordot(M1, v, axes=([1], [axis])), 0, axis)
+        return v.reshape(values.shape)
+    if domain == "wedge":
+        d, e = degree
+        nt = (d + 1) * (d + 2) // 2
+        tri = _simplex_lattice(d, 2)
+        Mt = np.linalg.inv(_bernstein_simplex(d, np.column_stack([1 - tri.sum(axis=1), tri])))
+        Ml = np.linalg.inv(_bernstein_1d(e, _points_1d(e)))
+        v = values.reshape(nt, e + 1, -1)
+        v = np.tensordot(Mt, v, axes=([1], [0]))
+        v = np.moveaxis(np.tensordot(Ml, v, axes=([1], [1])), 0, 1)
+        return v.reshape(values.shape)
+    return bernstein_operator(domain, degree)[1] @ values
 
 
 def _gauss_01(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -560,8 +588,8 @@ class IsoCell:
     @classmethod
     def det_bernstein(cls, coef: np.ndarray) -> np.ndarray:
         """(n, b) Bernstein coefficients of det J (÷ (1 − t)² for pyramids) over the cell."""
-        P, M = bernstein_operator(cls.domain, cls.det_degree)
-        return (M @ cls.det_entries(cls.jacobian_entries(coef, P))).T
+        P, _ = bernstein_operator(cls.domain, cls.det_degree)
+        return to_bernstein(cls.domain, cls.det_degree, cls.det_entries(cls.jacobian_entries(coef, P))).T
 
     @classmethod
     def jacobian_bound(cls, xyz: np.ndarray, coef: np.ndarray | None = None) -> np.ndarray:
@@ -569,10 +597,12 @@ class IsoCell:
 
         Where det J has few Bernstein terms (:meth:`cheap_det`: ≤ DET_BERNSTEIN_MAX_POINTS), det
         J's own Bernstein bound. Otherwise (the quadratic hexahedra, wedge and pyramid, 90–216
-        terms) Hadamard's bound |det J| ≤ ‖J₁‖‖J₂‖‖J₃‖ (cheap, nearly tight for nearly orthogonal
-        columns), and det J's Bernstein bound too in the cells where Hadamard's is loose, i.e. over
+        terms) Hadamard's bound |det J| ≤ ‖J₁‖‖J₂‖‖J₃‖, each column's norm bounded by its largest
+        vector Bernstein coefficient, applied both to J and to J·J(centre)⁻¹ (whose columns are
+        nearly orthogonal, which makes the bound nearly tight; |det J| = |det(J K)|·|det J(centre)|);
+        and det J's own Bernstein bound in the cells where these are still loose, i.e. over
         LOOSE_HADAMARD times the largest h at the Gauss points (a look that only chooses which
-        proven bound to compute); the smaller one is used.
+        proven bound to compute). The smallest is used.
         """
         if coef is None:
             coef = cls.coefficients(xyz)
@@ -586,8 +616,16 @@ class IsoCell:
                 J = cls.jacobian_entries(cT[:, :, i:i + PREP_CHUNK], P, transposed=True)
                 out[i:i + PREP_CHUNK] = np.abs(M @ cls.det_entries(J)).max(axis=0) / qc
             return out * BOUND_SAFETY
-        sets = [bernstein_operator(cls.domain, deg) for deg in cls.column_degrees]
-        pts = [P for P, _ in sets]
+        # Hadamard on J·K with K = J(centre)⁻¹ (then the columns are nearly orthogonal and the
+        # bound nearly tight): |det J| = |det(J K)|·|det J(centre)|, and the columns of J K are
+        # fixed combinations of J's, so their Bernstein coefficients (in the common space of the
+        # three columns) are the same combinations of J's column coefficients.
+        deg = np.max(np.array(cls.column_degrees), axis=0)
+        deg = int(deg) if cls.domain == "tet" else tuple(int(d) for d in deg)
+        Pc, Mc = bernstein_operator(cls.domain, deg)
+        centre = np.array([[0.5, 0.5, 0.5]]) if cls.domain == "cube" else (
+            np.array([[0.25, 0.25, 0.25]]) if cls.domain == "tet" else np.array([[1 / 3, 1 / 3, 0.5]]))
+        pts = [Pc, centre]
         if cls.det_degree is not None:
             pts.append(quadrature(cls.domain, cls.quad_order)[0])
         cut = np.cumsum([0] + [len(P) for P in pts])
@@ -595,13 +633,21 @@ class IsoCell:
         for i in range(0, n, PREP_CHUNK):
             c = coef[i:i + PREP_CHUNK]
             J = cls.jacobian_entries(cT[:, :, i:i + PREP_CHUNK], P_all, transposed=True)  # all point sets at once
-            bound = np.ones(len(c))
-            for j, (_, M) in enumerate(sets):
-                col = J[:, j, cut[j]:cut[j + 1]]  # (3, p, n)
-                bc = np.stack([M @ col[a] for a in range(3)])  # (3, b, n) vector coefficients
-                bound *= np.sqrt((bc * bc).sum(axis=0)).max(axis=0)
+            C = np.einsum("bp,ajpn->ajbn", Mc, J[:, :, cut[0]:cut[1]])  # column coefficients
+            plain = np.ones(C.shape[-1])
+            for j in range(3):
+                plain *= np.sqrt((C[:, j] ** 2).sum(axis=0)).max(axis=0)
+            Jc = J[:, :, cut[1]]  # (3, 3, n)
+            adj, dc = adjugate3(np.moveaxis(Jc, -1, 0))
+            ok = np.abs(dc) > 1e-12 * np.abs(Jc).max(axis=(0, 1)) ** 3
+            K = np.moveaxis(adj / np.where(ok, dc, 1.0)[:, None, None], 0, -1)  # (3, 3, n) = J(centre)⁻¹
+            G = np.einsum("ajbn,jln->albn", C, K)
+            pre = np.abs(dc)
+            for j in range(3):
+                pre = pre * np.sqrt((G[:, j] ** 2).sum(axis=0)).max(axis=0)
+            bound = np.where(ok, np.minimum(plain, pre), plain)
             if cls.det_degree is not None:
-                seen = np.abs(cls.det_entries(J[:, :, cut[3]:cut[4]])).max(axis=0)
+                seen = np.abs(cls.det_entries(J[:, :, cut[2]:cut[3]])).max(axis=0)
                 sel = np.nonzero(bound > LOOSE_HADAMARD * seen)[0]
                 if len(sel):
                     bound[sel] = np.minimum(bound[sel], np.abs(cls.det_bernstein(c[sel])).max(axis=1))
