@@ -70,11 +70,12 @@ def main():
         row["render s (Lr=32)"] = times[32]
         row["render s/rep"] = (times[32] - times[8]) / 24
         row["fixed s"] = times[8] - 8 * row["render s/rep"]
+        row["load"] = os.getloadavg()[0]
         rows.append(row)
         print(row, flush=True)
     m = machine()
     cols = ["data", "cells", "active cells", "radius", "particles/rep", "prepare s", "generate particles/s",
-            "generate cells/s", "bytes/particle", "render s (Lr=32)", "render s/rep", "fixed s"]
+            "generate cells/s", "bytes/particle", "render s (Lr=32)", "render s/rep", "fixed s", "load"]
     md = (f"# Pipeline benchmark ({SIZE}², Ls = 1)\n\nMachine: {m['cpu']}, {m['cores']} cores, "
           f"{m['memory_gib']} GiB; GPU: {gpu_name}; {m['date']}.\n\n" + table(rows, cols) + "\n\n"
           "Generation is repetition 0..31 of Poisson thinning (median of 3); cells/s counts every cell of "
