@@ -37,10 +37,22 @@ inside the convex hull of its vector coefficients):
   values of the interpolant on the Q2 / P2 ⊗ P2 lattice; the quadratic pyramid's functions are
   polynomials in Q2 of VTK's parametric cube, which the cube maps onto the whole cell, so the cube's
   Q2 Bernstein coefficients bound the field over the whole cell).
-* |det J|/q: the Bernstein coefficients of det J/q where det J has few terms (hexahedron, voxel,
-  wedge, pyramid: degree ≤ 2 per direction; quadratic tetrahedron: total degree 3), and always
-  Hadamard's inequality |det J| ≤ ‖J₁‖‖J₂‖‖J₃‖ with each column's norm bounded by its largest
-  vector Bernstein coefficient; the bound used is the smaller of the two.
+* |det J|/q: where det J has few Bernstein terms (hexahedron, voxel, wedge, pyramid: degree ≤ 2
+  per direction, det J/(1 − t)² for pyramids; quadratic tetrahedron: total degree 3) the largest
+  |coefficient| of det J itself; from the same single evaluation come the exact signed volume (the
+  coefficients' integral), a proof that det J keeps one sign (all coefficients of one sign) and a
+  proof of folding (values of both signs). For the quadratic hexahedra, wedge and pyramid (90–216
+  terms) Hadamard's inequality |det J| ≤ ‖J₁‖‖J₂‖‖J₃‖, each column's norm bounded by its largest
+  vector Bernstein coefficient, on J and on J·J(centre)⁻¹; det J's own coefficients only for the
+  cells where that is over 1.25 times the largest |det J| seen at the Gauss points.
+  The sampler also counts candidates with h > H (``n_bound_violations``); the tests require 0.
+
+Orientation: VTK's wedges have the right-hand normal of their base (0, 1, 2) pointing away from the
+top (vtkWedge.h), so their det J is negative in VTK's own parametrisation; ``orientation`` = −1
+makes :meth:`IsoCell.signed_volume` positive for a VTK-conforming wedge, as for the other types.
+
+Known VTK quirk: VTK 9's vtkQuadraticPyramid::InterpolationDerivs is not the derivative of its own
+InterpolationFunctions; the functions are reproduced here and differentiated exactly.
 """
 from __future__ import annotations
 

@@ -22,8 +22,9 @@ probability h(ξ)·ρ(s(ξ))/(H·ρ_max). The kept ξ form a Poisson process of 
 map is one-to-one (a folded cell, det J changing sign, is counted in ``n_folded``). ρ_max comes from
 a proven bound of the scalar over the cell (nodal min/max for linear cells, Bernstein coefficients
 for quadratic ones), and the normal of each particle is the physical gradient J⁻ᵀ∇_ξ s at that
-particle (per particle, not per cell, for non-affine cells). Cells with ρ_max = 0 or V = 0 are dropped once, up front, and cost
-nothing afterwards. Repetition k draws from its own stream,
+particle (per particle, not per cell, for non-affine cells).
+
+Cells with ρ_max = 0 or V = 0 are dropped once, up front, and cost nothing afterwards. Repetition k draws from its own stream,
 ``SeedSequence(seed, spawn_key=(k,))``: repetitions never share random numbers, and the same seed
 gives the same particles bit for bit, whatever range of repetitions is asked for.
 """
@@ -251,13 +252,15 @@ class ParticleSampler:
         active = (rho_max > 0) & ~degenerate & finite
         if not active.any():
             return
+        del nodalT
         idx = np.nonzero(active)[0]
-        coef = np.ascontiguousarray(coefT[:, :, idx].transpose(2, 0, 1))  # (n, m, 4): gathers per candidate
+        coefT = coefT[:, :, idx]
+        coef = np.ascontiguousarray(coefT.transpose(2, 0, 1))  # (n, m, 4): gathered per candidate
         bound = ctype.jacobian_bound(None, coef) if bound is None else bound[idx]
         batch = _IsoBatch(ctype, coef, None if point else cvals[idx].copy(), vol[idx], rho_max[idx], bound)
         if detq is not None:  # E[count] = ∫ρ(s)|det J| dξ
             if point:
-                tau = tf.extinction(ctype.monomials(Qe) @ coefT[:, 3, idx])  # (q, n)
+                tau = tf.extinction(ctype.monomials(Qe) @ coefT[:, 3])  # (q, n)
             else:
                 tau = tf.extinction(cvals[idx])[None, :]
             batch.expected = float(np.sum(tau * detq[:, idx] * we[:, None])) * self.scale
