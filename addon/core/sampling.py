@@ -252,7 +252,7 @@ class ParticleSampler:
         active = (rho_max > 0) & ~degenerate & finite
         if not active.any():
             return
-        del nodalT
+        del nodalT, xyzT
         idx = np.nonzero(active)[0]
         coefT = coefT[:, :, idx]
         coef = np.ascontiguousarray(coefT.transpose(2, 0, 1))  # (n, m, 4): gathered per candidate
