@@ -546,6 +546,7 @@ def main(argv=None):
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--from-json", help="rewrite the Markdown (and the equal-error rows, plots) from a report.json")
     ap.add_argument("--to-results", action="store_true", help="with --from-json: write into bench/results/")
+    ap.add_argument("--compare-json", help="with --from-json: an earlier run's report.json, for a timing-repeatability table")
     args = ap.parse_args(argv)
     if args.from_json:
         with open(args.from_json) as f:
@@ -554,6 +555,10 @@ def main(argv=None):
             if "skipped" in c:
                 continue
             c["equal_error"] = equal_error(c["pbvr"], c["peers"], c["cost"], c["fits"], c["pbvr_info"]["generation"])
+        if args.compare_json:
+            with open(args.compare_json) as f:
+                other = json.load(f)
+            report["repeatability"] = repeatability(report, other)
             dest = RESULTS if args.to_results else OUT
             plot(name, c["pbvr"], c["peers"], c["fits"], c["cost"], os.path.join(dest, f"error_vs_time_{name}.png"),
                  f"{c['size']}²")
@@ -738,6 +743,18 @@ def markdown(rep: dict) -> str:
         L.append(_case(name, c, rep))
     L.append(_summary(rep))
     L.append(_findings(rep))
+    if rep.get("repeatability", {}).get("rows"):
+        rp = rep["repeatability"]
+        r = [x["ratio"] for x in rp["rows"]]
+        L.append("## How repeatable the times are\n")
+        L.append(f"The same configurations in an earlier full run ({rp['earlier']}, with a lower particle cap), on "
+                 f"the same shared machine: this run / earlier = ×{min(r):.2f} … ×{max(r):.2f}, median "
+                 f"×{float(np.median(r)):.2f}. Other people's jobs load the 2 cores (load 2–5 during both runs) and "
+                 "llvmpipe renders on all cores, so every time here, PBVR's and the peers', is uncertain by a factor "
+                 "of 2 typically and up to ~10 at worst, and the equal-error ratios above inherit that (more so "
+                 "when PBVR and a peer ran at different loads). Errors are not affected: they are deterministic "
+                 "for a seed.\n")
+        L.append(table(rp["rows"], ["data", "what", "this run s", "load", "earlier run s", "earlier load", "ratio"]) + "\n")
     return "\n".join(L) + "\n"
 
 
@@ -994,6 +1011,29 @@ def _summary(rep):
         L.append(f"- **{name}** ({_cells(c)}): " + "; ".join(parts) + ".")
     L.append("")
     return "\n".join(L)
+
+
+def repeatability(rep, other) -> dict:
+    """Render and peer times of the same configurations in two runs (timings on a shared machine)."""
+    rows = []
+    for name, c in rep["cases"].items():
+        o = other.get("cases", {}).get(name)
+        if "skipped" in c or not o or "skipped" in o:
+            continue
+        prev = {(r["Ls"], r["Lr"]): r for r in o["pbvr"]}
+        for r in c["pbvr"]:
+            q = prev.get((r["Ls"], r["Lr"]))
+            if q and r["Lr"] in (32, 128) and r["Ls"] in (1, 2):
+                rows.append({"data": name, "what": f"PBVR Ls={r['Ls']} Lr={r['Lr']}", "this run s": r["render_s"],
+                             "load": r["load"], "earlier run s": q["render_s"], "earlier load": q["load"],
+                             "ratio": r["render_s"] / q["render_s"]})
+        prevp = {p["peer"]: p for p in o.get("peers", [])}
+        for p in c.get("peers", []):
+            q = prevp.get(p["peer"])
+            if q and "next_s" in p and "next_s" in q:
+                rows.append({"data": name, "what": p["label"] + " (next)", "this run s": p["next_s"], "load": p["load"],
+                             "earlier run s": q["next_s"], "earlier load": q["load"], "ratio": p["next_s"] / q["next_s"]})
+    return {"earlier": f"{other['machine']['date']}, commit {other.get('commit', '?')}", "rows": rows}
 
 
 def _findings(rep):
