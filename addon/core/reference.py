@@ -679,6 +679,25 @@ def _clip_candidates(view: _View, coef: dict, cell: np.ndarray, row: np.ndarray,
     return valid, t_lo, t_hi, s_in, s_out
 
 
+def _band_chunks(box: np.ndarray, sel: np.ndarray, b0: int, b1: int):
+    """The (primitive, pixel) candidates of the boxes ``sel`` clipped to rows b0..b1, in chunks of
+    about CANDIDATES_PER_CHUNK: yields (slice of sel, row0, row1, col0, col1, candidate count)."""
+    if not sel.size:
+        return
+    ci0 = np.maximum(box[sel, 0], b0).astype(np.int64)
+    ci1 = np.minimum(box[sel, 1], b1).astype(np.int64)
+    cj0, cj1 = box[sel, 2].astype(np.int64), box[sel, 3].astype(np.int64)
+    area = (ci1 - ci0 + 1) * (cj1 - cj0 + 1)
+    cuma = np.cumsum(area)
+    p = 0
+    while p < sel.size:
+        q = int(np.searchsorted(cuma, (cuma[p - 1] if p else 0) + CANDIDATES_PER_CHUNK, side="right"))
+        q = min(max(q, p + 1), sel.size)
+        chunk = slice(p, q)
+        yield chunk, ci0[chunk], ci1[chunk], cj0[chunk], cj1[chunk], float(area[chunk].sum())
+        p = q
+
+
 def _expand(i0, i1, j0, j1):
     """Candidate pairs of the cells' (clipped) bounding boxes: (local cell index, row, col)."""
     wid = j1 - j0 + 1
@@ -852,28 +871,17 @@ def _band_hits(view: _View, surf: _TriSource, tris: np.ndarray, tbox: np.ndarray
     W = view.width
     sel = np.nonzero((tbox[:, 0] <= b1) & (tbox[:, 1] >= b0))[0]
     out = {"pix": [], "t": [], "a": [], "rgb": []}
-    if sel.size:
-        ci0 = np.maximum(tbox[sel, 0], b0).astype(np.int64)
-        ci1 = np.minimum(tbox[sel, 1], b1).astype(np.int64)
-        cj0, cj1 = tbox[sel, 2].astype(np.int64), tbox[sel, 3].astype(np.int64)
-        area = (ci1 - ci0 + 1) * (cj1 - cj0 + 1)
-        cuma = np.cumsum(area)
-        p = 0
-        while p < sel.size:
-            q = int(np.searchsorted(cuma, (cuma[p - 1] if p else 0) + CANDIDATES_PER_CHUNK, side="right"))
-            q = min(max(q, p + 1), sel.size)
-            chunk = slice(p, q)
-            xyz, cols = surf.gather(tris[sel[chunk]])
-            coef = _prepare_tri(view, xyz)
-            tri, row, col = _expand(ci0[chunk], ci1[chunk], cj0[chunk], cj1[chunk])
-            v, t, a, rgb = _hit_candidates(view, coef, cols, tri, row, col)
-            live = a > 0
-            out["pix"].append((row[v] * W + col[v])[live])
-            out["t"].append(t[live])
-            out["a"].append(a[live])
-            out["rgb"].append(rgb[live])
-            on_chunk(float(area[chunk].sum()))
-            p = q
+    for chunk, i0, i1, j0, j1, n_cand in _band_chunks(tbox, sel, b0, b1):
+        xyz, cols = surf.gather(tris[sel[chunk]])
+        coef = _prepare_tri(view, xyz)
+        tri, row, col = _expand(i0, i1, j0, j1)
+        v, t, a, rgb = _hit_candidates(view, coef, cols, tri, row, col)
+        live = a > 0
+        out["pix"].append((row[v] * W + col[v])[live])
+        out["t"].append(t[live])
+        out["a"].append(a[live])
+        out["rgb"].append(rgb[live])
+        on_chunk(n_cand)
     if not out["pix"]:
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros((0, 3))
     pix, t = np.concatenate(out["pix"]), np.concatenate(out["t"])
@@ -971,20 +979,10 @@ def _render(src: _TetSource, tf: TransferFunction | None, camera: Camera, center
             hcount = np.bincount(hp - b0 * W, minlength=(b1 - b0 + 1) * W)
             hfirst = np.concatenate([[0], np.cumsum(hcount)[:-1]])
         parts = {"pix": [], "t": [], "od": [], "rgb": [], "z": []}
-        if sel.size:
-            ci0 = np.maximum(box[sel, 0], b0).astype(np.int64)
-            ci1 = np.minimum(box[sel, 1], b1).astype(np.int64)
-            cj0, cj1 = box[sel, 2].astype(np.int64), box[sel, 3].astype(np.int64)
-            area = (ci1 - ci0 + 1) * (cj1 - cj0 + 1)
-            cuma = np.cumsum(area)
-        p = 0
-        while p < sel.size:
-            q = int(np.searchsorted(cuma, (cuma[p - 1] if p else 0) + CANDIDATES_PER_CHUNK, side="right"))
-            q = min(max(q, p + 1), sel.size)
-            chunk = slice(p, q)
+        for chunk, i0, i1, j0, j1, n_cand in _band_chunks(box, sel, b0, b1):
             xyz, vals = src.gather(cells[sel[chunk]])
             coef = _prepare(view, xyz, vals)
-            cell, row, col = _expand(ci0[chunk], ci1[chunk], cj0[chunk], cj1[chunk])
+            cell, row, col = _expand(i0, i1, j0, j1)
             valid, t_in, t_out, s_in, s_out = _clip_candidates(view, coef, cell, row, col)
             v = np.nonzero(valid)[0]
             row, col = row[v], col[v]
@@ -1001,8 +999,7 @@ def _render(src: _TetSource, tf: TransferFunction | None, camera: Camera, center
             parts["od"].append(od[keep])
             parts["rgb"].append(rgb[keep])
             parts["z"].append(z[keep])
-            advance(float(area[chunk].sum()))
-            p = q
+            advance(n_cand)
         n_vol = int(sum(x.size for x in parts["pix"]))
         if hp.size:  # surface events: colour a·c, transmittance × (1 − a), at depth t
             parts["pix"].append(hp)
