@@ -258,7 +258,7 @@ def cmd_reference(args) -> dict:
 
 
 def demo_path() -> str:
-    return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "demo.vtu")
+    return os.path.join(os.path.dirname(os.path.dirname(os.path.realpath(__file__))), "assets", "demo.vtu")
 
 
 def demo_camera_json(out_dir: str) -> str:
