@@ -641,3 +641,22 @@ def test_real_volume_meshes_load_and_generate(name):
     assert abs(p.count / 2 - e) < 0.05 * e + 5 * math.sqrt(e)
     pos = p.positions.astype(np.float64) + sampler.center
     assert np.all(pos >= b[0] - 1e-3 * r) and np.all(pos <= b[1] + 1e-3 * r)
+
+
+def test_every_type_defines_its_shape_functions():
+    """A Lagrange type (as many monomials as nodes) gets its shape functions from the nodes; any other
+    type must write them out (_explicit_shape), or it fails loudly at definition time."""
+    for ct in cells.CELL_TYPES.values():
+        if not hasattr(ct, "exponents") or ct is cells.Tetra:
+            continue
+        if len(ct.exponents) != ct.n_nodes:
+            assert ct._explicit_shape is not cells.IsoCell._explicit_shape, ct.name
+        N = ct.shape(np.asarray(ct.node_pcoords, float))
+        assert np.allclose(N, np.eye(ct.n_nodes), atol=1e-10), ct.name  # N_i(ξ_j) = δ_ij
+
+    class Broken(cells.IsoCell):
+        n_nodes = 2
+        exponents = np.zeros((3, 3), dtype=np.int64)
+
+    with pytest.raises(TypeError, match="must be written out"):
+        Broken._explicit_shape(np.zeros((1, 3)))

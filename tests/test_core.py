@@ -225,3 +225,20 @@ def test_mesh_errors_name_the_problem(tmp_path):
     with pytest.raises(MeshError, match="components"):
         mesh.scalar_field("gradient", "7")
     assert mesh.scalar_field("gradient").component == "magnitude"
+
+
+def test_demo_asset_is_what_make_demo_generates():
+    """assets/demo.vtu (base64 binary arrays inside) is the output of assets/make_demo.py, not a
+    placeholder: regenerating it gives the same points, cells and field."""
+    import importlib.util
+    import os
+
+    spec = importlib.util.spec_from_file_location("make_demo", os.path.join(os.path.dirname(DEMO), "make_demo.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    grid = mod.make()
+    mesh = read_mesh(DEMO)
+    assert np.allclose(mesh.points, np.asarray(grid.points), atol=1e-6)
+    assert np.array_equal(mesh.cells[10], np.asarray(grid.cell_connectivity).reshape(-1, 4))
+    assert np.allclose(mesh.point_data["density"], np.asarray(grid.point_data["density"]))
+    assert np.allclose(mesh.point_data["density"], mod.density(mesh.points), atol=1e-6)

@@ -365,8 +365,12 @@ class IsoCell:
     # -- shape functions --------------------------------------------------------------------
     @classmethod
     def _explicit_shape(cls, xi: np.ndarray) -> np.ndarray:
-        """Shape functions written out, for the types that are not a Lagrange space (pyramids)."""
-        raise NotImplementedError
+        """Shape functions written out, for the types that are not a Lagrange space.
+
+        Only a type whose monomial basis has more terms than nodes (the two pyramids, which
+        override this) reaches here; for any other type it is a definition error, said as such."""
+        raise TypeError(f"{cls.__name__}: {len(cls.exponents)} monomials for {cls.n_nodes} nodes, so the "
+                        f"shape functions must be written out in {cls.__name__}._explicit_shape")
 
     @classmethod
     def coefficient_matrix(cls) -> np.ndarray:
