@@ -1,0 +1,370 @@
+"""Tables for streaming PBVR: particles made and splatted on the GPU, never stored (issue 9).
+
+The GPU kernels (``gpu_shaders/stream_*.glsl``) draw every candidate of a repetition from these
+tables; this module builds them with numpy and has no ``bpy`` import.
+
+**Static tables** (per volume, time step and transfer function), :class:`StreamVolume`:
+
+- ``nodes`` (n_nodes, 4) float32: x, y, z relative to the volume centre and the scalar
+  normalised to the TF range, s' = (s − lo)/(hi − lo) (so fields at 1e7 ± 1 or 1e±30 keep their
+  precision in float32; the TF knots are normalised the same way);
+- ``cell_nodes`` (n_cells, 4) float32: the four node indices of each active tetrahedron as exact
+  floats (Blender's Python API uploads float data only; integers below 2²⁴ are exact);
+- ``cell_od`` (n_cells,) float64: A_c = −ln(1 − α_max,c), the TF's largest optical depth per
+  ``unit_length`` over the cell's scalar range (exact for linear cells: the range is spanned by
+  the nodal values);
+- ``cell_values`` (n_cells,) float32 for cell data (constant per cell), else None.
+
+Active cells are those with A_c > 0 that are neither degenerate nor non-finite (the rule of
+:class:`~.sampling.ParticleSampler`); they are sorted along a Morton curve of their centroids, so
+that cells drawn together are close in memory and on screen.
+
+**View tables** (per camera), :func:`view_tables`: frustum culling, the particle radius of each
+cell and the sampling table.
+
+- *Culling*: a cell whose four nodes all lie more than r_c outside one plane of the view frustum
+  (or behind the eye) can cover no pixel centre ray, so it gets λ = 0. Nothing visible is lost.
+- *Radius*: with an explicit radius every particle has it; otherwise r_c = k·z_max,c, k = half a
+  subpixel per unit view depth (orthographic: half a subpixel), z_max,c the cell's farthest view
+  depth. The density in cell c is then ρ = τ(s)/(π r_c²), so ρ π r_c² = τ: exact in expectation for
+  any radius, as PBVR.md §2 shows; particles are half a subpixel wide at the far side of their
+  cell, a little more nearer the eye, and never the 255-pixel sprites of a fixed radius near the
+  eye. Cells behind the eye are culled; cells reaching up to the eye take z_max,c ≥ ``z_floor``.
+- *Sampling table*: visible cells in Morton order are cut into blocks of consecutive cells with
+  about ``block_target`` expected candidates (and at most ``block_cells`` cells). A repetition
+  draws, per block, Poisson(Λ_b) candidates (numpy, float64; the sum over blocks is Poisson(Λ),
+  the superposition of the cells' independent Poisson(λ_c) counts). A candidate of block b picks
+  its cell by a binary search of u ∈ [0, 1) (24 random bits) in the block's cumulative fractions
+  F_c = Σ_{j≤c} λ_j / Λ_b, stored in float32 with the last one exactly 1. Each cell's selection
+  probability is then within 2⁻²⁴ of λ_c/Λ_b (absolute, per block), i.e. relative errors ≤ 1e-7
+  for cells that matter, for any number of cells (blocks are local; nothing accumulates over
+  10⁷ cells, unlike one float32 cumulative sum, whose last ulp would exceed most cells' λ).
+
+Everything per repetition after that is per candidate on the GPU: a uniform point in the cell
+(folded barycentric coordinates), the scalar, thinning by a(s)/A_c with a(s) = −ln(1 − α(s)),
+projection and the exact coverage splat (nearest particle by an atomic minimum of the depth bits,
+then the smallest candidate id among equal depths; the winner's colour and normal are made again
+from its id by the colour pass).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import cells as cellmod
+from .mesh import MeshError, ScalarField, VolumeMesh
+from .transfer_function import MAX_OPACITY, TransferFunction
+
+TEX_WIDTH = 4096  # every table is a TEX_WIDTH-wide 2-D texture, entry i at (i % W, i // W)
+MAX_INDEX = 1 << 24  # float32 holds every integer below this exactly
+BLOCK_TARGET = 256.0  # expected candidates per block and repetition
+BLOCK_CELLS = 512  # at most this many cells per block (binary search depth 9)
+ID_BITS = 28  # candidate id bits; the volume index takes the 4 above them
+MAX_VOLUMES = 15  # ids 0xF....... are the "no particle" marker
+NO_ID = 0xFFFFFFFF
+STREAM_CELL_TYPES = (cellmod.VTK_TETRA,)
+
+
+class StreamingUnsupported(ValueError):
+    """The volume cannot go through the streaming path (the caller falls back to stored particles)."""
+
+
+def _morton_order(points: np.ndarray) -> np.ndarray:
+    """Indices sorting ``points`` (n, 3) along a 3-D Morton (Z-order) curve, 10 bits per axis."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    q = ((points - lo) / np.maximum(hi - lo, 1e-300) * 1023.0).astype(np.uint64)
+
+    def spread(v):
+        v = (v | (v << np.uint64(16))) & np.uint64(0x030000FF)
+        v = (v | (v << np.uint64(8))) & np.uint64(0x0300F00F)
+        v = (v | (v << np.uint64(4))) & np.uint64(0x030C30C3)
+        return (v | (v << np.uint64(2))) & np.uint64(0x09249249)
+
+    code = spread(q[:, 0]) | (spread(q[:, 1]) << np.uint64(1)) | (spread(q[:, 2]) << np.uint64(2))
+    return np.argsort(code, kind="stable")
+
+
+def optical_depth(alpha: np.ndarray) -> np.ndarray:
+    """a = −ln(1 − α) with α capped at 1 − ε (per unit_length; τ = a/unit_length)."""
+    return -np.log1p(-np.minimum(np.asarray(alpha, dtype=np.float64), MAX_OPACITY))
+
+
+def supported(mesh: VolumeMesh) -> str | None:
+    """None when every cell of the mesh can stream, else the reason it cannot."""
+    other = sorted(cellmod.CELL_TYPES[t].__name__ for t in mesh.cells if t not in STREAM_CELL_TYPES)
+    if other:
+        return f"cell types without a GPU sampler yet: {', '.join(other)}"
+    if len(mesh.points) >= MAX_INDEX:
+        return f"{len(mesh.points):,} nodes (the streaming tables index at most {MAX_INDEX - 1:,})"
+    if mesh.n_cells >= MAX_INDEX:
+        return f"{mesh.n_cells:,} cells (the streaming tables index at most {MAX_INDEX - 1:,})"
+    return None
+
+
+def tf_table(tf: TransferFunction) -> np.ndarray:
+    """(2, n, 4) float32 knot table for the kernels: row 0 opacity knots (s', α, 1 − α, 0), row 1
+    colour knots (s', r, g, b), s' normalised to the TF range; shorter rows repeat their last knot."""
+    lo, hi = tf.scalar_range
+    span = hi - lo if hi > lo else 1.0
+    n = max(len(tf.opacity_x), len(tf.color_x))
+    table = np.zeros((2, n, 4), dtype=np.float64)
+    ko, kc = len(tf.opacity_x), len(tf.color_x)
+    idx_o = np.minimum(np.arange(n), ko - 1)
+    idx_c = np.minimum(np.arange(n), kc - 1)
+    table[0, :, 0] = (tf.opacity_x[idx_o] - lo) / span
+    table[0, :, 1] = tf.opacity_a[idx_o]
+    table[0, :, 2] = 1.0 - tf.opacity_a[idx_o]  # in float64: exact near α = 1, where α would round
+    table[1, :, 0] = (tf.color_x[idx_c] - lo) / span
+    table[1, :, 1:] = tf.color_rgb[idx_c]
+    return table.astype(np.float32)
+
+
+@dataclass
+class StreamVolume:
+    """The static GPU tables of one tetrahedral volume (see the module docstring)."""
+
+    nodes: np.ndarray  # (n_nodes, 4) float32
+    cell_nodes: np.ndarray  # (n_cells, 4) float32 node indices
+    cell_od: np.ndarray  # (n_cells,) float64 A_c
+    cell_volume: np.ndarray  # (n_cells,) float64
+    cell_values: np.ndarray | None  # (n_cells,) float32 normalised scalar for cell data
+    tf: TransferFunction
+    tf_knots: np.ndarray  # (2, n, 4) float32
+    n_cells_total: int = 0
+    n_degenerate: int = 0
+    n_inverted: int = 0
+
+    @classmethod
+    def build(cls, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction,
+              center: np.ndarray | None = None) -> "StreamVolume":
+        why = supported(mesh)
+        if why:
+            raise StreamingUnsupported(why)
+        center = mesh.center if center is None else np.asarray(center, dtype=np.float64)
+        lo, hi = tf.scalar_range
+        span = hi - lo if hi > lo else 1.0
+        conn = mesh.cells.get(cellmod.VTK_TETRA, np.zeros((0, 4), np.int64))
+        tet = cellmod.CELL_TYPES[cellmod.VTK_TETRA]
+        pts = mesh.points - center
+        xyz = pts[conn]
+        signed = tet.signed_volume(xyz)
+        vol = np.abs(signed)
+        scale = np.maximum(np.ptp(xyz, axis=1).max(axis=1), 1e-300) ** 3 if len(xyz) else np.zeros(0)
+        degenerate = vol <= 1e-12 * scale
+        point = field.association == "point"
+        if point:
+            vals = field.values[conn]
+            finite = np.all(np.isfinite(vals), axis=1)
+            vmin, vmax = vals.min(axis=1), vals.max(axis=1)
+            cvals = None
+        else:
+            cvals = np.asarray(field.values, dtype=np.float64)[mesh.cell_ids[cellmod.VTK_TETRA]]
+            finite = np.isfinite(cvals)
+            vmin = vmax = cvals
+        with np.errstate(invalid="ignore"):
+            od = optical_depth(tf.max_alpha(np.where(finite, vmin, lo), np.where(finite, vmax, lo)))
+        active = (od > 0) & ~degenerate & finite
+        idx = np.nonzero(active)[0]
+        order = idx[_morton_order(xyz[idx].mean(axis=1))] if len(idx) else idx
+        node_s = np.zeros(len(pts))
+        if point:
+            with np.errstate(invalid="ignore"):
+                node_s = np.where(np.isfinite(field.values), (field.values - lo) / span, 0.0)
+        nodes = np.empty((len(pts), 4), dtype=np.float32)
+        nodes[:, :3] = pts
+        nodes[:, 3] = node_s
+        return cls(
+            nodes=nodes,
+            cell_nodes=conn[order].astype(np.float32),
+            cell_od=od[order],
+            cell_volume=vol[order],
+            cell_values=None if point else ((cvals[order] - lo) / span).astype(np.float32),
+            tf=tf, tf_knots=tf_table(tf),
+            n_cells_total=len(conn), n_degenerate=int(degenerate.sum()),
+            n_inverted=int(((signed < 0) & ~degenerate).sum()),
+        )
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.cell_od)
+
+    def resident_bytes(self) -> int:
+        """GPU bytes of the static tables (the view tables add ``ViewTables.resident_bytes``)."""
+        n = self.nodes.nbytes + self.cell_nodes.nbytes + (0 if self.cell_values is None else self.cell_values.nbytes)
+        return int(n + self.tf_knots.nbytes)
+
+
+@dataclass
+class ViewTables:
+    """Per-camera tables of one volume (see the module docstring)."""
+
+    slots: np.ndarray  # (n_visible, 4) float32: cell index, cumulative fraction in block, r_c (view units), A_c
+    blocks: np.ndarray  # (n_blocks, 4) float32: first slot, slot count, Λ_b, 0
+    block_lambda: np.ndarray  # (n_blocks,) float64 Λ_b (expected candidates per repetition)
+    radius_scale: float  # k (view radius per unit view depth) or the constant view radius
+    constant_radius: bool
+    n_culled: int
+    unit_length: float
+
+    @property
+    def expected_candidates(self) -> float:
+        """E[candidates per repetition] = Σ λ_c over the visible cells."""
+        return float(self.block_lambda.sum())
+
+    @property
+    def n_blocks(self) -> int:
+        return len(self.block_lambda)
+
+    def resident_bytes(self) -> int:
+        return int(self.slots.nbytes + self.blocks.nbytes)
+
+    def offsets(self, seed: int, first: int, count: int, volume_index: int = 0) -> np.ndarray:
+        """(count, n_blocks + 1) int64 prefix sums of the Poisson candidate counts of repetitions
+        [first, first + count): repetition k's counts come from its own stream, seeded by
+        (seed, k, volume_index), so any range of repetitions gives the same numbers."""
+        out = np.zeros((count, self.n_blocks + 1), dtype=np.int64)
+        for i in range(count):
+            rng = np.random.default_rng(np.random.SeedSequence(
+                entropy=int(seed) & 0xFFFFFFFF, spawn_key=(int(first + i), int(volume_index), 0x5E7)))
+            np.cumsum(rng.poisson(self.block_lambda), out=out[i, 1:])
+        if out[:, -1].max(initial=0) >= min(MAX_INDEX, 1 << ID_BITS):
+            raise StreamingUnsupported(
+                f"{int(out[:, -1].max()):,} candidates in one repetition (the streaming ids hold at most "
+                f"{min(MAX_INDEX, 1 << ID_BITS) - 1:,}): raise the particle radius or lower the opacity")
+        return out
+
+
+def frustum_distances(pv: np.ndarray, half_extent: tuple[float, float], ortho: bool) -> np.ndarray:
+    """(n, 5) signed distances of view-space points outside the 4 side planes and behind the eye
+    plane (positive = outside)."""
+    hx, hy = half_extent
+    x, y, z = pv[:, 0], pv[:, 1], pv[:, 2]
+    depth = -z
+    if ortho:
+        return np.stack([x - hx, -x - hx, y - hy, -y - hy, -depth], axis=1)
+    nx, ny = math.sqrt(1.0 + hx * hx), math.sqrt(1.0 + hy * hy)
+    return np.stack([(x - hx * depth) / nx, (-x - hx * depth) / nx, (y - hy * depth) / ny,
+                     (-y - hy * depth) / ny, -depth], axis=1)
+
+
+def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[float, float], ortho: bool,
+                width: int, radius: float = 0.0, z_floor: float | None = None,
+                block_target: float = BLOCK_TARGET, block_cells: int = BLOCK_CELLS) -> ViewTables:
+    """The sampling table of ``vol`` for one camera.
+
+    ``model_view`` maps the volume's local coordinates (relative to its centre) to view space;
+    ``width`` is the image width in subpixels (w·Ls); ``radius`` > 0 fixes every particle's radius,
+    0 makes it half a subpixel at the far side of each cell (see the module docstring).
+    """
+    mv = np.asarray(model_view, dtype=np.float64)
+    hx, hy = half_extent
+    ul = vol.tf.unit_length
+    # local lengths × s = view lengths (a uniform object scale; the optical model is in local units)
+    s = float(np.cbrt(abs(np.linalg.det(mv[:3, :3])))) or 1.0
+    constant = radius > 0
+    k = float(radius) * s if constant else hx / float(width)  # half a subpixel (the plane spans 2·hx)
+    pv = vol.nodes[:, :3].astype(np.float64) @ mv[:3, :3].T + mv[:3, 3]
+    conn = vol.cell_nodes.astype(np.int64)
+    n = len(conn)
+    dist = frustum_distances(pv, half_extent, ortho)
+    depth = -pv[:, 2]
+    if n:
+        zmax = depth[conn].max(axis=1)
+        if constant or ortho:
+            rc = np.full(n, k)
+        else:
+            if z_floor is None:
+                ext = np.ptp(vol.nodes[:, :3], axis=0).max() if len(vol.nodes) else 1.0
+                z_floor = 1e-4 * max(float(ext) * s, 1e-300)
+            rc = k * np.maximum(zmax, z_floor)
+        # outside one plane by more than the radius, with every node: no centre ray within r_c
+        outside = np.zeros(n, dtype=bool)
+        for p in range(5):
+            outside |= dist[conn, p].min(axis=1) > rc
+        vis = np.nonzero(~outside)[0]
+    else:
+        vis = np.zeros(0, dtype=np.int64)
+        rc = np.zeros(0)
+    lam = vol.cell_od[vis] / ul * vol.cell_volume[vis] / (math.pi * (rc[vis] / s) ** 2)
+    # blocks: consecutive visible cells, about block_target expected candidates, ≤ block_cells cells
+    if len(vis):
+        cum = np.cumsum(lam)
+        key = np.floor((cum - lam) / block_target).astype(np.int64)
+        start = np.ones(len(vis), dtype=bool)
+        start[1:] = key[1:] != key[:-1]
+        group = np.cumsum(start) - 1
+        first_of_group = np.flatnonzero(start)
+        local = np.arange(len(vis)) - first_of_group[group]
+        start |= (local % block_cells) == 0
+        first = np.flatnonzero(start)
+        block_of = np.cumsum(start) - 1
+        counts = np.diff(np.append(first, len(vis)))
+        block_lam = np.add.reduceat(lam, first)
+        within = np.cumsum(lam) - np.repeat(cum[first] - lam[first], counts)
+        frac = within / np.repeat(np.where(block_lam > 0, block_lam, 1.0), counts)
+        frac[first + counts - 1] = 1.0
+        frac = np.minimum(frac, 1.0)
+    else:
+        first = counts = np.zeros(0, dtype=np.int64)
+        block_lam = np.zeros(0)
+        frac = np.zeros(0)
+        block_of = np.zeros(0, dtype=np.int64)
+    slots = np.empty((len(vis), 4), dtype=np.float32)
+    slots[:, 0] = vis
+    slots[:, 1] = frac
+    slots[:, 2] = rc[vis]
+    slots[:, 3] = vol.cell_od[vis]
+    blocks = np.zeros((len(first), 4), dtype=np.float32)
+    blocks[:, 0] = first
+    blocks[:, 1] = counts
+    blocks[:, 2] = block_lam
+    del block_of
+    return ViewTables(slots, blocks, block_lam, k, constant or ortho, int(n - len(vis)), ul)
+
+
+def texture_layout(a: np.ndarray, width: int = TEX_WIDTH) -> np.ndarray:
+    """(n, c) rows to a (rows, width, 4) float32 array for a TEX_WIDTH-wide RGBA32F texture."""
+    a = np.asarray(a, dtype=np.float32)
+    if a.ndim == 1:
+        a = a[:, None]
+    n, c = a.shape
+    rows = max(1, -(-n // width))
+    out = np.zeros((rows * width, 4), dtype=np.float32)
+    out[:n, :c] = a
+    return out.reshape(rows, width, 4)
+
+
+# -- CPU splat of given particles (the reference the GPU splat is tested against) ----------------
+def splat_cpu(view_pos: np.ndarray, radius: np.ndarray, ids: np.ndarray, width: int, height: int,
+              half_extent: tuple[float, float], ortho: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest particle per subpixel with the exact coverage rule, ties to the smallest id.
+
+    Returns (depth (H, W) float32 bits as uint32, 0x7F7FFFFF where empty; id (H, W) uint32,
+    NO_ID where empty); row 0 is the bottom row (GL's convention, as the GPU images)."""
+    hx, hy = half_extent
+    depth_img = np.full((height, width), 0x7F7FFFFF, dtype=np.uint32)
+    id_img = np.full((height, width), NO_ID, dtype=np.uint32)
+    px = ((np.arange(width) + 0.5) / width * 2.0 - 1.0) * hx
+    py = ((np.arange(height) + 0.5) / height * 2.0 - 1.0) * hy
+    X, Y = np.meshgrid(px, py)
+    for c, r, i in zip(np.asarray(view_pos, dtype=np.float64), np.asarray(radius, dtype=np.float64), ids):
+        depth = -c[2]
+        if not depth > 0:
+            continue
+        if ortho:
+            d2 = (X - c[0]) ** 2 + (Y - c[1]) ** 2
+            ok = d2 <= r * r
+        else:
+            d = np.stack([X, Y, -np.ones_like(X)], axis=-1)
+            d /= np.linalg.norm(d, axis=-1, keepdims=True)
+            cr = np.cross(c, d)
+            ok = (np.einsum("hwk,k->hw", d, c) > 0) & (np.einsum("hwk,hwk->hw", cr, cr) <= r * r)
+        bits = np.float32(depth).view(np.uint32)
+        better = ok & ((bits < depth_img) | ((bits == depth_img) & (np.uint32(i) < id_img)))
+        depth_img[better] = bits
+        id_img[better] = np.uint32(i)
+    return depth_img, id_img

@@ -1,0 +1,380 @@
+"""Streaming PBVR on the GPU: :class:`EnsembleRenderer` (issue 9).
+
+Set up once for a scene and a camera, it keeps the volumes' tables (``core/streaming.py``) and
+the ensemble's mean, M2 and depth images on the GPU. ``step(n)`` adds n repetitions, K at a time:
+
+1. surfaces and lines are rasterised into K tiles of one tiled image (stochastic transparency,
+   repetition k in tile k), and the init pass starts each tile's depth at the surfaces' depth;
+2. the splat pass makes every candidate of the K repetitions (one work group per tile and
+   block) and keeps the nearest depth per subpixel by an atomic minimum (pass 0), then the
+   smallest id among the candidates at that depth (pass 1);
+3. the colour pass makes each winner again from its id and writes its shaded colour;
+4. the accumulate pass folds the K tiles into the running mean and M2 (Welford), in order.
+
+Particles are never stored; the fixed cost of a repetition (clears, dispatches, state) is paid
+once per K. K is the largest number of tiles that fits the texture size limit and
+``TILE_BUDGET_BYTES`` (24 B per subpixel, 48 with surfaces), at most ``MAX_TILES``.
+
+Needs a GPU context, like :mod:`gpu_renderer`: call it from ``RenderEngine.render()``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .core import streaming
+from .core.accumulation import EnsembleImage, rms_error, standard_error
+from .core.camera import Camera
+from .gpu_renderer import (AMBIENT, GROUP, NO_HIT_DEPTH, RenderCancelled, RenderStats, SurfaceDraw,
+                           _read_texture, _source, _surface_shader)
+
+TILE_BUDGET_BYTES = 256 << 20
+MAX_TILES = 64
+SPLAT_GROUP = 64  # invocations per (tile, block) work group
+MAX_GROUPS = 65535
+
+
+def _compute_shader(main: str, samplers=(), images=(), push=(), defines=(), local=(GROUP, GROUP)):
+    import gpu
+
+    info = gpu.types.GPUShaderCreateInfo()
+    info.define("TEX_WIDTH", str(streaming.TEX_WIDTH))
+    for key, value in defines:
+        info.define(key, value)
+    for slot, (typ, name) in enumerate(samplers):
+        info.sampler(slot, typ, name)
+    for slot, (fmt, typ, name, qual) in enumerate(images):
+        info.image(slot, fmt, typ, name, qualifiers=qual)
+    for typ, name in push:
+        info.push_constant(typ, name)
+    info.local_group_size(local[0], local[1], 1)
+    info.compute_source(_source("stream_lib.glsl") + "\n" + _source(main))
+    return gpu.shader.create_from_info(info)
+
+
+_TABLES = [("FLOAT_2D", n) for n in ("t_nodes", "t_cells", "t_slots", "t_blocks", "t_offsets", "t_tf", "t_cellval")]
+_RW = {"READ", "WRITE"}
+
+
+class StreamShaders:
+    """The compiled streaming kernels (built once per render)."""
+
+    def __init__(self):
+        view_push = [("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams")]
+        self.splat = _compute_shader(
+            "stream_splat_comp.glsl", _TABLES,
+            [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW)],
+            [("MAT4", "ModelView"), ("VEC4", "ProjParams")] + view_push,
+            [("STREAM_CANDIDATES", "1"), ("STREAM_SPLAT", "1")], local=(SPLAT_GROUP, 1))
+        self.color = _compute_shader(
+            "stream_color_comp.glsl", _TABLES + [("UINT_2D", "t_id")],
+            [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"})],
+            view_push + [("VEC4", "LightParams")], [("STREAM_CANDIDATES", "1"), ("AMBIENT", f"{AMBIENT:.6f}")])
+        self.init = _compute_shader(
+            "stream_init_comp.glsl", [("FLOAT_2D", "t_surf_hit")],
+            [("R32UI", "UINT_2D", "img_depth", {"WRITE"}), ("R32UI", "UINT_2D", "img_id", {"WRITE"})],
+            [("IVEC4", "Params")])
+        self.accumulate = _compute_shader(
+            "stream_accumulate_comp.glsl",
+            [("UINT_2D", "t_id"), ("UINT_2D", "t_depth"), ("FLOAT_2D", "t_color"), ("FLOAT_2D", "t_surf_color")],
+            [("RGBA32F", "FLOAT_2D", "img_mean", _RW), ("RGBA32F", "FLOAT_2D", "img_m2", _RW),
+             ("RGBA32F", "FLOAT_2D", "img_aux", _RW), ("RGBA32F", "FLOAT_2D", "img_subvar", {"WRITE"})],
+            [("IVEC4", "Params"), ("IVEC4", "TileParams")], [("NO_HIT_DEPTH", f"{NO_HIT_DEPTH:.1e}")])
+
+    @staticmethod
+    def list_splat():
+        """The splat of given particles (tests, benchmarks)."""
+        return _compute_shader(
+            "stream_list_splat_comp.glsl", [("FLOAT_2D", "t_list"), ("FLOAT_2D", "t_list_id")],
+            [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW)],
+            [("VEC4", "ProjParams"), ("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams"),
+             ("IVEC4", "ListParams")], [("STREAM_SPLAT", "1")], local=(SPLAT_GROUP, 1))
+
+
+def float_texture(rows: np.ndarray):
+    """A (rows, width, c) float32 array as an R32F/RG32F/RGBA32F texture (float data only: the
+    Python API uploads nothing else; integers below 2²⁴ are exact)."""
+    import gpu
+
+    a = np.ascontiguousarray(rows, dtype=np.float32)
+    if a.ndim == 2:
+        a = a[None]
+    fmt = {1: "R32F", 2: "RG32F", 4: "RGBA32F"}[a.shape[2]]
+    return gpu.types.GPUTexture((a.shape[1], a.shape[0]), format=fmt, data=gpu.types.Buffer("FLOAT", a.size, a.ravel()))
+
+
+def table_texture(values: np.ndarray, channels: int = 4):
+    a = np.asarray(values, dtype=np.float32)
+    a = a.reshape(len(a), -1)
+    lay = streaming.texture_layout(a)
+    return float_texture(lay[..., :channels])
+
+
+def dispatch_groups(total: int) -> tuple[int, int]:
+    gx = max(1, min(total, MAX_GROUPS))
+    return gx, max(1, -(-total // gx))
+
+
+@dataclass
+class StreamDraw:
+    """One volume on the streaming path."""
+
+    volume: streaming.StreamVolume
+    model_view: np.ndarray  # (4, 4) float64: local (relative to the volume centre) -> view
+    light_object: np.ndarray  # (3,) unit light direction in local space
+    radius: float = 0.0  # 0: automatic (half a subpixel at each cell's far side)
+    view: streaming.ViewTables | None = None
+    textures: dict = field(default_factory=dict)
+
+
+class EnsembleRenderer:
+    """The streaming ensemble for one scene and camera: ``step(n)``, ``reset()``, ``image()``."""
+
+    def __init__(self, draws: list[StreamDraw], camera: Camera, near: float, far: float, subpixel_level: int,
+                 shading: str = "lambert", seed: int = 0, surfaces: list[SurfaceDraw] | None = None,
+                 light_view: np.ndarray | None = None, max_tiles: int = MAX_TILES):
+        import gpu
+
+        self.draws, self.camera, self.seed = draws, camera, int(seed) & 0x7FFFFFFF
+        self.ls = int(subpixel_level)
+        self.w, self.h = camera.width, camera.height
+        self.W, self.H = self.w * self.ls, self.h * self.ls
+        self.near, self.far = near, far
+        self.lambert = 1.0 if shading == "lambert" else 0.0
+        self.surfaces = [sf for sf in (surfaces or []) if len(sf.triangles)]
+        if len(draws) > streaming.MAX_VOLUMES:
+            raise streaming.StreamingUnsupported(f"{len(draws)} volumes (the streaming ids hold {streaming.MAX_VOLUMES})")
+        lv = np.asarray(light_view if light_view is not None else (0.0, 0.0, 1.0), dtype=np.float64)
+        self.surface_light = tuple(float(x) for x in lv / (np.linalg.norm(lv) or 1.0)) + (self.lambert,)
+        self.hx, self.hy = camera.half_extent
+        self.ortho = camera.type == "ortho"
+        self.shaders = StreamShaders()
+        self.sshader = _surface_shader() if self.surfaces else None
+        for sf in self.surfaces:
+            sf.upload()
+        # tiles: K repetitions per dispatch
+        max_size = gpu.capabilities.max_texture_size_get()
+        per_tile = self.W * self.H * (48 if self.surfaces else 24)
+        fit = (max_size // self.W) * (max_size // self.H)
+        self.K = int(max(1, min(max_tiles, fit, TILE_BUDGET_BYTES // max(per_tile, 1))))
+        if fit < 1:
+            raise streaming.StreamingUnsupported(f"{self.W}x{self.H} subpixels exceed the GPU's texture size {max_size}")
+        self.tiles_x = max(1, min(self.K, max_size // self.W))
+        self.tiles_y = -(-self.K // self.tiles_x)
+        TW, TH = self.tiles_x * self.W, self.tiles_y * self.H
+        self.TW, self.TH = TW, TH
+        self.t_depth = gpu.types.GPUTexture((TW, TH), format="R32UI")
+        self.t_id = gpu.types.GPUTexture((TW, TH), format="R32UI")
+        self.t_color = gpu.types.GPUTexture((TW, TH), format="RGBA32F")
+        if self.surfaces:
+            self.t_surf_color = gpu.types.GPUTexture((TW, TH), format="RGBA32F")
+            self.t_surf_hit = gpu.types.GPUTexture((TW, TH), format="R32F")
+            self.t_surf_z = gpu.types.GPUTexture((TW, TH), format="DEPTH_COMPONENT32F")
+            self.fb = gpu.types.GPUFrameBuffer(depth_slot=self.t_surf_z, color_slots=(self.t_surf_color, self.t_surf_hit))
+        else:
+            self.t_surf_color = gpu.types.GPUTexture((1, 1), format="RGBA32F")
+            self.t_surf_hit = gpu.types.GPUTexture((1, 1), format="R32F")
+            self.t_surf_color.clear(format="FLOAT", value=(0.0, 0.0, 0.0, 0.0))
+            self.t_surf_hit.clear(format="FLOAT", value=(0.0,))
+        self.img_mean = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
+        self.img_m2 = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
+        self.img_aux = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
+        self.img_subvar = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
+        self.setup_s = 0.0
+        t0 = time.perf_counter()
+        for d in draws:
+            self._upload(d)
+        self.setup_s = time.perf_counter() - t0
+        self.reset()
+
+    # -- tables -----------------------------------------------------------------------------------
+    def _upload(self, d: StreamDraw) -> None:
+        vol = d.volume
+        d.view = streaming.view_tables(vol, d.model_view, (self.hx, self.hy), self.ortho, self.W, d.radius)
+        tx = d.textures
+        if "t_nodes" not in tx:
+            tx["t_nodes"] = table_texture(vol.nodes)
+            tx["t_cells"] = table_texture(vol.cell_nodes if vol.n_cells else np.zeros((1, 4)))
+            tx["t_tf"] = float_texture(vol.tf_knots)
+            tx["t_cellval"] = table_texture(vol.cell_values if vol.cell_values is not None else np.zeros(1), 1)
+        v = d.view
+        tx["t_slots"] = table_texture(v.slots if len(v.slots) else np.zeros((1, 4)))
+        tx["t_blocks"] = table_texture(v.blocks if len(v.blocks) else np.zeros((1, 4)))
+
+    def set_camera(self, model_views: list[np.ndarray]) -> None:
+        """A new camera position for the same data and TF (a "next frame"): rebuild the view tables
+        only, and start a new ensemble."""
+        for d, mv in zip(self.draws, model_views):
+            d.model_view = np.asarray(mv, dtype=np.float64)
+            self._upload(d)
+        self.reset()
+
+    @property
+    def expected_candidates(self) -> float:
+        """E[candidates per repetition], all volumes."""
+        return float(sum(d.view.expected_candidates for d in self.draws))
+
+    def resident_bytes(self) -> int:
+        return int(sum(d.volume.resident_bytes() + d.view.resident_bytes() for d in self.draws))
+
+    # -- the ensemble -------------------------------------------------------------------------------
+    def reset(self) -> None:
+        self.repetitions = 0
+        self.candidates = 0
+        self.img_subvar.clear(format="FLOAT", value=(0.0, 0.0, 0.0, 0.0))
+
+    def step(self, n: int, cancelled: Callable[[], bool] | None = None) -> None:
+        """Add n repetitions to the ensemble."""
+        done = 0
+        while done < n:
+            if cancelled is not None and cancelled():
+                raise RenderCancelled()
+            m = min(self.K, n - done)
+            self._dispatch(self.repetitions, m)
+            self.repetitions += m
+            done += m
+
+    def _dispatch(self, k0: int, m: int) -> None:
+        import gpu
+        import mathutils
+
+        sh = self.shaders
+        tiles = (self.tiles_x, m)
+        if self.surfaces:
+            self._draw_surfaces(k0, m)
+        sh.init.bind()
+        sh.init.uniform_sampler("t_surf_hit", self.t_surf_hit)
+        sh.init.image("img_depth", self.t_depth)
+        sh.init.image("img_id", self.t_id)
+        sh.init.uniform_int("Params", (self.TW, self.TH, 1 if self.surfaces else 0, 0))
+        gpu.compute.dispatch(sh.init, math.ceil(self.TW / GROUP), math.ceil(self.TH / GROUP), 1)
+        view = (float(self.W), float(self.H), 1.0 if self.ortho else 0.0, 0.0)
+        offsets = []
+        for vi, d in enumerate(self.draws):
+            off = d.view.offsets(self.seed, k0, m, vi)
+            self.candidates += int(off[:, -1].sum())
+            offsets.append(table_texture(off.ravel().astype(np.float64), 1))
+        for pass_ in (0, 1):
+            s = sh.splat
+            s.bind()
+            s.image("img_depth", self.t_depth)
+            s.image("img_id", self.t_id)
+            s.uniform_float("ProjParams", (self.hx, self.hy, 0.0, 0.0))
+            for vi, d in enumerate(self.draws):
+                if d.view.n_blocks == 0:
+                    continue
+                self._bind_tables(s, d, offsets[vi])
+                s.uniform_float("ModelView", mathutils.Matrix(d.model_view.tolist()))
+                s.uniform_float("ViewParams", view[:3] + (1.0 if d.volume.cell_values is not None else 0.0,))
+                s.uniform_int("StreamParams", (self.seed, k0, d.view.n_blocks, pass_))
+                s.uniform_int("TileParams", tiles + (vi, d.volume.tf_knots.shape[1]))
+                gpu.compute.dispatch(s, *dispatch_groups(m * d.view.n_blocks), 1)
+        c = sh.color
+        c.bind()
+        c.image("img_color", self.t_color)
+        for vi, d in enumerate(self.draws):
+            if d.view.n_blocks == 0:
+                continue
+            self._bind_tables(c, d, offsets[vi])
+            c.uniform_sampler("t_id", self.t_id)
+            c.uniform_float("ViewParams", view[:3] + (1.0 if d.volume.cell_values is not None else 0.0,))
+            c.uniform_int("StreamParams", (self.seed, k0, d.view.n_blocks, 0))
+            c.uniform_int("TileParams", tiles + (vi, d.volume.tf_knots.shape[1]))
+            c.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (self.lambert,))
+            gpu.compute.dispatch(c, math.ceil(self.TW / GROUP), math.ceil(self.TH / GROUP), 1)
+        a = sh.accumulate
+        a.bind()
+        for name, tex in (("t_id", self.t_id), ("t_depth", self.t_depth), ("t_color", self.t_color),
+                          ("t_surf_color", self.t_surf_color)):
+            a.uniform_sampler(name, tex)
+        for name in ("img_mean", "img_m2", "img_aux", "img_subvar"):
+            a.image(name, getattr(self, name))
+        a.uniform_int("Params", (self.ls, k0, self.w, self.h))
+        a.uniform_int("TileParams", (self.tiles_x, m, self.W, self.H))
+        gpu.compute.dispatch(a, math.ceil(self.w / GROUP), math.ceil(self.h / GROUP), 1)
+
+    @staticmethod
+    def _bind_tables(shader, d: StreamDraw, offsets) -> None:
+        for name in ("t_nodes", "t_cells", "t_slots", "t_blocks", "t_tf", "t_cellval"):
+            shader.uniform_sampler(name, d.textures[name])
+        shader.uniform_sampler("t_offsets", offsets)
+
+    def _draw_surfaces(self, k0: int, m: int) -> None:
+        import gpu
+        import mathutils
+
+        s = self.sshader
+        with self.fb.bind():
+            self.fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+            gpu.state.depth_test_set("LESS")
+            gpu.state.depth_mask_set(True)
+            gpu.state.blend_set("NONE")
+            gpu.state.face_culling_set("NONE")
+            s.bind()
+            s.uniform_float("ProjParams", (self.hx, self.hy, self.near, self.far))
+            s.uniform_float("ViewParams", (float(self.W), float(self.H), 0.0, 1.0 if self.ortho else 0.0))
+            s.uniform_float("LightParams", self.surface_light)
+            mvs = [mathutils.Matrix(sf.model_view.tolist()) for sf in self.surfaces]
+            for t in range(m):
+                ox, oy = (t % self.tiles_x) * self.W, (t // self.tiles_x) * self.H
+                gpu.state.viewport_set(ox, oy, self.W, self.H)
+                for sf, mv in zip(self.surfaces, mvs):
+                    s.uniform_float("ModelView", mv)
+                    s.uniform_int("SurfParams", (k0 + t, sf.object_id, self.seed, 0))
+                    sf.batch.draw(s)
+            gpu.state.depth_test_set("NONE")
+            gpu.state.depth_mask_set(False)
+
+    def rms_error(self) -> float:
+        return rms_error(self._error())
+
+    def _error(self) -> np.ndarray:
+        m2 = _read_texture(self.img_m2, self.w, self.h)
+        sv = _read_texture(self.img_subvar, self.w, self.h) if self.repetitions == 1 else np.zeros_like(m2)
+        return standard_error(m2, sv, self.repetitions, self.ls)
+
+    def image(self) -> EnsembleImage:
+        """Read the ensemble back: mean, standard error, nearest depth (+inf where nothing was hit)."""
+        mean = _read_texture(self.img_mean, self.w, self.h)
+        m2 = _read_texture(self.img_m2, self.w, self.h)
+        aux = _read_texture(self.img_aux, self.w, self.h)
+        subvar = _read_texture(self.img_subvar, self.w, self.h)
+        err = standard_error(m2, subvar, self.repetitions, self.ls)
+        depth = aux[..., 0].copy()
+        depth[depth >= NO_HIT_DEPTH * 0.5] = np.inf
+        return EnsembleImage(rgba=mean, error=err, depth=depth, meta={})
+
+    def render(self, repetition_level: int, target_error: float = 0.0, max_repetitions: int = 1024,
+               progress: Callable[[float], None] | None = None,
+               cancelled: Callable[[], bool] | None = None) -> tuple[EnsembleImage, RenderStats]:
+        """Lr repetitions, or with ``target_error`` > 0 until the RMS standard error is ≤ it (checked
+        where σ/√k predicts it, as :func:`gpu_renderer.render_ensemble` does)."""
+        t0 = time.perf_counter()
+        target = float(target_error) if target_error and target_error > 0 else 0.0
+        cap = max(int(max_repetitions), int(repetition_level)) if target else int(repetition_level)
+        next_check = int(repetition_level)
+        stats = RenderStats()
+        while self.repetitions < cap:
+            n = min(self.K, next_check - self.repetitions) if target else min(self.K, cap - self.repetitions)
+            n = max(1, n)
+            self.step(n, cancelled)
+            if progress is not None:
+                progress(self.repetitions / (cap if target else repetition_level))
+            if target and self.repetitions >= next_check:
+                stats.rms_error = self.rms_error()
+                if stats.rms_error <= target:
+                    break
+                need = int(math.ceil(self.repetitions * (stats.rms_error / target) ** 2))
+                next_check = min(cap, max(self.repetitions + 1, min(2 * self.repetitions, need)))
+        image = self.image()
+        stats.repetitions = self.repetitions
+        stats.particles_drawn = self.candidates
+        stats.render_s = time.perf_counter() - t0
+        stats.per_repetition_s = stats.render_s / max(self.repetitions, 1)
+        stats.rms_error = rms_error(image.error)
+        stats.reached_target = bool(target) and stats.rms_error <= target
+        return image, stats

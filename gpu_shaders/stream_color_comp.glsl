@@ -1,0 +1,39 @@
+/* Streaming PBVR: the colour of each subpixel's winning particle of this volume, made again from
+ * its id (its block by a binary search of the tile's offsets, then make_candidate), with the TF
+ * colour and Lambert shading by the cell's gradient. One invocation per subpixel of all tiles. */
+void main()
+{
+  ivec2 q = ivec2(gl_GlobalInvocationID.xy);
+  int W = int(ViewParams.x), H = int(ViewParams.y);
+  int tile = (q.y / H) * TileParams.x + q.x / W;
+  if (q.x >= W * TileParams.x || tile >= TileParams.y) {
+    return;
+  }
+  uint id = texelFetch(t_id, q, 0).r;
+  if (id == NO_ID || (id >> 28) != uint(TileParams.z)) {
+    return;
+  }
+  int j = int(id & ID_MASK);
+  int nb = StreamParams.z;
+  int base = tile * (nb + 1);
+  int lo = 0, hi = nb; /* off[lo] <= j < off[hi] */
+  while (hi - lo > 1) {
+    int mid = (lo + hi) >> 1;
+    if (int(FETCH(t_offsets, base + mid).x) <= j) {
+      lo = mid;
+    }
+    else {
+      hi = mid;
+    }
+  }
+  Candidate cd = make_candidate(lo, id, uint(StreamParams.y + tile));
+  vec3 rgb = tf_lookup(1, cd.s).yzw;
+  float shade = 1.0;
+  if (LightParams.w > 0.5) {
+    vec3 n = cell_normal(cd.cell);
+    if (dot(n, n) > 0.0) {
+      shade = AMBIENT + (1.0 - AMBIENT) * abs(dot(n, LightParams.xyz));
+    }
+  }
+  imageStore(img_color, q, vec4(rgb * shade, 1.0));
+}

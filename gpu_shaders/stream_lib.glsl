@@ -1,0 +1,252 @@
+/* Streaming PBVR: functions shared by the stream_* kernels (issue 9; tables built by
+ * addon/core/streaming.py, which explains them). Only this file and the kernels' main() bodies
+ * hold GLSL; the interface (samplers, images, push constants) is declared by the host: Blender's
+ * GPUShaderCreateInfo (addon/ensemble.py) or the moderngl harness (bench/gpu/harness.py).
+ *
+ * Interface used here:
+ *   samplers t_nodes (x, y, z, s'), t_cells (4 node ids), t_slots (cell, cumulative fraction,
+ *            radius, A_c), t_blocks (first slot, slots, Λ_b, 0), t_tf (row 0: s', α, 1 − α; row 1:
+ *            s', r, g, b), t_cellval (s' per cell, cell data only); all TEX_WIDTH-wide, float
+ *   ProjParams  = (hx, hy, 0, 0)          half extent of the image plane (persp: at unit depth)
+ *   ViewParams  = (W, H, ortho, celldata)  tile size in subpixels, flags
+ *   StreamParams = (seed, first repetition, blocks, pass)
+ *   TileParams  = (tiles per row, tiles, volume index, TF knots)
+ * and, for splat(), the R32UI images img_depth and img_id. The host defines STREAM_CANDIDATES
+ * (make_candidate and the TF) and STREAM_SPLAT (splat) for the kernels that use them.
+ */
+#define NO_ID 0xFFFFFFFFu
+#define EMPTY_DEPTH 0x7F7FFFFFu
+#define ID_MASK 0x0FFFFFFFu
+#define MAX_OPACITY (1.0 - 1.0e-6)
+#define FETCH(t, i) texelFetch(t, ivec2((i) % TEX_WIDTH, (i) / TEX_WIDTH), 0)
+
+/* Counter-based random numbers: pcg3d (Jarzynski & Olano 2020), a bijection of uvec3, keyed by
+ * (candidate id, repetition, seed and draw), so every candidate of every repetition has its own
+ * stream and the same seed gives the same image. */
+uvec3 pcg3d(uvec3 v)
+{
+  v = v * 1664525u + 1013904223u;
+  v.x += v.y * v.z;
+  v.y += v.z * v.x;
+  v.z += v.x * v.y;
+  v ^= v >> 16u;
+  v.x += v.y * v.z;
+  v.y += v.z * v.x;
+  v.z += v.x * v.y;
+  return v;
+}
+
+float unit24(uint h)
+{
+  return float(h >> 8u) * (1.0 / 16777216.0); /* [0, 1) on a 2^-24 grid, exact in float32 */
+}
+
+#if defined(STREAM_CANDIDATES) || defined(STREAM_SPLAT)
+ivec2 tile_origin(int tile)
+{
+  int tx = TileParams.x;
+  return ivec2((tile % tx) * int(ViewParams.x), (tile / tx) * int(ViewParams.y));
+}
+
+#endif
+
+#ifdef STREAM_CANDIDATES
+/* Piecewise-linear TF row (0 opacity, 1 colour) at the normalised scalar s, held at the ends. */
+vec4 tf_lookup(int row, float s)
+{
+  int n = TileParams.w;
+  vec4 k0 = texelFetch(t_tf, ivec2(0, row), 0);
+  vec4 kn = texelFetch(t_tf, ivec2(n - 1, row), 0);
+  if (!(s > k0.x)) {
+    return k0;
+  }
+  if (!(s < kn.x)) {
+    return kn;
+  }
+  int lo = 0, hi = n - 1; /* x[lo] <= s < x[hi] */
+  while (hi - lo > 1) {
+    int mid = (lo + hi) >> 1;
+    if (texelFetch(t_tf, ivec2(mid, row), 0).x <= s) {
+      lo = mid;
+    }
+    else {
+      hi = mid;
+    }
+  }
+  vec4 a = texelFetch(t_tf, ivec2(lo, row), 0);
+  vec4 b = texelFetch(t_tf, ivec2(hi, row), 0);
+  float w = b.x > a.x ? (s - a.x) / (b.x - a.x) : 1.0;
+  return vec4(s, mix(a.yzw, b.yzw, w));
+}
+
+/* a(s) = −ln(1 − α(s)), α capped at 1 − ε: a series where α is small (1 − α would round), the
+ * interpolated 1 − α where α is near 1 (α would round). */
+float optical_depth(float s)
+{
+  vec4 k = tf_lookup(0, s);
+  float a = min(k.y, MAX_OPACITY);
+  if (a < 0.05) {
+    return a * (1.0 + a * (0.5 + a * (1.0 / 3.0 + a * (0.25 + a * (0.2 + a * (1.0 / 6.0))))));
+  }
+  if (a < 0.5) {
+    return -log(1.0 - a);
+  }
+  return -log(max(k.z, 1.0e-6));
+}
+
+struct Candidate {
+  bool accepted;
+  vec3 p;  /* object space, relative to the volume centre */
+  float s; /* normalised scalar */
+  float r; /* radius (view units) */
+  int cell;
+};
+
+/* Candidate `id` of repetition `rep` in block `block`: its cell (binary search of the block's
+ * cumulative fractions), a uniform point in it (folded barycentric coordinates, Rocchini and
+ * Cignoni 2000), its scalar and the thinning decision u·A_c < a(s). */
+Candidate make_candidate(int block, uint id, uint rep)
+{
+  uint seed2 = uint(StreamParams.x) * 2u;
+  uvec3 h0 = pcg3d(uvec3(id, rep, seed2));
+  uvec3 h1 = pcg3d(uvec3(id, rep, seed2 + 1u));
+  vec4 blk = FETCH(t_blocks, block);
+  int first = int(blk.x);
+  float u = unit24(h0.x);
+  int lo = 0, hi = int(blk.y) - 1; /* the first slot whose cumulative fraction exceeds u */
+  while (lo < hi) {
+    int mid = (lo + hi) >> 1;
+    if (u < FETCH(t_slots, first + mid).y) {
+      hi = mid;
+    }
+    else {
+      lo = mid + 1;
+    }
+  }
+  vec4 slot = FETCH(t_slots, first + lo);
+  Candidate c;
+  c.cell = int(slot.x);
+  c.r = slot.z;
+  vec4 cn = FETCH(t_cells, c.cell);
+  vec4 n0 = FETCH(t_nodes, int(cn.x));
+  vec4 n1 = FETCH(t_nodes, int(cn.y));
+  vec4 n2 = FETCH(t_nodes, int(cn.z));
+  vec4 n3 = FETCH(t_nodes, int(cn.w));
+  float s = unit24(h0.y), t = unit24(h0.z), v = unit24(h1.x);
+  if (s + t > 1.0) {
+    s = 1.0 - s;
+    t = 1.0 - t;
+  }
+  if (t + v > 1.0) {
+    float tmp = v;
+    v = 1.0 - s - t;
+    t = 1.0 - tmp;
+  }
+  else if (s + t + v > 1.0) {
+    float tmp = v;
+    v = s + t + v - 1.0;
+    s = 1.0 - t - tmp;
+  }
+  vec4 q = n0 + s * (n1 - n0) + t * (n2 - n0) + v * (n3 - n0);
+  c.p = q.xyz;
+  c.s = ViewParams.w > 0.5 ? FETCH(t_cellval, c.cell).x : q.w;
+  c.accepted = unit24(h1.y) * slot.w < optical_depth(c.s);
+  return c;
+}
+
+/* Direction of the field's gradient in a tetrahedron (zero for cell data or a constant field):
+ * ∇s ∝ Δs₁ (e₂ × e₃) + Δs₂ (e₃ × e₁) + Δs₃ (e₁ × e₂), up to the sign of the volume. */
+vec3 cell_normal(int cell)
+{
+  if (ViewParams.w > 0.5) {
+    return vec3(0.0);
+  }
+  vec4 cn = FETCH(t_cells, cell);
+  vec4 n0 = FETCH(t_nodes, int(cn.x));
+  vec4 n1 = FETCH(t_nodes, int(cn.y));
+  vec4 n2 = FETCH(t_nodes, int(cn.z));
+  vec4 n3 = FETCH(t_nodes, int(cn.w));
+  vec3 e1 = n1.xyz - n0.xyz, e2 = n2.xyz - n0.xyz, e3 = n3.xyz - n0.xyz;
+  vec3 g = (n1.w - n0.w) * cross(e2, e3) + (n2.w - n0.w) * cross(e3, e1) + (n3.w - n0.w) * cross(e1, e2);
+  float l = length(g);
+  return l > 0.0 ? g / l : vec3(0.0);
+}
+
+#endif
+
+#ifdef STREAM_SPLAT
+/* Exact coverage (PBVR.md §2): every subpixel of the tile at `origin` whose centre ray passes
+ * within r of the view-space centre c. Pass 0 keeps the nearest depth (an atomic minimum of the
+ * depth's bits: positive floats order like their bits); pass 1, where this depth won, the
+ * smallest id (so ties go to the smallest id, whatever the order the candidates arrive in).
+ *
+ * The candidate box is the tangent-plane box of the cone of rays within r (as in
+ * particle_vert.glsl), grown by 1e-3 subpixel against rounding; the per-subpixel test decides. */
+void splat(vec3 c, float r, uint id, ivec2 origin)
+{
+  float depth = -c.z;
+  if (!(depth > 0.0)) {
+    return;
+  }
+  float hx = ProjParams.x, hy = ProjParams.y;
+  vec2 size = ViewParams.xy;
+  bool ortho = ViewParams.z > 0.5;
+  vec2 lo, hi;
+  if (ortho) {
+    lo = c.xy - vec2(r);
+    hi = c.xy + vec2(r);
+  }
+  else {
+    float L2 = dot(c, c);
+    float sn = r * r / max(L2, 1e-37);
+    vec3 ch = c * inversesqrt(max(L2, 1e-37));
+    float den = ch.z * ch.z - sn;
+    if (den > 1e-7) {
+      vec2 ab = ch.xy;
+      vec2 disc = sqrt(max(sn * (ch.z * ch.z + ab * ab - sn), vec2(0.0)));
+      vec2 m = -ab * ch.z;
+      lo = (m - disc) / den;
+      hi = (m + disc) / den;
+    }
+    else {
+      lo = vec2(-hx, -hy);
+      hi = vec2(hx, hy);
+    }
+  }
+  vec2 p0 = (lo / vec2(hx, hy) * 0.5 + 0.5) * size - 0.5 - 1e-3;
+  vec2 p1 = (hi / vec2(hx, hy) * 0.5 + 0.5) * size - 0.5 + 1e-3;
+  p0 = clamp(ceil(p0), vec2(0.0), size);
+  p1 = clamp(floor(p1), vec2(-1.0), size - 1.0);
+  ivec2 i0 = ivec2(p0), i1 = ivec2(p1);
+  uint bits = floatBitsToUint(depth);
+  float r2 = r * r;
+  for (int y = i0.y; y <= i1.y; y++) {
+    for (int x = i0.x; x <= i1.x; x++) {
+      vec2 ndc = (vec2(x, y) + 0.5) / size * 2.0 - 1.0;
+      float d2;
+      if (ortho) {
+        vec2 e = c.xy - ndc * vec2(hx, hy);
+        d2 = dot(e, e);
+      }
+      else {
+        vec3 d = normalize(vec3(ndc.x * hx, ndc.y * hy, -1.0));
+        if (dot(c, d) <= 0.0) {
+          continue;
+        }
+        vec3 xd = cross(c, d);
+        d2 = dot(xd, xd);
+      }
+      if (d2 > r2) {
+        continue;
+      }
+      ivec2 q = origin + ivec2(x, y);
+      if (StreamParams.w == 0) {
+        imageAtomicMin(img_depth, q, bits);
+      }
+      else if (imageLoad(img_depth, q).r == bits) {
+        imageAtomicMin(img_id, q, id);
+      }
+    }
+  }
+}
+#endif
