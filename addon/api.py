@@ -355,6 +355,32 @@ def particles_for(obj, scene, cam: camera_mod.Camera, repetitions: int | None = 
     return p, sampler, time.perf_counter() - t0
 
 
+_STREAM_VOLUMES: dict[str, object] = {}
+
+
+def stream_volume_for(obj, scene):
+    """The streaming tables of a volume at the scene's frame (cached per file, field, TF and
+    step), or a :class:`~.core.streaming.StreamingUnsupported` with the reason it cannot stream."""
+    from .core import streaming
+
+    mesh, field, tf = volume_inputs(obj, scene.frame_current)
+    center = volume_center(obj.pbvr_volume, mesh)
+    s = obj.pbvr_volume
+    path = _abspath(s.filepath)
+    st = os.stat(path) if os.path.exists(path) else None
+    key = hashlib.sha1(json.dumps({
+        "path": path, "mtime": st.st_mtime if st else 0, "size": st.st_size if st else 0, "field": s.field,
+        "component": s.component, "tf": tf.to_paraview(), "step": mesh.step, "block": s.block,
+        "center": np.asarray(center).tolist(), "nan": s.nan_policy}, sort_keys=True).encode()).hexdigest()
+    vol = _STREAM_VOLUMES.get(key)
+    if vol is None:
+        vol = streaming.StreamVolume.build(mesh, field, tf, center=center)
+        _STREAM_VOLUMES[key] = vol
+        while len(_STREAM_VOLUMES) > _PARTICLE_CACHE_LIMIT:
+            del _STREAM_VOLUMES[next(iter(_STREAM_VOLUMES))]
+    return vol
+
+
 class _LazySampler:
     """Builds the sampler only when more repetitions are needed (error-driven rendering)."""
 
@@ -458,7 +484,11 @@ def render(scene=None) -> EnsembleImage:
     scene = scene or bpy.context.scene
     scene.render.engine = "PBVR"
     LAST_RESULT.pop(scene.name, None)
-    bpy.ops.render.render(scene=scene.name)
+    try:
+        bpy.ops.render.render(scene=scene.name)
+    except RuntimeError:  # the engine reported an error: LAST_ERROR says which
+        if scene.name not in LAST_ERROR:
+            raise
     if scene.name not in LAST_RESULT:
         err = LAST_ERROR.pop(scene.name, None)
         if err == "interrupted":

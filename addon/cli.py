@@ -64,7 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--radius", type=float, default=0.0, help="particle radius (default: half a subpixel)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--shading", choices=("none", "lambert"), default="lambert")
-    r.add_argument("--max-particles", type=int, default=0, help="particle budget (default: tied to free memory)")
+    r.add_argument("--max-particles", type=int, default=0,
+                   help="budget of expected particles (streaming: candidates) per frame, checked before any work "
+                        "(default: streaming 2e9 candidates, a time bound; stored: tied to free memory)")
+    r.add_argument("--path", choices=("auto", "streaming", "stored"), default="auto",
+                   help="streaming (particles made and drawn on the GPU, tetrahedra), stored particles, or "
+                        "auto: streaming where the mesh allows it; the summary's 'path' says which ran")
     r.add_argument("--target-error", type=float, default=0.0,
                    help="add repetitions until the RMS standard error is at most this")
     r.add_argument("--max-repetitions", type=int, default=1024, help="cap for --target-error")
@@ -161,12 +166,20 @@ def cmd_render(args) -> dict:
 
     if args.lr < 1 or args.ls < 1 or args.ls > 8:
         raise CLIError("--lr must be ≥ 1 and --ls in 1..8")
+    from .core import streaming
+
     mesh, field, tf, cam = prepare(args)
-    radius = args.radius or cam_mod.quantize_radius(cam_mod.auto_radius(cam, mesh.bounds, args.ls))
-    sampler = sampling.ParticleSampler(mesh, field, tf, radius)
-    budget = args.max_particles or sampling.default_particle_budget()
-    sampler.check_budget(args.lr, budget)  # before Blender, before any particle is allocated
-    del sampler
+    if args.path == "streaming" and streaming.supported(mesh):
+        raise CLIError(f"--path streaming: {streaming.supported(mesh)}")
+    stored = args.path == "stored" or (args.path == "auto" and streaming.supported(mesh) is not None)
+    if stored:
+        radius = args.radius or cam_mod.quantize_radius(cam_mod.auto_radius(cam, mesh.bounds, args.ls))
+        sampler = sampling.ParticleSampler(mesh, field, tf, radius)
+        budget = args.max_particles or sampling.default_particle_budget()
+        sampler.check_budget(args.lr, budget)  # before Blender, before any particle is allocated
+        del sampler
+    else:  # the engine checks the candidate budget before any GPU work
+        radius, budget = args.radius, args.max_particles
 
     import bpy
 
@@ -185,6 +198,7 @@ def cmd_render(args) -> dict:
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.particle_radius = args.lr, args.ls, radius
     s.seed, s.shading, s.max_particles = args.seed, args.shading.upper(), budget
+    s.render_path = args.path.upper()
     s.target_error, s.max_repetitions = args.target_error, args.max_repetitions
     image = api.render(scene)
     from .core import exr
@@ -198,6 +212,7 @@ def cmd_render(args) -> dict:
             "particles": m["particles"], "generate_s": round(m["generate_s"], 4),
             "render_s": round(m["render_s"], 4), "lr": m["repetition_level"], "ls": m["subpixel_level"],
             "radius": m["particle_radius"], "width": image.width, "height": image.height,
+            "path": m["path"], "path_reason": m["path_reason"], "candidates": m.get("candidates"),
             "per_repetition_s": round(m["per_repetition_s"], 6), "rms_error": m["rms_error"],
             "target_error": args.target_error or None, "reached_target": m["reached_target"],
             "seed": args.seed, "field": field.name, "alpha_mean": float(image.rgba[..., 3].mean()),

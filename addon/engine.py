@@ -7,6 +7,7 @@ writes the Combined, Depth and "PBVR Error" passes.
 """
 from __future__ import annotations
 
+import math
 import time
 
 import bpy
@@ -71,7 +72,8 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
 
 
 def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=None):
-    """Everything one render does, in a GPU context: particles, the GPU loop, the EnsembleImage."""
+    """Everything one render does, in a GPU context: the path (streaming or stored particles), the
+    GPU loop, the EnsembleImage (its meta says which path was taken and why)."""
     from . import scene_geometry
 
     settings = scene.pbvr
@@ -83,33 +85,8 @@ def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=No
     if not vols and not surfaces:
         raise api.PBVRError("nothing to render: import a volume first (PBVR > Import Volume)")
     light_world = api.light_direction(scene, cam)
-    draws, gen_s, n_particles, radii = [], 0.0, 0, []
-    near_far = []
-    lr = settings.repetition_level
-    for i, obj in enumerate(vols):
-        if status:
-            status(f"particles for {obj.name}")
-        p, sampler, dt = api.particles_for(
-            obj, scene, cam,
-            progress=(lambda f, i=i: progress(0.5 * (i + f) / len(vols))) if progress else None)
-        gen_s += dt
-        n_particles += p.count
-        radii.append(p.radius)
-        m = np.array(obj.matrix_world, dtype=np.float64)
-        rot = m[:3, :3]
-        light_obj = np.linalg.solve(rot, light_world) if abs(np.linalg.det(rot)) > 0 else light_world
-        light_obj = light_obj / (np.linalg.norm(light_obj) or 1.0)
-
-        def more(k, sampler=sampler, seed=settings.seed, block=max(8, lr // 2)):
-            return sampler.generate(range(k, k + block), seed=seed)
-
-        draws.append(gpu_renderer.VolumeDraw(p, view @ m, light_obj, more=more))
-        draws[-1].upload(p)
-        mesh = api.volume_mesh(obj.pbvr_volume, scene.frame_current)
-        local = mesh.bounds - api.volume_center(obj.pbvr_volume, mesh)
-        corners = np.array([[local[a][0], local[b][1], local[c][2]] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
-        world = corners @ m[:3, :3].T + m[:3, 3]
-        near_far.append(cam.clip_range(np.array([world.min(0), world.max(0)])))
+    placed = [_placement(obj, scene, cam, light_world) for obj in vols]
+    near_far = [nf for _, _, nf in placed]
     for sf in surfaces:
         p = sf.positions @ sf.model_view[:3, :3].T + sf.model_view[:3, 3]  # view space
         depth = -p[:, 2]
@@ -121,6 +98,127 @@ def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=No
         near = max(near - 0.01 * abs(near), far * 1e-5)
     else:  # nothing behind the camera plane is seen, as for the reference's rays (t ≥ 0)
         near = max(near - 0.01 * (far - near), 0.0)
+    common = dict(cam=cam, view=view, near=near, far=far, surfaces=surfaces, light_world=light_world,
+                  progress=progress, cancelled=cancelled, status=status)
+    path, reason, stream_vols = choose_path(scene, vols)
+    if path == "streaming":
+        image = _render_streaming(scene, vols, placed, stream_vols, **common)
+    else:
+        image = _render_stored(scene, vols, placed, **common)
+    image.meta.update({"path": path, "path_reason": reason, **counts})
+    if progress:
+        progress(1.0)
+    return image
+
+
+def _placement(obj, scene, cam, light_world):
+    """A volume's object matrix, the light in its local space, and its near/far view depths."""
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    rot = m[:3, :3]
+    light_obj = np.linalg.solve(rot, light_world) if abs(np.linalg.det(rot)) > 0 else light_world
+    light_obj = light_obj / (np.linalg.norm(light_obj) or 1.0)
+    mesh = api.volume_mesh(obj.pbvr_volume, scene.frame_current)
+    local = mesh.bounds - api.volume_center(obj.pbvr_volume, mesh)
+    corners = np.array([[local[a][0], local[b][1], local[c][2]] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+    world = corners @ m[:3, :3].T + m[:3, 3]
+    return m, light_obj, cam.clip_range(np.array([world.min(0), world.max(0)]))
+
+
+def choose_path(scene, vols):
+    """("streaming" | "stored", why, streaming tables or None) for the scene's Path setting."""
+    from .core import streaming
+
+    want = scene.pbvr.render_path
+    if want == "STORED":
+        return "stored", "the Path setting asks for stored particles", None
+    tables, why = [], None
+    try:
+        if len(vols) > streaming.MAX_VOLUMES:
+            raise streaming.StreamingUnsupported(f"{len(vols)} volumes (at most {streaming.MAX_VOLUMES} stream together)")
+        for obj in vols:
+            try:
+                tables.append(api.stream_volume_for(obj, scene))
+            except streaming.StreamingUnsupported as exc:
+                raise streaming.StreamingUnsupported(f"{obj.name}: {exc}") from None
+    except streaming.StreamingUnsupported as exc:
+        why = str(exc)
+    if why is None:
+        return "streaming", "every volume has a GPU sampler", tables
+    if want == "STREAMING":
+        raise api.PBVRError(f"the streaming path cannot render this scene: {why}")
+    return "stored", f"fell back to stored particles: {why}", None
+
+
+def _render_streaming(scene, vols, placed, tables, cam, view, near, far, surfaces, light_world, progress,
+                      cancelled, status):
+    from . import ensemble
+    from .core import streaming
+
+    settings = scene.pbvr
+    draws = []
+    t0 = time.perf_counter()
+    for obj, (m, light_obj, _), vol in zip(vols, placed, tables):
+        d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=float(settings.particle_radius))
+        d.view = streaming.view_tables(vol, d.model_view, cam.half_extent, cam.type == "ortho",
+                                       cam.width * settings.subpixel_level, d.radius)
+        draws.append(d)
+    expected = sum(d.view.expected_candidates for d in draws)
+    budget = settings.max_particles or streaming.DEFAULT_CANDIDATE_BUDGET
+    lr = settings.repetition_level
+    if expected * lr > budget:
+        raise api.PBVRError(
+            f"about {int(math.ceil(expected * lr)):,} candidates would be drawn ({lr} repetitions), over the "
+            f"budget of {budget:,} (Max Particles; the default is a time bound: "
+            f"{streaming.DEFAULT_CANDIDATE_BUDGET:,} candidates); raise the particle radius, lower the "
+            f"repetition level or the opacity, or raise Max Particles")
+    if status:
+        status(f"streaming {expected:,.0f} candidates per repetition")
+    renderer = ensemble.EnsembleRenderer(draws, cam, near, far, settings.subpixel_level,
+                                         shading=settings.shading.lower(), seed=settings.seed, surfaces=surfaces,
+                                         light_view=view[:3, :3] @ light_world)
+    setup_s = time.perf_counter() - t0
+    image, stats = renderer.render(lr, settings.target_error, settings.max_repetitions,
+                                   progress=progress, cancelled=cancelled)
+    d0 = draws[0] if draws else None
+    radius = float(settings.particle_radius) if settings.particle_radius > 0 else (
+        streaming.nominal_radius(d0.view, d0.model_view) if d0 else 0.0)
+    image.meta.update({
+        "renderer": "pbvr", "repetition_level": stats.repetitions, "subpixel_level": settings.subpixel_level,
+        "particle_radius": radius,
+        "radius_mode": "constant" if settings.particle_radius > 0 else "per cell: half a subpixel at its far side",
+        "particles": int(round(sum(d.view.expected_particles for d in draws) * stats.repetitions)),
+        "particles_counted": "expected (streaming particles are not stored or counted)",
+        "candidates": int(stats.particles_drawn), "seed": settings.seed,
+        "generate_s": setup_s, "render_s": stats.render_s, "per_repetition_s": stats.per_repetition_s,
+        "rms_error": stats.rms_error, "target_error": settings.target_error,
+        "reached_target": bool(stats.reached_target), "shading": settings.shading.lower(),
+        "repetitions_per_dispatch": renderer.K, "resident_bytes": renderer.resident_bytes(),
+        "culled_cells": int(sum(d.view.n_culled for d in draws)),
+        "depth": "view z (distance along the camera axis)",
+    })
+    return image
+
+
+def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_world, progress, cancelled,
+                   status):
+    settings = scene.pbvr
+    draws, gen_s, n_particles, radii = [], 0.0, 0, []
+    lr = settings.repetition_level
+    for i, (obj, (m, light_obj, _)) in enumerate(zip(vols, placed)):
+        if status:
+            status(f"particles for {obj.name}")
+        p, sampler, dt = api.particles_for(
+            obj, scene, cam,
+            progress=(lambda f, i=i: progress(0.5 * (i + f) / len(vols))) if progress else None)
+        gen_s += dt
+        n_particles += p.count
+        radii.append(p.radius)
+
+        def more(k, sampler=sampler, seed=settings.seed, block=max(8, lr // 2)):
+            return sampler.generate(range(k, k + block), seed=seed)
+
+        draws.append(gpu_renderer.VolumeDraw(p, view @ m, light_obj, more=more))
+        draws[-1].upload(p)
     if not radii:
         radii = [1.0]
     if len(set(radii)) > 1:
@@ -138,14 +236,13 @@ def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=No
     render_s = time.perf_counter() - t0
     image.meta.update({
         "renderer": "pbvr", "repetition_level": stats.repetitions, "subpixel_level": settings.subpixel_level,
-        "particle_radius": float(radii[0]), "particles": int(stats.particles_drawn), "seed": settings.seed,
+        "particle_radius": float(radii[0]), "radius_mode": "constant", "particles": int(stats.particles_drawn),
+        "seed": settings.seed,
         "generate_s": gen_s, "render_s": render_s, "per_repetition_s": stats.per_repetition_s,
         "rms_error": stats.rms_error, "target_error": settings.target_error,
         "reached_target": bool(stats.reached_target), "shading": settings.shading.lower(),
-        "depth": "view z (distance along the camera axis)", **counts,
+        "depth": "view z (distance along the camera axis)",
     })
-    if progress:
-        progress(1.0)
     return image
 
 

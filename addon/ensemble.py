@@ -56,7 +56,8 @@ def _compute_shader(main: str, samplers=(), images=(), push=(), defines=(), loca
     return gpu.shader.create_from_info(info)
 
 
-_TABLES = [("FLOAT_2D", n) for n in ("t_nodes", "t_cells", "t_slots", "t_blocks", "t_offsets", "t_tf", "t_cellval")]
+TABLES = ("t_nodes", "t_cells", "t_slots", "t_guide", "t_blocks", "t_offsets", "t_tf", "t_cellval", "t_mask")
+_TABLES = [("FLOAT_2D", n) for n in TABLES]
 _RW = {"READ", "WRITE"}
 
 
@@ -64,20 +65,28 @@ class StreamShaders:
     """The compiled streaming kernels (built once per render)."""
 
     def __init__(self):
+        import gpu
+
         view_push = [("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams")]
+        # `precise` keeps a candidate's depth bit-identical between the splat and colour kernels;
+        # other backends translate GLSL, so there the colour pass's check may trigger the exact id
+        # pass more often (slower, never wrong)
+        precise = [("PRECISE", "precise")] if gpu.platform.backend_type_get() == "OPENGL" else []
+        flags = ("R32UI", "UINT_2D", "img_flags", _RW)
         self.splat = _compute_shader(
             "stream_splat_comp.glsl", _TABLES,
-            [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW)],
+            [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW), flags],
             [("MAT4", "ModelView"), ("VEC4", "ProjParams")] + view_push,
-            [("STREAM_CANDIDATES", "1"), ("STREAM_SPLAT", "1")], local=(SPLAT_GROUP, 1))
+            [("STREAM_CANDIDATES", "1"), ("STREAM_SPLAT", "1")] + precise, local=(SPLAT_GROUP, 1))
         self.color = _compute_shader(
-            "stream_color_comp.glsl", _TABLES + [("UINT_2D", "t_id")],
-            [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"})],
-            view_push + [("VEC4", "LightParams")], [("STREAM_CANDIDATES", "1"), ("AMBIENT", f"{AMBIENT:.6f}")])
+            "stream_color_comp.glsl", _TABLES + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")],
+            [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"}), flags],
+            [("MAT4", "ModelView")] + view_push + [("VEC4", "LightParams")],
+            [("STREAM_CANDIDATES", "1"), ("AMBIENT", f"{AMBIENT:.6f}")] + precise)
         self.init = _compute_shader(
-            "stream_init_comp.glsl", [("FLOAT_2D", "t_surf_hit")],
+            "stream_init_comp.glsl", [("FLOAT_2D", "t_surf_hit"), ("FLOAT_2D", "t_mask")],
             [("R32UI", "UINT_2D", "img_depth", {"WRITE"}), ("R32UI", "UINT_2D", "img_id", {"WRITE"})],
-            [("IVEC4", "Params")])
+            [("IVEC4", "Params"), ("IVEC4", "TileParams")])
         self.accumulate = _compute_shader(
             "stream_accumulate_comp.glsl",
             [("UINT_2D", "t_id"), ("UINT_2D", "t_depth"), ("FLOAT_2D", "t_color"), ("FLOAT_2D", "t_surf_color")],
@@ -89,8 +98,9 @@ class StreamShaders:
     def list_splat():
         """The splat of given particles (tests, benchmarks)."""
         return _compute_shader(
-            "stream_list_splat_comp.glsl", [("FLOAT_2D", "t_list"), ("FLOAT_2D", "t_list_id")],
-            [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW)],
+            "stream_list_splat_comp.glsl", [("FLOAT_2D", "t_list"), ("FLOAT_2D", "t_list_id"), ("FLOAT_2D", "t_mask")],
+            [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW),
+             ("R32UI", "UINT_2D", "img_flags", _RW)],
             [("VEC4", "ProjParams"), ("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams"),
              ("IVEC4", "ListParams")], [("STREAM_SPLAT", "1")], local=(SPLAT_GROUP, 1))
 
@@ -184,6 +194,10 @@ class EnsembleRenderer:
         self.img_m2 = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
         self.img_aux = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
         self.img_subvar = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
+        self.t_flags = gpu.types.GPUTexture((2, self.K), format="R32UI")
+        self.t_mask_all = float_texture(np.ones((1, self.K, 1)))
+        self.t_mask = self.t_mask_all
+        self.exact_id_passes = 0  # dispatches that needed pass 1 (a tie or a raced id write)
         self.setup_s = 0.0
         t0 = time.perf_counter()
         for d in draws:
@@ -194,7 +208,8 @@ class EnsembleRenderer:
     # -- tables -----------------------------------------------------------------------------------
     def _upload(self, d: StreamDraw) -> None:
         vol = d.volume
-        d.view = streaming.view_tables(vol, d.model_view, (self.hx, self.hy), self.ortho, self.W, d.radius)
+        if d.view is None:
+            d.view = streaming.view_tables(vol, d.model_view, (self.hx, self.hy), self.ortho, self.W, d.radius)
         tx = d.textures
         if "t_nodes" not in tx:
             tx["t_nodes"] = table_texture(vol.nodes)
@@ -203,6 +218,7 @@ class EnsembleRenderer:
             tx["t_cellval"] = table_texture(vol.cell_values if vol.cell_values is not None else np.zeros(1), 1)
         v = d.view
         tx["t_slots"] = table_texture(v.slots if len(v.slots) else np.zeros((1, 4)))
+        tx["t_guide"] = table_texture(v.guide if len(v.guide) else np.zeros(1), 1)
         tx["t_blocks"] = table_texture(v.blocks if len(v.blocks) else np.zeros((1, 4)))
 
     def set_camera(self, model_views: list[np.ndarray]) -> None:
@@ -210,6 +226,7 @@ class EnsembleRenderer:
         only, and start a new ensemble."""
         for d, mv in zip(self.draws, model_views):
             d.model_view = np.asarray(mv, dtype=np.float64)
+            d.view = None
             self._upload(d)
         self.reset()
 
@@ -239,54 +256,99 @@ class EnsembleRenderer:
             done += m
 
     def _dispatch(self, k0: int, m: int) -> None:
-        import gpu
         import mathutils
 
-        sh = self.shaders
         tiles = (self.tiles_x, m)
         if self.surfaces:
             self._draw_surfaces(k0, m)
-        sh.init.bind()
-        sh.init.uniform_sampler("t_surf_hit", self.t_surf_hit)
-        sh.init.image("img_depth", self.t_depth)
-        sh.init.image("img_id", self.t_id)
-        sh.init.uniform_int("Params", (self.TW, self.TH, 1 if self.surfaces else 0, 0))
-        gpu.compute.dispatch(sh.init, math.ceil(self.TW / GROUP), math.ceil(self.TH / GROUP), 1)
-        view = (float(self.W), float(self.H), 1.0 if self.ortho else 0.0, 0.0)
+        self.t_mask = self.t_mask_all
+        self._init(m, ids_only=False)
+        self.t_flags.clear(format="UINT", value=(0,))
         offsets = []
         for vi, d in enumerate(self.draws):
             off = d.view.offsets(self.seed, k0, m, vi)
             self.candidates += int(off[:, -1].sum())
             offsets.append(table_texture(off.ravel().astype(np.float64), 1))
-        for pass_ in (0, 1):
-            s = sh.splat
-            s.bind()
-            s.image("img_depth", self.t_depth)
-            s.image("img_id", self.t_id)
-            s.uniform_float("ProjParams", (self.hx, self.hy, 0.0, 0.0))
-            for vi, d in enumerate(self.draws):
-                if d.view.n_blocks == 0:
-                    continue
-                self._bind_tables(s, d, offsets[vi])
-                s.uniform_float("ModelView", mathutils.Matrix(d.model_view.tolist()))
-                s.uniform_float("ViewParams", view[:3] + (1.0 if d.volume.cell_values is not None else 0.0,))
-                s.uniform_int("StreamParams", (self.seed, k0, d.view.n_blocks, pass_))
-                s.uniform_int("TileParams", tiles + (vi, d.volume.tf_knots.shape[1]))
-                gpu.compute.dispatch(s, *dispatch_groups(m * d.view.n_blocks), 1)
-        c = sh.color
+        mvs = [mathutils.Matrix(d.model_view.tolist()) for d in self.draws]
+        self._splat(0, k0, tiles, offsets, mvs)
+        self._color(k0, tiles, offsets, mvs)
+        redo = self._flags()[:m].any(axis=1)
+        if redo.any():
+            # a tie or a raced id write in these tiles: their exact id pass, then their colours again
+            self.exact_id_passes += int(redo.sum())
+            self.t_mask = float_texture(np.concatenate([redo, np.zeros(self.K - m, bool)]).astype(np.float32)[None, :, None])
+            self._init(m, ids_only=True)
+            self.t_flags.clear(format="UINT", value=(0,))
+            self._splat(1, k0, tiles, offsets, mvs)
+            self._color(k0, tiles, offsets, mvs)
+        self._accumulate(k0, m)
+
+    def _flags(self) -> np.ndarray:
+        """(K, 2) ties and id mismatches per tile of the last dispatch."""
+        buf = self.t_flags.read()
+        buf.dimensions = 2 * self.K
+        return np.asarray(buf, dtype=np.uint32).reshape(self.K, 2)
+
+    def _init(self, m: int, ids_only: bool) -> None:
+        import gpu
+
+        s = self.shaders.init
+        s.bind()
+        s.uniform_sampler("t_surf_hit", self.t_surf_hit)
+        s.uniform_sampler("t_mask", self.t_mask)
+        s.uniform_int("TileParams", (self.tiles_x, m, self.W, self.H))
+        s.image("img_depth", self.t_depth)
+        s.image("img_id", self.t_id)
+        s.uniform_int("Params", (self.TW, self.TH, 1 if self.surfaces else 0, 1 if ids_only else 0))
+        gpu.compute.dispatch(s, math.ceil(self.TW / GROUP), math.ceil(self.TH / GROUP), 1)
+
+    def _view_params(self, d: StreamDraw) -> tuple:
+        return (float(self.W), float(self.H), 1.0 if self.ortho else 0.0,
+                1.0 if d.volume.cell_values is not None else 0.0)
+
+    def _splat(self, pass_: int, k0: int, tiles, offsets, mvs) -> None:
+        import gpu
+
+        s = self.shaders.splat
+        s.bind()
+        s.image("img_depth", self.t_depth)
+        s.image("img_id", self.t_id)
+        s.image("img_flags", self.t_flags)
+        s.uniform_float("ProjParams", (self.hx, self.hy, 0.0, 0.0))
+        for vi, d in enumerate(self.draws):
+            if d.view.n_blocks == 0:
+                continue
+            self._bind_tables(s, d, offsets[vi])
+            s.uniform_float("ModelView", mvs[vi])
+            s.uniform_float("ViewParams", self._view_params(d))
+            s.uniform_int("StreamParams", (self.seed, k0, d.view.n_blocks, pass_))
+            s.uniform_int("TileParams", tiles + (vi, d.volume.tf_knots.shape[1]))
+            gpu.compute.dispatch(s, *dispatch_groups(tiles[1] * d.view.n_blocks), 1)
+
+    def _color(self, k0: int, tiles, offsets, mvs) -> None:
+        import gpu
+
+        c = self.shaders.color
         c.bind()
         c.image("img_color", self.t_color)
+        c.image("img_flags", self.t_flags)
         for vi, d in enumerate(self.draws):
             if d.view.n_blocks == 0:
                 continue
             self._bind_tables(c, d, offsets[vi])
             c.uniform_sampler("t_id", self.t_id)
-            c.uniform_float("ViewParams", view[:3] + (1.0 if d.volume.cell_values is not None else 0.0,))
+            c.uniform_sampler("t_depth", self.t_depth)
+            c.uniform_float("ModelView", mvs[vi])
+            c.uniform_float("ViewParams", self._view_params(d))
             c.uniform_int("StreamParams", (self.seed, k0, d.view.n_blocks, 0))
             c.uniform_int("TileParams", tiles + (vi, d.volume.tf_knots.shape[1]))
             c.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (self.lambert,))
             gpu.compute.dispatch(c, math.ceil(self.TW / GROUP), math.ceil(self.TH / GROUP), 1)
-        a = sh.accumulate
+
+    def _accumulate(self, k0: int, m: int) -> None:
+        import gpu
+
+        a = self.shaders.accumulate
         a.bind()
         for name, tex in (("t_id", self.t_id), ("t_depth", self.t_depth), ("t_color", self.t_color),
                           ("t_surf_color", self.t_surf_color)):
@@ -297,11 +359,12 @@ class EnsembleRenderer:
         a.uniform_int("TileParams", (self.tiles_x, m, self.W, self.H))
         gpu.compute.dispatch(a, math.ceil(self.w / GROUP), math.ceil(self.h / GROUP), 1)
 
-    @staticmethod
-    def _bind_tables(shader, d: StreamDraw, offsets) -> None:
-        for name in ("t_nodes", "t_cells", "t_slots", "t_blocks", "t_tf", "t_cellval"):
-            shader.uniform_sampler(name, d.textures[name])
+    def _bind_tables(self, shader, d: StreamDraw, offsets) -> None:
+        for name in TABLES:
+            if name not in ("t_offsets", "t_mask"):
+                shader.uniform_sampler(name, d.textures[name])
         shader.uniform_sampler("t_offsets", offsets)
+        shader.uniform_sampler("t_mask", self.t_mask)
 
     def _draw_surfaces(self, k0: int, m: int) -> None:
         import gpu

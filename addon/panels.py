@@ -32,6 +32,7 @@ class PBVR_PT_render(bpy.types.Panel):
         sub.enabled = s.target_error > 0
         sub.prop(s, "max_repetitions")
         col.prop(s, "max_particles")
+        col.prop(s, "render_path")
 
 
 def draw_volume_settings(layout, obj):

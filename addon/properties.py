@@ -101,7 +101,14 @@ class PBVRRenderSettings(bpy.types.PropertyGroup):
         ("LAMBERT", "Lambert", "Diffuse shading from the field gradient and the scene's sun"),
     ])
     max_particles: IntProperty(name="Max Particles", default=0, min=0,
-                               description="Particle budget, checked before anything is allocated; 0 = tied to free memory")
+                               description="Budget of expected particles (streaming: candidates) per frame, checked "
+                                           "before any work; 0 = the path's default (streaming: a time bound, "
+                                           "stored: tied to free memory)")
+    render_path: EnumProperty(name="Path", default="AUTO", items=[
+        ("AUTO", "Automatic", "Streaming where every volume's cells have a GPU sampler, else stored particles"),
+        ("STREAMING", "Streaming", "Particles made and drawn on the GPU per repetition, never stored (tetrahedra)"),
+        ("STORED", "Stored Particles", "Particles generated on the CPU, stored, uploaded and drawn as point sprites"),
+    ], description="How particles are made and drawn; every render reports the path it took")
     target_error: FloatProperty(name="Target Error", default=0.0, min=0.0, precision=5,
                                 description="Add repetitions until the RMS standard error is at most this; 0 = off")
     max_repetitions: IntProperty(name="Max Repetitions", default=1024, min=1,

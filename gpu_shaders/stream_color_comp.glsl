@@ -1,12 +1,14 @@
 /* Streaming PBVR: the colour of each subpixel's winning particle of this volume, made again from
  * its id (its block by a binary search of the tile's offsets, then make_candidate), with the TF
- * colour and Lambert shading by the cell's gradient. One invocation per subpixel of all tiles. */
+ * colour and Lambert shading by the cell's gradient. One invocation per subpixel of all tiles.
+ * A particle made again whose depth is not the subpixel's depth (a raced write of pass 0) is
+ * counted in img_flags.y, and the host runs the exact id pass. */
 void main()
 {
   ivec2 q = ivec2(gl_GlobalInvocationID.xy);
   int W = int(ViewParams.x), H = int(ViewParams.y);
   int tile = (q.y / H) * TileParams.x + q.x / W;
-  if (q.x >= W * TileParams.x || tile >= TileParams.y) {
+  if (q.x >= W * TileParams.x || tile >= TileParams.y || !tile_active(tile)) {
     return;
   }
   uint id = texelFetch(t_id, q, 0).r;
@@ -27,6 +29,10 @@ void main()
     }
   }
   Candidate cd = make_candidate(lo, id, uint(StreamParams.y + tile));
+  if (floatBitsToUint(-to_view(cd.p).z) != texelFetch(t_depth, q, 0).r) {
+    imageAtomicAdd(img_flags, ivec2(1, tile), 1u);
+    return;
+  }
   vec3 rgb = tf_lookup(1, cd.s).yzw;
   float shade = 1.0;
   if (LightParams.w > 0.5) {

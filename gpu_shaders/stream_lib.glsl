@@ -5,20 +5,27 @@
  *
  * Interface used here:
  *   samplers t_nodes (x, y, z, s'), t_cells (4 node ids), t_slots (cell, cumulative fraction,
- *            radius, A_c), t_blocks (first slot, slots, Λ_b, 0), t_tf (row 0: s', α, 1 − α; row 1:
+ *            radius, A_c), t_guide (first slot of each bin), t_blocks (first slot, slots, Λ_b, 0),
+ *            t_tf (row 0: s', α, 1 − α; row 1:
  *            s', r, g, b), t_cellval (s' per cell, cell data only); all TEX_WIDTH-wide, float
  *   ProjParams  = (hx, hy, 0, 0)          half extent of the image plane (persp: at unit depth)
  *   ViewParams  = (W, H, ortho, celldata)  tile size in subpixels, flags
  *   StreamParams = (seed, first repetition, blocks, pass)
  *   TileParams  = (tiles per row, tiles, volume index, TF knots)
- * and, for splat(), the R32UI images img_depth and img_id. The host defines STREAM_CANDIDATES
- * (make_candidate and the TF) and STREAM_SPLAT (splat) for the kernels that use them.
+ * and, for splat(), the R32UI images img_depth, img_id and img_flags (2 x tiles: ties,
+ * mismatches per tile); t_mask (1 = this tile takes part in the pass).
+ * The host defines STREAM_CANDIDATES (make_candidate and the TF) and STREAM_SPLAT (splat) for the
+ * kernels that use them, and PRECISE as `precise` where the backend has it (so that the depth of
+ * a candidate made again in another kernel has the same bits).
  */
 #define NO_ID 0xFFFFFFFFu
 #define EMPTY_DEPTH 0x7F7FFFFFu
 #define ID_MASK 0x0FFFFFFFu
 #define MAX_OPACITY (1.0 - 1.0e-6)
 #define FETCH(t, i) texelFetch(t, ivec2((i) % TEX_WIDTH, (i) / TEX_WIDTH), 0)
+#ifndef PRECISE
+#  define PRECISE
+#endif
 
 /* Counter-based random numbers: pcg3d (Jarzynski & Olano 2020), a bijection of uvec3, keyed by
  * (candidate id, repetition, seed and draw), so every candidate of every repetition has its own
@@ -42,6 +49,11 @@ float unit24(uint h)
 }
 
 #if defined(STREAM_CANDIDATES) || defined(STREAM_SPLAT)
+bool tile_active(int tile)
+{
+  return texelFetch(t_mask, ivec2(tile, 0), 0).x != 0.0;
+}
+
 ivec2 tile_origin(int tile)
 {
   int tx = TileParams.x;
@@ -102,8 +114,9 @@ struct Candidate {
   int cell;
 };
 
-/* Candidate `id` of repetition `rep` in block `block`: its cell (binary search of the block's
- * cumulative fractions), a uniform point in it (folded barycentric coordinates, Rocchini and
+/* Candidate `id` of repetition `rep` in block `block`: its cell (the first of the block whose
+ * cumulative fraction exceeds u: from the guide table's bin floor(u·n), computed exactly in
+ * integers, then forward), a uniform point in it (folded barycentric coordinates, Rocchini and
  * Cignoni 2000), its scalar and the thinning decision u·A_c < a(s). */
 Candidate make_candidate(int block, uint id, uint rep)
 {
@@ -112,18 +125,16 @@ Candidate make_candidate(int block, uint id, uint rep)
   uvec3 h1 = pcg3d(uvec3(id, rep, seed2 + 1u));
   vec4 blk = FETCH(t_blocks, block);
   int first = int(blk.x);
-  float u = unit24(h0.x);
-  int lo = 0, hi = int(blk.y) - 1; /* the first slot whose cumulative fraction exceeds u */
-  while (lo < hi) {
-    int mid = (lo + hi) >> 1;
-    if (u < FETCH(t_slots, first + mid).y) {
-      hi = mid;
-    }
-    else {
-      lo = mid + 1;
-    }
+  uint ui = h0.x >> 8u;
+  float u = float(ui) * (1.0 / 16777216.0);
+  int n = int(blk.y);
+  int i = first + int(FETCH(t_guide, first + int((ui * uint(n)) >> 24u)).x);
+  int last = first + n - 1;
+  vec4 slot = FETCH(t_slots, i);
+  while (!(u < slot.y) && i < last) {
+    i++;
+    slot = FETCH(t_slots, i);
   }
-  vec4 slot = FETCH(t_slots, first + lo);
   Candidate c;
   c.cell = int(slot.x);
   c.r = slot.z;
@@ -147,11 +158,18 @@ Candidate make_candidate(int block, uint id, uint rep)
     v = s + t + v - 1.0;
     s = 1.0 - t - tmp;
   }
-  vec4 q = n0 + s * (n1 - n0) + t * (n2 - n0) + v * (n3 - n0);
+  PRECISE vec4 q = n0 + s * (n1 - n0) + t * (n2 - n0) + v * (n3 - n0);
   c.p = q.xyz;
   c.s = ViewParams.w > 0.5 ? FETCH(t_cellval, c.cell).x : q.w;
   c.accepted = unit24(h1.y) * slot.w < optical_depth(c.s);
   return c;
+}
+
+/* View-space centre of a candidate: the same operations (PRECISE) wherever it is made. */
+vec3 to_view(vec3 p)
+{
+  PRECISE vec4 c = ModelView * vec4(p, 1.0);
+  return c.xyz;
 }
 
 /* Direction of the field's gradient in a tetrahedron (zero for cell data or a constant field):
@@ -176,13 +194,20 @@ vec3 cell_normal(int cell)
 
 #ifdef STREAM_SPLAT
 /* Exact coverage (PBVR.md §2): every subpixel of the tile at `origin` whose centre ray passes
- * within r of the view-space centre c. Pass 0 keeps the nearest depth (an atomic minimum of the
- * depth's bits: positive floats order like their bits); pass 1, where this depth won, the
- * smallest id (so ties go to the smallest id, whatever the order the candidates arrive in).
+ * within r of the view-space centre c.
+ *
+ * Pass 0 keeps the nearest depth by an atomic minimum of the depth's bits (positive floats order
+ * like their bits), and a candidate that lowered it writes its id. Those writes can race (a
+ * farther candidate's write may land after a nearer one's), and equal depths are counted as ties
+ * of the tile in img_flags (0, tile); the colour pass makes each stored id again and counts in
+ * img_flags (1, tile) the subpixels whose id does not have the stored depth. Only the tiles with
+ * a tie or a mismatch (a few per thousand repetitions) then run pass 1: with their ids reset,
+ * every candidate at the winning depth takes the atomic minimum of its id, so the winner is the
+ * nearest candidate, ties to the smallest id, whatever the order the candidates arrive in.
  *
  * The candidate box is the tangent-plane box of the cone of rays within r (as in
  * particle_vert.glsl), grown by 1e-3 subpixel against rounding; the per-subpixel test decides. */
-void splat(vec3 c, float r, uint id, ivec2 origin)
+void splat(vec3 c, float r, uint id, int tile)
 {
   float depth = -c.z;
   if (!(depth > 0.0)) {
@@ -220,6 +245,7 @@ void splat(vec3 c, float r, uint id, ivec2 origin)
   ivec2 i0 = ivec2(p0), i1 = ivec2(p1);
   uint bits = floatBitsToUint(depth);
   float r2 = r * r;
+  ivec2 origin = tile_origin(tile);
   for (int y = i0.y; y <= i1.y; y++) {
     for (int x = i0.x; x <= i1.x; x++) {
       vec2 ndc = (vec2(x, y) + 0.5) / size * 2.0 - 1.0;
@@ -241,7 +267,13 @@ void splat(vec3 c, float r, uint id, ivec2 origin)
       }
       ivec2 q = origin + ivec2(x, y);
       if (StreamParams.w == 0) {
-        imageAtomicMin(img_depth, q, bits);
+        uint old = imageAtomicMin(img_depth, q, bits);
+        if (old > bits) {
+          imageStore(img_id, q, uvec4(id));
+        }
+        else if (old == bits) {
+          imageAtomicAdd(img_flags, ivec2(0, tile), 1u);
+        }
       }
       else if (imageLoad(img_depth, q).r == bits) {
         imageAtomicMin(img_id, q, id);

@@ -11,5 +11,5 @@ void main()
   vec4 c = FETCH(t_list, i);
   vec4 h = FETCH(t_list_id, i);
   uint id = (uint(h.x) << 16) | uint(h.y);
-  splat(c.xyz, c.w, id, tile_origin(ListParams.y));
+  splat(c.xyz, c.w, id, ListParams.y);
 }

@@ -34,9 +34,13 @@ def test_save_reopen_renders_the_same_image(tmp_path):
         s.repetition_level, s.subpixel_level, s.seed, s.shading = 6, 2, 42, "LAMBERT"
         api.generate_particles(vol)
         img = api.render()
+        assert img.meta["path"] == "streaming"
         np.save({str(tmp_path / 'a.npy')!r}, img.rgba)
+        s.render_path = "STORED"  # the point cloud's particles, as saved
+        img = api.render()
+        np.save({str(tmp_path / 'c.npy')!r}, img.rgba)
         bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
-        print(json.dumps({{"n": len(vol.pbvr_volume.particles.data.points)}}))
+        print(json.dumps({{"n": len(vol.pbvr_volume.particles.data.points), "drawn": img.meta["particles"]}}))
     """)
     second = _run(f"""
         import json, bpy, numpy as np, pbvr
@@ -49,18 +53,26 @@ def test_save_reopen_renders_the_same_image(tmp_path):
         info = {{"field": s.field, "colormap": s.colormap, "unit_length": s.unit_length,
                  "lr": sc.pbvr.repetition_level, "ls": sc.pbvr.subpixel_level, "seed": sc.pbvr.seed,
                  "points": [(p.position, p.alpha) for p in s.opacity_points],
-                 "n": len(s.particles.data.points), "engine": sc.render.engine}}
+                 "n": len(s.particles.data.points), "engine": sc.render.engine, "path": sc.pbvr.render_path}}
         img = api.render()
-        np.save({str(tmp_path / 'b.npy')!r}, img.rgba)
+        np.save({str(tmp_path / 'd.npy')!r}, img.rgba)
         info["drawn"] = img.meta["particles"]
+        sc.pbvr.render_path = "AUTO"
+        img = api.render()
+        info["streamed"] = img.meta["path"]
+        np.save({str(tmp_path / 'b.npy')!r}, img.rgba)
         print(json.dumps(info))
     """)
     assert second["field"] == "density" and second["colormap"] == "plasma"
     assert abs(second["unit_length"] - 0.2) < 1e-6 and (second["lr"], second["ls"], second["seed"]) == (6, 2, 42)
-    assert len(second["points"]) == 2 and second["engine"] == "PBVR"
-    assert second["n"] == first["n"] == second["drawn"]  # the particle cache came back and was used
+    assert len(second["points"]) == 2 and second["engine"] == "PBVR" and second["path"] == "STORED"
+    # the point cloud came back and the stored path drew exactly its particles
+    assert second["n"] == first["n"] == first["drawn"] == second["drawn"]
+    c, d = np.load(tmp_path / "c.npy"), np.load(tmp_path / "d.npy")
+    assert c[..., 3].mean() > 0.01 and np.array_equal(c, d)
+    # the streaming path: the same seed gives the same image in a fresh process
     a, b = np.load(tmp_path / "a.npy"), np.load(tmp_path / "b.npy")
-    assert a[..., 3].mean() > 0.01
+    assert second["streamed"] == "streaming" and a[..., 3].mean() > 0.01
     assert np.array_equal(a, b)
 
 

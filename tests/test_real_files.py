@@ -54,6 +54,11 @@ def test_real_file_imports_and_renders_through_operators(scene, tmp_path, name, 
     scene.render.engine = "PBVR"
     bpy.ops.render.render()
     image = api.LAST_RESULT[scene.name]
+    assert image.meta["path"] in ("streaming", "stored") and image.rgba[..., 3].mean() > 1e-3
+    assert np.all(np.isfinite(image.rgba)) and np.all(np.isfinite(image.error))
+    scene.pbvr.render_path = "STORED"  # the point cloud's particles
+    bpy.ops.render.render()
+    image = api.LAST_RESULT[scene.name]
     assert image.meta["particles"] == n > 0
     assert np.all(np.isfinite(image.rgba)) and np.all(np.isfinite(image.error))
     assert image.rgba[..., 3].mean() > 1e-3

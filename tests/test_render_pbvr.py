@@ -32,6 +32,8 @@ def render_file(path, cam, lr=16, ls=2, seed=0, opacity=ALPHA, unit=UNIT, field=
     import bpy
 
     scene = bpy.context.scene
+    for old in api.volumes(scene, render_only=False):  # one volume per render (two would fuse)
+        bpy.data.objects.remove(old)
     mesh = read_mesh(path)
     tf = TransferFunction.from_colormap("grayscale", rng, opacity=opacity, unit_length=unit)
     api.import_volume(path, field=field, tf=tf, unit_length=unit, recenter=True)
@@ -187,7 +189,12 @@ def test_operators_on_demo(scene, tmp_path):
     scene.render.engine = "PBVR"
     bpy.ops.render.render()
     image = api.LAST_RESULT[scene.name]
-    assert image.meta["particles"] == n  # the renderer drew exactly the point cloud's particles
+    assert image.meta["path"] == "streaming"  # tetrahedra stream by default; the cloud is for looking at
+    scene.pbvr.render_path = "STORED"
+    bpy.ops.render.render()
+    image = api.LAST_RESULT[scene.name]
+    assert image.meta["path"] == "stored"
+    assert image.meta["particles"] == n  # the stored path drew exactly the point cloud's particles
     assert bpy.ops.pbvr.export_exr(filepath=str(tmp_path / "demo.exr")) == {"FINISHED"}
     assert (tmp_path / "demo.exr").exists()
     assert 0.005 < image.rgba[..., 3].mean() < 0.9

@@ -34,8 +34,9 @@ cell and the sampling table.
   about ``block_target`` expected candidates (and at most ``block_cells`` cells). A repetition
   draws, per block, Poisson(Λ_b) candidates (numpy, float64; the sum over blocks is Poisson(Λ),
   the superposition of the cells' independent Poisson(λ_c) counts). A candidate of block b picks
-  its cell by a binary search of u ∈ [0, 1) (24 random bits) in the block's cumulative fractions
-  F_c = Σ_{j≤c} λ_j / Λ_b, stored in float32 with the last one exactly 1. Each cell's selection
+  its cell as the first whose cumulative fraction F_c = Σ_{j≤c} λ_j / Λ_b exceeds u ∈ [0, 1)
+  (24 random bits; F in float32 with the last one exactly 1), found from a guide table of n_b
+  bins and a short forward scan. Each cell's selection
   probability is then within 2⁻²⁴ of λ_c/Λ_b (absolute, per block), i.e. relative errors ≤ 1e-7
   for cells that matter, for any number of cells (blocks are local; nothing accumulates over
   10⁷ cells, unlike one float32 cumulative sum, whose last ulp would exceed most cells' λ).
@@ -60,11 +61,15 @@ from .transfer_function import MAX_OPACITY, TransferFunction
 TEX_WIDTH = 4096  # every table is a TEX_WIDTH-wide 2-D texture, entry i at (i % W, i // W)
 MAX_INDEX = 1 << 24  # float32 holds every integer below this exactly
 BLOCK_TARGET = 256.0  # expected candidates per block and repetition
-BLOCK_CELLS = 512  # at most this many cells per block (binary search depth 9)
+BLOCK_CELLS = 256  # at most this many cells per block (the GPU's guide-bin product fits 32 bits)
 ID_BITS = 28  # candidate id bits; the volume index takes the 4 above them
 MAX_VOLUMES = 15  # ids 0xF....... are the "no particle" marker
 NO_ID = 0xFFFFFFFF
 STREAM_CELL_TYPES = (cellmod.VTK_TETRA,)
+# The default budget of a frame is a time bound, not a memory bound (nothing is stored): 2·10⁹
+# expected candidates, about 6 minutes on the 2-core llvmpipe machine at ~5.5 M candidates/s and
+# about a second on a desktop GPU. Max Particles > 0 replaces it.
+DEFAULT_CANDIDATE_BUDGET = 2_000_000_000
 
 
 class StreamingUnsupported(ValueError):
@@ -130,6 +135,7 @@ class StreamVolume:
     nodes: np.ndarray  # (n_nodes, 4) float32
     cell_nodes: np.ndarray  # (n_cells, 4) float32 node indices
     cell_od: np.ndarray  # (n_cells,) float64 A_c
+    cell_od_mean: np.ndarray  # (n_cells,) float64 mean of a(s) over the cell (5-point rule)
     cell_volume: np.ndarray  # (n_cells,) float64
     cell_values: np.ndarray | None  # (n_cells,) float32 normalised scalar for cell data
     tf: TransferFunction
@@ -167,20 +173,34 @@ class StreamVolume:
             vmin = vmax = cvals
         with np.errstate(invalid="ignore"):
             od = optical_depth(tf.max_alpha(np.where(finite, vmin, lo), np.where(finite, vmax, lo)))
+            if point:  # E[particles]: vertices and centroid, as ParticleSampler.expected_per_repetition
+                v = np.where(finite[:, None], vals, lo)
+                od_mean = 0.2 * optical_depth(tf.alpha(v)).mean(axis=1) + 0.8 * optical_depth(tf.alpha(v.mean(axis=1)))
+            else:
+                od_mean = optical_depth(tf.alpha(np.where(finite, cvals, lo)))
         active = (od > 0) & ~degenerate & finite
         idx = np.nonzero(active)[0]
         order = idx[_morton_order(xyz[idx].mean(axis=1))] if len(idx) else idx
-        node_s = np.zeros(len(pts))
+        # nodes renumbered in order of first use by the sorted cells: the four node fetches of
+        # neighbouring candidates hit neighbouring texels (unused nodes are dropped)
+        sorted_conn = conn[order]
+        used, first_use = np.unique(sorted_conn.ravel(), return_index=True)
+        node_order = used[np.argsort(first_use, kind="stable")]
+        renumber = np.empty(len(pts), dtype=np.int64)
+        renumber[node_order] = np.arange(len(node_order))
+        node_s = np.zeros(len(node_order))
         if point:
+            fv = field.values[node_order]
             with np.errstate(invalid="ignore"):
-                node_s = np.where(np.isfinite(field.values), (field.values - lo) / span, 0.0)
-        nodes = np.empty((len(pts), 4), dtype=np.float32)
-        nodes[:, :3] = pts
+                node_s = np.where(np.isfinite(fv), (fv - lo) / span, 0.0)
+        nodes = np.empty((len(node_order), 4), dtype=np.float32)
+        nodes[:, :3] = pts[node_order]
         nodes[:, 3] = node_s
         return cls(
             nodes=nodes,
-            cell_nodes=conn[order].astype(np.float32),
+            cell_nodes=renumber[sorted_conn].astype(np.float32),
             cell_od=od[order],
+            cell_od_mean=od_mean[order],
             cell_volume=vol[order],
             cell_values=None if point else ((cvals[order] - lo) / span).astype(np.float32),
             tf=tf, tf_knots=tf_table(tf),
@@ -203,8 +223,10 @@ class ViewTables:
     """Per-camera tables of one volume (see the module docstring)."""
 
     slots: np.ndarray  # (n_visible, 4) float32: cell index, cumulative fraction in block, r_c (view units), A_c
+    guide: np.ndarray  # (n_visible,) float32: per block, the first local slot of each of its n_b bins
     blocks: np.ndarray  # (n_blocks, 4) float32: first slot, slot count, Λ_b, 0
     block_lambda: np.ndarray  # (n_blocks,) float64 Λ_b (expected candidates per repetition)
+    expected_particles: float  # E[particles per repetition] (kept candidates)
     radius_scale: float  # k (view radius per unit view depth) or the constant view radius
     constant_radius: bool
     n_culled: int
@@ -220,7 +242,7 @@ class ViewTables:
         return len(self.block_lambda)
 
     def resident_bytes(self) -> int:
-        return int(self.slots.nbytes + self.blocks.nbytes)
+        return int(self.slots.nbytes + self.guide.nbytes + self.blocks.nbytes)
 
     def offsets(self, seed: int, first: int, count: int, volume_index: int = 0) -> np.ndarray:
         """(count, n_blocks + 1) int64 prefix sums of the Poisson candidate counts of repetitions
@@ -289,7 +311,9 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     else:
         vis = np.zeros(0, dtype=np.int64)
         rc = np.zeros(0)
-    lam = vol.cell_od[vis] / ul * vol.cell_volume[vis] / (math.pi * (rc[vis] / s) ** 2)
+    per_od = vol.cell_volume[vis] / (ul * math.pi * (rc[vis] / s) ** 2)
+    lam = vol.cell_od[vis] * per_od
+    expected_particles = float(np.sum(vol.cell_od_mean[vis] * per_od))
     # blocks: consecutive visible cells, about block_target expected candidates, ≤ block_cells cells
     if len(vis):
         cum = np.cumsum(lam)
@@ -301,18 +325,27 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
         local = np.arange(len(vis)) - first_of_group[group]
         start |= (local % block_cells) == 0
         first = np.flatnonzero(start)
-        block_of = np.cumsum(start) - 1
         counts = np.diff(np.append(first, len(vis)))
         block_lam = np.add.reduceat(lam, first)
         within = np.cumsum(lam) - np.repeat(cum[first] - lam[first], counts)
         frac = within / np.repeat(np.where(block_lam > 0, block_lam, 1.0), counts)
         frac[first + counts - 1] = 1.0
-        frac = np.minimum(frac, 1.0)
+        frac = np.minimum(frac, 1.0).astype(np.float32)
+        # guide table (Chen and Asau's indexed search): for bin g of n_b equal bins of [0, 1),
+        # the first cell whose stored F exceeds g/n_b. A candidate with u in bin g starts there
+        # and steps forward while F ≤ u: about two reads instead of a binary search. Taken a
+        # hair early (never late), so the forward scan always reaches the exact cell.
+        block_id = np.repeat(np.arange(len(first)), counts)
+        keys = 2.0 * block_id + frac.astype(np.float64)
+        g = np.arange(len(vis)) - np.repeat(first, counts)
+        query = 2.0 * block_id + g / np.repeat(counts, counts) * (1.0 - 1e-12) - 1e-12
+        guide = np.searchsorted(keys, query, side="left") - np.repeat(first, counts)
+        guide = np.clip(guide, 0, np.repeat(counts, counts) - 1)
     else:
         first = counts = np.zeros(0, dtype=np.int64)
         block_lam = np.zeros(0)
         frac = np.zeros(0)
-        block_of = np.zeros(0, dtype=np.int64)
+        guide = np.zeros(0, dtype=np.int64)
     slots = np.empty((len(vis), 4), dtype=np.float32)
     slots[:, 0] = vis
     slots[:, 1] = frac
@@ -322,8 +355,18 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     blocks[:, 0] = first
     blocks[:, 1] = counts
     blocks[:, 2] = block_lam
-    del block_of
-    return ViewTables(slots, blocks, block_lam, k, constant or ortho, int(n - len(vis)), ul)
+    return ViewTables(slots, guide.astype(np.float32), blocks, block_lam, expected_particles, k, constant or ortho,
+                      int(n - len(vis)), ul)
+
+
+def nominal_radius(view: ViewTables, model_view: np.ndarray) -> float:
+    """The particle radius in local units at the volume centre's view depth (what the stored
+    path's automatic radius would be before rounding): reported in the render's meta."""
+    mv = np.asarray(model_view, dtype=np.float64)
+    s = float(np.cbrt(abs(np.linalg.det(mv[:3, :3])))) or 1.0
+    if view.constant_radius:
+        return view.radius_scale / s
+    return view.radius_scale * max(float(-mv[2, 3]), 1e-300) / s
 
 
 def texture_layout(a: np.ndarray, width: int = TEX_WIDTH) -> np.ndarray:
