@@ -74,7 +74,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path, case, surface_only, truncated
     if case == "surface_only":
         assert "no supported volume cells" in lines[0] and "TRIANGLE" in lines[0]
     if case == "budget":
-        assert "would be generated" in lines[0]
+        assert "would be drawn" in lines[0] and "budget" in lines[0]  # the streaming candidate budget
 
 
 def test_reference_command_writes_same_layout(tmp_path):
