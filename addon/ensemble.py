@@ -36,6 +36,7 @@ TILE_BUDGET_BYTES = 256 << 20
 MAX_TILES = 64
 SPLAT_GROUP = 64  # invocations per (tile, block) work group
 MAX_GROUPS = 65535
+DISPATCH_TARGET_S = 0.25  # aim for dispatches of about this long (cancelling, progress)
 
 
 def _compute_shader(main: str, samplers=(), images=(), push=(), defines=(), local=(GROUP, GROUP)):
@@ -93,6 +94,15 @@ class StreamShaders:
             [("RGBA32F", "FLOAT_2D", "img_mean", _RW), ("RGBA32F", "FLOAT_2D", "img_m2", _RW),
              ("RGBA32F", "FLOAT_2D", "img_aux", _RW), ("RGBA32F", "FLOAT_2D", "img_subvar", {"WRITE"})],
             [("IVEC4", "Params"), ("IVEC4", "TileParams")], [("NO_HIT_DEPTH", f"{NO_HIT_DEPTH:.1e}")])
+
+    @staticmethod
+    def candidates():
+        """The kernel that writes out one repetition's candidates (tests, checks)."""
+        return _compute_shader(
+            "stream_candidates_comp.glsl", _TABLES,
+            [("RGBA32F", "FLOAT_2D", "img_out", {"WRITE"}), ("RGBA32F", "FLOAT_2D", "img_out2", {"WRITE"})],
+            [("MAT4", "ModelView"), ("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams"),
+             ("IVEC4", "ListParams")], [("STREAM_CANDIDATES", "1")], local=(SPLAT_GROUP, 1))
 
     @staticmethod
     def list_splat():
@@ -197,7 +207,8 @@ class EnsembleRenderer:
         self.t_flags = gpu.types.GPUTexture((2, self.K), format="R32UI")
         self.t_mask_all = float_texture(np.ones((1, self.K, 1)))
         self.t_mask = self.t_mask_all
-        self.exact_id_passes = 0  # dispatches that needed pass 1 (a tie or a raced id write)
+        self.exact_id_passes = 0  # tiles that needed pass 1 (a tie or a raced id write)
+        self.batch = 1  # repetitions in the next dispatch (grows to K, see step)
         self.setup_s = 0.0
         t0 = time.perf_counter()
         for d in draws:
@@ -245,13 +256,23 @@ class EnsembleRenderer:
         self.img_subvar.clear(format="FLOAT", value=(0.0, 0.0, 0.0, 0.0))
 
     def step(self, n: int, cancelled: Callable[[], bool] | None = None) -> None:
-        """Add n repetitions to the ensemble."""
+        """Add n repetitions to the ensemble.
+
+        Dispatches start at one repetition and double while one takes under half of
+        ``DISPATCH_TARGET_S`` (up to K), so a render can be cancelled within about that time
+        and the first image comes quickly; the repetitions are the same whatever the sizes."""
         done = 0
         while done < n:
             if cancelled is not None and cancelled():
                 raise RenderCancelled()
-            m = min(self.K, n - done)
+            m = min(self.batch, self.K, n - done)
+            t0 = time.perf_counter()
             self._dispatch(self.repetitions, m)
+            dt = time.perf_counter() - t0  # the tie flags' read-back waits for the GPU
+            if dt < 0.5 * DISPATCH_TARGET_S and m == self.batch:
+                self.batch = min(2 * self.batch, self.K)
+            elif dt > 2.0 * DISPATCH_TARGET_S:
+                self.batch = max(1, self.batch // 2)
             self.repetitions += m
             done += m
 
@@ -392,6 +413,41 @@ class EnsembleRenderer:
             gpu.state.depth_test_set("NONE")
             gpu.state.depth_mask_set(False)
 
+    def candidates_of(self, repetition: int, volume_index: int = 0) -> dict:
+        """Every candidate of one repetition as the kernels make it (for tests): positions, scalars,
+        cells (indices into the volume's sorted cells), accepted flags, radii, blocks."""
+        import gpu
+
+        d = self.draws[volume_index]
+        off = d.view.offsets(self.seed, repetition, 1, volume_index)
+        n = int(off[0, -1])
+        if n == 0:
+            return {k: np.zeros(0) for k in ("p", "s", "cell", "accepted", "r", "block")}
+        rows = -(-n // streaming.TEX_WIDTH)
+        out = gpu.types.GPUTexture((streaming.TEX_WIDTH, rows), format="RGBA32F")
+        out2 = gpu.types.GPUTexture((streaming.TEX_WIDTH, rows), format="RGBA32F")
+        sh = getattr(self, "_cand_shader", None) or StreamShaders.candidates()
+        self._cand_shader = sh
+        sh.bind()
+        saved, self.t_mask = self.t_mask, self.t_mask_all
+        t_off = table_texture(off.ravel().astype(np.float64), 1)  # kept alive until the dispatch ran
+        self._bind_tables(sh, d, t_off)
+        self.t_mask = saved
+        sh.image("img_out", out)
+        sh.image("img_out2", out2)
+        sh.uniform_float("ViewParams", self._view_params(d))
+        sh.uniform_int("StreamParams", (self.seed, repetition, d.view.n_blocks, 0))
+        sh.uniform_int("TileParams", (self.tiles_x, 1, volume_index, d.volume.tf_knots.shape[1]))
+        sh.uniform_int("ListParams", (n, 0, 0, 0))
+        groups = -(-n // SPLAT_GROUP)
+        gx = min(groups, MAX_GROUPS)
+        gpu.compute.dispatch(sh, gx, -(-groups // gx), 1)
+        a = _read_texture(out, streaming.TEX_WIDTH, rows)[::-1].reshape(-1, 4)[:n]
+        del t_off
+        b = _read_texture(out2, streaming.TEX_WIDTH, rows)[::-1].reshape(-1, 4)[:n]
+        return {"p": a[:, :3].astype(np.float64), "s": a[:, 3].astype(np.float64), "cell": b[:, 0].astype(np.int64),
+                "accepted": b[:, 1] > 0.5, "r": b[:, 2].astype(np.float64), "block": b[:, 3].astype(np.int64)}
+
     def rms_error(self) -> float:
         return rms_error(self._error())
 
@@ -422,7 +478,7 @@ class EnsembleRenderer:
         next_check = int(repetition_level)
         stats = RenderStats()
         while self.repetitions < cap:
-            n = min(self.K, next_check - self.repetitions) if target else min(self.K, cap - self.repetitions)
+            n = min(self.batch, next_check - self.repetitions) if target else min(self.batch, cap - self.repetitions)
             n = max(1, n)
             self.step(n, cancelled)
             if progress is not None:

@@ -30,7 +30,7 @@ class PBVRGPUContextEngine(bpy.types.RenderEngine):
 
 def run(fn):
     """fn() in a GPU context; returns its result or raises its exception."""
-    if not hasattr(bpy.types, PBVRGPUContextEngine.__name__):
+    if not PBVRGPUContextEngine.is_registered:
         bpy.utils.register_class(PBVRGPUContextEngine)
     scene = bpy.data.scenes.get("PBVR GPU context") or bpy.data.scenes.new("PBVR GPU context")
     if scene.camera is None:

@@ -36,10 +36,11 @@ cell and the sampling table.
   the superposition of the cells' independent Poisson(λ_c) counts). A candidate of block b picks
   its cell as the first whose cumulative fraction F_c = Σ_{j≤c} λ_j / Λ_b exceeds u ∈ [0, 1)
   (24 random bits; F in float32 with the last one exactly 1), found from a guide table of n_b
-  bins and a short forward scan. Each cell's selection
-  probability is then within 2⁻²⁴ of λ_c/Λ_b (absolute, per block), i.e. relative errors ≤ 1e-7
-  for cells that matter, for any number of cells (blocks are local; nothing accumulates over
+  bins and a short forward scan. Each cell's selection probability is then within 2⁻²³ of
+  λ_c/Λ_b (absolute, per block: F rounded to float32 at both ends of the cell's interval, u on a
+  2⁻²⁴ grid), for any number of cells (blocks are local, ≤ 256 cells: nothing accumulates over
   10⁷ cells, unlike one float32 cumulative sum, whose last ulp would exceed most cells' λ).
+  ``tests/test_streaming.py`` counts these probabilities exactly for 10⁷ cells.
 
 Everything per repetition after that is per candidate on the GPU: a uniform point in the cell
 (folded barycentric coordinates), the scalar, thinning by a(s)/A_c with a(s) = −ln(1 − α(s)),

@@ -1,0 +1,29 @@
+/* Streaming PBVR: write out the candidates of one repetition (tests and the harness's checks).
+ * Invocation j is candidate j of the repetition in tile ListParams.y (its block by the same
+ * binary search of the offsets as the colour pass): img_out (j) = (x, y, z, s'),
+ * img_out2 (j) = (cell, accepted, radius, block). ListParams = (candidates, tile, 0, 0). */
+void main()
+{
+  int j = int(gl_GlobalInvocationID.x + gl_GlobalInvocationID.y * gl_NumWorkGroups.x * gl_WorkGroupSize.x);
+  if (j >= ListParams.x) {
+    return;
+  }
+  int tile = ListParams.y;
+  int nb = StreamParams.z;
+  int base = tile * (nb + 1);
+  int lo = 0, hi = nb;
+  while (hi - lo > 1) {
+    int mid = (lo + hi) >> 1;
+    if (int(FETCH(t_offsets, base + mid).x) <= j) {
+      lo = mid;
+    }
+    else {
+      hi = mid;
+    }
+  }
+  uint id = (uint(TileParams.z) << 28) | uint(j);
+  Candidate cd = make_candidate(lo, id, uint(StreamParams.y + tile));
+  ivec2 q = ivec2(j % TEX_WIDTH, j / TEX_WIDTH);
+  imageStore(img_out, q, vec4(cd.p, cd.s));
+  imageStore(img_out2, q, vec4(float(cd.cell), cd.accepted ? 1.0 : 0.0, cd.r, float(lo)));
+}
