@@ -31,10 +31,13 @@ SHADER_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 NO_HIT_DEPTH = 3.0e38
 AMBIENT = 0.25
 GROUP = 8
-# Largest point sprite drawn (pixels). llvmpipe's limit is 255; a particle needing more (it lies
-# within a few radii of the eye) covers only a 255-pixel square of its disc. Such particles are a
-# vanishing fraction at any sensible radius; the limit is stated in the README.
+# Largest point sprite drawn (pixels): llvmpipe's limit is 255. A particle whose candidate box is
+# wider (it lies within about (depth of the volume)/MAX_POINT_SIZE of the eye at the automatic
+# radius, and only when the (sub)pixel viewport is wider than that) is also drawn as a quad over
+# its whole box (big_particle_distance, VolumeDraw.big_blocks), so its coverage stays exact.
 MAX_POINT_SIZE = 255.0
+# Quad corners (two triangles) of a big particle, in units of its candidate box.
+_QUAD_CORNERS = np.array([[0, 0], [1, 0], [1, 1], [0, 0], [1, 1], [0, 1]], dtype=np.float32)
 
 
 class RenderCancelled(Exception):
@@ -72,10 +75,44 @@ def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=()):
     return gpu.shader.create_from_info(info)
 
 
-def _particle_shader():
+def _particle_shader(quad: bool = False):
+    """Point sprites, or (``quad``) the same candidate boxes as triangles with a ``corner`` input."""
+    inputs = [("VEC3", "pos"), ("VEC3", "color"), ("VEC3", "normal")] + ([("VEC2", "corner")] if quad else [])
+    defines = [("MAX_POINT_SIZE", f"{MAX_POINT_SIZE:.1f}")] + ([("PARTICLE_QUAD", "1")] if quad else [])
     return _pass_shader("particle", [("flat", "VEC3", "v_center"), ("flat", "VEC3", "v_color")],
-                        [("VEC3", "pos"), ("VEC3", "color"), ("VEC3", "normal")],
-                        defines=[("MAX_POINT_SIZE", f"{MAX_POINT_SIZE:.1f}")])
+                        inputs, defines=defines)
+
+
+def big_particle_distance(camera: Camera, width: int, height: int, radius: float) -> float:
+    """View-space distance from the eye within which a particle's candidate box may be wider than
+    a point sprite can be (MAX_POINT_SIZE, with 3 pixels to spare for float32): 0 when no particle
+    can be (the box is clipped to the ``width`` × ``height`` viewport), inf when every one can (ortho
+    with a radius of more than ~MAX_POINT_SIZE/2 pixels).
+
+    Perspective: a particle at distance L subtends the cone sin θ = r/L. It covers a pixel only if
+    its centre direction is within ψ + θ of the axis (ψ: the angle of the viewport's corner), and
+    then its box on the image plane is at most 2 sin θ / (cos²(ψ + θ) − sin²θ) wide (the shader's
+    tangent-plane bounds with ch_z² + a² ≤ 1); that bound grows with θ, so the distance is r/sin θ*
+    at the θ* where the bound, in pixels, reaches the largest sprite.
+    """
+    limit = MAX_POINT_SIZE - 3.0
+    if max(width, height) < limit or not radius > 0:
+        return 0.0
+    hx, hy = camera.half_extent
+    k = width / (2.0 * hx)  # pixels per image-plane unit (= height / (2 hy))
+    if camera.type == "ortho":
+        return math.inf if 2.0 * radius * k >= limit else 0.0
+    psi = math.atan(math.hypot(hx, hy))
+
+    def too_wide(theta):
+        den = math.cos(psi + theta) ** 2 - math.sin(theta) ** 2
+        return den <= 0.0 or 2.0 * math.sin(theta) * k >= limit * den
+
+    lo, hi = 0.0, 0.5 * math.pi - psi  # too_wide(0) is False, too_wide(hi) is True
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if too_wide(mid) else (mid, hi)
+    return 1.01 * radius / math.sin(lo) if lo > 0 else math.inf
 
 
 def _surface_shader():
@@ -121,6 +158,10 @@ class VolumeDraw:
     light_object: np.ndarray  # (3,) unit light direction in object space
     more: Callable[[int], Particles] | None = None
     blocks: list = field(default_factory=list)  # [(first_rep, n_reps, batch, offsets)]
+    # Particles nearer than big_distance to the eye (view space) are also drawn as quads: set by
+    # render_ensemble (big_particle_distance); big_blocks maps first_rep to (batch, offsets) of them.
+    big_distance: float = 0.0
+    big_blocks: dict = field(default_factory=dict)
 
     def upload(self, particles: Particles) -> None:
         import gpu
@@ -137,6 +178,60 @@ class VolumeDraw:
         vbo.attr_fill("normal", np.ascontiguousarray(pad(particles.normals), dtype=np.float32))
         batch = gpu.types.GPUBatch(type="POINTS", buf=vbo)
         self.blocks.append((particles.first_repetition, particles.repetition_level, batch, particles.offsets))
+        if self.big_distance > 0:
+            self.upload_big(particles)
+
+    def big_indices(self, particles: Particles) -> np.ndarray:
+        """Indices of the particles within big_distance of the eye (in chunks: no n×3 float64 copy)."""
+        if not self.big_distance > 0 or particles.count == 0:
+            return np.zeros(0, np.int64)
+        if math.isinf(self.big_distance):
+            return np.arange(particles.count)
+        rot = self.model_view[:3, :3].astype(np.float32)
+        t = self.model_view[:3, 3].astype(np.float32)
+        d2 = np.float32(self.big_distance) ** 2
+        found = []
+        step = 1 << 20
+        for i in range(0, particles.count, step):
+            c = particles.positions[i:i + step] @ rot.T + t
+            found.append(i + np.flatnonzero(np.einsum("ij,ij->i", c, c) < d2))
+        return np.concatenate(found)
+
+    def upload_big(self, particles: Particles) -> None:
+        """Upload the block's big particles as quads (6 vertices each), unless already done."""
+        import gpu
+
+        if particles.first_repetition in self.big_blocks:
+            return
+        idx = self.big_indices(particles)
+        entry = None
+        if len(idx):
+            fmt = gpu.types.GPUVertFormat()
+            for name, n in (("pos", 3), ("color", 3), ("normal", 3), ("corner", 2)):
+                fmt.attr_add(id=name, comp_type="F32", len=n, fetch_mode="FLOAT")
+            vbo = gpu.types.GPUVertBuf(fmt, 6 * len(idx))
+            for name, arr in (("pos", particles.positions), ("color", particles.colors),
+                              ("normal", particles.normals)):
+                vbo.attr_fill(name, np.ascontiguousarray(np.repeat(arr[idx], 6, axis=0), dtype=np.float32))
+            vbo.attr_fill("corner", np.ascontiguousarray(np.tile(_QUAD_CORNERS, (len(idx), 1))))
+            batch = gpu.types.GPUBatch(type="TRIS", buf=vbo)
+            # per repetition of the block: [offsets[i], offsets[i+1]) of the big ones, in vertices
+            offsets = 6 * np.searchsorted(idx, particles.offsets - particles.offsets[0])
+            entry = (batch, offsets)
+        self.big_blocks[particles.first_repetition] = entry
+
+    def big_range_for(self, k: int):
+        """(batch, first vertex, vertex count) of repetition k's big particles, or None."""
+        for first, n, _, _ in self.blocks:
+            if first <= k < first + n:
+                entry = self.big_blocks.get(first)
+                if entry is None:
+                    return None
+                batch, offsets = entry
+                i = k - first
+                count = int(offsets[i + 1] - offsets[i])
+                return (batch, int(offsets[i]), count) if count else None
+        return None
 
     def range_for(self, k: int):
         for first, n, batch, offsets in self.blocks:
@@ -217,6 +312,12 @@ def render_ensemble(
     W, H = w * ls, h * ls
     pshader = _particle_shader()
     cshader = _accumulate_shader()
+    big = big_particle_distance(camera, W, H, radius)
+    qshader = _particle_shader(quad=True) if big > 0 and volumes else None
+    for v in volumes:
+        v.big_distance = big
+        if big > 0 and v.particles is not None and any(b[0] == v.particles.first_repetition for b in v.blocks):
+            v.upload_big(v.particles)
     surfaces = [sf for sf in (surfaces or []) if len(sf.triangles)]
     sshader = _surface_shader() if surfaces else None
     for sf in surfaces:
@@ -269,6 +370,21 @@ def render_ensemble(
                 batch.draw_range(pshader, elem_start=start, elem_count=count)
                 stats.particles_drawn += count
             gpu.state.program_point_size_set(False)
+            if qshader is not None:
+                # the particles near the eye whose sprite the point-size limit would cut, in full
+                # (the same opaque fragments twice where the point already covered them)
+                gpu.state.face_culling_set("NONE")
+                qshader.bind()
+                qshader.uniform_float("ProjParams", proj)
+                qshader.uniform_float("ViewParams", view)
+                for v, mv, light in zip(volumes, mvs, lights):
+                    rng = v.big_range_for(k)
+                    if rng is None:
+                        continue
+                    batch, start, count = rng
+                    qshader.uniform_float("ModelView", mv)
+                    qshader.uniform_float("LightParams", light)
+                    batch.draw_range(qshader, elem_start=start, elem_count=count)
             if surfaces:
                 gpu.state.face_culling_set("NONE")
                 sshader.bind()

@@ -3,8 +3,9 @@
  * not |c|^2 - (c.d)^2, which would lose the disc edge to float32 cancellation at large depth.
  *
  * out_color: shaded particle colour, alpha 1 (opaque particle)
- * out_depth: view depth of the centre (> 0; the attachment is cleared to 0 = no hit); the depth
- *            test keeps the front-most hit.
+ * out_depth: view depth of the centre (the attachment is cleared to 0 = no hit); the depth
+ *            test keeps the front-most hit. A centre at or behind the eye plane (a particle
+ *            reaching forward rays from beside the eye) reports the smallest positive depth.
  */
 void main()
 {
@@ -30,5 +31,5 @@ void main()
     discard;
   }
   out_color = vec4(v_color, 1.0);
-  out_depth = vec4(-c.z, 0.0, 0.0, 0.0);
+  out_depth = vec4(max(-c.z, 1e-30), 0.0, 0.0, 0.0);
 }

@@ -2,6 +2,7 @@
  *
  * Inputs (create-info in addon/gpu_renderer.py):
  *   pos, color, normal           per particle, object space relative to the volume centre
+ *   corner                       (PARTICLE_QUAD only) quad corner in {0,1}²
  *   ModelView                    object -> view space (OpenGL: camera looks down -Z)
  *   ProjParams  = (hx, hy, near, far)   half extent of the image plane at unit depth (persp)
  *                                       or in world units (ortho)
@@ -21,6 +22,17 @@
  * Because the sprite is placed at the centre of that clipped box (not at the particle's own
  * projection), particles whose centre projects off screen still cover the pixels they should
  * (OpenGL drops a point whose centre vertex is outside the view volume). Depth is the particle's.
+ *
+ * Near the eye (PBVR.md §2 counts a ray as hit when the particle's centre projects onto it at
+ * t > 0 within r, whatever the centre's view depth): a particle whose centre lies behind the eye
+ * plane but whose cone still reaches forward rays (c_z² ≤ s, the whole-viewport case, for cones
+ * wide enough to reach the view) is kept, and a centre nearer than the near plane is drawn at the
+ * near plane (its depth-test value is clamped to −1 instead of being clipped away).
+ *
+ * With PARTICLE_QUAD defined (input `corner` in {0,1}²) the same box is drawn as two triangles:
+ * for the few particles near the eye whose box is wider than MAX_POINT_SIZE (a driver limit; the
+ * renderer selects them on the CPU). They are also drawn as points, which is harmless: the same
+ * opaque fragment twice.
  */
 void main()
 {
@@ -36,14 +48,23 @@ void main()
   if (ortho) {
     lo = c.xy - vec2(r);
     hi = c.xy + vec2(r);
-    z_ndc = (-2.0 * c.z - (far + near)) / (far - near);
+    z_ndc = max((-2.0 * c.z - (far + near)) / (far - near), -1.0);
   }
   else {
     float L2 = dot(c, c);
     float s = r * r / max(L2, 1e-37);
     vec3 ch = c * inversesqrt(max(L2, 1e-37));
     float den = ch.z * ch.z - s;
-    if (den > 1e-7 && visible) {
+    if (den <= 1e-7) {
+      /* the cone reaches (or nearly reaches) the eye plane: no tangent-plane bounds. It can still
+       * reach forward rays, even from a centre behind the eye plane; it reaches the view only if
+       * its centre direction is within ψ + θ of the axis (ψ: the viewport corner's angle), and
+       * since that direction is at least π/2 − θ − 3e-4/cos θ from the axis here, only if
+       * θ ≥ (π/2 − ψ)/2 (less a margin). Elsewhere it is behind the eye or out of view. */
+      float theta = asin(min(sqrt(s), 1.0));
+      visible = theta >= 0.5 * (1.5707963 - atan(length(vec2(hx, hy)))) - 0.01;
+    }
+    if (den > 1e-7 && depth > 0.0) {
       vec2 ab = ch.xy;
       vec2 disc = sqrt(max(s * (ch.z * ch.z + ab * ab - s), vec2(0.0)));
       vec2 m = -ab * ch.z;
@@ -56,7 +77,8 @@ void main()
     }
     float A = -(far + near) / (far - near);
     float B = -2.0 * far * near / (far - near);
-    z_ndc = (A * c.z + B) / max(depth, 1e-37);
+    /* nearer than the near plane (or behind the eye): at the near plane, not clipped */
+    z_ndc = max((A * c.z + B) / max(depth, 1e-37), -1.0);
   }
   /* to pixels, clipped to the viewport */
   vec2 size = vec2(W, H);
@@ -66,14 +88,22 @@ void main()
   if (!visible || ext.x < 0.0 || ext.y < 0.0 || p0.x >= size.x || p0.y >= size.y || p1.x <= 0.0 ||
       p1.y <= 0.0) {
     gl_Position = vec4(2.0, 2.0, 2.0, 1.0); /* outside: culled */
+#ifndef PARTICLE_QUAD
     gl_PointSize = 1.0;
+#endif
   }
   else {
+#ifdef PARTICLE_QUAD
+    /* half a pixel beyond the box: every candidate centre is strictly inside the quad */
+    vec2 q = mix(p0 - 0.5, p1 + 0.5, corner);
+    gl_Position = vec4(q / size * 2.0 - 1.0, z_ndc, 1.0);
+#else
     vec2 mid = 0.5 * (p0 + p1);
     gl_Position = vec4(mid / size * 2.0 - 1.0, z_ndc, 1.0);
     /* a point of size S covers the pixel centres within S/2 of its centre; every candidate centre
      * is within ext/2 of it, so an integer S > ext covers them all with the fewest fragments */
     gl_PointSize = clamp(floor(max(ext.x, ext.y)) + 1.0, 1.0, MAX_POINT_SIZE);
+#endif
   }
   v_center = c;
   float shade = 1.0;

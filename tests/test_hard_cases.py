@@ -331,3 +331,61 @@ def test_mixed_volume_and_surfaces_match_the_sorted_reference(scene, box):
     assert img.meta["surfaces"] == 2
     assert ref.rgba[..., 3].mean() > 0.3
     assert_agrees(img, ref, bias=radius_bias(img, ref, cam))
+
+
+# -- coverage near the eye: one known particle per repetition, exact answer (issue 9) -------------
+def _exact_coverage(cam, ls, centers, r):
+    """Mean over the particles of each pixel's covered fraction of subpixels (Ls × Ls): a subpixel
+    is covered when its centre ray (t > 0) passes within r of the centre, float64 (PBVR.md §2)."""
+    sub = cam.with_size(cam.width * ls, cam.height * ls)
+    _, d = sub.pixel_rays()
+    total = np.zeros((sub.height, sub.width))
+    for c in np.asarray(centers, np.float64) - cam.position:
+        total += (d @ c > 0) & (np.sum(np.cross(c, d) ** 2, axis=-1) <= r * r)
+    return (total / len(centers)).reshape(cam.height, ls, cam.width, ls).mean(axis=(1, 3))
+
+
+@pytest.mark.parametrize("case", ["behind_eye_plane", "nearer_than_near_plane", "wider_than_largest_sprite"])
+def test_stored_particles_near_the_eye_cover_exactly(blender, case):
+    """Camera inside a volume (fly-throughs): every particle around the eye covers exactly the
+    subpixels whose centre ray passes within r of its centre, drawn by the stored-particle path.
+    Before the fix a centre behind the eye plane (reaching forward rays from beside the eye) or
+    nearer than the near plane was dropped, and a particle whose candidate box is wider than
+    MAX_POINT_SIZE (viewports over 255 subpixels) only covered a 255-pixel square of it."""
+    from pbvr.addon import gpu_context, gpu_renderer
+    from pbvr.addon.core.camera import Camera
+    from pbvr.addon.core.sampling import Particles
+
+    rng = np.random.default_rng(9)
+    eye = np.array([0.0, -3.6, 0.0])
+    size, ls, r = (96, 3, 0.01) if case == "wider_than_largest_sprite" else (48, 1, 0.02)
+    cam = Camera("persp", position=eye, target=[0.0, 4.0, 0.0], up=[0, 0, 1], fov_deg=40.0, width=size, height=size)
+    n = 48
+    if case == "behind_eye_plane":  # centres up to r behind the eye plane, beside the eye
+        off = np.column_stack([rng.uniform(-0.02, 0.02, n), rng.uniform(-r, 0.0, n), rng.uniform(-0.02, 0.02, n)])
+    elif case == "nearer_than_near_plane":  # 0 < view depth < near = 1e-3
+        off = np.column_stack([rng.uniform(-0.03, 0.03, n), rng.uniform(0.0, 1e-3, n), rng.uniform(-0.03, 0.03, n)])
+    else:  # 1e-4 … 0.05 from the eye, in and around the view: boxes up to the whole 288² viewport
+        u = np.column_stack([rng.uniform(-0.45, 0.45, n), np.ones(n), rng.uniform(-0.45, 0.45, n)])
+        off = u / np.linalg.norm(u, axis=1, keepdims=True) * np.geomspace(1e-4, 0.05, n)[:, None]
+    centers = (eye + off).astype(np.float32)
+    assert case != "wider_than_largest_sprite" or size * ls > gpu_renderer.MAX_POINT_SIZE
+    p = Particles(positions=centers, values=np.zeros(n, np.float32), colors=np.ones((n, 3), np.float32),
+                  normals=np.zeros((n, 3), np.float32), offsets=np.arange(n + 1, dtype=np.int64), radius=r,
+                  center=np.zeros(3), seed=0)
+    near = 1e-3 if case == "nearer_than_near_plane" else 8e-5
+
+    def draw():
+        v = gpu_renderer.VolumeDraw(p, cam.view_matrix(), np.array([0.0, 0.0, 1.0]))
+        v.upload(p)
+        return gpu_renderer.render_ensemble([v], cam, near, 8.0, n, ls, r, shading="none")[0]
+
+    img = gpu_context.run(draw)
+    want = _exact_coverage(cam, ls, centers, r)
+    assert want.mean() > 0.005
+    got = img.rgba[..., 3].astype(np.float64)
+    # float32 positions: a subpixel centre within ~1e-7 of a disc edge may go either way
+    assert abs(got.mean() - want.mean()) < 2e-4 * max(want.mean(), 0.1), (got.mean(), want.mean())
+    assert np.mean(np.abs(got - want) > 1.5 / (n * ls * ls)) < 0.003
+    hit = got > 0
+    assert np.all(np.isfinite(img.depth[hit])) and np.all(img.depth[hit] > 0)
