@@ -44,6 +44,7 @@ def _compute_shader(main: str, samplers=(), images=(), push=(), defines=(), loca
 
     info = gpu.types.GPUShaderCreateInfo()
     info.define("TEX_WIDTH", str(streaming.TEX_WIDTH))
+    info.define("TF_BINS", str(streaming.TF_BINS))
     for key, value in defines:
         info.define(key, value)
     for slot, (typ, name) in enumerate(samplers):
@@ -343,7 +344,7 @@ class EnsembleRenderer:
             s.uniform_float("ModelView", mvs[vi])
             s.uniform_float("ViewParams", self._view_params(d))
             s.uniform_int("StreamParams", (self.seed, k0, d.view.n_blocks, pass_))
-            s.uniform_int("TileParams", tiles + (vi, d.volume.tf_knots.shape[1]))
+            s.uniform_int("TileParams", tiles + (vi, d.volume.n_knots))
             gpu.compute.dispatch(s, *dispatch_groups(tiles[1] * d.view.n_blocks), 1)
 
     def _color(self, k0: int, tiles, offsets, mvs) -> None:
@@ -362,7 +363,7 @@ class EnsembleRenderer:
             c.uniform_float("ModelView", mvs[vi])
             c.uniform_float("ViewParams", self._view_params(d))
             c.uniform_int("StreamParams", (self.seed, k0, d.view.n_blocks, 0))
-            c.uniform_int("TileParams", tiles + (vi, d.volume.tf_knots.shape[1]))
+            c.uniform_int("TileParams", tiles + (vi, d.volume.n_knots))
             c.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (self.lambert,))
             gpu.compute.dispatch(c, math.ceil(self.TW / GROUP), math.ceil(self.TH / GROUP), 1)
 
@@ -437,7 +438,7 @@ class EnsembleRenderer:
         sh.image("img_out2", out2)
         sh.uniform_float("ViewParams", self._view_params(d))
         sh.uniform_int("StreamParams", (self.seed, repetition, d.view.n_blocks, 0))
-        sh.uniform_int("TileParams", (self.tiles_x, 1, volume_index, d.volume.tf_knots.shape[1]))
+        sh.uniform_int("TileParams", (self.tiles_x, 1, volume_index, d.volume.n_knots))
         sh.uniform_int("ListParams", (n, 0, 0, 0))
         groups = -(-n // SPLAT_GROUP)
         gx = min(groups, MAX_GROUPS)

@@ -29,7 +29,7 @@ void main()
     }
   }
   Candidate cd = make_candidate(lo, id, uint(StreamParams.y + tile));
-  if (floatBitsToUint(-to_view(cd.p).z) != texelFetch(t_depth, q, 0).r) {
+  if (floatBitsToUint(max(-to_view(cd.p).z, 1e-30)) != texelFetch(t_depth, q, 0).r) {
     imageAtomicAdd(img_flags, ivec2(1, tile), 1u);
     return;
   }

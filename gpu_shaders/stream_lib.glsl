@@ -6,7 +6,7 @@
  * Interface used here:
  *   samplers t_nodes (x, y, z, s'), t_cells (4 node ids), t_slots (cell, cumulative fraction,
  *            radius, A_c), t_guide (first slot of each bin), t_blocks (first slot, slots, Λ_b, 0),
- *            t_tf (row 0: s', α, 1 − α; row 1:
+ *            t_tf (row 0: s', α, 1 − α; row 2: bounds of a(s) per bin; row 1:
  *            s', r, g, b), t_cellval (s' per cell, cell data only); all TEX_WIDTH-wide, float
  *   ProjParams  = (hx, hy, 0, 0)          half extent of the image plane (persp: at unit depth)
  *   ViewParams  = (W, H, ortho, celldata)  tile size in subpixels, flags
@@ -114,6 +114,21 @@ struct Candidate {
   int cell;
 };
 
+/* The thinning decision x < a(s), x = u·A_c: decided by the bin's bounds of a(s) (one read)
+ * unless x falls between them, then by evaluating the TF. */
+bool thin_accept(float x, float s)
+{
+  int b = min(int(clamp(s, 0.0, 1.0) * float(TF_BINS)), TF_BINS - 1);
+  vec2 bound = texelFetch(t_tf, ivec2(b, 2), 0).xy;
+  if (x < bound.x) {
+    return true;
+  }
+  if (x >= bound.y) {
+    return false;
+  }
+  return x < optical_depth(s);
+}
+
 /* Candidate `id` of repetition `rep` in block `block`: its cell (the first of the block whose
  * cumulative fraction exceeds u: from the guide table's bin floor(u·n), computed exactly in
  * integers, then forward), a uniform point in it (folded barycentric coordinates, Rocchini and
@@ -161,7 +176,7 @@ Candidate make_candidate(int block, uint id, uint rep)
   PRECISE vec4 q = n0 + s * (n1 - n0) + t * (n2 - n0) + v * (n3 - n0);
   c.p = q.xyz;
   c.s = ViewParams.w > 0.5 ? FETCH(t_cellval, c.cell).x : q.w;
-  c.accepted = unit24(h1.y) * slot.w < optical_depth(c.s);
+  c.accepted = thin_accept(unit24(h1.y) * slot.w, c.s);
   return c;
 }
 
@@ -210,23 +225,28 @@ vec3 cell_normal(int cell)
 void splat(vec3 c, float r, uint id, int tile)
 {
   float depth = -c.z;
-  if (!(depth > 0.0)) {
-    return;
-  }
   float hx = ProjParams.x, hy = ProjParams.y;
   vec2 size = ViewParams.xy;
   bool ortho = ViewParams.z > 0.5;
   vec2 lo, hi;
   if (ortho) {
+    if (!(depth > 0.0)) {
+      return; /* behind the camera plane, where no ray goes */
+    }
     lo = c.xy - vec2(r);
     hi = c.xy + vec2(r);
   }
   else {
+    /* A centre up to r behind the eye plane can still be within r of a ray whose direction has
+     * dot(c, d) > 0 (the per-subpixel test below); its cone box does not apply: whole tile. */
+    if (!(depth > -r)) {
+      return;
+    }
     float L2 = dot(c, c);
     float sn = r * r / max(L2, 1e-37);
     vec3 ch = c * inversesqrt(max(L2, 1e-37));
     float den = ch.z * ch.z - sn;
-    if (den > 1e-7) {
+    if (den > 1e-7 && depth > 0.0) {
       vec2 ab = ch.xy;
       vec2 disc = sqrt(max(sn * (ch.z * ch.z + ab * ab - sn), vec2(0.0)));
       vec2 m = -ab * ch.z;
@@ -243,7 +263,8 @@ void splat(vec3 c, float r, uint id, int tile)
   p0 = clamp(ceil(p0), vec2(0.0), size);
   p1 = clamp(floor(p1), vec2(-1.0), size - 1.0);
   ivec2 i0 = ivec2(p0), i1 = ivec2(p1);
-  uint bits = floatBitsToUint(depth);
+  /* the depth key: a centre at or behind the eye plane is within r of the eye, nearest of all */
+  uint bits = floatBitsToUint(max(depth, 1e-30));
   float r2 = r * r;
   ivec2 origin = tile_origin(tile);
   for (int y = i0.y; y <= i1.y; y++) {

@@ -124,8 +124,8 @@ def test_gpu_splat_equals_cpu_splat_with_ties_and_offscreen_centres(blender, ort
     # cover some of the same subpixels with the same depth bits
     k = 60
     pos[-k:] = pos[:k] + np.column_stack([rng.uniform(-0.01, 0.01, (k, 2)), np.zeros(k)])
-    pos = pos.astype(np.float32).astype(np.float64)
     r = np.full(n, 0.03 if ortho else 0.03 * 2.0, np.float32).astype(np.float64)
+    pos = pos.astype(np.float32).astype(np.float64)
     ids = rng.permutation(n).astype(np.uint64) * 7919 + 3  # ids far apart, not in list order
     safe = _edge_safe(pos, r, W, H, he, ortho)
     d_cpu, i_cpu = streaming.splat_cpu(pos, r, ids, W, H, he, ortho)
@@ -143,6 +143,18 @@ def test_gpu_splat_equals_cpu_splat_with_ties_and_offscreen_centres(blender, ort
     d1c, i1c = streaming.splat_cpu(pos[:-k], r[:-k], ids[:-k], W, H, he, ortho)
     s1 = _edge_safe(pos[:-k], r[:-k], W, H, he, ortho)
     assert ties1 == 0 and np.array_equal(i01[s1], i1c[s1]) and np.array_equal(i1[s1], i1c[s1])
+    # centres at or just behind the eye (camera) plane: perspective rays can still pass within r
+    # in front of them (dot(c, d) > 0); orthographic rays never do
+    m = 12
+    eye = np.column_stack([rng.uniform(-1, 1, (m, 2)) * 2 * r[0], rng.uniform(-0.9, 0.3, m) * r[0]])
+    eye = np.concatenate([eye, pos[:40]]).astype(np.float32).astype(np.float64)
+    re, ie = np.full(len(eye), r[0]), np.arange(len(eye), dtype=np.uint64) + 11
+    de_c, ie_c = streaming.splat_cpu(eye, re, ie, W, H, he, ortho)
+    de_g, ie_g, _, _ = gpu_list_splat(eye, re, ie, W, H, he, ortho)
+    se = _edge_safe(eye, re, W, H, he, ortho)
+    assert np.array_equal(de_g[se], de_c[se]) and np.array_equal(ie_g[se], ie_c[se])
+    if not ortho:
+        assert np.isin(ie_c, ie[:m]).mean() > 0.05  # the near-eye particles do cover pixels
 
 
 def _renderer(mesh, tf, cam, ls=1, seed=1, radius=0.0, max_tiles=64):

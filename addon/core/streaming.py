@@ -111,13 +111,42 @@ def supported(mesh: VolumeMesh) -> str | None:
     return None
 
 
-def tf_table(tf: TransferFunction) -> np.ndarray:
-    """(2, n, 4) float32 knot table for the kernels: row 0 opacity knots (s', α, 1 − α, 0), row 1
-    colour knots (s', r, g, b), s' normalised to the TF range; shorter rows repeat their last knot."""
+TF_BINS = 1024  # bins of the optical-depth bound table (row 2 of the TF texture)
+
+
+def tf_bounds(tf: TransferFunction, bins: int = TF_BINS) -> np.ndarray:
+    """(bins, 2) float32 lower and upper bounds of a(s) = −ln(1 − α(s)) over each bin of the
+    normalised scalar, [i/bins, (i+1)/bins] widened by 1e-5 of a bin (so that a scalar rounded
+    into the neighbouring bin is still inside), rounded outwards. The kernels accept a candidate
+    when u·A_c is below the lower bound and reject it when it is at or above the upper one, and
+    evaluate the TF only in between: the same decisions as evaluating a(s) every time."""
     lo, hi = tf.scalar_range
     span = hi - lo if hi > lo else 1.0
-    n = max(len(tf.opacity_x), len(tf.color_x))
-    table = np.zeros((2, n, 4), dtype=np.float64)
+    e = np.arange(bins + 1) / bins
+    widen = 1e-5 / bins
+    l = lo + (e[:-1] - widen) * span
+    h = lo + (e[1:] + widen) * span
+    amin = np.minimum(tf.alpha(l), tf.alpha(h))
+    amax = np.maximum(tf.alpha(l), tf.alpha(h))
+    for xk, ak in zip(tf.opacity_x, tf.opacity_a):  # extremes of a piecewise-linear α: ends or knots
+        inside = (xk > l) & (xk < h)
+        amin = np.where(inside, np.minimum(amin, ak), amin)
+        amax = np.where(inside, np.maximum(amax, ak), amax)
+    out = np.empty((bins, 2), dtype=np.float32)
+    out[:, 0] = np.nextafter(optical_depth(amin).astype(np.float32), np.float32(-np.inf))
+    out[:, 1] = np.nextafter(optical_depth(amax).astype(np.float32), np.float32(np.inf))
+    out[:, 0] = np.maximum(out[:, 0], 0.0)
+    return out
+
+
+def tf_table(tf: TransferFunction) -> np.ndarray:
+    """(3, n, 4) float32 table for the kernels: row 0 opacity knots (s', α, 1 − α, 0), row 1
+    colour knots (s', r, g, b), s' normalised to the TF range (shorter rows repeat their last
+    knot); row 2 the bounds of a(s) per bin (:func:`tf_bounds`, TF_BINS of them)."""
+    lo, hi = tf.scalar_range
+    span = hi - lo if hi > lo else 1.0
+    n = max(len(tf.opacity_x), len(tf.color_x), TF_BINS)
+    table = np.zeros((3, n, 4), dtype=np.float64)
     ko, kc = len(tf.opacity_x), len(tf.color_x)
     idx_o = np.minimum(np.arange(n), ko - 1)
     idx_c = np.minimum(np.arange(n), kc - 1)
@@ -126,7 +155,9 @@ def tf_table(tf: TransferFunction) -> np.ndarray:
     table[0, :, 2] = 1.0 - tf.opacity_a[idx_o]  # in float64: exact near α = 1, where α would round
     table[1, :, 0] = (tf.color_x[idx_c] - lo) / span
     table[1, :, 1:] = tf.color_rgb[idx_c]
-    return table.astype(np.float32)
+    table = table.astype(np.float32)
+    table[2, :TF_BINS, :2] = tf_bounds(tf)
+    return table
 
 
 @dataclass
@@ -212,6 +243,11 @@ class StreamVolume:
     @property
     def n_cells(self) -> int:
         return len(self.cell_od)
+
+    @property
+    def n_knots(self) -> int:
+        """Knots in the TF texture's rows 0 and 1 (the longer of the opacity and colour lists)."""
+        return max(len(self.tf.opacity_x), len(self.tf.color_x))
 
     def resident_bytes(self) -> int:
         """GPU bytes of the static tables (the view tables add ``ViewTables.resident_bytes``)."""
@@ -397,7 +433,7 @@ def splat_cpu(view_pos: np.ndarray, radius: np.ndarray, ids: np.ndarray, width: 
     X, Y = np.meshgrid(px, py)
     for c, r, i in zip(np.asarray(view_pos, dtype=np.float64), np.asarray(radius, dtype=np.float64), ids):
         depth = -c[2]
-        if not depth > 0:
+        if not (depth > 0 if ortho else depth > -r):
             continue
         if ortho:
             d2 = (X - c[0]) ** 2 + (Y - c[1]) ** 2
@@ -407,7 +443,7 @@ def splat_cpu(view_pos: np.ndarray, radius: np.ndarray, ids: np.ndarray, width: 
             d /= np.linalg.norm(d, axis=-1, keepdims=True)
             cr = np.cross(c, d)
             ok = (np.einsum("hwk,k->hw", d, c) > 0) & (np.einsum("hwk,hwk->hw", cr, cr) <= r * r)
-        bits = np.float32(depth).view(np.uint32)
+        bits = np.float32(max(depth, 1e-30)).view(np.uint32)
         better = ok & ((bits < depth_img) | ((bits == depth_img) & (np.uint32(i) < id_img)))
         depth_img[better] = bits
         id_img[better] = np.uint32(i)
