@@ -158,9 +158,11 @@ def _render_streaming(scene, vols, placed, tables, cam, view, near, far, surface
     draws = []
     t0 = time.perf_counter()
     for obj, (m, light_obj, _), vol in zip(vols, placed, tables):
-        d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=float(settings.particle_radius))
+        d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=float(settings.particle_radius),
+                                optical_depth_cut=float(settings.optical_depth_cut))
         d.view = streaming.view_tables(vol, d.model_view, cam.half_extent, cam.type == "ortho",
-                                       cam.width * settings.subpixel_level, d.radius)
+                                       cam.width * settings.subpixel_level, d.radius,
+                                       optical_depth_cut=settings.optical_depth_cut)
         draws.append(d)
     expected = sum(d.view.expected_candidates for d in draws)
     budget = settings.max_particles or streaming.DEFAULT_CANDIDATE_BUDGET
@@ -194,6 +196,8 @@ def _render_streaming(scene, vols, placed, tables, cam, view, near, far, surface
         "reached_target": bool(stats.reached_target), "shading": settings.shading.lower(),
         "repetitions_per_dispatch": renderer.K, "resident_bytes": renderer.resident_bytes(),
         "culled_cells": int(sum(d.view.n_culled for d in draws)),
+        "truncated_cells": int(sum(d.view.n_truncated for d in draws)),
+        "optical_depth_cut": float(settings.optical_depth_cut),
         "depth": "view z (distance along the camera axis)",
     })
     return image

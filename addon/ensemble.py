@@ -148,6 +148,7 @@ class StreamDraw:
     model_view: np.ndarray  # (4, 4) float64: local (relative to the volume centre) -> view
     light_object: np.ndarray  # (3,) unit light direction in local space
     radius: float = 0.0  # 0: automatic (half a subpixel at each cell's far side)
+    optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT
     view: streaming.ViewTables | None = None
     textures: dict = field(default_factory=dict)
 
@@ -221,7 +222,8 @@ class EnsembleRenderer:
     def _upload(self, d: StreamDraw) -> None:
         vol = d.volume
         if d.view is None:
-            d.view = streaming.view_tables(vol, d.model_view, (self.hx, self.hy), self.ortho, self.W, d.radius)
+            d.view = streaming.view_tables(vol, d.model_view, (self.hx, self.hy), self.ortho, self.W, d.radius,
+                                           optical_depth_cut=d.optical_depth_cut)
         tx = d.textures
         if "t_nodes" not in tx:
             tx["t_nodes"] = table_texture(vol.nodes)

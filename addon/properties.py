@@ -104,6 +104,10 @@ class PBVRRenderSettings(bpy.types.PropertyGroup):
                                description="Budget of expected particles (streaming: candidates) per frame, checked "
                                            "before any work; 0 = the path's default (streaming: a time bound, "
                                            "stored: tied to free memory)")
+    optical_depth_cut: FloatProperty(
+        name="Optical Depth Cut", default=9.5, min=0.0, soft_max=30.0,
+        description="Streaming: leave out cells that every ray reaches only through more optical depth than "
+                    "this (bias ≤ e^-cut of the brightest colour: 9.5 gives < 1e-4); 0 = off")
     render_path: EnumProperty(name="Path", default="AUTO", items=[
         ("AUTO", "Automatic", "Streaming where every volume's cells have a GPU sampler, else stored particles"),
         ("STREAMING", "Streaming", "Particles made and drawn on the GPU per repetition, never stored (tetrahedra)"),

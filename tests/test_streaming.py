@@ -434,3 +434,69 @@ def test_non_tetrahedral_mesh_falls_back_and_says_why(scene, tmp_path):
     scene.pbvr.render_path = "STREAMING"
     with pytest.raises(api.PBVRError, match="streaming path cannot"):
         api.render(scene)
+
+
+def test_interior_depth_bounds_are_below_the_true_distance():
+    """d_L(c) never exceeds the distance from any point of c to the boundary of R_L (boundary faces
+    sampled densely; the sample spacing is allowed)."""
+    from pbvr.addon.core import streaming
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = _mesh(n=10, jitter=0.3, field=lambda p: 1.0 - np.linalg.norm(p * [1.0, 1.4, 0.8], axis=1))
+    tf = TransferFunction.from_colormap("grayscale", (-1, 1), opacity_points=[(-1, 0.0), (0.2, 0.0), (0.3, 1.0)],
+                                        unit_length=0.05)
+    vol = streaming.StreamVolume.build(mesh, mesh.scalar_field("s", None), tf)
+    taus, d = streaming.interior_depths(vol)
+    xyz = vol.nodes[:, :3].astype(np.float64)
+    conn = vol.cell_nodes.astype(np.int64)
+    for li, tau in enumerate(taus):
+        inside = vol.cell_od_min / tf.unit_length >= tau
+        if not (d[:, li] > 0).any():
+            continue
+        faces = xyz[streaming._boundary_faces(conn[inside])]  # (m, 3, 3)
+        g = np.array([(i, j) for i in range(9) for j in range(9 - i)]) / 8.0
+        w = np.column_stack([1 - g.sum(1), g])  # 45 points per face
+        samples = np.einsum("pk,fkd->fpd", w, faces).reshape(-1, 3)
+        spacing = float(np.max(np.linalg.norm(faces[:, 1] - faces[:, 0], axis=1))) / 8.0
+        cells = np.nonzero(d[:, li] > 0)[0]
+        rng = np.random.default_rng(li)
+        pick = cells[rng.integers(0, len(cells), 300)]
+        pts = np.einsum("nk,nkd->nd", rng.dirichlet(np.ones(4), len(pick)), xyz[conn[pick]])
+        pts = np.concatenate([pts, xyz[conn[pick]].reshape(-1, 3)])  # and the corners
+        cell_of = np.concatenate([pick, np.repeat(pick, 4)])
+        true = np.array([np.sqrt(((samples - p) ** 2).sum(1)).min() for p in pts])
+        assert np.all(d[cell_of, li] <= true + spacing), (li, (d[cell_of, li] - true).max())
+        assert (d[:, li] > 0).sum() > 20  # the test has cells well inside
+
+
+def test_optical_depth_cut_drops_hidden_cells_with_bias_below_its_bound(blender):
+    """Opaque on half of the range (α = 1): the cut leaves out cells inside the opaque part, draws
+    fewer candidates, and the image equals the uncut one within the noise (bound e^-9.5 < 1e-4)."""
+    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.core import camera as C, streaming
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = _mesh(n=12, jitter=0.2, field=lambda p: 0.5 + 0.5 * p[:, 0])
+    tf = TransferFunction.from_colormap("viridis", (0, 1), opacity_points=[(0, 0.0), (0.5, 0.0), (0.5, 1.0), (1, 1.0)],
+                                        unit_length=0.06)
+    cam = C.Camera("persp", position=[2.2, -2.6, 1.8], target=[0.3, 0.0, 0.0], fov_deg=35, width=32, height=32)
+
+    def fn():
+        vol = streaming.StreamVolume.build(mesh, mesh.scalar_field("s", None), tf)
+        out = []
+        for cut in (streaming.OPTICAL_DEPTH_CUT, 0.0):
+            d = ensemble.StreamDraw(vol, cam.view_matrix(mesh.center), np.array([0.0, 0.0, 1.0]), optical_depth_cut=cut)
+            near, far = cam.clip_range(mesh.bounds)
+            r = ensemble.EnsembleRenderer([d], cam, near, far, 1, shading="none", seed=9)
+            out.append((r.render(64)[0], d.view.n_truncated, d.view.expected_candidates))
+        return out
+
+    (cut_img, n_trunc, cand_cut), (full_img, n0, cand_full) = gpu_context.run(fn)
+    assert n0 == 0 and n_trunc > 0.05 * mesh.n_cells  # cells deeper than ~1 cell in the opaque half
+    assert cand_cut < 0.9 * cand_full
+    diff = cut_img.rgba.astype(np.float64) - full_img.rgba
+    se = np.sqrt(cut_img.error.astype(np.float64) ** 2 + full_img.error.astype(np.float64) ** 2)
+    # whole-image means (pixels are correlated only over a particle's footprint, ≤ 1 pixel here)
+    for c in range(4):
+        se_mean = math.sqrt(np.mean(se[..., c] ** 2) / se[..., c].size)
+        assert abs(diff[..., c].mean()) < 4 * se_mean + 1e-4, (c, diff[..., c].mean(), se_mean)

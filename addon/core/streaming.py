@@ -42,6 +42,18 @@ cell and the sampling table.
   10⁷ cells, unlike one float32 cumulative sum, whose last ulp would exceed most cells' λ).
   ``tests/test_streaming.py`` counts these probabilities exactly for 10⁷ cells.
 
+*Optical-depth truncation* (:func:`interior_depths`, per volume and TF): R_L is the union of the
+cells where the extinction is at least τ_L everywhere (a few levels τ_L). A ray from the eye that
+comes within r of a point x of R_L has, just before, crossed R_L for at least min(d(x), e(x)) − r,
+d(x) the distance from x to the boundary of R_L and e(x) the distance from the eye: its last
+entry into R_L is at least d(x) away, or it never left R_L since the eye. So a cell whose points
+all have τ_L·(min(d, e) − r) > τ_cut for some level is seen by no ray with transmittance above
+e^−τ_cut, and is dropped: the bias is at most e^−τ_cut times the largest colour (the default
+τ_cut = 9.5 keeps it below 1e-4). d is bounded below on a voxel grid: voxels touching the
+boundary faces of R_L (the faces of R_L's cells not shared by two of them) are at step 0, the
+26-neighbour dilation numbers the others, and a point in a voxel at step k is at least (k − 1)·h
+from the boundary (Chebyshev distance bounds the Euclidean one).
+
 Everything per repetition after that is per candidate on the GPU: a uniform point in the cell
 (folded barycentric coordinates), the scalar, thinning by a(s)/A_c with a(s) = −ln(1 − α(s)),
 projection and the exact coverage splat (nearest particle by an atomic minimum of the depth bits,
@@ -50,6 +62,7 @@ from its id by the colour pass).
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -71,6 +84,9 @@ STREAM_CELL_TYPES = (cellmod.VTK_TETRA,)
 # expected candidates, about 6 minutes on the 2-core llvmpipe machine at ~5.5 M candidates/s and
 # about a second on a desktop GPU. Max Particles > 0 replaces it.
 DEFAULT_CANDIDATE_BUDGET = 2_000_000_000
+OPTICAL_DEPTH_CUT = 9.5  # e^-9.5 = 7.5e-5: the truncation bias is below 1e-4 of the brightest colour
+INTERIOR_LEVELS = 3  # extinction levels τ_max, τ_max/4, τ_max/16 of the truncation
+INTERIOR_GRID = 128  # at most this many voxels along the longest axis
 
 
 class StreamingUnsupported(ValueError):
@@ -97,6 +113,13 @@ def _morton_order(points: np.ndarray) -> np.ndarray:
 def optical_depth(alpha: np.ndarray) -> np.ndarray:
     """a = −ln(1 − α) with α capped at 1 − ε (per unit_length; τ = a/unit_length)."""
     return -np.log1p(-np.minimum(np.asarray(alpha, dtype=np.float64), MAX_OPACITY))
+
+
+def _min_alpha(tf: TransferFunction, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """min α(s) over s in [lo, hi]: 1 − max(1 − α), by the TF's exact range maximum."""
+    flipped = TransferFunction(tf.color_x, tf.color_rgb, tf.opacity_x, 1.0 - tf.opacity_a,
+                               unit_length=tf.unit_length)
+    return 1.0 - flipped.max_alpha(lo, hi)
 
 
 def supported(mesh: VolumeMesh) -> str | None:
@@ -168,6 +191,7 @@ class StreamVolume:
     cell_nodes: np.ndarray  # (n_cells, 4) float32 node indices
     cell_od: np.ndarray  # (n_cells,) float64 A_c
     cell_od_mean: np.ndarray  # (n_cells,) float64 mean of a(s) over the cell (5-point rule)
+    cell_od_min: np.ndarray  # (n_cells,) float64 least a(s) over the cell
     cell_volume: np.ndarray  # (n_cells,) float64
     cell_values: np.ndarray | None  # (n_cells,) float32 normalised scalar for cell data
     tf: TransferFunction
@@ -175,6 +199,7 @@ class StreamVolume:
     n_cells_total: int = 0
     n_degenerate: int = 0
     n_inverted: int = 0
+    _interior: tuple | None = None  # (levels τ_L, (n_cells, levels) distance bounds d_L), see interior_depths
 
     @classmethod
     def build(cls, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction,
@@ -205,6 +230,7 @@ class StreamVolume:
             vmin = vmax = cvals
         with np.errstate(invalid="ignore"):
             od = optical_depth(tf.max_alpha(np.where(finite, vmin, lo), np.where(finite, vmax, lo)))
+            od_min = optical_depth(_min_alpha(tf, np.where(finite, vmin, lo), np.where(finite, vmax, lo)))
             if point:  # E[particles]: vertices and centroid, as ParticleSampler.expected_per_repetition
                 v = np.where(finite[:, None], vals, lo)
                 od_mean = 0.2 * optical_depth(tf.alpha(v)).mean(axis=1) + 0.8 * optical_depth(tf.alpha(v.mean(axis=1)))
@@ -233,6 +259,7 @@ class StreamVolume:
             cell_nodes=renumber[sorted_conn].astype(np.float32),
             cell_od=od[order],
             cell_od_mean=od_mean[order],
+            cell_od_min=od_min[order],
             cell_volume=vol[order],
             cell_values=None if point else ((cvals[order] - lo) / span).astype(np.float32),
             tf=tf, tf_knots=tf_table(tf),
@@ -266,8 +293,9 @@ class ViewTables:
     expected_particles: float  # E[particles per repetition] (kept candidates)
     radius_scale: float  # k (view radius per unit view depth) or the constant view radius
     constant_radius: bool
-    n_culled: int
+    n_culled: int  # outside the frustum
     unit_length: float
+    n_truncated: int = 0  # behind optical depth > the cut (see interior_depths)
 
     @property
     def expected_candidates(self) -> float:
@@ -297,6 +325,92 @@ class ViewTables:
         return out
 
 
+def _boundary_faces(conn: np.ndarray) -> np.ndarray:
+    """(m, 3) node triples of the faces of the tetrahedra ``conn`` that no other of them shares."""
+    faces = np.concatenate([conn[:, [1, 2, 3]], conn[:, [0, 2, 3]], conn[:, [0, 1, 3]], conn[:, [0, 1, 2]]])
+    faces.sort(axis=1)
+    order = np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))
+    f = faces[order]
+    same = np.all(f[1:] == f[:-1], axis=1)
+    single = np.ones(len(f), dtype=bool)
+    single[1:] &= ~same
+    single[:-1] &= ~same
+    return f[single]
+
+
+def interior_depths(vol: "StreamVolume", levels: int = INTERIOR_LEVELS, grid: int = INTERIOR_GRID):
+    """(τ_L per level, (n_cells, levels) lower bounds of the distance from each cell to the boundary
+    of R_L), cached on the volume; see the module docstring. Cells outside R_L get 0."""
+    if vol._interior is not None:
+        return vol._interior
+    ul = vol.tf.unit_length
+    n = vol.n_cells
+    a_max = float(vol.cell_od_min.max(initial=0.0))
+    taus = np.array([a_max / ul / 4.0 ** i for i in range(levels)])
+    d = np.zeros((n, levels), dtype=np.float32)
+    if n == 0 or a_max <= 0:
+        vol._interior = (taus, d)
+        return vol._interior
+    xyz = vol.nodes[:, :3].astype(np.float64)
+    conn = vol.cell_nodes.astype(np.int64)
+    lo = xyz.min(axis=0)
+    ext = float(np.ptp(xyz, axis=0).max()) or 1.0
+    cmin = xyz[conn].min(axis=1)
+    cmax = xyz[conn].max(axis=1)
+    for li, tau in enumerate(taus):
+        inside = vol.cell_od_min / ul >= tau
+        if not inside.any():
+            continue
+        faces = _boundary_faces(conn[inside])
+        fx = xyz[faces]
+        fmin, fmax = fx.min(axis=1), fx.max(axis=1)
+        # voxels of about a third of the largest boundary face (a face's box touches ≤ 4 per
+        # axis), no finer than `grid` along the longest axis
+        h = max(float(np.max(fmax - fmin)) / 3.0 if len(faces) else 0.0, ext / grid) * (1.0 + 1e-9)
+        dims = np.floor((xyz.max(axis=0) - lo) / h).astype(np.int64) + 2
+        reached = np.zeros(dims, dtype=bool)
+        i0 = np.floor((fmin - lo) / h).astype(np.int64)
+        i1 = np.floor((fmax - lo) / h).astype(np.int64)
+        span = int((i1 - i0).max(initial=0)) + 1
+        for o in itertools.product(range(span), repeat=3):  # every voxel a face's box touches
+            ii = i0 + np.array(o)
+            ok = np.all(ii <= i1, axis=1)
+            reached[ii[ok, 0], ii[ok, 1], ii[ok, 2]] = True
+        steps = np.where(reached, 0, np.iinfo(np.int16).max).astype(np.int16)
+        # numbered up to twice the depth the cut needs (room for the particle radius, taken per camera)
+        k_need = int(math.ceil(2.0 * OPTICAL_DEPTH_CUT / (tau * h))) + 4
+        for k in range(1, min(k_need, 4 * grid) + 1):
+            grown = reached.copy()
+            for ax in range(3):  # separable: the 26-neighbourhood (a Chebyshev ball of radius 1)
+                g = grown.copy()
+                sl_a = [slice(None)] * 3
+                sl_b = [slice(None)] * 3
+                sl_a[ax], sl_b[ax] = slice(1, None), slice(None, -1)
+                g[tuple(sl_a)] |= grown[tuple(sl_b)]
+                g[tuple(sl_b)] |= grown[tuple(sl_a)]
+                grown = g
+            new = grown & ~reached
+            if not new.any():
+                break
+            steps[new] = k
+            reached = grown
+        # the least step over the voxels a cell's box touches (cells spanning more than 4 voxels
+        # per axis take no bound)
+        j0 = np.floor((cmin[inside] - lo) / h).astype(np.int64)
+        j1 = np.floor((cmax[inside] - lo) / h).astype(np.int64)
+        small = np.all(j1 - j0 <= 3, axis=1)
+        kmin = np.full(len(j0), np.iinfo(np.int16).max, dtype=np.int64)
+        cspan = int(np.where(small[:, None], j1 - j0, 0).max(initial=0)) + 1
+        for o in itertools.product(range(cspan), repeat=3):
+            jj = np.minimum(j0 + np.array(o), j1)
+            kmin = np.minimum(kmin, steps[jj[:, 0], jj[:, 1], jj[:, 2]])
+        kmin = np.where(kmin >= np.iinfo(np.int16).max, 0, kmin)  # unreached: no bound taken
+        di = np.where(small, np.maximum(kmin - 1, 0) * h, 0.0)
+        d[np.nonzero(inside)[0], li] = di
+    vol._interior = (taus, d)
+    return vol._interior
+
+
 def frustum_distances(pv: np.ndarray, half_extent: tuple[float, float], ortho: bool) -> np.ndarray:
     """(n, 5) signed distances of view-space points outside the 4 side planes and behind the eye
     plane (positive = outside)."""
@@ -312,12 +426,15 @@ def frustum_distances(pv: np.ndarray, half_extent: tuple[float, float], ortho: b
 
 def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[float, float], ortho: bool,
                 width: int, radius: float = 0.0, z_floor: float | None = None,
-                block_target: float = BLOCK_TARGET, block_cells: int = BLOCK_CELLS) -> ViewTables:
+                block_target: float = BLOCK_TARGET, block_cells: int = BLOCK_CELLS,
+                optical_depth_cut: float = OPTICAL_DEPTH_CUT) -> ViewTables:
     """The sampling table of ``vol`` for one camera.
 
     ``model_view`` maps the volume's local coordinates (relative to its centre) to view space;
     ``width`` is the image width in subpixels (w·Ls); ``radius`` > 0 fixes every particle's radius,
     0 makes it half a subpixel at the far side of each cell (see the module docstring).
+    ``optical_depth_cut`` > 0 drops the cells no ray reaches with transmittance above
+    e^−cut (0: keep every visible cell).
     """
     mv = np.asarray(model_view, dtype=np.float64)
     hx, hy = half_extent
@@ -344,10 +461,28 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
         outside = np.zeros(n, dtype=bool)
         for p in range(5):
             outside |= dist[conn, p].min(axis=1) > rc
+        n_truncated = 0
+        if optical_depth_cut > 0 and vol.cell_od_min.max(initial=0.0) > 0:
+            taus, dl = interior_depths(vol)
+            if dl.any():
+                # distance from the eye to the cell, bounded below (local units: view / s)
+                cen = pv[conn].mean(axis=1)
+                rad = np.linalg.norm(pv[conn] - cen[:, None], axis=2).max(axis=1)
+                if ortho:  # rays start on the camera plane: the depth is the distance along them
+                    e = np.maximum(-pv[conn, 2].min(axis=1), 0.0) / s
+                else:
+                    e = np.maximum(np.linalg.norm(cen, axis=1) - rad, 0.0) / s
+                r_loc = rc / s
+                hidden = np.zeros(n, dtype=bool)
+                for li, tau in enumerate(taus):
+                    hidden |= tau * (np.minimum(dl[:, li], e) - r_loc) > optical_depth_cut
+                n_truncated = int((hidden & ~outside).sum())
+                outside |= hidden
         vis = np.nonzero(~outside)[0]
     else:
         vis = np.zeros(0, dtype=np.int64)
         rc = np.zeros(0)
+        n_truncated = 0
     per_od = vol.cell_volume[vis] / (ul * math.pi * (rc[vis] / s) ** 2)
     lam = vol.cell_od[vis] * per_od
     expected_particles = float(np.sum(vol.cell_od_mean[vis] * per_od))
@@ -393,7 +528,7 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     blocks[:, 1] = counts
     blocks[:, 2] = block_lam
     return ViewTables(slots, guide.astype(np.float32), blocks, block_lam, expected_particles, k, constant or ortho,
-                      int(n - len(vis)), ul)
+                      int(n - len(vis) - n_truncated), ul, n_truncated)
 
 
 def nominal_radius(view: ViewTables, model_view: np.ndarray) -> float:
