@@ -225,7 +225,8 @@ def test_table_cell_probabilities_are_exact_for_ten_million_cells():
     nodes[:, :3] = rng.uniform(-1, 1, (len(nodes), 3))
     vol = streaming.StreamVolume(
         nodes=nodes, cell_nodes=rng.integers(0, len(nodes), (n, 4)).astype(np.float32),
-        cell_od=10.0 ** rng.uniform(-6, 2, n), cell_od_mean=np.ones(n), cell_volume=np.full(n, 1e-10),
+        cell_od=10.0 ** rng.uniform(-6, 2, n), cell_od_mean=np.ones(n), cell_od_min=np.zeros(n),
+        cell_volume=np.full(n, 1e-10),
         cell_values=None, tf=tf, tf_knots=streaming.tf_table(tf))
     mv = np.eye(4)
     mv[2, 3] = -10.0
