@@ -358,9 +358,10 @@ def particles_for(obj, scene, cam: camera_mod.Camera, repetitions: int | None = 
 _STREAM_VOLUMES: dict[str, object] = {}
 
 
-def stream_volume_for(obj, scene):
-    """The streaming tables of a volume at the scene's frame (cached per file, field, TF and
-    step), or a :class:`~.core.streaming.StreamingUnsupported` with the reason it cannot stream."""
+def stream_volume_for(obj, scene) -> list:
+    """The streaming tables of a volume at the scene's frame, one per kind of cell (cached per file,
+    field, TF and step), or a :class:`~.core.streaming.StreamingUnsupported` with the reason it
+    cannot stream."""
     from .core import streaming
 
     mesh, field, tf = volume_inputs(obj, scene.frame_current)
@@ -374,7 +375,7 @@ def stream_volume_for(obj, scene):
         "center": np.asarray(center).tolist(), "nan": s.nan_policy}, sort_keys=True).encode()).hexdigest()
     vol = _STREAM_VOLUMES.get(key)
     if vol is None:
-        vol = streaming.StreamVolume.build(mesh, field, tf, center=center)
+        vol = streaming.StreamVolume.build_all(mesh, field, tf, center=center)
         _STREAM_VOLUMES[key] = vol
         while len(_STREAM_VOLUMES) > _PARTICLE_CACHE_LIMIT:
             del _STREAM_VOLUMES[next(iter(_STREAM_VOLUMES))]

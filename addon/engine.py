@@ -157,13 +157,17 @@ def _render_streaming(scene, vols, placed, tables, cam, view, near, far, surface
     settings = scene.pbvr
     draws = []
     t0 = time.perf_counter()
-    for obj, (m, light_obj, _), vol in zip(vols, placed, tables):
-        d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=float(settings.particle_radius),
-                                optical_depth_cut=float(settings.optical_depth_cut))
-        d.view = streaming.view_tables(vol, d.model_view, cam.half_extent, cam.type == "ortho",
-                                       cam.width * settings.subpixel_level, d.radius,
-                                       optical_depth_cut=settings.optical_depth_cut)
-        draws.append(d)
+    if sum(len(t) for t in tables) > streaming.MAX_VOLUMES:
+        raise api.PBVRError(f"{sum(len(t) for t in tables)} volume tables (volumes × kinds of cell) stream at "
+                            f"most {streaming.MAX_VOLUMES} at once")
+    for obj, (m, light_obj, _), kinds in zip(vols, placed, tables):
+        for vol in kinds:  # tetrahedra and trilinear cells of one volume are drawn as two tables
+            d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=float(settings.particle_radius),
+                                    optical_depth_cut=float(settings.optical_depth_cut))
+            d.view = streaming.view_tables(vol, d.model_view, cam.half_extent, cam.type == "ortho",
+                                           cam.width * settings.subpixel_level, d.radius,
+                                           optical_depth_cut=settings.optical_depth_cut)
+            draws.append(d)
     expected = sum(d.view.expected_candidates for d in draws)
     budget = settings.max_particles or streaming.DEFAULT_CANDIDATE_BUDGET
     lr = settings.repetition_level

@@ -64,11 +64,13 @@ _RW = {"READ", "WRITE"}
 
 
 class StreamShaders:
-    """The compiled streaming kernels (built once per render)."""
+    """The compiled streaming kernels of one kind of cell ("tet" or "hex"), built once per render."""
 
-    def __init__(self):
+    def __init__(self, kind: str = "tet"):
         import gpu
 
+        self.kind = kind
+        cell = [("CELL_HEX", "1")] if kind == "hex" else []
         view_push = [("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams")]
         # `precise` keeps a candidate's depth bit-identical between the splat and colour kernels;
         # other backends translate GLSL, so there the colour pass's check may trigger the exact id
@@ -79,12 +81,12 @@ class StreamShaders:
             "stream_splat_comp.glsl", _TABLES,
             [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW), flags],
             [("MAT4", "ModelView"), ("VEC4", "ProjParams")] + view_push,
-            [("STREAM_CANDIDATES", "1"), ("STREAM_SPLAT", "1")] + precise, local=(SPLAT_GROUP, 1))
+            [("STREAM_CANDIDATES", "1"), ("STREAM_SPLAT", "1")] + precise + cell, local=(SPLAT_GROUP, 1))
         self.color = _compute_shader(
             "stream_color_comp.glsl", _TABLES + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")],
             [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"}), flags],
             [("MAT4", "ModelView")] + view_push + [("VEC4", "LightParams")],
-            [("STREAM_CANDIDATES", "1"), ("AMBIENT", f"{AMBIENT:.6f}")] + precise)
+            [("STREAM_CANDIDATES", "1"), ("AMBIENT", f"{AMBIENT:.6f}")] + precise + cell)
         self.init = _compute_shader(
             "stream_init_comp.glsl", [("FLOAT_2D", "t_surf_hit"), ("FLOAT_2D", "t_mask")],
             [("R32UI", "UINT_2D", "img_depth", {"WRITE"}), ("R32UI", "UINT_2D", "img_id", {"WRITE"})],
@@ -97,13 +99,14 @@ class StreamShaders:
             [("IVEC4", "Params"), ("IVEC4", "TileParams")], [("NO_HIT_DEPTH", f"{NO_HIT_DEPTH:.1e}")])
 
     @staticmethod
-    def candidates():
+    def candidates(kind: str = "tet"):
         """The kernel that writes out one repetition's candidates (tests, checks)."""
         return _compute_shader(
             "stream_candidates_comp.glsl", _TABLES,
             [("RGBA32F", "FLOAT_2D", "img_out", {"WRITE"}), ("RGBA32F", "FLOAT_2D", "img_out2", {"WRITE"})],
             [("MAT4", "ModelView"), ("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams"),
-             ("IVEC4", "ListParams")], [("STREAM_CANDIDATES", "1")], local=(SPLAT_GROUP, 1))
+             ("IVEC4", "ListParams")], [("STREAM_CANDIDATES", "1")] + ([("CELL_HEX", "1")] if kind == "hex" else []),
+            local=(SPLAT_GROUP, 1))
 
     @staticmethod
     def list_splat():
@@ -174,7 +177,9 @@ class EnsembleRenderer:
         self.surface_light = tuple(float(x) for x in lv / (np.linalg.norm(lv) or 1.0)) + (self.lambert,)
         self.hx, self.hy = camera.half_extent
         self.ortho = camera.type == "ortho"
-        self.shaders = StreamShaders()
+        kinds = sorted({d.volume.kind for d in draws}) or ["tet"]
+        self.kernels = {k: StreamShaders(k) for k in kinds}
+        self.shaders = self.kernels[kinds[0]]  # init and accumulate: the same for every kind
         self.sshader = _surface_shader() if self.surfaces else None
         for sf in self.surfaces:
             sf.upload()
@@ -227,7 +232,8 @@ class EnsembleRenderer:
         tx = d.textures
         if "t_nodes" not in tx:
             tx["t_nodes"] = table_texture(vol.nodes)
-            tx["t_cells"] = table_texture(vol.cell_nodes if vol.n_cells else np.zeros((1, 4)))
+            # 4 node ids per texel: one texel per tetrahedron, two per trilinear cell
+            tx["t_cells"] = table_texture(vol.cell_nodes.reshape(-1, 4) if vol.n_cells else np.zeros((1, 4)))
             tx["t_tf"] = float_texture(vol.tf_knots)
             tx["t_cellval"] = table_texture(vol.cell_values if vol.cell_values is not None else np.zeros(1), 1)
         v = d.view
@@ -333,15 +339,15 @@ class EnsembleRenderer:
     def _splat(self, pass_: int, k0: int, tiles, offsets, mvs) -> None:
         import gpu
 
-        s = self.shaders.splat
-        s.bind()
-        s.image("img_depth", self.t_depth)
-        s.image("img_id", self.t_id)
-        s.image("img_flags", self.t_flags)
-        s.uniform_float("ProjParams", (self.hx, self.hy, 0.0, 0.0))
         for vi, d in enumerate(self.draws):
             if d.view.n_blocks == 0:
                 continue
+            s = self.kernels[d.volume.kind].splat
+            s.bind()
+            s.image("img_depth", self.t_depth)
+            s.image("img_id", self.t_id)
+            s.image("img_flags", self.t_flags)
+            s.uniform_float("ProjParams", (self.hx, self.hy, 0.0, 0.0))
             self._bind_tables(s, d, offsets[vi])
             s.uniform_float("ModelView", mvs[vi])
             s.uniform_float("ViewParams", self._view_params(d))
@@ -352,13 +358,13 @@ class EnsembleRenderer:
     def _color(self, k0: int, tiles, offsets, mvs) -> None:
         import gpu
 
-        c = self.shaders.color
-        c.bind()
-        c.image("img_color", self.t_color)
-        c.image("img_flags", self.t_flags)
         for vi, d in enumerate(self.draws):
             if d.view.n_blocks == 0:
                 continue
+            c = self.kernels[d.volume.kind].color
+            c.bind()
+            c.image("img_color", self.t_color)
+            c.image("img_flags", self.t_flags)
             self._bind_tables(c, d, offsets[vi])
             c.uniform_sampler("t_id", self.t_id)
             c.uniform_sampler("t_depth", self.t_depth)
@@ -429,8 +435,9 @@ class EnsembleRenderer:
         rows = -(-n // streaming.TEX_WIDTH)
         out = gpu.types.GPUTexture((streaming.TEX_WIDTH, rows), format="RGBA32F")
         out2 = gpu.types.GPUTexture((streaming.TEX_WIDTH, rows), format="RGBA32F")
-        sh = getattr(self, "_cand_shader", None) or StreamShaders.candidates()
-        self._cand_shader = sh
+        cache = self.__dict__.setdefault("_cand_shaders", {})
+        sh = cache.get(d.volume.kind) or StreamShaders.candidates(d.volume.kind)
+        cache[d.volume.kind] = sh
         sh.bind()
         saved, self.t_mask = self.t_mask, self.t_mask_all
         t_off = table_texture(off.ravel().astype(np.float64), 1)  # kept alive until the dispatch ran

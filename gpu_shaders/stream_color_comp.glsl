@@ -36,7 +36,7 @@ void main()
   vec3 rgb = tf_lookup(1, cd.s).yzw;
   float shade = 1.0;
   if (LightParams.w > 0.5) {
-    vec3 n = cell_normal(cd.cell);
+    vec3 n = cell_normal(cd.cell, cd.xi);
     if (dot(n, n) > 0.0) {
       shade = AMBIENT + (1.0 - AMBIENT) * abs(dot(n, LightParams.xyz));
     }

@@ -108,6 +108,7 @@ float optical_depth(float s)
 
 struct Candidate {
   bool accepted;
+  vec3 xi; /* parametric point (trilinear cells) */
   vec3 p;  /* object space, relative to the volume centre */
   float s; /* normalised scalar */
   float r; /* radius (view units) */
@@ -128,6 +129,28 @@ bool thin_accept(float x, float s)
   }
   return x < optical_depth(s);
 }
+
+#ifdef CELL_HEX
+/* The trilinear map of a cell (VTK hexahedron order, two texels of node ids) at ξ: position and
+ * scalar q, and their derivatives along r, s, t. */
+void hex_eval(int cell, vec3 xi, out vec4 q, out vec4 dr, out vec4 ds, out vec4 dt)
+{
+  vec4 ca = FETCH(t_cells, 2 * cell);
+  vec4 cb = FETCH(t_cells, 2 * cell + 1);
+  vec4 n0 = FETCH(t_nodes, int(ca.x)), n1 = FETCH(t_nodes, int(ca.y));
+  vec4 n2 = FETCH(t_nodes, int(ca.z)), n3 = FETCH(t_nodes, int(ca.w));
+  vec4 n4 = FETCH(t_nodes, int(cb.x)), n5 = FETCH(t_nodes, int(cb.y));
+  vec4 n6 = FETCH(t_nodes, int(cb.z)), n7 = FETCH(t_nodes, int(cb.w));
+  float r = xi.x, s = xi.y, t = xi.z;
+  float r1 = 1.0 - r, s1 = 1.0 - s, t1 = 1.0 - t;
+  PRECISE vec4 qq = t1 * (s1 * (r1 * n0 + r * n1) + s * (r * n2 + r1 * n3)) +
+                    t * (s1 * (r1 * n4 + r * n5) + s * (r * n6 + r1 * n7));
+  q = qq;
+  dr = t1 * (s1 * (n1 - n0) + s * (n2 - n3)) + t * (s1 * (n5 - n4) + s * (n6 - n7));
+  ds = t1 * (r1 * (n3 - n0) + r * (n2 - n1)) + t * (r1 * (n7 - n4) + r * (n6 - n5));
+  dt = s1 * (r1 * (n4 - n0) + r * (n5 - n1)) + s * (r * (n6 - n2) + r1 * (n7 - n3));
+}
+#endif
 
 /* Candidate `id` of repetition `rep` in block `block`: its cell (the first of the block whose
  * cumulative fraction exceeds u: from the guide table's bin floor(u·n), computed exactly in
@@ -153,6 +176,18 @@ Candidate make_candidate(int block, uint id, uint rep)
   Candidate c;
   c.cell = int(slot.x);
   c.r = slot.z;
+#ifdef CELL_HEX
+  /* trilinear cell (hexahedra, and wedges and pyramids with repeated nodes): ξ uniform in the
+   * unit cube, kept with probability |det J(ξ)| a(s) / (H_c A_c) (slot.w = A_c·H_c) */
+  vec3 xi = vec3(unit24(h0.y), unit24(h0.z), unit24(h1.x));
+  vec4 q, dr, ds, dt;
+  hex_eval(c.cell, xi, q, dr, ds, dt);
+  float h = abs(dot(dr.xyz, cross(ds.xyz, dt.xyz)));
+  c.xi = xi;
+  c.p = q.xyz;
+  c.s = ViewParams.w > 0.5 ? FETCH(t_cellval, c.cell).x : q.w;
+  c.accepted = h > 0.0 && thin_accept(unit24(h1.y) * slot.w / h, c.s);
+#else
   vec4 cn = FETCH(t_cells, c.cell);
   vec4 n0 = FETCH(t_nodes, int(cn.x));
   vec4 n1 = FETCH(t_nodes, int(cn.y));
@@ -174,9 +209,11 @@ Candidate make_candidate(int block, uint id, uint rep)
     s = 1.0 - t - tmp;
   }
   PRECISE vec4 q = n0 + s * (n1 - n0) + t * (n2 - n0) + v * (n3 - n0);
+  c.xi = vec3(s, t, v);
   c.p = q.xyz;
   c.s = ViewParams.w > 0.5 ? FETCH(t_cellval, c.cell).x : q.w;
   c.accepted = thin_accept(unit24(h1.y) * slot.w, c.s);
+#endif
   return c;
 }
 
@@ -187,13 +224,19 @@ vec3 to_view(vec3 p)
   return c.xyz;
 }
 
-/* Direction of the field's gradient in a tetrahedron (zero for cell data or a constant field):
- * ∇s ∝ Δs₁ (e₂ × e₃) + Δs₂ (e₃ × e₁) + Δs₃ (e₁ × e₂), up to the sign of the volume. */
-vec3 cell_normal(int cell)
+/* Direction of the field's gradient at a particle (zero for cell data or a constant field): in a
+ * tetrahedron ∇s ∝ Δs₁ (e₂ × e₃) + Δs₂ (e₃ × e₁) + Δs₃ (e₁ × e₂), up to the volume's sign. */
+vec3 cell_normal(int cell, vec3 xi)
 {
   if (ViewParams.w > 0.5) {
     return vec3(0.0);
   }
+#ifdef CELL_HEX
+  /* ∇s = J⁻ᵀ ∇_ξ s ∝ s_r (x_s × x_t) + s_s (x_t × x_r) + s_t (x_r × x_s) */
+  vec4 q, dr, ds, dt;
+  hex_eval(cell, xi, q, dr, ds, dt);
+  vec3 g = dr.w * cross(ds.xyz, dt.xyz) + ds.w * cross(dt.xyz, dr.xyz) + dt.w * cross(dr.xyz, ds.xyz);
+#else
   vec4 cn = FETCH(t_cells, cell);
   vec4 n0 = FETCH(t_nodes, int(cn.x));
   vec4 n1 = FETCH(t_nodes, int(cn.y));
@@ -201,6 +244,7 @@ vec3 cell_normal(int cell)
   vec4 n3 = FETCH(t_nodes, int(cn.w));
   vec3 e1 = n1.xyz - n0.xyz, e2 = n2.xyz - n0.xyz, e3 = n3.xyz - n0.xyz;
   vec3 g = (n1.w - n0.w) * cross(e2, e3) + (n2.w - n0.w) * cross(e3, e1) + (n3.w - n0.w) * cross(e1, e2);
+#endif
   float l = length(g);
   return l > 0.0 ? g / l : vec3(0.0);
 }

@@ -416,21 +416,109 @@ def test_same_seed_same_image_other_seed_other_image(blender):
     assert not np.array_equal(a, c) and abs(a[..., 3].mean() - c[..., 3].mean()) < 0.02
 
 
-def test_non_tetrahedral_mesh_falls_back_and_says_why(scene, tmp_path):
+def _box_cells(kind, n=4, jitter=0.3, seed=0):
+    """A [-1, 1]³ box of jittered trilinear hexahedra, or the same hexahedra split into wedges
+    (2 each), pyramids (6 each, apex at an extra centre node) or a mix of all three: (points,
+    cells as a pyvista cell array, cell types)."""
+    axes = np.linspace(-1, 1, n + 1)
+    X, Y, Z = np.meshgrid(axes, axes, axes, indexing="ij")
+    pts = np.stack([X.ravel(), Y.ravel(), Z.ravel()], 1)
+    inner = np.all(np.abs(pts) < 1 - 1e-9, axis=1)
+    pts[inner] += np.random.default_rng(seed).uniform(-jitter, jitter, (inner.sum(), 3)) * (2.0 / n)
+    i, j, k = [a.ravel() for a in np.meshgrid(*[np.arange(n)] * 3, indexing="ij")]
+    node = lambda a, b, c: (a * (n + 1) + b) * (n + 1) + c  # noqa: E731
+    hexes = np.stack([node(i, j, k), node(i + 1, j, k), node(i + 1, j + 1, k), node(i, j + 1, k),
+                      node(i, j, k + 1), node(i + 1, j, k + 1), node(i + 1, j + 1, k + 1), node(i, j + 1, k + 1)], 1)
+    cells, types = [], []
+    for c, h in enumerate(hexes):
+        pick = {"hex": 0, "wedge": 1, "pyramid": 2}.get(kind, c % 3)
+        if pick == 0:
+            cells.append([8, *h]), types.append(12)
+        elif pick == 1:
+            cells += [[6, h[0], h[1], h[2], h[4], h[5], h[6]], [6, h[0], h[2], h[3], h[4], h[6], h[7]]]
+            types += [13, 13]
+        else:
+            apex = len(pts)
+            pts = np.vstack([pts, pts[h].mean(axis=0)])
+            for f in ([0, 1, 2, 3], [4, 7, 6, 5], [0, 4, 5, 1], [1, 5, 6, 2], [2, 6, 7, 3], [3, 7, 4, 0]):
+                cells.append([5, *h[f], apex]), types.append(14)
+    return pts, np.concatenate(cells), np.array(types, np.uint8)
+
+
+@pytest.mark.parametrize("kind", ["hex", "wedge", "pyramid", "mixed"])
+def test_trilinear_cells_stream_exactly(scene, tmp_path, kind):
+    """Jittered (non-affine) hexahedra, wedges and pyramids with a constant opacity: the |det J|
+    thinning makes the particles uniform in physical space, so the alpha through the box is the
+    analytic 1 − (1 − α)^(2/u) at every pixel."""
+    import pyvista as pv
+
+    from pbvr.addon import api
+    from pbvr.addon.core.camera import Camera
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    pts, cells, types = _box_cells(kind)
+    if kind == "mixed":  # and tetrahedra: two tables for one volume
+        tp, tt = box_tets((1.2, -1, -1), (1.8, 1, 1), n=(1, 2, 2))
+        cells = np.concatenate([cells, np.column_stack([np.full(len(tt), 4), tt + len(pts)]).ravel()])
+        types = np.concatenate([types, np.full(len(tt), 10, np.uint8)])
+        pts = np.vstack([pts, tp])
+    grid = pv.UnstructuredGrid(cells, types, pts)
+    grid.point_data["s"] = np.ones(len(pts))
+    path = str(tmp_path / f"{kind}.vtu")
+    grid.save(path)
+    alpha, unit = 0.25, 1.0
+    tf = TransferFunction.from_colormap("grayscale", (0, 2), opacity=alpha, unit_length=unit)
+    api.import_volume(path, field="s", tf=tf, unit_length=unit)
+    cam = Camera("ortho", position=[0, 0, 5], target=[0, 0, 0], up=[0, 1, 0], ortho_scale=1.8, width=32, height=32)
+    api.set_scene_camera(scene, cam)
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed, s.shading = 32, 1, 3, "NONE"
+    image = api.render(scene)
+    assert image.meta["path"] == "streaming"
+    expect = 1.0 - (1.0 - alpha) ** (2.0 / unit)
+    a, se = image.rgba[..., 3].astype(np.float64), image.error[..., 3].astype(np.float64)
+    se_mean = math.sqrt(np.mean(se ** 2) / a.size)
+    assert abs(a.mean() - expect) < 4.5 * se_mean, (a.mean(), expect, se_mean)
+    assert 0.88 < np.mean(np.abs(a - expect) <= 2 * se) < 0.995
+    # shading by the per-particle gradient works on these cells too (a non-constant field)
+    grid.point_data["s"] = 0.5 + 0.4 * grid.points[:, 0] * grid.points[:, 1]
+    grid.save(path)
+    s.shading = "LAMBERT"
+    for old in api.volumes(scene, render_only=False):
+        bpy_data_remove(old)
+    api.import_volume(path, field="s", colormap="viridis", opacity=0.3)
+    image = api.render(scene)
+    assert image.meta["path"] == "streaming" and np.all(np.isfinite(image.rgba)) and image.rgba[..., 3].mean() > 0.1
+
+
+def bpy_data_remove(obj):
+    import bpy
+
+    bpy.data.objects.remove(obj)
+
+
+def test_quadratic_mesh_falls_back_and_says_why(scene, tmp_path):
     import pyvista as pv
 
     from pbvr.addon import api
     from pbvr.addon.core import camera as C
 
-    grid = pv.ImageData(dimensions=(5, 5, 5), spacing=(0.5, 0.5, 0.5), origin=(-1, -1, -1)).cast_to_unstructured_grid()
+    pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(2, 2, 2))
+    edges = np.array([(0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3)])  # VTK's quadratic tetra order
+    e = np.sort(tets[:, edges], axis=2).reshape(-1, 2)
+    uniq, inv = np.unique(e, axis=0, return_inverse=True)
+    mid = (pts[uniq[:, 0]] + pts[uniq[:, 1]]) / 2
+    conn = np.column_stack([tets, len(pts) + inv.reshape(len(tets), 6)])
+    grid = pv.UnstructuredGrid(np.column_stack([np.full(len(conn), 10), conn]).ravel(),
+                               np.full(len(conn), 24, np.uint8), np.vstack([pts, mid]))
     grid.point_data["s"] = np.exp(-np.sum(grid.points ** 2, axis=1))
-    path = str(tmp_path / "hex.vtu")
+    path = str(tmp_path / "quad.vtu")
     grid.save(path)
     vol = api.import_volume(path, field="s", opacity=0.4)
     api.set_scene_camera(scene, C.frame_bounds(api.volume_mesh(vol.pbvr_volume).bounds, 24, 24))
     scene.pbvr.repetition_level, scene.pbvr.subpixel_level = 4, 1
     image = api.render(scene)
-    assert image.meta["path"] == "stored" and "Voxel" in image.meta["path_reason"] or "Hexa" in image.meta["path_reason"]
+    assert image.meta["path"] == "stored" and "quadratic" in image.meta["path_reason"]
     assert image.rgba[..., 3].mean() > 0.01
     scene.pbvr.render_path = "STREAMING"
     with pytest.raises(api.PBVRError, match="streaming path cannot"):

@@ -79,7 +79,18 @@ BLOCK_CELLS = 256  # at most this many cells per block (the GPU's guide-bin prod
 ID_BITS = 28  # candidate id bits; the volume index takes the 4 above them
 MAX_VOLUMES = 15  # ids 0xF....... are the "no particle" marker
 NO_ID = 0xFFFFFFFF
-STREAM_CELL_TYPES = (cellmod.VTK_TETRA,)
+# Linear non-tetrahedral cells stream as 8-node trilinear hexahedra: wedges and pyramids with
+# repeated nodes (a wedge's triangles as quads with a repeated corner, a pyramid's apex four
+# times). The field is then the cell's own linear interpolation of the physical point (the
+# degenerate bilinear weights are the triangle's barycentric coordinates), sampling is uniform in
+# ξ with |det J| thinning against the trilinear map's proven bound, so each is exact as a volume.
+HEX_NODE_ORDER = {
+    cellmod.VTK_HEXAHEDRON: [0, 1, 2, 3, 4, 5, 6, 7],
+    cellmod.VTK_VOXEL: [0, 1, 3, 2, 4, 5, 7, 6],
+    cellmod.VTK_WEDGE: [0, 1, 2, 2, 3, 4, 5, 5],
+    cellmod.VTK_PYRAMID: [0, 1, 2, 3, 4, 4, 4, 4],
+}
+STREAM_CELL_TYPES = (cellmod.VTK_TETRA,) + tuple(HEX_NODE_ORDER)
 # The default budget of a frame is a time bound, not a memory bound (nothing is stored): 2·10⁹
 # expected candidates, about 6 minutes on the 2-core llvmpipe machine at ~5.5 M candidates/s and
 # about a second on a desktop GPU. Max Particles > 0 replaces it.
@@ -125,6 +136,8 @@ def _min_alpha(tf: TransferFunction, lo: np.ndarray, hi: np.ndarray) -> np.ndarr
 def supported(mesh: VolumeMesh) -> str | None:
     """None when every cell of the mesh can stream, else the reason it cannot."""
     other = sorted(cellmod.CELL_TYPES[t].__name__ for t in mesh.cells if t not in STREAM_CELL_TYPES)
+    if other and any(not cellmod.CELL_TYPES[t].linear for t in mesh.cells):
+        return f"quadratic cells have no GPU sampler yet: {', '.join(other)}"
     if other:
         return f"cell types without a GPU sampler yet: {', '.join(other)}"
     if len(mesh.points) >= MAX_INDEX:
@@ -199,23 +212,48 @@ class StreamVolume:
     n_cells_total: int = 0
     n_degenerate: int = 0
     n_inverted: int = 0
+    kind: str = "tet"  # "tet" (affine, 4 nodes) or "hex" (trilinear, 8 nodes, |det J| thinning)
+    cell_jacobian: np.ndarray | None = None  # (n_cells,) hex: H_c ≥ max |det J| over ξ in [0, 1]³
     _interior: tuple | None = None  # (levels τ_L, (n_cells, levels) distance bounds d_L), see interior_depths
 
     @classmethod
+    def build_all(cls, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction,
+                  center: np.ndarray | None = None) -> list["StreamVolume"]:
+        """One table set per kind of cell the mesh has (tetrahedra, trilinear cells)."""
+        why = supported(mesh)
+        if why:
+            raise StreamingUnsupported(why)
+        kinds = [k for k, types in (("tet", (cellmod.VTK_TETRA,)), ("hex", tuple(HEX_NODE_ORDER)))
+                 if any(t in mesh.cells for t in types)]
+        return [cls.build(mesh, field, tf, center, kind=k) for k in kinds]
+
+    @classmethod
     def build(cls, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction,
-              center: np.ndarray | None = None) -> "StreamVolume":
+              center: np.ndarray | None = None, kind: str = "tet") -> "StreamVolume":
         why = supported(mesh)
         if why:
             raise StreamingUnsupported(why)
         center = mesh.center if center is None else np.asarray(center, dtype=np.float64)
         lo, hi = tf.scalar_range
         span = hi - lo if hi > lo else 1.0
-        conn = mesh.cells.get(cellmod.VTK_TETRA, np.zeros((0, 4), np.int64))
-        tet = cellmod.CELL_TYPES[cellmod.VTK_TETRA]
         pts = mesh.points - center
-        xyz = pts[conn]
-        signed = tet.signed_volume(xyz)
-        vol = np.abs(signed)
+        jac = None
+        if kind == "tet":
+            conn = mesh.cells.get(cellmod.VTK_TETRA, np.zeros((0, 4), np.int64))
+            ids = mesh.cell_ids.get(cellmod.VTK_TETRA, np.zeros(0, np.int64))
+            xyz = pts[conn]
+            signed = cellmod.CELL_TYPES[cellmod.VTK_TETRA].signed_volume(xyz)
+            vol = np.abs(signed)
+        else:
+            types = [t for t in HEX_NODE_ORDER if t in mesh.cells]
+            conn = np.concatenate([mesh.cells[t][:, HEX_NODE_ORDER[t]] for t in types]) if types \
+                else np.zeros((0, 8), np.int64)
+            ids = np.concatenate([mesh.cell_ids[t] for t in types]) if types else np.zeros(0, np.int64)
+            xyz = pts[conn]
+            hexc = cellmod.CELL_TYPES[cellmod.VTK_HEXAHEDRON]
+            vol = hexc.volume(xyz) if len(xyz) else np.zeros(0)
+            jac = hexc.jacobian_bound(xyz) if len(xyz) else np.zeros(0)
+            signed = vol
         scale = np.maximum(np.ptp(xyz, axis=1).max(axis=1), 1e-300) ** 3 if len(xyz) else np.zeros(0)
         degenerate = vol <= 1e-12 * scale
         point = field.association == "point"
@@ -225,7 +263,7 @@ class StreamVolume:
             vmin, vmax = vals.min(axis=1), vals.max(axis=1)
             cvals = None
         else:
-            cvals = np.asarray(field.values, dtype=np.float64)[mesh.cell_ids[cellmod.VTK_TETRA]]
+            cvals = np.asarray(field.values, dtype=np.float64)[ids]
             finite = np.isfinite(cvals)
             vmin = vmax = cvals
         with np.errstate(invalid="ignore"):
@@ -265,6 +303,7 @@ class StreamVolume:
             tf=tf, tf_knots=tf_table(tf),
             n_cells_total=len(conn), n_degenerate=int(degenerate.sum()),
             n_inverted=int(((signed < 0) & ~degenerate).sum()),
+            kind=kind, cell_jacobian=None if jac is None else jac[order],
         )
 
     @property
@@ -348,7 +387,7 @@ def interior_depths(vol: "StreamVolume", levels: int = INTERIOR_LEVELS, grid: in
     a_max = float(vol.cell_od_min.max(initial=0.0))
     taus = np.array([a_max / ul / 4.0 ** i for i in range(levels)])
     d = np.zeros((n, levels), dtype=np.float32)
-    if n == 0 or a_max <= 0:
+    if n == 0 or a_max <= 0 or vol.kind != "tet":  # trilinear cells: no truncation yet
         vol._interior = (taus, d)
         return vol._interior
     xyz = vol.nodes[:, :3].astype(np.float64)
@@ -484,8 +523,10 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
         rc = np.zeros(0)
         n_truncated = 0
     per_od = vol.cell_volume[vis] / (ul * math.pi * (rc[vis] / s) ** 2)
-    lam = vol.cell_od[vis] * per_od
     expected_particles = float(np.sum(vol.cell_od_mean[vis] * per_od))
+    thin = vol.cell_od[vis] if vol.kind == "tet" else vol.cell_od[vis] * vol.cell_jacobian[vis]
+    # candidates: ρ_max·V (tetrahedra), ρ_max·H over the unit cube of ξ (trilinear cells)
+    lam = thin * (per_od if vol.kind == "tet" else 1.0 / (ul * math.pi * (rc[vis] / s) ** 2))
     # blocks: consecutive visible cells, about block_target expected candidates, ≤ block_cells cells
     if len(vis):
         cum = np.cumsum(lam)
@@ -522,7 +563,7 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     slots[:, 0] = vis
     slots[:, 1] = frac
     slots[:, 2] = rc[vis]
-    slots[:, 3] = vol.cell_od[vis]
+    slots[:, 3] = thin  # A_c, or A_c·H_c: the thinning bound of the kernel
     blocks = np.zeros((len(first), 4), dtype=np.float32)
     blocks[:, 0] = first
     blocks[:, 1] = counts
