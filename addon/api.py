@@ -356,6 +356,7 @@ def particles_for(obj, scene, cam: camera_mod.Camera, repetitions: int | None = 
 
 
 _STREAM_VOLUMES: dict[str, object] = {}
+_STREAM_GEOMETRY: dict[str, dict] = {}  # mesh key -> {kind: StreamGeometry}: survives TF and field changes
 
 
 def stream_volume_for(obj, scene) -> list:
@@ -369,16 +370,19 @@ def stream_volume_for(obj, scene) -> list:
     s = obj.pbvr_volume
     path = _abspath(s.filepath)
     st = os.stat(path) if os.path.exists(path) else None
-    key = hashlib.sha1(json.dumps({
-        "path": path, "mtime": st.st_mtime if st else 0, "size": st.st_size if st else 0, "field": s.field,
-        "component": s.component, "tf": tf.to_paraview(), "step": mesh.step, "block": s.block,
-        "center": np.asarray(center).tolist(), "nan": s.nan_policy}, sort_keys=True).encode()).hexdigest()
+    mesh_key = {"path": path, "mtime": st.st_mtime if st else 0, "size": st.st_size if st else 0,
+                "step": mesh.step, "block": s.block, "center": np.asarray(center).tolist()}
+    gkey = hashlib.sha1(json.dumps(mesh_key, sort_keys=True).encode()).hexdigest()
+    key = hashlib.sha1(json.dumps({**mesh_key, "field": s.field, "component": s.component, "tf": tf.to_paraview(),
+                                   "nan": s.nan_policy}, sort_keys=True).encode()).hexdigest()
     vol = _STREAM_VOLUMES.get(key)
     if vol is None:
-        vol = streaming.StreamVolume.build_all(mesh, field, tf, center=center)
+        geometries = _STREAM_GEOMETRY.setdefault(gkey, {})
+        vol = streaming.StreamVolume.build_all(mesh, field, tf, center=center, geometries=geometries)
         _STREAM_VOLUMES[key] = vol
-        while len(_STREAM_VOLUMES) > _PARTICLE_CACHE_LIMIT:
-            del _STREAM_VOLUMES[next(iter(_STREAM_VOLUMES))]
+        for cache in (_STREAM_VOLUMES, _STREAM_GEOMETRY):
+            while len(cache) > _PARTICLE_CACHE_LIMIT:
+                del cache[next(iter(cache))]
     return vol
 
 

@@ -589,3 +589,25 @@ def test_optical_depth_cut_drops_hidden_cells_with_bias_below_its_bound(blender)
     for c in range(4):
         se_mean = math.sqrt(np.mean(se[..., c] ** 2) / se[..., c].size)
         assert abs(diff[..., c].mean()) < 4 * se_mean + 1e-4, (c, diff[..., c].mean(), se_mean)
+
+
+def test_new_transfer_function_keeps_the_mesh_tables(scene, tmp_path):
+    """A TF change rebuilds the per-cell values, not the sorted mesh tables (same geometry object),
+    and the new TF is what is drawn (more opacity, more alpha)."""
+    from pbvr.addon import api
+    from pbvr.addon.core import camera as C
+
+    pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(4, 4, 4), jitter=0.2)
+    path = save_tets(tmp_path / "b.vtu", pts, tets, point_data={"s": np.exp(-np.sum(pts ** 2, axis=1))})
+    vol = api.import_volume(path, field="s", opacity=0.1)
+    api.set_scene_camera(scene, C.frame_bounds(api.volume_mesh(vol.pbvr_volume).bounds, 24, 24))
+    scene.pbvr.repetition_level, scene.pbvr.subpixel_level = 8, 1
+    api._STREAM_GEOMETRY.clear()
+    a = api.render(scene).rgba[..., 3].mean()
+    geom = [g for kinds in api._STREAM_GEOMETRY.values() for g in kinds.values()]
+    for p in vol.pbvr_volume.opacity_points:
+        p.alpha = 0.5
+    b = api.render(scene).rgba[..., 3].mean()
+    geom2 = [g for kinds in api._STREAM_GEOMETRY.values() for g in kinds.values()]
+    assert len(geom) == 1 and len(geom2) == 1 and geom[0] is geom2[0]
+    assert b > 1.5 * a > 0

@@ -197,6 +197,60 @@ def tf_table(tf: TransferFunction) -> np.ndarray:
 
 
 @dataclass
+class StreamGeometry:
+    """The part of the tables that only the mesh decides (per time step and kind of cell): the
+    non-degenerate cells sorted along a Morton curve of their centroids, the nodes renumbered in
+    order of first use by them (so the node fetches of neighbouring candidates hit neighbouring
+    texels), volumes and, for trilinear cells, the Jacobian bounds."""
+
+    kind: str
+    xyz: np.ndarray  # (n_nodes, 3) float32, relative to the centre, renumbered
+    node_order: np.ndarray  # (n_nodes,) original node id of each renumbered node
+    cell_nodes: np.ndarray  # (n_cells, 4 or 8) float32 renumbered node ids
+    cell_ids: np.ndarray  # (n_cells,) index of each cell in the file (cell data)
+    volume: np.ndarray  # (n_cells,) float64
+    jacobian: np.ndarray | None  # (n_cells,) hex: H_c ≥ max |det J| over ξ in [0, 1]³
+    n_cells_total: int
+    n_degenerate: int
+    n_inverted: int
+
+    @classmethod
+    def build(cls, mesh: VolumeMesh, center: np.ndarray | None = None, kind: str = "tet") -> "StreamGeometry":
+        center = mesh.center if center is None else np.asarray(center, dtype=np.float64)
+        pts = mesh.points - center
+        jac = None
+        if kind == "tet":
+            conn = mesh.cells.get(cellmod.VTK_TETRA, np.zeros((0, 4), np.int64))
+            ids = mesh.cell_ids.get(cellmod.VTK_TETRA, np.zeros(0, np.int64))
+            xyz = pts[conn]
+            signed = cellmod.CELL_TYPES[cellmod.VTK_TETRA].signed_volume(xyz)
+            vol = np.abs(signed)
+        else:
+            types = [t for t in HEX_NODE_ORDER if t in mesh.cells]
+            conn = np.concatenate([mesh.cells[t][:, HEX_NODE_ORDER[t]] for t in types]) if types \
+                else np.zeros((0, 8), np.int64)
+            ids = np.concatenate([mesh.cell_ids[t] for t in types]) if types else np.zeros(0, np.int64)
+            xyz = pts[conn]
+            hexc = cellmod.CELL_TYPES[cellmod.VTK_HEXAHEDRON]
+            vol = hexc.volume(xyz) if len(xyz) else np.zeros(0)
+            jac = hexc.jacobian_bound(xyz) if len(xyz) else np.zeros(0)
+            signed = vol
+        scale = np.maximum(np.ptp(xyz, axis=1).max(axis=1), 1e-300) ** 3 if len(xyz) else np.zeros(0)
+        degenerate = vol <= 1e-12 * scale
+        idx = np.nonzero(~degenerate)[0]
+        order = idx[_morton_order(xyz[idx].mean(axis=1))] if len(idx) else idx
+        sorted_conn = conn[order]
+        used, first_use = np.unique(sorted_conn.ravel(), return_index=True)
+        node_order = used[np.argsort(first_use, kind="stable")]
+        renumber = np.empty(len(pts), dtype=np.int64)
+        renumber[node_order] = np.arange(len(node_order))
+        return cls(kind=kind, xyz=pts[node_order].astype(np.float32), node_order=node_order,
+                   cell_nodes=renumber[sorted_conn].astype(np.float32), cell_ids=np.asarray(ids)[order],
+                   volume=vol[order], jacobian=None if jac is None else jac[order], n_cells_total=len(conn),
+                   n_degenerate=int(degenerate.sum()), n_inverted=int(((signed < 0) & ~degenerate).sum()))
+
+
+@dataclass
 class StreamVolume:
     """The static GPU tables of one tetrahedral volume (see the module docstring)."""
 
@@ -218,14 +272,23 @@ class StreamVolume:
 
     @classmethod
     def build_all(cls, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction,
-                  center: np.ndarray | None = None) -> list["StreamVolume"]:
-        """One table set per kind of cell the mesh has (tetrahedra, trilinear cells)."""
+                  center: np.ndarray | None = None, geometries: dict | None = None) -> list["StreamVolume"]:
+        """One table set per kind of cell the mesh has (tetrahedra, trilinear cells).
+
+        ``geometries`` (kind -> :class:`StreamGeometry`) is a cache the caller keeps per mesh: a
+        new TF or field then costs only the per-cell and per-node values, not the sort."""
         why = supported(mesh)
         if why:
             raise StreamingUnsupported(why)
         kinds = [k for k, types in (("tet", (cellmod.VTK_TETRA,)), ("hex", tuple(HEX_NODE_ORDER)))
                  if any(t in mesh.cells for t in types)]
-        return [cls.build(mesh, field, tf, center, kind=k) for k in kinds]
+        geometries = {} if geometries is None else geometries
+        out = []
+        for k in kinds:
+            if k not in geometries:
+                geometries[k] = StreamGeometry.build(mesh, center, k)
+            out.append(cls.from_geometry(geometries[k], field, tf))
+        return out
 
     @classmethod
     def build(cls, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction,
@@ -233,29 +296,15 @@ class StreamVolume:
         why = supported(mesh)
         if why:
             raise StreamingUnsupported(why)
-        center = mesh.center if center is None else np.asarray(center, dtype=np.float64)
+        return cls.from_geometry(StreamGeometry.build(mesh, center, kind), field, tf)
+
+    @classmethod
+    def from_geometry(cls, g: "StreamGeometry", field: ScalarField, tf: TransferFunction) -> "StreamVolume":
+        """The TF- and field-dependent tables on a geometry: normalised nodal scalars, per cell the
+        largest, least and mean optical depth per unit length (0 where the cell draws nothing)."""
         lo, hi = tf.scalar_range
         span = hi - lo if hi > lo else 1.0
-        pts = mesh.points - center
-        jac = None
-        if kind == "tet":
-            conn = mesh.cells.get(cellmod.VTK_TETRA, np.zeros((0, 4), np.int64))
-            ids = mesh.cell_ids.get(cellmod.VTK_TETRA, np.zeros(0, np.int64))
-            xyz = pts[conn]
-            signed = cellmod.CELL_TYPES[cellmod.VTK_TETRA].signed_volume(xyz)
-            vol = np.abs(signed)
-        else:
-            types = [t for t in HEX_NODE_ORDER if t in mesh.cells]
-            conn = np.concatenate([mesh.cells[t][:, HEX_NODE_ORDER[t]] for t in types]) if types \
-                else np.zeros((0, 8), np.int64)
-            ids = np.concatenate([mesh.cell_ids[t] for t in types]) if types else np.zeros(0, np.int64)
-            xyz = pts[conn]
-            hexc = cellmod.CELL_TYPES[cellmod.VTK_HEXAHEDRON]
-            vol = hexc.volume(xyz) if len(xyz) else np.zeros(0)
-            jac = hexc.jacobian_bound(xyz) if len(xyz) else np.zeros(0)
-            signed = vol
-        scale = np.maximum(np.ptp(xyz, axis=1).max(axis=1), 1e-300) ** 3 if len(xyz) else np.zeros(0)
-        degenerate = vol <= 1e-12 * scale
+        conn = g.node_order[g.cell_nodes.astype(np.int64)]  # original node ids
         point = field.association == "point"
         if point:
             vals = field.values[conn]
@@ -263,7 +312,7 @@ class StreamVolume:
             vmin, vmax = vals.min(axis=1), vals.max(axis=1)
             cvals = None
         else:
-            cvals = np.asarray(field.values, dtype=np.float64)[ids]
+            cvals = np.asarray(field.values, dtype=np.float64)[g.cell_ids]
             finite = np.isfinite(cvals)
             vmin = vmax = cvals
         with np.errstate(invalid="ignore"):
@@ -274,36 +323,22 @@ class StreamVolume:
                 od_mean = 0.2 * optical_depth(tf.alpha(v)).mean(axis=1) + 0.8 * optical_depth(tf.alpha(v.mean(axis=1)))
             else:
                 od_mean = optical_depth(tf.alpha(np.where(finite, cvals, lo)))
-        active = (od > 0) & ~degenerate & finite
-        idx = np.nonzero(active)[0]
-        order = idx[_morton_order(xyz[idx].mean(axis=1))] if len(idx) else idx
-        # nodes renumbered in order of first use by the sorted cells: the four node fetches of
-        # neighbouring candidates hit neighbouring texels (unused nodes are dropped)
-        sorted_conn = conn[order]
-        used, first_use = np.unique(sorted_conn.ravel(), return_index=True)
-        node_order = used[np.argsort(first_use, kind="stable")]
-        renumber = np.empty(len(pts), dtype=np.int64)
-        renumber[node_order] = np.arange(len(node_order))
-        node_s = np.zeros(len(node_order))
+        inactive = ~finite | ~(od > 0)
+        od[inactive] = od_mean[inactive] = od_min[inactive] = 0.0
+        node_s = np.zeros(len(g.node_order))
         if point:
-            fv = field.values[node_order]
+            fv = field.values[g.node_order]
             with np.errstate(invalid="ignore"):
                 node_s = np.where(np.isfinite(fv), (fv - lo) / span, 0.0)
-        nodes = np.empty((len(node_order), 4), dtype=np.float32)
-        nodes[:, :3] = pts[node_order]
+        nodes = np.empty((len(g.node_order), 4), dtype=np.float32)
+        nodes[:, :3] = g.xyz
         nodes[:, 3] = node_s
         return cls(
-            nodes=nodes,
-            cell_nodes=renumber[sorted_conn].astype(np.float32),
-            cell_od=od[order],
-            cell_od_mean=od_mean[order],
-            cell_od_min=od_min[order],
-            cell_volume=vol[order],
-            cell_values=None if point else ((cvals[order] - lo) / span).astype(np.float32),
-            tf=tf, tf_knots=tf_table(tf),
-            n_cells_total=len(conn), n_degenerate=int(degenerate.sum()),
-            n_inverted=int(((signed < 0) & ~degenerate).sum()),
-            kind=kind, cell_jacobian=None if jac is None else jac[order],
+            nodes=nodes, cell_nodes=g.cell_nodes, cell_od=od, cell_od_mean=od_mean, cell_od_min=od_min,
+            cell_volume=g.volume,
+            cell_values=None if point else np.where(finite, (cvals - lo) / span, 0.0).astype(np.float32),
+            tf=tf, tf_knots=tf_table(tf), n_cells_total=g.n_cells_total, n_degenerate=g.n_degenerate,
+            n_inverted=g.n_inverted, kind=g.kind, cell_jacobian=g.jacobian,
         )
 
     @property
@@ -515,9 +550,9 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
                 hidden = np.zeros(n, dtype=bool)
                 for li, tau in enumerate(taus):
                     hidden |= tau * (np.minimum(dl[:, li], e) - r_loc) > optical_depth_cut
-                n_truncated = int((hidden & ~outside).sum())
+                n_truncated = int((hidden & ~outside & (vol.cell_od > 0)).sum())
                 outside |= hidden
-        vis = np.nonzero(~outside)[0]
+        vis = np.nonzero(~outside & (vol.cell_od > 0))[0]
     else:
         vis = np.zeros(0, dtype=np.int64)
         rc = np.zeros(0)
@@ -568,8 +603,9 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     blocks[:, 0] = first
     blocks[:, 1] = counts
     blocks[:, 2] = block_lam
+    n_active = int(np.count_nonzero(vol.cell_od > 0))
     return ViewTables(slots, guide.astype(np.float32), blocks, block_lam, expected_particles, k, constant or ortho,
-                      int(n - len(vis) - n_truncated), ul, n_truncated)
+                      int(n_active - len(vis) - n_truncated), ul, n_truncated)
 
 
 def nominal_radius(view: ViewTables, model_view: np.ndarray) -> float:
