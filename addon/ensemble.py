@@ -78,7 +78,7 @@ class StreamShaders:
         precise = [("PRECISE", "precise")] if gpu.platform.backend_type_get() == "OPENGL" else []
         flags = ("R32UI", "UINT_2D", "img_flags", _RW)
         self.splat = _compute_shader(
-            "stream_splat_comp.glsl", _TABLES,
+            "stream_splat_comp.glsl", _TABLES + [("FLOAT_2D", "t_groups")],
             [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW), flags],
             [("MAT4", "ModelView"), ("VEC4", "ProjParams")] + view_push,
             [("STREAM_CANDIDATES", "1"), ("STREAM_SPLAT", "1")] + precise + cell, local=(SPLAT_GROUP, 1))
@@ -239,6 +239,7 @@ class EnsembleRenderer:
         v = d.view
         tx["t_slots"] = table_texture(v.slots if len(v.slots) else np.zeros((1, 4)))
         tx["t_guide"] = table_texture(v.guide if len(v.guide) else np.zeros(1), 1)
+        tx["t_groups"] = table_texture(v.groups.astype(np.float64), 1)
         tx["t_blocks"] = table_texture(v.blocks if len(v.blocks) else np.zeros((1, 4)))
 
     def set_camera(self, model_views: list[np.ndarray]) -> None:
@@ -349,11 +350,12 @@ class EnsembleRenderer:
             s.image("img_flags", self.t_flags)
             s.uniform_float("ProjParams", (self.hx, self.hy, 0.0, 0.0))
             self._bind_tables(s, d, offsets[vi])
+            s.uniform_sampler("t_groups", d.textures["t_groups"])
             s.uniform_float("ModelView", mvs[vi])
             s.uniform_float("ViewParams", self._view_params(d))
-            s.uniform_int("StreamParams", (self.seed, k0, d.view.n_blocks, pass_))
+            s.uniform_int("StreamParams", (self.seed, k0, d.view.n_groups, pass_))
             s.uniform_int("TileParams", tiles + (vi, d.volume.n_knots))
-            gpu.compute.dispatch(s, *dispatch_groups(tiles[1] * d.view.n_blocks), 1)
+            gpu.compute.dispatch(s, *dispatch_groups(tiles[1] * d.view.n_groups), 1)
 
     def _color(self, k0: int, tiles, offsets, mvs) -> None:
         import gpu
@@ -391,7 +393,7 @@ class EnsembleRenderer:
 
     def _bind_tables(self, shader, d: StreamDraw, offsets) -> None:
         for name in TABLES:
-            if name not in ("t_offsets", "t_mask"):
+            if name not in ("t_offsets", "t_mask", "t_groups"):
                 shader.uniform_sampler(name, d.textures[name])
         shader.uniform_sampler("t_offsets", offsets)
         shader.uniform_sampler("t_mask", self.t_mask)

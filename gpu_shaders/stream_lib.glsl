@@ -10,7 +10,7 @@
  *            s', r, g, b), t_cellval (s' per cell, cell data only); all TEX_WIDTH-wide, float
  *   ProjParams  = (hx, hy, 0, 0)          half extent of the image plane (persp: at unit depth)
  *   ViewParams  = (W, H, ortho, celldata)  tile size in subpixels, flags
- *   StreamParams = (seed, first repetition, blocks, pass)
+ *   StreamParams = (seed, first repetition, blocks (splat: runs of blocks), pass)
  *   TileParams  = (tiles per row, tiles, volume index, TF knots)
  * and, for splat(), the R32UI images img_depth, img_id and img_flags (2 x tiles: ties,
  * mismatches per tile); t_mask (1 = this tile takes part in the pass).
@@ -166,7 +166,9 @@ Candidate make_candidate(int block, uint id, uint rep)
   uint ui = h0.x >> 8u;
   float u = float(ui) * (1.0 / 16777216.0);
   int n = int(blk.y);
-  int i = first + int(FETCH(t_guide, first + int((ui * uint(n)) >> 24u)).x);
+  uint bin, low; /* floor(u·n) exactly: the high word of (ui·2⁸)·n */
+  umulExtended(ui << 8u, uint(n), bin, low);
+  int i = first + int(FETCH(t_guide, first + int(bin)).x);
   int last = first + n - 1;
   vec4 slot = FETCH(t_slots, i);
   while (!(u < slot.y) && i < last) {

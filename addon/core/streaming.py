@@ -75,7 +75,7 @@ from .transfer_function import MAX_OPACITY, TransferFunction
 TEX_WIDTH = 4096  # every table is a TEX_WIDTH-wide 2-D texture, entry i at (i % W, i // W)
 MAX_INDEX = 1 << 24  # float32 holds every integer below this exactly
 BLOCK_TARGET = 256.0  # expected candidates per block and repetition
-BLOCK_CELLS = 256  # at most this many cells per block (the GPU's guide-bin product fits 32 bits)
+BLOCK_CELLS = 256  # at most this many cells per block (keeps each cell's probability within 2⁻²³)
 ID_BITS = 28  # candidate id bits; the volume index takes the 4 above them
 MAX_VOLUMES = 15  # ids 0xF....... are the "no particle" marker
 NO_ID = 0xFFFFFFFF
@@ -361,6 +361,7 @@ class ViewTables:
     """Per-camera tables of one volume (see the module docstring)."""
 
     slots: np.ndarray  # (n_visible, 4) float32: cell index, cumulative fraction in block, r_c (view units), A_c
+    groups: np.ndarray  # (n_groups + 1,) first block of each work group's run of blocks (≈ block_target candidates)
     guide: np.ndarray  # (n_visible,) float32: per block, the first local slot of each of its n_b bins
     blocks: np.ndarray  # (n_blocks, 4) float32: first slot, slot count, Λ_b, 0
     block_lambda: np.ndarray  # (n_blocks,) float64 Λ_b (expected candidates per repetition)
@@ -380,8 +381,12 @@ class ViewTables:
     def n_blocks(self) -> int:
         return len(self.block_lambda)
 
+    @property
+    def n_groups(self) -> int:
+        return len(self.groups) - 1
+
     def resident_bytes(self) -> int:
-        return int(self.slots.nbytes + self.guide.nbytes + self.blocks.nbytes)
+        return int(self.slots.nbytes + self.guide.nbytes + self.blocks.nbytes + 4 * len(self.groups))
 
     def offsets(self, seed: int, first: int, count: int, volume_index: int = 0) -> np.ndarray:
         """(count, n_blocks + 1) int64 prefix sums of the Poisson candidate counts of repetitions
@@ -604,8 +609,19 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     blocks[:, 1] = counts
     blocks[:, 2] = block_lam
     n_active = int(np.count_nonzero(vol.cell_od > 0))
-    return ViewTables(slots, guide.astype(np.float32), blocks, block_lam, expected_particles, k, constant or ortho,
-                      int(n_active - len(vis) - n_truncated), ul, n_truncated)
+    # work groups: runs of consecutive blocks with about block_target expected candidates together
+    # (blocks are capped at block_cells cells, so where cells are small a block alone would leave
+    # most of a group's invocations idle)
+    if len(block_lam):
+        bcum = np.cumsum(block_lam)
+        gkey = np.floor((bcum - block_lam) / block_target).astype(np.int64)
+        gstart = np.ones(len(block_lam), dtype=bool)
+        gstart[1:] = gkey[1:] != gkey[:-1]
+        groups = np.append(np.flatnonzero(gstart), len(block_lam))
+    else:
+        groups = np.zeros(1, dtype=np.int64)
+    return ViewTables(slots, groups, guide.astype(np.float32), blocks, block_lam, expected_particles, k,
+                      constant or ortho, int(n_active - len(vis) - n_truncated), ul, n_truncated)
 
 
 def nominal_radius(view: ViewTables, model_view: np.ndarray) -> float:
