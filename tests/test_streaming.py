@@ -611,3 +611,38 @@ def test_new_transfer_function_keeps_the_mesh_tables(scene, tmp_path):
     geom2 = [g for kinds in api._STREAM_GEOMETRY.values() for g in kinds.values()]
     assert len(geom) == 1 and len(geom2) == 1 and geom[0] is geom2[0]
     assert b > 1.5 * a > 0
+
+
+def test_opaque_hard_case_renders_with_default_settings(scene, tmp_path):
+    """Issue 9's hard case: a slab with α = 1 on half of its range, a 48² image through a camera that
+    sees about a quarter of it, every setting at its default but shading (Lr 32, Ls 2, automatic
+    radius, the default budget and optical-depth cut): it renders, culls and truncates, and agrees with the
+    exact reference within the finite-radius bias (the opaque silhouette and the opacity step)."""
+    from test_hard_cases import assert_agrees, radius_bias, reference
+
+    from pbvr.addon import api
+    from pbvr.addon.core import streaming
+    from pbvr.addon.core.camera import Camera
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    pts, tets = box_tets((-1, -1, -0.25), (1, 1, 0.25), n=(24, 24, 6), jitter=0.2)
+    path = save_tets(tmp_path / "slab.vtu", pts, tets, point_data={"s": 0.5 + 0.5 * pts[:, 0]})
+    vol = api.import_volume(path, field="s", colormap="viridis",
+                            opacity_points=[(0.0, 0.0), (0.5, 0.0), (0.5, 1.0), (1.0, 1.0)])
+    cam = Camera("persp", position=[0.5, -1.2, 1.3], target=[0.5, 0.5, 0.0], up=[0, 0, 1], fov_deg=30,
+                 width=48, height=48)
+    api.set_scene_camera(scene, cam)
+    defaults = scene.pbvr
+    assert (defaults.repetition_level, defaults.subpixel_level, defaults.particle_radius,
+            defaults.max_particles) == (32, 2, 0.0, 0)
+    defaults.shading = "NONE"  # the reference has no shading yet (issue 10); it changes no cost
+    image = api.render(scene)
+    m = image.meta
+    assert m["path"] == "streaming"
+    assert m["culled_cells"] > 0.15 * len(tets) and m["truncated_cells"] > 0  # of ~len/2 opaque cells
+    assert m["candidates"] < streaming.DEFAULT_CANDIDATE_BUDGET / 20
+    tf = TransferFunction.from_colormap("viridis", (0, 1), opacity_points=[(0.0, 0.0), (0.5, 0.0), (0.5, 1.0),
+                                                                         (1.0, 1.0)],
+                                        unit_length=vol.pbvr_volume.unit_length)
+    ref = reference(path, "s", tf, cam, ls=2)
+    assert_agrees(image, ref, bias=radius_bias(image, ref, cam, center=np.array([0.5, 0.5, 0.0])))
