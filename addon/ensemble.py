@@ -331,7 +331,13 @@ class EnsembleRenderer:
         s.image("img_depth", self.t_depth)
         s.image("img_id", self.t_id)
         s.uniform_int("Params", (self.TW, self.TH, 1 if self.surfaces else 0, 1 if ids_only else 0))
-        gpu.compute.dispatch(s, math.ceil(self.TW / GROUP), math.ceil(self.TH / GROUP), 1)
+        gpu.compute.dispatch(s, *self._tile_groups(m), 1)
+
+    def _tile_groups(self, m: int) -> tuple[int, int]:
+        """8×8 work groups covering the first m tiles only (a small dispatch costs what it holds)."""
+        w = min(m, self.tiles_x) * self.W
+        h = -(-m // self.tiles_x) * self.H
+        return math.ceil(w / GROUP), math.ceil(h / GROUP)
 
     def _view_params(self, d: StreamDraw) -> tuple:
         return (float(self.W), float(self.H), 1.0 if self.ortho else 0.0,
@@ -375,7 +381,7 @@ class EnsembleRenderer:
             c.uniform_int("StreamParams", (self.seed, k0, d.view.n_blocks, 0))
             c.uniform_int("TileParams", tiles + (vi, d.volume.n_knots))
             c.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (self.lambert,))
-            gpu.compute.dispatch(c, math.ceil(self.TW / GROUP), math.ceil(self.TH / GROUP), 1)
+            gpu.compute.dispatch(c, *self._tile_groups(tiles[1]), 1)
 
     def _accumulate(self, k0: int, m: int) -> None:
         import gpu
