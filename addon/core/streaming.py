@@ -438,7 +438,8 @@ def interior_depths(vol: "StreamVolume", levels: int = INTERIOR_LEVELS, grid: in
     cmax = xyz[conn].max(axis=1)
     for li, tau in enumerate(taus):
         inside = vol.cell_od_min / ul >= tau
-        if not inside.any():
+        # no point of the mesh is farther than ext/2 from R_L's boundary: then nothing can be cut
+        if not inside.any() or tau * 0.5 * ext <= OPTICAL_DEPTH_CUT:
             continue
         faces = _boundary_faces(conn[inside])
         fx = xyz[faces]
@@ -458,7 +459,7 @@ def interior_depths(vol: "StreamVolume", levels: int = INTERIOR_LEVELS, grid: in
         steps = np.where(reached, 0, np.iinfo(np.int16).max).astype(np.int16)
         # numbered up to twice the depth the cut needs (room for the particle radius, taken per camera)
         k_need = int(math.ceil(2.0 * OPTICAL_DEPTH_CUT / (tau * h))) + 4
-        for k in range(1, min(k_need, 4 * grid) + 1):
+        for k in range(1, min(k_need, int(np.max(dims))) + 1):
             grown = reached.copy()
             for ax in range(3):  # separable: the 26-neighbourhood (a Chebyshev ball of radius 1)
                 g = grown.copy()
@@ -537,9 +538,7 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
                 z_floor = 1e-4 * max(float(ext) * s, 1e-300)
             rc = k * np.maximum(zmax, z_floor)
         # outside one plane by more than the radius, with every node: no centre ray within r_c
-        outside = np.zeros(n, dtype=bool)
-        for p in range(5):
-            outside |= dist[conn, p].min(axis=1) > rc
+        outside = np.any(dist[conn].min(axis=1) > rc[:, None], axis=1)
         n_truncated = 0
         if optical_depth_cut > 0 and vol.cell_od_min.max(initial=0.0) > 0:
             taus, dl = interior_depths(vol)
