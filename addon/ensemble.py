@@ -54,7 +54,7 @@ def _compute_shader(main: str, samplers=(), images=(), push=(), defines=(), loca
     for typ, name in push:
         info.push_constant(typ, name)
     info.local_group_size(local[0], local[1], 1)
-    info.compute_source(_source("stream_lib.glsl") + "\n" + _source(main))
+    info.compute_source(_source("coverage_lib.glsl") + "\n" + _source("stream_lib.glsl") + "\n" + _source(main))
     return gpu.shader.create_from_info(info)
 
 

@@ -70,8 +70,9 @@ def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=()):
     info.vertex_out(iface)
     info.fragment_out(0, "VEC4", "out_color")
     info.fragment_out(1, "VEC4", "out_depth")
-    info.vertex_source(_source(f"{name}_vert.glsl"))
-    info.fragment_source(_source(f"{name}_frag.glsl"))
+    lib = _source("coverage_lib.glsl") + "\n" if name == "particle" else ""  # the shared coverage rule
+    info.vertex_source(lib + _source(f"{name}_vert.glsl"))
+    info.fragment_source(lib + _source(f"{name}_frag.glsl"))
     return gpu.shader.create_from_info(info)
 
 

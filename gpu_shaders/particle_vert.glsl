@@ -12,12 +12,9 @@
  * The sprite is a square around the exact set of (sub)pixels whose centre ray passes within r of
  * the particle centre, clipped to the viewport; the fragment shader keeps exactly those.
  *
- * Perspective: those rays are the directions d within the angle θ of the centre direction ĉ,
- * sin θ = r/|c|. On the image plane z = -1, the extreme x of that cone is where a plane through the
- * eye containing the y axis, n = (1, 0, x), is tangent to it: (a + x c_z)² = sin²θ (1 + x²), i.e.
- *   (c_z² − s) x² + 2 a c_z x + (a² − s) = 0,   s = sin²θ,   discriminant/4 = s (c_z² + a² − s),
- * and likewise in y with b: no cancellation for tiny θ. When c_z² ≤ s the cone reaches the
- * horizon (or the eye is inside the particle) and the whole viewport is a candidate.
+ * Perspective: the tangent-plane box of the cone of those rays (cone_box, coverage_lib.glsl);
+ * when the cone reaches the horizon (or the eye is inside the particle) the whole viewport is a
+ * candidate.
  *
  * Because the sprite is placed at the centre of that clipped box (not at the particle's own
  * projection), particles whose centre projects off screen still cover the pixels they should
@@ -51,29 +48,19 @@ void main()
     z_ndc = max((-2.0 * c.z - (far + near)) / (far - near), -1.0);
   }
   else {
-    float L2 = dot(c, c);
-    float s = r * r / max(L2, 1e-37);
-    vec3 ch = c * inversesqrt(max(L2, 1e-37));
-    float den = ch.z * ch.z - s;
-    if (den <= 1e-7) {
-      /* the cone reaches (or nearly reaches) the eye plane: no tangent-plane bounds. It can still
-       * reach forward rays, even from a centre behind the eye plane; it reaches the view only if
-       * its centre direction is within ψ + θ of the axis (ψ: the viewport corner's angle), and
-       * since that direction is at least π/2 − θ − 3e-4/cos θ from the axis here, only if
-       * θ ≥ (π/2 − ψ)/2 (less a margin). Elsewhere it is behind the eye or out of view. */
-      float theta = asin(min(sqrt(s), 1.0));
-      visible = theta >= 0.5 * (1.5707963 - atan(length(vec2(hx, hy)))) - 0.01;
-    }
-    if (den > 1e-7 && depth > 0.0) {
-      vec2 ab = ch.xy;
-      vec2 disc = sqrt(max(s * (ch.z * ch.z + ab * ab - s), vec2(0.0)));
-      vec2 m = -ab * ch.z;
-      lo = (m - disc) / den;
-      hi = (m + disc) / den;
-    }
-    else {
+    float sn;
+    if (!cone_box(c, r, lo, hi, sn)) {
       lo = vec2(-hx, -hy);
       hi = vec2(hx, hy);
+      if (c.z * c.z / max(dot(c, c), 1e-37) - sn <= 1e-7) {
+        /* the cone reaches (or nearly reaches) the eye plane: no tangent-plane bounds. It can still
+         * reach forward rays, even from a centre behind the eye plane; it reaches the view only if
+         * its centre direction is within ψ + θ of the axis (ψ: the viewport corner's angle), and
+         * since that direction is at least π/2 − θ − 3e-4/cos θ from the axis here, only if
+         * θ ≥ (π/2 − ψ)/2 (less a margin). Elsewhere it is behind the eye or out of view. */
+        float theta = asin(min(sqrt(sn), 1.0));
+        visible = theta >= 0.5 * (1.5707963 - atan(length(vec2(hx, hy)))) - 0.01;
+      }
     }
     float A = -(far + near) / (far - near);
     float B = -2.0 * far * near / (far - near);

@@ -9,18 +9,7 @@ void main()
     return;
   }
   int tile = ListParams.y;
-  int nb = StreamParams.z;
-  int base = tile * (nb + 1);
-  int lo = 0, hi = nb;
-  while (hi - lo > 1) {
-    int mid = (lo + hi) >> 1;
-    if (int(FETCH(t_offsets, base + mid).x) <= j) {
-      lo = mid;
-    }
-    else {
-      hi = mid;
-    }
-  }
+  int lo = block_of(tile, j);
   uint id = (uint(TileParams.z) << 28) | uint(j);
   Candidate cd = make_candidate(lo, id, uint(StreamParams.y + tile));
   ivec2 q = ivec2(j % TEX_WIDTH, j / TEX_WIDTH);

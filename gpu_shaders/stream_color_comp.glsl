@@ -16,18 +16,7 @@ void main()
     return;
   }
   int j = int(id & ID_MASK);
-  int nb = StreamParams.z;
-  int base = tile * (nb + 1);
-  int lo = 0, hi = nb; /* off[lo] <= j < off[hi] */
-  while (hi - lo > 1) {
-    int mid = (lo + hi) >> 1;
-    if (int(FETCH(t_offsets, base + mid).x) <= j) {
-      lo = mid;
-    }
-    else {
-      hi = mid;
-    }
-  }
+  int lo = block_of(tile, j);
   Candidate cd = make_candidate(lo, id, uint(StreamParams.y + tile));
   if (floatBitsToUint(max(-to_view(cd.p).z, 1e-30)) != texelFetch(t_depth, q, 0).r) {
     imageAtomicAdd(img_flags, ivec2(1, tile), 1u);

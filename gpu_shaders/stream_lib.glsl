@@ -130,6 +130,25 @@ bool thin_accept(float x, float s)
   return x < optical_depth(s);
 }
 
+/* The block of candidate j of the repetition in `tile`: the largest b with off[b] <= j, by a
+ * binary search of that repetition's row of block offsets (off[0] = 0 <= j < off[blocks]). */
+int block_of(int tile, int j)
+{
+  int nb = StreamParams.z;
+  int base = tile * (nb + 1);
+  int lo = 0, hi = nb; /* off[lo] <= j < off[hi] */
+  while (hi - lo > 1) {
+    int mid = (lo + hi) >> 1;
+    if (int(FETCH(t_offsets, base + mid).x) <= j) {
+      lo = mid;
+    }
+    else {
+      hi = mid;
+    }
+  }
+  return lo;
+}
+
 #ifdef CELL_HEX
 /* The trilinear map of a cell (VTK hexahedron order, two texels of node ids) at ξ: position and
  * scalar q, and their derivatives along r, s, t. */
@@ -266,8 +285,9 @@ vec3 cell_normal(int cell, vec3 xi)
  * every candidate at the winning depth takes the atomic minimum of its id, so the winner is the
  * nearest candidate, ties to the smallest id, whatever the order the candidates arrive in.
  *
- * The candidate box is the tangent-plane box of the cone of rays within r (as in
- * particle_vert.glsl), grown by 1e-3 subpixel against rounding; the per-subpixel test decides. */
+ * The candidate box is the tangent-plane box of the cone of rays within r (cone_box, shared with
+ * particle_vert.glsl in coverage_lib.glsl), grown by 1e-3 subpixel against rounding; the
+ * per-subpixel test (coverage_d2) decides. */
 void splat(vec3 c, float r, uint id, int tile)
 {
   float depth = -c.z;
@@ -288,18 +308,8 @@ void splat(vec3 c, float r, uint id, int tile)
     if (!(depth > -r)) {
       return;
     }
-    float L2 = dot(c, c);
-    float sn = r * r / max(L2, 1e-37);
-    vec3 ch = c * inversesqrt(max(L2, 1e-37));
-    float den = ch.z * ch.z - sn;
-    if (den > 1e-7 && depth > 0.0) {
-      vec2 ab = ch.xy;
-      vec2 disc = sqrt(max(sn * (ch.z * ch.z + ab * ab - sn), vec2(0.0)));
-      vec2 m = -ab * ch.z;
-      lo = (m - disc) / den;
-      hi = (m + disc) / den;
-    }
-    else {
+    float sn;
+    if (!cone_box(c, r, lo, hi, sn)) {
       lo = vec2(-hx, -hy);
       hi = vec2(hx, hy);
     }
@@ -316,18 +326,9 @@ void splat(vec3 c, float r, uint id, int tile)
   for (int y = i0.y; y <= i1.y; y++) {
     for (int x = i0.x; x <= i1.x; x++) {
       vec2 ndc = (vec2(x, y) + 0.5) / size * 2.0 - 1.0;
-      float d2;
-      if (ortho) {
-        vec2 e = c.xy - ndc * vec2(hx, hy);
-        d2 = dot(e, e);
-      }
-      else {
-        vec3 d = normalize(vec3(ndc.x * hx, ndc.y * hy, -1.0));
-        if (dot(c, d) <= 0.0) {
-          continue;
-        }
-        vec3 xd = cross(c, d);
-        d2 = dot(xd, xd);
+      float d2 = coverage_d2(c, ndc, vec2(hx, hy), ortho);
+      if (d2 < 0.0) {
+        continue;
       }
       if (d2 > r2) {
         continue;
