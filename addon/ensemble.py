@@ -343,24 +343,30 @@ class EnsembleRenderer:
         return (float(self.W), float(self.H), 1.0 if self.ortho else 0.0,
                 1.0 if d.volume.cell_values is not None else 0.0)
 
+    def _volume_pass(self, which: str, d: StreamDraw, vi: int, k0: int, tiles, offsets, mvs, count: int, pass_: int = 0):
+        """Bind the kernel ``which`` ("splat" or "color") of d's kind with d's tables and uniforms;
+        ``count`` is StreamParams.z (work groups for the splat, blocks for the colour pass)."""
+        s = getattr(self.kernels[d.volume.kind], which)
+        s.bind()
+        s.image("img_flags", self.t_flags)
+        self._bind_tables(s, d, offsets[vi])
+        s.uniform_float("ModelView", mvs[vi])
+        s.uniform_float("ViewParams", self._view_params(d))
+        s.uniform_int("StreamParams", (self.seed, k0, count, pass_))
+        s.uniform_int("TileParams", tiles + (vi, d.volume.n_knots))
+        return s
+
     def _splat(self, pass_: int, k0: int, tiles, offsets, mvs) -> None:
         import gpu
 
         for vi, d in enumerate(self.draws):
             if d.view.n_blocks == 0:
                 continue
-            s = self.kernels[d.volume.kind].splat
-            s.bind()
+            s = self._volume_pass("splat", d, vi, k0, tiles, offsets, mvs, d.view.n_groups, pass_)
             s.image("img_depth", self.t_depth)
             s.image("img_id", self.t_id)
-            s.image("img_flags", self.t_flags)
             s.uniform_float("ProjParams", (self.hx, self.hy, 0.0, 0.0))
-            self._bind_tables(s, d, offsets[vi])
             s.uniform_sampler("t_groups", d.textures["t_groups"])
-            s.uniform_float("ModelView", mvs[vi])
-            s.uniform_float("ViewParams", self._view_params(d))
-            s.uniform_int("StreamParams", (self.seed, k0, d.view.n_groups, pass_))
-            s.uniform_int("TileParams", tiles + (vi, d.volume.n_knots))
             gpu.compute.dispatch(s, *dispatch_groups(tiles[1] * d.view.n_groups), 1)
 
     def _color(self, k0: int, tiles, offsets, mvs) -> None:
@@ -369,17 +375,10 @@ class EnsembleRenderer:
         for vi, d in enumerate(self.draws):
             if d.view.n_blocks == 0:
                 continue
-            c = self.kernels[d.volume.kind].color
-            c.bind()
+            c = self._volume_pass("color", d, vi, k0, tiles, offsets, mvs, d.view.n_blocks)
             c.image("img_color", self.t_color)
-            c.image("img_flags", self.t_flags)
-            self._bind_tables(c, d, offsets[vi])
             c.uniform_sampler("t_id", self.t_id)
             c.uniform_sampler("t_depth", self.t_depth)
-            c.uniform_float("ModelView", mvs[vi])
-            c.uniform_float("ViewParams", self._view_params(d))
-            c.uniform_int("StreamParams", (self.seed, k0, d.view.n_blocks, 0))
-            c.uniform_int("TileParams", tiles + (vi, d.volume.n_knots))
             c.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (self.lambert,))
             gpu.compute.dispatch(c, *self._tile_groups(tiles[1]), 1)
 
