@@ -301,8 +301,10 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
                 loads.append(load())
                 if img.meta["render_s"] > 1.0 or rep == 2:
                     break
-            assert img.meta["particles"] == sub.count, (img.meta["particles"], sub.count)
-            assert img.meta["generate_s"] < 0.5, "particles were regenerated: the cache key did not match"
+            path = img.meta.get("path", "stored")
+            if path == "stored":  # the streaming path makes its own particles on the GPU, per repetition
+                assert img.meta["particles"] == sub.count, (img.meta["particles"], sub.count)
+                assert img.meta["generate_s"] < 0.5, "particles were regenerated: the cache key did not match"
             M = lr * ls * ls
             err_c = error_stats(img.rgba, ref_c, covered)
             err_m = error_stats(img.rgba, ref_m, covered)
@@ -311,7 +313,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
             noise2 = float(np.mean(se ** 2))  # the image's own estimate of its variance
             da = (img.rgba[..., 3].astype(np.float64) - ref_m[..., 3])[covered]
             sa = img.error[..., 3].astype(np.float64)[covered]
-            row = {"data": case["name"], "Ls": ls, "Lr": lr, "M": M, "w": cam.width, "h": cam.height,
+            row = {"data": case["name"], "path": path, "Ls": ls, "Lr": lr, "M": M, "w": cam.width, "h": cam.height,
                    "radius": r, "particles": sub.count,
                    "generate_s": (stamps[lr - 1] * scale) if stamps else math.nan,
                    "render_s": float(np.median(times)), "render_runs": len(times), "load": float(np.max(loads)),
