@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import REAL, RESULTS, ROOT, machine, table  # noqa: E402
+from common import REAL, RESULTS, ROOT, commit, load, machine, table  # noqa: E402
 
 OUT = os.path.join(ROOT, "bench", "out")
 SEED = 1
@@ -72,25 +72,6 @@ CASES = [
     dict(name="hexa", path=os.path.join(REAL, "hexa.vtk"), field="scalars", colormap="viridis",
          opacity=None, unit=None, direction=(0.6, -0.7, 0.39), zoom=0.8, needs_cell_type=12),
 ]
-
-
-def commit() -> str:
-    """The commit measured: bench/.commit (a snapshot made by git archive), else git's HEAD (+dirty)."""
-    path = os.path.join(ROOT, "bench", ".commit")
-    if os.path.exists(path):
-        with open(path) as f:
-            return f.read().strip() + " (clean snapshot)"
-    try:
-        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True).stdout.strip()
-        return head + (" + uncommitted changes" if dirty else "")
-    except OSError:
-        return "unknown"
-
-
-def load() -> float:
-    return round(os.getloadavg()[0], 2)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -48,7 +48,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import REAL, ROOT, machine, save, table  # noqa: E402
+from common import REAL, ROOT, commit, load, machine, save, table  # noqa: E402
 
 TMP = "/tmp/pbvr_bench_streaming"
 LR_LO, LR_HI = 8, 32
@@ -67,24 +67,6 @@ BOXES = {"box1m": 56, "box4m": 90}
 # 256² Ls 2, 1 at 512² Ls 2: the best of K ∈ {1, 2, 4, 8, 16} measured on the 1M box) by setting
 # ensemble.TILE_BUDGET_BYTES in the child, and measures the shipped K beside it.
 TILE_BUDGET = 12 << 20
-
-
-def commit() -> str:
-    path = os.path.join(ROOT, "bench", ".commit")
-    if os.path.exists(path):
-        with open(path) as f:
-            return f.read().strip() + " (clean snapshot)"
-    try:
-        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True).stdout.strip()
-        return head + (" + uncommitted changes" if dirty else "")
-    except OSError:
-        return "unknown"
-
-
-def load() -> float:
-    return round(os.getloadavg()[0], 2)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -31,6 +31,25 @@ def machine() -> dict:
             "python": platform.python_version(), "date": time.strftime("%Y-%m-%d %H:%M")}
 
 
+def commit() -> str:
+    """The commit measured: bench/.commit (a snapshot made by git archive), else git's HEAD (+dirty)."""
+    path = os.path.join(ROOT, "bench", ".commit")
+    if os.path.exists(path):
+        with open(path) as f:
+            return f.read().strip() + " (clean snapshot)"
+    try:
+        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True).stdout.strip()
+        return head + (" + uncommitted changes" if dirty else "")
+    except OSError:
+        return "unknown"
+
+
+def load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
 def gpu_renderer() -> str:
     try:
         import gpu
