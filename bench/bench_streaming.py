@@ -50,6 +50,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import REAL, ROOT, commit, load, machine, save, table  # noqa: E402
 
+sys.path.append(os.path.join(os.path.dirname(os.path.abspath(__file__)), "gpu"))  # blob_field only
+from blob_field import blobs  # noqa: E402
+
 TMP = "/tmp/pbvr_bench_streaming"
 LR_LO, LR_HI = 8, 32
 SEED = 1
@@ -72,15 +75,6 @@ TILE_BUDGET = 12 << 20
 # ---------------------------------------------------------------------------------------------
 # meshes
 # ---------------------------------------------------------------------------------------------
-def blobs(p: np.ndarray) -> np.ndarray:
-    """Two Gaussian blobs in the box [−½, ½]³ (the field of bench/gpu/harness.py)."""
-    c1, s1 = np.array([-0.18, -0.08, 0.06]), 0.17
-    c2, s2 = np.array([0.2, 0.14, -0.1]), 0.12
-    d1 = np.sum((p - c1) ** 2, axis=-1)
-    d2 = np.sum((p - c2) ** 2, axis=-1)
-    return np.exp(-d1 / (2 * s1 * s1)) + 0.8 * np.exp(-d2 / (2 * s2 * s2))
-
-
 def box_tets(n: int, jitter: float = 0.15, seed: int = 0):
     """The box [−½, ½]³ cut into n³ hexahedra, 6 tetrahedra each (the conforming split of
     tests/conftest.py's box_tets), interior nodes jittered by ±jitter·h."""

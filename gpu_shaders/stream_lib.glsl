@@ -281,7 +281,7 @@ vec3 cell_normal(int cell, vec3 xi)
  * farther candidate's write may land after a nearer one's), and equal depths are counted as ties
  * of the tile in img_flags (0, tile); the colour pass makes each stored id again and counts in
  * img_flags (1, tile) the subpixels whose id does not have the stored depth. Only the tiles with
- * a tie or a mismatch (a few per thousand repetitions) then run pass 1: with their ids reset,
+ * a tie or a mismatch (2 of 192 repetitions at 1M cells, 256², in bench/results/gpu_harness_llvmpipe.md) then run pass 1: with their ids reset,
  * every candidate at the winning depth takes the atomic minimum of its id, so the winner is the
  * nearest candidate, ties to the smallest id, whatever the order the candidates arrive in.
  *

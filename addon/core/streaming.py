@@ -92,8 +92,8 @@ HEX_NODE_ORDER = {
 }
 STREAM_CELL_TYPES = (cellmod.VTK_TETRA,) + tuple(HEX_NODE_ORDER)
 # The default budget of a frame is a time bound, not a memory bound (nothing is stored): 2·10⁹
-# expected candidates, about 6 minutes on the 2-core llvmpipe machine at ~5.5 M candidates/s and
-# about a second on a desktop GPU. Max Particles > 0 replaces it.
+# expected candidates, about 10 minutes on the 2-core llvmpipe machine at the ~3.4 M candidates/s
+# of bench/results/streaming.md (1M tets, 256²). Max Particles > 0 replaces it.
 DEFAULT_CANDIDATE_BUDGET = 2_000_000_000
 OPTICAL_DEPTH_CUT = 9.5  # e^-9.5 = 7.5e-5: the truncation bias is below 1e-4 of the brightest colour
 INTERIOR_LEVELS = 3  # extinction levels τ_max, τ_max/4, τ_max/16 of the truncation

@@ -42,6 +42,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 import gpu_shim  # noqa: E402
+from blob_field import blobs  # noqa: E402
 import host  # noqa: E402
 
 HOST = None  # host.Host, set up by main(): ctx, ensemble (addon/ensemble.py), the core modules
@@ -106,15 +107,6 @@ def grid_tets(g: np.ndarray):
     del i, j, k
     tets = (base[:, None, None] + kuhn_offsets(ns)[None]).reshape(-1, 4)
     return g.reshape(-1, 3), tets
-
-
-def blobs(p: np.ndarray) -> np.ndarray:
-    """Two Gaussian blobs in the unit box."""
-    c1, s1 = np.array([-0.18, -0.08, 0.06]), 0.17
-    c2, s2 = np.array([0.2, 0.14, -0.1]), 0.12
-    d1 = np.sum((p - c1) ** 2, axis=-1)
-    d2 = np.sum((p - c2) ** 2, axis=-1)
-    return np.exp(-d1 / (2 * s1 * s1)) + 0.8 * np.exp(-d2 / (2 * s2 * s2))
 
 
 def tet_volume(pts, tets, values):
@@ -371,15 +363,10 @@ def markdown(info: dict, rows: list[dict], meshes: list[dict], note: str = "") -
 def machine_info(command: str) -> dict:
     import moderngl
 
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    sys.path.insert(0, os.path.dirname(HERE))  # bench/: common.py (standard library only)
+    from common import machine
+
+    cpu = machine()["cpu"]
     import subprocess
 
     try:
