@@ -335,11 +335,11 @@ def _render_in_blender(args, mesh, field, tf, cam, radius, budget):
         elif status and PROGRESS is not None:
             PROGRESS.label = labels.get(status.split(" ", 1)[0], "render")
 
-    api.progress_hook = hook
+    api.STATE.progress_hook = hook
     try:
         return api.render(scene)
     finally:
-        api.progress_hook = None
+        api.STATE.progress_hook = None
 
 
 def add_clipping(args, scene, center) -> None:

@@ -240,17 +240,17 @@ def setup(scene=None, lr: int | None = None, samples: int = 16, seed: int | None
         diag = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
         max_depth = max(max_depth, tau_max * diag)
         remove_cycles_particles(obj)
-        pc_obj = api._pointcloud_from_arrays(f"{obj.name} cycles particles",
+        pc_obj = api.pointcloud_from_arrays(f"{obj.name} cycles particles",
                                              p.positions if p.count else np.zeros((0, 3)), scene.collection)
         pc = pc_obj.data
         if p.count:
-            api._set_attr(pc, "value", "FLOAT", p.values)
+            api.set_attribute(pc, "value", "FLOAT", p.values)
             # Cycles' Attribute node reads nothing from an attribute named 'color' (checked in bpy
             # 5.0.1; 'normal' reads fine), hence pbvr_color
-            api._set_attr(pc, "normal", "FLOAT_VECTOR", p.normals)
-            api._set_attr(pc, "pbvr_color", "FLOAT_COLOR", np.column_stack([p.colors, np.ones(p.count, np.float32)]))
-            api._set_attr(pc, "repetition", "INT", p.repetition.astype(np.int32))
-            api._set_attr(pc, "radius", "FLOAT", np.full(p.count, p.radius, np.float32))
+            api.set_attribute(pc, "normal", "FLOAT_VECTOR", p.normals)
+            api.set_attribute(pc, "pbvr_color", "FLOAT_COLOR", np.column_stack([p.colors, np.ones(p.count, np.float32)]))
+            api.set_attribute(pc, "repetition", "INT", p.repetition.astype(np.int32))
+            api.set_attribute(pc, "radius", "FLOAT", np.full(p.count, p.radius, np.float32))
         light_local = None
         if look == "EMISSION" and shading == "LAMBERT":
             l_world = api.light_direction(scene, cam)

@@ -75,8 +75,8 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
 
     def render(self, depsgraph):
         scene = depsgraph.scene.original if hasattr(depsgraph.scene, "original") else depsgraph.scene
-        api.LAST_ERROR.pop(scene.name, None)
-        hook = api.progress_hook  # the command line's progress bar (None in Blender)
+        api.STATE.begin(scene.name)
+        hook = api.STATE.progress_hook  # the command line's progress bar (None in Blender)
 
         def progress(fraction):
             self.update_progress(fraction)
@@ -94,7 +94,7 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
                 api.add_legend(scene, image)  # the colour legend into Combined, when the scene asks for it
         except (gpu_renderer.RenderCancelled, KeyboardInterrupt) as exc:
             # nothing was written to the scene: particles live in the cache, results only on success
-            api.LAST_ERROR[scene.name] = "interrupted" if isinstance(exc, KeyboardInterrupt) else "render cancelled"
+            api.STATE.fail(scene.name, "interrupted" if isinstance(exc, KeyboardInterrupt) else "render cancelled")
             return
         except Exception as exc:  # a user error (core/errors.py) is reported; a bug is said to be one
             msg = errors.user_message(exc)
@@ -103,10 +103,10 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
 
                 traceback.print_exc()
                 msg = errors.internal_message(exc, "the PBVR render")
-            api.LAST_ERROR[scene.name] = msg
+            api.STATE.fail(scene.name, msg)
             self.report({"ERROR"}, msg)
             return
-        api.LAST_RESULT[scene.name] = image
+        api.STATE.succeed(scene.name, image)
         h, w = image.height, image.width
         result = self.begin_result(0, 0, w, h)
         layer = result.layers[0]

@@ -58,7 +58,7 @@ def identity(scene, frame) -> dict:
     for obj in frame.vols:
         v = obj.pbvr_volume
         mesh, field, tf = api.volume_inputs(obj, scene.frame_current)
-        path = api._abspath(v.filepath)
+        path = api.abspath(v.filepath)
         data = file_sha256(path) if os.path.isfile(path) else "no single file"
         if mesh.time_values or not os.path.isfile(path):  # a step of a series: that step's data too
             data += ":" + _arrays_hash([mesh.points, field.values])
@@ -112,10 +112,10 @@ def render_part(out: str, first: int, repetitions: int, frame: int | None = None
     s.first_repetition, s.repetition_level = int(first), int(repetitions)
     s.target_error = 0.0  # a part has a fixed range of repetitions
     image = api.render(scene)
-    os.makedirs(os.path.dirname(api._abspath(out)), exist_ok=True)  # a farm's parts/ folder
-    exr.write_exr(api._abspath(out), image, stats=True)
+    os.makedirs(os.path.dirname(api.abspath(out)), exist_ok=True)  # a farm's parts/ folder
+    exr.write_exr(api.abspath(out), image, stats=True)
     if png:
-        exr.write_png(api._abspath(png), image.rgba)
+        exr.write_png(api.abspath(png), image.rgba)
     return {"out": out, "first_repetition": int(first), "repetitions": int(repetitions),
             "frame": int(scene.frame_current), "rms_error": image.meta.get("rms_error")}
 

@@ -248,7 +248,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
         log(f"  Ls={ls}: r={r:.4g}, {per_rep:,.0f} particles/rep expected, Lr ≤ {lr_max}: {parts.count:,} "
             f"particles in {gen_total:.1f} s (load {gen_load})")
         if not warm:  # shaders, GPU context, first-render set-up
-            api._PARTICLES[key(r, 1, SEED)] = slice_particles(parts, 1)
+            api.STATE.particles.put(key(r, 1, SEED), slice_particles(parts, 1))
             s.repetition_level = 1
             api.render(scene)
             warm = True
@@ -262,7 +262,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
                     info.setdefault("skipped", []).append({"Ls": ls, "Lr": lr, "predicted_s": pred})
                     break
             sub = slice_particles(parts, lr)
-            api._PARTICLES[key(r, lr, SEED)] = sub
+            api.STATE.particles.put(key(r, lr, SEED), sub)
             s.repetition_level = lr
             times, loads = [], []
             for rep in range(3):
@@ -306,7 +306,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
                 f"RMSE cov {err_c['rmse_cov']:.5f} (centre) {err_m['rmse_cov']:.5f} (matched), "
                 f"2SE {row['calib_2se']:.3f}, load {row['load']}")
         del parts
-        api._PARTICLES.clear()
+        api.STATE.particles.clear()
         # cost only: Lr repetitions with no particles at all (clear + accumulate per repetition)
         from pbvr.addon.core.sampling import Particles
 
@@ -314,7 +314,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
             empty = Particles(np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32),
                               np.zeros((0, 3), np.float32), np.zeros(lr + 1, np.int64), r, center, SEED)
             s.seed = SEED + 1000
-            api._PARTICLES[key(r, lr, SEED + 1000)] = empty
+            api.STATE.particles.put(key(r, lr, SEED + 1000), empty)
             s.repetition_level = lr
             times = [api.render(scene).meta["render_s"] for _ in range(3)]
             s.seed = SEED
@@ -322,7 +322,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
                                                      "w": cam.width, "h": cam.height, "radius": r,
                                                      "render_s": float(np.median(times)), "load": load()})
             log(f"    empty Lr={lr}: render {np.median(times):.3f} s")
-        api._PARTICLES.clear()
+        api.STATE.particles.clear()
     # cost and unbiasedness for any radius: Ls = 1, Lr = 32, radius × √2 and × 2 (fewer, larger sprites)
     ls = ls_levels[0]
     lr = min(32, max(lr_levels))
@@ -335,7 +335,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
         t0 = time.perf_counter()
         parts = sampler.generate(lr, seed=SEED)
         gen = time.perf_counter() - t0
-        api._PARTICLES[key(r, lr, SEED)] = parts
+        api.STATE.particles.put(key(r, lr, SEED), parts)
         s.repetition_level = lr
         times = []
         for _ in range(3):
@@ -348,7 +348,7 @@ def pbvr_sweep(case, mesh, field, tf, cam, refs, lr_levels, ls_levels, log) -> t
         info.setdefault("cost_rows", []).append(row)
         log(f"  radius x{factor:.3g}: {parts.count:,} particles, render {row['render_s']:.3f} s, "
             f"RMSE {err_m['rmse_cov']:.5f}")
-        api._PARTICLES.clear()
+        api.STATE.particles.clear()
     return rows, info
 
 

@@ -22,7 +22,7 @@ class PBVR_OT_export_exr(bpy.types.Operator, ExportHelper):
     @reports_errors
     def execute(self, context):
         if self.rerender:
-            api.LAST_RESULT.pop(context.scene.name, None)
+            api.STATE.forget(context.scene.name)
         png = self.filepath[:-4] + ".png" if self.png and self.filepath.lower().endswith(".exr") else None
         image = api.export_exr(self.filepath, context.scene, png=png)
         self.report({"INFO"}, f"wrote {self.filepath} ({image.width}x{image.height}, "

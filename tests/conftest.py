@@ -125,7 +125,7 @@ def scene(blender):
     from pbvr.addon import api
 
     blender.ops.wm.read_factory_settings(use_empty=True)
-    api.LAST_RESULT.clear()
+    api.STATE.results.clear()
     yield blender.context.scene
     blender.ops.wm.read_factory_settings(use_empty=True)
 

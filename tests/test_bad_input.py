@@ -164,7 +164,7 @@ def test_cancelled_render_leaves_the_scene_as_it_was(scene):
     finally:
         engine.render_scene = original
     after = (set(bpy.data.objects.keys()), set(bpy.data.pointclouds.keys()), set(bpy.data.meshes.keys()))
-    assert before == after and scene.name not in api.LAST_RESULT
+    assert before == after and api.STATE.result(scene.name) is None
     assert vol.pbvr_volume.particles is None  # a render never writes particles into the scene
     img = api.render(scene)  # and the next render works
     assert img.rgba[..., 3].mean() > 0.001

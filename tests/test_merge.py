@@ -21,7 +21,7 @@ def _scene_render(scene, path, first, count, ls=2, seed=0):
     s = scene.pbvr
     s.render_path, s.first_repetition, s.repetition_level = path, first, count
     s.subpixel_level, s.seed = ls, seed
-    api.LAST_RESULT.clear()
+    api.STATE.results.clear()
     return api.render(scene)
 
 

@@ -57,12 +57,12 @@ def test_real_file_imports_and_renders_through_operators(scene, tmp_path, name, 
     n = len(vol.pbvr_volume.particles.data.points)
     scene.render.engine = "PBVR"
     bpy.ops.render.render()
-    first = api.LAST_RESULT[scene.name]
+    first = api.STATE.results[scene.name]
     assert first.meta["path"] in ("streaming", "stored")
     assert np.all(np.isfinite(first.rgba)) and np.all(np.isfinite(first.error))
     scene.pbvr.render_path = "STORED"  # the point cloud's particles
     bpy.ops.render.render()
-    image = api.LAST_RESULT[scene.name]
+    image = api.STATE.results[scene.name]
     assert image.meta["particles"] == n > 0
     assert np.all(np.isfinite(image.rgba)) and np.all(np.isfinite(image.error))
     # two independent estimates of one image (streaming and the point cloud, or two stored sets):

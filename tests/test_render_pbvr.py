@@ -188,11 +188,11 @@ def test_operators_on_demo(scene, tmp_path):
         assert name in pc.data.attributes
     scene.render.engine = "PBVR"
     bpy.ops.render.render()
-    image = api.LAST_RESULT[scene.name]
+    image = api.STATE.results[scene.name]
     assert image.meta["path"] == "streaming"  # tetrahedra stream by default; the cloud is for looking at
     scene.pbvr.render_path = "STORED"
     bpy.ops.render.render()
-    image = api.LAST_RESULT[scene.name]
+    image = api.STATE.results[scene.name]
     assert image.meta["path"] == "stored"
     assert image.meta["particles"] == n  # the stored path drew exactly the point cloud's particles
     assert bpy.ops.pbvr.export_exr(filepath=str(tmp_path / "demo.exr")) == {"FINISHED"}

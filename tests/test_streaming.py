@@ -617,13 +617,13 @@ def test_new_transfer_function_keeps_the_mesh_tables(scene, tmp_path):
     vol = api.import_volume(path, field="s", opacity=0.1)
     api.set_scene_camera(scene, C.frame_bounds(api.volume_mesh(vol.pbvr_volume).bounds, 24, 24))
     scene.pbvr.repetition_level, scene.pbvr.subpixel_level = 8, 1
-    api._STREAM_GEOMETRY.clear()
+    api.STATE.stream_geometry.clear()
     a = api.render(scene).rgba[..., 3].mean()
-    geom = [g for kinds in api._STREAM_GEOMETRY.values() for g in kinds.values()]
+    geom = [g for kinds in api.STATE.stream_geometry.values() for g in kinds.values()]
     for p in vol.pbvr_volume.opacity_points:
         p.alpha = 0.5
     b = api.render(scene).rgba[..., 3].mean()
-    geom2 = [g for kinds in api._STREAM_GEOMETRY.values() for g in kinds.values()]
+    geom2 = [g for kinds in api.STATE.stream_geometry.values() for g in kinds.values()]
     assert len(geom) == 1 and len(geom2) == 1 and geom[0] is geom2[0]
     assert b > 1.5 * a > 0
 

@@ -1,0 +1,90 @@
+"""The camera and the light from Blender: the scene camera as a core Camera (and back), the render
+size, objects as a depsgraph evaluates them, and the light direction."""
+from __future__ import annotations
+
+import math
+
+import bpy
+import numpy as np
+
+from .core import camera as camera_mod
+from .core.errors import PBVRError
+
+
+def render_size(scene) -> tuple[int, int]:
+    r = scene.render
+    return (max(1, int(r.resolution_x * r.resolution_percentage / 100)),
+            max(1, int(r.resolution_y * r.resolution_percentage / 100)))
+
+
+def evaluated(obj, depsgraph=None):
+    """``obj`` as the depsgraph evaluates it (its animated transform and data at the depsgraph's
+    frame), or ``obj`` itself without one. An animation render (``-a``) moves only the evaluated
+    copies, not the original objects."""
+    return obj.evaluated_get(depsgraph) if depsgraph is not None and obj is not None else obj
+
+
+def camera_from_blender(scene, width: int | None = None, height: int | None = None,
+                        depsgraph=None) -> camera_mod.Camera:
+    """The scene camera as a core Camera (world space; fov and ortho scale along the width), as
+    evaluated in ``depsgraph`` if given."""
+    cam = evaluated(scene.camera, depsgraph)
+    if cam is None:
+        raise PBVRError("the scene has no camera")
+    w0, h0 = render_size(scene)
+    w, h = width or w0, height or h0
+    m = np.array(cam.matrix_world, dtype=np.float64)
+    pos = m[:3, 3]
+    forward = -m[:3, 2] / np.linalg.norm(m[:3, 2])
+    up = m[:3, 1] / np.linalg.norm(m[:3, 1])
+    d = cam.data
+    aspect = (h * scene.render.pixel_aspect_y) / (w * scene.render.pixel_aspect_x)
+    fit = d.sensor_fit
+    horizontal = fit == "HORIZONTAL" or (fit == "AUTO" and aspect <= 1.0)
+    if d.type == "ORTHO":
+        scale = d.ortho_scale if horizontal else d.ortho_scale / aspect
+        return camera_mod.Camera("ortho", pos, pos + forward, up, ortho_scale=scale, width=w, height=h)
+    sensor = d.sensor_height if fit == "VERTICAL" else d.sensor_width
+    tan_half = sensor / (2.0 * d.lens)
+    if not horizontal:
+        tan_half /= aspect
+    fov = math.degrees(2.0 * math.atan(tan_half))
+    return camera_mod.Camera("persp", pos, pos + forward, up, fov_deg=fov, width=w, height=h)
+
+
+def set_scene_camera(scene, cam: camera_mod.Camera, offset=None):
+    """Create (or reuse) the scene camera from a core Camera; ``offset`` is subtracted (recentring)."""
+    from mathutils import Matrix
+
+    off = np.zeros(3) if offset is None else np.asarray(offset, dtype=np.float64)
+    obj = scene.camera
+    if obj is None or obj.type != "CAMERA":
+        data = bpy.data.cameras.new("PBVR Camera")
+        obj = bpy.data.objects.new("PBVR Camera", data)
+        scene.collection.objects.link(obj)
+        scene.camera = obj
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2] = cam.right, cam.true_up, -cam.forward
+    m[:3, 3] = cam.position - off
+    obj.matrix_world = Matrix(m.tolist())
+    d = obj.data
+    d.sensor_fit = "HORIZONTAL"
+    if cam.type == "ortho":
+        d.type = "ORTHO"
+        d.ortho_scale = cam.ortho_scale
+    else:
+        d.type = "PERSP"
+        d.angle = math.radians(cam.fov_deg)
+    scene.render.resolution_x, scene.render.resolution_y = cam.width, cam.height
+    scene.render.resolution_percentage = 100
+    scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
+    return obj
+
+
+def light_direction(scene, cam: camera_mod.Camera, depsgraph=None) -> np.ndarray:
+    """Unit vector towards the light: the first visible sun, else a headlight from the camera."""
+    for o in scene.objects:
+        if o.type == "LIGHT" and o.data.type == "SUN" and not o.hide_render:
+            z = np.array(evaluated(o, depsgraph).matrix_world, dtype=np.float64)[:3, 2]
+            return z / np.linalg.norm(z)
+    return -cam.forward
