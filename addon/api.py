@@ -19,6 +19,8 @@ This module only gathers the public names; they live in
 - :mod:`.pointcloud`: particles stored as (and read from) a PointCloud object;
 - :mod:`.rendering`: render, legend, EXR/PNG export;
 - :mod:`.render_state`: :data:`STATE`, the last results and errors per scene and the caches;
+- :mod:`.surfaces`: boundary surfaces, isosurfaces, streamlines and hyperstreamlines as objects
+  (``from pbvr.addon import surfaces``; the PBVR > Surfaces and Lines operators call it).
 """
 from __future__ import annotations
 

@@ -357,7 +357,7 @@ def add_clipping(args, scene, center) -> None:
 def add_geometry(args, vol, mesh, field) -> None:
     """The --surface/--boundary/--isosurface/--streamlines/--hyperstreamlines objects, made with the
     same functions as the operators (children of the volume, in its local coordinates)."""
-    from ..operators import surfaces
+    from . import surfaces
     from .core import geometry
 
     for a in [args.surface_opacity, args.line_opacity] + ([args.boundary] if args.boundary is not None else []):

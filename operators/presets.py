@@ -8,13 +8,6 @@ from ..addon.core.transfer_function import TransferFunction
 from .common import reports_errors
 
 
-def _active_volume(context):
-    obj = context.active_object
-    if not api.is_volume(obj):
-        raise api.PBVRError("select a PBVR volume first")
-    return obj
-
-
 class PBVR_OT_load_preset(bpy.types.Operator, ImportHelper):
     """Load a ParaView colour/opacity preset (JSON) into the active volume's transfer function"""
 
@@ -25,7 +18,7 @@ class PBVR_OT_load_preset(bpy.types.Operator, ImportHelper):
 
     @reports_errors
     def execute(self, context):
-        obj = _active_volume(context)
+        obj = api.active_volume(context)
         s = obj.pbvr_volume
         lo, hi = api.transfer_function(s).scalar_range
         tf = TransferFunction.load_paraview(self.filepath, unit_length=s.unit_length, scalar_range=(lo, hi))
@@ -46,7 +39,7 @@ class PBVR_OT_save_preset(bpy.types.Operator, ExportHelper):
 
     @reports_errors
     def execute(self, context):
-        obj = _active_volume(context)
+        obj = api.active_volume(context)
         api.transfer_function(obj.pbvr_volume).save_paraview(self.filepath)
         self.report({"INFO"}, f"saved {self.filepath}")
         return {"FINISHED"}
@@ -61,7 +54,7 @@ class PBVR_OT_opacity_point_add(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        s = _active_volume(context).pbvr_volume
+        s = api.active_volume(context).pbvr_volume
         p = s.opacity_points.add()
         p.position, p.alpha = 0.5, 0.05
         return {"FINISHED"}
@@ -76,7 +69,7 @@ class PBVR_OT_opacity_point_remove(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        s = _active_volume(context).pbvr_volume
+        s = api.active_volume(context).pbvr_volume
         if len(s.opacity_points) > 1:
             s.opacity_points.remove(len(s.opacity_points) - 1)
         return {"FINISHED"}

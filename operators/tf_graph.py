@@ -4,7 +4,6 @@ import bpy
 
 from ..addon import api, tf_nodes
 from .common import reports_errors
-from .presets import _active_volume
 
 
 class PBVR_OT_tf_graph_create(bpy.types.Operator):
@@ -16,7 +15,7 @@ class PBVR_OT_tf_graph_create(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        tf_nodes.ensure_tree(_active_volume(context))
+        tf_nodes.ensure_tree(api.active_volume(context))
         return {"FINISHED"}
 
 
@@ -28,7 +27,7 @@ class PBVR_OT_histogram(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        obj = _active_volume(context)
+        obj = api.active_volume(context)
         h = tf_nodes.make_histogram(obj)
         extra = f", {h.below} below and {h.above} above the range" if h.below or h.above else ""
         self.report({"INFO"}, f"{int(h.counts.sum())} values in {h.bins} bins{extra}")
@@ -44,7 +43,7 @@ class PBVR_OT_keyframe_opacity_curve(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        n = tf_nodes.keyframe_curve(_active_volume(context), context.scene.frame_current)
+        n = tf_nodes.keyframe_curve(api.active_volume(context), context.scene.frame_current)
         self.report({"INFO"}, f"{n} keys at frame {context.scene.frame_current}")
         return {"FINISHED"}
 
