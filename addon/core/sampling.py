@@ -39,6 +39,7 @@ from . import cells as cellmod
 from .cells import quadrature
 from .errors import PBVRError
 from .mesh import MeshError, ScalarField, VolumeMesh
+from .opacity import opacity_of
 from .transfer_function import TransferFunction
 
 CANDIDATES_PER_CHUNK = 2_000_000  # bounds the transient memory of one generation step
@@ -142,6 +143,7 @@ class _CellBatch:
     rho_max: np.ndarray  # (n,)
     normal: np.ndarray  # (n, 3) for linear cells (constant gradient)
     cum_lambda: np.ndarray | None = None  # cumulative ρ_max·V, built on first use
+    ovalues: np.ndarray | None = None  # (n, k, m) nodal values of the opacity fields (core/opacity.py)
 
 
 @dataclass
@@ -156,6 +158,7 @@ class _IsoBatch:
     bound: np.ndarray  # (n,) H ≥ max |det J|/q
     expected: float | None = None  # ∫ρ dV over the batch per repetition, once computed
     cum_lambda: np.ndarray | None = None  # cumulative ρ_max·H, built on first use
+    ocoef: np.ndarray | None = None  # (n, m_mono, m): the opacity fields over the monomials
 
 
 class ParticleSampler:
@@ -164,6 +167,10 @@ class ParticleSampler:
     def __init__(self, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction, radius: float,
                  center: np.ndarray | None = None):
         self.tf = tf
+        # opacity from other fields (issue 16 §2): ρ from the combined α of those fields' values,
+        # ρ_max from its proven per-cell bound (CombinedOpacity.max_alpha); colour from ``field``
+        self.opacity = opacity_of(tf)
+        self._ofields = self.opacity.fields_on(mesh) if self.opacity is not None else []
         self.radius = float(radius)
         self.scale = density_scale(self.radius)
         self.center = mesh.center if center is None else np.asarray(center, dtype=np.float64)
@@ -171,6 +178,7 @@ class ParticleSampler:
         self.n_cells = mesh.n_cells
         self.n_degenerate = 0
         self.n_inverted = 0
+        self.n_density_violations = 0  # candidates with ρ > ρ_max of their cell (combined opacity): a bound bug
         self.n_folded = 0  # cells whose det J changes sign (not one-to-one; sampled by |det J|)
         self.n_bound_violations = 0  # candidates with h > H: a bound bug, never expected
         self._expected: float | None = None
@@ -190,19 +198,46 @@ class ParticleSampler:
             self.n_degenerate += int(degenerate.sum())
             self.n_inverted += int(cl.inverted.sum())
             finite = np.all(np.isfinite(vals), axis=1)
-            lo, hi = vals.min(axis=1), vals.max(axis=1)
-            rho_max = tf.extinction_from_alpha(tf.max_alpha(lo, hi)) * self.scale
+            ovals = self._nodal_opacity_values(mesh, vtk_type, conn)
+            if ovals is None:
+                lo, hi = vals.min(axis=1), vals.max(axis=1)
+                rho_max = tf.extinction_from_alpha(tf.max_alpha(lo, hi)) * self.scale
+            else:  # each field's range over a linear cell is spanned by its nodal values
+                finite &= np.all(np.isfinite(ovals), axis=(1, 2))
+                ov = np.where(finite[:, None, None], ovals, 0.0)
+                rho_max = self.opacity.extinction_from_alpha(
+                    self.opacity.max_alpha(ov.min(axis=1), ov.max(axis=1))) * self.scale
             active = (rho_max > 0) & ~degenerate & finite
             if not active.any():
                 continue
             xyz, vals, vol, rho_max = xyz[active], vals[active], vol[active], rho_max[active]
+            ovals = None if ovals is None else ovals[active]
             if vals.shape[1] == ctype.n_nodes:
                 g = ctype.gradient(xyz, vals)
             else:
                 g = np.zeros((len(xyz), 3))
             gn = np.linalg.norm(g, axis=1, keepdims=True)
             normal = np.where(gn > 0, g / np.where(gn > 0, gn, 1.0), 0.0)
-            self.batches.append(_CellBatch(ctype, xyz, vals, vol, rho_max, normal))
+            self.batches.append(_CellBatch(ctype, xyz, vals, vol, rho_max, normal, ovalues=ovals))
+
+    def _nodal_opacity_values(self, mesh: VolumeMesh, vtk_type: int, conn: np.ndarray) -> np.ndarray | None:
+        """(n, k, m) nodal values of the opacity fields over cells ``conn`` (cell data repeated on
+        the nodes: constant on the cell), or None without a combined opacity."""
+        if self.opacity is None:
+            return None
+        cols = []
+        for f in self._ofields:
+            if f.association == "point":
+                cols.append(f.values[conn])
+            else:
+                cols.append(np.repeat(f.values[mesh.cell_ids[vtk_type]][:, None], conn.shape[1], axis=1))
+        return np.stack(cols, axis=-1).astype(np.float64)
+
+    def _tau(self, s: np.ndarray, o: np.ndarray | None) -> np.ndarray:
+        """τ at points of colour-field value s and opacity-field values o (..., m)."""
+        if self.opacity is None:
+            return self.tf.extinction(s)
+        return self.opacity.extinction(o)
 
     def _add_iso(self, ctype, mesh: VolumeMesh, vtk_type: int, conn: np.ndarray, field: ScalarField) -> None:
         """Prepare a non-affine cell type: volumes, orientation, scalar and Jacobian bounds.
@@ -245,11 +280,22 @@ class ParticleSampler:
         self.n_degenerate += int(degenerate.sum())
         self.n_inverted += int(cl.inverted.sum())
         self.n_folded += int(cl.folded.sum())
-        if point:
+        ocoefT = None
+        if self.opacity is not None:  # proven bounds of each opacity field (Bernstein for quadratic cells)
+            onodal = self._nodal_opacity_values(mesh, vtk_type, conn).transpose(1, 2, 0)  # (k, m, n)
+            finite &= np.all(np.isfinite(onodal), axis=(0, 1))
+            onodal = np.where(finite[None, None, :], onodal, 0.0)
+            m = onodal.shape[1]
+            bl = [ctype.field_bounds(np.ascontiguousarray(onodal[:, j]), transposed=True) for j in range(m)]
+            olo, ohi = np.stack([b[0] for b in bl], -1), np.stack([b[1] for b in bl], -1)
+            rho_max = self.opacity.extinction_from_alpha(self.opacity.max_alpha(olo, ohi)) * self.scale
+            ocoefT = (A @ onodal.reshape(k, m * n)).reshape(len(A), m, n)
+        elif point:
             lo, hi = ctype.field_bounds(nodalT[:, 3], transposed=True)
         else:
             lo = hi = np.where(finite, cvals, 0.0)
-        rho_max = tf.extinction_from_alpha(tf.max_alpha(lo, hi)) * self.scale
+        if ocoefT is None:
+            rho_max = tf.extinction_from_alpha(tf.max_alpha(lo, hi)) * self.scale
         active = (rho_max > 0) & ~degenerate & finite
         if not active.any():
             return
@@ -259,8 +305,13 @@ class ParticleSampler:
         coef = np.ascontiguousarray(coefT.transpose(2, 0, 1))  # (n, m, 4): gathered per candidate
         bound = ctype.jacobian_bound(None, coef) if bound is None else bound[idx]
         batch = _IsoBatch(ctype, coef, None if point else cvals[idx].copy(), vol[idx], rho_max[idx], bound)
+        if ocoefT is not None:
+            batch.ocoef = np.ascontiguousarray(ocoefT[:, :, idx].transpose(2, 0, 1))  # (n, m_mono, m)
         if detq is not None:  # E[count] = ∫ρ(s)|det J| dξ
-            if point:
+            if ocoefT is not None:
+                o = np.einsum("qM,Mjn->qnj", ctype.monomials(Qe), ocoefT[:, :, idx])
+                tau = self.opacity.extinction(o)  # (q, n)
+            elif point:
                 tau = tf.extinction(ctype.monomials(Qe) @ coefT[:, 3])  # (q, n)
             else:
                 tau = tf.extinction(cvals[idx])[None, :]
@@ -277,7 +328,9 @@ class ParticleSampler:
         for i in range(0, len(b.volume), cellmod.PREP_CHUNK):
             c = b.coef[i:i + cellmod.PREP_CHUNK]
             d, _ = ctype.det_at_quadrature(c, order, coef=c)
-            if b.cell_values is None:
+            if b.ocoef is not None:
+                tau = self.opacity.extinction(np.einsum("nMj,Mq->nqj", b.ocoef[i:i + cellmod.PREP_CHUNK], mono))
+            elif b.cell_values is None:
                 tau = self.tf.extinction(c[:, :, 3] @ mono)
             else:
                 tau = self.tf.extinction(b.cell_values[i:i + cellmod.PREP_CHUNK])[:, None]
@@ -301,7 +354,10 @@ class ParticleSampler:
                 total += b.expected
                 continue
             v = b.values
-            if v.shape[1] == 1:
+            if b.ovalues is not None:
+                o = b.ovalues
+                tau = 0.2 * self.opacity.extinction(o).mean(axis=1) + 0.8 * self.opacity.extinction(o.mean(axis=1))
+            elif v.shape[1] == 1:
                 tau = self.tf.extinction(v[:, 0])
             else:
                 tau = 0.2 * self.tf.extinction(v).mean(axis=1) + 0.8 * self.tf.extinction(v.mean(axis=1))
@@ -403,7 +459,14 @@ class ParticleSampler:
             h /= q
         H = b.bound[cell]
         self.n_bound_violations += int(np.count_nonzero(h > H))
-        if b.cell_values is None:
+        if b.ocoef is not None:  # the opacity fields at ξ: monomials (row 0 of md) × coefficients
+            rho = self.opacity.extinction(np.einsum("nM,nMj->nj", md[:, 0, :], b.ocoef[cell]))
+            rho *= self.scale
+            self.n_density_violations += int(np.count_nonzero(rho > b.rho_max[cell] * (1 + 1e-12)))
+            keep = u * H * b.rho_max[cell] < h * rho
+            if b.cell_values is not None:
+                s = b.cell_values[cell]
+        elif b.cell_values is None:
             rho = self.tf.extinction(s)
             rho *= self.scale
             keep = u * H * b.rho_max[cell] < h * rho
@@ -461,7 +524,13 @@ class ParticleSampler:
             w, inside = b.ctype.random_weights(xyz, rng)
             p = np.einsum("nk,nkd->nd", w, xyz)
             u = rng.random(n)
-            if b.values.shape[1] == 1:
+            if b.ovalues is not None:
+                s = np.einsum("nk,nk->n", w, b.values[cell]) if b.values.shape[1] > 1 else b.values[cell, 0]
+                rho = self.opacity.extinction(np.einsum("nk,nkj->nj", w, b.ovalues[cell])) * self.scale
+                # a candidate denser than its cell's bound would be kept too rarely: counted, never expected
+                self.n_density_violations += int(np.count_nonzero(rho[inside] > b.rho_max[cell][inside] * (1 + 1e-12)))
+                keep = inside & (u * b.rho_max[cell] < rho)
+            elif b.values.shape[1] == 1:
                 s = b.values[cell, 0]
                 keep = inside
             else:

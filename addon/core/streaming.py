@@ -275,6 +275,9 @@ class StreamVolume:
         why = supported(mesh)
         if why:
             raise StreamingUnsupported(why)
+        if getattr(tf, "opacity", None) is not None:  # core/opacity.py: the stored path renders it
+            raise StreamingUnsupported("opacity from other fields (an opacity field or expression) is rendered "
+                                       "on the stored path; the GPU sampler reads one field")
         kinds = [k for k in ("tet", "hex")
                  if any(c.stream_kind == k and t in mesh.cells for t, c in cellmod.CELL_TYPES.items())]
         geometries = {} if geometries is None else geometries

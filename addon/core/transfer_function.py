@@ -173,6 +173,8 @@ class TransferFunction:
             "Points": pts,
             "NanColor": [1.0, 1.0, 0.0],
             "pbvr_unit_length": self.unit_length,
+            # a combined opacity over other fields (core/opacity.py) replaces the curve above
+            **({"pbvr_opacity": self.opacity.describe()} if getattr(self, "opacity", None) is not None else {}),
         }
 
     def save_paraview(self, path: str | os.PathLike) -> None:
