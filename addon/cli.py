@@ -101,6 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--target-error", type=float, default=0.0,
                    help="add repetitions until the RMS standard error is at most this")
     r.add_argument("--max-repetitions", type=int, default=1024, help="cap for --target-error")
+    r.add_argument("--denoise", action="store_true",
+                   help="denoise in Blender's compositor (Denoise node, OpenImageDenoise, with the Denoising "
+                        "Albedo and Normal passes): R G B A are then the denoised image (biased: it can smear "
+                        "thin structures and sharp TF steps), raw.R/G/B/A the render as without --denoise, "
+                        "albedo.* and normal.* the passes; --png shows the denoised image")
     from . import distributed
 
     distributed.add_render_options(r)  # --first-repetition/--repetitions/--stats/--dask/--frames/--chunk
@@ -244,6 +249,9 @@ def cmd_render(args) -> dict:
     if args.dask:
         return distributed.cmd_render_dask(args)
     part = distributed.check_part_args(args)  # --repetitions N sets args.lr
+    if args.denoise and (part or args.stats):
+        raise CLIError("--denoise cannot be used with a part or --stats: denoised parts do not merge (denoise "
+                       "the merged image instead)")
     if args.lr < 1 or args.ls < 1 or args.ls > 8:
         raise CLIError("--lr must be ≥ 1 and --ls in 1..8")
     from .core import streaming
@@ -271,9 +279,15 @@ def cmd_render(args) -> dict:
         PROGRESS.finish()
     from .core import exr
 
-    exr.write_exr(args.out, image, stats=args.stats or part)
+    out = image
+    if args.denoise:  # R G B A denoised; the raw Combined and the passes beside them
+        import dataclasses
+
+        out = dataclasses.replace(image, rgba=image.meta.pop("denoised_rgba"))
+        out.meta["denoised"] = "R G B A: the Denoise node's output (alpha: raw); raw.*: the render itself"
+    exr.write_exr(args.out, out, stats=args.stats or part, extra=denoise_channels(image) if args.denoise else None)
     if args.png:
-        exr.write_png(args.png, image.rgba)
+        exr.write_png(args.png, out.rgba)
     m = image.meta
     note(args, f"{m['path']} path, {m['repetition_level']} repetitions, RMS error {m['rms_error']:.4g}, "
                f"wrote {args.out}")
@@ -289,7 +303,16 @@ def cmd_render(args) -> dict:
             "mesh": args.report.as_dict(), "step": mesh.step, "time_steps": len(mesh.time_values),
             "surfaces": m.get("surfaces", 0), "triangles": m.get("triangles", 0),
             "lines": m.get("lines", 0), "legend": m.get("legend"), "clip_planes": len(args.clip),
-            "clipped_cells": m.get("clipped_cells")}
+            "clipped_cells": m.get("clipped_cells"), "denoised": bool(args.denoise)}
+
+
+def denoise_channels(image) -> dict:
+    """The EXR channels a --denoise render adds: raw.R/G/B/A (the Combined pass as rendered) and
+    the denoiser's passes albedo.R/G/B and normal.X/Y/Z (addon/denoise.py)."""
+    ch = {f"raw.{c}": image.rgba[..., i] for i, c in enumerate("RGBA")}
+    ch.update({f"albedo.{c}": image.features["albedo"][..., i] for i, c in enumerate("RGB")})
+    ch.update({f"normal.{c}": image.features["normal"][..., i] for i, c in enumerate("XYZ")})
+    return ch
 
 
 def scene_of_args(args, mesh, field, tf, cam):
@@ -326,6 +349,12 @@ def _render_in_blender(args, mesh, field, tf, cam, radius, budget):
         raise CLIError(f"--legend-size must be in [0.05, 1], not {args.legend_size}")
     s.legend, s.legend_size = args.legend, args.legend_size
     s.legend_position = args.legend_position.upper().replace("-", "_")
+    if getattr(args, "denoise", False):  # the passes and the compositor's Denoise node
+        from . import denoise
+
+        scene.render.engine = "PBVR"
+        s.denoise = True
+        denoise.setup_compositor(scene, force=True)  # again, so that a failure is reported here
     bar = _progress("render")
     labels = {"particles": "particles"}  # the engine's status lines -> the bar's label
 
@@ -337,7 +366,12 @@ def _render_in_blender(args, mesh, field, tf, cam, radius, budget):
 
     api.STATE.progress_hook = hook
     try:
-        return api.render(scene)
+        image = api.render(scene)
+        if s.denoise:
+            from . import denoise
+
+            image.meta["denoised_rgba"] = denoise.denoised_rgba(scene)  # the composited Render Result
+        return image
     finally:
         api.STATE.progress_hook = None
 

@@ -13,7 +13,7 @@ import time
 import bpy
 import numpy as np
 
-from . import api, gpu_renderer
+from . import api, denoise, gpu_renderer
 from .core import errors
 
 ERROR_PASS = "PBVR Error"
@@ -31,6 +31,9 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
         self.register_pass(scene, renderlayer, "Combined", 4, "RGBA", "COLOR")
         self.register_pass(scene, renderlayer, "Depth", 1, "Z", "VALUE")
         self.register_pass(scene, renderlayer, ERROR_PASS, 4, "RGBA", "COLOR")
+        if scene is not None and _wants_features(scene):  # the denoiser's passes (addon/denoise.py)
+            self.register_pass(scene, renderlayer, denoise.ALBEDO_PASS, 3, "RGB", "COLOR")
+            self.register_pass(scene, renderlayer, denoise.NORMAL_PASS, 3, "XYZ", "VECTOR")
 
     # -- the viewport (Rendered shading): addon/viewport.py -----------------------------------------
     def view_update(self, context, depsgraph):
@@ -121,7 +124,19 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
             layer.passes[ERROR_PASS].rect = image.error[::-1].reshape(-1, 4)
         except KeyError:
             pass
+        if image.features is not None:
+            for name, key in ((denoise.ALBEDO_PASS, "albedo"), (denoise.NORMAL_PASS, "normal")):
+                try:
+                    layer.passes[name].rect = np.ascontiguousarray(image.features[key][::-1, :, :3]).reshape(-1, 3)
+                except KeyError:
+                    pass
         self.end_result(result)
+
+
+def _wants_features(scene) -> bool:
+    """Whether renders of this scene write the denoiser's passes (the PBVR Denoise setting)."""
+    s = getattr(scene, "pbvr", None)
+    return bool(getattr(s, "denoise", False))
 
 
 def _viewport_session(engine):
@@ -242,9 +257,10 @@ def choose_path(scene, vols):
     return "stored", f"fell back to stored particles: {why}", None
 
 
-def streaming_renderer(scene, frame: Frame, status=None):
+def streaming_renderer(scene, frame: Frame, status=None, features: bool = False):
     """The :class:`ensemble.EnsembleRenderer` of a streaming frame (view tables built, tables
-    uploaded), after the candidate budget check; and the seconds that took."""
+    uploaded), after the candidate budget check; and the seconds that took. ``features``: it also
+    averages the denoiser's albedo and normal."""
     from . import ensemble
     from .core import streaming
 
@@ -279,7 +295,8 @@ def streaming_renderer(scene, frame: Frame, status=None):
         status(f"streaming {expected:,.0f} candidates per repetition")
     renderer = ensemble.EnsembleRenderer(draws, cam, frame.near, frame.far, settings.subpixel_level,
                                          shading=settings.shading.lower(), seed=settings.seed,
-                                         surfaces=frame.surfaces, light_view=view[:3, :3] @ frame.light_world)
+                                         surfaces=frame.surfaces, light_view=view[:3, :3] @ frame.light_world,
+                                         features=features)
     return renderer, time.perf_counter() - t0
 
 
@@ -287,7 +304,7 @@ def _render_streaming(scene, frame: Frame, progress, cancelled, status):
     from .core import streaming
 
     settings = scene.pbvr
-    renderer, setup_s = streaming_renderer(scene, frame, status)
+    renderer, setup_s = streaming_renderer(scene, frame, status, features=_wants_features(scene))
     renderer.first_repetition = settings.first_repetition
     draws = renderer.draws
     image, stats = renderer.render(settings.repetition_level, settings.target_error, settings.max_repetitions,
@@ -352,7 +369,7 @@ def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_wo
         max_repetitions=settings.max_repetitions,
         progress=(lambda f: progress(0.5 + 0.5 * f)) if progress else None, cancelled=cancelled,
         surfaces=surfaces, light_view=view[:3, :3] @ light_world, seed=settings.seed,
-        first_repetition=settings.first_repetition)
+        first_repetition=settings.first_repetition, features=_wants_features(scene))
     render_s = time.perf_counter() - t0
     image.meta.update({
         "renderer": "pbvr", "repetition_level": stats.repetitions, "subpixel_level": settings.subpixel_level,

@@ -66,10 +66,14 @@ _RW = {"READ", "WRITE"}
 class StreamShaders:
     """The compiled streaming kernels of one kind of cell ("tet" or "hex"), built once per render."""
 
-    def __init__(self, kind: str = "tet", clip: bool = False):
+    def __init__(self, kind: str = "tet", clip: bool = False, features: bool = False):
         import gpu
 
-        self.kind, self.clip = kind, bool(clip)
+        self.kind, self.clip, self.features = kind, bool(clip), bool(features)
+        # the denoiser's albedo and normal per winner (issue 13 §2): extra images, compiled in only
+        # when asked for, so the Combined kernels stay as they are
+        feat_d = [("STREAM_FEATURES", "1")] if features else []
+        feat_w = [("RGBA32F", "FLOAT_2D", "img_albedo", {"WRITE"}), ("RGBA32F", "FLOAT_2D", "img_normal", {"WRITE"})]
         cell = [("CELL_HEX", "1")] if kind == "hex" else []
         # clip planes (issue 11 §5): the splat rejects candidates outside by position; the colour
         # pass makes only stored winners again, so it needs no test
@@ -87,19 +91,22 @@ class StreamShaders:
             [("STREAM_CANDIDATES", "1"), ("STREAM_SPLAT", "1")] + precise + cell + clip_d, local=(SPLAT_GROUP, 1))
         self.color = _compute_shader(
             "stream_color_comp.glsl", _TABLES + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")],
-            [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"}), flags],
+            [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"}), flags] + (feat_w if features else []),
             [("MAT4", "ModelView")] + view_push + [("VEC4", "LightParams")],
-            [("STREAM_CANDIDATES", "1"), ("AMBIENT", f"{AMBIENT:.6f}")] + precise + cell)
+            [("STREAM_CANDIDATES", "1"), ("AMBIENT", f"{AMBIENT:.6f}")] + precise + cell + feat_d)
         self.init = _compute_shader(
             "stream_init_comp.glsl", [("FLOAT_2D", "t_surf_hit"), ("FLOAT_2D", "t_mask")],
             [("R32UI", "UINT_2D", "img_depth", {"WRITE"}), ("R32UI", "UINT_2D", "img_id", {"WRITE"})],
             [("IVEC4", "Params"), ("IVEC4", "TileParams")])
         self.accumulate = _compute_shader(
             "stream_accumulate_comp.glsl",
-            [("UINT_2D", "t_id"), ("UINT_2D", "t_depth"), ("FLOAT_2D", "t_color"), ("FLOAT_2D", "t_surf_color")],
+            [("UINT_2D", "t_id"), ("UINT_2D", "t_depth"), ("FLOAT_2D", "t_color"), ("FLOAT_2D", "t_surf_color")]
+            + ([("FLOAT_2D", "t_albedo"), ("FLOAT_2D", "t_normal")] if features else []),
             [("RGBA32F", "FLOAT_2D", "img_mean", _RW), ("RGBA32F", "FLOAT_2D", "img_m2", _RW),
-             ("RGBA32F", "FLOAT_2D", "img_aux", _RW), ("RGBA32F", "FLOAT_2D", "img_subvar", {"WRITE"})],
-            [("IVEC4", "Params"), ("IVEC4", "TileParams")], [("NO_HIT_DEPTH", f"{NO_HIT_DEPTH:.1e}")])
+             ("RGBA32F", "FLOAT_2D", "img_aux", _RW), ("RGBA32F", "FLOAT_2D", "img_subvar", {"WRITE"})]
+            + ([("RGBA32F", "FLOAT_2D", "img_feat_albedo", _RW), ("RGBA32F", "FLOAT_2D", "img_feat_normal", _RW)]
+               if features else []),
+            [("IVEC4", "Params"), ("IVEC4", "TileParams")], [("NO_HIT_DEPTH", f"{NO_HIT_DEPTH:.1e}")] + feat_d)
 
     @staticmethod
     def candidates(kind: str = "tet", clip: bool = False):
@@ -168,7 +175,9 @@ class EnsembleRenderer:
 
     def __init__(self, draws: list[StreamDraw], camera: Camera, near: float, far: float, subpixel_level: int,
                  shading: str = "lambert", seed: int = 0, surfaces: list[SurfaceDraw] | None = None,
-                 light_view: np.ndarray | None = None, max_tiles: int = MAX_TILES):
+                 light_view: np.ndarray | None = None, max_tiles: int = MAX_TILES, features: bool = False):
+        """``features``: also average the first hit's albedo and normal (:meth:`image`'s
+        ``features``, the denoiser's passes)."""
         import gpu
 
         self.draws, self.camera, self.seed = draws, camera, int(seed) & 0x7FFFFFFF
@@ -186,14 +195,15 @@ class EnsembleRenderer:
         self.ortho = camera.type == "ortho"
         kinds = sorted({d.volume.kind for d in draws}) or ["tet"]
         self.clip = any(d.clip is not None and len(d.clip) for d in draws)
-        self.kernels = {k: StreamShaders(k, self.clip) for k in kinds}
+        self.features = bool(features)
+        self.kernels = {k: StreamShaders(k, self.clip, self.features) for k in kinds}
         self.shaders = self.kernels[kinds[0]]  # init and accumulate: the same for every kind
         self.sshader = _surface_shader() if self.surfaces else None
         for sf in self.surfaces:
             sf.upload()
         # tiles: K repetitions per dispatch
         max_size = gpu.capabilities.max_texture_size_get()
-        per_tile = self.W * self.H * (48 if self.surfaces else 24)
+        per_tile = self.W * self.H * ((48 if self.surfaces else 24) + (32 if self.features else 0))
         fit = (max_size // self.W) * (max_size // self.H)
         self.K = int(max(1, min(max_tiles, fit, TILE_BUDGET_BYTES // max(per_tile, 1))))
         if fit < 1:
@@ -205,6 +215,11 @@ class EnsembleRenderer:
         self.t_depth = gpu.types.GPUTexture((TW, TH), format="R32UI")
         self.t_id = gpu.types.GPUTexture((TW, TH), format="R32UI")
         self.t_color = gpu.types.GPUTexture((TW, TH), format="RGBA32F")
+        if self.features:
+            self.t_albedo = gpu.types.GPUTexture((TW, TH), format="RGBA32F")
+            self.t_normal = gpu.types.GPUTexture((TW, TH), format="RGBA32F")
+            self.img_feat_albedo = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
+            self.img_feat_normal = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
         if self.surfaces:
             self.t_surf_color = gpu.types.GPUTexture((TW, TH), format="RGBA32F")
             self.t_surf_hit = gpu.types.GPUTexture((TW, TH), format="R32F")
@@ -395,6 +410,9 @@ class EnsembleRenderer:
                 continue
             c = self._volume_pass("color", d, vi, k0, tiles, offsets, mvs, d.view.n_blocks)
             c.image("img_color", self.t_color)
+            if self.features:
+                c.image("img_albedo", self.t_albedo)
+                c.image("img_normal", self.t_normal)
             c.uniform_sampler("t_id", self.t_id)
             c.uniform_sampler("t_depth", self.t_depth)
             c.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (self.lambert,))
@@ -410,6 +428,11 @@ class EnsembleRenderer:
             a.uniform_sampler(name, tex)
         for name in ("img_mean", "img_m2", "img_aux", "img_subvar"):
             a.image(name, getattr(self, name))
+        if self.features:
+            a.uniform_sampler("t_albedo", self.t_albedo)
+            a.uniform_sampler("t_normal", self.t_normal)
+            a.image("img_feat_albedo", self.img_feat_albedo)
+            a.image("img_feat_normal", self.img_feat_normal)
         a.uniform_int("Params", (self.ls, k0, self.w, self.h))
         a.uniform_int("TileParams", (self.tiles_x, m, self.W, self.H))
         gpu.compute.dispatch(a, math.ceil(self.w / GROUP), math.ceil(self.h / GROUP), 1)
@@ -504,7 +527,11 @@ class EnsembleRenderer:
         depth[depth >= NO_HIT_DEPTH * 0.5] = np.inf
         stats = {"n": np.full(mean.shape, self.repetitions, np.float32), "mean": mean.copy(), "M2": m2,
                  "subvar": subvar if self.repetitions >= 1 and self.ls > 1 else np.zeros_like(m2)}
-        return EnsembleImage(rgba=mean, error=err, depth=depth, meta={}, stats=stats)
+        feats = None
+        if self.features:
+            feats = {"albedo": _read_texture(self.img_feat_albedo, self.w, self.h),
+                     "normal": _read_texture(self.img_feat_normal, self.w, self.h)}
+        return EnsembleImage(rgba=mean, error=err, depth=depth, meta={}, stats=stats, features=feats)
 
     def render(self, repetition_level: int, target_error: float = 0.0, max_repetitions: int = 1024,
                progress: Callable[[float], None] | None = None,

@@ -49,10 +49,11 @@ def _source(name: str) -> str:
         return f.read()
 
 
-def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=()):
+def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=(), features: bool = False):
     """A shader drawing into the repetition buffers: shared push constants (ModelView, ProjParams,
     ViewParams, LightParams), outputs out_color and out_depth, GLSL from ``gpu_shaders/NAME_*.glsl``.
-    ``varyings`` are (interpolation, type, name), ``inputs`` (type, name) vertex attributes."""
+    ``varyings`` are (interpolation, type, name), ``inputs`` (type, name) vertex attributes.
+    ``features``: also out_albedo and out_normal (the denoiser's passes), with FEATURES defined."""
     import gpu
 
     iface = gpu.types.GPUStageInterfaceInfo(f"pbvr_{name}_iface")
@@ -70,18 +71,24 @@ def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=()):
     info.vertex_out(iface)
     info.fragment_out(0, "VEC4", "out_color")
     info.fragment_out(1, "VEC4", "out_depth")
+    if features:
+        info.define("FEATURES", "1")
+        info.fragment_out(2, "VEC4", "out_albedo")
+        info.fragment_out(3, "VEC4", "out_normal")
     lib = _source("coverage_lib.glsl") + "\n" if name == "particle" else ""  # the shared coverage rule
     info.vertex_source(lib + _source(f"{name}_vert.glsl"))
     info.fragment_source(lib + _source(f"{name}_frag.glsl"))
     return gpu.shader.create_from_info(info)
 
 
-def _particle_shader(quad: bool = False):
+def _particle_shader(quad: bool = False, features: bool = False):
     """Point sprites, or (``quad``) the same candidate boxes as triangles with a ``corner`` input."""
     inputs = [("VEC3", "pos"), ("VEC3", "color"), ("VEC3", "normal")] + ([("VEC2", "corner")] if quad else [])
     defines = [("MAX_POINT_SIZE", f"{MAX_POINT_SIZE:.1f}")] + ([("PARTICLE_QUAD", "1")] if quad else [])
-    return _pass_shader("particle", [("flat", "VEC3", "v_center"), ("flat", "VEC3", "v_color")],
-                        inputs, defines=defines)
+    varyings = [("flat", "VEC3", "v_center"), ("flat", "VEC3", "v_color")]
+    if features:
+        varyings += [("flat", "VEC3", "v_albedo"), ("flat", "VEC3", "v_fnormal")]
+    return _pass_shader("particle", varyings, inputs, defines=defines, features=features)
 
 
 def big_particle_distance(camera: Camera, width: int, height: int, radius: float) -> float:
@@ -116,17 +123,24 @@ def big_particle_distance(camera: Camera, width: int, height: int, radius: float
     return 1.01 * radius / math.sin(lo) if lo > 0 else math.inf
 
 
-def _surface_shader():
+def _surface_shader(features: bool = False):
     return _pass_shader("surface", [("smooth", "VEC3", "v_normal"), ("smooth", "VEC4", "v_color"),
                                     ("smooth", "FLOAT", "v_depth")],
-                        [("VEC3", "pos"), ("VEC3", "nor"), ("VEC4", "col")], extra_push=[("IVEC4", "SurfParams")])
+                        [("VEC3", "pos"), ("VEC3", "nor"), ("VEC4", "col")], extra_push=[("IVEC4", "SurfParams")],
+                        features=features)
 
 
-def _accumulate_shader():
+def _accumulate_shader(features: bool = False):
     import gpu
 
     info = gpu.types.GPUShaderCreateInfo()
     info.define("NO_HIT_DEPTH", f"{NO_HIT_DEPTH:.1e}")
+    if features:  # the denoiser's albedo and normal, averaged like Combined
+        info.define("FEATURES", "1")
+        info.image(4, "RGBA32F", "FLOAT_2D", "img_albedo", qualifiers={"READ", "WRITE"})
+        info.image(5, "RGBA32F", "FLOAT_2D", "img_normal", qualifiers={"READ", "WRITE"})
+        info.sampler(2, "FLOAT_2D", "sub_albedo")
+        info.sampler(3, "FLOAT_2D", "sub_normal")
     info.image(0, "RGBA32F", "FLOAT_2D", "img_mean", qualifiers={"READ", "WRITE"})
     info.image(1, "RGBA32F", "FLOAT_2D", "img_m2", qualifiers={"READ", "WRITE"})
     info.image(2, "RGBA32F", "FLOAT_2D", "img_aux", qualifiers={"READ", "WRITE"})
@@ -300,6 +314,7 @@ def render_ensemble(
     light_view: np.ndarray | None = None,
     seed: int = 0,
     first_repetition: int = 0,
+    features: bool = False,
 ) -> tuple[EnsembleImage, RenderStats]:
     """Run the repetition loop and return the ensemble image (mean, standard error, depth).
 
@@ -310,6 +325,8 @@ def render_ensemble(
     RMS of the estimated standard error is ≤ target_error, or ``max_repetitions`` is reached.
     ``radius`` is one particle radius, or one per volume (overlapping volumes with their own radii
     fuse exactly: independent Poisson processes superpose, each drawn with its own radius).
+    ``features``: also average the first hit's albedo and normal (the image's ``features``, the
+    denoiser's passes: core/accumulation.EnsembleImage); the Combined drawing is unchanged.
     """
     import gpu
     import mathutils
@@ -317,19 +334,19 @@ def render_ensemble(
     t0 = time.perf_counter()
     w, h, ls = camera.width, camera.height, int(subpixel_level)
     W, H = w * ls, h * ls
-    pshader = _particle_shader()
-    cshader = _accumulate_shader()
+    pshader = _particle_shader(features=features)
+    cshader = _accumulate_shader(features)
     radii = [float(r) for r in radius] if np.ndim(radius) else [float(radius)] * len(volumes)
     if len(radii) != len(volumes):
         raise ValueError(f"{len(radii)} radii for {len(volumes)} volumes")
     bigs = [big_particle_distance(camera, W, H, r) for r in radii]
-    qshader = _particle_shader(quad=True) if any(b > 0 for b in bigs) else None
+    qshader = _particle_shader(quad=True, features=features) if any(b > 0 for b in bigs) else None
     for v, big in zip(volumes, bigs):
         v.big_distance = big
         if big > 0 and v.particles is not None and any(b[0] == v.particles.first_repetition for b in v.blocks):
             v.upload_big(v.particles)
     surfaces = [sf for sf in (surfaces or []) if len(sf.triangles)]
-    sshader = _surface_shader() if surfaces else None
+    sshader = _surface_shader(features) if surfaces else None
     for sf in surfaces:
         sf.upload()
     smvs = [mathutils.Matrix(sf.model_view.tolist()) for sf in surfaces]
@@ -338,7 +355,14 @@ def render_ensemble(
     sub_color = gpu.types.GPUTexture((W, H), format="RGBA32F")
     sub_hit = gpu.types.GPUTexture((W, H), format="R32F")  # hit depth, 0 = none
     sub_depth = gpu.types.GPUTexture((W, H), format="DEPTH_COMPONENT32F")
-    fb = gpu.types.GPUFrameBuffer(depth_slot=sub_depth, color_slots=(sub_color, sub_hit))
+    slots = (sub_color, sub_hit)
+    if features:
+        sub_albedo = gpu.types.GPUTexture((W, H), format="RGBA32F")
+        sub_normal = gpu.types.GPUTexture((W, H), format="RGBA32F")
+        img_albedo = gpu.types.GPUTexture((w, h), format="RGBA32F")
+        img_normal = gpu.types.GPUTexture((w, h), format="RGBA32F")
+        slots += (sub_albedo, sub_normal)
+    fb = gpu.types.GPUFrameBuffer(depth_slot=sub_depth, color_slots=slots)
     img_mean = gpu.types.GPUTexture((w, h), format="RGBA32F")
     img_m2 = gpu.types.GPUTexture((w, h), format="RGBA32F")
     img_aux = gpu.types.GPUTexture((w, h), format="RGBA32F")
@@ -415,6 +439,11 @@ def render_ensemble(
         cshader.image("img_subvar", img_subvar)
         cshader.uniform_sampler("sub_color", sub_color)
         cshader.uniform_sampler("sub_depth", sub_hit)
+        if features:
+            cshader.image("img_albedo", img_albedo)
+            cshader.image("img_normal", img_normal)
+            cshader.uniform_sampler("sub_albedo", sub_albedo)
+            cshader.uniform_sampler("sub_normal", sub_normal)
         cshader.uniform_int("Params", (ls, k, w, h))
         gpu.compute.dispatch(cshader, math.ceil(w / GROUP), math.ceil(h / GROUP), 1)
         if progress is not None:
@@ -447,4 +476,6 @@ def render_ensemble(
     image = EnsembleImage(rgba=mean, error=err, depth=depth, meta={},
                           stats={"n": np.full(mean.shape, k, np.float32), "mean": mean.copy(), "M2": m2,
                                  "subvar": subvar if ls > 1 else np.zeros_like(m2)})
+    if features:
+        image.features = {"albedo": _read_texture(img_albedo, w, h), "normal": _read_texture(img_normal, w, h)}
     return image, stats

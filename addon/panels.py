@@ -36,6 +36,7 @@ class PBVR_PT_render(bpy.types.Panel):
         col.prop(s, "max_particles")
         col.prop(s, "render_path")
         col.prop(s, "optical_depth_cut")
+        col.prop(s, "denoise")
         col.separator()
         col.prop(s, "legend")
         sub = col.column()

@@ -32,6 +32,12 @@ def _field_search(self, context, edit_text):
     return [n for n in mesh.field_names() if edit_text.lower() in n.lower()]
 
 
+def _denoise_changed(self, context):  # the compositor's Denoise node on or off (addon/denoise.py)
+    from . import denoise
+
+    denoise.on_denoise_changed(self, context)
+
+
 def _opacity_changed(self, context):  # the numeric points rewrite the graphical curve (addon/tf_nodes.py)
     from . import tf_nodes
 
@@ -176,6 +182,10 @@ class PBVRRenderSettings(bpy.types.PropertyGroup):
     ])
     legend_size: FloatProperty(name="Legend Size", default=0.4, min=0.05, max=1.0, subtype="FACTOR",
                                description="Height of the colour bar as a fraction of the image height")
+    denoise: BoolProperty(name="Denoise", default=False, update=_denoise_changed,
+                          description="Also write the Denoising Albedo and Denoising Normal passes and denoise "
+                                      "the render in the compositor (a Denoise node, OpenImageDenoise); biased: "
+                                      "it can smear thin structures and sharp colour steps")
     clip_objects: CollectionProperty(type=PBVRClipObject, name="Clip Objects",
                                      description="Planes and boxes that cut every PBVR volume exactly")
 

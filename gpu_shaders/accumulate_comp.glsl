@@ -5,6 +5,8 @@
  * (k = Params.y, 1-based; k == 1 initialises, so nothing has to be cleared between renders).
  * On the first repetition it also stores the unbiased variance of the Ls^2 subpixels (the
  * standard-error estimate when Lr = 1), and it keeps the nearest hit depth over the ensemble.
+ * With FEATURES it also averages the first hits' albedo and normal (sub_albedo, sub_normal; 0
+ * where nothing is hit) into img_albedo and img_normal, mean only: the denoiser's passes.
  */
 void main()
 {
@@ -46,6 +48,21 @@ void main()
   mean += delta / float(k);
   m2 += delta * (x - mean);
   aux.x = min(aux.x, zmin);
+#ifdef FEATURES
+  vec4 sa = vec4(0.0);
+  vec4 sn = vec4(0.0);
+  for (int j = 0; j < ls; j++) {
+    for (int i = 0; i < ls; i++) {
+      ivec2 q = p * ls + ivec2(i, j);
+      sa += texelFetch(sub_albedo, q, 0);
+      sn += texelFetch(sub_normal, q, 0);
+    }
+  }
+  vec4 f_alb = k > 1 ? imageLoad(img_albedo, p) : vec4(0.0);
+  vec4 f_nor = k > 1 ? imageLoad(img_normal, p) : vec4(0.0);
+  imageStore(img_albedo, p, f_alb + (sa / n - f_alb) / float(k));
+  imageStore(img_normal, p, f_nor + (sn / n - f_nor) / float(k));
+#endif
   imageStore(img_mean, p, mean);
   imageStore(img_m2, p, m2);
   imageStore(img_aux, p, aux);

@@ -2,6 +2,7 @@
  * a particle exactly when the pixel-centre ray passes within r of the particle centre.
  *
  * out_color: shaded particle colour, alpha 1 (opaque particle)
+ * out_albedo, out_normal (FEATURES only): the denoiser's albedo and normal (particle_vert.glsl)
  * out_depth: view depth of the centre (the attachment is cleared to 0 = no hit); the depth
  *            test keeps the front-most hit. A centre at or behind the eye plane (a particle
  *            reaching forward rays from beside the eye) reports the smallest positive depth.
@@ -21,4 +22,8 @@ void main()
   }
   out_color = vec4(v_color, 1.0);
   out_depth = vec4(max(-c.z, 1e-30), 0.0, 0.0, 0.0);
+#ifdef FEATURES
+  out_albedo = vec4(v_albedo, 1.0);
+  out_normal = vec4(v_fnormal, 1.0);
+#endif
 }

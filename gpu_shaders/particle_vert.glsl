@@ -30,6 +30,10 @@
  * for the few particles near the eye whose box is wider than MAX_POINT_SIZE (a driver limit; the
  * renderer selects them on the CPU). They are also drawn as points, which is harmless: the same
  * opaque fragment twice.
+ *
+ * With FEATURES (the denoiser's passes, issue 13 §2): v_albedo is the unshaded TF colour and
+ * v_fnormal the gradient direction turned to face the eye, in Cycles' camera space (x right, y up,
+ * z into the view: OpenGL view space with z negated); the view direction where the gradient is 0.
  */
 void main()
 {
@@ -98,4 +102,12 @@ void main()
     shade = AMBIENT + (1.0 - AMBIENT) * abs(dot(normalize(normal), LightParams.xyz));
   }
   v_color = color * shade;
+#ifdef FEATURES
+  v_albedo = color;
+  vec3 eye = ortho ? vec3(0.0, 0.0, 1.0) : -c;
+  vec3 nv = transpose(inverse(mat3(ModelView))) * normal;
+  nv = dot(nv, nv) > 0.0 ? normalize(nv) : normalize(eye);
+  nv = dot(nv, eye) < 0.0 ? -nv : nv;
+  v_fnormal = vec3(nv.x, nv.y, -nv.z);
+#endif
 }

@@ -6,6 +6,11 @@
  * exactly as accumulate_comp.glsl does per repetition. The first repetition of the ensemble also
  * stores the variance of its subpixels (the error estimate when Lr = 1); aux.x keeps the nearest
  * hit depth. Params = (Ls, first repetition, w, h); TileParams = (tiles per row, tiles, W, H).
+ *
+ * With STREAM_FEATURES the winners' albedo and normal (t_albedo, t_normal; a surface hit counts
+ * its shaded colour as albedo and faces the camera axis, (0, 0, -1) in Cycles' camera space; a
+ * miss is 0) are box-filtered and averaged the same way, mean only, into img_feat_albedo and
+ * img_feat_normal: the Denoising Albedo and Denoising Normal passes.
  */
 void main()
 {
@@ -23,10 +28,18 @@ void main()
     aux = imageLoad(img_aux, p);
   }
   float n = float(ls * ls);
+#ifdef STREAM_FEATURES
+  vec4 f_alb = Params.y > 0 ? imageLoad(img_feat_albedo, p) : vec4(0.0);
+  vec4 f_nor = Params.y > 0 ? imageLoad(img_feat_normal, p) : vec4(0.0);
+#endif
   for (int k = 0; k < TileParams.y; k++) {
     ivec2 origin = ivec2((k % TileParams.x) * TileParams.z, (k / TileParams.x) * TileParams.w);
     vec4 s = vec4(0.0);
     vec4 s2 = vec4(0.0);
+#ifdef STREAM_FEATURES
+    vec4 sa = vec4(0.0);
+    vec4 sn = vec4(0.0);
+#endif
     for (int j = 0; j < ls; j++) {
       for (int i = 0; i < ls; i++) {
         ivec2 q = origin + p * ls + ivec2(i, j);
@@ -35,9 +48,17 @@ void main()
         vec4 c = vec4(0.0);
         if (id != NO_ID) {
           c = texelFetch(t_color, q, 0);
+#ifdef STREAM_FEATURES
+          sa += texelFetch(t_albedo, q, 0);
+          sn += texelFetch(t_normal, q, 0);
+#endif
         }
         else if (d != EMPTY_DEPTH) {
           c = texelFetch(t_surf_color, q, 0);
+#ifdef STREAM_FEATURES
+          sa += c;
+          sn += vec4(0.0, 0.0, -1.0, 1.0);
+#endif
         }
         if (d != EMPTY_DEPTH) {
           aux.x = min(aux.x, uintBitsToFloat(d));
@@ -54,7 +75,15 @@ void main()
     vec4 delta = x - mean;
     mean += delta / float(count);
     m2 += delta * (x - mean);
+#ifdef STREAM_FEATURES
+    f_alb += (sa / n - f_alb) / float(count);
+    f_nor += (sn / n - f_nor) / float(count);
+#endif
   }
+#ifdef STREAM_FEATURES
+  imageStore(img_feat_albedo, p, f_alb);
+  imageStore(img_feat_normal, p, f_nor);
+#endif
   imageStore(img_mean, p, mean);
   imageStore(img_m2, p, m2);
   imageStore(img_aux, p, aux);

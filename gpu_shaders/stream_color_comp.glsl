@@ -2,7 +2,12 @@
  * its id (its block by a binary search of the tile's offsets, then make_candidate), with the TF
  * colour and Lambert shading by the cell's gradient. One invocation per subpixel of all tiles.
  * A particle made again whose depth is not the subpixel's depth (a raced write of pass 0) is
- * counted in img_flags.y, and the host runs the exact id pass. */
+ * counted in img_flags.y, and the host runs the exact id pass.
+ *
+ * With STREAM_FEATURES (the denoiser's passes, issue 13 §2) it also writes the winner's unshaded
+ * TF colour (img_albedo) and its normal (img_normal): the cell's gradient direction turned to face
+ * the eye, in Cycles' camera space (x right, y up, z into the view: OpenGL view space with z
+ * negated), the view direction where the gradient is zero; w = 1 marks a particle. */
 void main()
 {
   ivec2 q = ivec2(gl_GlobalInvocationID.xy);
@@ -24,6 +29,17 @@ void main()
   }
   vec3 rgb = tf_lookup(1, cd.s).yzw;
   float shade = 1.0;
+#ifdef STREAM_FEATURES
+  {
+    vec3 g = cell_normal(cd.cell, cd.xi); /* local frame: to view space by the inverse transpose */
+    vec3 eye = ViewParams.z > 0.5 ? vec3(0.0, 0.0, 1.0) : -to_view(cd.p);
+    vec3 nv = transpose(inverse(mat3(ModelView))) * g;
+    nv = dot(nv, nv) > 0.0 ? normalize(nv) : normalize(eye);
+    nv = dot(nv, eye) < 0.0 ? -nv : nv;
+    imageStore(img_albedo, q, vec4(rgb, 1.0));
+    imageStore(img_normal, q, vec4(nv.x, nv.y, -nv.z, 1.0));
+  }
+#endif
   if (LightParams.w > 0.5) {
     vec3 n = cell_normal(cd.cell, cd.xi);
     if (dot(n, n) > 0.0) {

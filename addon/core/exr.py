@@ -51,8 +51,9 @@ def _header_value(v):
     return str(v)
 
 
-def write_exr(path: str, image: EnsembleImage, stats: bool = False) -> None:
-    """``stats``: also the merge channels ``stat.*`` of :mod:`.merge` (the image must carry them)."""
+def write_exr(path: str, image: EnsembleImage, stats: bool = False, extra: dict | None = None) -> None:
+    """``stats``: also the merge channels ``stat.*`` of :mod:`.merge` (the image must carry them);
+    ``extra``: more channels, name -> (h, w) array (a --denoise render's raw.*, albedo.*, normal.*)."""
     import OpenEXR
 
     chans = {
@@ -65,6 +66,8 @@ def write_exr(path: str, image: EnsembleImage, stats: bool = False) -> None:
         from .merge import stat_channels
 
         chans.update(stat_channels(image))
+    if extra:
+        chans.update(extra)
     chans = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in chans.items()}
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     for k, v in image.meta.items():

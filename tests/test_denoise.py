@@ -1,0 +1,145 @@
+"""The denoiser's passes and --denoise (issue 13 §2): Denoising Albedo is the first hit's unshaded TF
+colour, Denoising Normal its gradient direction facing the eye in Cycles' camera space, both averaged
+over the repetitions like Combined (so ∝ P(hit)); the compositor's Denoise node lowers the error of a
+smooth scene at low M, and the raw Combined stays as it was. Images of 32²–64², a few seconds."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import box_tets, run_cli, save_tets
+
+ALPHA, UNIT, L = 0.3, 0.25, 0.5  # a slab: thickness L along the view, opacity α per unit length
+PATHS = ("STREAMING", "STORED")
+
+
+def _slab(tmp_path, s, name="slab.vtu"):
+    pts, tets = box_tets((-0.8, -0.8, -L / 2), (0.8, 0.8, L / 2), n=(4, 4, 2))
+    return save_tets(tmp_path / name, pts, tets, point_data={"s": s(pts)})
+
+
+def _ortho(api, scene, w=32):
+    from pbvr.addon.core.camera import Camera
+
+    cam = Camera("ortho", position=[0, 0, 3.0], target=[0, 0, 0], up=[0, 1, 0], ortho_scale=1.0, width=w, height=w)
+    api.set_scene_camera(scene, cam)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_albedo_of_a_constant_slab(scene, tmp_path, path):
+    """A slab of constant s: per pixel the albedo is c(s) times the hit fraction, which is Combined's
+    alpha (particles are opaque); its image mean is c(s)·(1 − (1 − α)^(L/u)) within the noise; it is
+    unshaded, while Combined carries the Lambert shade of the scene's light (ambient where there is no
+    gradient: here shade 1, so Combined equals it); the passes are off by default."""
+    from pbvr.addon import api
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    s0 = 0.7
+    tf = TransferFunction.from_colormap("viridis", (0, 2), opacity=ALPHA, unit_length=UNIT)
+    api.import_volume(_slab(tmp_path, lambda p: np.full(len(p), s0)), field="s", tf=tf, unit_length=UNIT)
+    _ortho(api, scene)
+    st = scene.pbvr
+    st.repetition_level, st.render_path = 8, path
+    assert api.render(scene).features is None  # off unless asked for
+    st.denoise = True
+    img = api.render(scene)
+    assert img.meta["path"] == path.lower()
+    c = tf.color(np.array([s0]))[0]
+    alb, a = img.features["albedo"], img.rgba[..., 3]
+    np.testing.assert_allclose(alb[..., :3], c * a[..., None], atol=2e-6)
+    np.testing.assert_array_equal(alb[..., 3], a)
+    exact = 1 - (1 - ALPHA) ** (L / UNIT)
+    se = a.std() / math.sqrt(a.size)  # pixels are independent here (one subpixel grid per pixel)
+    assert abs(a.mean() - exact) < 4 * se + 2e-3
+    np.testing.assert_allclose(alb[..., :3].mean(axis=(0, 1)), c * exact, atol=4 * se * c.max() + 2e-3)
+    # no gradient: the normal is the view direction, (0, 0, -1) in Cycles' camera space, times P(hit)
+    nor = img.features["normal"]
+    np.testing.assert_allclose(nor[..., :3], np.array([0, 0, -1.0]) * a[..., None], atol=2e-6)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_normal_of_a_linear_field(scene, tmp_path, path):
+    """s = g·x in a volume rotated and stretched by its object matrix M: the world gradient is
+    M⁻ᵀ g; the normal pass divided by the hit fraction is that direction, turned towards the eye,
+    in Cycles' camera space (the ortho camera looks down −z: (x, y, z) → (x, y, −z)); the albedo is
+    the TF colour of the first hit, not Combined's shaded one."""
+    from mathutils import Matrix
+
+    from pbvr.addon import api
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    g = np.array([0.3, -0.2, -0.6])  # points away from the eye: the pass flips it
+    tf = TransferFunction.from_colormap("grayscale", (-2, 2), opacity=ALPHA, unit_length=UNIT)
+    obj = api.import_volume(_slab(tmp_path, lambda p: p @ g), field="s", tf=tf, unit_length=UNIT)
+    m = Matrix.Rotation(0.5, 4, "Z") @ Matrix.Rotation(0.3, 4, "X") @ Matrix.Diagonal((1.4, 0.8, 1.0, 1.0))
+    obj.matrix_world = Matrix.Translation(obj.matrix_world.translation) @ m
+    _ortho(api, scene)
+    st = scene.pbvr
+    st.repetition_level, st.render_path, st.denoise = 4, path, True
+    img = api.render(scene)
+    a = img.rgba[..., 3]
+    hit = a > 0
+    assert hit.mean() > 0.5
+    m3 = np.array(m, dtype=np.float64)[:3, :3]
+    n = np.linalg.solve(m3.T, g)
+    n /= np.linalg.norm(n)
+    n = -n if n[2] < 0 else n  # towards the eye at +z
+    want = np.array([n[0], n[1], -n[2]])
+    got = img.features["normal"][..., :3][hit] / a[hit][:, None]
+    np.testing.assert_allclose(got, np.broadcast_to(want, got.shape), atol=2e-3)
+    # Lambert shading darkens Combined below the albedo (grayscale: every colour channel alike)
+    alb = img.features["albedo"][..., :3][hit]
+    assert np.all(img.rgba[..., :3][hit] <= alb + 1e-6)
+    assert (img.rgba[..., 0][hit].sum() / alb[:, 0].sum()) < 0.99
+
+
+def _blob(tmp_path):
+    """A smooth scene: a Gaussian bump of s on a 6×6×4 box of tetrahedra."""
+    pts, tets = box_tets((-1, -1, -0.5), (1, 1, 0.5), n=(6, 6, 4), jitter=0.2, seed=3)
+    s = np.exp(-1.5 * (pts[:, 0] ** 2 + pts[:, 1] ** 2)) + 0.2 * pts[:, 2]
+    return save_tets(tmp_path / "blob.vtu", pts, tets, point_data={"s": s})
+
+
+def test_cli_denoise_lowers_the_error_and_keeps_the_raw_image(tmp_path):
+    """--denoise at M = Lr·Ls² = 8 on a smooth scene: the RGB RMSE against the exact reference falls
+    to under 0.6 of the raw render's (measured 0.3–0.4 here); the raw.* channels, Z and the error
+    channels equal a render without --denoise bit for bit; the passes are written beside them."""
+    from pbvr.addon.core import exr
+
+    vtu = _blob(tmp_path)
+    common = [vtu, "--size", "64", "64", "--opacity", "0.5", "-q"]
+    rc, _, err = run_cli("reference", *common, "--out", tmp_path / "ref.exr")
+    assert rc == 0, err
+    rc, _, err = run_cli("render", *common, "--lr", "2", "--ls", "2", "--out", tmp_path / "raw.exr")
+    assert rc == 0, err
+    rc, out, err = run_cli("render", *common, "--lr", "2", "--ls", "2", "--denoise", "--out", tmp_path / "den.exr",
+                           "--png", tmp_path / "den.png")
+    assert rc == 0, err
+    assert '"denoised": true' in out
+    ref, _ = exr.read_exr(str(tmp_path / "ref.exr"))
+    raw, _ = exr.read_exr(str(tmp_path / "raw.exr"))
+    den, hdr = exr.read_exr(str(tmp_path / "den.exr"))
+    for c in "RGBA":
+        np.testing.assert_array_equal(den[f"raw.{c}"], raw[c])
+        np.testing.assert_array_equal(den[f"error.{c}"], raw[f"error.{c}"])
+    np.testing.assert_array_equal(den["Z"], raw["Z"])
+    np.testing.assert_array_equal(den["A"], raw["A"])  # the Denoise node leaves alpha as it is
+    assert {"albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "normal.Z"} <= set(den)
+
+    def rmse(ch):
+        return math.sqrt(np.mean([(ch[c].astype(np.float64) - ref[c]) ** 2 for c in "RGB"]))
+
+    ratio = rmse(den) / rmse(raw)
+    print(f"raw RMSE {rmse(raw):.5f}, denoised {rmse(den):.5f}, ratio {ratio:.3f}")
+    assert rmse(raw) > 0.01  # low M: the raw render is visibly noisy
+    assert ratio < 0.6
+    assert (tmp_path / "den.png").stat().st_size > 0
+
+
+def test_cli_denoise_refuses_parts(tmp_path):
+    vtu = _blob(tmp_path)
+    rc, _, err = run_cli("render", vtu, "--size", "8", "8", "--denoise", "--repetitions", "2",
+                         "--out", tmp_path / "x.exr")
+    assert rc == 2 and "--denoise cannot be used with a part" in err
