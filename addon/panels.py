@@ -1,8 +1,39 @@
 """UI: render settings (Properties > Render), volume settings (Properties > Object) and a
-PBVR tab in the 3D view's sidebar."""
+PBVR tab in the 3D view's sidebar.
+
+``draw()`` reads no file: what a panel shows about a volume's file (its time steps, or why it
+cannot be read) comes from the render state's cache (``volumes.file_info``); when it is missing,
+drawing schedules the read on a timer, which runs after the redraw and redraws again. A failed
+read is kept too, so a broken file is not read at every redraw."""
+import functools
+
 import bpy
 
-from . import api
+from . import api, volumes
+
+_PENDING: dict = {}  # volume object name -> its scheduled read (a bpy.app.timers function)
+
+
+def _read_later(name):
+    """Timer: read the file of volume ``name`` into the cache (outside draw()), then redraw."""
+    _PENDING.pop(name, None)
+    obj = bpy.data.objects.get(name)
+    if obj is not None and api.is_volume(obj):
+        volumes.read_file_info(obj.pbvr_volume)
+        for window in getattr(bpy.context.window_manager, "windows", ()):
+            for area in window.screen.areas:
+                area.tag_redraw()
+    return None  # once
+
+
+def volume_file_info(obj):
+    """The cached FileInfo of a volume's file for drawing (None: not read yet; its read is then
+    scheduled on a timer, once per volume)."""
+    info = volumes.file_info(obj.pbvr_volume)
+    if info is None and obj.name not in _PENDING:
+        fn = _PENDING[obj.name] = functools.partial(_read_later, obj.name)
+        bpy.app.timers.register(fn, first_interval=0.0)
+    return info
 
 
 class PBVR_PT_render(bpy.types.Panel):
@@ -56,10 +87,12 @@ def draw_volume_settings(layout, obj):
     col.prop(s, "particle_radius")
     col.prop(s, "nan_policy")
     col.prop(s, "block")
-    try:
-        n_steps = len(api.volume_mesh(s).time_values)
-    except Exception:  # an unreadable file is reported by the operators, not by drawing
-        n_steps = 0
+    info = volume_file_info(obj)  # from the cache: draw() reads no file
+    if info is None:
+        col.label(text="Reading the mesh file...", icon="TIME")
+    elif info.error:
+        col.label(text=info.error.splitlines()[0], icon="ERROR")
+    n_steps = info.n_steps if info is not None else 0
     if n_steps > 1:
         tbox = layout.box()
         tbox.label(text=f"Time series: {n_steps} steps")

@@ -23,13 +23,10 @@ COMPONENT_ITEMS = [("magnitude", "Magnitude", "Euclidean norm of a vector, Frobe
 
 
 def _field_search(self, context, edit_text):
-    from . import api
+    from . import volumes
 
-    try:
-        mesh = api.volume_mesh(self)
-    except Exception:
-        return []
-    return [n for n in mesh.field_names() if edit_text.lower() in n.lower()]
+    info = volumes.read_file_info(self)  # cached with the panel's: a broken file is read once
+    return [n for n in info.fields if edit_text.lower() in n.lower()]
 
 
 def _denoise_changed(self, context):  # the compositor's Denoise node on or off (addon/denoise.py)

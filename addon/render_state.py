@@ -62,9 +62,11 @@ class BoundedCache:
 
 @dataclass(frozen=True)
 class FileInfo:
-    """What a panel shows about a volume's file: its time steps, or the error reading it."""
+    """What a panel shows about a volume's file: its time steps and field names, or the error
+    reading it."""
 
     n_steps: int = 0
+    fields: tuple = ()
     error: str | None = None
 
 
@@ -123,15 +125,17 @@ class RenderState:
         return self.file_infos.get(file_key(path, block))
 
     def read_file_info(self, path: str, block: str, read) -> FileInfo:
-        """``read()`` → the number of time steps, kept under the file's key; an exception is kept
-        as the FileInfo's error, so a failing file is read once, not at every redraw."""
+        """``read()`` → (number of time steps, field names), kept under the file's key; an
+        exception is kept as the FileInfo's error, so a failing file is read once, not at every
+        redraw."""
         key = file_key(path, block)
         info = self.file_infos.get(key)
         if info is not None:
             return info
         self.file_reads += 1
         try:
-            info = FileInfo(n_steps=int(read()))
+            n_steps, fields = read()
+            info = FileInfo(n_steps=int(n_steps), fields=tuple(fields))
         except Exception as exc:  # noqa: BLE001  (shown in the panel, the operators report it)
             from .core.errors import user_message
 

@@ -288,7 +288,7 @@ def volume_inputs(obj, frame: int | None = None) -> tuple[mesh_mod.VolumeMesh, m
 
 def file_info(settings):
     """What panels show about the volume's file (a :class:`.render_state.FileInfo`: its number of
-    time steps, or why it cannot be read), from the cache only: None while it has not been read.
+    time steps and its fields, or why it cannot be read), from the cache only: None while it has not been read.
     Reads no file (a ``stat`` for the key), so ``draw()`` may call it."""
     return STATE.file_info(abspath(settings.filepath), settings.block)
 
@@ -298,9 +298,10 @@ def read_file_info(settings):
     failure included, until the file, its path or its block change."""
     path, block = abspath(settings.filepath), settings.block
 
-    def steps():
+    def read():
         if not path:
-            raise PBVRError("no file")
-        return len(mesh_mod.read_mesh(path, step=None, block=block or None, keep_steps=settings.keep_steps).time_values)
+            raise PBVRError("no mesh file")
+        mesh = mesh_mod.read_mesh(path, step=None, block=block or None, keep_steps=settings.keep_steps)
+        return len(mesh.time_values), mesh.field_names()
 
-    return STATE.read_file_info(path, block, steps)
+    return STATE.read_file_info(path, block, read)

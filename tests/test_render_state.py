@@ -66,8 +66,8 @@ def test_failed_read_is_cached_until_the_file_changes(tmp_path):
         f.write("still not a mesh, but longer")  # a new size (and mtime): a new key
     os.utime(path, ns=(1, 1))
     assert st.file_info(path) is None
-    assert st.read_file_info(path, "", lambda: 3).n_steps == 3 and st.file_reads == 2
-    assert st.read_file_info(path, "block", lambda: 1).n_steps == 1  # another block, another entry
+    assert st.read_file_info(path, "", lambda: (3, ["a"])).fields == ("a",) and st.file_reads == 2
+    assert st.read_file_info(path, "block", lambda: (1, [])).n_steps == 1  # another block, another entry
 
 
 def test_volume_file_info_and_a_broken_file(scene, tmp_path):
@@ -77,7 +77,7 @@ def test_volume_file_info_and_a_broken_file(scene, tmp_path):
     path = save_tets(tmp_path / "v.vtu", pts, tets, point_data={"s": pts[:, 0]})
     vol = api.import_volume(path, field="s")
     info = volumes.file_info(vol.pbvr_volume)  # filled by the import: a panel shows it at once
-    assert info is not None and info.error is None and info.n_steps <= 1
+    assert info is not None and info.error is None and info.n_steps <= 1 and "s" in info.fields
     bad = tmp_path / "bad.vtu"
     bad.write_text("<VTKFile> this is not a mesh")
     vol.pbvr_volume.filepath = str(bad)
