@@ -58,6 +58,15 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
     o.add_argument("--opacity", type=float, help="constant opacity per unit length")
     o.add_argument("--opacity-points", metavar="s0,a0,s1,a1,...",
                    help="opacity curve knots: scalar value, opacity (data units)")
+    p.add_argument("--opacity-field", metavar="NAME",
+                   help="colour by --field, opacity by this field (ParaView's separate opacity array): the "
+                        "opacity curve spans its data range")
+    p.add_argument("--opacity-component", default=None, help="component of --opacity-field (as --component)")
+    p.add_argument("--opacity-expr", metavar="EXPR",
+                   help="multivariate opacity over the --opacity-curve names, e.g. \"a*b\" or \"0.5*a+0.5*b\" "
+                        "(+ - * / **, min, max; non-decreasing in each curve)")
+    p.add_argument("--opacity-curve", action="append", default=[], metavar="NAME=FIELD:s0,a0,s1,a1,...",
+                   help="a named opacity curve of a field (data units; FIELD[COMPONENT]), repeatable")
     p.add_argument("--range", nargs=2, type=float, metavar=("MIN", "MAX"), help="scalar range of the TF")
     p.add_argument("--range-mode", choices=("series", "step"), default="series",
                    help="time series without --range: the field's range over every step (default: the colours "
@@ -218,6 +227,11 @@ def prepare(args):
             raise CLIError(f"--opacity must be in [0, 1], not {args.opacity}")
         tf = TransferFunction.from_colormap(args.colormap, (lo, hi), opacity_points=points,
                                             opacity=args.opacity, unit_length=ul)
+    if args.opacity_field or args.opacity_expr or args.opacity_curve:
+        from .core import opacity
+
+        tf = opacity.build(tf, mesh, args.opacity_field or "", args.opacity_component or "",
+                           args.opacity_expr or "", args.opacity_curve, color_field=field)
     if args.camera:
         cam = cam_mod.Camera.load(args.camera, w, h)
     else:
@@ -257,9 +271,12 @@ def cmd_render(args) -> dict:
     from .core import streaming
 
     mesh, field, tf, cam = prepare(args)
-    if args.path == "streaming" and streaming.supported(mesh):
-        raise CLIError(f"--path streaming: {streaming.supported(mesh)}")
-    stored = args.path == "stored" or (args.path == "auto" and streaming.supported(mesh) is not None)
+    why = streaming.supported(mesh)
+    if why is None and getattr(tf, "opacity", None) is not None:  # core/opacity.py
+        why = "opacity from other fields is rendered on the stored path"
+    if args.path == "streaming" and why:
+        raise CLIError(f"--path streaming: {why}")
+    stored = args.path == "stored" or (args.path == "auto" and why is not None)
     if stored:
         radius = args.radius or cam_mod.quantize_radius(cam_mod.auto_radius(cam, mesh.bounds, args.ls))
         sampler = sampling.ParticleSampler(mesh, field, tf, radius)
@@ -328,6 +345,11 @@ def scene_of_args(args, mesh, field, tf, cam):
     api.import_volume(args.input, field=field.name, component=field.component or None, tf=tf,
                       unit_length=tf.unit_length, recenter=True, nan_policy=args.nan_policy,
                       block=args.block, step=mesh.step if mesh.time_values else None)
+    if getattr(tf, "opacity", None) is not None:
+        from .opacity_settings import set_opacity
+
+        set_opacity(api.volumes(scene)[0], args.opacity_field or "", args.opacity_component or "",
+                    args.opacity_expr or "", args.opacity_curve)
     api.set_scene_camera(scene, cam, offset=mesh.center)
     add_clipping(args, scene, mesh.center)
     return scene

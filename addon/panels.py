@@ -83,6 +83,14 @@ def draw_volume_settings(layout, obj):
     col.prop(s, "filepath")
     col.prop(s, "field")
     col.prop(s, "component")
+    sub = col.column()
+    sub.enabled = not s.opacity_expression
+    sub.prop(s, "opacity_field")
+    if s.opacity_field:
+        sub.prop(s, "opacity_component")
+    col.prop(s, "opacity_expression")
+    if s.opacity_expression:
+        col.prop(s, "opacity_curves")
     col.prop(s, "unit_length")
     col.prop(s, "particle_radius")
     col.prop(s, "nan_policy")

@@ -88,6 +88,18 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
                                    description="This volume's particle radius r in its local units; 0 = the "
                                                "scene's Particle Radius (or automatic). Overlapping volumes "
                                                "with different radii fuse exactly")
+    opacity_field: StringProperty(name="Opacity Field", default="", search=_field_search,
+                                  description="Field the opacity curve reads (ParaView's separate opacity "
+                                              "array); empty: the colour field. The curve spans its data range")
+    opacity_component: EnumProperty(name="Opacity Component", items=COMPONENT_ITEMS, default="magnitude",
+                                    description="Component of the opacity field")
+    opacity_expression: StringProperty(name="Opacity Expression", default="",
+                                       description="Multivariate opacity over the named curves below, e.g. a*b "
+                                                   "or 0.5*a + 0.5*b (+ - * / **, min, max; non-decreasing in "
+                                                   "each curve); replaces the opacity field")
+    opacity_curves: StringProperty(name="Opacity Curves", default="",
+                                   description="The expression's curves, ';'-separated: "
+                                               "a=FIELD:s0,a0,s1,a1,... (data units; FIELD[COMPONENT])")
     unit_length: FloatProperty(name="Unit Length", default=1.0, min=1e-30, soft_min=1e-6,
                                precision=5,
                                description="Thickness (world units) of the slab the opacity is given for")

@@ -282,6 +282,8 @@ def volume_inputs(obj, frame: int | None = None) -> tuple[mesh_mod.VolumeMesh, m
         mesh = volume_mesh(s, frame)
         field = volume_field(s, mesh)
         tf = transfer_function(s, mesh)
+        from . import opacity_settings  # opacity from other fields (issue 16 §2)
+        tf = opacity_settings.apply(s, mesh, field, tf)
     return mesh, field, tf
 
 

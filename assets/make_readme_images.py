@@ -6,7 +6,10 @@
   (``addon/viewport.py``) driven with a region-like camera, as the engine's ``view_draw`` drives it:
   the reduced-resolution ensemble while the view moves, then the refined one when it stops;
 * ``legend.png``: ``python -m pbvr render ... --legend``;
-* ``clipped.png``: ``python -m pbvr render ... --clip-plane``.
+* ``clipped.png``: ``python -m pbvr render ... --clip-plane``;
+* ``two_fields.png``: coloured by the density gradient's x component, opacity from the density
+  (``--opacity-expr a --opacity-curve a=density:...``, issue 16 §2);
+* ``fused.png``: the demo and a rotated, shifted copy of it with its own TF, overlapping (issue 16 §1).
 
 Everything is written to ``assets/readme/`` (256² images, a few hundred kB in all).
 """
@@ -70,7 +73,7 @@ def viewport(size: int = 256) -> list[str]:
     return written
 
 
-def cli(name: str, extra: list[str], size: int = 256) -> list[str]:
+def cli(name: str, extra: list[str], size: int = 256, tf: list[str] = DEMO_TF) -> list[str]:
     import json
     import tempfile
 
@@ -80,7 +83,7 @@ def cli(name: str, extra: list[str], size: int = 256) -> list[str]:
         with open(cam, "w") as f:
             json.dump({"type": "persp", "position": POSITION, "target": TARGET, "up": [0, 0, 1], "fov_deg": 32.0}, f)
         png = os.path.join(OUT, f"{name}.png")
-        cmd = [sys.executable, "-m", "pbvr", "render", os.path.join(HERE, "demo.vtu"), *DEMO_TF, "--camera", cam,
+        cmd = [sys.executable, "-m", "pbvr", "render", os.path.join(HERE, "demo.vtu"), *tf, "--camera", cam,
                "--size", str(size), str(size), "--lr", "32", "--ls", "2", "--quiet",
                "--out", os.path.join(tmp, f"{name}.exr"), "--png", png, *extra]
         proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -90,15 +93,57 @@ def cli(name: str, extra: list[str], size: int = 256) -> list[str]:
     return [png]
 
 
+def fused(size: int = 256) -> list[str]:
+    """Two overlapping volumes, each with its own TF and placement, in one render."""
+    import bpy
+    import numpy as np
+    from mathutils import Matrix
+
+    import pbvr
+    from pbvr.addon import api
+    from pbvr.addon.core import exr
+    from pbvr.addon.core.camera import Camera
+
+    pbvr.register()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    path = os.path.join(HERE, "demo.vtu")
+    a = api.import_volume(path, field="density", colormap="plasma", name="demo",
+                          opacity_points=[(0.05, 0.0), (0.4, 0.35), (1.2, 0.8)], unit_length=0.1)
+    b = api.import_volume(path, field="density", colormap="viridis", name="copy",
+                          opacity_points=[(0.3, 0.0), (0.6, 0.5), (1.2, 0.9)], unit_length=0.1)
+    c, s_ = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    b.matrix_world = Matrix([[c, -s_, 0, 0.9], [s_, c, 0, 0.6], [0, 0, 1, 0.3], [0, 0, 0, 1]]) @ a.matrix_world
+    cam = Camera("persp", position=[4.4, -5.0, 3.0], target=[0.45, 0.3, 0.15], up=[0, 0, 1], fov_deg=34,
+                 width=size, height=size)
+    api.set_scene_camera(scene, cam)
+    scene.render.resolution_x = scene.render.resolution_y = size
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level = 32, 2
+    img = api.render(scene)
+    os.makedirs(OUT, exist_ok=True)
+    png = os.path.join(OUT, "fused.png")
+    exr.write_png(png, img.rgba)
+    print(f"{png}: {img.meta['path']} path, {len(api.volumes(scene))} volumes, RMS error {img.meta['rms_error']:.3g}")
+    return [png]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="*", choices=("viewport", "legend", "clipped"))
+    ap.add_argument("--only", nargs="*", choices=("viewport", "legend", "clipped", "two_fields", "fused"))
     args = ap.parse_args(argv)
-    want = set(args.only or ("viewport", "legend", "clipped"))
+    want = set(args.only or ("viewport", "legend", "clipped", "two_fields", "fused"))
     if "legend" in want:
         cli("legend", ["--legend", "--legend-position", "top-right"])
     if "clipped" in want:
         cli("clipped", ["--clip-plane", "0", "0", "0", "-0.6", "0.75", "-0.3"])
+    if "two_fields" in want:
+        cli("two_fields", ["--legend", "--legend-position", "top-right"],
+            tf=["--field", "gradient", "--component", "x", "--colormap", "jet",
+                "--range", "-2", "2", "--opacity-expr", "a",
+                "--opacity-curve", "a=density:0.05,0,0.4,0.35,1.2,0.8", "--unit-length", "0.1"])
+    if "fused" in want:
+        fused()
     if "viewport" in want:
         viewport()
     return 0

@@ -4,12 +4,14 @@ The combined opacity's per-cell bound must stay a proven bound (thinning stays e
 random cells and curves; the render is checked against the analytic slab and the exact reference."""
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 
-from conftest import box_tets, save_tets
+from conftest import box_tets, run_cli, save_tets
+from test_hard_cases import assert_agrees, small_radius
 
 
 def _curve(name, field, pts, comp=""):
@@ -194,3 +196,142 @@ def test_reference_of_one_curve_on_the_colour_field_is_the_reference(box):
     kinked = TransferFunction(tf.color_x, tf.color_rgb, [0, xc, 0.4, 1], [0.3, 0.3, 0.5, 0.6], unit_length=0.5)
     got = render_reference(mesh, f, with_opacity(tf, CombinedOpacity("max(a, 0.3)", one.opacity.curves, 0.5)), cam)
     assert np.abs(got.rgba - render_reference(mesh, f, kinked, cam).rgba).max() < 1e-5
+
+
+# -- PBVR renders ----------------------------------------------------------------------------------
+def test_slab_coloured_by_one_field_with_constant_opacity_field_is_analytic(scene, tmp_path):
+    """A slab z ∈ [0, L] seen from above: colour field s = x varies, opacity field o is constant, so
+    the alpha is 1 − (1 − α)^(L/u) everywhere whatever the colour; the colour follows s. Set through
+    the Python API (opacity_settings.set_opacity); the auto path falls back to stored particles."""
+    from pbvr.addon import api, opacity_settings
+    from pbvr.addon.core.camera import Camera
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    L, u, alpha = 1.0, 0.5, 0.4
+    pts, tets = box_tets((-1, -1, 0), (1, 1, L), n=(4, 4, 2), jitter=0.2, seed=4)
+    path = save_tets(tmp_path / "slab.vtu", pts, tets, point_data={"s": pts[:, 0], "o": np.full(len(pts), 7.0)})
+    # the TF's opacity over the colour range [−1, 1] is 0 at −1: wrong for the colour field, and
+    # moved onto o's range [6.5, 7.5] (a constant field gets ±½·max(|v|, 1)) it is α at 7
+    tf = TransferFunction([-1, 1], [[1, 0, 0], [0, 0, 1]], [-1, 0, 1], [0.0, alpha, 2 * alpha - 0.0], unit_length=u)
+    obj = api.import_volume(path, field="s", tf=tf, unit_length=u)
+    opacity_settings.set_opacity(obj, field="o")
+    cam = Camera("ortho", position=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0], ortho_scale=1.2, width=24, height=24)
+    api.set_scene_camera(scene, cam)
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.shading, s.seed = 48, 2, "NONE", 5
+    img = api.render(scene)
+    assert img.meta["path"] == "stored" and "opacity from other fields" in img.meta["path_reason"]
+    want = 1 - (1 - alpha) ** (L / u)
+    a, se = img.rgba[..., 3].astype(np.float64), img.error[..., 3].astype(np.float64)
+    assert abs(a.mean() - want) < 4 * math.sqrt(np.mean(se ** 2) / se.size) + 1e-5, (a.mean(), want)
+    assert 0.85 < np.mean(np.abs(a - want) <= 2 * np.maximum(se, 1 / 192)) < 0.995
+    # colour: red on the left (x < 0), blue on the right; premultiplied, so compare per unit alpha
+    left, right = img.rgba[:, :8, :3].mean(axis=(0, 1)), img.rgba[:, -8:, :3].mean(axis=(0, 1))
+    assert left[0] > 2 * left[2] and right[2] > 2 * right[0]
+
+
+def test_two_field_product_matches_the_reference(scene, box):
+    """Colour by s, opacity a(p)·b(q) with steps and ramps: PBVR on the stored path against the
+    exact combined-opacity reference within its own statistical error."""
+    from pbvr.addon import api, opacity_settings
+    from pbvr.addon.core.accumulation import box_filter
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.opacity import build
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+    from test_hard_cases import cam_persp
+
+    mesh = read_mesh(box)
+    tf = TransferFunction.from_colormap("plasma", (0, 1), unit_length=0.5)
+    curves = ["a=p:0.1,0,0.5,0.9,0.9,0.6", "b=q:0,0.2,0.5,0.2,0.5,1,1,1"]
+    cam = cam_persp([3.2, 2.4, 2.0], size=24)
+    tfc = build(tf, mesh, expression="a*b", curves=curves)
+    ls = 2
+    ref = render_reference(mesh, mesh.scalar_field("s"), tfc, cam.with_size(24 * ls, 24 * ls), shading="none")
+    ref.rgba = box_filter(ref.rgba, ls)
+    assert 0.1 < ref.rgba[..., 3].mean() < 0.9
+
+    obj = api.import_volume(box, field="s", tf=tf, unit_length=0.5, recenter=True)
+    opacity_settings.set_opacity(obj, expression="a*b", curves=curves)
+    api.set_scene_camera(scene, cam, offset=mesh.center)
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed, s.shading = 64, ls, 1, "NONE"
+    s.particle_radius = small_radius(cam, ls)
+    img = api.render(scene)
+    assert img.meta["path"] == "stored"
+    assert_agrees(img, ref)
+    # not the image of the colour field's own opacity (the setting took effect)
+    plain = render_reference(mesh, mesh.scalar_field("s"), tf, cam.with_size(48, 48), shading="none")
+    assert abs(box_filter(plain.rgba, 2)[..., 3].mean() - img.rgba[..., 3].mean()) > 0.05
+
+
+def test_cli_reference_with_opacity_field_and_expression(tmp_path, box):
+    from pbvr.addon.core import exr
+
+    out = tmp_path / "r.exr"
+    base = ["reference", box, "--field", "s", "--size", 16, 16, "--unit-length", 0.5, "--out", out, "-q"]
+    rc, stdout, stderr = run_cli(*base, "--opacity-expr", "a*b", "--opacity-curve", "a=p:0,0,1,1",
+                                 "--opacity-curve", "b=q:0,0.5,1,0.5")
+    assert rc == 0, stderr
+    a_expr = json.loads(stdout.strip().splitlines()[-1])["alpha_mean"]
+    rc, stdout, stderr = run_cli(*base, "--opacity-field", "p", "--opacity", 0.5)
+    assert rc == 0, stderr
+    a_field = json.loads(stdout.strip().splitlines()[-1])["alpha_mean"]
+    assert 0.05 < a_expr < a_field < 0.99  # α·0.5 per unit length is less opaque than 0.5
+    chans, _ = exr.read_exr(str(out))
+    assert abs(chans["A"].mean() - a_field) < 1e-6
+    rc, stdout, stderr = run_cli(*base, "--opacity-expr", "__import__('os')", "--opacity-curve", "a=p:0,0,1,1")
+    assert rc == 2 and "calls are not allowed" in stderr and len(stderr.strip().splitlines()) == 1
+    rc, stdout, stderr = run_cli(*base, "--opacity-expr", "a", "--opacity-curve", "a=nope:0,0,1,1")
+    assert rc == 2 and "nope" in stderr
+
+
+def test_cli_render_with_an_opacity_field_matches_its_reference(tmp_path, box):
+    """``render --opacity-field``: the summary says the stored path ran (the GPU sampler reads one
+    field), and the mean alpha is the combined-opacity reference's within the ensemble's error."""
+    base = [box, "--field", "s", "--size", 24, 24, "--unit-length", 0.5, "--opacity-points", "0,0.05,1,0.7",
+            "--opacity-field", "p", "--camera", tmp_path / "cam.json", "-q"]
+    (tmp_path / "cam.json").write_text(json.dumps({"type": "persp", "position": [3.2, 2.4, 2.0],
+                                                   "target": [0, 0, 0], "up": [0, 0, 1], "fov_deg": 35.0}))
+    rc, stdout, stderr = run_cli("render", *base, "--lr", 32, "--ls", 2, "--seed", 4, "--shading", "none",
+                                 "--out", tmp_path / "p.exr")
+    assert rc == 0, stderr
+    got = json.loads(stdout.strip().splitlines()[-1])
+    assert got["path"] == "stored" and "opacity from other fields" in got["path_reason"]
+    rc, stdout, stderr = run_cli("reference", *base, "--shading", "none", "--out", tmp_path / "r.exr")
+    assert rc == 0, stderr
+    want = json.loads(stdout.strip().splitlines()[-1])["alpha_mean"]
+    from pbvr.addon.core import exr
+
+    chans, _ = exr.read_exr(str(tmp_path / "p.exr"))
+    se = float(np.sqrt(np.mean(chans["error.A"].astype(np.float64) ** 2) / chans["error.A"].size))
+    assert 0 < se < 0.01 and 0.1 < want < 0.9
+    # 4 SE, plus the finite-radius blur of the automatic radius at the silhouette (PBVR.md §2)
+    assert abs(got["alpha_mean"] - want) < 4 * se + 0.005, (got["alpha_mean"], want, se)
+    rc, _, stderr = run_cli("render", *base, "--path", "streaming", "--out", tmp_path / "s.exr")
+    assert rc == 2 and "stored path" in stderr
+
+
+def test_volume_panel_shows_the_opacity_settings(scene, box):
+    from test_tf_graph import _Layout
+
+    from pbvr.addon import api, opacity_settings, panels
+
+    vol = api.import_volume(box, field="s")
+    calls = []
+    panels.draw_volume_settings(_Layout(calls), vol)
+    props = [c[1][1] for c in calls if c[0] == "prop"]
+    assert "opacity_field" in props and "opacity_expression" in props and "opacity_curves" not in props
+    opacity_settings.set_opacity(vol, expression="a*b", curves=["a=p:0,0,1,1", "b=q[magnitude]:0,0,1,1"])
+    assert vol.pbvr_volume.opacity_curves == "a=p:0,0,1,1; b=q[magnitude]:0,0,1,1"
+    calls.clear()
+    panels.draw_volume_settings(_Layout(calls), vol)
+    assert "opacity_curves" in [c[1][1] for c in calls if c[0] == "prop"]
+    tf = api.volume_inputs(vol)[2]
+    assert tf.opacity is not None and tf.opacity.expression.text == "a*b"
+    # a bad setting raises and leaves the settings as they were
+    with pytest.raises(Exception, match="unknown name"):
+        opacity_settings.set_opacity(vol, expression="a*c", curves=["a=p:0,0,1,1"])
+    assert vol.pbvr_volume.opacity_expression == "a*b"
+    opacity_settings.set_opacity(vol)  # back to the colour field's own opacity
+    assert getattr(api.volume_inputs(vol)[2], "opacity", None) is None
