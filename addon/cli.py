@@ -118,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     from . import distributed
 
     distributed.add_render_options(r)  # --first-repetition/--repetitions/--stats/--dask/--frames/--chunk
+    from . import partitioned
+
+    partitioned.add_render_options(r)  # --pieces-per-task (.pvtu/.vtm inputs, issue 14 §3)
     from . import cycles_cli
 
     cycles_cli.add_render_options(r)  # --renderer cycles, --samples, --look, --pixel-filter (issue 13)
@@ -255,7 +258,12 @@ def cmd_render(args) -> dict:
     from .core import sampling
 
     from . import distributed
+    from .core import partition
 
+    if partition.is_partitioned(args.input):  # .pvtu/.vtm: piece by piece (issue 14 §3)
+        from . import partitioned
+
+        return partitioned.cmd_render(args)
     if args.renderer == "cycles":
         from . import cycles_cli
 
