@@ -286,10 +286,9 @@ def render_dask(scene: PieceScene, client, repetitions: int, first: int = 0, blo
     gs = groups(len(scene.pieces), max(1, int(group)))
     token = f"{os.getpid()}-{time.time_ns()}"
     futures, submitted = {}, []
-    scene_f = client.scatter(scene, broadcast=True)
     for a, n in todo:
         for gi, g in enumerate(gs):
-            fut = client.submit(render_task, scene_f, g, a, n, key=f"pbvr-pieces-{gi}-{a}-{n}-{token}", pure=False)
+            fut = client.submit(render_task, scene, g, a, n, key=f"pbvr-pieces-{gi}-{a}-{n}-{token}", pure=False)
             futures[fut.key] = (gi, a, n)
             submitted.append(fut)
     comps = {a: partition.BlockComposite(a, n, W, H) for a, n in todo}
