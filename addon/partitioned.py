@@ -37,7 +37,7 @@ from .core.camera import Camera
 from .core.errors import PBVRError
 from .core.transfer_function import TransferFunction
 from .ensemble import EnsembleRenderer, StreamDraw
-from .gpu_renderer import _read_texture
+from .gpu_renderer import RenderCancelled, _read_texture
 
 DEFAULT_BLOCK_BYTES = 64 << 20  # a block's composite buffers (18 B per subpixel and repetition)
 
@@ -83,6 +83,21 @@ class PieceRenderer(EnsembleRenderer):
         self.piece = piece
         self.dispatches: list = []  # (first repetition, hit mask, depth bits, rgb) per dispatch
         super().__init__(*a, **kw)
+
+    def step(self, n: int, cancelled=None) -> None:
+        """As :meth:`EnsembleRenderer.step`, with dispatches of 1, 2, 4, ... up to K repetitions
+        whatever they take: the dispatch sizes (and so the pixels, which issue 9's open race makes
+        depend on them under load) do not follow the machine's timings."""
+        done = 0
+        while done < n:
+            if cancelled is not None and cancelled():
+                raise RenderCancelled()
+            m = min(self.batch, self.K, n - done)
+            self._dispatch(self.repetitions, m)
+            if m == self.batch:
+                self.batch = min(2 * self.batch, self.K)
+            self.repetitions += m
+            done += m
 
     def _accumulate(self, e0: int, m: int) -> None:  # replaces the GPU's Welford pass
         TW, TH, W, H = self.TW, self.TH, self.W, self.H

@@ -62,7 +62,19 @@ def _scene(data, name, seed=3):
 
 
 def _plain(data, lr, seed=3):
-    """The unpartitioned mesh on the streaming renderer, as the engine sets it up."""
+    """The unpartitioned mesh on the streaming renderer, as the engine sets it up, with dispatches
+    of 1, 2, 4, ... repetitions whatever their time (as PieceRenderer's)."""
+    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.core import streaming
+
+    saved, ensemble.DISPATCH_TARGET_S = ensemble.DISPATCH_TARGET_S, 1e30
+    try:
+        return _plain_run(data, lr, seed)
+    finally:
+        ensemble.DISPATCH_TARGET_S = saved
+
+
+def _plain_run(data, lr, seed):
     from pbvr.addon import ensemble, gpu_context
     from pbvr.addon.core import streaming
 
@@ -82,7 +94,8 @@ def _plain(data, lr, seed=3):
 
 def _bit_equal(a, b):
     for k in ("rgba", "error", "depth"):
-        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+        x, y = getattr(a, k), getattr(b, k)
+        assert np.array_equal(x, y), (k, int(np.sum(x != y)), x.size, float(np.nanmax(np.abs(np.nan_to_num(x - y, posinf=0, neginf=0)))))
     for k in ("n", "mean", "M2", "subvar"):
         assert np.array_equal(a.stats[k], b.stats[k]), k
 
@@ -221,7 +234,7 @@ def test_command_line_renders_pvtu_and_its_parts_merge(blender, data, tmp_path, 
     whole, _ = exr.read_exr(str(tmp_path / "w.exr"))
     merged, _ = exr.read_exr(str(tmp_path / "m.exr"))
     for k in ("R", "G", "B", "A", "Z", "error.A"):
-        assert np.array_equal(whole[k], merged[k]), k
+        assert np.array_equal(whole[k], merged[k]), (k, int(np.sum(whole[k] != merged[k])), float(np.nanmax(np.abs(np.nan_to_num(whole[k] - merged[k], posinf=0, neginf=0)))))
     capsys.readouterr()
     assert cli.main(["render", *common, "--surface", src, "--out", str(tmp_path / "x.exr")]) == 2
     assert "--surface is not supported with a partitioned input" in capsys.readouterr().err

@@ -1,0 +1,177 @@
+"""Partitioned meshes (issue 14 §3): memory, data moved per repetition and Dask scaling.
+
+    .venv/bin/python bench/bench_partitioned.py [--n 50] [--pieces 1 2 4 8] [--workers 1 2 4] [--lr 16]
+
+A jittered box of 6·n³ tetrahedra (n = 50: 750,000) with a smooth field, written as one .vtu and
+split by ``core/partition.split_mesh`` into k pieces (.pvtu). Each configuration runs in a fresh
+process (``python -m pbvr render`` through :func:`child`), which reports its peak resident set
+size (VmHWM) after Blender and a GPU context were started (the baseline) and after the render:
+the difference is what the mesh and its rendering cost, the unpartitioned .vtu on the plain
+streaming path against the pieces streamed one after another. The data moved per repetition is
+what the pieces hand to the compositor (a bit per subpixel and 16 B per covered subpixel of each
+piece). Then a local Dask cluster of 1, 2, 4 worker processes renders the 4-piece file (a task per
+piece and block of repetitions) after one warm-up task per worker. Writes
+bench/results/partitioned.{json,md}.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(ROOT))
+sys.path.insert(0, os.path.join(ROOT, "bench"))
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+
+
+def vm(key: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+def child(argv: list[str]) -> None:
+    """Run one command line in this process after Blender and a GPU context are up; print the
+    summary with the peak RSS before (baseline) and after."""
+    import io
+    from contextlib import redirect_stdout
+
+    import bpy  # noqa: F401
+
+    from pbvr.addon import cli, gpu_context
+
+    gpu_context.run(lambda: None)
+    base = vm("VmHWM")
+    t0 = time.perf_counter()
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        rc = cli.main(argv)
+    wall = time.perf_counter() - t0
+    summary = json.loads(buf.getvalue().strip().splitlines()[-1]) if rc == 0 else {}
+    print(json.dumps({"rc": rc, "baseline_rss": base, "peak_rss": vm("VmHWM"), "wall_s": wall, "summary": summary}))
+
+
+def run_child(argv: list[str]) -> dict:
+    p = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", *argv], capture_output=True, text=True)
+    lines = [l for l in p.stdout.splitlines() if l.startswith("{")]
+    if p.returncode or not lines:
+        raise RuntimeError(f"child failed ({p.returncode}): {p.stderr[-2000:]}")
+    return json.loads(lines[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=50)
+    ap.add_argument("--pieces", type=int, nargs="+", default=[1, 2, 4, 8])
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--dask-pieces", type=int, default=4)
+    ap.add_argument("--lr", type=int, default=16)
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--block", type=int, default=4)
+    a = ap.parse_args()
+    import numpy as np
+
+    import common
+    from conftest import box_tets, save_tets
+    from pbvr.addon.core import partition
+
+    out = os.path.join(ROOT, "out", "partitioned")
+    os.makedirs(out, exist_ok=True)
+    src = os.path.join(out, f"box{a.n}.vtu")
+    pts, tets = box_tets((0, 0, 0), (1, 1, 1), (a.n, a.n, a.n), jitter=0.25, seed=1)
+    r = np.linalg.norm(pts - 0.5, axis=1)
+    save_tets(src, pts, tets, point_data={"s": np.exp(-8 * r * r) + 0.3 * pts[:, 2]})
+    t0 = time.perf_counter()
+    files = {}
+    for k in sorted(set(a.pieces + [a.dask_pieces])):
+        files[k] = os.path.join(out, f"box{a.n}_{k}.pvtu")
+        partition.split_mesh(src, k, files[k])
+    split_s = time.perf_counter() - t0
+    scene = ["--field", "s", "--size", str(a.size), str(a.size), "--ls", "2", "--lr", str(a.lr),
+             "--opacity-points", "0,0,1,0.6", "--quiet"]
+    load0 = common.load()
+    rows = []
+    whole = run_child(["render", src, *scene, "--out", os.path.join(out, "whole.exr")])
+    rows.append({"input": f"{len(tets):,} tets, one .vtu (plain streaming path)", "pieces": 1, "wall_s": whole["wall_s"],
+                 "render_s": whole["summary"]["render_s"],
+                 "peak_over_baseline_mb": (whole["peak_rss"] - whole["baseline_rss"]) / 2**20,
+                 "peak_rss_mb": whole["peak_rss"] / 2**20, "bytes_per_repetition": "", "largest_piece_mb": ""})
+    parts = {}
+    for k in a.pieces:
+        res = run_child(["render", files[k], *scene, "--out", os.path.join(out, f"p{k}.exr")])
+        s = res["summary"]
+        parts[k] = res
+        rows.append({"input": f"{k} pieces (.pvtu), streamed", "pieces": k, "wall_s": res["wall_s"], "render_s": s["render_s"],
+                     "peak_over_baseline_mb": (res["peak_rss"] - res["baseline_rss"]) / 2**20,
+                     "peak_rss_mb": res["peak_rss"] / 2**20, "bytes_per_repetition": s["bytes_per_repetition"],
+                     "largest_piece_mb": s["largest_piece_bytes"] / 2**20, "subpixels": s["subpixels"],
+                     "alpha_mean": s["alpha_mean"], "whole_alpha_mean": whole["summary"]["alpha_mean"]})
+    # Dask: a task per piece and block, after a warm-up task per worker
+    from distributed import Client, LocalCluster
+
+    from pbvr.addon import cli, partitioned
+
+    os.environ["PBVR_READ_IN_PROCESS"] = "0"
+    dask_rows = []
+    argv = ["render", files[a.dask_pieces], *scene, "--out", os.path.join(out, "dask.exr")]
+    args = cli.build_parser().parse_args(argv)
+    args.quiet = True
+    sv, pscene = partitioned.prepare(args)
+    base_s = None
+    for n in a.workers:
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, memory_limit=0,
+                               dashboard_address=None, host="127.0.0.1", silence_logs=logging.ERROR)
+        client = Client(cluster)
+        try:
+            partitioned.render_dask(pscene, client, n, block=1, group=len(pscene.pieces))  # warm every worker
+            t0 = time.perf_counter()
+            img, info = partitioned.render_dask(pscene, client, a.lr, block=a.block, group=1)
+            wall = time.perf_counter() - t0
+        finally:
+            client.close()
+            cluster.close()
+        base_s = base_s or wall
+        dask_rows.append({"workers": n, "tasks": info["tasks"], "wall_s": wall, "sum_task_s": info["task_s"],
+                          "speedup_vs_1_worker": base_s / wall, "bytes_per_repetition": info["bytes"] // a.lr,
+                          "worker_peak_rss_mb": info["worker_peak_rss"] / 2**20,
+                          "alpha_mean": float(img.rgba[..., 3].mean())})
+    load1 = common.load()
+    m = common.machine()
+    data = {"machine": m, "commit": common.commit(), "load_before": load0, "load_after": load1, "cells": len(tets),
+            "points": len(pts), "lr": a.lr, "size": a.size, "ls": 2, "block": a.block, "split_s": split_s,
+            "memory": rows, "dask": dask_rows}
+    sub = a.size * a.size * 4
+    md = [f"# Partitioned meshes (issue 14 §3) ({m['date']}, {m['cpu']}, {m['cores']} cores, Mesa llvmpipe, no GPU)", "",
+          f"A jittered box of {len(tets):,} tetrahedra ({len(pts):,} points, field s), {a.size}², Ls 2 ({sub:,} subpixels), "
+          f"Lr {a.lr}, streaming path; split into k pieces along a Morton curve by `core/partition.split_mesh` "
+          f"({split_s:.1f} s for all splits). Load average {load0} before, {load1} after (a shared 2-core machine: "
+          "timings are noisy, memory and bytes are not). Commit " + data["commit"] + ".", "",
+          "## Memory and data moved (one process, pieces streamed one after another)", "",
+          "Peak RSS of a fresh process (`python -m pbvr render`), over its baseline after Blender's start and a GPU "
+          "context (the baseline is Blender itself, about " + f"{whole['baseline_rss'] / 2**20:.0f} MB). Bytes per "
+          "repetition: what the pieces hand to the compositor, summed over the pieces (a bit per subpixel and 16 B per "
+          "covered subpixel of each piece).", "",
+          common.table(rows, ["input", "pieces", "peak_over_baseline_mb", "peak_rss_mb", "largest_piece_mb",
+                              "bytes_per_repetition", "render_s", "wall_s"]), "",
+          f"## Scaling on a local Dask cluster ({a.dask_pieces} pieces, blocks of {a.block} repetitions)", "",
+          f"This machine has {m['cores']} cores: more than 2 workers only share them (and each worker's llvmpipe "
+          "already spreads over both), so the speed-up here is bounded by 2 and is mostly the overlap of one "
+          "worker's serial parts (reading its piece, building tables, read-back) with another's rasterisation.", "",
+          common.table(dask_rows, ["workers", "tasks", "wall_s", "sum_task_s", "speedup_vs_1_worker",
+                                   "bytes_per_repetition", "worker_peak_rss_mb"]), ""]
+    common.save("partitioned", data, "\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+        child(sys.argv[2:])
+    else:
+        main()
