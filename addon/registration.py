@@ -4,7 +4,7 @@ import bpy
 from .. import operators
 from . import clip_objects, engine, panels, properties
 from ..operators import import_volume
-from . import tf_nodes
+from . import tf_nodes, viewport_legend
 
 _registered = False
 
@@ -18,6 +18,7 @@ def register():
         bpy.utils.register_class(cls)
     engine.register()
     tf_nodes.register()  # migrates files saved before the graphical TF on load
+    viewport_legend.register()  # the legend's POST_PIXEL draw handler in the 3D view
     bpy.types.TOPBAR_MT_file_import.append(import_volume.menu_func)
     _registered = True
 
@@ -27,6 +28,7 @@ def unregister():
     if not _registered:
         return
     bpy.types.TOPBAR_MT_file_import.remove(import_volume.menu_func)
+    viewport_legend.unregister()
     tf_nodes.unregister()
     engine.unregister()
     for cls in reversed(operators.CLASSES + panels.CLASSES + clip_objects.CLASSES):

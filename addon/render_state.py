@@ -5,6 +5,8 @@
 - the particle cache and the streaming tables (bounded, least recently used first out);
 - what panels show about a volume's file (its number of time steps, or why it cannot be read), so
   that ``draw()`` reads no file: the read happens outside drawing and a failed read is kept too;
+- what the viewport's legend shows (the TF, title and time of the scene's last render or
+  viewport ensemble), so that its draw handler reads no file either;
 - the render in progress: the depsgraph its transfer functions are evaluated in, and the command
   line's progress hook.
 
@@ -88,6 +90,7 @@ class RenderState:
         self.stream_geometry = BoundedCache(cache_limit)  # mesh key -> {kind: StreamGeometry}
         self.file_infos: dict[tuple, FileInfo] = {}
         self.file_reads = 0  # reads done by read_file_info (tests count them)
+        self.legend_sources: dict = {}  # scene name -> (TF, title, time label) of its last render
         self.eval_depsgraph = None  # the depsgraph of the render in progress (volumes.evaluated_in)
         self.progress_hook = None  # hook(fraction or None, status or None): the command line's bar
 
@@ -149,6 +152,7 @@ class RenderState:
         self.stream_volumes.clear()
         self.stream_geometry.clear()
         self.file_infos.clear()
+        self.legend_sources.clear()
 
     def clear(self) -> None:
         self.results.clear()

@@ -30,21 +30,41 @@ def render(scene=None) -> EnsembleImage:
     return image
 
 
+def legend_source(scene, obj=None):
+    """What a legend shows, (TF, title, time label), for a volume (the first rendered one by
+    default; None without one), and kept in ``STATE.legend_sources`` for the viewport's draw
+    handler, which reads no file (addon/viewport_legend.py)."""
+    from .core import legend
+
+    vols = [obj] if obj is not None else volumes(scene)
+    if not vols:
+        STATE.legend_sources.pop(scene.name, None)
+        return None
+    mesh, field, tf = volume_inputs(vols[0], scene.frame_current)
+    t = mesh.time_values[mesh.step] if len(mesh.time_values) > 1 else None
+    src = (tf, legend.field_title(field.name, field.component), legend.time_text(t))
+    if obj is None:
+        STATE.legend_sources[scene.name] = src
+    return src
+
+
+def legend_settings(scene) -> dict:
+    """The scene's legend placement and size, as :func:`.core.legend.legend_layout` takes them."""
+    st = scene.pbvr
+    return {"position": st.legend_position.lower().replace("_", "-"), "size": st.legend_size}
+
+
 def legend_for(scene, width: int, height: int, obj=None):
     """The colour legend (:class:`.core.legend.Legend`) of a volume's TF (the first rendered
     volume by default) for a ``width`` × ``height`` image with the scene's legend settings: field
     and component, range, ticks, and the data time for a series."""
     from .core import legend
 
-    vols = [obj] if obj is not None else volumes(scene)
-    if not vols:
+    src = legend_source(scene, obj)
+    if src is None:
         return None
-    mesh, field, tf = volume_inputs(vols[0], scene.frame_current)
-    t = mesh.time_values[mesh.step] if len(mesh.time_values) > 1 else None
-    st = scene.pbvr
-    return legend.draw_legend(width, height, tf, legend.field_title(field.name, field.component),
-                              position=st.legend_position.lower().replace("_", "-"), size=st.legend_size,
-                              time_label=legend.time_text(t))
+    tf, title, time_label = src
+    return legend.draw_legend(width, height, tf, title, time_label=time_label, **legend_settings(scene))
 
 
 def add_legend(scene, image) -> None:

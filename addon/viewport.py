@@ -174,6 +174,11 @@ class ViewportSession:
         self.rebuilds += 1
         small = cam.with_size(max(1, cam.width // divisor), max(1, cam.height // divisor))
         frame = engine.prepare_frame(scene, depsgraph, small)
+        if scene.pbvr.legend:  # what the legend's draw handler shows (addon/viewport_legend.py)
+            from . import rendering, volumes
+
+            with volumes.evaluated_in(depsgraph):
+                rendering.legend_source(scene)
         if frame.path != "streaming":
             self.message = f"the viewport shows streaming volumes only ({frame.reason}); render with F12"
             return

@@ -71,15 +71,56 @@ class Legend:
         return (self.x0, self.y0, self.x0 + w, self.y0 + h)
 
 
-def draw_legend(width: int, height: int, tf, title: str, position: str = "top-right", size: float = 0.4,
-                time_label: str = "", n_ticks: int = 5) -> Legend:
-    """The legend for a ``width`` × ``height`` image. ``size`` is the bar's height as a fraction
-    of the image height (the text scales with it); the panel keeps a margin of 3 % of the smaller
-    side from the image's edges and is clipped to the image if it does not fit."""
+@dataclass
+class TextBox:
+    text: str
+    x: int  # left column of its box, image pixels
+    y: int  # top row of its box (rows from the top)
+    w: int
+    h: int
+
+
+@dataclass
+class LegendLayout:
+    """Where everything of a legend goes, in image pixels (columns from the left, rows from the
+    top, end-exclusive boxes), before clipping to the image: what :func:`draw_legend` rasterises
+    and the viewport's draw handler (addon/viewport_legend.py) draws with ``gpu`` and ``blf``."""
+
+    panel: tuple  # (x0, y0, x1, y1)
+    bar: tuple  # (x0, y0, x1, y1)
+    bar_values: np.ndarray  # the scalar of each bar row, top first
+    font_px: int
+    ticks: list  # (value, label, row, (x0, x1) of the tick mark)
+    labels: list  # TextBox of each tick label
+    title: TextBox | None
+    time: TextBox | None
+    title_text: str = ""
+    time_text: str = ""
+
+
+def _mask_size(text: str, px: int) -> tuple[int, int]:
+    m = text_mask(text, px)
+    return m.shape[1], m.shape[0]
+
+
+def legend_layout(width: int, height: int, tf, title: str, position: str = "top-right", size: float = 0.4,
+                  time_label: str = "", n_ticks: int = 5, measure=None) -> LegendLayout:
+    """The legend's layout for a ``width`` × ``height`` image. ``size`` is the bar's height as a
+    fraction of the image height (the text scales with it); the panel keeps a margin of 3 % of the
+    smaller side from the image's edges. ``measure(text, px) -> (w, h)`` sizes a text (default:
+    this module's FreeType raster; the viewport passes ``blf``'s)."""
     if position not in POSITIONS:
         raise ValueError(f"legend position must be one of {', '.join(POSITIONS)}, not {position!r}")
     if not 0.0 < size <= 1.0:
         raise ValueError(f"legend size must be in (0, 1], not {size}")
+    measure = measure or _mask_size
+
+    def sized(text, px):
+        if not text:
+            return 0, px
+        w, h = measure(text, px)
+        return int(np.ceil(w)), int(np.ceil(h))
+
     lo, hi = (float(v) for v in tf.scalar_range)
     bar_h = max(8, int(round(size * height)))
     font_px = max(8, int(round(bar_h / 9)))
@@ -89,21 +130,54 @@ def draw_legend(width: int, height: int, tf, title: str, position: str = "top-ri
     values = np.linspace(lo, hi, max(2, int(n_ticks)))
     span = abs(hi - lo) or 1.0
     labels = [format_value(0.0 if abs(v) < 1e-6 * span else v) for v in values]
-    masks = [text_mask(t, font_px) for t in labels]
-    title_mask = text_mask(title, font_px)
-    time_mask = text_mask(time_label, font_px)
-    label_w = max(m.shape[1] for m in masks)
-    label_h = max(m.shape[0] for m in masks)
+    sizes = [sized(t, font_px) for t in labels]
+    title_w, title_h = sized(title, font_px)
+    time_w, time_h = sized(time_label, font_px)
+    label_w = max(w for w, _ in sizes)
+    label_h = max(h for _, h in sizes)
     # panel: pad | title | pad | bar (labels half a line above and below) | pad | time | pad
-    top_text = title_mask.shape[0] + pad if title else 0
-    bottom_text = time_mask.shape[0] + pad if time_label else 0
-    inner_w = max(bar_w + tick_len + pad + label_w, title_mask.shape[1], time_mask.shape[1])
+    top_text = title_h + pad if title else 0
+    bottom_text = time_h + pad if time_label else 0
+    inner_w = max(bar_w + tick_len + pad + label_w, title_w if title else 0, time_w if time_label else 0)
     pw = inner_w + 2 * pad
     ph = pad + top_text + label_h // 2 + bar_h + label_h - label_h // 2 + bottom_text + pad
+    margin = max(2, int(round(0.03 * min(width, height))))
+    x0 = margin if position.endswith("left") else width - margin - pw
+    y0 = margin if position.startswith("top") else height - margin - ph
+    r = pad
+    title_box = None
+    if title:
+        title_box = TextBox(title, x0 + pad, y0 + r, title_w, title_h)
+        r += top_text
+    bar_r0 = r + label_h // 2
+    bar = (x0 + pad, y0 + bar_r0, x0 + pad + bar_w, y0 + bar_r0 + bar_h)
+    rows = np.arange(bar_h)
+    bar_values = hi - (rows + 0.5) / bar_h * (hi - lo)  # top row = max
+    ticks, boxes = [], []
+    for v, t, (w, h) in zip(values, labels, sizes):
+        tr = bar_r0 + int(round((hi - v) / (hi - lo) * (bar_h - 1))) if hi > lo else bar_r0
+        ticks.append((float(v), t, y0 + tr, (bar[2], bar[2] + tick_len)))
+        boxes.append(TextBox(t, bar[2] + tick_len + pad, y0 + tr - h // 2, w, h))
+    time_box = None
+    if time_label:
+        time_box = TextBox(time_label, x0 + pad, y0 + bar_r0 + bar_h + (label_h - label_h // 2) + pad, time_w, time_h)
+    return LegendLayout((x0, y0, x0 + pw, y0 + ph), bar, bar_values, font_px, ticks, boxes, title_box, time_box,
+                        title, time_label)
+
+
+def draw_legend(width: int, height: int, tf, title: str, position: str = "top-right", size: float = 0.4,
+                time_label: str = "", n_ticks: int = 5) -> Legend:
+    """The legend for a ``width`` × ``height`` image (:func:`legend_layout`), rasterised: its
+    premultiplied patch, clipped to the image if it does not fit."""
+    lay = legend_layout(width, height, tf, title, position, size, time_label, n_ticks)
+    x0, y0, x1, y1 = lay.panel
+    pw, ph = x1 - x0, y1 - y0
     patch = np.zeros((ph, pw, 4), np.float32)
     patch[:] = PANEL_RGBA
 
-    def put_text(mask, r, c):
+    def put_text(box):
+        mask = text_mask(box.text, lay.font_px)
+        r, c = box.y - y0, box.x - x0
         h, w = mask.shape
         h, w = min(h, ph - r), min(w, pw - c)
         if h <= 0 or w <= 0:
@@ -112,35 +186,23 @@ def draw_legend(width: int, height: int, tf, title: str, position: str = "top-ri
         dst = patch[r:r + h, c:c + w]
         dst[:] = np.concatenate([np.asarray(TEXT_RGB, np.float32) * a, a], axis=2) + (1.0 - a) * dst
 
-    r = pad
-    if title:
-        put_text(title_mask, r, pad)
-        r += top_text
-    bar_r0 = r + label_h // 2
-    bar_c0 = pad
-    rows = np.arange(bar_h)
-    bar_values = hi - (rows + 0.5) / bar_h * (hi - lo)  # top row = max
-    rgb = np.clip(np.asarray(tf.color(bar_values), dtype=np.float32), 0.0, 1.0)
-    patch[bar_r0:bar_r0 + bar_h, bar_c0:bar_c0 + bar_w, :3] = rgb[:, None, :]
-    patch[bar_r0:bar_r0 + bar_h, bar_c0:bar_c0 + bar_w, 3] = 1.0
-    ticks = []
-    for v, t, m in zip(values, labels, masks):
-        tr = bar_r0 + int(round((hi - v) / (hi - lo) * (bar_h - 1))) if hi > lo else bar_r0
-        patch[tr, bar_c0 + bar_w:bar_c0 + bar_w + tick_len] = (*TEXT_RGB, 1.0)
-        put_text(m, tr - m.shape[0] // 2, bar_c0 + bar_w + tick_len + pad)
-        ticks.append((float(v), t, tr))
-    if time_label:
-        put_text(time_mask, bar_r0 + bar_h + (label_h - label_h // 2) + pad, pad)
-    # corner placement, clipped to the image
-    margin = max(2, int(round(0.03 * min(width, height))))
-    x0 = margin if position.endswith("left") else width - margin - pw
-    y0 = margin if position.startswith("top") else height - margin - ph
+    if lay.title is not None:
+        put_text(lay.title)
+    bx0, by0, bx1, by1 = (lay.bar[0] - x0, lay.bar[1] - y0, lay.bar[2] - x0, lay.bar[3] - y0)
+    rgb = np.clip(np.asarray(tf.color(lay.bar_values), dtype=np.float32), 0.0, 1.0)
+    patch[by0:by1, bx0:bx1, :3] = rgb[:, None, :]
+    patch[by0:by1, bx0:bx1, 3] = 1.0
+    for (_, _, row, (t0, t1)), box in zip(lay.ticks, lay.labels):
+        patch[row - y0, t0 - x0:t1 - x0] = (*TEXT_RGB, 1.0)
+        put_text(box)
+    if lay.time is not None:
+        put_text(lay.time)
+    # clipped to the image
     cx0, cy0 = max(0, x0), max(0, y0)
-    cx1, cy1 = min(width, x0 + pw), min(height, y0 + ph)
+    cx1, cy1 = min(width, x1), min(height, y1)
     patch = patch[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0]
-    bar = (x0 + bar_c0, y0 + bar_r0, x0 + bar_c0 + bar_w, y0 + bar_r0 + bar_h)
-    return Legend(np.ascontiguousarray(patch), cx0, cy0, bar, bar_values,
-                  [(v, t, y0 + tr) for v, t, tr in ticks], title, time_label)
+    return Legend(np.ascontiguousarray(patch), cx0, cy0, lay.bar, lay.bar_values,
+                  [(v, t, row) for v, t, row, _ in lay.ticks], title, time_label)
 
 
 def composite(rgba: np.ndarray, legend: Legend) -> np.ndarray:
