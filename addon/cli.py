@@ -107,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--path", choices=("auto", "streaming", "stored"), default="auto",
                    help="streaming (particles made and drawn on the GPU, tetrahedra), stored particles, or "
                         "auto: streaming where the mesh allows it; the summary's 'path' says which ran")
+    r.add_argument("--method", choices=("opbr", "ipbr", "hybrid"), default="opbr",
+                   help="streaming path: object-space particles (opbr, the default: fastest measured here), "
+                        "image-space exact ray events per tetrahedron (ipbr), or per cell the cheaper (hybrid)")
     r.add_argument("--target-error", type=float, default=0.0,
                    help="add repetitions until the RMS standard error is at most this")
     r.add_argument("--max-repetitions", type=int, default=1024, help="cap for --target-error")
@@ -328,7 +331,8 @@ def cmd_render(args) -> dict:
             "mesh": args.report.as_dict(), "step": mesh.step, "time_steps": len(mesh.time_values),
             "surfaces": m.get("surfaces", 0), "triangles": m.get("triangles", 0),
             "lines": m.get("lines", 0), "legend": m.get("legend"), "clip_planes": len(args.clip),
-            "clipped_cells": m.get("clipped_cells"), "denoised": bool(args.denoise)}
+            "clipped_cells": m.get("clipped_cells"), "denoised": bool(args.denoise),
+            "method": m.get("method", "opbr")}
 
 
 def denoise_channels(image) -> dict:
@@ -374,6 +378,7 @@ def _render_in_blender(args, mesh, field, tf, cam, radius, budget):
     s.seed, s.shading, s.max_particles = args.seed, args.shading.upper(), budget
     s.first_repetition = getattr(args, "first_repetition", 0)
     s.render_path = args.path.upper()
+    s.method = getattr(args, "method", "opbr").upper()
     s.target_error, s.max_repetitions = args.target_error, args.max_repetitions
     if args.legend and not 0.05 <= args.legend_size <= 1.0:
         raise CLIError(f"--legend-size must be in [0.05, 1], not {args.legend_size}")

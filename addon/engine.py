@@ -296,7 +296,7 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
     renderer = ensemble.EnsembleRenderer(draws, cam, frame.near, frame.far, settings.subpixel_level,
                                          shading=settings.shading.lower(), seed=settings.seed,
                                          surfaces=frame.surfaces, light_view=view[:3, :3] @ frame.light_world,
-                                         features=features)
+                                         features=features, method=settings.method.lower())
     return renderer, time.perf_counter() - t0
 
 
@@ -328,6 +328,9 @@ def _render_streaming(scene, frame: Frame, progress, cancelled, status):
         "clipped_cells": int(sum(d.view.n_clipped for d in draws)),
         "optical_depth_cut": float(settings.optical_depth_cut),
         "depth": "view z (distance along the camera axis)",
+        "method": renderer.method,  # issue 12: opbr, ipbr or hybrid (I-PBR cells and pairs below)
+        "ipbr_cells": int(sum(d.ipbr.n_cells for d in draws if d.ipbr is not None)),
+        "ipbr_pairs": int(renderer.ipbr.pairs) if renderer.ipbr is not None else 0,
     })
     return image
 
@@ -380,6 +383,7 @@ def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_wo
         "rms_error": stats.rms_error, "target_error": settings.target_error,
         "reached_target": bool(stats.reached_target), "shading": settings.shading.lower(),
         "depth": "view z (distance along the camera axis)",
+        "method": "opbr",  # stored particles only (I-PBR runs on the streaming path)
     })
     return image
 

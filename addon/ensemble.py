@@ -168,6 +168,7 @@ class StreamDraw:
     # the clip region (core/clipping.ClipRegion) in the volume's local frame, relative to its
     # centre: candidates outside it are rejected by position (issue 11 §5); None: no clipping
     clip: object = None
+    ipbr: object = None  # core.ipbr.PairTables of the cells drawn by I-PBR (method ipbr/hybrid), else None
 
 
 class EnsembleRenderer:
@@ -175,9 +176,11 @@ class EnsembleRenderer:
 
     def __init__(self, draws: list[StreamDraw], camera: Camera, near: float, far: float, subpixel_level: int,
                  shading: str = "lambert", seed: int = 0, surfaces: list[SurfaceDraw] | None = None,
-                 light_view: np.ndarray | None = None, max_tiles: int = MAX_TILES, features: bool = False):
+                 light_view: np.ndarray | None = None, max_tiles: int = MAX_TILES, features: bool = False,
+                 method: str = "opbr", ipbr_kappa: float | None = None):
         """``features``: also average the first hit's albedo and normal (:meth:`image`'s
-        ``features``, the denoiser's passes)."""
+        ``features``, the denoiser's passes). ``method``: "opbr" (particles), "ipbr" or "hybrid"
+        (ray events for some or all tetrahedra, ipbr_pass.py; ``ipbr_kappa`` the hybrid's cost ratio)."""
         import gpu
 
         self.draws, self.camera, self.seed = draws, camera, int(seed) & 0x7FFFFFFF
@@ -244,6 +247,14 @@ class EnsembleRenderer:
         self.first_repetition = 0
         self.setup_s = 0.0
         t0 = time.perf_counter()
+        # image-space PBVR (issue 12 §2-3): "ipbr" or "hybrid" draw some cells as ray events (ipbr_pass.py)
+        self.method = method
+        self.ipbr = None
+        if method != "opbr":
+            from .core import ipbr as ipbr_core
+            from .ipbr_pass import IPBRPass
+
+            self.ipbr = IPBRPass(self, method, ipbr_core.KAPPA if ipbr_kappa is None else ipbr_kappa)
         for d in draws:
             self._upload(d)
         self.setup_s = time.perf_counter() - t0
@@ -255,6 +266,8 @@ class EnsembleRenderer:
         if d.view is None:
             d.view = streaming.view_tables(vol, d.model_view, (self.hx, self.hy), self.ortho, self.W, d.radius,
                                            optical_depth_cut=d.optical_depth_cut, clip=d.clip)
+        if self.ipbr is not None:
+            self.ipbr.plan(d)
         tx = d.textures
         if "t_clip" not in tx:  # texel 0: the count; then (n, d) per half-space
             planes = d.clip.planes if d.clip is not None else np.zeros((0, 4))
@@ -287,7 +300,8 @@ class EnsembleRenderer:
         return float(sum(d.view.expected_candidates for d in self.draws))
 
     def resident_bytes(self) -> int:
-        return int(sum(d.volume.resident_bytes() + d.view.resident_bytes() for d in self.draws))
+        return int(sum(d.volume.resident_bytes() + d.view.resident_bytes() for d in self.draws)
+                   + (self.ipbr.resident_bytes() if self.ipbr is not None else 0))
 
     # -- the ensemble -------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -333,7 +347,11 @@ class EnsembleRenderer:
             offsets.append(table_texture(off.ravel().astype(np.float64), 1))
         mvs = [mathutils.Matrix(d.model_view.tolist()) for d in self.draws]
         self._splat(0, k0, tiles, offsets, mvs)
+        if self.ipbr is not None:
+            self.ipbr.splat(0, k0, tiles)
         self._color(k0, tiles, offsets, mvs)
+        if self.ipbr is not None:
+            self.ipbr.color(k0, tiles)
         redo = self._flags()[:m].any(axis=1)
         if redo.any():
             # a tie or a raced id write in these tiles: their exact id pass, then their colours again
@@ -342,7 +360,11 @@ class EnsembleRenderer:
             self._init(m, ids_only=True)
             self.t_flags.clear(format="UINT", value=(0,))
             self._splat(1, k0, tiles, offsets, mvs)
+            if self.ipbr is not None:
+                self.ipbr.splat(1, k0, tiles)
             self._color(k0, tiles, offsets, mvs)
+            if self.ipbr is not None:
+                self.ipbr.color(k0, tiles)
         self._accumulate(e0, m)
 
     def _flags(self) -> np.ndarray:

@@ -66,6 +66,7 @@ class PBVR_PT_render(bpy.types.Panel):
         sub.prop(s, "max_repetitions")
         col.prop(s, "max_particles")
         col.prop(s, "render_path")
+        col.prop(s, "method")
         col.prop(s, "optical_depth_cut")
         col.prop(s, "denoise")
         col.separator()

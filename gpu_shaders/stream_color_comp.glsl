@@ -17,7 +17,7 @@ void main()
     return;
   }
   uint id = texelFetch(t_id, q, 0).r;
-  if (id == NO_ID || (id >> 28) != uint(TileParams.z)) {
+  if (id == NO_ID || (id >> 28) != uint(TileParams.z) || (id & 0x08000000u) != 0u) { /* I-PBR ids: ipbr_color */
     return;
   }
   int j = int(id & ID_MASK);

@@ -506,7 +506,7 @@ def frustum_distances(pv: np.ndarray, half_extent: tuple[float, float], ortho: b
 def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[float, float], ortho: bool,
                 width: int, radius: float = 0.0, z_floor: float | None = None,
                 block_target: float = BLOCK_TARGET, block_cells: int = BLOCK_CELLS,
-                optical_depth_cut: float = OPTICAL_DEPTH_CUT, clip=None) -> ViewTables:
+                optical_depth_cut: float = OPTICAL_DEPTH_CUT, clip=None, exclude=None) -> ViewTables:
     """The sampling table of ``vol`` for one camera.
 
     ``model_view`` maps the volume's local coordinates (relative to its centre) to view space;
@@ -521,6 +521,8 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     boundary is at least the least of its distance to R_L's boundary and to each clip plane (the
     boundary of R_L ∩ C lies in ∂R_L ∪ the planes), taken at the cell's nearest node (the signed
     distance is linear).
+    ``exclude`` (n_cells,) bool: cells drawn another way (I-PBR, core/ipbr.py) get λ = 0 and are
+    not counted as culled.
     """
     mv = np.asarray(model_view, dtype=np.float64)
     hx, hy = half_extent
@@ -577,10 +579,13 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
                 n_truncated = int((hidden & ~outside & (vol.cell_od > 0)).sum())
                 outside |= hidden
         vis = np.nonzero(~outside & (vol.cell_od > 0))[0]
+        n_excluded = int(np.count_nonzero(exclude[vis])) if exclude is not None else 0
+        if exclude is not None:
+            vis = vis[~exclude[vis]]
     else:
         vis = np.zeros(0, dtype=np.int64)
         rc = np.zeros(0)
-        n_truncated = n_clipped = 0
+        n_truncated = n_clipped = n_excluded = 0
     per_od = vol.cell_volume[vis] / (ul * math.pi * (rc[vis] / s) ** 2)
     expected_particles = float(np.sum(vol.cell_od_mean[vis] * per_od))
     thin = vol.cell_od[vis] if vol.kind == "tet" else vol.cell_od[vis] * vol.cell_jacobian[vis]
@@ -640,7 +645,7 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     else:
         groups = np.zeros(1, dtype=np.int64)
     return ViewTables(slots, groups, guide.astype(np.float32), blocks, block_lam, expected_particles, k,
-                      constant or ortho, int(n_active - len(vis) - n_truncated - n_clipped), ul, n_truncated,
+                      constant or ortho, int(n_active - len(vis) - n_truncated - n_clipped - n_excluded), ul, n_truncated,
                       n_clipped)
 
 

@@ -1,0 +1,144 @@
+"""The I-PBR pass of the streaming ensemble (issue 12 §2–§3): :class:`IPBRPass`, run by
+:class:`ensemble.EnsembleRenderer` next to its particle splat when its ``method`` is "ipbr" or
+"hybrid". Per volume of tetrahedra it chooses the cells it draws (``core/ipbr.py``: all visible
+ones, or by the hybrid's cost rule), takes them out of the particles' view tables, and per
+repetition tile writes their events into the same depth and id images as the particles and the
+surfaces (``gpu_shaders/ipbr_splat_comp.glsl``), then their colours (``ipbr_color_comp.glsl``).
+Needs a GPU context, like the ensemble."""
+from __future__ import annotations
+
+import numpy as np
+
+from .core import ipbr, streaming
+from .gpu_renderer import AMBIENT, GROUP, _source
+
+
+def _shader(main: str, samplers, images, push, defines):
+    import gpu
+
+    info = gpu.types.GPUShaderCreateInfo()
+    info.define("TEX_WIDTH", str(streaming.TEX_WIDTH))
+    info.define("TF_BINS", str(streaming.TF_BINS))
+    for key, value in defines:
+        info.define(key, value)
+    for slot, (typ, name) in enumerate(samplers):
+        info.sampler(slot, typ, name)
+    for slot, (fmt, typ, name, qual) in enumerate(images):
+        info.image(slot, fmt, typ, name, qualifiers=qual)
+    for typ, name in push:
+        info.push_constant(typ, name)
+    local = (ipbr.PAIR_GROUP, 1) if main == "ipbr_splat_comp.glsl" else (GROUP, GROUP)
+    info.local_group_size(local[0], local[1], 1)
+    info.compute_source("\n".join(_source(f) for f in ("coverage_lib.glsl", "stream_lib.glsl", "ipbr_lib.glsl", main)))
+    return gpu.shader.create_from_info(info)
+
+
+class IPBRPass:
+    """I-PBR for the draws of one :class:`~ensemble.EnsembleRenderer` (see the module docstring)."""
+
+    def __init__(self, renderer, method: str, kappa: float = ipbr.KAPPA):
+        import gpu
+
+        from .ensemble import _RW, _TABLES
+
+        if method not in ("ipbr", "hybrid"):
+            raise ValueError(f"the I-PBR pass runs for method ipbr or hybrid, not {method!r}")
+        self.r, self.method, self.kappa = renderer, method, float(kappa)
+        precise = [("PRECISE", "precise")] if gpu.platform.backend_type_get() == "OPENGL" else []
+        clip_s, clip_d = ([("FLOAT_2D", "t_clip")], [("STREAM_CLIP", "1")]) if renderer.clip else ([], [])
+        own = [("FLOAT_2D", "t_ipbr_tf"), ("FLOAT_2D", "t_ipbr_rec"), ("FLOAT_2D", "t_ipbr_groups")]
+        defines = [("STREAM_CANDIDATES", "1"), ("IPBR_LS", str(renderer.ls)), ("IPBR_GROUP", str(ipbr.PAIR_GROUP)),
+                   ("AMBIENT", f"{AMBIENT:.6f}"),
+                   # stream_lib's to_view() names ModelView, which these kernels never call nor declare
+                   ("ModelView", "RayMatrix")] + precise + clip_d
+        push = [("MAT4", "RayMatrix"), ("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams")]
+        flags = ("R32UI", "UINT_2D", "img_flags", _RW)
+        self.splat_shader = _shader(
+            "ipbr_splat_comp.glsl", _TABLES + own + clip_s,
+            [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW), flags], push, defines)
+        self.color_shader = _shader(
+            "ipbr_color_comp.glsl", _TABLES + own + clip_s + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")],
+            [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"}), flags], push + [("VEC4", "LightParams")], defines)
+        from .ensemble import float_texture
+
+        self.t_dummy = float_texture(np.zeros((1, 1, 1)))
+        self.pairs = 0  # (cell, pixel) pairs drawn, all repetitions
+        self.events = 0
+
+    # -- per camera ---------------------------------------------------------------------------------
+    def plan(self, d) -> None:
+        """Choose d's I-PBR cells, take them out of its particle view tables, build its pair tables."""
+        from .ensemble import float_texture, table_texture
+
+        r = self.r
+        vol = d.volume
+        d.ipbr = None
+        if vol.kind != "tet":  # trilinear cells stay particles (core/ipbr.py: not done here)
+            return
+        cells = ipbr.choose_cells(vol, d.view, d.model_view, (r.hx, r.hy), r.ortho, r.w, r.h, r.ls, self.method,
+                                  self.kappa)
+        if len(cells) == 0:
+            return
+        exclude = np.zeros(vol.n_cells, dtype=bool)
+        exclude[cells] = True
+        d.view = streaming.view_tables(vol, d.model_view, (r.hx, r.hy), r.ortho, r.W, d.radius,
+                                       optical_depth_cut=d.optical_depth_cut, clip=d.clip, exclude=exclude)
+        d.ipbr = ipbr.pair_tables(vol, cells, d.model_view, (r.hx, r.hy), r.ortho, r.w, r.h, r.ls)
+        tx = d.textures
+        if "t_ipbr_tf" not in tx:
+            tx["t_ipbr_tf"] = float_texture(ipbr.opacity_table(vol.tf)[None])
+        tx["t_ipbr_rec"] = table_texture(d.ipbr.records)
+        tx["t_ipbr_groups"] = table_texture(d.ipbr.groups.astype(np.float64), 1)
+        mv = np.asarray(d.model_view, dtype=np.float64)
+        d.ipbr_ray = np.linalg.inv(mv) @ np.diag([r.hx, r.hy, 1.0, 1.0])
+
+    # -- per dispatch -------------------------------------------------------------------------------
+    def _bind(self, s, d, vi, k0, tiles, count, pass_):
+        import mathutils
+
+        r = self.r
+        s.bind()
+        s.image("img_flags", r.t_flags)
+        r._bind_tables(s, d, self.t_dummy)
+        for name in ("t_ipbr_tf", "t_ipbr_rec", "t_ipbr_groups"):
+            s.uniform_sampler(name, d.textures[name])
+        if r.clip:
+            s.uniform_sampler("t_clip", d.textures["t_clip"])
+        s.uniform_float("RayMatrix", mathutils.Matrix(d.ipbr_ray.tolist()))
+        s.uniform_float("ViewParams", r._view_params(d))
+        s.uniform_int("StreamParams", (r.seed, k0, count, pass_))
+        s.uniform_int("TileParams", tiles + (vi, d.volume.n_knots))
+
+    def splat(self, pass_: int, k0: int, tiles) -> None:
+        import gpu
+
+        from .ensemble import dispatch_groups
+
+        for vi, d in enumerate(self.r.draws):
+            if d.ipbr is None or d.ipbr.n_groups == 0:
+                continue
+            s = self.splat_shader
+            self._bind(s, d, vi, k0, tiles, d.ipbr.n_groups, pass_)
+            s.image("img_depth", self.r.t_depth)
+            s.image("img_id", self.r.t_id)
+            gpu.compute.dispatch(s, *dispatch_groups(tiles[1] * d.ipbr.n_groups), 1)
+            if pass_ == 0:
+                self.pairs += tiles[1] * d.ipbr.n_pairs
+
+    def color(self, k0: int, tiles) -> None:
+        import gpu
+
+        r = self.r
+        for vi, d in enumerate(r.draws):
+            if d.ipbr is None or d.ipbr.n_groups == 0:
+                continue
+            s = self.color_shader
+            self._bind(s, d, vi, k0, tiles, d.ipbr.n_groups, 0)
+            s.image("img_color", r.t_color)
+            s.uniform_sampler("t_id", r.t_id)
+            s.uniform_sampler("t_depth", r.t_depth)
+            s.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (r.lambert,))
+            gpu.compute.dispatch(s, *r._tile_groups(tiles[1]), 1)
+
+    def resident_bytes(self) -> int:
+        return int(sum(d.ipbr.resident_bytes() for d in self.r.draws if getattr(d, "ipbr", None) is not None))

@@ -1,0 +1,39 @@
+/* I-PBR: the colour of each subpixel whose winner is an I-PBR event of this volume, made again
+ * from its id (the cell) and the subpixel's ray: the same ipbr_event() as the splat, so the same
+ * depth bits; TF colour at the event's scalar, Lambert by the cell's gradient. An event made again
+ * whose depth is not the stored one (a raced id write) is counted in img_flags.y, and the host
+ * runs the exact id pass; its colour is then taken at the stored depth meanwhile. One invocation
+ * per subpixel of all tiles. */
+void main()
+{
+  ivec2 q = ivec2(gl_GlobalInvocationID.xy);
+  int W = int(ViewParams.x), H = int(ViewParams.y);
+  int tile = (q.y / H) * TileParams.x + q.x / W;
+  if (q.x >= W * TileParams.x || tile >= TileParams.y || !tile_active(tile)) {
+    return;
+  }
+  uint id = texelFetch(t_id, q, 0).r;
+  if (id == NO_ID || (id >> 28) != uint(TileParams.z) || (id & IPBR_FLAG) == 0u) {
+    return;
+  }
+  int cell = int(id & IPBR_CELL_MASK);
+  ivec2 sub = q - tile_origin(tile);
+  IpbrEvent ev = ipbr_event(cell, sub, uint(StreamParams.y + tile), 3.0e38);
+  uint stored = texelFetch(t_depth, q, 0).r;
+  float s = ev.s;
+  if (!ev.hit || floatBitsToUint(max(ev.t, 1e-30)) != stored) {
+    imageAtomicAdd(img_flags, ivec2(1, tile), 1u);
+    float t = uintBitsToFloat(stored);
+    float f = ev.t1 > ev.t0 ? clamp((t - ev.t0) / (ev.t1 - ev.t0), 0.0, 1.0) : 0.0;
+    s = mix(ev.s0, ev.s1, f);
+  }
+  vec3 rgb = tf_lookup(1, s).yzw;
+  float shade = 1.0;
+  if (LightParams.w > 0.5) {
+    vec3 n = cell_normal(cell, vec3(0.0));
+    if (dot(n, n) > 0.0) {
+      shade = AMBIENT + (1.0 - AMBIENT) * abs(dot(n, LightParams.xyz));
+    }
+  }
+  imageStore(img_color, q, vec4(rgb * shade, 1.0));
+}

@@ -1,0 +1,286 @@
+/* Image-space PBVR (I-PBR, issue 12 §2): the event of one subpixel-centre ray in one tetrahedron
+ * (addon/core/ipbr.py explains the method and the tables). Included after coverage_lib.glsl and
+ * stream_lib.glsl (with STREAM_CANDIDATES: pcg3d, unit24, tf_lookup, cell_normal, tile_active).
+ *
+ * Interface (besides stream_lib's tables):
+ *   samplers t_ipbr_tf (texel 0 = (knots, 1/u, 0, 0), texel 1 + i = (s'_i, α_i, 1 − α_i, 0)),
+ *            t_ipbr_rec (per I-PBR cell two texels: (cell, first pair >> 16, first pair & 0xFFFF,
+ *            A_c), (x0, y0, box width, box height) in pixels), t_ipbr_groups (first record of each
+ *            group of IPBR_GROUP pairs; the last entry = the number of records)
+ *   RayMatrix   = inverse(ModelView) · diag(hx, hy, 1, 1): the subpixel ray in the volume's local
+ *                 frame, origin RayMatrix·(0, 0, 0, 1) and direction RayMatrix·(ndc, −1, 0)
+ *                 (orthographic: origin RayMatrix·(ndc, 0, 1), direction RayMatrix·(0, 0, −1, 0));
+ *                 t is the view depth, as for the reference and the particles
+ *   ViewParams, StreamParams (seed, first repetition, groups per tile, pass), TileParams as for
+ *   the streaming kernels; IPBR_LS (subpixels per pixel side) is defined by the host.
+ */
+#define IPBR_FLAG 0x08000000u
+#define IPBR_CELL_MASK 0x00FFFFFFu
+#define IPBR_NONE 3.0e38
+
+struct IpbrEvent {
+  bool hit;
+  float t;  /* view depth of the event */
+  float s;  /* normalised scalar there */
+  float t0, t1, s0, s1; /* the segment */
+};
+
+/* g(q) = 1 − (1 + q) ln(1 + q)/q (reference.py's _g): its series Σ (−1)^n qⁿ/(n(n+1)) where the
+ * direct form would cancel in float32 (|q| < 0.1: truncation below 1e-10). */
+float ipbr_g(float q)
+{
+  if (abs(q) < 0.1) {
+    return q * (-1.0 / 2.0 + q * (1.0 / 6.0 + q * (-1.0 / 12.0 + q * (1.0 / 20.0 +
+           q * (-1.0 / 30.0 + q * (1.0 / 42.0 + q * (-1.0 / 56.0 + q * (1.0 / 72.0))))))));
+  }
+  return 1.0 - (1.0 + q) * log(1.0 + q) / q;
+}
+
+/* a = −ln(1 − α) from α and β = 1 − α (each kept accurate where the other would round). */
+float ipbr_a(float alpha, float beta)
+{
+  if (alpha < 0.05) {
+    float a = alpha;
+    return a * (1.0 + a * (0.5 + a * (1.0 / 3.0 + a * (0.25 + a * (0.2 + a * (1.0 / 6.0))))));
+  }
+  return -log(max(beta, 1.0e-30));
+}
+
+vec4 ipbr_knot(int i)
+{
+  return texelFetch(t_ipbr_tf, ivec2(i + 1, 0), 0);
+}
+
+/* (α, β) at s on the knot interval that ends at knot i (i = 0: below the first knot, i = n: above
+ * the last; α held there). */
+vec2 ipbr_alpha(int i, float s)
+{
+  int n = int(texelFetch(t_ipbr_tf, ivec2(0, 0), 0).x);
+  if (i <= 0) {
+    return ipbr_knot(0).yz;
+  }
+  if (i >= n) {
+    return ipbr_knot(n - 1).yz;
+  }
+  vec4 a = ipbr_knot(i - 1), b = ipbr_knot(i);
+  float w = b.x > a.x ? clamp((s - a.x) / (b.x - a.x), 0.0, 1.0) : 1.0;
+  return vec2(mix(a.y, b.y, w), mix(a.z, b.z, w));
+}
+
+/* Optical depth of the segment from s_lo to s_hi (s linear along it, L = its length in unit
+ * lengths), walked upwards in s piece by piece between TF knots; with target >= 0, the fraction
+ * f_hit (from the s_lo end) where the optical depth from the s_lo end reaches target. */
+float ipbr_walk(float slo, float shi, float L, float target, out float f_hit)
+{
+  int n = int(texelFetch(t_ipbr_tf, ivec2(0, 0), 0).x);
+  PRECISE float span = shi - slo;
+  /* the first knot above slo */
+  int lo = 0, hi = n;
+  while (lo < hi) {
+    int mid = (lo + hi) >> 1;
+    if (ipbr_knot(mid).x > slo) {
+      hi = mid;
+    }
+    else {
+      lo = mid + 1;
+    }
+  }
+  int i = lo;
+  PRECISE float sa = slo;
+  PRECISE float total = 0.0;
+  f_hit = -1.0;
+  for (int guard = 0; guard <= n; guard++) {
+    float kx = i < n ? ipbr_knot(i).x : 3.0e38;
+    PRECISE float sb = min(kx, shi);
+    if (sb > sa) {
+      vec2 ea = ipbr_alpha(i, sa), eb = ipbr_alpha(i, sb);
+      PRECISE float lu = L * ((sb - sa) / span);
+      PRECISE float la = ipbr_a(ea.x, ea.y);
+      PRECISE float qb = (eb.y - ea.y) / ea.y;
+      PRECISE float tp = lu * (la + ipbr_g(qb));
+      if (target >= 0.0 && total + tp > target) {
+        PRECISE float want = target - total;
+        PRECISE float x = clamp(want / tp, 0.0, 1.0);
+        if (qb != 0.0) { /* safeguarded Newton on lu·x·(la + g(qb·x)) = want, slope lu·a(x) */
+          PRECISE float xl = 0.0;
+          PRECISE float xh = 1.0;
+          for (int it = 0; it < 40; it++) {
+            PRECISE float F = lu * x * (la + ipbr_g(qb * x)) - want;
+            if (F > 0.0) {
+              xh = x;
+            }
+            else {
+              xl = x;
+            }
+            PRECISE float beta = ea.y * (1.0 + qb * x);
+            PRECISE float slope = lu * ipbr_a(1.0 - beta, beta);
+            PRECISE float xn = slope > 0.0 ? x - F / slope : 0.5 * (xl + xh);
+            if (!(xn > xl && xn < xh)) {
+              xn = 0.5 * (xl + xh);
+            }
+            if (abs(xn - x) <= 1.0e-7 || xh - xl <= 1.0e-7) {
+              x = xn;
+              break;
+            }
+            x = xn;
+          }
+        }
+        f_hit = clamp((sa + x * (sb - sa) - slo) / span, 0.0, 1.0);
+        return total + tp;
+      }
+      total += tp;
+    }
+    if (!(kx < shi)) {
+      break;
+    }
+    sa = max(sa, kx);
+    i++;
+  }
+  return total;
+}
+
+/* The segment of the ray of subpixel `sub` through `cell` (t >= 0, inside the clip region) and its
+ * event of repetition `rep`: E ~ Exp(1) from the hash, an event where the optical depth from t0
+ * reaches E when E < τ. amax·L bounds τ (A_c; +inf: no early rejection). */
+IpbrEvent ipbr_event(int cell, ivec2 sub, uint rep, float amax)
+{
+  IpbrEvent ev;
+  ev.hit = false;
+  ev.t = IPBR_NONE;
+  ev.s = 0.0;
+  ev.t0 = ev.t1 = ev.s0 = ev.s1 = 0.0;
+  vec2 size = ViewParams.xy;
+  PRECISE vec2 ndc = (vec2(sub) + 0.5) / size * 2.0 - 1.0;
+  PRECISE vec3 o, d;
+  if (ViewParams.z > 0.5) {
+    o = (RayMatrix * vec4(ndc, 0.0, 1.0)).xyz;
+    d = (RayMatrix * vec4(0.0, 0.0, -1.0, 0.0)).xyz;
+  }
+  else {
+    o = RayMatrix[3].xyz;
+    d = (RayMatrix * vec4(ndc, -1.0, 0.0)).xyz;
+  }
+  vec4 cn = FETCH(t_cells, cell);
+  int id[4] = int[4](int(cn.x), int(cn.y), int(cn.z), int(cn.w));
+  vec4 nd[4];
+  for (int k = 0; k < 4; k++) {
+    nd[k] = FETCH(t_nodes, id[k]);
+  }
+  PRECISE float t0 = 0.0;
+  PRECISE float t1 = 3.0e38;
+  PRECISE float h0k[4], h1k[4], hk[4];
+  for (int k = 0; k < 4; k++) {
+    /* face opposite node k, its nodes in increasing id: the same plane, bit for bit, in the cell
+     * on its other side (with the opposite sign) */
+    int a = (k + 1) & 3, b = (k + 2) & 3, c = (k + 3) & 3;
+    if (id[a] > id[b]) { int tmp = a; a = b; b = tmp; }
+    if (id[b] > id[c]) { int tmp = b; b = c; c = tmp; }
+    if (id[a] > id[b]) { int tmp = a; a = b; b = tmp; }
+    PRECISE vec3 pa = nd[a].xyz;
+    PRECISE vec3 nrm = cross(nd[b].xyz - pa, nd[c].xyz - pa);
+    PRECISE float h0 = dot(nrm, o - pa);
+    PRECISE float h1 = dot(nrm, d);
+    PRECISE float hv = dot(nrm, nd[k].xyz - pa);
+    float sg = hv > 0.0 ? 1.0 : -1.0;
+    h0k[k] = h0;
+    h1k[k] = h1;
+    hk[k] = hv;
+    if (sg * h1 > 0.0) {
+      t0 = max(t0, -h0 / h1);
+    }
+    else if (sg * h1 < 0.0) {
+      t1 = min(t1, -h0 / h1);
+    }
+    else if (sg * h0 < 0.0 || (h0 == 0.0 && sg < 0.0)) {
+      return ev;
+    }
+  }
+#ifdef STREAM_CLIP
+  int ncl = int(texelFetch(t_clip, ivec2(0, 0), 0).x);
+  for (int i = 1; i <= ncl; i++) {
+    vec4 hc = texelFetch(t_clip, ivec2(i, 0), 0);
+    PRECISE float c0 = dot(hc.xyz, o) + hc.w;
+    PRECISE float c1 = dot(hc.xyz, d);
+    if (c1 > 0.0) {
+      t0 = max(t0, -c0 / c1);
+    }
+    else if (c1 < 0.0) {
+      t1 = min(t1, -c0 / c1);
+    }
+    else if (c0 < 0.0) {
+      return ev;
+    }
+  }
+#endif
+  if (!(t1 > t0)) {
+    return ev;
+  }
+  PRECISE float s0, s1;
+  if (ViewParams.w > 0.5) {
+    s0 = s1 = FETCH(t_cellval, cell).x;
+  }
+  else {
+    s0 = 0.0;
+    s1 = 0.0;
+    float smin = 3.0e38, smax = -3.0e38;
+    for (int k = 0; k < 4; k++) {
+      s0 += nd[k].w * ((h0k[k] + t0 * h1k[k]) / hk[k]);
+      s1 += nd[k].w * ((h0k[k] + t1 * h1k[k]) / hk[k]);
+      smin = min(smin, nd[k].w);
+      smax = max(smax, nd[k].w);
+    }
+    s0 = clamp(s0, smin, smax);
+    s1 = clamp(s1, smin, smax);
+  }
+  ev.t0 = t0;
+  ev.t1 = t1;
+  ev.s0 = s0;
+  ev.s1 = s1;
+  float inv_u = texelFetch(t_ipbr_tf, ivec2(0, 0), 0).y;
+  PRECISE float L = length(d) * (t1 - t0) * inv_u;
+  uvec3 hsh = pcg3d(uvec3(uint(cell), uint(sub.y) * uint(size.x) + uint(sub.x), rep));
+  hsh = pcg3d(hsh ^ uvec3(uint(StreamParams.x), 0x49504252u, uint(TileParams.z)));
+  PRECISE float E = -log(1.0 - unit24(hsh.x));
+  if (E >= amax * L) {
+    return ev;
+  }
+  PRECISE float f;
+  PRECISE float tau;
+  bool asc = s1 >= s0;
+  float slo = min(s0, s1), shi = max(s0, s1);
+  if (shi > slo) {
+    float dummy;
+    tau = ipbr_walk(slo, shi, L, -1.0, dummy);
+    if (!(E < tau)) {
+      return ev;
+    }
+    float fh;
+    ipbr_walk(slo, shi, L, asc ? E : tau - E, fh);
+    f = asc ? fh : 1.0 - fh;
+  }
+  else {
+    vec2 ab = ipbr_alpha(0, slo);
+    int n = int(texelFetch(t_ipbr_tf, ivec2(0, 0), 0).x);
+    int lo = 0, hi = n; /* the knot interval of slo (the first knot above it) */
+    while (lo < hi) {
+      int mid = (lo + hi) >> 1;
+      if (ipbr_knot(mid).x > slo) {
+        hi = mid;
+      }
+      else {
+        lo = mid + 1;
+      }
+    }
+    ab = ipbr_alpha(lo, slo);
+    tau = L * ipbr_a(ab.x, ab.y);
+    if (!(E < tau)) {
+      return ev;
+    }
+    f = E / tau;
+  }
+  f = clamp(f, 0.0, 1.0);
+  ev.hit = true;
+  ev.t = t0 + f * (t1 - t0);
+  ev.s = mix(s0, s1, f);
+  return ev;
+}
