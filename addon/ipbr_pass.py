@@ -27,7 +27,7 @@ def _shader(main: str, samplers, images, push, defines):
         info.image(slot, fmt, typ, name, qualifiers=qual)
     for typ, name in push:
         info.push_constant(typ, name)
-    local = (ipbr.PAIR_GROUP, 1) if main == "ipbr_splat_comp.glsl" else (GROUP, GROUP)
+    local = (64, 1) if main == "ipbr_splat_comp.glsl" else (GROUP, GROUP)
     info.local_group_size(local[0], local[1], 1)
     info.compute_source("\n".join(_source(f) for f in ("coverage_lib.glsl", "stream_lib.glsl", "ipbr_lib.glsl", main)))
     return gpu.shader.create_from_info(info)
@@ -56,9 +56,13 @@ class IPBRPass:
         self.splat_shader = _shader(
             "ipbr_splat_comp.glsl", _TABLES + own + clip_s,
             [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW), flags], push, defines)
+        feats = getattr(renderer, "features", False)  # the denoiser's albedo and normal (issue 13 §2)
+        feat_w = [("RGBA32F", "FLOAT_2D", "img_albedo", {"WRITE"}), ("RGBA32F", "FLOAT_2D", "img_normal", {"WRITE"})]
         self.color_shader = _shader(
             "ipbr_color_comp.glsl", _TABLES + own + clip_s + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")],
-            [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"}), flags], push + [("VEC4", "LightParams")], defines)
+            [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"}), flags] + (feat_w if feats else []),
+            push + [("VEC4", "LightParams")], defines + ([("STREAM_FEATURES", "1")] if feats else []))
+        self.features = feats
         from .ensemble import float_texture
 
         self.t_dummy = float_texture(np.zeros((1, 1, 1)))
@@ -85,8 +89,9 @@ class IPBRPass:
                                        optical_depth_cut=d.optical_depth_cut, clip=d.clip, exclude=exclude)
         d.ipbr = ipbr.pair_tables(vol, cells, d.model_view, (r.hx, r.hy), r.ortho, r.w, r.h, r.ls)
         tx = d.textures
-        if "t_ipbr_tf" not in tx:
-            tx["t_ipbr_tf"] = float_texture(ipbr.opacity_table(vol.tf)[None])
+        tf_table = ipbr.opacity_table(vol.tf)
+        tf_table[0, 2:] = (r.hx, r.hy)  # the image plane's half extent (the colour pass's normals)
+        tx["t_ipbr_tf"] = float_texture(tf_table[None])
         tx["t_ipbr_rec"] = table_texture(d.ipbr.records)
         tx["t_ipbr_groups"] = table_texture(d.ipbr.groups.astype(np.float64), 1)
         mv = np.asarray(d.model_view, dtype=np.float64)
@@ -135,6 +140,9 @@ class IPBRPass:
             s = self.color_shader
             self._bind(s, d, vi, k0, tiles, d.ipbr.n_groups, 0)
             s.image("img_color", r.t_color)
+            if self.features:
+                s.image("img_albedo", r.t_albedo)
+                s.image("img_normal", r.t_normal)
             s.uniform_sampler("t_id", r.t_id)
             s.uniform_sampler("t_depth", r.t_depth)
             s.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (r.lambert,))

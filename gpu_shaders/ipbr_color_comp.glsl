@@ -18,7 +18,7 @@ void main()
   }
   int cell = int(id & IPBR_CELL_MASK);
   ivec2 sub = q - tile_origin(tile);
-  IpbrEvent ev = ipbr_event(cell, sub, uint(StreamParams.y + tile), 3.0e38);
+  IpbrEvent ev = ipbr_event(cell, sub, uint(StreamParams.y + tile), 3.0e38, 3.0e38);
   uint stored = texelFetch(t_depth, q, 0).r;
   float s = ev.s;
   if (!ev.hit || floatBitsToUint(max(ev.t, 1e-30)) != stored) {
@@ -29,6 +29,22 @@ void main()
   }
   vec3 rgb = tf_lookup(1, s).yzw;
   float shade = 1.0;
+#ifdef STREAM_FEATURES
+  {
+    /* as stream_color_comp.glsl: the gradient to view space by ModelView's inverse transpose;
+     * RayMatrix = ModelView⁻¹·diag(hx, hy, 1, 1), so that is diag(1/hx, 1/hy, 1)·mat3(RayMatrix)ᵀ
+     * (hx, hy in t_ipbr_tf's header) */
+    vec2 he = texelFetch(t_ipbr_tf, ivec2(0, 0), 0).zw;
+    vec3 g = cell_normal(cell, vec3(0.0));
+    vec3 nv = (transpose(mat3(RayMatrix)) * g) / vec3(he, 1.0);
+    vec2 ndc = (vec2(sub) + 0.5) / ViewParams.xy * 2.0 - 1.0;
+    vec3 eye = ViewParams.z > 0.5 ? vec3(0.0, 0.0, 1.0) : vec3(-ndc * he, 1.0);
+    nv = dot(nv, nv) > 0.0 ? normalize(nv) : normalize(eye);
+    nv = dot(nv, eye) < 0.0 ? -nv : nv;
+    imageStore(img_albedo, q, vec4(rgb, 1.0));
+    imageStore(img_normal, q, vec4(nv.x, nv.y, -nv.z, 1.0));
+  }
+#endif
   if (LightParams.w > 0.5) {
     vec3 n = cell_normal(cell, vec3(0.0));
     if (dot(n, n) > 0.0) {

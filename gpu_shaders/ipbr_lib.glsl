@@ -3,9 +3,9 @@
  * stream_lib.glsl (with STREAM_CANDIDATES: pcg3d, unit24, tf_lookup, cell_normal, tile_active).
  *
  * Interface (besides stream_lib's tables):
- *   samplers t_ipbr_tf (texel 0 = (knots, 1/u, 0, 0), texel 1 + i = (s'_i, α_i, 1 − α_i, 0)),
+ *   samplers t_ipbr_tf (texel 0 = (knots, 1/u, hx, hy), texel 1 + i = (s'_i, α_i, 1 − α_i, 0)),
  *            t_ipbr_rec (per I-PBR cell two texels: (cell, first pair >> 16, first pair & 0xFFFF,
- *            A_c), (x0, y0, box width, box height) in pixels), t_ipbr_groups (first record of each
+ *            A_c·(longest edge)/u), (x0, y0, box width, A_c) in pixels), t_ipbr_groups (first record of each
  *            group of IPBR_GROUP pairs; the last entry = the number of records)
  *   RayMatrix   = inverse(ModelView) · diag(hx, hy, 1, 1): the subpixel ray in the volume's local
  *                 frame, origin RayMatrix·(0, 0, 0, 1) and direction RayMatrix·(ndc, −1, 0)
@@ -139,10 +139,53 @@ float ipbr_walk(float slo, float shi, float L, float target, out float f_hit)
   return total;
 }
 
+/* One face plane of a cell, from its three nodes sorted by node id (ids are exact floats): the same
+ * plane, bit for bit, in the cell on its other side (with the opposite sign). h0 + t·h1 is the
+ * plane's value along the ray, hv its value at the opposite node pk (the sign of the inside). */
+struct IpbrFace {
+  float h0, h1, hv;
+};
+
+IpbrFace ipbr_face(vec4 pk, vec4 p1, vec4 p2, vec4 p3, float i1, float i2, float i3, vec3 o, vec3 d)
+{
+  vec3 a = p1.xyz, b = p2.xyz, c = p3.xyz;
+  if (i1 > i2) { vec3 v = a; a = b; b = v; float f = i1; i1 = i2; i2 = f; }
+  if (i2 > i3) { vec3 v = b; b = c; c = v; float f = i2; i2 = i3; i3 = f; }
+  if (i1 > i2) { vec3 v = a; a = b; b = v; }
+  PRECISE vec3 nrm = cross(b - a, c - a);
+  IpbrFace f;
+  PRECISE float h0 = dot(nrm, o - a);
+  PRECISE float h1 = dot(nrm, d);
+  PRECISE float hv = dot(nrm, pk.xyz - a);
+  f.h0 = h0;
+  f.h1 = h1;
+  f.hv = hv;
+  return f;
+}
+
+/* Narrows [t0, t1] to the face's inside; false when the ray misses it (parallel and outside; in the
+ * plane itself: inside for the cell on the canonical normal's positive side only). */
+bool ipbr_clip(IpbrFace f, inout float t0, inout float t1)
+{
+  float sg = f.hv > 0.0 ? 1.0 : -1.0;
+  if (sg * f.h1 > 0.0) {
+    t0 = max(t0, -f.h0 / f.h1);
+  }
+  else if (sg * f.h1 < 0.0) {
+    t1 = min(t1, -f.h0 / f.h1);
+  }
+  else if (sg * f.h0 < 0.0 || (f.h0 == 0.0 && sg < 0.0)) {
+    return false;
+  }
+  return true;
+}
+
 /* The segment of the ray of subpixel `sub` through `cell` (t >= 0, inside the clip region) and its
  * event of repetition `rep`: E ~ Exp(1) from the hash, an event where the optical depth from t0
- * reaches E when E < τ. amax·L bounds τ (A_c; +inf: no early rejection). */
-IpbrEvent ipbr_event(int cell, ivec2 sub, uint rep, float amax)
+ * reaches E when E < τ. Two shortcuts, each taken only where the event is surely none (so the
+ * colour pass, which passes +inf for both, makes the same events): E >= bound (A_c times the
+ * cell's longest edge over u, before any node is read) and E >= amax·L (A_c times the segment). */
+IpbrEvent ipbr_event(int cell, ivec2 sub, uint rep, float bound, float amax)
 {
   IpbrEvent ev;
   ev.hit = false;
@@ -150,6 +193,12 @@ IpbrEvent ipbr_event(int cell, ivec2 sub, uint rep, float amax)
   ev.s = 0.0;
   ev.t0 = ev.t1 = ev.s0 = ev.s1 = 0.0;
   vec2 size = ViewParams.xy;
+  uvec3 hsh = pcg3d(uvec3(uint(cell), uint(sub.y) * uint(size.x) + uint(sub.x), rep));
+  hsh = pcg3d(hsh ^ uvec3(uint(StreamParams.x), 0x49504252u, uint(TileParams.z)));
+  PRECISE float E = -log(1.0 - unit24(hsh.x));
+  if (E >= bound) {
+    return ev;
+  }
   PRECISE vec2 ndc = (vec2(sub) + 0.5) / size * 2.0 - 1.0;
   PRECISE vec3 o, d;
   if (ViewParams.z > 0.5) {
@@ -161,39 +210,18 @@ IpbrEvent ipbr_event(int cell, ivec2 sub, uint rep, float amax)
     d = (RayMatrix * vec4(ndc, -1.0, 0.0)).xyz;
   }
   vec4 cn = FETCH(t_cells, cell);
-  int id[4] = int[4](int(cn.x), int(cn.y), int(cn.z), int(cn.w));
-  vec4 nd[4];
-  for (int k = 0; k < 4; k++) {
-    nd[k] = FETCH(t_nodes, id[k]);
-  }
+  vec4 n0 = FETCH(t_nodes, int(cn.x));
+  vec4 n1 = FETCH(t_nodes, int(cn.y));
+  vec4 n2 = FETCH(t_nodes, int(cn.z));
+  vec4 n3 = FETCH(t_nodes, int(cn.w));
+  IpbrFace f0 = ipbr_face(n0, n1, n2, n3, cn.y, cn.z, cn.w, o, d);
+  IpbrFace f1 = ipbr_face(n1, n2, n3, n0, cn.z, cn.w, cn.x, o, d);
+  IpbrFace f2 = ipbr_face(n2, n3, n0, n1, cn.w, cn.x, cn.y, o, d);
+  IpbrFace f3 = ipbr_face(n3, n0, n1, n2, cn.x, cn.y, cn.z, o, d);
   PRECISE float t0 = 0.0;
   PRECISE float t1 = 3.0e38;
-  PRECISE float h0k[4], h1k[4], hk[4];
-  for (int k = 0; k < 4; k++) {
-    /* face opposite node k, its nodes in increasing id: the same plane, bit for bit, in the cell
-     * on its other side (with the opposite sign) */
-    int a = (k + 1) & 3, b = (k + 2) & 3, c = (k + 3) & 3;
-    if (id[a] > id[b]) { int tmp = a; a = b; b = tmp; }
-    if (id[b] > id[c]) { int tmp = b; b = c; c = tmp; }
-    if (id[a] > id[b]) { int tmp = a; a = b; b = tmp; }
-    PRECISE vec3 pa = nd[a].xyz;
-    PRECISE vec3 nrm = cross(nd[b].xyz - pa, nd[c].xyz - pa);
-    PRECISE float h0 = dot(nrm, o - pa);
-    PRECISE float h1 = dot(nrm, d);
-    PRECISE float hv = dot(nrm, nd[k].xyz - pa);
-    float sg = hv > 0.0 ? 1.0 : -1.0;
-    h0k[k] = h0;
-    h1k[k] = h1;
-    hk[k] = hv;
-    if (sg * h1 > 0.0) {
-      t0 = max(t0, -h0 / h1);
-    }
-    else if (sg * h1 < 0.0) {
-      t1 = min(t1, -h0 / h1);
-    }
-    else if (sg * h0 < 0.0 || (h0 == 0.0 && sg < 0.0)) {
-      return ev;
-    }
+  if (!ipbr_clip(f0, t0, t1) || !ipbr_clip(f1, t0, t1) || !ipbr_clip(f2, t0, t1) || !ipbr_clip(f3, t0, t1)) {
+    return ev;
   }
 #ifdef STREAM_CLIP
   int ncl = int(texelFetch(t_clip, ivec2(0, 0), 0).x);
@@ -220,15 +248,13 @@ IpbrEvent ipbr_event(int cell, ivec2 sub, uint rep, float amax)
     s0 = s1 = FETCH(t_cellval, cell).x;
   }
   else {
-    s0 = 0.0;
-    s1 = 0.0;
-    float smin = 3.0e38, smax = -3.0e38;
-    for (int k = 0; k < 4; k++) {
-      s0 += nd[k].w * ((h0k[k] + t0 * h1k[k]) / hk[k]);
-      s1 += nd[k].w * ((h0k[k] + t1 * h1k[k]) / hk[k]);
-      smin = min(smin, nd[k].w);
-      smax = max(smax, nd[k].w);
-    }
+    /* barycentric coordinates: each face's plane value over its value at the opposite node */
+    s0 = n0.w * ((f0.h0 + t0 * f0.h1) / f0.hv) + n1.w * ((f1.h0 + t0 * f1.h1) / f1.hv) +
+         n2.w * ((f2.h0 + t0 * f2.h1) / f2.hv) + n3.w * ((f3.h0 + t0 * f3.h1) / f3.hv);
+    s1 = n0.w * ((f0.h0 + t1 * f0.h1) / f0.hv) + n1.w * ((f1.h0 + t1 * f1.h1) / f1.hv) +
+         n2.w * ((f2.h0 + t1 * f2.h1) / f2.hv) + n3.w * ((f3.h0 + t1 * f3.h1) / f3.hv);
+    float smin = min(min(n0.w, n1.w), min(n2.w, n3.w));
+    float smax = max(max(n0.w, n1.w), max(n2.w, n3.w));
     s0 = clamp(s0, smin, smax);
     s1 = clamp(s1, smin, smax);
   }
@@ -238,9 +264,6 @@ IpbrEvent ipbr_event(int cell, ivec2 sub, uint rep, float amax)
   ev.s1 = s1;
   float inv_u = texelFetch(t_ipbr_tf, ivec2(0, 0), 0).y;
   PRECISE float L = length(d) * (t1 - t0) * inv_u;
-  uvec3 hsh = pcg3d(uvec3(uint(cell), uint(sub.y) * uint(size.x) + uint(sub.x), rep));
-  hsh = pcg3d(hsh ^ uvec3(uint(StreamParams.x), 0x49504252u, uint(TileParams.z)));
-  PRECISE float E = -log(1.0 - unit24(hsh.x));
   if (E >= amax * L) {
     return ev;
   }

@@ -1,6 +1,7 @@
 /* I-PBR, one pass over every (cell, pixel) pair of K repetitions (ipbr_lib.glsl): work group g of
- * tile g / groups takes IPBR_GROUP consecutive pairs, each invocation one pair: its record by a
- * binary search of the group's records (t_ipbr_groups), its pixel in the cell's box, and the
+ * tile g / groups takes IPBR_GROUP consecutive pairs, strided over its invocations, each pair's
+ * record found by stepping forward from the group's first (t_ipbr_groups), its pixel in the cell's
+ * box, and the
  * events of the pixel's IPBR_LS² subpixel rays in the cell. Each event's depth goes into the
  * streaming path's depth image by an atomic minimum (pass 0, tentative ids, ties and races
  * counted in img_flags), or, in the exact id pass (pass 1), its id where its depth won; the same
@@ -21,51 +22,49 @@ void main()
   if (tile >= TileParams.y || !tile_active(tile)) {
     return;
   }
-  int j = grp * IPBR_GROUP + int(gl_LocalInvocationIndex);
   int nrec = int(FETCH(t_ipbr_groups, ng).x);
-  if (j >= ipbr_first(nrec)) {
-    return;
-  }
-  int lo = int(FETCH(t_ipbr_groups, grp).x);
-  int hi = min(int(FETCH(t_ipbr_groups, grp + 1).x) + 1, nrec); /* first(lo) <= j < first(hi) */
-  while (hi - lo > 1) {
-    int mid = (lo + hi) >> 1;
-    if (ipbr_first(mid) <= j) {
-      lo = mid;
-    }
-    else {
-      hi = mid;
-    }
-  }
-  vec4 ra = FETCH(t_ipbr_rec, 2 * lo);
-  vec4 rb = FETCH(t_ipbr_rec, 2 * lo + 1);
-  int l = j - ipbr_first(lo);
-  int bw = int(rb.z);
-  ivec2 px = ivec2(int(rb.x) + l % bw, int(rb.y) + l / bw);
-  int cell = int(ra.x);
+  int j0 = grp * IPBR_GROUP;
+  int j1 = min(j0 + IPBR_GROUP, ipbr_first(nrec));
+  int r = int(FETCH(t_ipbr_groups, grp).x); /* the record of pair j0 */
+  int next = ipbr_first(r + 1);
   uint rep = uint(StreamParams.y + tile);
-  uint id = (uint(TileParams.z) << 28) | IPBR_FLAG | uint(cell);
   ivec2 origin = tile_origin(tile);
-  for (int b = 0; b < IPBR_LS; b++) {
-    for (int a = 0; a < IPBR_LS; a++) {
-      ivec2 sub = px * IPBR_LS + ivec2(a, b);
-      IpbrEvent ev = ipbr_event(cell, sub, rep, ra.w);
-      if (!ev.hit) {
-        continue;
-      }
-      uint bits = floatBitsToUint(max(ev.t, 1e-30));
-      ivec2 q = origin + sub;
-      if (StreamParams.w == 0) {
-        uint old = imageAtomicMin(img_depth, q, bits);
-        if (old > bits) {
-          imageStore(img_id, q, uvec4(id));
+  int stride = int(gl_WorkGroupSize.x);
+  /* few big groups: llvmpipe pays tens of µs per work group, so each strides over IPBR_GROUP pairs,
+   * stepping forward through their records */
+  for (int j = j0 + int(gl_LocalInvocationIndex); j < j1; j += stride) {
+    while (next <= j) {
+      r++;
+      next = ipbr_first(r + 1);
+    }
+    vec4 ra = FETCH(t_ipbr_rec, 2 * r);
+    vec4 rb = FETCH(t_ipbr_rec, 2 * r + 1);
+    int l = j - ipbr_first(r);
+    int bw = int(rb.z);
+    ivec2 px = ivec2(int(rb.x) + l % bw, int(rb.y) + l / bw);
+    int cell = int(ra.x);
+    uint id = (uint(TileParams.z) << 28) | IPBR_FLAG | uint(cell);
+    for (int b = 0; b < IPBR_LS; b++) {
+      for (int a = 0; a < IPBR_LS; a++) {
+        ivec2 sub = px * IPBR_LS + ivec2(a, b);
+        IpbrEvent ev = ipbr_event(cell, sub, rep, ra.w, rb.w);
+        if (!ev.hit) {
+          continue;
         }
-        else if (old == bits) {
-          imageAtomicAdd(img_flags, ivec2(0, tile), 1u);
+        uint bits = floatBitsToUint(max(ev.t, 1e-30));
+        ivec2 q = origin + sub;
+        if (StreamParams.w == 0) {
+          uint old = imageAtomicMin(img_depth, q, bits);
+          if (old > bits) {
+            imageStore(img_id, q, uvec4(id));
+          }
+          else if (old == bits) {
+            imageAtomicAdd(img_flags, ivec2(0, tile), 1u);
+          }
         }
-      }
-      else if (imageLoad(img_depth, q).r == bits) {
-        imageAtomicMin(img_id, q, id);
+        else if (imageLoad(img_depth, q).r == bits) {
+          imageAtomicMin(img_id, q, id);
+        }
       }
     }
   }

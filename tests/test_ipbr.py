@@ -297,3 +297,37 @@ def test_cli_method_in_the_summary_and_the_exr_header(tmp_path):
     assert chans["A"].mean() > 0.01
     rc, _, stderr = run_cli("render", path, "--field", "s", "--method", "nope", "--out", out)
     assert rc == 2 and "--method" in stderr
+
+
+def test_denoising_passes_of_ipbr_events(scene, tmp_path):
+    """The denoiser's albedo and normal (issue 13 §2) from I-PBR events, as test_denoise checks
+    them for particles: a linear field in a rotated, stretched volume; the normal pass over the hit
+    fraction is M⁻ᵀg turned to the eye in Cycles' camera space; Lambert darkens Combined only."""
+    from mathutils import Matrix
+
+    from pbvr.addon import api
+    from pbvr.addon.core.transfer_function import TransferFunction
+    from test_denoise import ALPHA, UNIT, _ortho, _slab
+
+    g = np.array([0.3, -0.2, -0.6])
+    tf = TransferFunction.from_colormap("grayscale", (-2, 2), opacity=ALPHA, unit_length=UNIT)
+    obj = api.import_volume(_slab(tmp_path, lambda p: p @ g), field="s", tf=tf, unit_length=UNIT)
+    m = Matrix.Rotation(0.5, 4, "Z") @ Matrix.Rotation(0.3, 4, "X") @ Matrix.Diagonal((1.4, 0.8, 1.0, 1.0))
+    obj.matrix_world = Matrix.Translation(obj.matrix_world.translation) @ m
+    _ortho(api, scene)
+    st = scene.pbvr
+    st.repetition_level, st.render_path, st.denoise, st.method = 4, "STREAMING", True, "IPBR"
+    img = api.render(scene)
+    assert img.meta["method"] == "ipbr" and img.meta["candidates"] == 0
+    a = img.rgba[..., 3]
+    hit = a > 0
+    assert hit.mean() > 0.5
+    m3 = np.array(m, dtype=np.float64)[:3, :3]
+    n = np.linalg.solve(m3.T, g)
+    n /= np.linalg.norm(n)
+    n = -n if n[2] < 0 else n
+    got = img.features["normal"][..., :3][hit] / a[hit][:, None]
+    np.testing.assert_allclose(got, np.broadcast_to([n[0], n[1], -n[2]], got.shape), atol=2e-3)
+    alb = img.features["albedo"][..., :3][hit]
+    assert np.all(img.rgba[..., :3][hit] <= alb + 1e-6)
+    assert (img.rgba[..., 0][hit].sum() / alb[:, 0].sum()) < 0.99

@@ -23,16 +23,18 @@ two cells are computed from their three nodes in the order of their node ids, so
 bit-identical plane values of opposite sign and the same crossing t (no gap or overlap along a ray);
 a ray lying exactly in a face plane goes to the cell on the positive side of the canonical normal.
 
-*Early rejection.* A_c = max a over the cell's scalar range (``StreamVolume.cell_od``, rounded up
-to float32) bounds τ ≤ A_c·ℓ/u: E ≥ that bound rejects without integrating (most pairs of
-optically thin cells).
+*Early rejection.* A_c = max a over the cell's scalar range (``StreamVolume.cell_od``, widened by
+1e-5 past the kernel's float32 logarithms) bounds τ ≤ A_c·ℓ/u ≤ A_c·e_c/u, e_c the cell's longest
+edge (its diameter): E ≥ A_c·e_c/u rejects before any node is read, E ≥ A_c·ℓ/u before the TF
+walk (most pairs of optically thin cells). Both only skip events that cannot happen.
 
 **Pairs.** Per camera, each I-PBR cell's pixel bounding box (the projected nodes, widened by 1e-3
 subpixel; the whole image when a node is within ``NEAR_DEPTH`` of the eye plane in perspective)
 enumerates its (cell, pixel) pairs; an invocation takes one pair and its Ls² subpixel rays. The
 records hold each cell's first pair (a prefix sum, split into 16-bit halves, exact in float32),
-and the work-group table the first record of every 64 pairs, so an invocation finds its cell by a
-binary search over at most its group's records.
+and the work-group table the first record of every PAIR_GROUP pairs; a group's 64 invocations
+stride over its pairs, stepping forward through the records (llvmpipe pays tens of µs per work
+group: 64-pair groups cost 60 µs each when empty, measured).
 
 **Hybrid** (§3). A cell is drawn one way or the other, never both: cells are independent and each
 method gives its cells' events in expectation (I-PBR exactly, O-PBR as PBVR.md §2), so the union
@@ -57,11 +59,11 @@ import numpy as np
 from .transfer_function import MAX_OPACITY, TransferFunction
 
 METHODS = ("opbr", "ipbr", "hybrid")
-PAIR_GROUP = 64  # pairs per work group
+PAIR_GROUP = 1024  # pairs per work group (64 invocations stride over them)
 NEAR_DEPTH = 1e-6  # (relative to the view-space extent) nodes this near the eye plane: whole image
 BOX_MARGIN = 1e-3  # subpixels
 # measured cost of one subpixel ray test of I-PBR against one O-PBR candidate (bench/results/methods.md)
-KAPPA = 1.0
+KAPPA = 3.5
 MAX_PAIRS = 1 << 30  # pairs per repetition (invocation ids and group ids stay exact)
 
 
@@ -70,7 +72,7 @@ class IPBRUnsupported(ValueError):
 
 
 def opacity_table(tf: TransferFunction) -> np.ndarray:
-    """(n + 1, 4) float32: texel 0 = (n, 1/u, 0, 0); texel 1 + i = (s'_i, α_i, 1 − α_i, 0), the
+    """(n + 1, 4) float32: texel 0 = (n, 1/u, 0, 0) (the pass puts hx, hy in the last two); texel 1 + i = (s'_i, α_i, 1 − α_i, 0), the
     opacity knots with s normalised to the TF range, α capped at 1 − ε and a knot added where α
     crosses the cap (the capped α has a kink there); 1 − α is computed in float64 (exact near
     α = 1). Repeated s are jumps; outside the knots α is held."""
@@ -102,7 +104,7 @@ class PairTables:
     """The (cell, pixel) pairs of the I-PBR cells of one volume for one camera."""
 
     cells: np.ndarray  # (n,) indices into the volume's sorted cells
-    records: np.ndarray  # (2·(n + 1), 4) float32: per cell (cell, first pair hi, lo, A_c), (x0, y0, bw, bh)
+    records: np.ndarray  # (2·(n + 1), 4) float32: per cell (cell, first pair hi, lo, A_c·edge/u), (x0, y0, bw, A_c)
     groups: np.ndarray  # (n_groups + 1,) float32: first record of each group of PAIR_GROUP pairs; last = n
     pairs: np.ndarray  # (n,) int64 pixels per cell
     n_pairs: int
@@ -179,11 +181,16 @@ def pair_tables(vol, cells: np.ndarray, model_view: np.ndarray, half_extent, ort
     rec[:, 0, 2] = first & 0xFFFF
     # the early rejection's bound, widened past the kernel's float32 log (a few ulp): only a shortcut
     amax = (vol.cell_od[cells] * (1.0 + 1e-5)).astype(np.float32)
-    rec[:n, 0, 3] = amax
+    # the bound of any chord's optical depth: A_c times the longest edge (a tetrahedron's diameter)
+    xyz = vol.nodes[:, :3].astype(np.float64)[vol.cell_nodes[cells].astype(np.int64)]
+    edge = np.zeros(n)
+    for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)):
+        edge = np.maximum(edge, np.linalg.norm(xyz[:, i] - xyz[:, j], axis=1))
+    rec[:n, 0, 3] = amax * edge * (1.0 + 1e-5) / float(vol.tf.unit_length)
     rec[:n, 1, 0] = box[:, 0]
     rec[:n, 1, 1] = box[:, 1]
     rec[:n, 1, 2] = bw
-    rec[:n, 1, 3] = bh
+    rec[:n, 1, 3] = amax
     ng = -(-total // PAIR_GROUP)
     starts = np.arange(ng, dtype=np.int64) * PAIR_GROUP
     g = np.searchsorted(first, starts, side="right") - 1  # the record holding each group's first pair
