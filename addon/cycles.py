@@ -101,13 +101,13 @@ def _poisson_tail(mean: float, b: int) -> float:
     return max(0.0, 1.0 - cdf)
 
 
-def cycles_radius(obj, scene, cam: camera_mod.Camera) -> float:
+def cycles_radius(obj, scene, cam: camera_mod.Camera, depsgraph=None) -> float:
     """r in the volume's local units: the scene's Particle Radius when set, else half a pixel of the
     Cycles camera at the volume (auto_radius at the render size, Ls = 1)."""
     r = scene.pbvr.particle_radius
     if r > 0:
         return float(r)
-    m = np.array(obj.matrix_world, dtype=np.float64)
+    m = np.array(api.evaluated(obj, depsgraph).matrix_world, dtype=np.float64)
     mesh = api.volume_mesh(obj.pbvr_volume, scene.frame_current)
     local = mesh.bounds - api.volume_center(obj.pbvr_volume, mesh)
     corners = np.array([[local[i][0], local[j][1], local[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
@@ -192,7 +192,8 @@ def remove_cycles_particles(obj) -> None:
 
 def setup(scene=None, lr: int | None = None, samples: int = 16, seed: int | None = None,
           look: str = "EMISSION", shading: str | None = None, pixel_filter: str = "box",
-          epsilon: float = EPSILON, film_transparent: bool = True, progress=None) -> dict:
+          epsilon: float = EPSILON, film_transparent: bool = True, progress=None, depsgraph=None,
+          per_frame: bool = True) -> dict:
     """Set the scene up for path-traced PBVR in Cycles: for every PBVR volume a point cloud of its
     particles for Lr repetitions together (radius: :func:`cycles_radius`; clip objects applied),
     the mixed material, and the Cycles settings (samples, seed, transparent bounces, pixel filter,
@@ -200,7 +201,12 @@ def setup(scene=None, lr: int | None = None, samples: int = 16, seed: int | None
     width), the limit of the PBVR engine's Ls×Ls box filter; or "center", the pixel-centre ray
     (a Gaussian of 0.01 px), the PBVR engine's Ls = 1 and the reference's rays. Lr and the seed default to the scene's
     PBVR settings, shading (EMISSION look only: NONE or LAMBERT, a headlight or the scene's sun)
-    too. Returns a report (particles, radius, bounces, bias bound, warnings)."""
+    too. Returns a report (particles, radius, bounces, bias bound, warnings).
+
+    ``depsgraph``: take the camera, the sun, the volumes and clip objects as it evaluates them (an
+    animation render's own). ``per_frame``: an animation render (``-a``) runs this set-up again at
+    every frame with the same settings (:func:`_on_frame`: the step of a series, moved cameras and
+    volumes, keyframed TFs), so each frame equals the still render of that frame."""
     scene = scene or bpy.context.scene
     look = look.upper()
     if look not in LOOKS:
@@ -215,21 +221,22 @@ def setup(scene=None, lr: int | None = None, samples: int = 16, seed: int | None
     vols = api.volumes(scene)
     if not vols:
         raise PBVRError("no PBVR volume to render: import one first")
-    for layer in scene.view_layers:  # objects just made or moved from a script: their matrix_world
-        layer.update()
-    cam = api.camera_from_blender(scene)
+    if depsgraph is None:
+        for layer in scene.view_layers:  # objects just made or moved from a script: their matrix_world
+            layer.update()
+    cam = api.camera_from_blender(scene, depsgraph=depsgraph)
     t0 = time.perf_counter()
     total, radii, max_depth, warnings = 0, [], 0.0, []
     for i, obj in enumerate(vols):
         mesh, field, tf = api.volume_inputs(obj, scene.frame_current)
         center = api.volume_center(obj.pbvr_volume, mesh)
-        radius = cycles_radius(obj, scene, cam)
+        radius = cycles_radius(obj, scene, cam, depsgraph)
         sampler = sampling.ParticleSampler(mesh, field, tf, radius, center=center)
         sampler.check_budget(lr, scene.pbvr.max_particles or sampling.default_particle_budget())
         p = sampler.generate(range(lr), seed=seed,
                              progress=(lambda f, i=i: progress((i + f) / len(vols))) if progress else None)
-        m = np.array(obj.matrix_world, dtype=np.float64)
-        p = _clip(scene, p, m)
+        m = np.array(api.evaluated(obj, depsgraph).matrix_world, dtype=np.float64)
+        p = _clip(scene, p, m, depsgraph)
         # the longest optical depth of a straight ray: the largest extinction over the box diagonal
         try:
             tau_max = float(tf.extinction_from_alpha(tf.max_alpha(*map(float, field.range))))
@@ -253,7 +260,7 @@ def setup(scene=None, lr: int | None = None, samples: int = 16, seed: int | None
             api.set_attribute(pc, "radius", "FLOAT", np.full(p.count, p.radius, np.float32))
         light_local = None
         if look == "EMISSION" and shading == "LAMBERT":
-            l_world = api.light_direction(scene, cam)
+            l_world = api.light_direction(scene, cam, depsgraph)
             v = m[:3, :3].T @ l_world  # uniform scale: the local frame's light direction
             light_local = v / np.linalg.norm(v)
         pc.materials.append(_material(f"{obj.name} PBVR Cycles", lr, look, light_local))
@@ -278,16 +285,46 @@ def setup(scene=None, lr: int | None = None, samples: int = 16, seed: int | None
               "pointcloud_bytes": total * (12 + 4 + 12 + 16 + 4 + 4), "generate_s": time.perf_counter() - t0,
               "warnings": warnings}
     scene["pbvr_cycles_report"] = {k: v for k, v in report.items() if k != "warnings"}
+    scene["pbvr_cycles_setup"] = {"lr": lr, "samples": int(samples), "seed": seed, "look": look, "shading": shading,
+                                  "pixel_filter": pixel_filter, "epsilon": float(epsilon),
+                                  "film_transparent": bool(film_transparent), "per_frame": bool(per_frame),
+                                  "frame": int(scene.frame_current)}
     return report
 
 
-def _clip(scene, p, m):
+@bpy.app.handlers.persistent
+def _on_frame(scene, depsgraph=None):
+    """frame_change_post: in an animation render (its depsgraph is in RENDER mode) of a scene set up
+    by :func:`setup` with per_frame, the set-up again for this frame, as that depsgraph evaluates
+    the camera, sun, volumes and clip objects (the originals do not move in an animation render)."""
+    args = scene.get("pbvr_cycles_setup")
+    if not args or not args.get("per_frame") or scene.render.engine != "CYCLES":
+        return
+    if depsgraph is None or getattr(depsgraph, "mode", "") != "RENDER":
+        return
+    a = dict(args)
+    setup(scene, lr=a["lr"], samples=a["samples"], seed=a["seed"], look=a["look"], shading=a["shading"],
+          pixel_filter=a["pixel_filter"], epsilon=a["epsilon"], film_transparent=a["film_transparent"],
+          depsgraph=depsgraph)
+
+
+def register():
+    if _on_frame not in bpy.app.handlers.frame_change_post:
+        bpy.app.handlers.frame_change_post.append(_on_frame)
+
+
+def unregister():
+    if _on_frame in bpy.app.handlers.frame_change_post:
+        bpy.app.handlers.frame_change_post.remove(_on_frame)
+
+
+def _clip(scene, p, m, depsgraph=None):
     try:
         from . import clip_objects
         from .core.clipping import filter_particles
     except ImportError:  # pragma: no cover - a tree without clipping
         return p
-    region = clip_objects.scene_region(scene)
+    region = clip_objects.scene_region(scene, depsgraph)
     return filter_particles(p, region.transformed(m) if region else None)
 
 

@@ -40,7 +40,8 @@ def _check(args) -> None:
         ("--stats", getattr(args, "stats", False)), ("--first-repetition", getattr(args, "first_repetition", 0)),
         ("--repetitions", getattr(args, "repetitions", None)), ("--frames", getattr(args, "frames", None)),
         ("--surface", args.surface), ("--boundary", args.boundary is not None), ("--isosurface", args.isosurface),
-        ("--streamlines", args.streamlines), ("--hyperstreamlines", args.hyperstreamlines)) if on]
+        ("--streamlines", args.streamlines), ("--hyperstreamlines", args.hyperstreamlines),
+        ("--denoise", getattr(args, "denoise", False))) if on]
     if unsupported:
         raise CLIError(f"--renderer cycles does not take {', '.join(unsupported)} (yet)")
 

@@ -19,6 +19,9 @@ def register():
     engine.register()
     tf_nodes.register()  # migrates files saved before the graphical TF on load
     viewport_legend.register()  # the legend's POST_PIXEL draw handler in the 3D view
+    from . import cycles
+
+    cycles.register()  # an animation render of a Cycles-set-up scene redoes the set-up per frame
     bpy.types.TOPBAR_MT_file_import.append(import_volume.menu_func)
     _registered = True
 
@@ -30,6 +33,9 @@ def unregister():
     bpy.types.TOPBAR_MT_file_import.remove(import_volume.menu_func)
     viewport_legend.unregister()
     tf_nodes.unregister()
+    from . import cycles
+
+    cycles.unregister()
     engine.unregister()
     for cls in reversed(operators.CLASSES + panels.CLASSES + clip_objects.CLASSES):
         bpy.utils.unregister_class(cls)

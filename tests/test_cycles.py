@@ -243,3 +243,43 @@ def test_clip_plane_drops_the_particles_outside(scene, tmp_path):
     assert 0.3 * full < rep["particles"] < 0.6 * full
     rgba, _ = cycles.render(scene)
     assert rgba[:, :5, 3].max() == 0.0 and rgba[:, 11:, 3].mean() > 0.2  # pixels 0-4: x < −0.19
+
+
+def test_animation_redoes_the_setup_per_frame(scene, tmp_path):
+    """An animation render (-a) of a scene set up for Cycles runs the set-up again at every frame, as
+    the render's depsgraph evaluates it: a keyframed perspective camera moving closer gives frame 2 a
+    smaller automatic radius and new particles, and each frame of the animation equals the still
+    render of that frame bit for bit (frame 2 with frame 1's particles would not: checked)."""
+    import bpy
+
+    from conftest import animation_frames
+    from pbvr.addon import api, cycles
+    from pbvr.addon.core.camera import Camera
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    tf = TransferFunction.from_colormap("viridis", (-1, 1), opacity=ALPHA, unit_length=UNIT)
+    api.import_volume(_slab(tmp_path, s=lambda p: p[:, 0]), field="s", tf=tf, unit_length=UNIT)
+    api.set_scene_camera(scene, Camera("persp", position=[0, 0, 4.0], target=[0, 0, 0], up=[0, 1, 0], fov_deg=30.0,
+                                       width=16, height=16))
+    cam = scene.camera
+    cam.keyframe_insert("location", frame=1)
+    cam.location.z = 2.5
+    cam.keyframe_insert("location", frame=2)
+    scene.frame_set(1)
+    setup = dict(lr=4, samples=2, seed=5, shading="NONE", pixel_filter="center")
+    r1 = cycles.setup(scene, **setup)["radius"]
+    frames = animation_frames(scene, tmp_path, 1, 2)
+    stills, radii = {}, {}
+    for f in (1, 2):
+        scene.frame_set(f)
+        radii[f] = cycles.setup(scene, **setup)["radius"]
+        stills[f] = cycles.render(scene)[0]
+    assert radii[1] == r1 and radii[2] < 0.9 * radii[1]
+    for f in (1, 2):
+        np.testing.assert_array_equal(frames[f], stills[f])
+    scene.frame_set(1)
+    cycles.setup(scene, **setup, per_frame=False)
+    scene.frame_set(2)  # frame 1's particles seen from frame 2's camera
+    stale = cycles.render(scene)[0]
+    assert not np.array_equal(stale, stills[2])
+    assert bpy.context.scene["pbvr_cycles_setup"]["per_frame"] is False
