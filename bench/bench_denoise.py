@@ -8,8 +8,8 @@ Cases (256², Ls = 2, Lambert shading under the headlight, seed 1, the streaming
   (bench/bench_report.py);
 - ``demo_thin``: the demo with a narrow opacity spike (2% of the range wide, α up to 0.9): thin
   shells round an isovalue, a thin structure;
-- ``demo_step``: the demo with a colour step (blue below the median density, orange above, over
-  1e-4 of the range) and the demo's opacity: a sharp TF step.
+- ``demo_step``: the demo with a colour step (blue below 27% of the density range, orange above,
+  over 1e-4 of the range) and the demo's opacity: a sharp TF step between a shell and the cores.
 
 The reference is the exact one (``core/reference.py``) at (2·256)² box-filtered 2×2, which is what
 PBVR with Ls = 2 converges to. Errors over RGB (premultiplied; the Denoise node leaves alpha as it is,
@@ -64,7 +64,7 @@ def variant_tf(case, mesh, field):
         oa = np.array([0.0, 0.0, 0.9, 0.0, 0.0])
         return TransferFunction(tf.color_x, tf.color_rgb, ox, oa, unit_length=tf.unit_length, name="thin")
     if v == "step":
-        s0, e = float(np.median(field.values)), 1e-4 * (hi - lo)
+        s0, e = lo + 0.27 * (hi - lo), 1e-4 * (hi - lo)  # the demo: a blue shell round orange cores
         cx = np.array([lo, s0 - e, s0 + e, hi])
         rgb = np.array([[0.1, 0.3, 0.9], [0.1, 0.3, 0.9], [0.95, 0.55, 0.1], [0.95, 0.55, 0.1]])
         return TransferFunction(cx, rgb, tf.opacity_x, tf.opacity_a, unit_length=tf.unit_length, name="step")
@@ -153,14 +153,31 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--readme", action="store_true", help="also the README pictures (demo, M = 8)")
+    ap.add_argument("--markdown-only", action="store_true", help="rewrite denoise.md from denoise.json")
+    ap.add_argument("--only", metavar="CASE", help="run this case only, replacing it in denoise.json")
     args = ap.parse_args(argv)
+    if args.markdown_only:
+        with open(os.path.join(RESULTS, "denoise.json")) as f:
+            rep = json.load(f)
+        with open(os.path.join(RESULTS, "denoise.md"), "w") as f:
+            f.write(markdown(rep))
+        return
     size = 64 if args.quick else 256
     lrs = LR_LEVELS[:3] if args.quick else LR_LEVELS
     from pbvr.addon.core.mesh import read_mesh
 
     rep = {"machine": machine(), "commit": commit(), "load_start": load(), "size": size, "ls": LS, "seed": SEED,
            "cases": {}}
+    if args.only:
+        with open(os.path.join(RESULTS, "denoise.json")) as f:
+            old = json.load(f)
+        rep["cases"] = old["cases"]
+        rep["reruns"] = old.get("reruns", []) + [{"case": args.only, "commit": rep["commit"], "date": rep["machine"]["date"],
+                                                 "load_start": rep["load_start"]}]
+        rep.update({k: old[k] for k in ("machine", "commit", "load_start", "load_end") if k in old})
     for case in cases():
+        if args.only and case["name"] != args.only:
+            continue
         if not os.path.exists(case["path"]):
             print(f"{case['name']}: {case['path']} missing, skipped", file=sys.stderr)
             continue
@@ -222,6 +239,9 @@ def markdown(rep) -> str:
            f"alpha > {COVERED}; *feat*: pixels where the reference changes by more than {FEATURE_STEP} to a "
            "neighbour (edges, thin shells, colour steps). Alpha is not denoised (the node passes it through).",
            ""]
+    for r in rep.get("reruns", []):
+        out += [f"Rerun on its own: {r['case']} at commit {r['commit']} on {r['date']} (load {r['load_start']} at "
+                "its start).", ""]
     cols = ["M", "raw_all", "den_all", "ratio_all", "raw_cov", "den_cov", "raw_feat", "den_feat", "ratio_feat",
             "wall_s"]
     for name, c in rep["cases"].items():
@@ -235,6 +255,20 @@ def markdown(rep) -> str:
     return "\n".join(out)
 
 
+def raw_m_for(rows, target) -> float:
+    """The M at which the raw RMSE reaches ``target``: log-log interpolation between the measured
+    rows, beyond the last one RMSE ∝ M^-1/2 (the bias floor is far lower here)."""
+    ms = np.array([r["M"] for r in rows], float)
+    e = np.array([r["raw_all"] for r in rows], float)
+    if target >= e[0]:
+        return float(ms[0])
+    for i in range(len(rows) - 1):
+        if e[i + 1] <= target <= e[i]:
+            t = (math.log(e[i]) - math.log(target)) / (math.log(e[i]) - math.log(e[i + 1]))
+            return float(math.exp(math.log(ms[i]) + t * (math.log(ms[i + 1]) - math.log(ms[i]))))
+    return float(ms[-1] * (e[-1] / target) ** 2)
+
+
 def findings(rep) -> str:
     lines = []
     for name, c in rep["cases"].items():
@@ -243,14 +277,16 @@ def findings(rep) -> str:
         hurts = [r["M"] for r in rows if r["ratio_all"] >= 1]
         best = min(rows, key=lambda r: r["ratio_all"])
         feat_hurts = [r["M"] for r in rows if r["ratio_feat"] >= 1]
-        # the M at which raw matches the denoised error at M = 4 (raw RMSE ∝ M^-1/2 fitted)
+        m_eq = raw_m_for(rows, rows[0]["den_all"])
         lines.append(
             f"- **{name}**: the denoised RMSE is below the raw one at M = {helps or 'none'}"
             + (f", above it at M = {hurts}" if hurts else "")
             + f"; best ratio {best['ratio_all']:.2f} at M = {best['M']} (raw {best['raw_all']:.4f} → "
               f"{best['den_all']:.4f}). On the feature pixels the ratio runs "
               f"{rows[0]['ratio_feat']:.2f} (M = {rows[0]['M']}) … {rows[-1]['ratio_feat']:.2f} (M = {rows[-1]['M']})"
-            + (f"; worse than raw there at M = {feat_hurts}" if feat_hurts else "") + ".")
+            + (f"; worse than raw there at M = {feat_hurts}" if feat_hurts else "")
+            + f". The raw render reaches the denoised M = {rows[0]['M']} error ({rows[0]['den_all']:.4f}) at M ≈ "
+              f"{m_eq:.0f}" + (" (extrapolated as M^-1/2)" if m_eq > rows[-1]["M"] else "") + ".")
     return "\n".join(lines)
 
 
