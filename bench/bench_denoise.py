@@ -241,7 +241,7 @@ def markdown(rep) -> str:
            ""]
     for r in rep.get("reruns", []):
         out += [f"Rerun on its own: {r['case']} at commit {r['commit']} on {r['date']} (load {r['load_start']} at "
-                "its start).", ""]
+                f"its start{'; ' + r['note'] if r.get('note') else ''}).", ""]
     cols = ["M", "raw_all", "den_all", "ratio_all", "raw_cov", "den_cov", "raw_feat", "den_feat", "ratio_feat",
             "wall_s"]
     for name, c in rep["cases"].items():

@@ -44,6 +44,11 @@ def test_albedo_of_a_constant_slab(scene, tmp_path, path):
     st.repetition_level, st.render_path = 8, path
     assert api.render(scene).features is None  # off unless asked for
     st.denoise = True
+    ng = scene.compositing_node_group  # the setting's compositor: the passes into a Denoise node
+    dn = [n for n in ng.nodes if n.bl_idname == "CompositorNodeDenoise"][0]
+    assert ng.name == "PBVR Denoise" and scene.render.use_compositing
+    assert {lk.from_socket.name for lk in ng.links if lk.to_node == dn} == {"Image", "Denoising Albedo",
+                                                                             "Denoising Normal"}
     img = api.render(scene)
     assert img.meta["path"] == path.lower()
     c = tf.color(np.array([s0]))[0]
@@ -57,6 +62,8 @@ def test_albedo_of_a_constant_slab(scene, tmp_path, path):
     # no gradient: the normal is the view direction, (0, 0, -1) in Cycles' camera space, times P(hit)
     nor = img.features["normal"]
     np.testing.assert_allclose(nor[..., :3], np.array([0, 0, -1.0]) * a[..., None], atol=2e-6)
+    st.denoise = False
+    assert scene.compositing_node_group is None
 
 
 @pytest.mark.parametrize("path", PATHS)
