@@ -19,7 +19,7 @@ One render per M gives both images: the raw Combined and the composited Render R
 
 Writes bench/results/denoise.md and denoise.json; ``--readme`` also writes the README's raw/denoised
 pictures (assets/readme/denoise_*.png). Run: ``.venv/bin/python bench/bench_denoise.py`` (about
-3 min on the 2-core llvmpipe machine; ``--quick`` for 64², M ≤ 16).
+15 min on the 2-core llvmpipe machine at load 9, most of it the references; ``--quick`` for 64², M ≤ 16).
 """
 from __future__ import annotations
 
