@@ -102,6 +102,35 @@ def test_normal_of_a_linear_field(scene, tmp_path, path):
     assert (img.rgba[..., 0][hit].sum() / alb[:, 0].sum()) < 0.99
 
 
+@pytest.mark.parametrize("path", PATHS)
+def test_passes_with_an_opaque_surface_in_front(scene, tmp_path, path):
+    """An opaque boundary surface in front of the volume (the kernels' surface branch): where it is
+    hit, the albedo is the surface's colour (Combined's where it faces the headlight) and the normal
+    faces the camera, (0, 0, −1) in Cycles' camera space."""
+    from pbvr.addon import api, surfaces
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    tf = TransferFunction.from_colormap("viridis", (-1, 1), opacity=0.05, unit_length=UNIT)
+    vol = api.import_volume(_slab(tmp_path, lambda p: p[:, 0]), field="s", tf=tf, unit_length=UNIT)
+    surfaces.boundary_surface_object(vol, opacity=1.0)
+    _ortho(api, scene)
+    st = scene.pbvr
+    st.repetition_level, st.render_path, st.denoise = 2, path, True
+    img = api.render(scene)
+    assert img.meta["path"] == path.lower() and img.meta["surfaces"] == 1
+    hit = img.rgba[..., 3] == 1.0
+    assert hit.mean() > 0.9
+    # the stored path's albedo is the surface's unshaded colour: at least Combined's shaded one
+    assert np.all(img.features["albedo"][..., :3][hit] >= img.rgba[..., :3][hit] - 1e-6)
+    # in the middle of the front face (|x|, |y| < 0.25, away from its edges' smoothed normals) the
+    # face looks straight at the headlight: shade 1
+    hit[:8], hit[24:], hit[:, :8], hit[:, 24:] = False, False, False, False
+    assert hit.sum() == 256
+    np.testing.assert_allclose(img.features["albedo"][..., :3][hit], img.rgba[..., :3][hit], atol=2e-6)
+    np.testing.assert_allclose(img.features["normal"][hit], np.broadcast_to([0, 0, -1.0, 1.0], (hit.sum(), 4)),
+                               atol=1e-6)
+
+
 def _blob(tmp_path):
     """A smooth scene: a Gaussian bump of s on a 6×6×4 box of tetrahedra."""
     pts, tets = box_tets((-1, -1, -0.5), (1, 1, 0.5), n=(6, 6, 4), jitter=0.2, seed=3)
