@@ -283,8 +283,11 @@ def cmd_render(args) -> dict:
 
     mesh, field, tf, cam = prepare(args)
     why = streaming.supported(mesh)
-    if why is None and getattr(tf, "opacity", None) is not None:  # core/opacity.py
-        why = "opacity from other fields is rendered on the stored path"
+    if why is None:
+        try:  # opacity from other fields (core/opacity.py): the GPU sampler takes one opacity field
+            streaming.opacity_field_of(mesh, field, tf)
+        except streaming.StreamingUnsupported as exc:
+            why = str(exc)
     if args.path == "streaming" and why:
         raise CLIError(f"--path streaming: {why}")
     stored = args.path == "stored" or (args.path == "auto" and why is not None)

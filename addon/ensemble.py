@@ -66,10 +66,13 @@ _RW = {"READ", "WRITE"}
 class StreamShaders:
     """The compiled streaming kernels of one kind of cell ("tet" or "hex"), built once per render."""
 
-    def __init__(self, kind: str = "tet", clip: bool = False, features: bool = False):
+    def __init__(self, kind: str = "tet", clip: bool = False, features: bool = False, color_field: bool = False):
         import gpu
 
         self.kind, self.clip, self.features = kind, bool(clip), bool(features)
+        # a volume coloured by another field than its opacity's (core/opacity.py): the colour pass
+        # reads the colour field's nodal table t_colnodes (StreamVolume.color_nodes)
+        color_s, color_d = ([("FLOAT_2D", "t_colnodes")], [("COLOR_FIELD", "1")]) if color_field else ([], [])
         # the denoiser's albedo and normal per winner (issue 13 §2): extra images, compiled in only
         # when asked for, so the Combined kernels stay as they are
         feat_d = [("STREAM_FEATURES", "1")] if features else []
@@ -90,10 +93,10 @@ class StreamShaders:
             [("MAT4", "ModelView"), ("VEC4", "ProjParams")] + view_push,
             [("STREAM_CANDIDATES", "1"), ("STREAM_SPLAT", "1")] + precise + cell + clip_d, local=(SPLAT_GROUP, 1))
         self.color = _compute_shader(
-            "stream_color_comp.glsl", _TABLES + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")],
+            "stream_color_comp.glsl", _TABLES + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")] + color_s,
             [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"}), flags] + (feat_w if features else []),
             [("MAT4", "ModelView")] + view_push + [("VEC4", "LightParams")],
-            [("STREAM_CANDIDATES", "1"), ("AMBIENT", f"{AMBIENT:.6f}")] + precise + cell + feat_d)
+            [("STREAM_CANDIDATES", "1"), ("AMBIENT", f"{AMBIENT:.6f}")] + precise + cell + feat_d + color_d)
         self.init = _compute_shader(
             "stream_init_comp.glsl", [("FLOAT_2D", "t_surf_hit"), ("FLOAT_2D", "t_mask")],
             [("R32UI", "UINT_2D", "img_depth", {"WRITE"}), ("R32UI", "UINT_2D", "img_id", {"WRITE"})],
@@ -149,6 +152,12 @@ def table_texture(values: np.ndarray, channels: int = 4):
     return float_texture(lay[..., :channels])
 
 
+def _kernel_key(vol) -> tuple[str, bool]:
+    """Which compiled kernels draw a volume: its kind of cell, and whether its colour pass reads a
+    colour field of its own (opacity from another field)."""
+    return vol.kind, vol.color_nodes is not None
+
+
 def dispatch_groups(total: int) -> tuple[int, int]:
     gx = max(1, min(total, MAX_GROUPS))
     return gx, max(1, -(-total // gx))
@@ -196,10 +205,10 @@ class EnsembleRenderer:
         self.surface_light = tuple(float(x) for x in lv / (np.linalg.norm(lv) or 1.0)) + (self.lambert,)
         self.hx, self.hy = camera.half_extent
         self.ortho = camera.type == "ortho"
-        kinds = sorted({d.volume.kind for d in draws}) or ["tet"]
+        kinds = sorted({_kernel_key(d.volume) for d in draws}) or [("tet", False)]
         self.clip = any(d.clip is not None and len(d.clip) for d in draws)
         self.features = bool(features)
-        self.kernels = {k: StreamShaders(k, self.clip, self.features) for k in kinds}
+        self.kernels = {k: StreamShaders(k[0], self.clip, self.features, color_field=k[1]) for k in kinds}
         self.shaders = self.kernels[kinds[0]]  # init and accumulate: the same for every kind
         self.sshader = _surface_shader() if self.surfaces else None
         for sf in self.surfaces:
@@ -279,6 +288,8 @@ class EnsembleRenderer:
             tx["t_cells"] = table_texture(vol.cell_nodes.reshape(-1, 4) if vol.n_cells else np.zeros((1, 4)))
             tx["t_tf"] = float_texture(vol.tf_knots)
             tx["t_cellval"] = table_texture(vol.cell_values if vol.cell_values is not None else np.zeros(1), 1)
+            if vol.color_nodes is not None:
+                tx["t_colnodes"] = table_texture(vol.color_nodes, 1)
         v = d.view
         tx["t_slots"] = table_texture(v.slots if len(v.slots) else np.zeros((1, 4)))
         tx["t_guide"] = table_texture(v.guide if len(v.guide) else np.zeros(1), 1)
@@ -399,8 +410,10 @@ class EnsembleRenderer:
     def _volume_pass(self, which: str, d: StreamDraw, vi: int, k0: int, tiles, offsets, mvs, count: int, pass_: int = 0):
         """Bind the kernel ``which`` ("splat" or "color") of d's kind with d's tables and uniforms;
         ``count`` is StreamParams.z (work groups for the splat, blocks for the colour pass)."""
-        s = getattr(self.kernels[d.volume.kind], which)
+        s = getattr(self.kernels[_kernel_key(d.volume)], which)
         s.bind()
+        if which == "color" and d.volume.color_nodes is not None:
+            s.uniform_sampler("t_colnodes", d.textures["t_colnodes"])
         s.image("img_flags", self.t_flags)
         self._bind_tables(s, d, offsets[vi])
         s.uniform_float("ModelView", mvs[vi])

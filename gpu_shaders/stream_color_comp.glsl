@@ -27,7 +27,11 @@ void main()
     imageAtomicAdd(img_flags, ivec2(1, tile), 1u);
     return;
   }
+#ifdef COLOR_FIELD
+  vec3 rgb = tf_lookup(1, color_value(cd)).yzw; /* colour by another field than the opacity's */
+#else
   vec3 rgb = tf_lookup(1, cd.s).yzw;
+#endif
   float shade = 1.0;
 #ifdef STREAM_FEATURES
   {

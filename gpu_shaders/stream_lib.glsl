@@ -20,6 +20,9 @@
  * boxes, issue 11 §5) make_candidate also rejects candidates outside the clip region by position:
  * sampler t_clip, texel 0 = (number of half-spaces, 0, 0, 0), texel i = (n, d) of half-space i,
  * kept where n·p + d >= 0, p in the volume's local frame relative to its centre.
+ * With COLOR_FIELD (the colour pass of a volume whose opacity reads another field, core/opacity.py)
+ * t_nodes' s' is the opacity field (the thinning is unchanged) and sampler t_colnodes holds the
+ * colour field's s' per node: color_value() and cell_normal() read it.
  */
 #define NO_ID 0xFFFFFFFFu
 #define EMPTY_DEPTH 0x7F7FFFFFu
@@ -260,6 +263,38 @@ Candidate make_candidate(int block, uint id, uint rep)
   return c;
 }
 
+#ifdef COLOR_FIELD
+/* The colour field's nodal values of a trilinear cell, nodes 0-3 and 4-7 (hex_eval's order). */
+void hex_colors(int cell, out vec4 lo, out vec4 hi)
+{
+  vec4 ca = FETCH(t_cells, 2 * cell);
+  vec4 cb = FETCH(t_cells, 2 * cell + 1);
+  lo = vec4(FETCH(t_colnodes, int(ca.x)).x, FETCH(t_colnodes, int(ca.y)).x, FETCH(t_colnodes, int(ca.z)).x,
+            FETCH(t_colnodes, int(ca.w)).x);
+  hi = vec4(FETCH(t_colnodes, int(cb.x)).x, FETCH(t_colnodes, int(cb.y)).x, FETCH(t_colnodes, int(cb.z)).x,
+            FETCH(t_colnodes, int(cb.w)).x);
+}
+
+/* The colour field at a candidate: its nodal values interpolated with the candidate's weights
+ * (barycentric in a tetrahedron, trilinear in ξ otherwise), as s' is from t_nodes. */
+float color_value(Candidate c)
+{
+#ifdef CELL_HEX
+  vec4 a, b;
+  hex_colors(c.cell, a, b);
+  float r = c.xi.x, s = c.xi.y, t = c.xi.z;
+  float r1 = 1.0 - r, s1 = 1.0 - s, t1 = 1.0 - t;
+  return t1 * (s1 * (r1 * a.x + r * a.y) + s * (r * a.z + r1 * a.w)) +
+         t * (s1 * (r1 * b.x + r * b.y) + s * (r * b.z + r1 * b.w));
+#else
+  vec4 cn = FETCH(t_cells, c.cell);
+  float c0 = FETCH(t_colnodes, int(cn.x)).x;
+  return c0 + c.xi.x * (FETCH(t_colnodes, int(cn.y)).x - c0) + c.xi.y * (FETCH(t_colnodes, int(cn.z)).x - c0) +
+         c.xi.z * (FETCH(t_colnodes, int(cn.w)).x - c0);
+#endif
+}
+#endif
+
 /* View-space centre of a candidate: the same operations (PRECISE) wherever it is made. */
 vec3 to_view(vec3 p)
 {
@@ -278,6 +313,17 @@ vec3 cell_normal(int cell, vec3 xi)
   /* ∇s = J⁻ᵀ ∇_ξ s ∝ s_r (x_s × x_t) + s_s (x_t × x_r) + s_t (x_r × x_s) */
   vec4 q, dr, ds, dt;
   hex_eval(cell, xi, q, dr, ds, dt);
+#ifdef COLOR_FIELD
+  { /* the colour field's derivatives instead of the opacity field's (hex_eval's formulas) */
+    vec4 a, b;
+    hex_colors(cell, a, b);
+    float r = xi.x, s = xi.y, t = xi.z;
+    float r1 = 1.0 - r, s1 = 1.0 - s, t1 = 1.0 - t;
+    dr.w = t1 * (s1 * (a.y - a.x) + s * (a.z - a.w)) + t * (s1 * (b.y - b.x) + s * (b.z - b.w));
+    ds.w = t1 * (r1 * (a.w - a.x) + r * (a.z - a.y)) + t * (r1 * (b.w - b.x) + r * (b.z - b.y));
+    dt.w = s1 * (r1 * (b.x - a.x) + r * (b.y - a.y)) + s * (r * (b.z - a.z) + r1 * (b.w - a.w));
+  }
+#endif
   vec3 g = dr.w * cross(ds.xyz, dt.xyz) + ds.w * cross(dt.xyz, dr.xyz) + dt.w * cross(dr.xyz, ds.xyz);
 #else
   vec4 cn = FETCH(t_cells, cell);
@@ -286,6 +332,12 @@ vec3 cell_normal(int cell, vec3 xi)
   vec4 n2 = FETCH(t_nodes, int(cn.z));
   vec4 n3 = FETCH(t_nodes, int(cn.w));
   vec3 e1 = n1.xyz - n0.xyz, e2 = n2.xyz - n0.xyz, e3 = n3.xyz - n0.xyz;
+#ifdef COLOR_FIELD /* Lambert normals from the colour field, as the stored sampler's */
+  n0.w = FETCH(t_colnodes, int(cn.x)).x;
+  n1.w = FETCH(t_colnodes, int(cn.y)).x;
+  n2.w = FETCH(t_colnodes, int(cn.z)).x;
+  n3.w = FETCH(t_colnodes, int(cn.w)).x;
+#endif
   vec3 g = (n1.w - n0.w) * cross(e2, e3) + (n2.w - n0.w) * cross(e3, e1) + (n3.w - n0.w) * cross(e1, e2);
 #endif
   float l = length(g);

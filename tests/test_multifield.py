@@ -199,10 +199,11 @@ def test_reference_of_one_curve_on_the_colour_field_is_the_reference(box):
 
 
 # -- PBVR renders ----------------------------------------------------------------------------------
-def test_slab_coloured_by_one_field_with_constant_opacity_field_is_analytic(scene, tmp_path):
+@pytest.mark.parametrize("path_kind", ["STREAMING", "STORED"])
+def test_slab_coloured_by_one_field_with_constant_opacity_field_is_analytic(scene, tmp_path, path_kind):
     """A slab z ∈ [0, L] seen from above: colour field s = x varies, opacity field o is constant, so
     the alpha is 1 − (1 − α)^(L/u) everywhere whatever the colour; the colour follows s. Set through
-    the Python API (opacity_settings.set_opacity); the auto path falls back to stored particles."""
+    the Python API (opacity_settings.set_opacity), on both paths."""
     from pbvr.addon import api, opacity_settings
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.transfer_function import TransferFunction
@@ -218,9 +219,9 @@ def test_slab_coloured_by_one_field_with_constant_opacity_field_is_analytic(scen
     cam = Camera("ortho", position=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0], ortho_scale=1.2, width=24, height=24)
     api.set_scene_camera(scene, cam)
     s = scene.pbvr
-    s.repetition_level, s.subpixel_level, s.shading, s.seed = 48, 2, "NONE", 5
+    s.repetition_level, s.subpixel_level, s.shading, s.seed, s.render_path = 48, 2, "NONE", 5, path_kind
     img = api.render(scene)
-    assert img.meta["path"] == "stored" and "opacity from other fields" in img.meta["path_reason"]
+    assert img.meta["path"] == path_kind.lower()
     want = 1 - (1 - alpha) ** (L / u)
     a, se = img.rgba[..., 3].astype(np.float64), img.error[..., 3].astype(np.float64)
     assert abs(a.mean() - want) < 4 * math.sqrt(np.mean(se ** 2) / se.size) + 1e-5, (a.mean(), want)
@@ -244,10 +245,10 @@ def test_two_field_product_matches_the_reference(scene, box):
     mesh = read_mesh(box)
     tf = TransferFunction.from_colormap("plasma", (0, 1), unit_length=0.5)
     curves = ["a=p:0.1,0,0.5,0.9,0.9,0.6", "b=q:0,0.2,0.5,0.2,0.5,1,1,1"]
-    cam = cam_persp([3.2, 2.4, 2.0], size=24)
+    cam = cam_persp([3.2, 2.4, 2.0], size=20)
     tfc = build(tf, mesh, expression="a*b", curves=curves)
     ls = 2
-    ref = render_reference(mesh, mesh.scalar_field("s"), tfc, cam.with_size(24 * ls, 24 * ls), shading="none")
+    ref = render_reference(mesh, mesh.scalar_field("s"), tfc, cam.with_size(20 * ls, 20 * ls), shading="none")
     ref.rgba = box_filter(ref.rgba, ls)
     assert 0.1 < ref.rgba[..., 3].mean() < 0.9
 
@@ -255,40 +256,49 @@ def test_two_field_product_matches_the_reference(scene, box):
     opacity_settings.set_opacity(obj, expression="a*b", curves=curves)
     api.set_scene_camera(scene, cam, offset=mesh.center)
     s = scene.pbvr
-    s.repetition_level, s.subpixel_level, s.seed, s.shading = 64, ls, 1, "NONE"
+    s.repetition_level, s.subpixel_level, s.seed, s.shading = 48, ls, 1, "NONE"
     s.particle_radius = small_radius(cam, ls)
     img = api.render(scene)
-    assert img.meta["path"] == "stored"
+    assert img.meta["path"] == "stored" and "stored path" in img.meta["path_reason"]
     assert_agrees(img, ref)
     # not the image of the colour field's own opacity (the setting took effect)
-    plain = render_reference(mesh, mesh.scalar_field("s"), tf, cam.with_size(48, 48), shading="none")
+    plain = render_reference(mesh, mesh.scalar_field("s"), tf, cam.with_size(40, 40), shading="none")
     assert abs(box_filter(plain.rgba, 2)[..., 3].mean() - img.rgba[..., 3].mean()) > 0.05
 
 
-def test_cli_reference_with_opacity_field_and_expression(tmp_path, box):
+def test_cli_reference_with_opacity_field_and_expression(tmp_path, box, capsys):
+    """The command line's options (in process: the reference command needs no Blender)."""
+    from pbvr.addon import cli
     from pbvr.addon.core import exr
+
+    def run(*args):
+        rc = cli.main([str(a) for a in args])
+        out, err = capsys.readouterr()
+        return rc, out, err
 
     out = tmp_path / "r.exr"
     base = ["reference", box, "--field", "s", "--size", 16, 16, "--unit-length", 0.5, "--out", out, "-q"]
-    rc, stdout, stderr = run_cli(*base, "--opacity-expr", "a*b", "--opacity-curve", "a=p:0,0,1,1",
-                                 "--opacity-curve", "b=q:0,0.5,1,0.5")
+    rc, stdout, stderr = run(*base, "--opacity-expr", "a*b", "--opacity-curve", "a=p:0,0,1,1",
+                             "--opacity-curve", "b=q:0,0.5,1,0.5")
     assert rc == 0, stderr
     a_expr = json.loads(stdout.strip().splitlines()[-1])["alpha_mean"]
-    rc, stdout, stderr = run_cli(*base, "--opacity-field", "p", "--opacity", 0.5)
+    rc, stdout, stderr = run(*base, "--opacity-field", "p", "--opacity", 0.5)
     assert rc == 0, stderr
     a_field = json.loads(stdout.strip().splitlines()[-1])["alpha_mean"]
     assert 0.05 < a_expr < a_field < 0.99  # α·0.5 per unit length is less opaque than 0.5
     chans, _ = exr.read_exr(str(out))
     assert abs(chans["A"].mean() - a_field) < 1e-6
-    rc, stdout, stderr = run_cli(*base, "--opacity-expr", "__import__('os')", "--opacity-curve", "a=p:0,0,1,1")
+    rc, stdout, stderr = run(*base, "--opacity-expr", "__import__('os')", "--opacity-curve", "a=p:0,0,1,1")
     assert rc == 2 and "calls are not allowed" in stderr and len(stderr.strip().splitlines()) == 1
-    rc, stdout, stderr = run_cli(*base, "--opacity-expr", "a", "--opacity-curve", "a=nope:0,0,1,1")
+    rc, stdout, stderr = run(*base, "--opacity-expr", "a", "--opacity-curve", "a=nope:0,0,1,1")
     assert rc == 2 and "nope" in stderr
 
 
-def test_cli_render_with_an_opacity_field_matches_its_reference(tmp_path, box):
-    """``render --opacity-field``: the summary says the stored path ran (the GPU sampler reads one
-    field), and the mean alpha is the combined-opacity reference's within the ensemble's error."""
+def test_cli_render_with_an_opacity_field_matches_its_reference(tmp_path, box, capsys):
+    """``render --opacity-field``: the streaming path runs it, and the mean alpha is the
+    combined-opacity reference's within the ensemble's error; ``--path streaming`` refuses a product
+    of two curves (the GPU sampler takes one opacity field; auto renders it on the stored path,
+    test_two_field_product_matches_the_reference)."""
     base = [box, "--field", "s", "--size", 24, 24, "--unit-length", 0.5, "--opacity-points", "0,0.05,1,0.7",
             "--opacity-field", "p", "--camera", tmp_path / "cam.json", "-q"]
     (tmp_path / "cam.json").write_text(json.dumps({"type": "persp", "position": [3.2, 2.4, 2.0],
@@ -297,10 +307,11 @@ def test_cli_render_with_an_opacity_field_matches_its_reference(tmp_path, box):
                                  "--out", tmp_path / "p.exr")
     assert rc == 0, stderr
     got = json.loads(stdout.strip().splitlines()[-1])
-    assert got["path"] == "stored" and "opacity from other fields" in got["path_reason"]
-    rc, stdout, stderr = run_cli("reference", *base, "--shading", "none", "--out", tmp_path / "r.exr")
-    assert rc == 0, stderr
-    want = json.loads(stdout.strip().splitlines()[-1])["alpha_mean"]
+    assert got["path"] == "streaming"
+    from pbvr.addon import cli
+
+    assert cli.main([str(a) for a in ["reference", *base, "--shading", "none", "--out", tmp_path / "r.exr"]]) == 0
+    want = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["alpha_mean"]
     from pbvr.addon.core import exr
 
     chans, _ = exr.read_exr(str(tmp_path / "p.exr"))
@@ -308,8 +319,10 @@ def test_cli_render_with_an_opacity_field_matches_its_reference(tmp_path, box):
     assert 0 < se < 0.01 and 0.1 < want < 0.9
     # 4 SE, plus the finite-radius blur of the automatic radius at the silhouette (PBVR.md §2)
     assert abs(got["alpha_mean"] - want) < 4 * se + 0.005, (got["alpha_mean"], want, se)
-    rc, _, stderr = run_cli("render", *base, "--path", "streaming", "--out", tmp_path / "s.exr")
-    assert rc == 2 and "stored path" in stderr
+    prod = [a for a in base if a not in ("--opacity-field", "p")] + [
+        "--opacity-expr", "a*b", "--opacity-curve", "a=p:0,0,1,1", "--opacity-curve", "b=q:0,0.2,1,1"]
+    assert cli.main([str(a) for a in ["render", *prod, "--path", "streaming", "--out", tmp_path / "s.exr"]]) == 2
+    assert "stored path" in capsys.readouterr().err
 
 
 def test_volume_panel_shows_the_opacity_settings(scene, box):
@@ -335,3 +348,79 @@ def test_volume_panel_shows_the_opacity_settings(scene, box):
     assert vol.pbvr_volume.opacity_expression == "a*b"
     opacity_settings.set_opacity(vol)  # back to the colour field's own opacity
     assert getattr(api.volume_inputs(vol)[2], "opacity", None) is None
+
+
+def test_streaming_opacity_field_with_lambert_matches_the_reference(scene, box):
+    """One opacity field on the GPU sampler (t_nodes' s' = the opacity field, the colour pass reads
+    the colour field's table): colour by s, opacity by p, Lambert shading by the colour field's
+    gradient, against the exact combined-opacity reference shaded the same way."""
+    from pbvr.addon import api, opacity_settings
+    from pbvr.addon.core.accumulation import box_filter
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.opacity import build
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+    from test_hard_cases import cam_persp
+
+    mesh = read_mesh(box)
+    tf = TransferFunction.from_colormap("plasma", (0, 1), opacity_points=[(0, 0.0), (0.45, 0.0), (0.5, 0.6), (1, 0.9)],
+                                        unit_length=0.5)
+    cam = cam_persp([3.2, 2.4, 2.0], size=24)
+    ls = 2
+    tfc = build(tf, mesh, field="p")
+    ref = render_reference(mesh, mesh.scalar_field("s"), tfc, cam.with_size(24 * ls, 24 * ls), shading="lambert")
+    ref.rgba = box_filter(ref.rgba, ls)
+    plain = render_reference(mesh, mesh.scalar_field("s"), tfc, cam.with_size(48, 48), shading="none")
+    assert np.abs(box_filter(plain.rgba, 2)[..., :3] - ref.rgba[..., :3]).mean() > 0.1 * ref.rgba[..., :3].mean()
+    obj = api.import_volume(box, field="s", tf=tf, unit_length=0.5, recenter=True)
+    opacity_settings.set_opacity(obj, field="p")
+    api.set_scene_camera(scene, cam, offset=mesh.center)
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed, s.shading = 64, ls, 2, "LAMBERT"
+    s.particle_radius = small_radius(cam, ls)
+    img = api.render(scene)
+    assert img.meta["path"] == "streaming"
+    assert_agrees(img, ref)
+
+
+def test_streaming_and_stored_agree_on_hexahedra_with_an_opacity_field(scene, tmp_path):
+    """Trilinear cells: the GPU colour pass's trilinear colour and gradient of the colour field
+    against the stored sampler's (Jacobian thinning by the opacity field on both), within the two
+    ensembles' errors."""
+    import pyvista as pv
+
+    from pbvr.addon import api, opacity_settings
+    from pbvr.addon.core.transfer_function import TransferFunction
+    from test_hard_cases import cam_persp
+
+    grid = pv.ImageData(dimensions=(6, 6, 6), spacing=(0.4, 0.4, 0.4), origin=(-1, -1, -1)).cast_to_unstructured_grid()
+    rng = np.random.default_rng(3)
+    pts = np.asarray(grid.points) + rng.uniform(-0.06, 0.06, grid.points.shape)
+    grid.points = pts
+    grid.point_data["s"] = pts[:, 0] + 0.5 * pts[:, 1] * pts[:, 2]
+    grid.point_data["p"] = 0.5 + 0.45 * np.sin(2 * pts[:, 2] + pts[:, 0])
+    path = str(tmp_path / "hex.vtu")
+    grid.save(path)
+    tf = TransferFunction.from_colormap("viridis", (-1.5, 1.5), opacity_points=[(-1.5, 0.05), (1.5, 0.8)],
+                                        unit_length=0.6)
+    cam = cam_persp([3.0, -2.6, 2.2], size=20)
+    obj = api.import_volume(path, field="s", tf=tf, unit_length=0.6, recenter=True)
+    opacity_settings.set_opacity(obj, field="p")
+    api.set_scene_camera(scene, cam, offset=np.asarray(obj.pbvr_volume.offset))
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed, s.shading, s.particle_radius = 48, 2, 7, "LAMBERT", 0.02
+    imgs = {}
+    for kind in ("STREAMING", "STORED"):
+        s.render_path = kind
+        imgs[kind] = api.render(scene)
+        assert imgs[kind].meta["path"] == kind.lower()
+    a, b = imgs["STREAMING"], imgs["STORED"]
+    d = a.rgba.astype(np.float64) - b.rgba
+    se = np.sqrt(a.error.astype(np.float64) ** 2 + b.error.astype(np.float64) ** 2)
+    assert b.rgba[..., 3].mean() > 0.1
+    for c in range(4):
+        se_mean = math.sqrt(np.mean(se[..., c] ** 2) / se[..., c].size)
+        assert abs(d[..., c].mean()) < 4 * se_mean + 1e-5, (c, d[..., c].mean(), se_mean)
+    covered = (a.rgba[..., 3] > 0) | (b.rgba[..., 3] > 0)
+    z = np.abs(d[covered]) / np.maximum(se[covered], 1.0 / 256)
+    assert 0.85 < float(np.mean(z <= 2.0)) < 0.995

@@ -13,7 +13,10 @@ tables; this module builds them with numpy and has no ``bpy`` import.
 - ``cell_od`` (n_cells,) float64: A_c = −ln(1 − α_max,c), the TF's largest optical depth per
   ``unit_length`` over the cell's scalar range (exact for linear cells: the range is spanned by
   the nodal values);
-- ``cell_values`` (n_cells,) float32 for cell data (constant per cell), else None.
+- ``cell_values`` (n_cells,) float32 for cell data (constant per cell), else None;
+- ``color_nodes`` (n_nodes,) float32 when the opacity reads another field than the colour (one
+  curve of one field, :func:`opacity_field_of`): the tables above are that field's and curve's,
+  and this is the colour field's s', read by the colour pass only (``COLOR_FIELD``).
 
 Active cells are those with A_c > 0 that are neither degenerate nor non-finite (the rule of
 :class:`~.sampling.ParticleSampler`); they are sorted along a Morton curve of their centroids, so
@@ -149,6 +152,24 @@ def supported(mesh: VolumeMesh) -> str | None:
 TF_BINS = 1024  # bins of the optical-depth bound table (row 2 of the TF texture)
 
 
+def opacity_field_of(mesh: VolumeMesh, field: ScalarField, tf: TransferFunction) -> ScalarField | None:
+    """The opacity field of a TF whose opacity is one curve of another field (core/opacity.py: an
+    opacity field, or the expression of one curve ``a``), which the GPU sampler renders with a
+    colour table; None for a plain TF. Any other combined opacity raises StreamingUnsupported
+    (the stored path renders it)."""
+    op = getattr(tf, "opacity", None)
+    if op is None:
+        return None
+    if len(op.curves) != 1 or op.expression.root.op != "var":
+        raise StreamingUnsupported(f"the opacity expression {op.expression.text!r} over {len(op.curves)} curve(s) "
+                                   f"is rendered on the stored path; the GPU sampler takes one opacity field")
+    of = op.fields_on(mesh)[0]
+    if of.association != "point" or field.association != "point":
+        raise StreamingUnsupported("an opacity field with cell data (or a colour field with cell data) is "
+                                   "rendered on the stored path")
+    return of
+
+
 def tf_bounds(tf: TransferFunction, bins: int = TF_BINS) -> np.ndarray:
     """(bins, 2) float32 lower and upper bounds of a(s) = −ln(1 − α(s)) over each bin of the
     normalised scalar, [i/bins, (i+1)/bins] widened by 1e-5 of a bin (so that a scalar rounded
@@ -264,6 +285,7 @@ class StreamVolume:
     kind: str = "tet"  # "tet" (affine, 4 nodes) or "hex" (trilinear, 8 nodes, |det J| thinning)
     cell_jacobian: np.ndarray | None = None  # (n_cells,) hex: H_c ≥ max |det J| over ξ in [0, 1]³
     _interior: tuple | None = None  # (levels τ_L, (n_cells, levels) distance bounds d_L), see interior_depths
+    color_nodes: np.ndarray | None = None  # (n_nodes,) float32 colour field s' when opacity reads another field
 
     @classmethod
     def build_all(cls, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction,
@@ -275,9 +297,7 @@ class StreamVolume:
         why = supported(mesh)
         if why:
             raise StreamingUnsupported(why)
-        if getattr(tf, "opacity", None) is not None:  # core/opacity.py: the stored path renders it
-            raise StreamingUnsupported("opacity from other fields (an opacity field or expression) is rendered "
-                                       "on the stored path; the GPU sampler reads one field")
+        ofield = opacity_field_of(mesh, field, tf)
         kinds = [k for k in ("tet", "hex")
                  if any(c.stream_kind == k and t in mesh.cells for t, c in cellmod.CELL_TYPES.items())]
         geometries = {} if geometries is None else geometries
@@ -285,7 +305,7 @@ class StreamVolume:
         for k in kinds:
             if k not in geometries:
                 geometries[k] = StreamGeometry.build(mesh, center, k)
-            out.append(cls.from_geometry(geometries[k], field, tf))
+            out.append(cls.from_geometry(geometries[k], field, tf, ofield))
         return out
 
     @classmethod
@@ -294,12 +314,40 @@ class StreamVolume:
         why = supported(mesh)
         if why:
             raise StreamingUnsupported(why)
-        return cls.from_geometry(StreamGeometry.build(mesh, center, kind), field, tf)
+        ofield = opacity_field_of(mesh, field, tf)
+        return cls.from_geometry(StreamGeometry.build(mesh, center, kind), field, tf, ofield)
 
     @classmethod
-    def from_geometry(cls, g: "StreamGeometry", field: ScalarField, tf: TransferFunction) -> "StreamVolume":
+    def from_geometry(cls, g: "StreamGeometry", field: ScalarField, tf: TransferFunction,
+                      opacity_field: ScalarField | None = None) -> "StreamVolume":
         """The TF- and field-dependent tables on a geometry: normalised nodal scalars, per cell the
-        largest, least and mean optical depth per unit length (0 where the cell draws nothing)."""
+        largest, least and mean optical depth per unit length (0 where the cell draws nothing).
+
+        With ``opacity_field`` (a TF whose opacity is one curve of another field, core/opacity.py,
+        see :func:`opacity_field_of`) the tables are that curve's on that field (nodes' s', A_c,
+        rows 0 and 2 of the TF texture: the thinning is unchanged) and ``color_nodes`` holds the
+        colour field, normalised to the colour range with row 1's knots, for the colour pass."""
+        if opacity_field is not None:
+            curve = tf.opacity.curves[0]
+            otf = TransferFunction(curve.x[[0, -1]], np.zeros((2, 3)), curve.x, curve.a, unit_length=tf.unit_length)
+            vol = cls.from_geometry(g, opacity_field, otf)
+            clo, chi = tf.scalar_range
+            cspan = chi - clo if chi > clo else 1.0
+            cv = np.asarray(field.values, dtype=np.float64)[g.node_order]
+            with np.errstate(invalid="ignore"):
+                vol.color_nodes = np.where(np.isfinite(cv), (cv - clo) / cspan, 0.0).astype(np.float32)
+            kc = len(tf.color_x)
+            n = max(vol.tf_knots.shape[1], kc)
+            table = np.zeros((3, n, 4), dtype=np.float32)
+            table[:, :vol.tf_knots.shape[1]] = vol.tf_knots
+            table[0, vol.tf_knots.shape[1]:] = vol.tf_knots[0, -1]
+            idx = np.minimum(np.arange(n), kc - 1)
+            table[1, :, 0] = ((tf.color_x[idx] - clo) / cspan).astype(np.float32)
+            table[1, :, 1:] = tf.color_rgb[idx].astype(np.float32)
+            vol.tf_knots = table
+            # the knot counts of rows 0 and 1, and the unit length (nothing else reads vol.tf)
+            vol.tf = TransferFunction(tf.color_x, tf.color_rgb, curve.x, curve.a, unit_length=tf.unit_length)
+            return vol
         lo, hi = tf.scalar_range
         span = hi - lo if hi > lo else 1.0
         conn = g.node_order[g.cell_nodes.astype(np.int64)]  # original node ids
