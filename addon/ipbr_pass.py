@@ -79,6 +79,9 @@ class IPBRPass:
         d.ipbr = None
         if vol.kind != "tet":  # trilinear cells stay particles (core/ipbr.py: not done here)
             return
+        if vol.color_nodes is not None:  # colour from another field than the opacity's (core/opacity.py):
+            return  # its I-PBR colour pass would read the opacity field's s'; particles instead
+
         cells = ipbr.choose_cells(vol, d.view, d.model_view, (r.hx, r.hy), r.ortho, r.w, r.h, r.ls, self.method,
                                   self.kappa)
         if len(cells) == 0:

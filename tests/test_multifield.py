@@ -350,10 +350,12 @@ def test_volume_panel_shows_the_opacity_settings(scene, box):
     assert getattr(api.volume_inputs(vol)[2], "opacity", None) is None
 
 
-def test_streaming_opacity_field_with_lambert_matches_the_reference(scene, box):
+@pytest.mark.parametrize("method", ["OPBR", "IPBR"])
+def test_streaming_opacity_field_with_lambert_matches_the_reference(scene, box, method):
     """One opacity field on the GPU sampler (t_nodes' s' = the opacity field, the colour pass reads
     the colour field's table): colour by s, opacity by p, Lambert shading by the colour field's
-    gradient, against the exact combined-opacity reference shaded the same way."""
+    gradient, against the exact combined-opacity reference shaded the same way. With method I-PBR
+    such a volume's cells stay particles (the I-PBR colour pass reads one field)."""
     from pbvr.addon import api, opacity_settings
     from pbvr.addon.core.accumulation import box_filter
     from pbvr.addon.core.mesh import read_mesh
@@ -376,10 +378,10 @@ def test_streaming_opacity_field_with_lambert_matches_the_reference(scene, box):
     opacity_settings.set_opacity(obj, field="p")
     api.set_scene_camera(scene, cam, offset=mesh.center)
     s = scene.pbvr
-    s.repetition_level, s.subpixel_level, s.seed, s.shading = 64, ls, 2, "LAMBERT"
+    s.repetition_level, s.subpixel_level, s.seed, s.shading, s.method = 64, ls, 2, "LAMBERT", method
     s.particle_radius = small_radius(cam, ls)
     img = api.render(scene)
-    assert img.meta["path"] == "streaming"
+    assert img.meta["path"] == "streaming" and img.meta["method"] == method.lower() and img.meta["ipbr_cells"] == 0
     assert_agrees(img, ref)
 
 
@@ -424,3 +426,35 @@ def test_streaming_and_stored_agree_on_hexahedra_with_an_opacity_field(scene, tm
     covered = (a.rgba[..., 3] > 0) | (b.rgba[..., 3] > 0)
     z = np.abs(d[covered]) / np.maximum(se[covered], 1.0 / 256)
     assert 0.85 < float(np.mean(z <= 2.0)) < 0.995
+
+
+def test_a_preset_s_opacity_curve_moves_onto_the_opacity_field(tmp_path, box, capsys):
+    """``--tf PRESET.json --opacity-field p``: the preset's opacity curve (over the colour range)
+    keeps its shape on p's data range; the image is the reference of exactly that curve on p."""
+    from pbvr.addon import cli
+    from pbvr.addon.core import exr
+    from pbvr.addon.core.camera import frame_bounds
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.opacity import CombinedOpacity, with_opacity
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    preset = tmp_path / "p.json"
+    TransferFunction([0, 1], [[1, 0, 0], [0, 0, 1]], [0, 0.3, 0.6, 1], [0, 0.8, 0.1, 0.5], unit_length=0.5,
+                     name="mine").save_paraview(preset)
+    out = tmp_path / "r.exr"
+    assert cli.main([str(a) for a in ["reference", box, "--field", "s", "--tf", preset, "--opacity-field", "p",
+                                      "--size", 16, 16, "--unit-length", 0.5, "--shading", "none", "--out", out,
+                                      "-q"]]) == 0
+    capsys.readouterr()
+    mesh = read_mesh(box)
+    s, p = mesh.scalar_field("s"), mesh.scalar_field("p")
+    (slo, shi), (plo, phi) = s.range, p.range
+    tf = TransferFunction.load_paraview(preset, unit_length=0.5, scalar_range=(slo, shi))
+    x = plo + np.array([0, 0.3, 0.6, 1]) * (phi - plo)
+    want_tf = with_opacity(tf, CombinedOpacity("a", [_curve("a", "p", np.column_stack([x, [0, 0.8, 0.1, 0.5]]))], 0.5))
+    want = render_reference(mesh, s, want_tf, frame_bounds(mesh.bounds, 16, 16), shading="none")
+    chans, _ = exr.read_exr(str(out))
+    assert want.rgba[..., 3].mean() > 0.05
+    assert np.abs(chans["A"] - want.rgba[..., 3]).max() < 1e-6
+    assert np.abs(chans["R"] - want.rgba[..., 0]).max() < 1e-6
