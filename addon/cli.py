@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-repetitions", type=int, default=1024, help="cap for --target-error")
     r.add_argument("--denoise", action="store_true",
                    help="denoise in Blender's compositor (Denoise node, OpenImageDenoise, with the Denoising "
-                        "Albedo and Normal passes): R G B A are then the denoised image (biased: it can smear "
+                        "Albedo and Normal passes; alpha by a second node): R G B A are then the denoised image (biased: it can smear "
                         "thin structures and sharp TF steps), raw.R/G/B/A the render as without --denoise, "
                         "albedo.* and normal.* the passes; --png shows the denoised image")
     from . import distributed
@@ -315,7 +315,7 @@ def cmd_render(args) -> dict:
         import dataclasses
 
         out = dataclasses.replace(image, rgba=image.meta.pop("denoised_rgba"))
-        out.meta["denoised"] = "R G B A: the Denoise node's output (alpha: raw); raw.*: the render itself"
+        out.meta["denoised"] = "R G B A: the Denoise nodes' output (colour with albedo and normal, alpha alone); raw.*: the render itself"
     exr.write_exr(args.out, out, stats=args.stats or part, extra=denoise_channels(image) if args.denoise else None)
     if args.png:
         exr.write_png(args.png, out.rgba)

@@ -11,11 +11,12 @@ With ``scene.pbvr.denoise`` on, the engine also writes the two passes Blender's 
   (x right, y up, z into the view; checked in bpy 5.0.1: a sphere's centre reads (0, 0, −1)),
   averaged like the albedo (so its length is about P(hit)); 0 where nothing is hit.
 
-Surfaces and lines drawn with the volume count their shaded colour as albedo; their normal faces
-the camera axis (streaming path) or is their own (stored path).
+Surfaces and lines drawn with the volume give, on the stored path, their own colour and normal; on
+the streaming path their shaded colour and a normal facing the camera axis.
 
 :func:`setup_compositor` gives the scene the node group Render Layers → Denoise (image, albedo,
-normal) → Group Output; the command line's ``--denoise`` uses it and reads the composited result
+normal), with the alpha denoised by a second Denoise node → Group Output; the command line's
+``--denoise`` uses it and reads the composited result
 back (:func:`denoised_rgba`). Denoising is biased: bench/bench_denoise.py measures by how much.
 """
 from __future__ import annotations
@@ -32,7 +33,8 @@ GROUP_NAME = "PBVR Denoise"
 
 
 def setup_compositor(scene, force: bool = False):
-    """The node group Render Layers → Denoise → Group Output as the scene's compositor (returned).
+    """The node group Render Layers → Denoise (image, albedo, normal) → Set Alpha (alpha: Render
+    Layers' Alpha → Denoise) → Group Output as the scene's compositor (returned).
     A compositor the scene already has that is not ours is left alone unless ``force``. The scene's
     engine becomes PBVR unless it is PBVR or Cycles (whose own passes are then switched on)."""
     current = getattr(scene, "compositing_node_group", None)
@@ -62,7 +64,17 @@ def setup_compositor(scene, force: bool = False):
         if name not in rl.outputs:
             raise RuntimeError(f"the Render Layers node has no '{name}' output: is the scene's PBVR Denoise on?")
         ng.links.new(rl.outputs[name], dn.inputs[socket])
-    ng.links.new(dn.outputs["Image"], out.inputs[0])
+    # alpha: a second Denoise node on it alone (no guide fits a coverage), put back by Set Alpha's
+    # Replace Alpha, which leaves the colour as the first node gave it (checked bit for bit)
+    da = ng.nodes.new("CompositorNodeDenoise")
+    da.location = (0, -250)
+    ng.links.new(rl.outputs["Alpha"], da.inputs["Image"])
+    sa = ng.nodes.new("CompositorNodeSetAlpha")
+    sa.location = (150, 0)
+    sa.inputs["Type"].default_value = "Replace Alpha"
+    ng.links.new(dn.outputs["Image"], sa.inputs["Image"])
+    ng.links.new(da.outputs["Image"], sa.inputs["Alpha"])
+    ng.links.new(sa.outputs["Image"], out.inputs[0])
     scene.render.use_compositing = True
     return ng
 

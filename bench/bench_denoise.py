@@ -12,8 +12,7 @@ Cases (256², Ls = 2, Lambert shading under the headlight, seed 1, the streaming
   over 1e-4 of the range) and the demo's opacity: a sharp TF step between a shell and the cores.
 
 The reference is the exact one (``core/reference.py``) at (2·256)² box-filtered 2×2, which is what
-PBVR with Ls = 2 converges to. Errors over RGB (premultiplied; the Denoise node leaves alpha as it is,
-so alpha is the raw one in both): all pixels, covered pixels (reference alpha > 1e-3), and feature
+PBVR with Ls = 2 converges to. Errors over RGB (premultiplied; alpha is measured in tests/test_denoise.py): all pixels, covered pixels (reference alpha > 1e-3), and feature
 pixels (where the reference changes by more than 0.03 to a 4-neighbour: edges, shells, steps).
 One render per M gives both images: the raw Combined and the composited Render Result.
 
@@ -237,7 +236,9 @@ def markdown(rep) -> str:
            "Denoising Albedo and Normal). RMSE over premultiplied RGB against the exact reference at "
            f"({rep['ls']}·{rep['size']})² box-filtered (bias included). *all*: every pixel; *cov*: reference "
            f"alpha > {COVERED}; *feat*: pixels where the reference changes by more than {FEATURE_STEP} to a "
-           "neighbour (edges, thin shells, colour steps). Alpha is not denoised (the node passes it through).",
+           "neighbour (edges, thin shells, colour steps). Alpha is not in these errors: when they were measured the "
+           "Denoise node passed it through; the compositor now denoises it with a second node and Set Alpha "
+           "(Replace), which leaves RGB bit for bit as it was (checked), so the RGB errors hold.",
            ""]
     for r in rep.get("reruns", []):
         out += [f"Rerun on its own: {r['case']} at commit {r['commit']} on {r['date']} (load {r['load_start']} at "

@@ -140,8 +140,9 @@ def _blob(tmp_path):
 
 def test_cli_denoise_lowers_the_error_and_keeps_the_raw_image(tmp_path):
     """--denoise at M = Lr·Ls² = 8 on a smooth scene: the RGB RMSE against the exact reference falls
-    to under 0.6 of the raw render's (measured 0.3–0.4 here); the raw.* channels, Z and the error
-    channels equal a render without --denoise bit for bit; the passes are written beside them."""
+    to under 0.6 of the raw render's (measured 0.34 here), alpha's to under 0.5 (0.25); the raw.*
+    channels, Z and the error channels equal a render without --denoise bit for bit; the passes are
+    written beside them."""
     from pbvr.addon.core import exr
 
     vtu = _blob(tmp_path)
@@ -161,7 +162,6 @@ def test_cli_denoise_lowers_the_error_and_keeps_the_raw_image(tmp_path):
         np.testing.assert_array_equal(den[f"raw.{c}"], raw[c])
         np.testing.assert_array_equal(den[f"error.{c}"], raw[f"error.{c}"])
     np.testing.assert_array_equal(den["Z"], raw["Z"])
-    np.testing.assert_array_equal(den["A"], raw["A"])  # the Denoise node leaves alpha as it is
     assert {"albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "normal.Z"} <= set(den)
 
     def rmse(ch):
@@ -171,6 +171,9 @@ def test_cli_denoise_lowers_the_error_and_keeps_the_raw_image(tmp_path):
     print(f"raw RMSE {rmse(raw):.5f}, denoised {rmse(den):.5f}, ratio {ratio:.3f}")
     assert rmse(raw) > 0.01  # low M: the raw render is visibly noisy
     assert ratio < 0.6
+    # alpha, denoised alone by a second node: its RMSE falls too (measured 0.078 -> 0.019)
+    ra = [math.sqrt(np.mean((x["A"].astype(np.float64) - ref["A"]) ** 2)) for x in (raw, den)]
+    assert ra[1] < 0.5 * ra[0], ra
     assert (tmp_path / "den.png").stat().st_size > 0
 
 
