@@ -11,6 +11,11 @@ the ensemble's mean, M2 and depth images on the GPU. ``step(n)`` adds n repetiti
 3. the colour pass makes each winner again from its id and writes its shaded colour;
 4. the accumulate pass folds the K tiles into the running mean and M2 (Welford), in order.
 
+``sampling="stratified"`` (issue 12 §1) draws the repetitions of each group of ``strata`` as a
+Latin hypercube (``core/streaming.py`` explains it; each repetition is still exactly a Poisson
+process); the accumulate pass then also keeps the Welford state of the group means, and the
+standard error comes from the spread between groups (:func:`streaming.grouped_standard_error`).
+
 Particles are never stored; the fixed cost of a repetition (clears, dispatches, state) is paid
 once per K. K is the largest number of tiles that fits the texture size limit and
 ``TILE_BUDGET_BYTES`` (24 B per subpixel, 48 with surfaces), at most ``MAX_TILES``.
@@ -66,10 +71,11 @@ _RW = {"READ", "WRITE"}
 class StreamShaders:
     """The compiled streaming kernels of one kind of cell ("tet" or "hex"), built once per render."""
 
-    def __init__(self, kind: str = "tet", clip: bool = False, features: bool = False, color_field: bool = False):
+    def __init__(self, kind: str = "tet", clip: bool = False, features: bool = False, color_field: bool = False,
+                 strata: int = 0):
         import gpu
 
-        self.kind, self.clip, self.features = kind, bool(clip), bool(features)
+        self.kind, self.clip, self.features, self.strata = kind, bool(clip), bool(features), int(strata)
         # a volume coloured by another field than its opacity's (core/opacity.py): the colour pass
         # reads the colour field's nodal table t_colnodes (StreamVolume.color_nodes)
         color_s, color_d = ([("FLOAT_2D", "t_colnodes")], [("COLOR_FIELD", "1")]) if color_field else ([], [])
@@ -77,7 +83,8 @@ class StreamShaders:
         # when asked for, so the Combined kernels stay as they are
         feat_d = [("STREAM_FEATURES", "1")] if features else []
         feat_w = [("RGBA32F", "FLOAT_2D", "img_albedo", {"WRITE"}), ("RGBA32F", "FLOAT_2D", "img_normal", {"WRITE"})]
-        cell = [("CELL_HEX", "1")] if kind == "hex" else []
+        # stratified repetitions in groups of `strata` (0: independent repetitions)
+        cell = ([("CELL_HEX", "1")] if kind == "hex" else []) + ([("STRATA", str(self.strata))] if strata else [])
         # clip planes (issue 11 §5): the splat rejects candidates outside by position; the colour
         # pass makes only stored winners again, so it needs no test
         clip_s, clip_d = ([("FLOAT_2D", "t_clip")], [("STREAM_CLIP", "1")]) if clip else ([], [])
@@ -101,6 +108,9 @@ class StreamShaders:
             "stream_init_comp.glsl", [("FLOAT_2D", "t_surf_hit"), ("FLOAT_2D", "t_mask")],
             [("R32UI", "UINT_2D", "img_depth", {"WRITE"}), ("R32UI", "UINT_2D", "img_id", {"WRITE"})],
             [("IVEC4", "Params"), ("IVEC4", "TileParams")])
+        # stratified: one 3w x h image (the group's sum, the group means' mean and M2), so that
+        # with the denoising features the kernel still binds at most 8 images
+        group_img = [("RGBA32F", "FLOAT_2D", "img_group", _RW)] if strata else []
         self.accumulate = _compute_shader(
             "stream_accumulate_comp.glsl",
             [("UINT_2D", "t_id"), ("UINT_2D", "t_depth"), ("FLOAT_2D", "t_color"), ("FLOAT_2D", "t_surf_color")]
@@ -108,18 +118,19 @@ class StreamShaders:
             [("RGBA32F", "FLOAT_2D", "img_mean", _RW), ("RGBA32F", "FLOAT_2D", "img_m2", _RW),
              ("RGBA32F", "FLOAT_2D", "img_aux", _RW), ("RGBA32F", "FLOAT_2D", "img_subvar", {"WRITE"})]
             + ([("RGBA32F", "FLOAT_2D", "img_feat_albedo", _RW), ("RGBA32F", "FLOAT_2D", "img_feat_normal", _RW)]
-               if features else []),
-            [("IVEC4", "Params"), ("IVEC4", "TileParams")], [("NO_HIT_DEPTH", f"{NO_HIT_DEPTH:.1e}")] + feat_d)
+               if features else []) + group_img,
+            [("IVEC4", "Params"), ("IVEC4", "TileParams")] + ([("IVEC4", "StrataParams")] if strata else []),
+            [("NO_HIT_DEPTH", f"{NO_HIT_DEPTH:.1e}")] + feat_d + ([("STRATA", str(self.strata))] if strata else []))
 
     @staticmethod
-    def candidates(kind: str = "tet", clip: bool = False):
+    def candidates(kind: str = "tet", clip: bool = False, strata: int = 0):
         """The kernel that writes out one repetition's candidates (tests, checks)."""
         return _compute_shader(
             "stream_candidates_comp.glsl", _TABLES + ([("FLOAT_2D", "t_clip")] if clip else []),
             [("RGBA32F", "FLOAT_2D", "img_out", {"WRITE"}), ("RGBA32F", "FLOAT_2D", "img_out2", {"WRITE"})],
             [("MAT4", "ModelView"), ("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams"),
              ("IVEC4", "ListParams")], [("STREAM_CANDIDATES", "1")] + ([("CELL_HEX", "1")] if kind == "hex" else [])
-            + ([("STREAM_CLIP", "1")] if clip else []),
+            + ([("STREAM_CLIP", "1")] if clip else []) + ([("STRATA", str(int(strata)))] if strata else []),
             local=(SPLAT_GROUP, 1))
 
     @staticmethod
@@ -186,13 +197,24 @@ class EnsembleRenderer:
     def __init__(self, draws: list[StreamDraw], camera: Camera, near: float, far: float, subpixel_level: int,
                  shading: str = "lambert", seed: int = 0, surfaces: list[SurfaceDraw] | None = None,
                  light_view: np.ndarray | None = None, max_tiles: int = MAX_TILES, features: bool = False,
-                 method: str = "opbr", ipbr_kappa: float | None = None):
+                 method: str = "opbr", ipbr_kappa: float | None = None,
+                 sampling: str = "independent", strata: int = streaming.DEFAULT_STRATA):
         """``features``: also average the first hit's albedo and normal (:meth:`image`'s
         ``features``, the denoiser's passes). ``method``: "opbr" (particles), "ipbr" or "hybrid"
-        (ray events for some or all tetrahedra, ipbr_pass.py; ``ipbr_kappa`` the hybrid's cost ratio)."""
+        (ray events for some or all tetrahedra, ipbr_pass.py; ``ipbr_kappa`` the hybrid's cost ratio).
+        ``sampling``: "independent" repetitions, or "stratified" in groups of ``strata``
+        (core/streaming.py; the particles' random numbers only)."""
         import gpu
 
         self.draws, self.camera, self.seed = draws, camera, int(seed) & 0x7FFFFFFF
+        if sampling not in streaming.SAMPLINGS:
+            raise ValueError(f"sampling must be one of {', '.join(streaming.SAMPLINGS)}, not {sampling!r}")
+        if not 1 <= int(strata) <= streaming.MAX_STRATA:
+            raise ValueError(f"strata must be in [1, {streaming.MAX_STRATA}], not {strata}")
+        # G is a setting, not min(G, Lr): a repetition's particles must not depend on the render's
+        # length, or parts [K, K + N) would not be those of one longer render (core/merge.py)
+        self.sampling = sampling
+        self.strata = int(strata) if sampling == "stratified" else 0
         self.ls = int(subpixel_level)
         self.w, self.h = camera.width, camera.height
         self.W, self.H = self.w * self.ls, self.h * self.ls
@@ -208,7 +230,8 @@ class EnsembleRenderer:
         kinds = sorted({_kernel_key(d.volume) for d in draws}) or [("tet", False)]
         self.clip = any(d.clip is not None and len(d.clip) for d in draws)
         self.features = bool(features)
-        self.kernels = {k: StreamShaders(k[0], self.clip, self.features, color_field=k[1]) for k in kinds}
+        self.kernels = {k: StreamShaders(k[0], self.clip, self.features, color_field=k[1], strata=self.strata)
+                        for k in kinds}
         self.shaders = self.kernels[kinds[0]]  # init and accumulate: the same for every kind
         self.sshader = _surface_shader() if self.surfaces else None
         for sf in self.surfaces:
@@ -246,6 +269,8 @@ class EnsembleRenderer:
         self.img_m2 = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
         self.img_aux = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
         self.img_subvar = gpu.types.GPUTexture((self.w, self.h), format="RGBA32F")
+        if self.strata:
+            self.img_group = gpu.types.GPUTexture((3 * self.w, self.h), format="RGBA32F")
         self.t_flags = gpu.types.GPUTexture((2, self.K), format="R32UI")
         self.t_mask_all = float_texture(np.ones((1, self.K, 1)))
         self.t_mask = self.t_mask_all
@@ -353,7 +378,7 @@ class EnsembleRenderer:
         self.t_flags.clear(format="UINT", value=(0,))
         offsets = []
         for vi, d in enumerate(self.draws):
-            off = d.view.offsets(self.seed, k0, m, vi)
+            off = d.view.offsets(self.seed, k0, m, vi, self.sampling, self.strata or 1)
             self.candidates += int(off[:, -1].sum())
             offsets.append(table_texture(off.ravel().astype(np.float64), 1))
         mvs = [mathutils.Matrix(d.model_view.tolist()) for d in self.draws]
@@ -461,7 +486,7 @@ class EnsembleRenderer:
         for name, tex in (("t_id", self.t_id), ("t_depth", self.t_depth), ("t_color", self.t_color),
                           ("t_surf_color", self.t_surf_color)):
             a.uniform_sampler(name, tex)
-        for name in ("img_mean", "img_m2", "img_aux", "img_subvar"):
+        for name in ("img_mean", "img_m2", "img_aux", "img_subvar") + (("img_group",) if self.strata else ()):
             a.image(name, getattr(self, name))
         if self.features:
             a.uniform_sampler("t_albedo", self.t_albedo)
@@ -469,6 +494,8 @@ class EnsembleRenderer:
             a.image("img_feat_albedo", self.img_feat_albedo)
             a.image("img_feat_normal", self.img_feat_normal)
         a.uniform_int("Params", (self.ls, k0, self.w, self.h))
+        if self.strata:
+            a.uniform_int("StrataParams", (self.first_repetition, 0, 0, 0))
         a.uniform_int("TileParams", (self.tiles_x, m, self.W, self.H))
         gpu.compute.dispatch(a, math.ceil(self.w / GROUP), math.ceil(self.h / GROUP), 1)
 
@@ -511,7 +538,7 @@ class EnsembleRenderer:
         import gpu
 
         d = self.draws[volume_index]
-        off = d.view.offsets(self.seed, repetition, 1, volume_index)
+        off = d.view.offsets(self.seed, repetition, 1, volume_index, self.sampling, self.strata or 1)
         n = int(off[0, -1])
         if n == 0:
             return {k: np.zeros(0) for k in ("p", "s", "cell", "accepted", "r", "block")}
@@ -519,7 +546,7 @@ class EnsembleRenderer:
         out = gpu.types.GPUTexture((streaming.TEX_WIDTH, rows), format="RGBA32F")
         out2 = gpu.types.GPUTexture((streaming.TEX_WIDTH, rows), format="RGBA32F")
         cache = self.__dict__.setdefault("_cand_shaders", {})
-        sh = cache.get(d.volume.kind) or StreamShaders.candidates(d.volume.kind, self.clip)
+        sh = cache.get(d.volume.kind) or StreamShaders.candidates(d.volume.kind, self.clip, self.strata)
         cache[d.volume.kind] = sh
         sh.bind()
         if self.clip:
@@ -546,10 +573,18 @@ class EnsembleRenderer:
     def rms_error(self) -> float:
         return rms_error(self._error())
 
-    def _error(self) -> np.ndarray:
-        m2 = _read_texture(self.img_m2, self.w, self.h)
-        sv = _read_texture(self.img_subvar, self.w, self.h) if self.repetitions == 1 else np.zeros_like(m2)
-        return standard_error(m2, sv, self.repetitions, self.ls)
+    def _error(self, m2: np.ndarray | None = None, subvar: np.ndarray | None = None) -> np.ndarray:
+        """The standard error of the mean per pixel and channel: Welford's for independent
+        repetitions; for stratified ones from the spread between complete groups
+        (:func:`streaming.grouped_standard_error`), the independent formula until two are complete."""
+        m2 = _read_texture(self.img_m2, self.w, self.h) if m2 is None else m2
+        if self.strata and self.repetitions >= 2:
+            complete, _ = streaming.group_counts(self.first_repetition, self.repetitions, self.strata)
+            gm2 = _read_texture(self.img_group, 3 * self.w, self.h)[:, 2 * self.w:] if complete >= 2 else None
+            return streaming.grouped_standard_error(m2, gm2, self.repetitions, complete, self.strata)
+        if subvar is None:
+            subvar = _read_texture(self.img_subvar, self.w, self.h) if self.repetitions == 1 else np.zeros_like(m2)
+        return standard_error(m2, subvar, self.repetitions, self.ls)
 
     def image(self) -> EnsembleImage:
         """Read the ensemble back: mean, standard error, nearest depth (+inf where nothing was hit)."""
@@ -557,7 +592,7 @@ class EnsembleRenderer:
         m2 = _read_texture(self.img_m2, self.w, self.h)
         aux = _read_texture(self.img_aux, self.w, self.h)
         subvar = _read_texture(self.img_subvar, self.w, self.h)
-        err = standard_error(m2, subvar, self.repetitions, self.ls)
+        err = self._error(m2, subvar)
         depth = aux[..., 0].copy()
         depth[depth >= NO_HIT_DEPTH * 0.5] = np.inf
         stats = {"n": np.full(mean.shape, self.repetitions, np.float32), "mean": mean.copy(), "M2": m2,

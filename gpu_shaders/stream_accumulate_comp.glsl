@@ -11,6 +11,13 @@
  * its shaded colour as albedo and faces the camera axis, (0, 0, -1) in Cycles' camera space; a
  * miss is 0) are box-filtered and averaged the same way, mean only, into img_feat_albedo and
  * img_feat_normal: the Denoising Albedo and Denoising Normal passes.
+ *
+ * With STRATA = G (stratified repetitions, issue 12 §1) it also keeps the group means' Welford
+ * state in img_group (3w x h: at x the sum of the current group's repetitions, at x + w the mean
+ * of the complete groups' means, at x + 2w their M2): the absolute repetition index is
+ * StrataParams.x + count - 1, groups of G counted from 0, and a group lying whole in the
+ * ensemble is folded in when its last repetition arrives (core/streaming.py,
+ * grouped_standard_error).
  */
 void main()
 {
@@ -27,6 +34,14 @@ void main()
     m2 = imageLoad(img_m2, p);
     aux = imageLoad(img_aux, p);
   }
+#ifdef STRATA
+  vec4 gsum = vec4(0.0), gmean = vec4(0.0), gm2 = vec4(0.0);
+  if (Params.y > 0) {
+    gsum = imageLoad(img_group, p);
+    gmean = imageLoad(img_group, p + ivec2(Params.z, 0));
+    gm2 = imageLoad(img_group, p + ivec2(2 * Params.z, 0));
+  }
+#endif
   float n = float(ls * ls);
 #ifdef STREAM_FEATURES
   vec4 f_alb = Params.y > 0 ? imageLoad(img_feat_albedo, p) : vec4(0.0);
@@ -79,6 +94,21 @@ void main()
     f_alb += (sa / n - f_alb) / float(count);
     f_nor += (sn / n - f_nor) / float(count);
 #endif
+#ifdef STRATA
+    int kabs = StrataParams.x + count - 1;
+    if (kabs % STRATA == 0) {
+      gsum = vec4(0.0);
+    }
+    gsum += x;
+    if ((kabs + 1) % STRATA == 0 && count >= STRATA) {
+      /* complete groups so far: those starting at or after the ensemble's first repetition */
+      int ng = (kabs + 1) / STRATA - (StrataParams.x + STRATA - 1) / STRATA;
+      vec4 y = gsum / float(STRATA);
+      vec4 dg = y - gmean;
+      gmean += dg / float(ng);
+      gm2 += dg * (y - gmean);
+    }
+#endif
   }
 #ifdef STREAM_FEATURES
   imageStore(img_feat_albedo, p, f_alb);
@@ -87,4 +117,9 @@ void main()
   imageStore(img_mean, p, mean);
   imageStore(img_m2, p, m2);
   imageStore(img_aux, p, aux);
+#ifdef STRATA
+  imageStore(img_group, p, gsum);
+  imageStore(img_group, p + ivec2(Params.z, 0), gmean);
+  imageStore(img_group, p + ivec2(2 * Params.z, 0), gm2);
+#endif
 }

@@ -11,7 +11,8 @@ void main()
   int tile = ListParams.y;
   int lo = block_of(tile, j);
   uint id = (uint(TileParams.z) << 28) | uint(j);
-  Candidate cd = make_candidate(lo, id, uint(StreamParams.y + tile));
+  int slot = j - int(FETCH(t_offsets, tile * (StreamParams.z + 1) + lo).x);
+  Candidate cd = make_candidate(lo, slot, id, uint(StreamParams.y + tile));
   ivec2 q = ivec2(j % TEX_WIDTH, j / TEX_WIDTH);
   imageStore(img_out, q, vec4(cd.p, cd.s));
   imageStore(img_out2, q, vec4(float(cd.cell), cd.accepted ? 1.0 : 0.0, cd.r, float(lo)));

@@ -22,7 +22,8 @@ void main()
   }
   int j = int(id & ID_MASK);
   int lo = block_of(tile, j);
-  Candidate cd = make_candidate(lo, id, uint(StreamParams.y + tile));
+  int slot = j - int(FETCH(t_offsets, tile * (StreamParams.z + 1) + lo).x);
+  Candidate cd = make_candidate(lo, slot, id, uint(StreamParams.y + tile));
   if (floatBitsToUint(max(-to_view(cd.p).z, 1e-30)) != texelFetch(t_depth, q, 0).r) {
     imageAtomicAdd(img_flags, ivec2(1, tile), 1u);
     return;

@@ -54,6 +54,69 @@ float unit24(uint h)
   return float(h >> 8u) * (1.0 / 16777216.0); /* [0, 1) on a 2^-24 grid, exact in float32 */
 }
 
+#ifdef STRATA
+/* Stratified repetitions (issue 12 §1, core/streaming.py explains them): STRATA = G repetitions
+ * per group. permute() is Kensler's hashed permutation of [0, l) ("Correlated Multi-Jittered
+ * Sampling", Pixar 2013): a bijection of [0, 2^⌈log2 l⌉) by invertible mixing of the masked bits,
+ * cycle-walked until it lands below l, then rotated by p. */
+uint permute(uint i, uint l, uint p)
+{
+  uint w = l - 1u;
+  w |= w >> 1u;
+  w |= w >> 2u;
+  w |= w >> 4u;
+  w |= w >> 8u;
+  w |= w >> 16u;
+  do {
+    i ^= p;
+    i *= 0xe170893du;
+    i ^= p >> 16u;
+    i ^= (i & w) >> 4u;
+    i ^= p >> 8u;
+    i *= 0x0929eb3fu;
+    i ^= p >> 23u;
+    i ^= (i & w) >> 1u;
+    i *= 1u | p >> 27u;
+    i *= 0x6935fa69u;
+    i ^= (i & w) >> 11u;
+    i *= 0x74dcb303u;
+    i ^= (i & w) >> 2u;
+    i *= 0x9e501cc3u;
+    i ^= (i & w) >> 2u;
+    i *= 0xc860a3dfu;
+    i &= w;
+    i ^= i >> 5u;
+  } while (i >= l);
+  return (i + p) % l;
+}
+
+/* A uniform integer in [0, l) from the hash h: its low bits under the next power of two, drawn
+ * again from a rehash of h until below l (rejection: exactly uniform if the hash bits are). */
+uint uniform_below(uint l, uint h)
+{
+  uint w = l - 1u;
+  w |= w >> 1u;
+  w |= w >> 2u;
+  w |= w >> 4u;
+  w |= w >> 8u;
+  while ((h & w) >= l) {
+    h = pcg3d(uvec3(h, l, 0x9E3779B9u)).x;
+  }
+  return h & w;
+}
+
+/* The 24-bit uniform of repetition i of its group in one (block, rank, dimension): stratum
+ * v = (π(i) + c) mod G, π Kensler's permutation for the key, c a uniform rotation of the strata
+ * (so v is exactly uniform on [0, G) whatever π is), then x = floor((v·2²⁴ + j)/G) with the
+ * repetition's own 24 bits j (in 32 bits for G ≤ 256). x is exactly uniform on the 2^-24 grid:
+ * over (v, j) the numerator runs through [0, G·2²⁴) once, G of them for each x. */
+uint strat24(uint i, uint key, uint rot, uint j)
+{
+  uint v = (permute(i, uint(STRATA), key) + uniform_below(uint(STRATA), rot)) % uint(STRATA);
+  return ((v << 24u) + j) / uint(STRATA);
+}
+#endif
+
 #if defined(STREAM_CANDIDATES) || defined(STREAM_SPLAT)
 bool tile_active(int tile)
 {
@@ -193,18 +256,36 @@ void hex_eval(int cell, vec3 xi, out vec4 q, out vec4 dr, out vec4 ds, out vec4 
 }
 #endif
 
-/* Candidate `id` of repetition `rep` in block `block`: its cell (the first of the block whose
+/* Candidate `id` of repetition `rep`, the `rank`-th of block `block`: its cell (the first of the block whose
  * cumulative fraction exceeds u: from the guide table's bin floor(u·n), computed exactly in
  * integers, then forward), a uniform point in it (folded barycentric coordinates, Rocchini and
  * Cignoni 2000), its scalar and the thinning decision u·A_c < a(s). */
-Candidate make_candidate(int block, uint id, uint rep)
+Candidate make_candidate(int block, int rank, uint id, uint rep)
 {
   uint seed2 = uint(StreamParams.x) * 2u;
   uvec3 h0 = pcg3d(uvec3(id, rep, seed2));
   uvec3 h1 = pcg3d(uvec3(id, rep, seed2 + 1u));
+  /* five 24-bit uniforms: the cell's, three of position, the thinning's */
+  uint r0 = h0.x >> 8u, r1 = h0.y >> 8u, r2 = h0.z >> 8u, r3 = h1.x >> 8u, r4 = h1.y >> 8u;
+#ifdef STRATA
+  /* stratified over the repetitions of the group: per (block, rank within the block) and
+   * dimension, a permutation key (ka, kb) and a rotation of the strata (sa, sb) of the group; the repetition's
+   * own bits above are the jitter (rank < 2²⁴: bits 28-29 tell the four hashes apart) */
+  uint gi = rep % uint(STRATA);
+  uvec3 gk = pcg3d(uvec3(rep / uint(STRATA), uint(StreamParams.x), 0x5752A7E5u + uint(TileParams.z)));
+  uvec3 ka = pcg3d(uvec3(uint(rank), uint(block), gk.x));
+  uvec3 kb = pcg3d(uvec3(uint(rank) | 0x10000000u, uint(block), gk.x));
+  uvec3 sa = pcg3d(uvec3(uint(rank) | 0x20000000u, uint(block), gk.x));
+  uvec3 sb = pcg3d(uvec3(uint(rank) | 0x30000000u, uint(block), gk.x));
+  r0 = strat24(gi, ka.x, sa.x, r0);
+  r1 = strat24(gi, ka.y, sa.y, r1);
+  r2 = strat24(gi, ka.z, sa.z, r2);
+  r3 = strat24(gi, kb.x, sb.x, r3);
+  r4 = strat24(gi, kb.y, sb.y, r4);
+#endif
   vec4 blk = FETCH(t_blocks, block);
   int first = int(blk.x);
-  uint ui = h0.x >> 8u;
+  uint ui = r0;
   float u = float(ui) * (1.0 / 16777216.0);
   int n = int(blk.y);
   uint bin, low; /* floor(u·n) exactly: the high word of (ui·2⁸)·n */
@@ -222,21 +303,23 @@ Candidate make_candidate(int block, uint id, uint rep)
 #ifdef CELL_HEX
   /* trilinear cell (hexahedra, and wedges and pyramids with repeated nodes): ξ uniform in the
    * unit cube, kept with probability |det J(ξ)| a(s) / (H_c A_c) (slot.w = A_c·H_c) */
-  vec3 xi = vec3(unit24(h0.y), unit24(h0.z), unit24(h1.x));
+  const float U24 = 1.0 / 16777216.0;
+  vec3 xi = vec3(float(r1), float(r2), float(r3)) * U24;
   vec4 q, dr, ds, dt;
   hex_eval(c.cell, xi, q, dr, ds, dt);
   float h = abs(dot(dr.xyz, cross(ds.xyz, dt.xyz)));
   c.xi = xi;
   c.p = q.xyz;
   c.s = ViewParams.w > 0.5 ? FETCH(t_cellval, c.cell).x : q.w;
-  c.accepted = h > 0.0 && thin_accept(unit24(h1.y) * slot.w / h, c.s);
+  c.accepted = h > 0.0 && thin_accept(float(r4) * U24 * slot.w / h, c.s);
 #else
   vec4 cn = FETCH(t_cells, c.cell);
   vec4 n0 = FETCH(t_nodes, int(cn.x));
   vec4 n1 = FETCH(t_nodes, int(cn.y));
   vec4 n2 = FETCH(t_nodes, int(cn.z));
   vec4 n3 = FETCH(t_nodes, int(cn.w));
-  float s = unit24(h0.y), t = unit24(h0.z), v = unit24(h1.x);
+  const float U24 = 1.0 / 16777216.0;
+  float s = float(r1) * U24, t = float(r2) * U24, v = float(r3) * U24;
   if (s + t > 1.0) {
     s = 1.0 - s;
     t = 1.0 - t;
@@ -255,7 +338,7 @@ Candidate make_candidate(int block, uint id, uint rep)
   c.xi = vec3(s, t, v);
   c.p = q.xyz;
   c.s = ViewParams.w > 0.5 ? FETCH(t_cellval, c.cell).x : q.w;
-  c.accepted = thin_accept(unit24(h1.y) * slot.w, c.s);
+  c.accepted = thin_accept(float(r4) * U24 * slot.w, c.s);
 #endif
 #ifdef STREAM_CLIP
   c.accepted = c.accepted && clip_keep(c.p);

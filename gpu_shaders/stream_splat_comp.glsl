@@ -19,6 +19,7 @@ void main()
   int b1 = int(FETCH(t_groups, group + 1).x);
   int j0 = int(FETCH(t_offsets, base + b).x);
   int j1 = int(FETCH(t_offsets, base + b1).x);
+  int cur = int(FETCH(t_offsets, base + b).x); /* off[b]: slots count from there */
   int next = int(FETCH(t_offsets, base + b + 1).x);
   uint rep = uint(StreamParams.y + tile);
   uint vbits = uint(TileParams.z) << 28;
@@ -26,10 +27,11 @@ void main()
   for (int j = j0 + int(gl_LocalInvocationIndex); j < j1; j += stride) {
     while (next <= j) { /* this invocation's block: forward through the group's blocks */
       b++;
+      cur = next;
       next = int(FETCH(t_offsets, base + b + 1).x);
     }
     uint id = vbits | uint(j);
-    Candidate cd = make_candidate(b, id, rep);
+    Candidate cd = make_candidate(b, j - cur, id, rep);
     if (cd.accepted) {
       splat(to_view(cd.p), cd.r, id, tile);
     }

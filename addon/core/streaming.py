@@ -62,6 +62,46 @@ Everything per repetition after that is per candidate on the GPU: a uniform poin
 projection and the exact coverage splat (nearest particle by an atomic minimum of the depth bits,
 then the smallest candidate id among equal depths; the winner's colour and normal are made again
 from its id by the colour pass).
+
+**Stratified repetitions** (``sampling="stratified"``, issue 12 §1, PBVR.md §7). Repetitions are
+taken in groups of G (``strata``, default 16, at most 256): repetition k is position i = k mod G
+of group g = ⌊k/G⌋, groups counted from repetition 0 (so a part [K, K + N) of a render draws the
+particles one longer render draws for those repetitions, whatever G and K; G does not follow Lr).
+Within a group, every random number of a repetition is a Latin hypercube over the G repetitions:
+
+- *block counts* (numpy, :meth:`ViewTables.offsets`): N_b = Q(u) + R with Q the inverse CDF of
+  Poisson(λ₀) (λ₀ a tabulated mean just below Λ_b, :class:`PoissonTables`), u = (π_{g,b}(i) +
+  v_{k,b})/G, π a uniformly random permutation per (group, block), v uniform per (repetition,
+  block), and R ~ Poisson(Λ_b − λ₀) independent (under 2.2% of the mean);
+- *per candidate* (GLSL, ``make_candidate``): the strata are indexed by (block b, rank j of the
+  candidate within its block in its repetition, dimension d): the cell-choice uniform, the three
+  position uniforms and the thinning uniform each take x = ⌊(v·2²⁴ + J)/G⌋ on the 2^-24 grid with
+  stratum v = (π(i) + c) mod G, π Kensler's hashed permutation of [0, G) ("Correlated
+  Multi-Jittered Sampling", 2013; cycle-walking for any G), its key and the rotation c hashed from
+  (seed, volume, g, b, j, d), and J the 24 bits independent sampling would have used (hashed from
+  the candidate id and k). Nothing is stored.
+
+Why each repetition stays exactly a Poisson process: for a fixed repetition, each stratum index
+π(i) (numpy: π uniform over permutations) or (π(i) + c) mod G (GLSL: c uniform by rejection) is
+uniform on [0, G) and independent of the jitter, so each uniform is exactly uniform (over (v, J)
+the numerator v·2²⁴ + J runs through [0, G·2²⁴) once, G values for each x); the uniforms of
+different blocks, ranks and dimensions of one repetition come from different keys and jitters, so
+they are independent as in independent sampling, and the count uniform is independent of the
+candidates' uniforms. A repetition's block counts are then Poisson(Λ_b), its candidates iid in
+the block, and its particles the same Poisson process as before. Only the repetitions of one
+group are dependent (negatively, where the pixel values are monotone in the stratified numbers).
+Ranks beyond a repetition's own count are simply unused by it.
+
+What it changes, and where: a pixel's value depends on the candidates near its ray. Stratifying
+a block's count or a rank's cell choice over G repetitions only helps a pixel when a sizeable
+part of the block (≳ 1/G of its Λ) lands on that pixel: particles large against their block
+(large or constant radii, coarse images of fine meshes). With the default radius (half a
+subpixel) a block's candidates spread over many pixels and the variance is that of independent
+repetitions (bench/results/sampling.md).
+
+The standard error: the repetitions of a group are correlated, so Welford's per-repetition
+variance does not give the error of the mean; :func:`grouped_standard_error` takes it from the
+spread of the means of the complete groups (the accumulate kernel keeps their Welford state).
 """
 from __future__ import annotations
 
@@ -99,6 +139,10 @@ DEFAULT_CANDIDATE_BUDGET = 2_000_000_000
 OPTICAL_DEPTH_CUT = 9.5  # e^-9.5 = 7.5e-5: the truncation bias is below 1e-4 of the brightest colour
 INTERIOR_LEVELS = 3  # extinction levels τ_max, τ_max/4, τ_max/16 of the truncation
 INTERIOR_GRID = 128  # at most this many voxels along the longest axis
+# issue 12 §1: repetitions independent, or stratified over groups of G (see the module docstring)
+SAMPLINGS = ("independent", "stratified")
+DEFAULT_STRATA = 16  # G: repetitions per stratified group
+MAX_STRATA = 256  # the kernels form (π·2²⁴ + J)/G in 32-bit integers: π < G ≤ 256
 
 
 class StreamingUnsupported(PBVRError):
@@ -418,6 +462,7 @@ class ViewTables:
     unit_length: float
     n_truncated: int = 0  # behind optical depth > the cut (see interior_depths)
     n_clipped: int = 0  # every node beyond one clip plane (issue 11 §5)
+    _poisson: "PoissonTables | None" = None  # built on the first stratified offsets
 
     @property
     def expected_candidates(self) -> float:
@@ -435,12 +480,32 @@ class ViewTables:
     def resident_bytes(self) -> int:
         return int(self.slots.nbytes + self.guide.nbytes + self.blocks.nbytes + 4 * len(self.groups))
 
-    def offsets(self, seed: int, first: int, count: int, volume_index: int = 0) -> np.ndarray:
+    def offsets(self, seed: int, first: int, count: int, volume_index: int = 0,
+                sampling: str = "independent", strata: int = DEFAULT_STRATA) -> np.ndarray:
         """(count, n_blocks + 1) int64 prefix sums of the Poisson candidate counts of repetitions
         [first, first + count): repetition k's counts come from its own stream, seeded by
-        (seed, k, volume_index), so any range of repetitions gives the same numbers."""
+        (seed, k, volume_index), so any range of repetitions gives the same numbers.
+
+        ``sampling="stratified"``: each block's count is Poisson(Λ_b) by the inverse CDF of a
+        uniform stratified over the repetitions of each group of ``strata`` (a Latin hypercube,
+        :func:`stratified_uniforms`) plus an independent small remainder (:class:`PoissonTables`);
+        the streams are keyed by (seed, group or repetition, volume_index), so again any range of
+        repetitions gives the same numbers."""
         out = np.zeros((count, self.n_blocks + 1), dtype=np.int64)
-        for i in range(count):
+        if sampling == "stratified" and self.n_blocks:
+            if self._poisson is None:
+                self._poisson = PoissonTables.build(self.block_lambda)
+            pt = self._poisson
+            u = stratified_uniforms(seed, first, count, self.n_blocks, strata, (int(volume_index), 0x5E7))
+            n = pt.quantile(u)
+            for i in range(count):  # the remainders: independent per repetition
+                rng = np.random.default_rng(np.random.SeedSequence(
+                    entropy=int(seed) & 0xFFFFFFFF, spawn_key=(int(first + i), int(volume_index), 0x5E7, 3)))
+                n[i] += rng.poisson(pt.remainder)
+            np.cumsum(n, axis=1, out=out[:, 1:])
+        elif sampling not in SAMPLINGS:
+            raise ValueError(f"sampling must be one of {', '.join(SAMPLINGS)}, not {sampling!r}")
+        for i in range(count if sampling == "independent" else 0):
             rng = np.random.default_rng(np.random.SeedSequence(
                 entropy=int(seed) & 0xFFFFFFFF, spawn_key=(int(first + i), int(volume_index), 0x5E7)))
             np.cumsum(rng.poisson(self.block_lambda), out=out[i, 1:])
@@ -449,6 +514,142 @@ class ViewTables:
                 f"{int(out[:, -1].max()):,} candidates in one repetition (the streaming ids hold at most "
                 f"{min(MAX_INDEX, 1 << ID_BITS) - 1:,}): raise the particle radius or lower the opacity")
         return out
+
+
+# -- stratified repetitions (issue 12 §1) --------------------------------------------------------
+_TAIL_SD, _TAIL_ADD = 10.0, 20.0  # Poisson tables span λ ± (10√λ + 20): tails below 1e-20 are cut
+
+
+def _stirling_rest(k: np.ndarray) -> np.ndarray:
+    """ln k! − (k ln k − k) for k ≥ 1 (float64): a table below 32, else ½ln(2πk) and Stirling's
+    series to 1/k⁹ (the next term is below 1e-18 there)."""
+    k = np.asarray(k, dtype=np.float64)
+    small = np.array([math.lgamma(i + 1.0) - (i * math.log(i) - i) if i else 0.0 for i in range(32)])
+    n = np.maximum(k, 32.0)
+    r = 1.0 / (n * n)
+    big = 0.5 * np.log(2.0 * math.pi * n) + (1.0 / 12.0 - r * (1.0 / 360.0 - r * (1.0 / 1260.0 - r * (
+        1.0 / 1680.0 - r / 1188.0)))) / n
+    return np.where(k < 32, small[np.clip(k, 0, 31).astype(np.int64)], big)
+
+
+POISSON_GRID = 32  # tabulated means λ₀ = 2^(j/32): a block's Λ is λ₀ plus a remainder below 2.2% of Λ
+POISSON_MIN = 1e-3  # below this a block's count is all remainder (no table)
+
+
+def _poisson_cdf(lam: float) -> tuple[int, np.ndarray]:
+    """(kmin, F(k) for k in [kmin, kmax]) of Poisson(lam), float64, over lam ± (10√lam + 20)
+    (the tails cut hold less than 1e-20)."""
+    sd = math.sqrt(lam)
+    kmin = max(int(math.floor(lam - _TAIL_SD * sd - _TAIL_ADD)), 0)
+    k = np.arange(kmin, int(math.ceil(lam + _TAIL_SD * sd + _TAIL_ADD)) + 1, dtype=np.float64)
+    kk = np.maximum(k, 1.0)
+    # ln p(k) = k ln λ − λ − ln k! = k·ln(λ/k) + (k − λ) − (ln k! − k ln k + k): the large terms
+    # cancel before rounding (p to ~1e-14 relative for λ up to 10⁷)
+    lp = np.where(k > 0, k * np.log(lam / kk) + (k - lam) - _stirling_rest(kk), -lam)
+    return kmin, np.cumsum(np.exp(lp))
+
+
+@dataclass
+class PoissonTables:
+    """The stratified count of block b is N_b = Q_λ₀(u) + R_b: Q_λ₀ the inverse CDF of Poisson(λ₀)
+    at the stratified uniform u (the least k with F(k) > u, so P(Q = k) = F(k) − F(k − 1)), λ₀ =
+    2^(j/32) the largest such mean ≤ Λ_b (0 below 1e-3), and R_b ~ Poisson(Λ_b − λ₀) drawn
+    independently per repetition. The sum of independent Poisson counts is Poisson(Λ_b): exact,
+    with a few tables shared by all blocks (their Λ_b are all about ``block_target``) instead of
+    one per block, and at least 97.8% of the mean (and of the variance) stratified. The tables span
+    λ₀ ± (10√λ₀ + 20); the cut tails hold less than 1e-20 (a u beyond the last F gives the last k)."""
+
+    kmin: np.ndarray  # (n_blocks,) int64: the first k of the block's table
+    start: np.ndarray  # (n_blocks,) int64: where the block's table starts in cdf
+    stop: np.ndarray  # (n_blocks,) int64: one past its end (start = stop: no table, Q = 0)
+    cdf: np.ndarray  # the distinct tables, concatenated, float64
+    remainder: np.ndarray  # (n_blocks,) Λ_b − λ₀ ≥ 0
+
+    @classmethod
+    def build(cls, lam: np.ndarray) -> "PoissonTables":
+        lam = np.asarray(lam, dtype=np.float64)
+        with np.errstate(divide="ignore"):
+            j = np.where(lam >= POISSON_MIN, np.floor(POISSON_GRID * np.log2(np.maximum(lam, POISSON_MIN))), -(1 << 30))
+        lam0 = np.where(j > -(1 << 30), np.exp2(j / POISSON_GRID), 0.0)
+        over = lam0 > lam  # log2 rounding: step down one grid value
+        j = np.where(over, j - 1, j)
+        lam0 = np.where(over, np.exp2(j / POISSON_GRID), lam0)
+        kmin = np.zeros(len(lam), dtype=np.int64)
+        start = np.zeros(len(lam), dtype=np.int64)
+        stop = np.zeros(len(lam), dtype=np.int64)
+        pieces, at = [], 0
+        for jv in np.unique(j[lam0 > 0]):  # a few distinct means per view
+            k0, f = _poisson_cdf(float(np.exp2(jv / POISSON_GRID)))
+            sel = j == jv
+            kmin[sel], start[sel], stop[sel] = k0, at, at + len(f)
+            pieces.append(f)
+            at += len(f)
+        cdf = np.concatenate(pieces) if pieces else np.zeros(1)
+        return cls(kmin, start, stop, cdf, np.maximum(lam - lam0, 0.0))
+
+    def quantile(self, u: np.ndarray) -> np.ndarray:
+        """(reps, n_blocks) Q_λ₀(u) for (reps, n_blocks) uniforms (the least k with F(k) > u), by a
+        binary search of each distinct table for the blocks that share it."""
+        u = np.asarray(u, dtype=np.float64)
+        out = np.zeros(u.shape, dtype=np.int64)
+        for s0 in np.unique(self.start[self.stop > self.start]):
+            sel = np.nonzero((self.start == s0) & (self.stop > self.start))[0]
+            f = self.cdf[s0:self.stop[sel[0]]]
+            k = np.searchsorted(f, u[:, sel], side="right")  # #{F ≤ u}
+            out[:, sel] = self.kmin[sel] + np.minimum(k, len(f) - 1)
+        return out
+
+
+def stratified_uniforms(seed: int, first: int, count: int, n: int, strata: int, stream: tuple) -> np.ndarray:
+    """(count, n) uniforms for repetitions [first, first + count), each column a Latin hypercube
+    over the repetitions of each group of G = ``strata``: repetition k = g·G + i takes
+    u = (π(i) + v_k)/G with π a uniformly random permutation of [0, G) per (group, column) and v_k
+    uniform per (repetition, column). π(i) is uniform on [0, G), so u is exactly uniform, and the
+    columns of one repetition are independent: each repetition is marginally what independent
+    sampling draws. ``stream`` keys the random streams (with the seed and the group or the
+    repetition), so any range of repetitions gives the same numbers."""
+    G = int(strata)
+    out = np.empty((count, n), dtype=np.float64)
+    ks = np.arange(first, first + count)
+    for g in np.unique(ks // G):  # at most count/G + 2 groups per call
+        rng = np.random.default_rng(np.random.SeedSequence(int(seed) & 0xFFFFFFFF, spawn_key=(int(g),) + stream + (1,)))
+        perm = np.argsort(rng.random((n, G)), axis=1)  # column i: repetition i's stratum, per column
+        for k in ks[ks // G == g]:
+            rk = np.random.default_rng(np.random.SeedSequence(int(seed) & 0xFFFFFFFF, spawn_key=(int(k),) + stream + (2,)))
+            out[k - first] = (perm[:, int(k - g * G)] + rk.random(n)) / G
+    return out
+
+
+def group_counts(first: int, n: int, strata: int) -> tuple[int, int]:
+    """(complete groups, repetitions outside them) of repetitions [first, first + n) in groups of G."""
+    G = max(int(strata), 1)
+    nc = max((first + n) // G - (first + G - 1) // G, 0)
+    return nc, n - nc * G
+
+
+def grouped_standard_error(m2: np.ndarray, gm2: np.ndarray, n: int, complete: int, strata: int) -> np.ndarray:
+    """The standard error of the mean of n stratified repetitions (float64 in, float32 out).
+
+    Repetitions of one group are correlated, groups are independent. The mean of all n is
+    (Σ_g G·ȳ_g + Σ_rest x)/n over the ``complete`` groups and the r = n − G·complete others, so
+
+        Var(mean) ≈ (G²·complete·s_G² + r·s²)/n²,  s_G² = gm2/(complete − 1),  s² = m2/(n − 1)
+
+    with gm2 the Welford M2 of the group means and m2 that of the repetitions. s² is the
+    per-repetition variance (correlation between repetitions only inflates it: E[m2/(n − 1)] =
+    (σ² − Var(mean))·n/(n − 1) ≥ σ² when Var(mean) ≤ σ²/n), and the r repetitions outside complete
+    groups are counted as if independent (conservative where stratification helps). With fewer
+    than two complete groups there is no between-group estimate: the independent formula
+    √(m2/((n − 1)·n)) (again conservative)."""
+    m2 = np.maximum(np.asarray(m2, dtype=np.float64), 0.0)
+    if complete < 2:
+        return np.sqrt(m2 / ((n - 1) * n)).astype(np.float32)
+    G = int(strata)
+    r = n - G * complete
+    var = G * G * complete * np.maximum(np.asarray(gm2, dtype=np.float64), 0.0) / (complete - 1)
+    if r > 0:
+        var = var + r * m2 / (n - 1)
+    return np.sqrt(var / (n * n)).astype(np.float32)
 
 
 def _boundary_faces(conn: np.ndarray) -> np.ndarray:
