@@ -115,7 +115,7 @@ def test_grouped_error_formula_on_simulated_groups(first, n):
     assert np.mean(m2 / ((n - 1) * n)) / means.var() > 8  # the per-repetition formula: far too large
 
 
-def _renderer(mesh, tf, cam, sampling, seed=1, radius=0.0, strata=8, max_tiles=64, ls=1):
+def _renderer(mesh, tf, cam, sampling, seed=1, radius=0.0, strata=8, max_tiles=64, ls=1, features=False):
     from pbvr.addon import ensemble
     from pbvr.addon.core import streaming
 
@@ -123,7 +123,7 @@ def _renderer(mesh, tf, cam, sampling, seed=1, radius=0.0, strata=8, max_tiles=6
     d = ensemble.StreamDraw(vol, cam.view_matrix(mesh.center), np.array([0.0, 0.0, 1.0]), radius=radius)
     near, far = cam.clip_range(mesh.bounds)
     return ensemble.EnsembleRenderer([d], cam, near, far, ls, shading="none", seed=seed, max_tiles=max_tiles,
-                                     sampling=sampling, strata=strata), vol, d
+                                     sampling=sampling, strata=strata, features=features), vol, d
 
 
 def test_each_repetition_cell_counts_are_poisson(blender):
@@ -245,7 +245,8 @@ def test_stratified_variance_drops_against_independent(seeds_big_particles):
 
 def test_same_seed_same_image_whatever_the_dispatch_and_range(blender):
     """Stratified renders are bit-equal for other dispatch sizes, and a part [8, 24) equals the same
-    part rendered in other dispatches; another sampling or seed gives another image."""
+    part rendered in other dispatches (one with the denoising features, which bind the most
+    images); another sampling or seed gives another image."""
     from pbvr.addon import gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.transfer_function import TransferFunction
@@ -257,7 +258,7 @@ def test_same_seed_same_image_whatever_the_dispatch_and_range(blender):
     def fn():
         out = []
         for tiles, first in ((64, 0), (3, 0), (64, 8), (5, 8)):
-            r = _renderer(mesh, tf, cam, "stratified", seed=3, max_tiles=tiles, ls=2)[0]
+            r = _renderer(mesh, tf, cam, "stratified", seed=3, max_tiles=tiles, ls=2, features=tiles == 5)[0]
             r.first_repetition = first
             im = r.render(16)[0]
             out.append((im.rgba.copy(), im.error.copy()))
