@@ -101,6 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--ls", type=int, default=2, help="subpixel level Ls")
     r.add_argument("--radius", type=float, default=0.0, help="particle radius (default: half a subpixel)")
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--sampling", choices=("independent", "stratified"), default="independent",
+                   help="stratified: repetitions in groups of --strata drawn as a Latin hypercube, each still "
+                        "exact, the error from the spread between groups (streaming path only; it lowers the "
+                        "error only where particles are large against their cells' blocks, see README)")
+    r.add_argument("--strata", type=int, default=16, help="repetitions per stratified group G (1..256)")
     r.add_argument("--max-particles", type=int, default=0,
                    help="budget of expected particles (streaming: candidates) per frame, checked before any work "
                         "(default: streaming 2e9 candidates, a time bound; stored: tied to free memory)")
@@ -330,7 +335,8 @@ def cmd_render(args) -> dict:
             "path": m["path"], "path_reason": m["path_reason"], "candidates": m.get("candidates"),
             "per_repetition_s": round(m["per_repetition_s"], 6), "rms_error": m["rms_error"],
             "target_error": args.target_error or None, "reached_target": m["reached_target"],
-            "seed": args.seed, "first_repetition": args.first_repetition, "field": field.name, "alpha_mean": float(image.rgba[..., 3].mean()),
+            "seed": args.seed, "sampling": m.get("sampling"), "strata": m.get("strata"),
+            "first_repetition": args.first_repetition, "field": field.name, "alpha_mean": float(image.rgba[..., 3].mean()),
             "mesh": args.report.as_dict(), "step": mesh.step, "time_steps": len(mesh.time_values),
             "surfaces": m.get("surfaces", 0), "triangles": m.get("triangles", 0),
             "lines": m.get("lines", 0), "legend": m.get("legend"), "clip_planes": len(args.clip),
@@ -379,6 +385,12 @@ def _render_in_blender(args, mesh, field, tf, cam, radius, budget):
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.particle_radius = args.lr, args.ls, radius
     s.seed, s.shading, s.max_particles = args.seed, args.shading.upper(), budget
+    if getattr(args, "sampling", "independent") == "stratified":
+        if not 1 <= args.strata <= 256:
+            raise CLIError(f"--strata must be in 1..256, not {args.strata}")
+        if args.path == "stored":
+            raise CLIError("--sampling stratified runs on the streaming path only (not with --path stored)")
+        s.sampling, s.strata = "STRATIFIED", args.strata
     s.first_repetition = getattr(args, "first_repetition", 0)
     s.render_path = args.path.upper()
     s.method = getattr(args, "method", "opbr").upper()

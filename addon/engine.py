@@ -295,6 +295,7 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
         status(f"streaming {expected:,.0f} candidates per repetition")
     renderer = ensemble.EnsembleRenderer(draws, cam, frame.near, frame.far, settings.subpixel_level,
                                          shading=settings.shading.lower(), seed=settings.seed,
+                                         sampling=settings.sampling.lower(), strata=settings.strata,
                                          surfaces=frame.surfaces, light_view=view[:3, :3] @ frame.light_world,
                                          features=features, method=settings.method.lower())
     return renderer, time.perf_counter() - t0
@@ -318,7 +319,8 @@ def _render_streaming(scene, frame: Frame, progress, cancelled, status):
         "radius_mode": "constant" if settings.particle_radius > 0 else "per cell: half a subpixel at its far side",
         "particles": int(round(sum(d.view.expected_particles for d in draws) * stats.repetitions)),
         "particles_counted": "expected (streaming particles are not stored or counted)",
-        "candidates": int(stats.particles_drawn), "seed": settings.seed,
+        "candidates": int(stats.particles_drawn), "seed": settings.seed, "sampling": renderer.sampling,
+        **({"strata": renderer.strata} if renderer.strata else {}),
         "generate_s": setup_s, "render_s": stats.render_s, "per_repetition_s": stats.per_repetition_s,
         "rms_error": stats.rms_error, "target_error": settings.target_error,
         "reached_target": bool(stats.reached_target), "shading": settings.shading.lower(),
@@ -378,7 +380,7 @@ def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_wo
         "renderer": "pbvr", "repetition_level": stats.repetitions, "subpixel_level": settings.subpixel_level,
         "particle_radius": float(radii[0]), "particle_radii": [float(r) for r in radii],
         "radius_mode": "constant", "particles": int(stats.particles_drawn),
-        "seed": settings.seed,
+        "seed": settings.seed, "sampling": "independent",  # stratified: the streaming path only
         "generate_s": gen_s, "render_s": render_s, "per_repetition_s": stats.per_repetition_s,
         "rms_error": stats.rms_error, "target_error": settings.target_error,
         "reached_target": bool(stats.reached_target), "shading": settings.shading.lower(),

@@ -56,6 +56,9 @@ class PBVR_PT_render(bpy.types.Panel):
         col.label(text=f"Samples per pixel M = Lr·Ls² = {s.repetition_level * s.subpixel_level ** 2}")
         col.prop(s, "particle_radius")
         col.prop(s, "seed")
+        col.prop(s, "sampling")
+        if s.sampling == "STRATIFIED":
+            col.prop(s, "strata")
         col.prop(s, "first_repetition")  # a part of a bigger render (README: Rendering on many machines)
         col.prop(s, "viewport_divisor")
         col.prop(s, "shading")

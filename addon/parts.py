@@ -87,6 +87,8 @@ def identity(scene, frame) -> dict:
                                    np.array([sf.object_id]))]),
         "frame": int(scene.frame_current),
     }
+    if s.sampling == "STRATIFIED" and frame.path == "streaming":  # issue 12; absent without, as before
+        ident["sampling"] = f"stratified/{int(s.strata)}"
     if getattr(frame, "clip", None):  # clip planes and boxes (issue 11 §5); absent without, as before
         ident["clip"] = _short(frame.clip.to_list())
     out = {f"id.{k}": v for k, v in ident.items()}

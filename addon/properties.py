@@ -154,6 +154,15 @@ class PBVRRenderSettings(bpy.types.PropertyGroup):
     particle_radius: FloatProperty(name="Particle Radius", default=0.0, min=0.0, precision=6,
                                    description="World radius r of a particle; 0 = half a subpixel at the volume")
     seed: IntProperty(name="Seed", default=0, min=0, description="The same seed gives the same image")
+    sampling: EnumProperty(name="Sampling", default="INDEPENDENT", items=[
+        ("INDEPENDENT", "Independent", "Independent repetitions"),
+        ("STRATIFIED", "Stratified", "Repetitions in groups of Strata drawn as a Latin hypercube (streaming path; "
+                                     "each repetition still exact; helps only with particles large against their "
+                                     "cells' blocks, see README)"),
+    ], description="How the repetitions' random numbers relate (issue 12)")
+    strata: IntProperty(name="Strata", default=16, min=1, max=256,
+                        description="G: repetitions per stratified group; the error comes from the spread "
+                                    "between groups")
     first_repetition: IntProperty(name="First Repetition", default=0, min=0,
                                   description="Render repetitions [this, this + Repetition Level) of the seed's "
                                               "streams: a part of a bigger render, merged exactly by "

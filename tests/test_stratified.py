@@ -269,3 +269,35 @@ def test_same_seed_same_image_whatever_the_dispatch_and_range(blender):
     assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
     assert np.array_equal(runs[2][0], runs[3][0]) and np.array_equal(runs[2][1], runs[3][1])
     assert not np.array_equal(runs[0][0], runs[2][0]) and not np.array_equal(runs[0][0], runs[4][0])
+
+
+def test_cli_sampling_is_recorded_and_checked(tmp_path):
+    """render --sampling stratified --strata 8: the summary and the EXR header say so, the image
+    differs from the independent one of the same seed (same scene, same mean within statistics);
+    --path stored and a bad --strata are one-line errors."""
+    import json
+
+    from conftest import DEMO, run_cli
+    from pbvr.addon.core import exr
+
+    common = ("--field", "density", "--size", 32, 24, "--lr", 16, "--ls", 1, "--opacity", 0.3,
+              "--unit-length", 0.1, "--path", "streaming")
+    out = {}
+    for sampling in ("independent", "stratified"):
+        path = tmp_path / f"{sampling}.exr"
+        rc, stdout, stderr = run_cli("render", DEMO, *common, "--sampling", sampling, "--strata", 8, "--out", path)
+        assert rc == 0, stderr
+        summary = json.loads(stdout.strip().splitlines()[-1])
+        chans, header = exr.read_exr(str(path))
+        assert summary["sampling"] == header["pbvr.sampling"] == sampling
+        assert (summary["strata"], header.get("pbvr.strata")) == ((8, 8) if sampling == "stratified" else (None, None))
+        out[sampling] = (chans, header)
+    a, b = out["independent"][0], out["stratified"][0]
+    assert not np.array_equal(a["A"], b["A"])
+    se = math.sqrt(np.mean(a["error.A"].astype(np.float64) ** 2 + b["error.A"] ** 2) / a["A"].size)
+    assert abs(float(a["A"].mean()) - float(b["A"].mean())) < 5 * se + 1e-4
+    assert out["independent"][1]["pbvr.scene_hash"] != out["stratified"][1]["pbvr.scene_hash"]
+    for bad in (("--sampling", "stratified", "--path", "stored"), ("--sampling", "stratified", "--strata", 300)):
+        args = [x for x in common if x not in ("--path", "streaming")]
+        rc, stdout, stderr = run_cli("render", DEMO, *args, *bad, "--out", tmp_path / "bad.exr")
+        assert rc == 2 and len(stderr.strip().splitlines()) == 1, stderr
