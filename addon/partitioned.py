@@ -83,6 +83,14 @@ class PieceRenderer(EnsembleRenderer):
         self.piece = piece
         self.dispatches: list = []  # (first repetition, hit mask, depth bits, rgb) per dispatch
         super().__init__(*a, **kw)
+        # A warm-up dispatch, thrown away: on llvmpipe (Blender 5.0) the first dispatch of a fresh
+        # renderer sometimes loses hits under load (one repetition of a piece came back with 697
+        # of its 915 covered subpixels; never a later dispatch), which made the same piece's
+        # buffers differ between renders. After one dispatch every render of a piece was the same
+        # (tests/test_partitioned.py). This is probably issue 9's open same-seed race.
+        self._dispatch(0, 1)
+        self.dispatches.clear()
+        self.candidates = 0
 
     def step(self, n: int, cancelled=None) -> None:
         """As :meth:`EnsembleRenderer.step`, with dispatches of 1, 2, 4, ... up to K repetitions
@@ -125,7 +133,7 @@ class PieceRenderer(EnsembleRenderer):
             self.piece, first, count, self.W, self.H, np.packbits(hit.ravel()),
             np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.uint32),
             np.concatenate([p[3] for p in parts]) if parts else np.zeros((0, 3), np.float32),
-            candidates=int(self.candidates),
+            candidates=int(self.candidates), resident_bytes=self.resident_bytes(),
             expected_particles=float(sum(dr.view.expected_particles for dr in self.draws)))
 
 
@@ -232,7 +240,8 @@ def render_streamed(scene: PieceScene, repetitions: int, first: int = 0, block: 
     block = block or default_block(scene, repetitions)
     W, H = scene.camera.width * scene.subpixel_level, scene.camera.height * scene.subpixel_level
     todo = blocks(first, repetitions, block)
-    info = {"bytes": 0, "piece_bytes": [0] * len(scene.pieces), "candidates": 0, "particles": 0.0,
+    info = {"bytes": 0, "piece_bytes": [0] * len(scene.pieces), "resident_bytes": [0] * len(scene.pieces),
+            "candidates": 0, "particles": 0.0,
             "blocks": len(todo), "block": block}
 
     def run():
@@ -243,6 +252,7 @@ def render_streamed(scene: PieceScene, repetitions: int, first: int = 0, block: 
                 b = render_piece(scene, p, a, n)
                 comp.add(b)
                 info["piece_bytes"][p] += b.nbytes
+                info["resident_bytes"][p] = b.resident_bytes
                 info["candidates"] += b.candidates
                 info["particles"] += b.expected_particles * n
                 del b
@@ -309,7 +319,7 @@ def render_dask(scene: PieceScene, client, repetitions: int, first: int = 0, blo
     comps = {a: partition.BlockComposite(a, n, W, H) for a, n in todo}
     done, info = {}, {"bytes": 0, "tasks": len(submitted), "task_s": 0.0, "worker_peak_rss": 0, "candidates": 0,
                       "particles": 0.0, "blocks": len(todo), "block": block, "groups": len(gs),
-                      "piece_bytes": [0] * len(scene.pieces)}
+                      "piece_bytes": [0] * len(scene.pieces), "resident_bytes": [0] * len(scene.pieces)}
     t0 = time.perf_counter()
     for k, fut in enumerate(as_completed(submitted), 1):
         gi, a, n = futures[fut.key]
@@ -323,6 +333,7 @@ def render_dask(scene: PieceScene, client, repetitions: int, first: int = 0, blo
         for b in rec["buffers"]:
             comp.add(b)  # refuses a piece that arrives twice
             info["piece_bytes"][b.piece] += b.nbytes
+            info["resident_bytes"][b.piece] = b.resident_bytes
             info["candidates"] += b.candidates
             info["particles"] += b.expected_particles * n
         info["task_s"] += rec["seconds"]
@@ -450,4 +461,5 @@ def cmd_render(args) -> dict:
             "block": info["block"], "bytes_moved": int(info["bytes"]),
             "bytes_per_repetition": int(info["bytes"] // max(m["repetition_level"], 1)),
             "subpixels": W * H, "peak_rss": info.get("peak_rss"), "worker_peak_rss": info.get("worker_peak_rss"),
-            "largest_piece_bytes": int(max(p.nbytes for p in sv.pieces))}
+            "largest_piece_bytes": int(max(p.nbytes for p in sv.pieces)),
+            "largest_piece_gpu_bytes": int(max(info["resident_bytes"]))}

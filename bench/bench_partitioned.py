@@ -59,7 +59,9 @@ def child(argv: list[str]) -> None:
 
 
 def run_child(argv: list[str]) -> dict:
-    p = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", *argv], capture_output=True, text=True)
+    env = dict(os.environ, PBVR_READ_IN_PROCESS="1")  # files written here: read in the process, so counted
+    p = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", *argv], capture_output=True, text=True,
+                       env=env)
     lines = [l for l in p.stdout.splitlines() if l.startswith("{")]
     if p.returncode or not lines:
         raise RuntimeError(f"child failed ({p.returncode}): {p.stderr[-2000:]}")
@@ -111,14 +113,15 @@ def main():
         rows.append({"input": f"{k} pieces (.pvtu), streamed", "pieces": k, "wall_s": res["wall_s"], "render_s": s["render_s"],
                      "peak_over_baseline_mb": (res["peak_rss"] - res["baseline_rss"]) / 2**20,
                      "peak_rss_mb": res["peak_rss"] / 2**20, "bytes_per_repetition": s["bytes_per_repetition"],
-                     "largest_piece_mb": s["largest_piece_bytes"] / 2**20, "subpixels": s["subpixels"],
+                     "largest_piece_mb": s["largest_piece_bytes"] / 2**20,
+                     "largest_piece_gpu_mb": s["largest_piece_gpu_bytes"] / 2**20, "subpixels": s["subpixels"],
                      "alpha_mean": s["alpha_mean"], "whole_alpha_mean": whole["summary"]["alpha_mean"]})
     # Dask: a task per piece and block, after a warm-up task per worker
     from distributed import Client, LocalCluster
 
     from pbvr.addon import cli, partitioned
 
-    os.environ["PBVR_READ_IN_PROCESS"] = "0"
+    os.environ["PBVR_READ_IN_PROCESS"] = "1"  # the workers inherit it
     dask_rows = []
     argv = ["render", files[a.dask_pieces], *scene, "--out", os.path.join(out, "dask.exr")]
     args = cli.build_parser().parse_args(argv)
@@ -157,8 +160,9 @@ def main():
           "Peak RSS of a fresh process (`python -m pbvr render`), over its baseline after Blender's start and a GPU "
           "context (the baseline is Blender itself, about " + f"{whole['baseline_rss'] / 2**20:.0f} MB). Bytes per "
           "repetition: what the pieces hand to the compositor, summed over the pieces (a bit per subpixel and 16 B per "
-          "covered subpixel of each piece).", "",
-          common.table(rows, ["input", "pieces", "peak_over_baseline_mb", "peak_rss_mb", "largest_piece_mb",
+          "covered subpixel of each piece). Files read in the process (`PBVR_READ_IN_PROCESS=1`), so that "
+          "reading counts in the peak; the default child-process reader adds about a second per piece here.", "",
+          common.table(rows, ["input", "pieces", "peak_over_baseline_mb", "peak_rss_mb", "largest_piece_mb", "largest_piece_gpu_mb",
                               "bytes_per_repetition", "render_s", "wall_s"]), "",
           f"## Scaling on a local Dask cluster ({a.dask_pieces} pieces, blocks of {a.block} repetitions)", "",
           f"This machine has {m['cores']} cores: more than 2 workers only share them (and each worker's llvmpipe "

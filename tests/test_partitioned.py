@@ -86,6 +86,8 @@ def _plain_run(data, lr, seed):
         draws = [ensemble.StreamDraw(v, mv, -cam.forward) for v in vols]
         near, far = cam.clip_range(mesh.bounds)
         r = ensemble.EnsembleRenderer(draws, cam, near, far, LS, shading="lambert", seed=seed)
+        r._dispatch(0, 1)  # the warm-up dispatch PieceRenderer makes (see there), thrown away
+        r.reset()
         img, _ = r.render(lr)
         return img, sum(d.view.expected_particles for d in draws)
 

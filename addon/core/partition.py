@@ -351,6 +351,7 @@ class PieceBuffers:
     seconds: float = 0.0
     candidates: int = 0
     expected_particles: float = 0.0  # per repetition
+    resident_bytes: int = 0  # the piece's GPU tables (streaming tables and view tables)
 
     @classmethod
     def from_tiles(cls, piece: int, first: int, depth: np.ndarray, ids: np.ndarray, color: np.ndarray,
