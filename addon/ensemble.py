@@ -35,7 +35,7 @@ from .core import streaming
 from .core.accumulation import EnsembleImage, rms_error, standard_error
 from .core.camera import Camera
 from .gpu_renderer import (AMBIENT, GROUP, NO_HIT_DEPTH, RenderCancelled, RenderStats, SurfaceDraw,
-                           _read_texture, _source, _surface_shader)
+                           _read_texture, _source, _surface_shader, bind_shader)
 
 TILE_BUDGET_BYTES = 256 << 20
 MAX_TILES = 64
@@ -413,7 +413,7 @@ class EnsembleRenderer:
         import gpu
 
         s = self.shaders.init
-        s.bind()
+        bind_shader(s)
         s.uniform_sampler("t_surf_hit", self.t_surf_hit)
         s.uniform_sampler("t_mask", self.t_mask)
         s.uniform_int("TileParams", (self.tiles_x, m, self.W, self.H))
@@ -436,7 +436,7 @@ class EnsembleRenderer:
         """Bind the kernel ``which`` ("splat" or "color") of d's kind with d's tables and uniforms;
         ``count`` is StreamParams.z (work groups for the splat, blocks for the colour pass)."""
         s = getattr(self.kernels[_kernel_key(d.volume)], which)
-        s.bind()
+        bind_shader(s)
         if which == "color" and d.volume.color_nodes is not None:
             s.uniform_sampler("t_colnodes", d.textures["t_colnodes"])
         s.image("img_flags", self.t_flags)
@@ -482,7 +482,7 @@ class EnsembleRenderer:
         import gpu
 
         a = self.shaders.accumulate
-        a.bind()
+        bind_shader(a)
         for name, tex in (("t_id", self.t_id), ("t_depth", self.t_depth), ("t_color", self.t_color),
                           ("t_surf_color", self.t_surf_color)):
             a.uniform_sampler(name, tex)
@@ -517,7 +517,7 @@ class EnsembleRenderer:
             gpu.state.depth_mask_set(True)
             gpu.state.blend_set("NONE")
             gpu.state.face_culling_set("NONE")
-            s.bind()
+            bind_shader(s)
             s.uniform_float("ProjParams", (self.hx, self.hy, self.near, self.far))
             s.uniform_float("ViewParams", (float(self.W), float(self.H), 0.0, 1.0 if self.ortho else 0.0))
             s.uniform_float("LightParams", self.surface_light)
@@ -548,7 +548,7 @@ class EnsembleRenderer:
         cache = self.__dict__.setdefault("_cand_shaders", {})
         sh = cache.get(d.volume.kind) or StreamShaders.candidates(d.volume.kind, self.clip, self.strata)
         cache[d.volume.kind] = sh
-        sh.bind()
+        bind_shader(sh)
         if self.clip:
             sh.uniform_sampler("t_clip", d.textures["t_clip"])
         saved, self.t_mask = self.t_mask, self.t_mask_all

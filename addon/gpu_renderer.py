@@ -49,6 +49,22 @@ def _source(name: str) -> str:
         return f.read()
 
 
+def bind_shader(shader) -> None:
+    """``shader.bind()``, safe against a freed shader that was still bound (issue 9's race).
+
+    Blender's GPU context remembers the bound shader by its address and skips the program switch
+    when asked to bind that address again; freeing a GPUShader while it is bound (as every render
+    does with its kernels) leaves the address behind. A new shader allocated at that address then
+    never becomes current: its first dispatch or draw runs the freed program, with the new
+    shader's uniforms set at the freed one's locations (bpy 5.0.1 on llvmpipe: 4 to 9 of 150 first
+    binds of new shaders, tests/test_gpu_binding.py). ``gpu.shader.unbind()`` clears the remembered
+    shader, so the bind that follows always switches the program."""
+    import gpu
+
+    gpu.shader.unbind()
+    shader.bind()
+
+
 def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=(), features: bool = False):
     """A shader drawing into the repetition buffers: shared push constants (ModelView, ProjParams,
     ViewParams, LightParams), outputs out_color and out_depth, GLSL from ``gpu_shaders/NAME_*.glsl``.
@@ -392,7 +408,7 @@ def render_ensemble(
             gpu.state.depth_mask_set(True)
             gpu.state.blend_set("NONE")
             gpu.state.program_point_size_set(True)
-            pshader.bind()
+            bind_shader(pshader)
             pshader.uniform_float("ProjParams", proj)
             for v, mv, light, vp in zip(volumes, mvs, lights, views):
                 rng = v.range_for(first_repetition + k)
@@ -409,7 +425,7 @@ def render_ensemble(
                 # the particles near the eye whose sprite the point-size limit would cut, in full
                 # (the same opaque fragments twice where the point already covered them)
                 gpu.state.face_culling_set("NONE")
-                qshader.bind()
+                bind_shader(qshader)
                 qshader.uniform_float("ProjParams", proj)
                 for v, mv, light, vp in zip(volumes, mvs, lights, views):
                     rng = v.big_range_for(first_repetition + k)
@@ -422,7 +438,7 @@ def render_ensemble(
                     batch.draw_range(qshader, elem_start=start, elem_count=count)
             if surfaces:
                 gpu.state.face_culling_set("NONE")
-                sshader.bind()
+                bind_shader(sshader)
                 sshader.uniform_float("ProjParams", proj)
                 sshader.uniform_float("ViewParams", view)
                 sshader.uniform_float("LightParams", slight)
@@ -432,7 +448,7 @@ def render_ensemble(
                     sf.batch.draw(sshader)
             gpu.state.depth_test_set("NONE")
         k += 1
-        cshader.bind()
+        bind_shader(cshader)
         cshader.image("img_mean", img_mean)
         cshader.image("img_m2", img_m2)
         cshader.image("img_aux", img_aux)

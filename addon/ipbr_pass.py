@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .core import ipbr, streaming
-from .gpu_renderer import AMBIENT, GROUP, _source
+from .gpu_renderer import AMBIENT, GROUP, _source, bind_shader
 
 
 def _shader(main: str, samplers, images, push, defines):
@@ -105,7 +105,7 @@ class IPBRPass:
         import mathutils
 
         r = self.r
-        s.bind()
+        bind_shader(s)
         s.image("img_flags", r.t_flags)
         r._bind_tables(s, d, self.t_dummy)
         for name in ("t_ipbr_tf", "t_ipbr_rec", "t_ipbr_groups"):

@@ -94,8 +94,9 @@ class PieceRenderer(EnsembleRenderer):
 
     def step(self, n: int, cancelled=None) -> None:
         """As :meth:`EnsembleRenderer.step`, with dispatches of 1, 2, 4, ... up to K repetitions
-        whatever they take: the dispatch sizes (and so the pixels, which issue 9's open race makes
-        depend on them under load) do not follow the machine's timings."""
+        whatever they take: the dispatch sizes do not follow the machine's timings. (The pixels do
+        not depend on them either; issue 9's race, which made them seem to, was a stale shader
+        binding: gpu_renderer.bind_shader.)"""
         done = 0
         while done < n:
             if cancelled is not None and cancelled():

@@ -62,6 +62,7 @@ def draw(lay: legend_mod.LegendLayout, tf, height: int) -> None:
     from gpu_extras.batch import batch_for_shader
 
     gpu.state.blend_set("ALPHA")
+    gpu.shader.unbind()  # the first bind below must switch the program (gpu_renderer.bind_shader)
     flat = gpu.shader.from_builtin("UNIFORM_COLOR")
     flat.uniform_float("color", (0.0, 0.0, 0.0, legend_mod.PANEL_RGBA[3]))  # PANEL_RGBA is black: straight = premultiplied
     batch_for_shader(flat, "TRIS", {"pos": _rect_tris([lay.panel], height)}).draw(flat)

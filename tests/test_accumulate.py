@@ -31,6 +31,7 @@ def _uint_texture(a: np.ndarray):
     import gpu
 
     from pbvr.addon import ensemble
+    from pbvr.addon.gpu_renderer import bind_shader
 
     H, W = a.shape
     info = gpu.types.GPUShaderCreateInfo()
@@ -43,7 +44,7 @@ def _uint_texture(a: np.ndarray):
     halves = np.stack([(a >> 16).astype(np.float64), (a & 0xFFFF).astype(np.float64)], axis=-1)
     src = ensemble.float_texture(halves)
     dst = gpu.types.GPUTexture((W, H), format="R32UI")
-    sh.bind()
+    bind_shader(sh)
     sh.uniform_sampler("src", src)
     sh.image("dst", dst)
     sh.uniform_int("Size", (W, H, 0, 0))
@@ -96,6 +97,7 @@ def test_stream_accumulate_kernel_against_float64_welford(blender):
 
     from pbvr.addon import ensemble, gpu_context
     from pbvr.addon.core.accumulation import standard_error
+    from pbvr.addon.gpu_renderer import bind_shader
 
     w, h, ls = 5, 4, 2
     W, H = w * ls, h * ls
@@ -126,7 +128,7 @@ def test_stream_accumulate_kernel_against_float64_welford(blender):
             t_color = ensemble.float_texture(tiled([r[2] for r in part], m, np.float32(3.0)))
             t_surf = ensemble.float_texture(tiled([r[3] for r in part], m, np.float32(3.0)))
             keep += [t_id, t_depth, t_color, t_surf]
-            acc.bind()
+            bind_shader(acc)
             for name, tex in (("t_id", t_id), ("t_depth", t_depth), ("t_color", t_color), ("t_surf_color", t_surf)):
                 acc.uniform_sampler(name, tex)
             for name, tex in img.items():
@@ -156,6 +158,7 @@ def test_stored_accumulate_kernel_against_float64_welford(blender):
 
     from pbvr.addon import ensemble, gpu_context, gpu_renderer
     from pbvr.addon.core.accumulation import standard_error
+    from pbvr.addon.gpu_renderer import bind_shader
 
     w, h, ls = 6, 5, 3
     W, H = w * ls, h * ls
@@ -176,7 +179,7 @@ def test_stored_accumulate_kernel_against_float64_welford(blender):
             t_col = ensemble.float_texture(col)
             t_dep = ensemble.float_texture(dep[..., None])
             keep += [t_col, t_dep]
-            sh.bind()
+            bind_shader(sh)
             for name, tex in img.items():
                 sh.image(name, tex)
             sh.uniform_sampler("sub_color", t_col)

@@ -36,6 +36,7 @@ def gpu_list_splat(view_pos, radius, ids, W, H, half_extent, ortho):
 
     from pbvr.addon import ensemble, gpu_context
     from pbvr.addon.core import streaming
+    from pbvr.addon.gpu_renderer import bind_shader
 
     def fn():
         init = ensemble.StreamShaders().init
@@ -51,7 +52,7 @@ def gpu_list_splat(view_pos, radius, ids, W, H, half_extent, ortho):
         lid = ensemble.table_texture(idh, 2)
 
         def run_init(ids_only):
-            init.bind()
+            bind_shader(init)
             init.uniform_sampler("t_surf_hit", hit)
             init.uniform_sampler("t_mask", mask)
             init.image("img_depth", depth)
@@ -61,7 +62,7 @@ def gpu_list_splat(view_pos, radius, ids, W, H, half_extent, ortho):
             gpu.compute.dispatch(init, math.ceil(W / 8), math.ceil(H / 8), 1)
 
         def run_splat(pass_):
-            sh.bind()
+            bind_shader(sh)
             sh.uniform_sampler("t_list", lst)
             sh.uniform_sampler("t_list_id", lid)
             sh.uniform_sampler("t_mask", mask)
@@ -416,18 +417,13 @@ def test_same_seed_same_image_other_seed_other_image(blender):
         return runs, c
 
     runs, c = gpu_context.run(fn)
-    # Other dispatches give the same pixels, bit for bit (as the viewport, clipping and merge tests
-    # assert), but for a rare race that is open (issue 9's notes): in about one full-suite run in
-    # three under load (never alone, nor in 60 stress renders with other dispatch sizes and
-    # garbage-filled GPU memory) renders of different dispatch sizes differed. Here the renders
-    # must agree as ensembles of the same scene (mean alpha within 0.005); renders that are not
-    # bit-equal to the first are counted in the output (pytest -s) until the race is found.
+    # other dispatches give the same pixels, bit for bit. This used to fail in about one full-suite
+    # run in three: a renderer's first dispatch could run a freed shader's program (Blender skips
+    # the bind of a new shader at a freed bound shader's address; gpu_renderer.bind_shader and
+    # tests/test_gpu_binding.py)
     a = runs[0][1]
-    for _, b in runs[1:]:
-        assert abs(float(b[..., 3].mean()) - float(a[..., 3].mean())) < 0.005
-    equal = sum(np.array_equal(a, b) for _, b in runs[1:])
-    if equal < 3:
-        print(f"streaming same-seed race: {3 - equal} of 3 renders differ from the first (issue 9)")
+    for tiles, b in runs[1:]:
+        assert np.array_equal(a, b), (tiles, int((a != b).any(-1).sum()))
     assert not np.array_equal(a, c) and abs(a[..., 3].mean() - c[..., 3].mean()) < 0.02
 
 

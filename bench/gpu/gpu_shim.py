@@ -309,6 +309,7 @@ def install(ctx, shader_dir: str = "") -> None:
     gpu.types.__getattr__ = _not_emulated("gpu.types")
     gpu.shader = types.ModuleType("gpu.shader")
     gpu.shader.create_from_info = _create_from_info
+    gpu.shader.unbind = lambda: None  # each dispatch here uses its shader's own program
     gpu.shader.__getattr__ = _not_emulated("gpu.shader")
     gpu.compute = types.ModuleType("gpu.compute")
     gpu.compute.dispatch = _dispatch
