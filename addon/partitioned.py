@@ -242,7 +242,7 @@ def render_streamed(scene: PieceScene, repetitions: int, first: int = 0, block: 
     W, H = scene.camera.width * scene.subpixel_level, scene.camera.height * scene.subpixel_level
     todo = blocks(first, repetitions, block)
     info = {"bytes": 0, "piece_bytes": [0] * len(scene.pieces), "resident_bytes": [0] * len(scene.pieces),
-            "candidates": 0, "particles": 0.0,
+            "candidates": 0, "particles": 0.0, "composite_s": 0.0,
             "blocks": len(todo), "block": block}
 
     def run():
@@ -251,7 +251,9 @@ def render_streamed(scene: PieceScene, repetitions: int, first: int = 0, block: 
             comp = partition.BlockComposite(a, n, W, H)
             for p in range(len(scene.pieces)):
                 b = render_piece(scene, p, a, n)
+                tc = time.perf_counter()
                 comp.add(b)
+                info["composite_s"] += time.perf_counter() - tc
                 info["piece_bytes"][p] += b.nbytes
                 info["resident_bytes"][p] = b.resident_bytes
                 info["candidates"] += b.candidates
@@ -260,7 +262,9 @@ def render_streamed(scene: PieceScene, repetitions: int, first: int = 0, block: 
                 if progress is not None:
                     progress((bi * len(scene.pieces) + p + 1) / (len(todo) * len(scene.pieces)))
             info["bytes"] += comp.bytes_in
+            tc = time.perf_counter()
             done[a] = accumulate(scene, comp)
+            info["composite_s"] += time.perf_counter() - tc
             del comp
         return done
 
@@ -319,7 +323,7 @@ def render_dask(scene: PieceScene, client, repetitions: int, first: int = 0, blo
             submitted.append(fut)
     comps = {a: partition.BlockComposite(a, n, W, H) for a, n in todo}
     done, info = {}, {"bytes": 0, "tasks": len(submitted), "task_s": 0.0, "worker_peak_rss": 0, "candidates": 0,
-                      "particles": 0.0, "blocks": len(todo), "block": block, "groups": len(gs),
+                      "particles": 0.0, "composite_s": 0.0, "blocks": len(todo), "block": block, "groups": len(gs),
                       "piece_bytes": [0] * len(scene.pieces), "resident_bytes": [0] * len(scene.pieces)}
     t0 = time.perf_counter()
     for k, fut in enumerate(as_completed(submitted), 1):
@@ -331,12 +335,18 @@ def render_dask(scene: PieceScene, client, repetitions: int, first: int = 0, blo
             raise PBVRError(f"pieces {gs[gi][0]}..{gs[gi][-1]} repetitions [{a}, {a + n}) failed on the cluster: "
                             f"{type(exc).__name__}: {exc}") from None
         comp = comps[a]
+        tc = time.perf_counter()
         for b in rec["buffers"]:
             comp.add(b)  # refuses a piece that arrives twice
             info["piece_bytes"][b.piece] += b.nbytes
             info["resident_bytes"][b.piece] = b.resident_bytes
             info["candidates"] += b.candidates
             info["particles"] += b.expected_particles * n
+        if len(comp.pieces) == len(scene.pieces):
+            info["bytes"] += comp.bytes_in
+            done[a] = accumulate(scene, comp)
+            del comps[a]
+        info["composite_s"] += time.perf_counter() - tc
         info["task_s"] += rec["seconds"]
         info["worker_peak_rss"] = max(info["worker_peak_rss"], rec["peak_rss"])
         if not quiet:
@@ -345,10 +355,6 @@ def render_dask(scene: PieceScene, client, repetitions: int, first: int = 0, blo
         if progress is not None:
             progress(k / len(submitted))
         fut.release()
-        if len(comp.pieces) == len(scene.pieces):
-            info["bytes"] += comp.bytes_in
-            done[a] = accumulate(scene, comp)
-            del comps[a]
     if comps:
         raise PBVRError(f"internal error: blocks {sorted(comps)} are missing pieces")
     image = finish(scene, done)
@@ -459,7 +465,7 @@ def cmd_render(args) -> dict:
                 np.sqrt(np.mean(np.square(image.error.astype(np.float64))))),
             "alpha_mean": float(image.rgba[..., 3].mean()), "render_s": round(info["render_s"], 4),
             "particles": m["particles"], "candidates": m["candidates"], "blocks": info["blocks"],
-            "block": info["block"], "bytes_moved": int(info["bytes"]),
+            "block": info["block"], "bytes_moved": int(info["bytes"]), "composite_s": round(info["composite_s"], 4),
             "bytes_per_repetition": int(info["bytes"] // max(m["repetition_level"], 1)),
             "subpixels": W * H, "peak_rss": info.get("peak_rss"), "worker_peak_rss": info.get("worker_peak_rss"),
             "largest_piece_bytes": int(max(p.nbytes for p in sv.pieces)),

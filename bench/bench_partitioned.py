@@ -115,7 +115,8 @@ def main():
                      "peak_rss_mb": res["peak_rss"] / 2**20, "bytes_per_repetition": s["bytes_per_repetition"],
                      "largest_piece_mb": s["largest_piece_bytes"] / 2**20,
                      "largest_piece_gpu_mb": s["largest_piece_gpu_bytes"] / 2**20, "subpixels": s["subpixels"],
-                     "alpha_mean": s["alpha_mean"], "whole_alpha_mean": whole["summary"]["alpha_mean"]})
+                     "alpha_mean": s["alpha_mean"], "whole_alpha_mean": whole["summary"]["alpha_mean"],
+                     "composite_s": s["composite_s"]})
     # Dask: a task per piece and block, after a warm-up task per worker
     from distributed import Client, LocalCluster
 
@@ -143,6 +144,7 @@ def main():
         base_s = base_s or wall
         dask_rows.append({"workers": n, "tasks": info["tasks"], "wall_s": wall, "sum_task_s": info["task_s"],
                           "speedup_vs_1_worker": base_s / wall, "bytes_per_repetition": info["bytes"] // a.lr,
+                          "client_composite_s": info["composite_s"],
                           "worker_peak_rss_mb": info["worker_peak_rss"] / 2**20,
                           "alpha_mean": float(img.rgba[..., 3].mean())})
     load1 = common.load()
@@ -163,13 +165,13 @@ def main():
           "covered subpixel of each piece). Files read in the process (`PBVR_READ_IN_PROCESS=1`), so that "
           "reading counts in the peak; the default child-process reader adds about a second per piece here.", "",
           common.table(rows, ["input", "pieces", "peak_over_baseline_mb", "peak_rss_mb", "largest_piece_mb", "largest_piece_gpu_mb",
-                              "bytes_per_repetition", "render_s", "wall_s"]), "",
+                              "bytes_per_repetition", "composite_s", "render_s", "wall_s"]), "",
           f"## Scaling on a local Dask cluster ({a.dask_pieces} pieces, blocks of {a.block} repetitions)", "",
           f"This machine has {m['cores']} cores: more than 2 workers only share them (and each worker's llvmpipe "
           "already spreads over both), so the speed-up here is bounded by 2 and is mostly the overlap of one "
           "worker's serial parts (reading its piece, building tables, read-back) with another's rasterisation.", "",
           common.table(dask_rows, ["workers", "tasks", "wall_s", "sum_task_s", "speedup_vs_1_worker",
-                                   "bytes_per_repetition", "worker_peak_rss_mb"]), ""]
+                                   "bytes_per_repetition", "client_composite_s", "worker_peak_rss_mb"]), ""]
     common.save("partitioned", data, "\n".join(md) + "\n")
     print("\n".join(md))
 

@@ -240,3 +240,18 @@ def test_command_line_renders_pvtu_and_its_parts_merge(blender, data, tmp_path, 
     capsys.readouterr()
     assert cli.main(["render", *common, "--surface", src, "--out", str(tmp_path / "x.exr")]) == 2
     assert "--surface is not supported with a partitioned input" in capsys.readouterr().err
+
+
+def test_a_partitioned_file_read_whole_drops_its_ghost_cells(data):
+    """Blender's import and the reference read a .pvtu whole (read_mesh): the ghost cells are not
+    cells of the mesh, so the exact reference of the 4-piece file is the source mesh's."""
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.reference import render_reference
+
+    whole = read_mesh(str(data["dir"] / "four.pvtu"))
+    assert whole.n_cells == data["n"] and "vtkGhostType" not in whole.cell_data
+    cam = data["cam"].with_size(12, 12)
+    a = render_reference(whole, whole.scalar_field("s"), data["tf"], cam)
+    b = render_reference(data["mesh"], data["field"], data["tf"], cam)
+    np.testing.assert_allclose(a.rgba, b.rgba, atol=2e-6)
+    assert b.rgba[..., 3].max() > 0.5

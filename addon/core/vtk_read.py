@@ -155,6 +155,27 @@ def polyhedron_arrays(grid, legacy: bool | None = None) -> dict:
             "polyhedra/cell_face_offsets": lo, "polyhedra/cell_faces": lc}
 
 
+def drop_ghost_cells(grid):
+    """The grid without its duplicate (ghost) cells, ``vtkGhostType`` & 1, which a partitioned file's
+    pieces (.pvtu, .vtm) carry for their neighbours: read whole, every ghost would be drawn twice."""
+    if "vtkGhostType" not in grid.cell_data:
+        return grid
+    ghost = (np.asarray(grid.cell_data["vtkGhostType"]).astype(np.int64) & 1) != 0
+    if not ghost.any():
+        return grid
+    keep = np.flatnonzero(~ghost)
+    kept = grid.extract_cells(keep)  # keeps the cells in order; names its maps vtkOriginal*Ids
+    points = np.asarray(kept.point_data["vtkOriginalPointIds"], dtype=np.int64)
+    for data, old, index in ((kept.point_data, grid.point_data, points), (kept.cell_data, grid.cell_data, keep)):
+        for name in ("vtkOriginalPointIds", "vtkOriginalCellIds"):  # the file's own arrays, if it had them
+            if name in old:
+                data[name] = np.asarray(old[name])[index]
+            else:
+                data.pop(name, None)
+    kept.cell_data.pop("vtkGhostType", None)
+    return kept
+
+
 def grid_arrays(grid) -> dict:
     """The arrays a VolumeMesh is built from: points, cell types, offsets, connectivity, data."""
     import pyvista as pv
@@ -163,6 +184,7 @@ def grid_arrays(grid) -> dict:
         grid = grid.combine(merge_points=False)
     if not isinstance(grid, pv.UnstructuredGrid):
         grid = grid.cast_to_unstructured_grid()
+    grid = drop_ghost_cells(grid)
     out = {
         "points": np.asarray(grid.points, dtype=np.float64),
         "celltypes": np.asarray(grid.celltypes),
