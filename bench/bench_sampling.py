@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_report import CASES, box, case_camera, case_tf, fit_slope  # noqa: E402
+from bench_report import CASES, box, case_camera, case_tf, fit_slope, t_within  # noqa: E402
 from common import commit, gpu_renderer, load, machine, save, table  # noqa: E402
 
 SEED = 1
@@ -70,7 +70,15 @@ def main(argv=None):
     ap.add_argument("--strata", type=int, default=16)
     ap.add_argument("--data", nargs="*", default=["demo", "bluntfin_tet"])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--from-json", help="rewrite sampling.md from a sampling.json")
     args = ap.parse_args(argv)
+    if args.from_json:
+        import json
+
+        with open(args.from_json) as f:
+            rep = json.load(f)
+        save("sampling", rep, markdown(rep))
+        return
     from pbvr.addon import gpu_context
     from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.core.reference import render_reference
@@ -153,11 +161,21 @@ def markdown(rep):
         "pixel channels with |PBVR − reference| ≤ 2 estimated SE (stratified: the group-based SE).",
         "",
     ]
+    G = rep["strata"]
+    lines += [f"*t 2SE*: P(|t| ≤ 2) for Student's t with the error estimate's degrees of freedom, what "
+              f"*within 2 SE* should be: Lr − 1 for independent repetitions; for stratified ones the number "
+              f"of complete groups less one (Lr/G − 1), or Lr − 1 with fewer than two groups (the "
+              f"independent formula). Fewer degrees of freedom make the per-pixel error noisier, not "
+              f"biased: with G = {G} the stratified error needs Lr ≫ {G} to be as steady.", ""]
     for name, c in rep["cases"].items():
         lines += [f"## {name} ({c['cells']:,} cells)", ""]
-        rows = [{**r, "sampling": r["sampling"]} for r in c["rows"]]
+        rows = []
+        for r in c["rows"]:
+            groups = r["Lr"] // G
+            dof = groups - 1 if r["sampling"] == "stratified" and groups >= 2 else r["Lr"] - 1
+            rows.append({**r, "t_2se": t_within(dof)})
         lines.append(table(rows, ["sampling", "Ls", "Lr", "M", "rmse_all", "rmse_sqrtM", "rmse_cov_sqrtM",
-                                  "bias_z_alpha", "within_2se", "s_per_rep", "load"]))
+                                  "bias_z_alpha", "within_2se", "t_2se", "s_per_rep", "load"]))
         lines += ["", "Stratified / independent at equal M (same seed):", ""]
         lines.append(table(c["ratios"], ["Ls", "Lr", "M", "rmse_ratio", "rmse_cov_ratio", "time_ratio"]))
         lines += ["", "Fitted slope of log RMSE on log M:", ""]
@@ -166,13 +184,15 @@ def markdown(rep):
         lines.append("")
     allr = [r["rmse_ratio"] for c in rep["cases"].values() for r in c["ratios"]]
     big = [r["rmse_ratio"] for c in rep["cases"].values() for r in c["ratios"] if r["M"] >= 64]
+    zs = [abs(r["bias_z_alpha"]) for c in rep["cases"].values() for r in c["rows"]]
     lines += ["## Finding", "",
               f"RMSE stratified/independent over all rows: {min(allr):.3f}–{max(allr):.3f} (M ≥ 64: "
-              f"{min(big):.3f}–{max(big):.3f}). "
+              f"{min(big):.3f}–{max(big):.3f}); the slopes stay −0.5; |bias z| ≤ {max(zs):.2f} in every row. "
               "With the default radius a block's candidates (≈ 256 per repetition, up to 256 cells) spread "
               "over many subpixels, and a pixel's hits depend on candidates a stratified count or cell choice "
               "does not control, so stratification leaves the error where independent repetitions put it; "
-              "it stays off by default. It lowers the variance where particles are large against their "
+              "it stays off by default (and its per-pixel error estimate has fewer degrees of freedom). It lowers "
+              "the variance where particles are large against their "
               "blocks: tests/test_stratified.py measures a variance ratio of 0.71/0.88/0.75/0.71 (R, G, B, A) "
               "at radius 0.4 on a 2-unit blob (16 seeds, M = 64).", ""]
     return "\n".join(lines)
