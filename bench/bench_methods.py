@@ -2,7 +2,8 @@
 reference, in one run.
 
 For each data set (the report's demo and bluntfin_tet cases: camera, TF; and a synthetic strongly
-graded mesh, tests/test_ipbr.py's graded_mesh at a finer grid), at w² pixels, Ls = 1:
+graded mesh, tests/test_ipbr.py's graded_mesh at a finer grid, with a thin TF and with a thick one,
+the coarse far field nearly opaque), at w² pixels, Ls = 1:
 
 1. the exact reference at the pixel centres (``render_reference``, shading none);
 2. per method, an :class:`ensemble.EnsembleRenderer` (``gpu_context.run``: the GPU loop on this
@@ -12,10 +13,13 @@ graded mesh, tests/test_ipbr.py's graded_mesh at a finer grid), at w² pixels, L
    standard error from the per-pixel errors), the candidates and (cell, pixel) pairs per repetition;
 3. kappa, the cost of one I-PBR subpixel ray test relative to one O-PBR candidate: the splat
    kernels alone (K repetitions, waited for by a read-back), seconds per pair over seconds per
-   candidate; then the hybrid with that kappa;
+   candidate; then the hybrid with that kappa and with HYBRID_KAPPAS (the per-repetition cost
+   ratio ignores that O-PBR's error per repetition is larger in optically thick cells: its radius
+   blurs opaque edges, a bias I-PBR does not have; the default threshold is the one fastest at
+   equal error here);
 4. seconds per frame at equal error: each method's time per repetition × the M it needs for a
-   target RMSE (RMSE ∝ M^−1/2 from its RMSE·√M at the largest Lr), for the targets: O-PBR's RMSE at
-   the largest Lr and 0.01.
+   target RMSE from the fit RMSE² = a/M + b² (b a bias floor: inf where the target is below it),
+   for the targets: O-PBR's RMSE at its largest Lr and 0.01.
 
 Writes bench/results/methods.md and methods.json. Run: ``.venv/bin/python bench/bench_methods.py``
 (``--quick``: 48², Lr ≤ 16, demo only).
@@ -38,7 +42,8 @@ from common import RESULTS, commit, load, machine, table  # noqa: E402
 
 METHODS = ("opbr", "ipbr", "hybrid")
 SEED = 1
-CAP_S = 45.0  # a render predicted to take longer than this (from the smaller Lr before) is not made
+HYBRID_KAPPAS = (1.0, 0.5, 0.25)  # the hybrid also with these cost ratios (the rule's threshold)
+CAP_S = 60.0  # a render predicted to take longer than this (from the smaller Lr before) is not made
 
 
 def graded_case():
@@ -70,6 +75,12 @@ def cases(quick: bool):
         tf = TransferFunction.from_colormap("plasma", (0.0, 1.0), opacity_points=[(0.0, 0.0), (0.15, 0.45),
                                             (0.5, 0.5), (1.0, 0.9)], unit_length=0.3)
         out.append(dict(name="graded", mesh=mesh, field=mesh.scalar_field("s", None), tf=tf,
+                        cam=lambda size, mesh=mesh: C.frame_bounds(mesh.bounds, size, size)))
+        # the same mesh with an optically thick far field (the coarse cells nearly opaque): where
+        # particles cost most and ray events least
+        tf = TransferFunction.from_colormap("plasma", (0.0, 1.0), opacity_points=[(0.0, 0.0), (0.15, 0.9),
+                                            (0.5, 0.3), (1.0, 0.6)], unit_length=0.05)
+        out.append(dict(name="graded_thick", mesh=mesh, field=mesh.scalar_field("s", None), tf=tf,
                         cam=lambda size, mesh=mesh: C.frame_bounds(mesh.bounds, size, size)))
     return out
 
@@ -154,6 +165,21 @@ def slope(rows):
     return float(np.polyfit(m, e, 1)[0])
 
 
+def fit_floor(rows):
+    """(a, b²) ≥ 0 of RMSE² = a/M + b² by least squares (one point: b = 0)."""
+    M = np.array([r["lr"] for r in rows], float)
+    e2 = np.array([r["rmse"] for r in rows], float) ** 2
+    if len(rows) < 2:
+        return float(e2[0] * M[0]), 0.0
+    A = np.stack([1.0 / M, np.ones_like(M)], axis=1)
+    (a, b2), *_ = np.linalg.lstsq(A, e2, rcond=None)
+    if b2 < 0:
+        a, b2 = float(np.sum(e2 / M) / np.sum(1.0 / M ** 2)), 0.0
+    if a < 0:
+        a, b2 = 0.0, float(e2.mean())
+    return float(a), float(b2)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -164,9 +190,9 @@ def main(argv=None):
     pbvr.register()
     from pbvr.addon.core.reference import render_reference
 
-    size = args.size or (48 if args.quick else 128)
+    size = args.size or (48 if args.quick else 96)
     lrs = [4, 16] if args.quick else [4, 16, 64]
-    repeat = 1 if args.quick else 2
+    repeat = 1
     t_start = time.time()
     load0 = os.getloadavg()
     report = {"machine": machine(), "commit": commit(), "size": size, "lr": lrs, "ls": 1, "seed": SEED,
@@ -183,8 +209,9 @@ def main(argv=None):
         per_cand = out["opbr"][1]["splat_s_per_rep"] / max(cand, 1.0)
         per_ray = out["ipbr"][1]["splat_s_per_rep"] / max(pairs, 1.0)
         kappa = per_ray / per_cand
-        hyb = render_all(case, cam, lrs, repeat, kappa=kappa, methods=("hybrid",))
-        out.update(hyb)
+        for kv in (kappa,) + HYBRID_KAPPAS:
+            hyb = render_all(case, cam, lrs, repeat, kappa=kv, methods=("hybrid",))
+            out[f"hybrid κ={kv:.3g}"] = hyb["hybrid"]
         entry = {"cells": int(case["mesh"].n_cells), "reference_s": ref_s, "alpha_mean": float(ref[..., 3].mean()),
                  "per_candidate_s": per_cand, "per_ray_s": per_ray, "kappa": kappa, "methods": {}}
         for method, (res, facts) in out.items():
@@ -193,8 +220,11 @@ def main(argv=None):
                                         "per_rep_s": res[max(res)][2] / max(res)}
         target_o = entry["methods"]["opbr"]["rows"][-1]["rmse"]  # O-PBR's RMSE at its largest Lr
         for method, m in entry["methods"].items():
-            c = m["rows"][-1]["rmse_sqrt_m"]
-            m["at_equal_error_s"] = {f"{t:.4g}": m["per_rep_s"] * (c / t) ** 2 for t in (target_o, 0.01)}
+            a, b2 = fit_floor(m["rows"])
+            m["fit_a"], m["bias_floor"] = a, math.sqrt(b2)
+            # M for RMSE t from RMSE² = a/M + b² (a bias floor b: never below it)
+            m["at_equal_error_s"] = {f"{t:.4g}": (m["per_rep_s"] * a / (t * t - b2) if t * t > b2 else float("inf"))
+                                     for t in (target_o, 0.01)}
         entry["targets"] = [target_o, 0.01]
         report["cases"][case["name"]] = entry
         print(case["name"], json.dumps({k: v for k, v in entry.items() if k != "methods"}), flush=True)
@@ -224,7 +254,8 @@ def write_md(rep):
              "pixel-centre reference. *seconds* = median render time of the frame; *per rep* = seconds/Lr at the "
              "largest Lr; *kappa* = the cost of one I-PBR ray test over one O-PBR candidate, from the splat "
              "kernels alone (K repetitions, waited for); the hybrid runs with it. *at equal error* = per rep × the M "
-             "that RMSE·√M (at the largest Lr) needs for the target.", ""]
+             "that the fit RMSE² = a/M + b² (b: a bias floor, inf where the target is below it) needs for the "
+             "target.", ""]
     for name, e in rep["cases"].items():
         lines += [f"## {name}", "",
                   f"{e['cells']:,} cells; reference {e['reference_s']:.2f} s; mean alpha {e['alpha_mean']:.3f}; "
@@ -239,7 +270,8 @@ def write_md(rep):
         rows = []
         for method, m in e["methods"].items():
             eq = list(m["at_equal_error_s"].values())
-            rows.append({"method": method, "slope": m["slope"], "per rep s": m["per_rep_s"],
+            rows.append({"method": method, "slope": m["slope"], "bias floor": m["bias_floor"],
+                         "per rep s": m["per_rep_s"],
                          "candidates/rep": m["candidates_per_rep"], "pairs/rep": m["pairs_per_rep"],
                          "I-PBR cells": m["ipbr_cells"], "particle cells": m["particle_cells"],
                          f"s at RMSE {e['targets'][0]:.3g}": eq[0], "s at RMSE 0.01": eq[1]})

@@ -272,14 +272,22 @@ IpbrEvent ipbr_event(int cell, ivec2 sub, uint rep, float bound, float amax)
   bool asc = s1 >= s0;
   float slo = min(s0, s1), shi = max(s0, s1);
   if (shi > slo) {
-    float dummy;
-    tau = ipbr_walk(slo, shi, L, -1.0, dummy);
-    if (!(E < tau)) {
-      return ev;
-    }
     float fh;
-    ipbr_walk(slo, shi, L, asc ? E : tau - E, fh);
-    f = asc ? fh : 1.0 - fh;
+    if (asc) { /* one walk: it stops where the optical depth reaches E, if it does */
+      tau = ipbr_walk(slo, shi, L, E, fh);
+      if (!(fh >= 0.0)) {
+        return ev;
+      }
+      f = fh;
+    }
+    else { /* from the s_hi end: the total first, then where the depth from s_lo reaches τ − E */
+      tau = ipbr_walk(slo, shi, L, -1.0, fh);
+      if (!(E < tau)) {
+        return ev;
+      }
+      ipbr_walk(slo, shi, L, tau - E, fh);
+      f = 1.0 - fh;
+    }
   }
   else {
     vec2 ab = ipbr_alpha(0, slo);
