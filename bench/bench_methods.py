@@ -85,14 +85,26 @@ def cases(quick: bool):
     return out
 
 
-def splat_time(r, repeat=3):
-    """Seconds per repetition of the splat kernels alone (particles and I-PBR events of K
-    repetitions, waited for by the flags' read-back; median of ``repeat``): the marginal costs."""
+def splat_time(r, repeat=3, budget_s=20.0):
+    """Seconds per repetition of the splat kernels alone (particles and I-PBR events of m ≤ K
+    repetitions, waited for by the flags' read-back; median of ``repeat``): the marginal costs.
+    m is what one repetition's time allows within ``budget_s`` for all runs."""
     import mathutils
 
     from pbvr.addon import ensemble
 
-    m = r.K
+    m = 1
+    r._init(1, ids_only=False)
+    r._flags()
+    t0 = time.perf_counter()
+    r._splat(0, 0, (r.tiles_x, 1), [ensemble.table_texture(d.view.offsets(r.seed, 0, 1, vi).ravel()
+                                                           .astype(np.float64), 1) for vi, d in enumerate(r.draws)],
+             [mathutils.Matrix(d.model_view.tolist()) for d in r.draws])
+    if r.ipbr is not None:
+        r.ipbr.splat(0, 0, (r.tiles_x, 1))
+    r._flags()
+    one = time.perf_counter() - t0
+    m = int(max(1, min(r.K, budget_s / max(one * repeat, 1e-9))))
     tiles = (r.tiles_x, m)
     offsets = [ensemble.table_texture(d.view.offsets(r.seed, 0, m, vi).ravel().astype(np.float64), 1)
                for vi, d in enumerate(r.draws)]
