@@ -38,9 +38,12 @@ group: 64-pair groups cost 60 µs each when empty, measured).
 
 **Hybrid** (§3). A cell is drawn one way or the other, never both: cells are independent and each
 method gives its cells' events in expectation (I-PBR exactly, O-PBR as PBVR.md §2), so the union
-is exact as each part is. A cell goes to I-PBR when its pairs cost less than its particles:
-``kappa`` · Ls² · pairs_c < λ_c, λ_c its expected candidates per repetition; ``kappa`` is the
-measured cost of one subpixel ray test relative to one candidate (bench/bench_methods.py). With
+is exact as each part is: exactly where the particles' finite radius does not matter, and with
+O-PBR's own radius blur (second order in r where the image is smooth, first order at opaque edges)
+on its cells only. Cells whose box holds no pixel centre always stay particles (no ray crosses
+them, but dropping their particles' blur would bias their neighbours'). A cell goes to I-PBR when its pairs cost less than its particles:
+``kappa`` · Ls² · pairs_c < λ_c, λ_c its expected candidates per repetition; ``kappa`` counts a ray
+test as that many candidates (KAPPA, set from bench/bench_methods.py: the fastest at equal error). With
 the automatic radius (half a subpixel), λ_c ≈ (4/π) · (screen area in subpixels) · (optical
 thickness A_c·d/u), so a cell goes to I-PBR when it is large on screen and optically thick enough;
 tiny cells, which cost a pair each but well under one candidate, stay particles.
@@ -62,8 +65,10 @@ METHODS = ("opbr", "ipbr", "hybrid")
 PAIR_GROUP = 1024  # pairs per work group (64 invocations stride over them)
 NEAR_DEPTH = 1e-6  # (relative to the view-space extent) nodes this near the eye plane: whole image
 BOX_MARGIN = 1e-3  # subpixels
-# measured cost of one subpixel ray test of I-PBR against one O-PBR candidate (bench/results/methods.md)
-KAPPA = 3.5
+# the hybrid's threshold: a ray test is counted as kappa candidates. The splat kernels alone measure
+# 1.7-4.5 (bench/results/methods.md, llvmpipe), but at equal error kappa = 1 was fastest there: in
+# optically thick cells a particle's repetition also carries the radius blur's error, a ray's not
+KAPPA = 1.0
 MAX_PAIRS = 1 << 30  # pairs per repetition (invocation ids and group ids stay exact)
 
 
@@ -224,4 +229,7 @@ def choose_cells(vol, view, model_view, half_extent, ortho: bool, width: int, he
     vis, lam = candidates_per_cell(vol, view, model_view)
     box = pixel_boxes(vol, vis, model_view, half_extent, ortho, width, height, ls)
     pairs = np.maximum(box[:, 2] - box[:, 0] + 1, 0) * np.maximum(box[:, 3] - box[:, 1] + 1, 0)
-    return vis[kappa * ls * ls * pairs < lam]
+    # a cell whose box holds no pixel centre stays a particle cell: no ray crosses it, but its
+    # particles' blur (radius r) is what balances its neighbours' (PBVR.md §2); drawn by neither
+    # method it would take that mass away (measured: bias z = -7.9 on bluntfin_tet at 96²)
+    return vis[(pairs > 0) & (kappa * ls * ls * pairs < lam)]
