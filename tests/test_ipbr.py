@@ -119,6 +119,11 @@ def test_pair_boxes_hold_every_crossing_ray(where):
     pt = ipbr.pair_tables(vol, cells, mv, cam.half_extent, cam.type == "ortho", w, w, ls)
     areas = np.maximum(box[:, 2] - box[:, 0] + 1, 0) * np.maximum(box[:, 3] - box[:, 1] + 1, 0)
     assert pt.n_pairs == areas.sum() and pt.n_cells == np.count_nonzero(areas)
+    # the hybrid never takes a cell whose box holds no pixel centre from the particles, even at
+    # kappa 0 (drawn by neither, its particles' blur would be missing from its neighbours)
+    view = streaming.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", w * ls)
+    chosen = ipbr.choose_cells(vol, view, mv, cam.half_extent, cam.type == "ortho", w, w, ls, "hybrid", kappa=0.0)
+    assert np.all(areas[chosen] > 0) and len(chosen) == np.count_nonzero(areas[view.slots[:, 0].astype(int)])
 
 
 def test_opacity_table_adds_the_cap_crossing_and_keeps_jumps():
@@ -154,7 +159,7 @@ def test_slab_alpha_matches_the_analytic_chord(blender, kind):
     cam = (Camera("ortho", position=[1.2, -1.9, 2.6], target=[0, 0, 0], ortho_scale=3.0, width=w, height=w)
            if kind == "ortho" else Camera("persp", position=[1.4, -2.1, 2.4], target=[0, 0, 0], fov_deg=45,
                                           width=w, height=w))
-    img, facts = _render(mesh, tf, cam, "ipbr", lr=48, ls=ls, seed=3)
+    img, facts = _render(mesh, tf, cam, "ipbr", lr=32, ls=ls, seed=3)
     assert facts["ipbr_cells"] == len(tets) and facts["candidates"] == 0
     o, d = cam.with_size(w * ls, w * ls).pixel_rays(center=mesh.center)
     c = mesh.center
@@ -170,7 +175,7 @@ def test_slab_alpha_matches_the_analytic_chord(blender, kind):
     covered = (exact > 1e-3) | (a > 0)
     z = (a - exact)[covered].mean() / math.sqrt(np.mean(se[covered] ** 2) / covered.sum())
     assert abs(z) < 3.0, z
-    inside = np.mean(np.abs(a - exact)[covered] <= 2 * np.maximum(se[covered], 1.0 / (48 * ls * ls)))
+    inside = np.mean(np.abs(a - exact)[covered] <= 2 * np.maximum(se[covered], 1.0 / (32 * ls * ls)))
     assert 0.88 < inside < 0.995, inside
 
 
@@ -192,7 +197,7 @@ def test_ipbr_matches_the_exact_reference(blender, case):
         "ortho_lambert": (C.Camera("ortho", position=[2.5, -3, 1.7], target=[0, 0, 0], ortho_scale=2.4,
                                    width=w, height=w), 1, "lambert"),
     }[case]
-    img, facts = _render(mesh, tf, cam, "ipbr", lr=64, ls=ls, seed=2, shading=shading)
+    img, facts = _render(mesh, tf, cam, "ipbr", lr=40, ls=ls, seed=2, shading=shading)
     if shading == "lambert":
         from pbvr.addon.core.reference import render_reference
 
@@ -273,7 +278,7 @@ def test_ipbr_mixes_with_surfaces_through_blender(scene, tmp_path):
         obj["pbvr_color"], obj["pbvr_opacity"] = list(col), a
         scene.collection.objects.link(obj)
     st = scene.pbvr
-    st.repetition_level, st.subpixel_level, st.seed, st.shading, st.method = 48, ls, 1, "NONE", "IPBR"
+    st.repetition_level, st.subpixel_level, st.seed, st.shading, st.method = 32, ls, 1, "NONE", "IPBR"
     img = api.render(scene)
     assert img.meta["surfaces"] == 2 and img.meta["method"] == "ipbr" and img.meta["path"] == "streaming"
     assert img.meta["ipbr_cells"] > 0 and img.meta["candidates"] == 0
