@@ -77,7 +77,9 @@ class IPBRPass:
         r = self.r
         vol = d.volume
         d.ipbr = None
-        if vol.kind != "tet":  # trilinear cells stay particles (core/ipbr.py: not done here)
+        # trilinear cells, and volumes coloured by another field than their opacity's, stay
+        # particles (core/ipbr.py: not done here)
+        if vol.kind != "tet" or getattr(vol, "color_nodes", None) is not None:
             return
         if vol.color_nodes is not None:  # colour from another field than the opacity's (core/opacity.py):
             return  # its I-PBR colour pass would read the opacity field's s'; particles instead

@@ -36,7 +36,7 @@ def graded_mesh(n=8, power=3.0, seed=2):
     return _mesh(pts, tets, s)
 
 
-def _render(mesh, tf, cam, method, lr, ls=1, seed=1, kappa=None, shading="none"):
+def _render(mesh, tf, cam, method, lr, ls=1, seed=1, kappa=None, shading="none", sampling="independent"):
     """(EnsembleImage, renderer facts) of the streaming ensemble with ``method``."""
     from pbvr.addon import ensemble, gpu_context
     from pbvr.addon.core import streaming
@@ -46,7 +46,7 @@ def _render(mesh, tf, cam, method, lr, ls=1, seed=1, kappa=None, shading="none")
         d = ensemble.StreamDraw(vol, cam.view_matrix(mesh.center), np.array([0.3, -0.4, 0.866]))
         near, far = cam.clip_range(mesh.bounds)
         r = ensemble.EnsembleRenderer([d], cam, near, far, ls, shading=shading, seed=seed, method=method,
-                                      ipbr_kappa=kappa)
+                                      ipbr_kappa=kappa, sampling=sampling)
         img, _ = r.render(lr)
         img.meta.update({"repetition_level": lr, "subpixel_level": ls})
         facts = {"ipbr_cells": d.ipbr.n_cells if d.ipbr is not None else 0, "particle_cells": len(d.view.slots),
@@ -211,16 +211,19 @@ def test_ipbr_matches_the_exact_reference(blender, case):
     assert_agrees(img, ref)
 
 
-def test_hybrid_on_a_graded_mesh_matches_the_reference(blender):
+@pytest.mark.parametrize("sampling", ["independent", "stratified"])
+def test_hybrid_on_a_graded_mesh_matches_the_reference(blender, sampling):
     """A strongly graded mesh (cells from ~0.002 near the peak to ~0.7 far away): the hybrid draws
-    the big cells as ray events and the small ones as particles, and the union is unbiased."""
+    the big cells as ray events and the small ones as particles, and the union is unbiased; also
+    with the particles' stratified repetitions (issue 12 §1: the ray events stay independent per
+    repetition, the error estimate comes from groups of repetitions)."""
     from pbvr.addon.core import camera as C
 
     mesh = graded_mesh()
     tf = _tf([(0.0, 0.0), (0.15, 0.45), (0.5, 0.5), (1.0, 0.9)], unit=0.3)
     cam = C.frame_bounds(mesh.bounds, 32, 32)
     # the cost ratio given (the default is measured): the split, not the constant, is under test
-    img, facts = _render(mesh, tf, cam, "hybrid", lr=64, ls=1, seed=5, kappa=0.05)
+    img, facts = _render(mesh, tf, cam, "hybrid", lr=64, ls=1, seed=5, kappa=0.05, sampling=sampling)
     assert facts["ipbr_cells"] > 200 and facts["particle_cells"] > 1000, facts
     assert_agrees(img, _reference(mesh, tf, cam))
 

@@ -48,7 +48,9 @@ the automatic radius (half a subpixel), λ_c ≈ (4/π) · (screen area in subpi
 thickness A_c·d/u), so a cell goes to I-PBR when it is large on screen and optically thick enough;
 tiny cells, which cost a pair each but well under one candidate, stay particles.
 
-**Not done here.** Trilinear cells (hexahedra, wedges, pyramids) stay on the particle path with
+**Not done here.** Volumes coloured by another field than their opacity's (``color_nodes``) stay
+particles with every method (the colour pass would need the colour field's barycentric value at
+the event). Trilinear cells (hexahedra, wedges, pyramids) stay on the particle path with
 every method (their I-PBR would need the conforming split with its interior points: a new table;
 the split's field is the linear interpolant on each tetrahedron, not the trilinear field).
 """
