@@ -301,3 +301,37 @@ def test_cli_sampling_is_recorded_and_checked(tmp_path):
         args = [x for x in common if x not in ("--path", "streaming")]
         rc, stdout, stderr = run_cli("render", DEMO, *args, *bad, "--out", tmp_path / "bad.exr")
         assert rc == 2 and len(stderr.strip().splitlines()) == 1, stderr
+
+
+def test_stratified_parts_merge_to_the_single_render(scene):
+    """Parts [0, 5) and [5, 16) of a stratified render (G = 4) through Blender's engine merge to the
+    single render's mean and M2 (float rounding): their repetitions are the whole render's. The
+    merged error is the per-repetition formula (the group statistics do not travel with parts:
+    conservative), the single render's the group-based one."""
+    from pbvr.addon import api
+    from pbvr.addon.core import merge
+    from pbvr.addon.core.camera import frame_bounds
+    from pbvr.addon.core.mesh import read_mesh
+
+    from conftest import DEMO
+
+    api.import_volume(DEMO, field="density", opacity_points=[(0.05, 0.0), (0.4, 0.35), (1.2, 0.8)], unit_length=0.1)
+    api.set_scene_camera(scene, frame_bounds(read_mesh(DEMO).bounds, 24, 24), offset=read_mesh(DEMO).center)
+    s = scene.pbvr
+    s.render_path, s.subpixel_level, s.sampling, s.strata = "STREAMING", 1, "STRATIFIED", 4
+
+    def render(first, count):
+        s.first_repetition, s.repetition_level = first, count
+        api.STATE.results.clear()
+        return api.render(scene)
+
+    whole = render(0, 16)
+    assert whole.meta["sampling"] == "stratified" and whole.meta["strata"] == 4
+    parts = [merge.Part.from_image(f"p{k}", render(k, n)) for k, n in ((0, 5), (5, 11))]
+    assert len({p.header["pbvr.scene_hash"] for p in parts}) == 1
+    merged = merge.merge(parts)
+    np.testing.assert_allclose(merged.rgba, whole.rgba, rtol=0, atol=2e-7)
+    np.testing.assert_allclose(merged.stats["M2"], whole.stats["M2"], rtol=1e-5, atol=4e-7)
+    per_rep = np.sqrt(np.maximum(whole.stats["M2"].astype(np.float64), 0) / (15 * 16))
+    np.testing.assert_allclose(merged.error, per_rep, rtol=1e-5, atol=1e-8)
+    assert not np.allclose(whole.error, per_rep)  # the single render's error is the group-based one

@@ -26,6 +26,12 @@ then writes what a single run writes from its ensemble (:func:`.accumulation.sta
 error = √(M2/((n − 1)·n)) for n ≥ 2; for n = 1 (one part of one repetition) √(subvar)/Ls, or 0.5
 with Ls = 1. The subpixel variance kept is that of the merged ensemble's first repetition (the
 part with the lowest K), as a single run keeps it; the depth is the nearest over the parts.
+
+Stratified parts (``pbvr.sampling`` stratified, issue 12 §1) merge the same way: a part's
+repetitions are those of one longer render, since the groups of G are counted from repetition 0.
+The group means' statistics do not travel with the parts, so the merged error is the
+per-repetition formula above, which correlated repetitions only inflate (conservative; a single
+stratified run writes the group-based error, ``streaming.grouped_standard_error``).
 """
 from __future__ import annotations
 
