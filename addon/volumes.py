@@ -272,7 +272,9 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     for layer in bpy.context.scene.view_layers:
         layer.use_pass_z = True  # the Depth pass, for depth compositing with other renders
     obj["pbvr_import_report"] = report.summary()
-    read_file_info(s)  # what the panel shows, from the mesh just read (the reader's cache)
+    # what the panel shows, from the mesh read above (reading again could bring step 0 back
+    # into the step cache beside the series range's last steps)
+    STATE.read_file_info(abspath(s.filepath), s.block, lambda: (len(mesh.time_values), mesh.field_names()))
     return obj
 
 
