@@ -271,11 +271,16 @@ def cmd_render(args) -> dict:
     if partition.is_partitioned(args.input):  # .pvtu/.vtm: piece by piece (issue 14 §3)
         from . import partitioned
 
+        if getattr(args, "denoise", False):
+            raise CLIError("--denoise cannot be used with a partitioned file (.pvtu/.vtm) yet")
+
         return partitioned.cmd_render(args)
     if args.renderer == "cycles":
         from . import cycles_cli
 
         return cycles_cli.cmd_render_cycles(args)
+    if args.dask and args.denoise:
+        raise CLIError("--denoise cannot be used with --dask: the merged parts are not denoised (yet)")
     if args.dask:
         return distributed.cmd_render_dask(args)
     part = distributed.check_part_args(args)  # --repetitions N sets args.lr

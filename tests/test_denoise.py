@@ -182,3 +182,11 @@ def test_cli_denoise_refuses_parts(tmp_path):
     rc, _, err = run_cli("render", vtu, "--size", "8", "8", "--denoise", "--repetitions", "2",
                          "--out", tmp_path / "x.exr")
     assert rc == 2 and "--denoise cannot be used with a part" in err
+    rc, _, err = run_cli("render", vtu, "--size", "8", "8", "--denoise", "--dask", "local:1", "--out", tmp_path / "x.exr")
+    assert rc == 2 and "--denoise cannot be used with --dask" in err
+    import pyvista as pv
+
+    vtm = tmp_path / "one.vtm"
+    pv.MultiBlock({"a": pv.read(str(vtu))}).save(str(vtm))
+    rc, _, err = run_cli("render", vtm, "--size", "8", "8", "--denoise", "--out", tmp_path / "x.exr")
+    assert rc == 2 and "--denoise cannot be used with a partitioned file" in err
