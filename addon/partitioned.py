@@ -21,8 +21,6 @@ repetition (the maths and the exactness argument: ``core/partition.py``).
 """
 from __future__ import annotations
 
-import copy
-import math
 import os
 import resource
 import sys
@@ -37,7 +35,7 @@ from .core.camera import Camera
 from .core.errors import PBVRError
 from .core.transfer_function import TransferFunction
 from .ensemble import EnsembleRenderer, StreamDraw
-from .gpu_renderer import RenderCancelled, _read_texture
+from .gpu_renderer import _read_texture
 
 DEFAULT_BLOCK_BYTES = 64 << 20  # a block's composite buffers (18 B per subpixel and repetition)
 
@@ -83,30 +81,6 @@ class PieceRenderer(EnsembleRenderer):
         self.piece = piece
         self.dispatches: list = []  # (first repetition, hit mask, depth bits, rgb) per dispatch
         super().__init__(*a, **kw)
-        # A warm-up dispatch, thrown away: on llvmpipe (Blender 5.0) the first dispatch of a fresh
-        # renderer sometimes loses hits under load (one repetition of a piece came back with 697
-        # of its 915 covered subpixels; never a later dispatch), which made the same piece's
-        # buffers differ between renders. After one dispatch every render of a piece was the same
-        # (tests/test_partitioned.py). This is probably issue 9's open same-seed race.
-        self._dispatch(0, 1)
-        self.dispatches.clear()
-        self.candidates = 0
-
-    def step(self, n: int, cancelled=None) -> None:
-        """As :meth:`EnsembleRenderer.step`, with dispatches of 1, 2, 4, ... up to K repetitions
-        whatever they take: the dispatch sizes do not follow the machine's timings. (The pixels do
-        not depend on them either; issue 9's race, which made them seem to, was a stale shader
-        binding: gpu_renderer.bind_shader.)"""
-        done = 0
-        while done < n:
-            if cancelled is not None and cancelled():
-                raise RenderCancelled()
-            m = min(self.batch, self.K, n - done)
-            self._dispatch(self.repetitions, m)
-            if m == self.batch:
-                self.batch = min(2 * self.batch, self.K)
-            self.repetitions += m
-            done += m
 
     def _accumulate(self, e0: int, m: int) -> None:  # replaces the GPU's Welford pass
         TW, TH, W, H = self.TW, self.TH, self.W, self.H

@@ -62,19 +62,7 @@ def _scene(data, name, seed=3):
 
 
 def _plain(data, lr, seed=3):
-    """The unpartitioned mesh on the streaming renderer, as the engine sets it up, with dispatches
-    of 1, 2, 4, ... repetitions whatever their time (as PieceRenderer's)."""
-    from pbvr.addon import ensemble, gpu_context
-    from pbvr.addon.core import streaming
-
-    saved, ensemble.DISPATCH_TARGET_S = ensemble.DISPATCH_TARGET_S, 1e30
-    try:
-        return _plain_run(data, lr, seed)
-    finally:
-        ensemble.DISPATCH_TARGET_S = saved
-
-
-def _plain_run(data, lr, seed):
+    """The unpartitioned mesh on the streaming renderer, as the engine sets it up."""
     from pbvr.addon import ensemble, gpu_context
     from pbvr.addon.core import streaming
 
@@ -86,8 +74,6 @@ def _plain_run(data, lr, seed):
         draws = [ensemble.StreamDraw(v, mv, -cam.forward) for v in vols]
         near, far = cam.clip_range(mesh.bounds)
         r = ensemble.EnsembleRenderer(draws, cam, near, far, LS, shading="lambert", seed=seed)
-        r._dispatch(0, 1)  # the warm-up dispatch PieceRenderer makes (see there), thrown away
-        r.reset()
         img, _ = r.render(lr)
         return img, sum(d.view.expected_particles for d in draws)
 
