@@ -38,6 +38,10 @@ from .ensemble import EnsembleRenderer, StreamDraw
 from .gpu_renderer import _read_texture
 
 DEFAULT_BLOCK_BYTES = 64 << 20  # a block's composite buffers (18 B per subpixel and repetition)
+# A piece's tiles (24 B per subpixel on the GPU, 40 B more read back per dispatch): a piece renderer
+# keeps them under this, where the plain renderer takes up to 256 MB and 64 tiles (measured: with
+# 64 tiles of 128² Ls 2 the read-back, not the piece, set the peak memory of a streamed render)
+PIECE_TILE_BYTES = 16 << 20
 
 
 @dataclass
@@ -143,8 +147,9 @@ def render_piece(scene: PieceScene, piece: int, first: int, count: int) -> parti
         d.view = streaming.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", cam.width * ls, scene.radius,
                                        z_floor=scene.z_floor, optical_depth_cut=scene.optical_depth_cut)
         draws.append(d)
+    tiles = max(1, PIECE_TILE_BYTES // (24 * cam.width * cam.height * ls * ls))
     r = PieceRenderer(draws, cam, scene.near, scene.far, ls, shading=scene.shading,
-                      seed=partition.piece_seed(scene.seed, piece), piece=piece)
+                      seed=partition.piece_seed(scene.seed, piece), piece=piece, max_tiles=int(min(tiles, 64)))
     r.first_repetition = first
     r.step(count)
     out = r.buffers(first, count)
@@ -346,7 +351,10 @@ def add_render_options(r) -> None:
 REFUSED = (("surface", "--surface"), ("boundary", "--boundary"), ("isosurface", "--isosurface"),
            ("streamlines", "--streamlines"), ("hyperstreamlines", "--hyperstreamlines"), ("legend", "--legend"),
            ("clip_plane", "--clip-plane"), ("clip_box", "--clip-box"), ("target_error", "--target-error"),
-           ("frames", "--frames"), ("step", "--step"), ("time", "--time"))
+           ("frames", "--frames"), ("step", "--step"), ("time", "--time"), ("opacity_field", "--opacity-field"),
+           ("opacity_expr", "--opacity-expr"), ("opacity_curve", "--opacity-curve"), ("denoise", "--denoise"))
+# options whose non-default values a partitioned render does not take (yet)
+REFUSED_VALUES = (("sampling", "independent", "--sampling"), ("method", "opbr", "--method"))
 
 
 def prepare(args, summaries=None):
@@ -358,6 +366,10 @@ def prepare(args, summaries=None):
     for attr, flag in REFUSED:
         if getattr(args, attr, None):
             raise CLIError(f"{flag} is not supported with a partitioned input ({os.path.basename(args.input)}) yet")
+    for attr, default, flag in REFUSED_VALUES:
+        if getattr(args, attr, default) != default:
+            raise CLIError(f"{flag} {getattr(args, attr)} is not supported with a partitioned input "
+                           f"({os.path.basename(args.input)}) yet")
     if getattr(args, "renderer", "pbvr") != "pbvr":
         raise CLIError("a partitioned input renders with the PBVR streaming path only (not --renderer cycles)")
     if args.path == "stored":

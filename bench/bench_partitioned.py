@@ -68,6 +68,60 @@ def run_child(argv: list[str]) -> dict:
     return json.loads(lines[-1])
 
 
+def report(data: dict) -> str:
+    import common
+
+    m, rows, dask_rows = data["machine"], data["memory"], data["dask"]
+    sub = data["size"] * data["size"] * data["ls"] ** 2
+    md = [f"# Partitioned meshes (issue 14 §3) ({m['date']}, {m['cpu']}, {m['cores']} cores, Mesa llvmpipe, no GPU)", "",
+          f"A jittered box of {data['cells']:,} tetrahedra ({data['points']:,} points, field s), {data['size']}², Ls 2 "
+          f"({sub:,} subpixels), Lr {data['lr']}, streaming path; split into k pieces along a Morton curve by "
+          f"`core/partition.split_mesh` ({data['split_s']:.1f} s for all splits). Load average {data['load_before']} "
+          f"before, {data['load_after']} after (a shared 2-core machine: timings are noisy, memory and bytes are "
+          "not). Commit " + data["commit"] + ".", "",
+          "## Memory and data moved (one process, pieces streamed one after another)", "",
+          "Peak RSS (VmHWM) of a fresh process (`python -m pbvr render`), over its baseline after Blender's start and "
+          f"a GPU context (the baseline is Blender itself, about {data['baseline_rss'] / 2**20:.0f} MB). Bytes per "
+          "repetition: what the pieces hand to the compositor, summed over the pieces (a bit per subpixel and 16 B "
+          "per covered subpixel of each piece). Files are read in the process (`PBVR_READ_IN_PROCESS=1`), so that "
+          "reading counts in the peak; the default child-process reader adds about a second per piece here. "
+          "composite_s: the client's compositing and accumulation (numpy).", "",
+          common.table(rows, ["input", "pieces", "peak_over_baseline_mb", "peak_rss_mb", "largest_piece_mb",
+                              "largest_piece_gpu_mb", "bytes_per_repetition", "composite_s", "render_s", "wall_s"]), "",
+          f"## Scaling on a local Dask cluster ({data['dask_pieces']} pieces, blocks of {data['block']} repetitions)", "",
+          f"A task per piece and block, after one warm-up task per worker. This machine has {m['cores']} cores: more "
+          "than 2 workers only share them (and each worker's llvmpipe already spreads over both), so the speed-up "
+          "here is bounded by 2 and comes mostly from overlapping one worker's serial parts (reading its piece, "
+          "building tables, read-back) with another's rasterisation.", "",
+          common.table(dask_rows, ["workers", "tasks", "wall_s", "sum_task_s", "speedup_vs_1_worker",
+                                   "bytes_per_repetition", "client_composite_s", "worker_peak_rss_mb"]), ""]
+    parts = [r for r in rows if r.get("bytes_per_repetition")]
+    if parts:
+        last = max(parts, key=lambda r: r["pieces"])
+        k, b = last["pieces"], last["bytes_per_repetition"]
+        mask = k * sub / 8
+        covered = (b - mask) / 16  # covered subpixels summed over the pieces
+        depth = covered / sub
+        comp = last.get("composite_s", 0.0) / max(data["lr"], 1)
+        W = 1920 * 1080 * 4
+        md += ["## Beyond this machine (projected, not measured)", "",
+               f"Measured here: {k} pieces hand over {b:,} B per repetition, {mask:,.0f} B of hit masks and "
+               f"{covered:,.0f} covered subpixels summed over the pieces ({depth:.2f} per subpixel of the image); the "
+               f"client composites and accumulates them in {comp * 1e3:.1f} ms per repetition ({b / max(comp, 1e-9) / 1e6:.0f} MB/s).", "",
+               "Per repetition the client receives P·W·H/8 B of masks and 16 B per covered subpixel of each piece. For "
+               "a 1920×1080 image at Ls 2 (8.3 M subpixels), P = 64 pieces and the covered sum growing with the "
+               "pieces a ray crosses (c per subpixel): 64·1.04 MB + 16·c·8.3 MB, i.e. 0.2 GB at c = 1 and 0.6 GB at "
+               f"c = 4. At the rate measured here that is {(64 * W / 8 + 16 * 4 * W) / max(b / max(comp, 1e-9), 1) :.1f} s of "
+               "client work per repetition at c = 4, and 4.8 s on a 1 Gbit/s link (0.5 s at 10 Gbit/s): the client, "
+               "not the workers, bounds such a render. The remedies, not built: composite on the workers in a "
+               "tree (each level halves the data: pairs of pieces composite exactly as the client does), "
+               "send pieces' buffers only for their screen bounding boxes, and accumulate blocks on the workers "
+               "(the merge channels, 68 B per pixel per block, as §2's parts). The workers' side scales with the "
+               "pieces: each holds its pieces' mesh and tables (the largest piece above) and renders its cells' "
+               "candidates only.", ""]
+    return "\n".join(md) + "\n"
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=50)
@@ -151,33 +205,20 @@ def main():
     m = common.machine()
     data = {"machine": m, "commit": common.commit(), "load_before": load0, "load_after": load1, "cells": len(tets),
             "points": len(pts), "lr": a.lr, "size": a.size, "ls": 2, "block": a.block, "split_s": split_s,
-            "memory": rows, "dask": dask_rows}
-    sub = a.size * a.size * 4
-    md = [f"# Partitioned meshes (issue 14 §3) ({m['date']}, {m['cpu']}, {m['cores']} cores, Mesa llvmpipe, no GPU)", "",
-          f"A jittered box of {len(tets):,} tetrahedra ({len(pts):,} points, field s), {a.size}², Ls 2 ({sub:,} subpixels), "
-          f"Lr {a.lr}, streaming path; split into k pieces along a Morton curve by `core/partition.split_mesh` "
-          f"({split_s:.1f} s for all splits). Load average {load0} before, {load1} after (a shared 2-core machine: "
-          "timings are noisy, memory and bytes are not). Commit " + data["commit"] + ".", "",
-          "## Memory and data moved (one process, pieces streamed one after another)", "",
-          "Peak RSS of a fresh process (`python -m pbvr render`), over its baseline after Blender's start and a GPU "
-          "context (the baseline is Blender itself, about " + f"{whole['baseline_rss'] / 2**20:.0f} MB). Bytes per "
-          "repetition: what the pieces hand to the compositor, summed over the pieces (a bit per subpixel and 16 B per "
-          "covered subpixel of each piece). Files read in the process (`PBVR_READ_IN_PROCESS=1`), so that "
-          "reading counts in the peak; the default child-process reader adds about a second per piece here.", "",
-          common.table(rows, ["input", "pieces", "peak_over_baseline_mb", "peak_rss_mb", "largest_piece_mb", "largest_piece_gpu_mb",
-                              "bytes_per_repetition", "composite_s", "render_s", "wall_s"]), "",
-          f"## Scaling on a local Dask cluster ({a.dask_pieces} pieces, blocks of {a.block} repetitions)", "",
-          f"This machine has {m['cores']} cores: more than 2 workers only share them (and each worker's llvmpipe "
-          "already spreads over both), so the speed-up here is bounded by 2 and is mostly the overlap of one "
-          "worker's serial parts (reading its piece, building tables, read-back) with another's rasterisation.", "",
-          common.table(dask_rows, ["workers", "tasks", "wall_s", "sum_task_s", "speedup_vs_1_worker",
-                                   "bytes_per_repetition", "client_composite_s", "worker_peak_rss_mb"]), ""]
-    common.save("partitioned", data, "\n".join(md) + "\n")
-    print("\n".join(md))
+            "baseline_rss": whole["baseline_rss"], "dask_pieces": a.dask_pieces, "memory": rows, "dask": dask_rows}
+    md = report(data)
+    common.save("partitioned", data, md)
+    print(md)
 
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         child(sys.argv[2:])
+    elif len(sys.argv) > 1 and sys.argv[1] == "--report":  # the Markdown again from the saved JSON
+        import common
+
+        with open(os.path.join(common.RESULTS, "partitioned.json")) as f:
+            saved = json.load(f)
+        common.save("partitioned", saved, report(saved))
     else:
         main()
