@@ -72,13 +72,17 @@ class StreamShaders:
     """The compiled streaming kernels of one kind of cell ("tet" or "hex"), built once per render."""
 
     def __init__(self, kind: str = "tet", clip: bool = False, features: bool = False, color_field: bool = False,
-                 strata: int = 0):
+                 strata: int = 0, opacity: tuple = ()):
         import gpu
 
         self.kind, self.clip, self.features, self.strata = kind, bool(clip), bool(features), int(strata)
         # a volume coloured by another field than its opacity's (core/opacity.py): the colour pass
         # reads the colour field's nodal table t_colnodes (StreamVolume.color_nodes)
         color_s, color_d = ([("FLOAT_2D", "t_colnodes")], [("COLOR_FIELD", "1")]) if color_field else ([], [])
+        # a combined opacity over several fields (StreamVolume.opacity_glsl): the thinning evaluates
+        # the curves and the expression at each candidate, in every kernel that makes candidates
+        color_s += _opacity_samplers(opacity)
+        color_d += _opacity_defines(opacity)
         # the denoiser's albedo and normal per winner (issue 13 §2): extra images, compiled in only
         # when asked for, so the Combined kernels stay as they are
         feat_d = [("STREAM_FEATURES", "1")] if features else []
@@ -95,10 +99,11 @@ class StreamShaders:
         precise = [("PRECISE", "precise")] if gpu.platform.backend_type_get() == "OPENGL" else []
         flags = ("R32UI", "UINT_2D", "img_flags", _RW)
         self.splat = _compute_shader(
-            "stream_splat_comp.glsl", _TABLES + [("FLOAT_2D", "t_groups")] + clip_s,
+            "stream_splat_comp.glsl", _TABLES + [("FLOAT_2D", "t_groups")] + clip_s + _opacity_samplers(opacity),
             [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW), flags],
             [("MAT4", "ModelView"), ("VEC4", "ProjParams")] + view_push,
-            [("STREAM_CANDIDATES", "1"), ("STREAM_SPLAT", "1")] + precise + cell + clip_d, local=(SPLAT_GROUP, 1))
+            [("STREAM_CANDIDATES", "1"), ("STREAM_SPLAT", "1")] + precise + cell + clip_d + _opacity_defines(opacity),
+            local=(SPLAT_GROUP, 1))
         self.color = _compute_shader(
             "stream_color_comp.glsl", _TABLES + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")] + color_s,
             [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"}), flags] + (feat_w if features else []),
@@ -163,10 +168,21 @@ def table_texture(values: np.ndarray, channels: int = 4):
     return float_texture(lay[..., :channels])
 
 
-def _kernel_key(vol) -> tuple[str, bool]:
-    """Which compiled kernels draw a volume: its kind of cell, and whether its colour pass reads a
-    colour field of its own (opacity from another field)."""
-    return vol.kind, vol.color_nodes is not None
+def _kernel_key(vol) -> tuple:
+    """Which compiled kernels draw a volume: its kind of cell, whether its colour pass reads a
+    colour field of its own (opacity from another field), and its combined opacity's GLSL."""
+    return vol.kind, vol.color_nodes is not None, vol.opacity_glsl or ()
+
+
+def _opacity_samplers(opacity) -> list:
+    return [("FLOAT_2D", "t_onodes")] if opacity else []
+
+
+def _opacity_defines(opacity) -> list:
+    if not opacity:
+        return []
+    expr, lookups, n = opacity
+    return [("OPACITY_EXPR", expr), ("OPACITY_LOOKUPS", lookups), ("OPACITY_CURVES", str(int(n)))]
 
 
 def dispatch_groups(total: int) -> tuple[int, int]:
@@ -227,11 +243,11 @@ class EnsembleRenderer:
         self.surface_light = tuple(float(x) for x in lv / (np.linalg.norm(lv) or 1.0)) + (self.lambert,)
         self.hx, self.hy = camera.half_extent
         self.ortho = camera.type == "ortho"
-        kinds = sorted({_kernel_key(d.volume) for d in draws}) or [("tet", False)]
+        kinds = sorted({_kernel_key(d.volume) for d in draws}) or [("tet", False, ())]
         self.clip = any(d.clip is not None and len(d.clip) for d in draws)
         self.features = bool(features)
-        self.kernels = {k: StreamShaders(k[0], self.clip, self.features, color_field=k[1], strata=self.strata)
-                        for k in kinds}
+        self.kernels = {k: StreamShaders(k[0], self.clip, self.features, color_field=k[1], strata=self.strata,
+                                         opacity=k[2]) for k in kinds}
         self.shaders = self.kernels[kinds[0]]  # init and accumulate: the same for every kind
         self.sshader = _surface_shader() if self.surfaces else None
         for sf in self.surfaces:
@@ -315,6 +331,8 @@ class EnsembleRenderer:
             tx["t_cellval"] = table_texture(vol.cell_values if vol.cell_values is not None else np.zeros(1), 1)
             if vol.color_nodes is not None:
                 tx["t_colnodes"] = table_texture(vol.color_nodes, 1)
+            if vol.opacity_nodes is not None:
+                tx["t_onodes"] = table_texture(vol.opacity_nodes)
         v = d.view
         tx["t_slots"] = table_texture(v.slots if len(v.slots) else np.zeros((1, 4)))
         tx["t_guide"] = table_texture(v.guide if len(v.guide) else np.zeros(1), 1)
@@ -439,6 +457,8 @@ class EnsembleRenderer:
         bind_shader(s)
         if which == "color" and d.volume.color_nodes is not None:
             s.uniform_sampler("t_colnodes", d.textures["t_colnodes"])
+        if d.volume.opacity_nodes is not None:
+            s.uniform_sampler("t_onodes", d.textures["t_onodes"])
         s.image("img_flags", self.t_flags)
         self._bind_tables(s, d, offsets[vi])
         s.uniform_float("ModelView", mvs[vi])

@@ -81,8 +81,8 @@ class IPBRPass:
         # particles (core/ipbr.py: not done here)
         if vol.kind != "tet" or getattr(vol, "color_nodes", None) is not None:
             return
-        if vol.color_nodes is not None:  # colour from another field than the opacity's (core/opacity.py):
-            return  # its I-PBR colour pass would read the opacity field's s'; particles instead
+        if vol.opacity_nodes is not None:  # opacity from several fields (core/opacity.py): I-PBR's
+            return  # closed-form optical depth takes one curve of one field; particles instead
 
         cells = ipbr.choose_cells(vol, d.view, d.model_view, (r.hx, r.hy), r.ortho, r.w, r.h, r.ls, self.method,
                                   self.kappa)

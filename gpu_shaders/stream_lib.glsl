@@ -191,6 +191,39 @@ bool clip_keep(vec3 p)
 }
 #endif
 
+#ifdef OPACITY_EXPR
+/* A combined opacity over several fields' curves (core/opacity.py, StreamVolume.opacity_nodes):
+ * the opacity fields' s' at the candidate (t_onodes, interpolated with the candidate's weights),
+ * each curve's α from its TF row (OPACITY_LOOKUPS), combined by the expression compiled to GLSL
+ * (OPACITY_EXPR: non-decreasing in every curve, so the cell's A_c bounds it), clipped to [0, 1],
+ * capped at 1 − ε: a = −ln(1 − α). */
+float combined_od(int cell, vec3 xi)
+{
+#ifdef CELL_HEX
+  vec4 ca = FETCH(t_cells, 2 * cell);
+  vec4 cb = FETCH(t_cells, 2 * cell + 1);
+  float r = xi.x, s = xi.y, t = xi.z;
+  float r1 = 1.0 - r, s1 = 1.0 - s, t1 = 1.0 - t;
+  vec4 o = t1 * (s1 * (r1 * FETCH(t_onodes, int(ca.x)) + r * FETCH(t_onodes, int(ca.y))) +
+                 s * (r * FETCH(t_onodes, int(ca.z)) + r1 * FETCH(t_onodes, int(ca.w)))) +
+           t * (s1 * (r1 * FETCH(t_onodes, int(cb.x)) + r * FETCH(t_onodes, int(cb.y))) +
+                s * (r * FETCH(t_onodes, int(cb.z)) + r1 * FETCH(t_onodes, int(cb.w))));
+#else
+  vec4 cn = FETCH(t_cells, cell);
+  vec4 o0 = FETCH(t_onodes, int(cn.x));
+  vec4 o = o0 + xi.x * (FETCH(t_onodes, int(cn.y)) - o0) + xi.y * (FETCH(t_onodes, int(cn.z)) - o0) +
+           xi.z * (FETCH(t_onodes, int(cn.w)) - o0);
+#endif
+  float al[OPACITY_CURVES];
+  OPACITY_LOOKUPS
+  float a = min(clamp(OPACITY_EXPR, 0.0, 1.0), MAX_OPACITY);
+  if (a < 0.05) {
+    return a * (1.0 + a * (0.5 + a * (1.0 / 3.0 + a * (0.25 + a * (0.2 + a * (1.0 / 6.0))))));
+  }
+  return -log(1.0 - a);
+}
+#endif
+
 struct Candidate {
   bool accepted;
   vec3 xi; /* parametric point (trilinear cells) */
@@ -311,7 +344,11 @@ Candidate make_candidate(int block, int rank, uint id, uint rep)
   c.xi = xi;
   c.p = q.xyz;
   c.s = ViewParams.w > 0.5 ? FETCH(t_cellval, c.cell).x : q.w;
+#ifdef OPACITY_EXPR
+  c.accepted = h > 0.0 && float(r4) * U24 * slot.w / h < combined_od(c.cell, xi);
+#else
   c.accepted = h > 0.0 && thin_accept(float(r4) * U24 * slot.w / h, c.s);
+#endif
 #else
   vec4 cn = FETCH(t_cells, c.cell);
   vec4 n0 = FETCH(t_nodes, int(cn.x));
@@ -338,7 +375,11 @@ Candidate make_candidate(int block, int rank, uint id, uint rep)
   c.xi = vec3(s, t, v);
   c.p = q.xyz;
   c.s = ViewParams.w > 0.5 ? FETCH(t_cellval, c.cell).x : q.w;
+#ifdef OPACITY_EXPR
+  c.accepted = float(r4) * U24 * slot.w < combined_od(c.cell, c.xi);
+#else
   c.accepted = thin_accept(float(r4) * U24 * slot.w, c.s);
+#endif
 #endif
 #ifdef STREAM_CLIP
   c.accepted = c.accepted && clip_keep(c.p);

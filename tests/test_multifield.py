@@ -231,9 +231,11 @@ def test_slab_coloured_by_one_field_with_constant_opacity_field_is_analytic(scen
     assert left[0] > 2 * left[2] and right[2] > 2 * right[0]
 
 
-def test_two_field_product_matches_the_reference(scene, box):
-    """Colour by s, opacity a(p)·b(q) with steps and ramps: PBVR on the stored path against the
-    exact combined-opacity reference within its own statistical error."""
+@pytest.mark.parametrize("path_kind", ["STREAMING", "STORED"])
+def test_two_field_product_matches_the_reference(scene, box, path_kind):
+    """Colour by s, opacity a(p)·b(q) with steps and ramps: PBVR on both paths (the GPU sampler
+    evaluates both curves and the product, compiled to GLSL, at each candidate) against the exact
+    combined-opacity reference within its own statistical error."""
     from pbvr.addon import api, opacity_settings
     from pbvr.addon.core.accumulation import box_filter
     from pbvr.addon.core.mesh import read_mesh
@@ -256,10 +258,10 @@ def test_two_field_product_matches_the_reference(scene, box):
     opacity_settings.set_opacity(obj, expression="a*b", curves=curves)
     api.set_scene_camera(scene, cam, offset=mesh.center)
     s = scene.pbvr
-    s.repetition_level, s.subpixel_level, s.seed, s.shading = 48, ls, 1, "NONE"
+    s.repetition_level, s.subpixel_level, s.seed, s.shading, s.render_path = 48, ls, 1, "NONE", path_kind
     s.particle_radius = small_radius(cam, ls)
     img = api.render(scene)
-    assert img.meta["path"] == "stored" and "stored path" in img.meta["path_reason"]
+    assert img.meta["path"] == path_kind.lower()
     assert_agrees(img, ref)
     # not the image of the colour field's own opacity (the setting took effect)
     plain = render_reference(mesh, mesh.scalar_field("s"), tf, cam.with_size(40, 40), shading="none")
@@ -297,8 +299,7 @@ def test_cli_reference_with_opacity_field_and_expression(tmp_path, box, capsys):
 def test_cli_render_with_an_opacity_field_matches_its_reference(tmp_path, box, capsys):
     """``render --opacity-field``: the streaming path runs it, and the mean alpha is the
     combined-opacity reference's within the ensemble's error; ``--path streaming`` refuses a product
-    of two curves (the GPU sampler takes one opacity field; auto renders it on the stored path,
-    test_two_field_product_matches_the_reference)."""
+    of four curves (the GPU sampler takes at most three)."""
     base = [box, "--field", "s", "--size", 24, 24, "--unit-length", 0.5, "--opacity-points", "0,0.05,1,0.7",
             "--opacity-field", "p", "--camera", tmp_path / "cam.json", "-q"]
     (tmp_path / "cam.json").write_text(json.dumps({"type": "persp", "position": [3.2, 2.4, 2.0],
@@ -320,7 +321,8 @@ def test_cli_render_with_an_opacity_field_matches_its_reference(tmp_path, box, c
     # 4 SE, plus the finite-radius blur of the automatic radius at the silhouette (PBVR.md §2)
     assert abs(got["alpha_mean"] - want) < 4 * se + 0.005, (got["alpha_mean"], want, se)
     prod = [a for a in base if a not in ("--opacity-field", "p")] + [
-        "--opacity-expr", "a*b", "--opacity-curve", "a=p:0,0,1,1", "--opacity-curve", "b=q:0,0.2,1,1"]
+        "--opacity-expr", "a*b*c*d", "--opacity-curve", "a=p:0,0,1,1", "--opacity-curve", "b=q:0,0.2,1,1",
+        "--opacity-curve", "c=p:0,1,1,1", "--opacity-curve", "d=q:0,1,1,1"]
     assert cli.main([str(a) for a in ["render", *prod, "--path", "streaming", "--out", tmp_path / "s.exr"]]) == 2
     assert "stored path" in capsys.readouterr().err
 
@@ -385,7 +387,8 @@ def test_streaming_opacity_field_with_lambert_matches_the_reference(scene, box, 
     assert_agrees(img, ref)
 
 
-def test_streaming_and_stored_agree_on_hexahedra_with_an_opacity_field(scene, tmp_path):
+@pytest.mark.parametrize("how", ["field", "sum"])
+def test_streaming_and_stored_agree_on_hexahedra_with_an_opacity_field(scene, tmp_path, how):
     """Trilinear cells: the GPU colour pass's trilinear colour and gradient of the colour field
     against the stored sampler's (Jacobian thinning by the opacity field on both), within the two
     ensembles' errors."""
@@ -407,7 +410,11 @@ def test_streaming_and_stored_agree_on_hexahedra_with_an_opacity_field(scene, tm
                                         unit_length=0.6)
     cam = cam_persp([3.0, -2.6, 2.2], size=20)
     obj = api.import_volume(path, field="s", tf=tf, unit_length=0.6, recenter=True)
-    opacity_settings.set_opacity(obj, field="p")
+    if how == "field":
+        opacity_settings.set_opacity(obj, field="p")
+    else:  # two curves on two fields (one of them the colour field), weighted
+        opacity_settings.set_opacity(obj, expression="0.7*a + 0.3*max(b, 0.2)",
+                                     curves=["a=p:0,0,0.5,0.9,1,0.2", "b=s:-1,0,1,1"])
     api.set_scene_camera(scene, cam, offset=np.asarray(obj.pbvr_volume.offset))
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.seed, s.shading, s.particle_radius = 48, 2, 7, "LAMBERT", 0.02
@@ -458,3 +465,18 @@ def test_a_preset_s_opacity_curve_moves_onto_the_opacity_field(tmp_path, box, ca
     assert want.rgba[..., 3].mean() > 0.05
     assert np.abs(chans["A"] - want.rgba[..., 3]).max() < 1e-6
     assert np.abs(chans["R"] - want.rgba[..., 0]).max() < 1e-6
+
+
+def test_more_curves_than_the_gpu_takes_fall_back_to_stored_particles(scene, box):
+    from pbvr.addon import api, opacity_settings
+    from pbvr.addon.core.transfer_function import TransferFunction
+    from test_hard_cases import cam_persp
+
+    tf = TransferFunction.from_colormap("plasma", (0, 1), unit_length=0.5)
+    obj = api.import_volume(box, field="s", tf=tf, unit_length=0.5, recenter=True)
+    opacity_settings.set_opacity(obj, expression="min(a, b) * c * d", curves=[
+        "a=p:0,0,1,1", "b=q:0,0.3,1,1", "c=p:0,1,1,1", "d=s:0,1,1,1"])
+    api.set_scene_camera(scene, cam_persp([3.2, 2.4, 2.0], size=8))
+    scene.pbvr.repetition_level = 2
+    img = api.render(scene)
+    assert img.meta["path"] == "stored" and "at most 3 curves" in img.meta["path_reason"]

@@ -16,7 +16,10 @@ tables; this module builds them with numpy and has no ``bpy`` import.
 - ``cell_values`` (n_cells,) float32 for cell data (constant per cell), else None;
 - ``color_nodes`` (n_nodes,) float32 when the opacity reads another field than the colour (one
   curve of one field, :func:`opacity_field_of`): the tables above are that field's and curve's,
-  and this is the colour field's s', read by the colour pass only (``COLOR_FIELD``).
+  and this is the colour field's s', read by the colour pass only (``COLOR_FIELD``);
+- ``opacity_nodes`` (n_nodes, 4) float32 for an expression over several curves
+  (:meth:`StreamVolume._combined`): the opacity fields' s', with TF rows 3 + j for curve j and the
+  expression's GLSL (``OPACITY_EXPR``) evaluated per candidate; A_c from the combined bound.
 
 Active cells are those with A_c > 0 that are neither degenerate nor non-finite (the rule of
 :class:`~.sampling.ParticleSampler`); they are sorted along a Morton curve of their centroids, so
@@ -196,22 +199,31 @@ def supported(mesh: VolumeMesh) -> str | None:
 TF_BINS = 1024  # bins of the optical-depth bound table (row 2 of the TF texture)
 
 
-def opacity_field_of(mesh: VolumeMesh, field: ScalarField, tf: TransferFunction) -> ScalarField | None:
-    """The opacity field of a TF whose opacity is one curve of another field (core/opacity.py: an
-    opacity field, or the expression of one curve ``a``), which the GPU sampler renders with a
-    colour table; None for a plain TF. Any other combined opacity raises StreamingUnsupported
-    (the stored path renders it)."""
+MAX_GPU_CURVES = 3  # curves of a combined opacity the GPU sampler evaluates (TF rows 3, 4, 5)
+MAX_GPU_FIELDS = 4  # opacity fields per node (one RGBA texel of t_onodes)
+
+
+def opacity_field_of(mesh: VolumeMesh, field: ScalarField, tf: TransferFunction):
+    """How the GPU sampler renders a TF whose opacity reads other fields (core/opacity.py): None for
+    a plain TF; the opacity field (a ScalarField) for one curve ``a`` of one field (the tables are
+    that field's, the colour pass reads a colour table); a list of the opacity fields for an
+    expression of up to MAX_GPU_CURVES curves on up to MAX_GPU_FIELDS fields (the thinning
+    evaluates the curves and the expression, compiled to GLSL, at each candidate). Anything else
+    raises StreamingUnsupported (the stored path renders it)."""
     op = getattr(tf, "opacity", None)
     if op is None:
         return None
-    if len(op.curves) != 1 or op.expression.root.op != "var":
-        raise StreamingUnsupported(f"the opacity expression {op.expression.text!r} over {len(op.curves)} curve(s) "
-                                   f"is rendered on the stored path; the GPU sampler takes one opacity field")
-    of = op.fields_on(mesh)[0]
-    if of.association != "point" or field.association != "point":
+    ofs = op.fields_on(mesh)
+    if any(f.association != "point" for f in ofs) or field.association != "point":
         raise StreamingUnsupported("an opacity field with cell data (or a colour field with cell data) is "
                                    "rendered on the stored path")
-    return of
+    if len(op.curves) == 1 and op.expression.root.op == "var":
+        return ofs[0]
+    if len(op.curves) > MAX_GPU_CURVES or len(ofs) > MAX_GPU_FIELDS:
+        raise StreamingUnsupported(f"the opacity expression {op.expression.text!r} over {len(op.curves)} curves "
+                                   f"is rendered on the stored path; the GPU sampler takes at most "
+                                   f"{MAX_GPU_CURVES} curves")
+    return ofs
 
 
 def tf_bounds(tf: TransferFunction, bins: int = TF_BINS) -> np.ndarray:
@@ -330,6 +342,11 @@ class StreamVolume:
     cell_jacobian: np.ndarray | None = None  # (n_cells,) hex: H_c ≥ max |det J| over ξ in [0, 1]³
     _interior: tuple | None = None  # (levels τ_L, (n_cells, levels) distance bounds d_L), see interior_depths
     color_nodes: np.ndarray | None = None  # (n_nodes,) float32 colour field s' when opacity reads another field
+    # a combined opacity over several fields' curves: (n_nodes, 4) float32 opacity fields' s', the
+    # GLSL of the expression and of the curves' lookups, the curve count, and the rows' knot count
+    opacity_nodes: np.ndarray | None = None
+    opacity_glsl: tuple | None = None
+    knot_count: int = 0
 
     @classmethod
     def build_all(cls, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction,
@@ -371,6 +388,8 @@ class StreamVolume:
         see :func:`opacity_field_of`) the tables are that curve's on that field (nodes' s', A_c,
         rows 0 and 2 of the TF texture: the thinning is unchanged) and ``color_nodes`` holds the
         colour field, normalised to the colour range with row 1's knots, for the colour pass."""
+        if isinstance(opacity_field, list):
+            return cls._combined(g, field, tf, opacity_field)
         if opacity_field is not None:
             curve = tf.opacity.curves[0]
             otf = TransferFunction(curve.x[[0, -1]], np.zeros((2, 3)), curve.x, curve.a, unit_length=tf.unit_length)
@@ -435,9 +454,61 @@ class StreamVolume:
     def n_cells(self) -> int:
         return len(self.cell_od)
 
+    @classmethod
+    def _combined(cls, g: "StreamGeometry", field: ScalarField, tf: TransferFunction, ofields) -> "StreamVolume":
+        """Tables of a combined opacity over several fields' curves (core/opacity.py): nodes' s' is the
+        colour field (colour and normals as for one field), ``opacity_nodes`` the opacity fields'
+        s' (field i on the span of its curves' knots), TF rows 3 + j curve j's knots on that span;
+        A_c, the least and the mean optical depth from the combined opacity and its proven bounds."""
+        op = tf.opacity
+        vol = cls.from_geometry(g, field, tf)  # nodes (colour s'), colour row, geometry
+        conn = g.node_order[g.cell_nodes.astype(np.int64)]
+        vals = np.stack([f.values[conn] for f in ofields], axis=-1)  # (n_cells, k, m)
+        finite = np.all(np.isfinite(vals), axis=(1, 2)) & (vol.cell_od_mean >= 0)
+        cf = np.asarray(field.values, dtype=np.float64)[conn]
+        finite &= np.all(np.isfinite(cf), axis=1)
+        v = np.where(finite[:, None, None], vals, 0.0)
+        with np.errstate(invalid="ignore"):
+            od = optical_depth(op.max_alpha(v.min(axis=1), v.max(axis=1)))
+            od_min = optical_depth(op.min_alpha(v.min(axis=1), v.max(axis=1)))
+            od_mean = (0.2 * optical_depth(op.alpha(v)).mean(axis=1) + 0.8 * optical_depth(op.alpha(v.mean(axis=1))))
+        inactive = ~finite | ~(od > 0)
+        od[inactive] = od_mean[inactive] = od_min[inactive] = 0.0
+        vol.cell_od, vol.cell_od_min, vol.cell_od_mean = od, od_min, od_mean
+        spans = []
+        onodes = np.zeros((len(g.node_order), 4), dtype=np.float32)
+        for i, f in enumerate(ofields):
+            k = op.knots_of_field(i)
+            lo, hi = float(k[0]), float(k[-1])
+            span = hi - lo if hi > lo else 1.0
+            spans.append((lo, span))
+            fv = f.values[g.node_order]
+            with np.errstate(invalid="ignore"):
+                onodes[:, i] = np.where(np.isfinite(fv), (fv - lo) / span, 0.0)
+        vol.opacity_nodes = onodes
+        n = max(vol.tf_knots.shape[1], *(len(c.x) for c in op.curves))
+        table = np.zeros((3 + len(op.curves), n, 4), dtype=np.float32)
+        table[:3, :vol.tf_knots.shape[1]] = vol.tf_knots
+        table[:3, vol.tf_knots.shape[1]:] = vol.tf_knots[:, -1:]
+        for j, (c, fi) in enumerate(zip(op.curves, op.field_of)):
+            lo, span = spans[fi]
+            idx = np.minimum(np.arange(n), len(c.x) - 1)
+            table[3 + j, :, 0] = (c.x[idx] - lo) / span
+            table[3 + j, :, 1] = c.a[idx]
+            table[3 + j, :, 2] = 1.0 - c.a[idx]
+        vol.tf_knots = table
+        vol.knot_count = max(vol.n_knots, *(len(c.x) for c in op.curves))
+        names = {c.name: f"al[{j}]" for j, c in enumerate(op.curves)}
+        comps = "xyzw"
+        vol.opacity_glsl = (op.expression.to_glsl(names), " ".join(
+            f"al[{j}] = tf_lookup({3 + j}, o.{comps[fi]}).y;" for j, fi in enumerate(op.field_of)), len(op.curves))
+        return vol
+
     @property
     def n_knots(self) -> int:
-        """Knots in the TF texture's rows 0 and 1 (the longer of the opacity and colour lists)."""
+        """Knots in the TF texture's rows (the longest of the opacity, colour and curve lists)."""
+        if self.knot_count:
+            return self.knot_count
         return max(len(self.tf.opacity_x), len(self.tf.color_x))
 
     def resident_bytes(self) -> int:
