@@ -135,6 +135,7 @@ def render_all(case, cam, lrs, repeat, kappa=None, methods=METHODS):
             near, far = cam.clip_range(case["mesh"].bounds)
             r = ensemble.EnsembleRenderer([d], cam, near, far, 1, shading="none", seed=SEED, method=method,
                                           ipbr_kappa=kappa)
+            r.render(1)  # warm-up: llvmpipe compiles a kernel at its first dispatch
             res = {}
             for lr in lrs:
                 if res and res[max(res)][2] * lr / max(res) > CAP_S:
