@@ -264,9 +264,12 @@ def write_md(rep):
              f"Reproduce: `.venv/bin/python bench/bench_methods.py`.", "",
              f"Image {rep['size']}², Ls = 1, seed {rep['seed']}, Lr ∈ {rep['lr']}, shading none, the streaming "
              "EnsembleRenderer in a GPU context (no Blender scene); errors over RGBA against the exact "
-             "pixel-centre reference. *seconds* = median render time of the frame; *per rep* = seconds/Lr at the "
-             "largest Lr; *kappa* = the cost of one I-PBR ray test over one O-PBR candidate, from the splat "
-             "kernels alone (K repetitions, waited for); the hybrid runs with it. *at equal error* = per rep × the M "
+             "pixel-centre reference. *seconds* = render time of the frame (one run, after a 1-repetition warm-up: "
+             "llvmpipe compiles each kernel at its first dispatch); *per rep* = seconds/Lr at the largest Lr made "
+             "(a render predicted over 60 s is left out); *kappa* = the cost of one I-PBR ray test over one O-PBR "
+             "candidate, from the splat kernels alone (m ≤ K repetitions, waited for); the hybrid runs with it "
+             "and with kappa 1 (the default, KAPPA), 0.5, 0.25. *bias z* = mean alpha difference over its standard "
+             "error (O-PBR's radius blur shows here at opaque edges). *at equal error* = per rep × the M "
              "that the fit RMSE² = a/M + b² (b: a bias floor, inf where the target is below it) needs for the "
              "target.", ""]
     for name, e in rep["cases"].items():
