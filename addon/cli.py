@@ -113,8 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="streaming (particles made and drawn on the GPU, tetrahedra), stored particles, or "
                         "auto: streaming where the mesh allows it; the summary's 'path' says which ran")
     r.add_argument("--method", choices=("opbr", "ipbr", "hybrid"), default="opbr",
-                   help="streaming path: object-space particles (opbr, the default: fastest measured here), "
-                        "image-space exact ray events per tetrahedron (ipbr), or per cell the cheaper (hybrid)")
+                   help="streaming path: object-space particles (opbr, the default), image-space exact ray "
+                        "events per tetrahedron (ipbr), or per cell the cheaper (hybrid: faster where cells are "
+                        "optically thick, O-PBR elsewhere; bench/results/methods.md)")
     r.add_argument("--target-error", type=float, default=0.0,
                    help="add repetitions until the RMS standard error is at most this")
     r.add_argument("--max-repetitions", type=int, default=1024, help="cap for --target-error")

@@ -67,10 +67,12 @@ METHODS = ("opbr", "ipbr", "hybrid")
 PAIR_GROUP = 1024  # pairs per work group (64 invocations stride over them)
 NEAR_DEPTH = 1e-6  # (relative to the view-space extent) nodes this near the eye plane: whole image
 BOX_MARGIN = 1e-3  # subpixels
-# the hybrid's threshold: a ray test is counted as kappa candidates. The splat kernels alone measure
-# 1.7-4.5 (bench/results/methods.md, llvmpipe), but at equal error kappa = 1 was fastest there: in
-# optically thick cells a particle's repetition also carries the radius blur's error, a ray's not
-KAPPA = 1.0
+# the hybrid's threshold: a ray test is counted as KAPPA candidates. The splat kernels alone measure
+# 2-4 candidates per ray test (bench/results/methods.md, llvmpipe), but at equal error 0.5 was the
+# fastest there (graded_thick: 0.35 s against 0.47 at 1, 0.46 at 0.25; the other cases draw no
+# cell by I-PBR at any of them): in optically thick cells a particle also carries the radius blur's
+# error, a ray event not
+KAPPA = 0.5
 MAX_PAIRS = 1 << 30  # pairs per repetition (invocation ids and group ids stay exact)
 
 
