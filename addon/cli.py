@@ -269,7 +269,7 @@ def cmd_render(args) -> dict:
     from . import distributed
     from .core import partition
 
-    if partition.is_partitioned(args.input):  # .pvtu/.vtm: piece by piece (issue 14 §3)
+    if partition.is_partitioned(args.input, args.pieces):  # .pvtu (.vtm with --pieces): piece by piece
         from . import partitioned
 
         if getattr(args, "denoise", False):

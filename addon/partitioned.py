@@ -344,6 +344,9 @@ def render_dask(scene: PieceScene, client, repetitions: int, first: int = 0, blo
 # -- the command line -------------------------------------------------------------------------------
 def add_render_options(r) -> None:
     g = r.add_argument_group("partitioned meshes (.pvtu, .vtm): README, Rendering on many machines")
+    g.add_argument("--pieces", action="store_true",
+                   help="render a multi-block file's (.vtm) blocks as the pieces of one mesh, piece by piece "
+                        "(a .pvtu always is)")
     g.add_argument("--pieces-per-task", type=int, default=1, metavar="N",
                    help="with --dask and a partitioned input: pieces rendered by one task (default 1)")
 
@@ -445,6 +448,7 @@ def cmd_render(args) -> dict:
     return {"command": "render", "input": os.path.abspath(args.input), "out": os.path.abspath(args.out),
             "png": os.path.abspath(args.png) if args.png else None, "path": "streaming",
             "path_reason": m["path_reason"], "pieces": len(scene.pieces), "cells": sv.n_cells,
+            "mesh": {"cells": sv.cell_counts, "pieces": len(scene.pieces)},
             "dask": args.dask, "lr": m["repetition_level"], "first_repetition": m["first_repetition"],
             "ls": scene.subpixel_level, "width": image.width, "height": image.height, "seed": scene.seed,
             "field": sv.field, "rms_error": m["rms_error"] if "rms_error" in m else float(

@@ -244,7 +244,7 @@ def test_a_partitioned_file_read_whole_drops_its_ghost_cells(data):
 
 
 def test_command_line_dask_surveys_on_the_workers_and_equals_one_machine(blender, data, client, tmp_path, capsys):
-    """``render FILE.pvtu --dask ADDRESS``: the pieces are summarised by tasks on the workers (none read
+    """``render FILE.vtm --pieces --dask ADDRESS``: the pieces are summarised by tasks on the workers (none read
     on the client), rendered by tasks per piece and block, and the image is one machine's."""
     import json
 
@@ -252,13 +252,14 @@ def test_command_line_dask_surveys_on_the_workers_and_equals_one_machine(blender
     from pbvr.addon.core import exr
 
     src = str(data["dir"] / "three.vtm")
-    common = [src, "--field", "s", "--size", str(SIZE), str(SIZE), "--ls", str(LS), "--lr", "6", "--chunk", "3",
+    common = [src, "--pieces", "--field", "s", "--size", str(SIZE), str(SIZE), "--ls", str(LS), "--lr", "6", "--chunk", "3",
               "--seed", "8", "--quiet"]
     assert cli.main(["render", *common, "--out", str(tmp_path / "one.exr")]) == 0
     assert cli.main(["render", *common, "--dask", client.scheduler.address, "--pieces-per-task", "2",
                      "--out", str(tmp_path / "d.exr")]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["dask"] == client.scheduler.address and summary["pieces"] == 3 and summary["blocks"] == 2
+    assert summary["mesh"]["cells"] == {"TETRA": data["n"]}
     assert summary["worker_peak_rss"] > 0
     a, _ = exr.read_exr(str(tmp_path / "one.exr"))
     b, _ = exr.read_exr(str(tmp_path / "d.exr"))

@@ -58,8 +58,11 @@ class PartitionError(PBVRError):
     """A partitioned file that cannot be rendered (one line)."""
 
 
-def is_partitioned(path) -> bool:
-    return os.fspath(path).lower().endswith(SUFFIXES)
+def is_partitioned(path, pieces: bool = False) -> bool:
+    """A .pvtu always (its pieces are one mesh); a .vtm when ``pieces`` (``render --pieces``): its
+    blocks may be other meshes or surfaces, which the whole-file path selects with ``--block``."""
+    p = os.fspath(path).lower()
+    return p.endswith(".pvtu") or (pieces and p.endswith(".vtm"))
 
 
 # -- files --------------------------------------------------------------------------------------
@@ -142,6 +145,7 @@ class PieceSummary:
     global_id_sum: int | None = None  # Σ and count of its global ids: the pieces must not overlap
     global_id_count: int = 0
     fields: list = field(default_factory=list)
+    cell_counts: dict = field(default_factory=dict)  # type name -> owned cells
 
 
 def summarise(path: str, field_name: str | None, component=None) -> PieceSummary:
@@ -161,7 +165,7 @@ def summarise(path: str, field_name: str | None, component=None) -> PieceSummary
     rng = (float(finite.min()), float(finite.max())) if finite.size else None
     return PieceSummary(path, mesh.n_source_cells, mesh.bounds, rng, int(vals.size - finite.size), nbytes,
                         None if gids is None else int(gids.sum()), 0 if gids is None else len(gids),
-                        mesh.field_names())
+                        mesh.field_names(), mesh.cell_counts())
 
 
 @dataclass
@@ -194,6 +198,14 @@ class Survey:
         if not r:
             raise MeshError(f"field {self.field!r} has no finite value")
         return float(min(a for a, _ in r)), float(max(b for _, b in r))
+
+    @property
+    def cell_counts(self) -> dict:
+        out: dict = {}
+        for p in self.pieces:
+            for k, v in p.cell_counts.items():
+                out[k] = out.get(k, 0) + v
+        return out
 
     def default_unit_length(self) -> float:
         """As :meth:`VolumeMesh.default_unit_length` of the whole mesh."""
