@@ -196,6 +196,14 @@ def test_reference_of_one_curve_on_the_colour_field_is_the_reference(box):
     kinked = TransferFunction(tf.color_x, tf.color_rgb, [0, xc, 0.4, 1], [0.3, 0.3, 0.5, 0.6], unit_length=0.5)
     got = render_reference(mesh, f, with_opacity(tf, CombinedOpacity("max(a, 0.3)", one.opacity.curves, 0.5)), cam)
     assert np.abs(got.rgba - render_reference(mesh, f, kinked, cam).rgba).max() < 1e-5
+    # a clip region cuts the segments the same way (every field interpolated at the cut)
+    from pbvr.addon.core.clipping import ClipRegion
+
+    clip = ClipRegion.plane(mesh.center + [0.1, 0.0, 0.0], [-0.6, 0.75, -0.3])
+    want = render_reference(mesh, f, tf, cam, clip=clip)
+    got = render_reference(mesh, f, one, cam, clip=clip)
+    assert 0.05 < want.rgba[..., 3].mean() < render_reference(mesh, f, tf, cam).rgba[..., 3].mean() - 0.05
+    assert np.abs(got.rgba - want.rgba).max() < 1e-5
 
 
 # -- PBVR renders ----------------------------------------------------------------------------------
@@ -480,3 +488,35 @@ def test_more_curves_than_the_gpu_takes_fall_back_to_stored_particles(scene, box
     scene.pbvr.repetition_level = 2
     img = api.render(scene)
     assert img.meta["path"] == "stored" and "at most 3 curves" in img.meta["path_reason"]
+
+
+def test_streaming_product_with_a_clip_plane_matches_the_clipped_reference(scene, box):
+    """A clip plane (issue 11 §5) rejects candidates by position whatever their opacity: the GPU
+    product of two fields' curves, clipped, against the clipped combined-opacity reference."""
+    from pbvr.addon import api, clip_objects, opacity_settings
+    from pbvr.addon.core.accumulation import box_filter
+    from pbvr.addon.core.clipping import ClipRegion
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.opacity import build
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+    from test_hard_cases import cam_persp
+
+    mesh = read_mesh(box)
+    tf = TransferFunction.from_colormap("viridis", (0, 1), unit_length=0.5)
+    curves = ["a=p:0.1,0.1,0.9,0.9", "b=q:0,0.3,1,1"]
+    cam = cam_persp([3.2, 2.4, 2.0], size=20)
+    normal = np.array([-0.6, 0.75, -0.3])
+    ref = render_reference(mesh, mesh.scalar_field("s"), build(tf, mesh, expression="a*b", curves=curves),
+                           cam.with_size(40, 40), shading="none", clip=ClipRegion.plane(mesh.center, normal))
+    ref.rgba = box_filter(ref.rgba, 2)
+    obj = api.import_volume(box, field="s", tf=tf, unit_length=0.5, recenter=True)
+    opacity_settings.set_opacity(obj, expression="a*b", curves=curves)
+    clip_objects.add_clip_plane((0.0, 0.0, 0.0), normal, scene)  # the mesh centre, recentred
+    api.set_scene_camera(scene, cam, offset=mesh.center)
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed, s.shading = 48, 2, 3, "NONE"
+    s.particle_radius = small_radius(cam, 2)
+    img = api.render(scene)
+    assert img.meta["path"] == "streaming" and img.meta["clipped_cells"] > 0
+    assert_agrees(img, ref)

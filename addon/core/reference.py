@@ -161,12 +161,12 @@ def render_reference(mesh: VolumeMesh | None, field: ScalarField | None, tf: Tra
     ``progress``, if given, is called with the fraction done (0..1) after each chunk.
     """
     if getattr(tf, "opacity", None) is not None:  # opacity from other fields (core/opacity.py)
-        if surfaces or clip is not None:
-            raise ReferenceRenderError("the reference of a combined opacity takes no surfaces or clip region yet")
+        if surfaces:
+            raise ReferenceRenderError("the reference of a combined opacity takes no surfaces yet")
         from .reference_fields import render_reference_fields
 
         return render_reference_fields(mesh, field, tf, camera, center=center, progress=progress,
-                                       shading=shading, light=light)
+                                       shading=shading, light=light, clip=clip)
     light = _light_of(shading, light, camera)
     if mesh is None:
         if field is not None:

@@ -24,7 +24,7 @@ rule's error, below 1e-9 relative on sub-pieces of optical depth ≤ 0.25 for th
 
 Lambert shading uses the colour field's gradient (constant per tetrahedron), as the particle
 sampler's normals do. Tetrahedra only (and what the cell registry splits on its own points);
-surfaces and clip regions are not composited here.
+surfaces are not composited here; clip regions cut the segments as in the reference.
 """
 from __future__ import annotations
 
@@ -93,12 +93,24 @@ def _segments(xyz, vals, op, view, light) -> dict:
             ends = [ref._clip_candidates(view, c, cell, row, col) for c in coefs]
             valid, t_in, t_out = ends[0][:3]
             keep = np.nonzero(valid & (t_out - t_in > 1e-12 * np.maximum(np.abs(t_out), 1.0)))[0]
-            out["pix"].append((row * view.width + col)[keep])
-            out["t_in"].append(t_in[keep])
-            out["t_out"].append(t_out[keep])
-            out["S_in"].append(np.stack([e[3][keep] for e in ends], axis=1))
-            out["S_out"].append(np.stack([e[4][keep] for e in ends], axis=1))
-            out["dlen"].append(np.sqrt(1.0 + view.xs[col[keep]] ** 2 + view.ys[row[keep]] ** 2) if view.persp
+            pix = (row * view.width + col)[keep]
+            t0, t1 = t_in[keep], t_out[keep]
+            S0 = np.stack([e[3][keep] for e in ends], axis=1)
+            S1 = np.stack([e[4][keep] for e in ends], axis=1)
+            if view.clip_lo is not None:  # the part inside the clip region; every field is linear in t
+                cut = [ref.clip_segments(view, pix, t0, t1, S0[:, f], S1[:, f]) for f in range(F)]
+                kc = cut[0][0]
+                keep, pix = keep[kc], pix[kc]
+                t0, t1 = cut[0][1], cut[0][2]
+                S0 = np.stack([c[3] for c in cut], axis=1)
+                S1 = np.stack([c[4] for c in cut], axis=1)
+            col, row = col[keep], row[keep]
+            out["pix"].append(pix)
+            out["t_in"].append(t0)
+            out["t_out"].append(t1)
+            out["S_in"].append(S0)
+            out["S_out"].append(S1)
+            out["dlen"].append(np.sqrt(1.0 + view.xs[col] ** 2 + view.ys[row] ** 2) if view.persp
                                else np.ones(keep.size))
             out["shade"].append(coefs[0]["shade"][cell[keep]] if light is not None else np.ones(keep.size))
     empty = {"pix": np.zeros(0, np.int64), "S_in": np.zeros((0, F)), "S_out": np.zeros((0, F))}
@@ -169,10 +181,12 @@ def _integrate(seg, tf: TransferFunction, op, k, wa, wb):
 
 
 def render_reference_fields(mesh: VolumeMesh, field: ScalarField, tf: TransferFunction, camera: Camera,
-                            center=None, progress=None, shading: str = "lambert", light=None) -> EnsembleImage:
+                            center=None, progress=None, shading: str = "lambert", light=None,
+                            clip=None) -> EnsembleImage:
     """The exact image of ``field``'s colours with the combined opacity ``tf`` carries
     (:func:`.opacity.with_opacity`): premultiplied RGBA, depth of the first non-zero extinction,
-    zero error channels. ``shading``/``light`` as :func:`.reference.render_reference`."""
+    zero error channels. ``shading``/``light``/``clip`` as :func:`.reference.render_reference`
+    (each segment cut to the ray's interval in the clip region, every field interpolated there)."""
     t_start = time.perf_counter()
     op = opacity_of(tf)
     if op is None:
@@ -182,6 +196,7 @@ def render_reference_fields(mesh: VolumeMesh, field: ScalarField, tf: TransferFu
     xyz, vals = _tets(mesh, [field] + op.fields_on(mesh), center)
     scale = float(np.abs(xyz).max()) if xyz.size else 1.0
     view = ref._View.build(camera, center, scale)
+    view.set_clip(clip.translated(center) if clip is not None and len(clip) else None)
     seg = _segments(xyz, vals, op, view, light)
     knots = [np.unique(tf.color_x)] + [op.knots_of_field(i) for i in range(op.n_fields)]
     k, wa, wb = _pieces(seg, knots)
