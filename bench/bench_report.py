@@ -540,6 +540,7 @@ def main(argv=None):
         if args.to_results:
             with open(os.path.join(RESULTS, "report.json"), "w") as f:
                 json.dump(report, f, indent=1, default=float)
+        os.makedirs(OUT, exist_ok=True)
         with open(os.path.join(OUT, "readme_summary.md"), "w") as f:
             f.write(readme_summary(report))
         return report
@@ -722,6 +723,7 @@ def markdown(rep: dict) -> str:
         L.append(_case(name, c, rep))
     L.append(_summary(rep))
     L.append(_findings(rep))
+    L.append(_denoised())
     if rep.get("repeatability", {}).get("rows"):
         rp = rep["repeatability"]
         r = [x["ratio"] for x in rp["rows"]]
@@ -735,6 +737,30 @@ def markdown(rep: dict) -> str:
                  "for a seed.\n")
         L.append(table(rp["rows"], ["data", "what", "this run s", "load", "earlier run s", "earlier load", "ratio"]) + "\n")
     return "\n".join(L) + "\n"
+
+
+def _denoised() -> str:
+    """Denoised renders next to the raw ones (issue 13 §2), from ``bench/results/denoise.json``
+    (measured by ``bench/bench_denoise.py``, its own run: commit and load are in denoise.md)."""
+    path = os.path.join(RESULTS, "denoise.json")
+    if not os.path.exists(path):
+        return ""
+    with open(path) as f:
+        d = json.load(f)
+    L = ["\n## Denoised renders against the exact reference\n",
+         f"From `bench/bench_denoise.py` (its own run: commit {d['commit'][:10]}, {d['machine']['date']}; details and "
+         f"feature-pixel errors in [denoise.md](denoise.md)): {d['size']}², Ls = {d['ls']}, the engine's Denoising "
+         "Albedo/Normal passes through the compositor's Denoise node (OpenImageDenoise). RMSE over premultiplied RGB "
+         "against the exact reference, bias included; *feat*: pixels where the reference changes sharply (edges, "
+         "thin shells, colour steps). Denoising is biased: its error stops falling as M grows, while the raw "
+         "render's falls as M^-1/2.\n"]
+    rows = []
+    for name, c in d["cases"].items():
+        for r in c["rows"]:
+            rows.append({"data": name, "M": r["M"], "raw RMSE": f"{r['raw_all']:.4f}", "denoised RMSE": f"{r['den_all']:.4f}",
+                         "denoised/raw": f"{r['ratio_all']:.2f}", "denoised/raw, feat": f"{r['ratio_feat']:.2f}"})
+    L.append(table(rows, list(rows[0])) + "\n")
+    return "\n".join(L)
 
 
 def _method(rep):
