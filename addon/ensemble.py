@@ -24,8 +24,10 @@ Needs a GPU context, like :mod:`gpu_renderer`: call it from ``RenderEngine.rende
 """
 from __future__ import annotations
 
+import atexit
 import math
 import time
+import weakref
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -190,6 +192,23 @@ def dispatch_groups(total: int) -> tuple[int, int]:
     return gx, max(1, -(-total // gx))
 
 
+# textures of a StreamVolume's static tables (nodes, cells, TF, cell values, colour and opacity
+# fields): the same for every camera, clip region and seed, so renderers of one volume share them
+STATIC_TABLES = ("t_nodes", "t_cells", "t_tf", "t_cellval", "t_colnodes", "t_onodes")
+_SHARED_TABLES: list = []  # weak references to the volumes that hold such textures
+
+
+@atexit.register
+def _free_shared_tables() -> None:
+    """Drop the shared textures before Blender exits (registered after bpy's own exit handler, so
+    run before it): a texture still alive then is reported as unfreed memory on stdout."""
+    for ref in _SHARED_TABLES:
+        vol = ref()
+        if vol is not None:
+            vol.gpu_tables = None
+    _SHARED_TABLES.clear()
+
+
 @dataclass
 class StreamDraw:
     """One volume on the streaming path."""
@@ -291,6 +310,7 @@ class EnsembleRenderer:
         self.t_mask_all = float_texture(np.ones((1, self.K, 1)))
         self.t_mask = self.t_mask_all
         self.exact_id_passes = 0  # tiles that needed pass 1 (a tie or a raced id write)
+        self.reused_tables = 0  # volumes whose static textures came from an earlier renderer
         self.batch = 1  # repetitions in the next dispatch (grows to K, see step)
         # the ensemble's repetition i is repetition first_repetition + i of the seed's streams (a part
         # [K, K + N) of a bigger render, core/merge.py); set it before the first step
@@ -323,6 +343,10 @@ class EnsembleRenderer:
             planes = d.clip.planes if d.clip is not None else np.zeros((0, 4))
             head = np.array([[float(len(planes)), 0.0, 0.0, 0.0]])
             tx["t_clip"] = float_texture(np.concatenate([head, planes]).astype(np.float32)[None])
+        cached = getattr(vol, "gpu_tables", None)
+        if "t_nodes" not in tx and cached:  # an earlier renderer's upload of this volume: a next frame
+            tx.update(cached)  # whose camera alone moved (issue 11 §3) reuses the static textures
+            self.reused_tables += 1
         if "t_nodes" not in tx:
             tx["t_nodes"] = table_texture(vol.nodes)
             # 4 node ids per texel: one texel per tetrahedron, two per trilinear cell
@@ -333,6 +357,10 @@ class EnsembleRenderer:
                 tx["t_colnodes"] = table_texture(vol.color_nodes, 1)
             if vol.opacity_nodes is not None:
                 tx["t_onodes"] = table_texture(vol.opacity_nodes)
+            # kept with the volume (the render state's streaming cache holds it while its data, field
+            # and TF stay the same): they depend on nothing else
+            vol.gpu_tables = {k: tx[k] for k in STATIC_TABLES if k in tx}
+            _SHARED_TABLES[:] = [r for r in _SHARED_TABLES if r() is not None] + [weakref.ref(vol)]
         v = d.view
         tx["t_slots"] = table_texture(v.slots if len(v.slots) else np.zeros((1, 4)))
         tx["t_guide"] = table_texture(v.guide if len(v.guide) else np.zeros(1), 1)

@@ -35,3 +35,42 @@ def test_animation_render_follows_a_keyframed_camera_and_volume(scene, tmp_path)
     assert np.abs(stills[1] - stills[2]).max() > 0.05  # the keys move the image
     for frame, got in animation_frames(scene, tmp_path, 1, 2).items():
         assert np.array_equal(got, stills[frame]), frame
+
+
+def test_frames_whose_camera_alone_moves_reuse_the_volume_textures(scene, tmp_path, monkeypatch):
+    """Issue 11 §3: an animation whose camera alone moves uploads the volume's static tables (nodes,
+    cells, TF) once; the later frames reuse those textures and equal stills from a fresh upload."""
+    from pbvr.addon import api, ensemble
+    from pbvr.addon.core.camera import Camera
+
+    pts, tets = box_tets((-1, -1, -0.5), (1, 1, 0.5), n=(4, 4, 2), jitter=0.2, seed=8)
+    path = save_tets(tmp_path / "slab.vtu", pts, tets, point_data={"s": 0.5 + 0.4 * pts[:, 0]})
+    api.import_volume(path, field="s", colormap="viridis", opacity_points=[(0.1, 0.1), (0.9, 0.7)])
+    api.set_scene_camera(scene, Camera("persp", position=[2.5, -3.0, 2.0], target=[0, 0, 0], up=[0, 0, 1],
+                                       fov_deg=40, width=24, height=24))
+    scene.render.resolution_x = scene.render.resolution_y = 24
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed = 8, 1, 5
+    cam = scene.camera
+    for frame in (1, 2, 3):
+        cam.keyframe_insert("location", frame=frame)
+        cam.location.x += 0.6
+    stills = {}
+    for frame in (1, 2, 3):
+        scene.frame_set(frame)
+        api.STATE.clear_caches()  # new tables, a fresh upload
+        stills[frame] = api.render(scene).rgba
+    assert np.abs(stills[1] - stills[3]).max() > 0.05  # the camera moves the image
+    api.STATE.clear_caches()
+    renderers = []
+    init = ensemble.EnsembleRenderer.__init__
+
+    def recording(self, *a, **kw):
+        init(self, *a, **kw)
+        renderers.append(self)
+
+    monkeypatch.setattr(ensemble.EnsembleRenderer, "__init__", recording)
+    frames = animation_frames(scene, tmp_path, 1, 3)
+    assert [r.reused_tables for r in renderers] == [0, 1, 1]  # uploaded at frame 1 only
+    for frame, got in frames.items():
+        assert np.array_equal(got, stills[frame]), frame

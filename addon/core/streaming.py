@@ -341,6 +341,7 @@ class StreamVolume:
     kind: str = "tet"  # "tet" (affine, 4 nodes) or "hex" (trilinear, 8 nodes, |det J| thinning)
     cell_jacobian: np.ndarray | None = None  # (n_cells,) hex: H_c ≥ max |det J| over ξ in [0, 1]³
     _interior: tuple | None = None  # (levels τ_L, (n_cells, levels) distance bounds d_L), see interior_depths
+    gpu_tables: dict | None = None  # GPU textures of the tables above, set by the first renderer (ensemble.py)
     color_nodes: np.ndarray | None = None  # (n_nodes,) float32 colour field s' when opacity reads another field
     # a combined opacity over several fields' curves: (n_nodes, 4) float32 opacity fields' s', the
     # GLSL of the expression and of the curves' lookups, the curve count, and the rows' knot count
