@@ -188,5 +188,5 @@ def test_cli_denoise_refuses_parts(tmp_path):
 
     vtm = tmp_path / "one.vtm"
     pv.MultiBlock({"a": pv.read(str(vtu))}).save(str(vtm))
-    rc, _, err = run_cli("render", vtm, "--size", "8", "8", "--denoise", "--out", tmp_path / "x.exr")
+    rc, _, err = run_cli("render", vtm, "--pieces", "--size", "8", "8", "--denoise", "--out", tmp_path / "x.exr")
     assert rc == 2 and "--denoise cannot be used with a partitioned file" in err
