@@ -194,6 +194,20 @@ def _parse_points(text: str) -> list[tuple[float, float]]:
     return list(zip(vals[0::2], vals[1::2]))
 
 
+def tf_of_args(args, lo: float, hi: float, ul: float) -> TransferFunction:
+    """The transfer function of a render command line over [lo, hi]: ``--tf`` (a ParaView preset) or
+    ``--colormap`` with ``--opacity``/``--opacity-points``, per ``ul`` (its unit length)."""
+    from .core.transfer_function import TransferFunction
+
+    if args.tf:
+        return TransferFunction.load_paraview(args.tf, unit_length=ul, scalar_range=(lo, hi))
+    points = _parse_points(args.opacity_points) if args.opacity_points else None
+    if args.opacity is not None and not 0.0 <= args.opacity <= 1.0:
+        raise CLIError(f"--opacity must be in [0, 1], not {args.opacity}")
+    return TransferFunction.from_colormap(args.colormap, (lo, hi), opacity_points=points, opacity=args.opacity,
+                                          unit_length=ul)
+
+
 def prepare(args):
     """Mesh, field, transfer function and camera from the arguments, all validated."""
     from .core import camera as cam_mod
@@ -231,14 +245,7 @@ def prepare(args):
     ul = args.unit_length if args.unit_length is not None else mesh.default_unit_length()
     if not ul > 0:
         raise CLIError(f"--unit-length must be positive, not {ul}")
-    if args.tf:
-        tf = TransferFunction.load_paraview(args.tf, unit_length=ul, scalar_range=(lo, hi))
-    else:
-        points = _parse_points(args.opacity_points) if args.opacity_points else None
-        if args.opacity is not None and not 0.0 <= args.opacity <= 1.0:
-            raise CLIError(f"--opacity must be in [0, 1], not {args.opacity}")
-        tf = TransferFunction.from_colormap(args.colormap, (lo, hi), opacity_points=points,
-                                            opacity=args.opacity, unit_length=ul)
+    tf = tf_of_args(args, lo, hi, ul)
     if args.opacity_field or args.opacity_expr or args.opacity_curve:
         from .core import opacity
 

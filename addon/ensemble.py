@@ -46,7 +46,11 @@ MAX_GROUPS = 65535
 DISPATCH_TARGET_S = 0.25  # aim for dispatches of about this long (cancelling, progress)
 
 
-def _compute_shader(main: str, samplers=(), images=(), push=(), defines=(), local=(GROUP, GROUP)):
+STREAM_LIBS = ("coverage_lib.glsl", "stream_lib.glsl")  # what every streaming kernel's source starts with
+
+
+def _compute_shader(main: str, samplers=(), images=(), push=(), defines=(), local=(GROUP, GROUP), libs=STREAM_LIBS):
+    """A compute shader: ``libs`` then ``main`` (gpu_shaders/), the tables' defines, then ``defines``."""
     import gpu
 
     info = gpu.types.GPUShaderCreateInfo()
@@ -61,7 +65,7 @@ def _compute_shader(main: str, samplers=(), images=(), push=(), defines=(), loca
     for typ, name in push:
         info.push_constant(typ, name)
     info.local_group_size(local[0], local[1], 1)
-    info.compute_source(_source("coverage_lib.glsl") + "\n" + _source("stream_lib.glsl") + "\n" + _source(main))
+    info.compute_source("\n".join(_source(f) for f in (*libs, main)))
     return gpu.shader.create_from_info(info)
 
 

@@ -10,27 +10,15 @@ from __future__ import annotations
 import numpy as np
 
 from .core import ipbr, streaming
-from .gpu_renderer import AMBIENT, GROUP, _source, bind_shader
+from .gpu_renderer import AMBIENT, GROUP, bind_shader
 
 
 def _shader(main: str, samplers, images, push, defines):
-    import gpu
+    """An I-PBR kernel: the streaming kernels' libraries and ipbr_lib.glsl, then ``main``."""
+    from .ensemble import STREAM_LIBS, _compute_shader
 
-    info = gpu.types.GPUShaderCreateInfo()
-    info.define("TEX_WIDTH", str(streaming.TEX_WIDTH))
-    info.define("TF_BINS", str(streaming.TF_BINS))
-    for key, value in defines:
-        info.define(key, value)
-    for slot, (typ, name) in enumerate(samplers):
-        info.sampler(slot, typ, name)
-    for slot, (fmt, typ, name, qual) in enumerate(images):
-        info.image(slot, fmt, typ, name, qualifiers=qual)
-    for typ, name in push:
-        info.push_constant(typ, name)
     local = (64, 1) if main == "ipbr_splat_comp.glsl" else (GROUP, GROUP)
-    info.local_group_size(local[0], local[1], 1)
-    info.compute_source("\n".join(_source(f) for f in ("coverage_lib.glsl", "stream_lib.glsl", "ipbr_lib.glsl", main)))
-    return gpu.shader.create_from_info(info)
+    return _compute_shader(main, samplers, images, push, defines, local=local, libs=(*STREAM_LIBS, "ipbr_lib.glsl"))
 
 
 class IPBRPass:

@@ -362,7 +362,7 @@ REFUSED_VALUES = (("sampling", "independent", "--sampling"), ("method", "opbr", 
 
 def prepare(args, summaries=None):
     """(survey, PieceScene) of a partitioned command line; every check before any GPU work."""
-    from .cli import CLIError, _check_output, _parse_points
+    from .cli import CLIError, _check_output, tf_of_args
     from .core import camera as cam_mod
     from .core.transfer_function import check_range, data_range
 
@@ -398,14 +398,7 @@ def prepare(args, summaries=None):
     ul = args.unit_length if args.unit_length is not None else sv.default_unit_length()
     if not ul > 0:
         raise CLIError(f"--unit-length must be positive, not {ul}")
-    if args.tf:
-        tf = TransferFunction.load_paraview(args.tf, unit_length=ul, scalar_range=(lo, hi))
-    else:
-        points = _parse_points(args.opacity_points) if args.opacity_points else None
-        if args.opacity is not None and not 0.0 <= args.opacity <= 1.0:
-            raise CLIError(f"--opacity must be in [0, 1], not {args.opacity}")
-        tf = TransferFunction.from_colormap(args.colormap, (lo, hi), opacity_points=points, opacity=args.opacity,
-                                            unit_length=ul)
+    tf = tf_of_args(args, lo, hi, ul)
     cam = cam_mod.Camera.load(args.camera, w, h) if args.camera else cam_mod.frame_bounds(sv.bounds, w, h)
     scene = make_scene(sv, pieces, tf, cam, args.ls, args.seed, args.shading, args.radius, component=args.component)
     return sv, scene
