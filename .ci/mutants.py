@@ -17,8 +17,7 @@ error: a mutant cannot go stale silently. The baseline (no mutant) runs the unio
 first and must pass; then each mutant runs its tests (``-x``) and is *caught* when a test fails.
 The exit status is 1 if any mutant survives (or the baseline fails), 2 on a stale patch.
 
-Not part of CI's time: 16 mutants and the baseline in about 4-5 minutes on the 2-core llvmpipe machine
-(250 s on 2026-12-16, every one caught).
+Not part of CI's time: 19 mutants and the baseline in a few minutes on the 2-core llvmpipe machine.
 """
 from __future__ import annotations
 
@@ -146,6 +145,22 @@ MUTANTS = [
              "spawn_key=(int(k),)",
              "spawn_key=(0,)")],
            [f"{INV}::test_slab_alpha_and_colour_to_a_fraction_of_a_percent[STORED]"]),
+    # -- the methods of issues 12 and 16 ------------------------------------------------------
+    Mutant("ipbr_optical_depth", "I-PBR's exponential threshold E 3% too large (fewer ray events)",
+           [("gpu_shaders/ipbr_lib.glsl",
+             "  PRECISE float E = -log(1.0 - unit24(hsh.x));",
+             "  PRECISE float E = -1.03 * log(1.0 - unit24(hsh.x));")],
+           ["tests/test_ipbr.py::test_slab_alpha_matches_the_analytic_chord"]),
+    Mutant("stratified_no_jitter", "stratified block counts at the strata's midpoints (no jitter inside a stratum)",
+           [("addon/core/streaming.py",
+             "            out[k - first] = (perm[:, int(k - g * G)] + rk.random(n)) / G",
+             "            out[k - first] = (perm[:, int(k - g * G)] + 0.5 + 0.0 * rk.random(n)) / G")],
+           ["tests/test_stratified.py::test_each_repetition_block_counts_are_poisson_and_groups_are_stratified"]),
+    Mutant("combined_bound_low", "a combined opacity bounded by its curves' least α over the cell, not their largest",
+           [("addon/core/opacity.py",
+             "        return self._combine([c.max_alpha(_col(lo, i), _col(hi, i)) for c, i in zip(self.curves, self.field_of)])",
+             "        return self._combine([c.min_alpha(_col(lo, i), _col(hi, i)) for c, i in zip(self.curves, self.field_of)])")],
+           ["tests/test_multifield.py::test_sampler_candidates_never_exceed_their_bound_and_count_matches"]),
 ]
 
 
