@@ -724,6 +724,7 @@ def markdown(rep: dict) -> str:
     L.append(_summary(rep))
     L.append(_findings(rep))
     L.append(_denoised())
+    L.append(_methods_and_sampling())
     if rep.get("repeatability", {}).get("rows"):
         rp = rep["repeatability"]
         r = [x["ratio"] for x in rp["rows"]]
@@ -761,6 +762,51 @@ def _denoised() -> str:
                          "denoised/raw": f"{r['ratio_all']:.2f}", "denoised/raw, feat": f"{r['ratio_feat']:.2f}"})
     L.append(table(rows, list(rows[0])) + "\n")
     return "\n".join(L)
+
+
+def _methods_and_sampling() -> str:
+    """O-PBR, I-PBR and the hybrid, independent and stratified repetitions (issue 12 §5), from
+    ``bench/results/methods.json`` and ``sampling.json`` (their own runs: bench_methods.py and
+    bench_sampling.py; commit, load and every row in methods.md and sampling.md)."""
+    out = []
+    path = os.path.join(RESULTS, "methods.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            d = json.load(f)
+        out += ["\n## Methods: O-PBR, I-PBR and the hybrid\n",
+                f"From `bench/bench_methods.py` (its own run: commit {d['commit'][:10]}, {d['machine'].get('date', '')}; "
+                f"every row in [methods.md](methods.md)): {d['size']}², Ls = {d['ls']}, the streaming renderer on "
+                "llvmpipe. *RMSE·√M* and *bias z* at the largest Lr made; *s at RMSE e*: seconds per frame at the "
+                "errors named (e: O-PBR's own RMSE at the largest Lr), from each method's fit RMSE² = a/M + b² (–: below its bias floor b). Equal work gives times up to ±50% apart here (a loaded 2-core machine): only the large ratios mean something.\n"]
+        rows = []
+        for name, c in d["cases"].items():
+            for meth, m in c["methods"].items():
+                last = m["rows"][-1]
+                row = {"data": name, "method": meth, "Lr": last["lr"], "RMSE·√M": f"{last['rmse_sqrt_m']:.3f}",
+                       "slope": f"{m['slope']:.3f}", "bias z": f"{last['bias_z']:.2f}",
+                       "bias floor": f"{m.get('bias_floor', 0.0):.4f}", "I-PBR cells": m.get("ipbr_cells", 0)}
+                at = list(m.get("at_equal_error_s", {}).items())
+                for label, (e, t) in zip(("s at O-PBR's RMSE (e)", "s at RMSE 0.01"), at):
+                    row[label] = f"{_g(t)} (e {e})" if label.endswith("(e)") else _g(t)
+                rows.append(row)
+        out.append(table(rows, list(dict.fromkeys(k for r in rows for k in r))) + "\n")
+    path = os.path.join(RESULTS, "sampling.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            d = json.load(f)
+        out += ["\n## Sampling: independent and stratified repetitions\n",
+                f"From `bench/bench_sampling.py` (its own run: commit {d['commit'][:10]}, {d.get('started', '')}; every "
+                f"row in [sampling.md](sampling.md)): {d['size']}², groups of G = {d['strata']}, the same seed. "
+                "Stratified/independent RMSE at equal M over Lr × Ls, and the fitted slopes.\n"]
+        rows = []
+        for name, c in d["cases"].items():
+            r = [x["rmse_ratio"] for x in c["ratios"]]
+            row = {"data": name, "RMSE ratio, least": f"{min(r):.3f}", "RMSE ratio, largest": f"{max(r):.3f}"}
+            for key, fit in c["fits"].items():
+                row[f"slope {key}"] = f"{fit['slope_all']:.3f}"
+            rows.append(row)
+        out.append(table(rows, list(dict.fromkeys(k for r in rows for k in r))) + "\n")
+    return "\n".join(out)
 
 
 def _method(rep):
