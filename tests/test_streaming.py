@@ -602,6 +602,98 @@ def test_optical_depth_cut_drops_hidden_cells_with_bias_below_its_bound(blender)
         assert abs(diff[..., c].mean()) < 4 * se_mean + 1e-4, (c, diff[..., c].mean(), se_mean)
 
 
+def _trilinear_mesh(kind, n, field):
+    import pyvista as pv
+
+    from pbvr.addon.core.mesh import from_pyvista
+
+    pts, cells, types = _box_cells(kind, n=n, jitter=0.3, seed=2)
+    grid = pv.UnstructuredGrid(cells, types, pts)
+    grid.point_data["s"] = field(pts)
+    return from_pyvista(grid)
+
+
+@pytest.mark.parametrize("kind", ["hex", "wedge", "pyramid"])
+def test_interior_depth_bounds_of_trilinear_cells_are_below_the_true_distance(kind):
+    """Trilinear cells (hexahedra; wedges and pyramids as hexahedra with repeated nodes): d_L(c)
+    never exceeds the distance from any point of c to the boundary of R_L, whose faces are bilinear
+    patches (sampled densely through their bilinear map; the sample spacing is allowed)."""
+    from pbvr.addon.core import streaming
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = _trilinear_mesh(kind, 9, lambda p: 0.5 + 0.5 * p[:, 0] - 0.1 * p[:, 1] ** 2)
+    tf = TransferFunction.from_colormap("grayscale", (0, 1), opacity_points=[(0, 0.0), (0.45, 0.0), (0.5, 1.0), (1, 1.0)],
+                                        unit_length=0.06)
+    vol = [v for v in streaming.StreamVolume.build_all(mesh, mesh.scalar_field("s", None), tf) if v.kind == "hex"][0]
+    taus, d = streaming.interior_depths(vol)
+    xyz = vol.nodes[:, :3].astype(np.float64)
+    conn = vol.cell_nodes.astype(np.int64).reshape(-1, 8)
+    u = np.linspace(0.0, 1.0, 9)
+    U, V = [a.ravel() for a in np.meshgrid(u, u)]
+    checked = 0
+    for li, tau in enumerate(taus):
+        inside = vol.cell_od_min / tf.unit_length >= tau
+        if not (d[:, li] > 0).any():
+            continue
+        # every face of R_L's cells whose node set no other of them has, in its own cyclic order
+        local = np.concatenate([conn[inside][:, list(f)] for f in streaming.HEX_FACES])
+        key = np.sort(local, axis=1)
+        _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+        quads = xyz[local[first[counts == 1]]]  # (m, 4, 3)
+        w = np.stack([(1 - U) * (1 - V), U * (1 - V), U * V, (1 - U) * V], axis=1)  # 81 points per face
+        samples = np.einsum("pk,fkd->fpd", w, quads).reshape(-1, 3)
+        spacing = float(np.max(np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2))) / 8.0
+        cells = np.nonzero(d[:, li] > 0)[0]
+        rng = np.random.default_rng(li)
+        pick = cells[rng.integers(0, len(cells), 100)]
+        xi = rng.random((len(pick), 3))  # trilinear points of the cells, and their corners
+        a, b, c = xi[:, 0:1], xi[:, 1:2], xi[:, 2:3]
+        wc = np.concatenate([(1 - a) * (1 - b) * (1 - c), a * (1 - b) * (1 - c), a * b * (1 - c), (1 - a) * b * (1 - c),
+                             (1 - a) * (1 - b) * c, a * (1 - b) * c, a * b * c, (1 - a) * b * c], axis=1)
+        pts = np.einsum("nk,nkd->nd", wc, xyz[conn[pick]])
+        pts = np.concatenate([pts, xyz[conn[pick]].reshape(-1, 3)])
+        cell_of = np.concatenate([pick, np.repeat(pick, 8)])
+        true = np.array([np.sqrt(((samples - p) ** 2).sum(1)).min() for p in pts])
+        assert np.all(d[cell_of, li] <= true + spacing), (li, (d[cell_of, li] - true).max())
+        checked += (d[:, li] > 0).sum()
+    assert checked > 20  # the test has cells well inside
+
+
+def test_optical_depth_cut_on_trilinear_cells_drops_hidden_cells_with_bias_below_its_bound(blender):
+    """Pyramids (hexahedra with a repeated apex on the streaming path) opaque on half of the range
+    (α = 1): the cut leaves out cells inside the opaque part and the image equals the uncut one
+    within the noise (bound e^-9.5)."""
+    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.core import camera as C, streaming
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = _trilinear_mesh("pyramid", 9, lambda p: 0.5 + 0.5 * p[:, 0])
+    tf = TransferFunction.from_colormap("viridis", (0, 1), opacity_points=[(0, 0.0), (0.5, 0.0), (0.5, 1.0), (1, 1.0)],
+                                        unit_length=0.06)
+    cam = C.Camera("persp", position=[2.2, -2.6, 1.8], target=[0.3, 0.0, 0.0], fov_deg=35, width=32, height=32)
+
+    def fn():
+        vols = streaming.StreamVolume.build_all(mesh, mesh.scalar_field("s", None), tf)
+        assert [v.kind for v in vols] == ["hex"]
+        out = []
+        for cut in (streaming.OPTICAL_DEPTH_CUT, 0.0):
+            d = ensemble.StreamDraw(vols[0], cam.view_matrix(mesh.center), np.array([0.0, 0.0, 1.0]),
+                                    optical_depth_cut=cut)
+            near, far = cam.clip_range(mesh.bounds)
+            r = ensemble.EnsembleRenderer([d], cam, near, far, 1, shading="none", seed=9)
+            out.append((r.render(64)[0], d.view.n_truncated, d.view.expected_candidates, vols[0].n_cells))
+        return out
+
+    (cut_img, n_trunc, cand_cut, n_cells), (full_img, n0, cand_full, _) = gpu_context.run(fn)
+    assert n0 == 0 and n_trunc > 0.05 * n_cells, (n_trunc, n_cells)
+    assert cand_cut < 0.9 * cand_full
+    diff = cut_img.rgba.astype(np.float64) - full_img.rgba
+    se = np.sqrt(cut_img.error.astype(np.float64) ** 2 + full_img.error.astype(np.float64) ** 2)
+    for c in range(4):
+        se_mean = math.sqrt(np.mean(se[..., c] ** 2) / se[..., c].size)
+        assert abs(diff[..., c].mean()) < 4 * se_mean + 1e-4, (c, diff[..., c].mean(), se_mean)
+
+
 def test_new_transfer_function_keeps_the_mesh_tables(scene, tmp_path):
     """A TF change rebuilds the per-cell values, not the sorted mesh tables (same geometry object),
     and the new TF is what is drawn (more opacity, more alpha)."""

@@ -58,7 +58,10 @@ e^−τ_cut, and is dropped: the bias is at most e^−τ_cut times the largest c
 τ_cut = 9.5 keeps it below 1e-4). d is bounded below on a voxel grid: voxels touching the
 boundary faces of R_L (the faces of R_L's cells not shared by two of them) are at step 0, the
 26-neighbour dilation numbers the others, and a point in a voxel at step k is at least (k − 1)·h
-from the boundary (Chebyshev distance bounds the Euclidean one).
+from the boundary (Chebyshev distance bounds the Euclidean one). Trilinear cells (and wedges and
+pyramids, which stream as hexahedra with repeated nodes) take the same bounds: a bilinear face lies
+in the box of its four nodes and a trilinear cell in the box of its eight (the convex hull of the
+control points), and a trilinear field's least value over a cell is at a node, so A_c,min is exact.
 
 Everything per repetition after that is per candidate on the GPU: a uniform point in the cell
 (folded barycentric coordinates), the scalar, thinning by a(s)/A_c with a(s) = −ln(1 − α(s)),
@@ -724,11 +727,22 @@ def grouped_standard_error(m2: np.ndarray, gm2: np.ndarray, n: int, complete: in
     return np.sqrt(var / (n * n)).astype(np.float32)
 
 
+# the faces of a cell by its local nodes: a tetrahedron's triangles; a trilinear hexahedron's
+# quads in VTK's order (wedges and pyramids stream as hexahedra with repeated nodes: their
+# triangles are quads with a repeated corner, their collapsed faces edges or points)
+TET_FACES = ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))
+HEX_FACES = ((0, 1, 2, 3), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7))
+
+
 def _boundary_faces(conn: np.ndarray) -> np.ndarray:
-    """(m, 3) node triples of the faces of the tetrahedra ``conn`` that no other of them shares."""
-    faces = np.concatenate([conn[:, [1, 2, 3]], conn[:, [0, 2, 3]], conn[:, [0, 1, 3]], conn[:, [0, 1, 2]]])
+    """(m, k) sorted node ids of the faces of the cells ``conn`` (tetrahedra: k = 3; trilinear
+    hexahedra, 8 nodes: k = 4) that no other of them shares. Faces are matched by their node sets,
+    so a face is taken as shared only where two cells have the same nodes there; any other face is
+    boundary, which can only make the distance bounds smaller (safe)."""
+    table = HEX_FACES if conn.shape[1] == 8 else TET_FACES
+    faces = np.concatenate([conn[:, list(f)] for f in table])
     faces.sort(axis=1)
-    order = np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))
+    order = np.lexsort(faces.T[::-1])
     f = faces[order]
     same = np.all(f[1:] == f[:-1], axis=1)
     single = np.ones(len(f), dtype=bool)
@@ -747,7 +761,7 @@ def interior_depths(vol: "StreamVolume", levels: int = INTERIOR_LEVELS, grid: in
     a_max = float(vol.cell_od_min.max(initial=0.0))
     taus = np.array([a_max / ul / 4.0 ** i for i in range(levels)])
     d = np.zeros((n, levels), dtype=np.float32)
-    if n == 0 or a_max <= 0 or vol.kind != "tet":  # trilinear cells: no truncation yet
+    if n == 0 or a_max <= 0:
         vol._interior = (taus, d)
         return vol._interior
     xyz = vol.nodes[:, :3].astype(np.float64)
