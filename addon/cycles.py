@@ -319,11 +319,9 @@ def unregister():
 
 
 def _clip(scene, p, m, depsgraph=None):
-    try:
-        from . import clip_objects
-        from .core.clipping import filter_particles
-    except ImportError:  # pragma: no cover - a tree without clipping
-        return p
+    from . import clip_objects
+    from .core.clipping import filter_particles
+
     region = clip_objects.scene_region(scene, depsgraph)
     return filter_particles(p, region.transformed(m) if region else None)
 

@@ -521,14 +521,19 @@ class EnsembleRenderer:
             if d.view.n_blocks == 0:
                 continue
             c = self._volume_pass("color", d, vi, k0, tiles, offsets, mvs, d.view.n_blocks)
-            c.image("img_color", self.t_color)
-            if self.features:
-                c.image("img_albedo", self.t_albedo)
-                c.image("img_normal", self.t_normal)
-            c.uniform_sampler("t_id", self.t_id)
-            c.uniform_sampler("t_depth", self.t_depth)
-            c.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (self.lambert,))
+            self.bind_color_targets(c, d)
             gpu.compute.dispatch(c, *self._tile_groups(tiles[1]), 1)
+
+    def bind_color_targets(self, shader, d: StreamDraw) -> None:
+        """What every colour pass (particles' and I-PBR's) reads and writes: the winners' ids and
+        depths, the colour (and feature) images and the volume's light."""
+        shader.image("img_color", self.t_color)
+        if self.features:
+            shader.image("img_albedo", self.t_albedo)
+            shader.image("img_normal", self.t_normal)
+        shader.uniform_sampler("t_id", self.t_id)
+        shader.uniform_sampler("t_depth", self.t_depth)
+        shader.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (self.lambert,))
 
     def _accumulate(self, k0: int, m: int) -> None:
         import gpu

@@ -132,13 +132,7 @@ class IPBRPass:
                 continue
             s = self.color_shader
             self._bind(s, d, vi, k0, tiles, d.ipbr.n_groups, 0)
-            s.image("img_color", r.t_color)
-            if self.features:
-                s.image("img_albedo", r.t_albedo)
-                s.image("img_normal", r.t_normal)
-            s.uniform_sampler("t_id", r.t_id)
-            s.uniform_sampler("t_depth", r.t_depth)
-            s.uniform_float("LightParams", tuple(float(x) for x in d.light_object) + (r.lambert,))
+            r.bind_color_targets(s, d)
             gpu.compute.dispatch(s, *r._tile_groups(tiles[1]), 1)
 
     def resident_bytes(self) -> int:

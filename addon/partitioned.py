@@ -34,13 +34,15 @@ from .core.accumulation import rms_error
 from .core.camera import Camera
 from .core.errors import PBVRError
 from .core.transfer_function import TransferFunction
+from .distributed import chunks
 from .ensemble import EnsembleRenderer, StreamDraw
 from .gpu_renderer import _read_texture
 
 DEFAULT_BLOCK_BYTES = 64 << 20  # a block's composite buffers (18 B per subpixel and repetition)
 # A piece's tiles (24 B per subpixel on the GPU, 40 B more read back per dispatch): a piece renderer
-# keeps them under this, where the plain renderer takes up to 256 MB and 64 tiles (measured: with
-# 64 tiles of 128² Ls 2 the read-back, not the piece, set the peak memory of a streamed render)
+# keeps them under this, where the plain renderer takes up to 256 MB and 64 tiles, so that the
+# read-back, not the piece, does not set the peak memory of a streamed render (a design bound: the
+# committed bench/results/partitioned.md was measured with it, not against 64 tiles)
 PIECE_TILE_BYTES = 16 << 20
 
 
@@ -165,10 +167,6 @@ def render_block(scene: PieceScene, pieces, first: int, count: int) -> list:
     return gpu_context.run(lambda: [render_piece(scene, p, first, count) for p in pieces])
 
 
-def blocks(first: int, total: int, block: int) -> list[tuple[int, int]]:
-    return [(a, min(block, first + total - a)) for a in range(first, first + total, block)]
-
-
 def default_block(scene: PieceScene, total: int) -> int:
     """Repetitions per block: as many as keep a block's composite within DEFAULT_BLOCK_BYTES."""
     sub = scene.camera.width * scene.camera.height * scene.subpixel_level ** 2
@@ -219,7 +217,7 @@ def render_streamed(scene: PieceScene, repetitions: int, first: int = 0, block: 
 
     block = block or default_block(scene, repetitions)
     W, H = scene.camera.width * scene.subpixel_level, scene.camera.height * scene.subpixel_level
-    todo = blocks(first, repetitions, block)
+    todo = chunks(first, repetitions, block)
     info = {"bytes": 0, "piece_bytes": [0] * len(scene.pieces), "resident_bytes": [0] * len(scene.pieces),
             "candidates": 0, "particles": 0.0, "composite_s": 0.0,
             "blocks": len(todo), "block": block}
@@ -291,7 +289,7 @@ def render_dask(scene: PieceScene, client, repetitions: int, first: int = 0, blo
 
     block = block or default_block(scene, repetitions)
     W, H = scene.camera.width * scene.subpixel_level, scene.camera.height * scene.subpixel_level
-    todo = blocks(first, repetitions, block)
+    todo = chunks(first, repetitions, block)
     gs = groups(len(scene.pieces), max(1, int(group)))
     token = f"{os.getpid()}-{time.time_ns()}"
     futures, submitted = {}, []
@@ -444,8 +442,7 @@ def cmd_render(args) -> dict:
             "mesh": {"cells": sv.cell_counts, "pieces": len(scene.pieces)},
             "dask": args.dask, "lr": m["repetition_level"], "first_repetition": m["first_repetition"],
             "ls": scene.subpixel_level, "width": image.width, "height": image.height, "seed": scene.seed,
-            "field": sv.field, "rms_error": m["rms_error"] if "rms_error" in m else float(
-                np.sqrt(np.mean(np.square(image.error.astype(np.float64))))),
+            "field": sv.field, "rms_error": m["rms_error"],
             "alpha_mean": float(image.rgba[..., 3].mean()), "render_s": round(info["render_s"], 4),
             "particles": m["particles"], "candidates": m["candidates"], "blocks": info["blocks"],
             "block": info["block"], "bytes_moved": int(info["bytes"]), "composite_s": round(info["composite_s"], 4),

@@ -174,7 +174,11 @@ class ViewportSession:
         self.rebuilds += 1
         small = cam.with_size(max(1, cam.width // divisor), max(1, cam.height // divisor))
         frame = engine.prepare_frame(scene, depsgraph, small)
-        if scene.pbvr.legend:  # what the legend's draw handler shows (addon/viewport_legend.py)
+        # what the legend's draw handler shows (addon/viewport_legend.py): made again when the data,
+        # TF or settings changed, not when only the view moved
+        from .render_state import STATE
+
+        if scene.pbvr.legend and (self.dirty or scene.name not in STATE.legend_sources):
             from . import rendering, volumes
 
             with volumes.evaluated_in(depsgraph):

@@ -268,7 +268,7 @@ def write_md(rep):
              "llvmpipe compiles each kernel at its first dispatch); *per rep* = seconds/Lr at the largest Lr made "
              "(a render predicted over 60 s is left out); *kappa* = the cost of one I-PBR ray test over one O-PBR "
              "candidate, from the splat kernels alone (m ≤ K repetitions, waited for); the hybrid runs with it "
-             "and with kappa 1 (the default, KAPPA), 0.5, 0.25. *bias z* = mean alpha difference over its standard "
+             "and with kappa 1, 0.5, 0.25 (from this run KAPPA, the default, is 0.5). *bias z* = mean alpha difference over its standard "
              "error (O-PBR's radius blur shows here at opaque edges). *at equal error* = per rep × the M "
              "that the fit RMSE² = a/M + b² (b: a bias floor, inf where the target is below it) needs for the "
              "target.", ""]

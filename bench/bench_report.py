@@ -740,14 +740,21 @@ def markdown(rep: dict) -> str:
     return "\n".join(L) + "\n"
 
 
+def _results_json(name: str) -> dict | None:
+    """A committed results file of another benchmark (bench/results/NAME), or None without it."""
+    path = os.path.join(RESULTS, name)
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
 def _denoised() -> str:
     """Denoised renders next to the raw ones (issue 13 §2), from ``bench/results/denoise.json``
     (measured by ``bench/bench_denoise.py``, its own run: commit and load are in denoise.md)."""
-    path = os.path.join(RESULTS, "denoise.json")
-    if not os.path.exists(path):
+    d = _results_json("denoise.json")
+    if d is None:
         return ""
-    with open(path) as f:
-        d = json.load(f)
     L = ["\n## Denoised renders against the exact reference\n",
          f"From `bench/bench_denoise.py` (its own run: commit {d['commit'][:10]}, {d['machine']['date']}; details and "
          f"feature-pixel errors in [denoise.md](denoise.md)): {d['size']}², Ls = {d['ls']}, the engine's Denoising "
@@ -769,10 +776,8 @@ def _methods_and_sampling() -> str:
     ``bench/results/methods.json`` and ``sampling.json`` (their own runs: bench_methods.py and
     bench_sampling.py; commit, load and every row in methods.md and sampling.md)."""
     out = []
-    path = os.path.join(RESULTS, "methods.json")
-    if os.path.exists(path):
-        with open(path) as f:
-            d = json.load(f)
+    d = _results_json("methods.json")
+    if d is not None:
         out += ["\n## Methods: O-PBR, I-PBR and the hybrid\n",
                 f"From `bench/bench_methods.py` (its own run: commit {d['commit'][:10]}, {d['machine'].get('date', '')}; "
                 f"every row in [methods.md](methods.md)): {d['size']}², Ls = {d['ls']}, the streaming renderer on "
@@ -790,10 +795,8 @@ def _methods_and_sampling() -> str:
                     row[label] = f"{_g(t)} (e {e})" if label.endswith("(e)") else _g(t)
                 rows.append(row)
         out.append(table(rows, list(dict.fromkeys(k for r in rows for k in r))) + "\n")
-    path = os.path.join(RESULTS, "sampling.json")
-    if os.path.exists(path):
-        with open(path) as f:
-            d = json.load(f)
+    d = _results_json("sampling.json")
+    if d is not None:
         out += ["\n## Sampling: independent and stratified repetitions\n",
                 f"From `bench/bench_sampling.py` (its own run: commit {d['commit'][:10]}, {d.get('started', '')}; every "
                 f"row in [sampling.md](sampling.md)): {d['size']}², groups of G = {d['strata']}, the same seed. "

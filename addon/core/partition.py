@@ -113,16 +113,8 @@ def read_piece(path: str) -> tuple[VolumeMesh, np.ndarray | None]:
     The bookkeeping arrays (ghost flags, global ids) are taken out of the mesh's fields."""
     from .mesh import from_arrays, read_isolated
 
-    mesh = from_arrays(read_isolated(path, "arrays"), source=path)
-    ghost = mesh.cell_data.get(GHOST)
+    mesh = from_arrays(read_isolated(path, "arrays"), source=path)  # ghosts dropped by the reader
     gids = mesh.cell_data.get(GLOBAL_IDS)
-    if ghost is not None:
-        owned = (np.asarray(ghost).astype(np.int64) & DUPLICATE_CELL) == 0
-        for t in list(mesh.cells):
-            keep = owned[mesh.cell_ids[t]]
-            mesh.cells[t], mesh.cell_ids[t] = mesh.cells[t][keep], mesh.cell_ids[t][keep]
-            if not len(mesh.cells[t]):
-                del mesh.cells[t], mesh.cell_ids[t]
     for name in BOOKKEEPING:
         mesh.point_data.pop(name, None)
         mesh.cell_data.pop(name, None)
@@ -364,15 +356,6 @@ class PieceBuffers:
     candidates: int = 0
     expected_particles: float = 0.0  # per repetition
     resident_bytes: int = 0  # the piece's GPU tables (streaming tables and view tables)
-
-    @classmethod
-    def from_tiles(cls, piece: int, first: int, depth: np.ndarray, ids: np.ndarray, color: np.ndarray,
-                   no_id: int = 0xFFFFFFFF) -> "PieceBuffers":
-        """From (count, H, W) depth bits and ids and (count, H, W, 4) colours of tiles."""
-        hit = ids != no_id
-        c, H, W = hit.shape
-        return cls(piece, first, c, W, H, np.packbits(hit.ravel()), depth[hit].astype(np.uint32),
-                   color[hit][:, :3].astype(np.float32))
 
     def mask(self) -> np.ndarray:
         n = self.count * self.height * self.width

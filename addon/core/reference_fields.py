@@ -20,7 +20,8 @@ curves (and c is linear between the crossings of the colour knots). Per pixel ce
 Two things are not linear-exact and are bounded instead: a kink of the combined α inside a piece,
 where f contains min/max of two curves or α meets the clip at 0/1 or the cap 1 − ε (the tests
 compare with the one-field reference, which splits there, to 1e-5 on smooth cases), and the nested
-rule's error, below 1e-9 relative on sub-pieces of optical depth ≤ 0.25 for the smooth integrand.
+rule's error (sub-pieces of optical depth ≤ 0.25 keep the integrand smooth; what is tested is the
+agreement with the one-field reference to 1e-5, tests/test_multifield.py).
 
 Lambert shading uses the colour field's gradient (constant per tetrahedron), as the particle
 sampler's normals do. Tetrahedra only (and what the cell registry splits on its own points);

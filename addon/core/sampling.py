@@ -233,12 +233,6 @@ class ParticleSampler:
                 cols.append(np.repeat(f.values[mesh.cell_ids[vtk_type]][:, None], conn.shape[1], axis=1))
         return np.stack(cols, axis=-1).astype(np.float64)
 
-    def _tau(self, s: np.ndarray, o: np.ndarray | None) -> np.ndarray:
-        """τ at points of colour-field value s and opacity-field values o (..., m)."""
-        if self.opacity is None:
-            return self.tf.extinction(s)
-        return self.opacity.extinction(o)
-
     def _add_iso(self, ctype, mesh: VolumeMesh, vtk_type: int, conn: np.ndarray, field: ScalarField) -> None:
         """Prepare a non-affine cell type: volumes, orientation, scalar and Jacobian bounds.
 
