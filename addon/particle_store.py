@@ -14,6 +14,7 @@ from .core import camera as camera_mod
 from .core import sampling
 from .core.transfer_function import TransferFunction
 from .render_state import STATE
+from .scene_camera import evaluated
 from .volumes import abspath, volume_center, volume_inputs, volume_mesh
 
 
@@ -27,7 +28,8 @@ def volume_radius(obj, scene, cam: camera_mod.Camera) -> float:
     r = obj.pbvr_volume.particle_radius or scene.pbvr.particle_radius
     if r > 0:
         return float(r)
-    m = np.array(obj.matrix_world, dtype=np.float64)
+    # where the render's depsgraph puts the volume (an animation render moves only evaluated copies)
+    m = np.array(evaluated(obj, STATE.eval_depsgraph).matrix_world, dtype=np.float64)
     mesh = volume_mesh(obj.pbvr_volume, scene.frame_current)
     local = mesh.bounds - volume_center(obj.pbvr_volume, mesh)
     corners = np.array([[local[i][0], local[j][1], local[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])

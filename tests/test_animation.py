@@ -74,3 +74,30 @@ def test_frames_whose_camera_alone_moves_reuse_the_volume_textures(scene, tmp_pa
     assert [r.reused_tables for r in renderers] == [0, 1, 1]  # uploaded at frame 1 only
     for frame, got in frames.items():
         assert np.array_equal(got, stills[frame]), frame
+
+
+def test_stored_path_animation_takes_the_radius_at_each_frame(scene, tmp_path):
+    """Stored particles under -a: the automatic radius (half a subpixel at the volume) is taken
+    where the frame puts the volume, so each frame equals the still render of that frame."""
+    from pbvr.addon import api
+    from pbvr.addon.core.camera import Camera
+
+    pts, tets = box_tets((-1, -1, -0.5), (1, 1, 0.5), n=(3, 3, 2), jitter=0.2, seed=4)
+    path = save_tets(tmp_path / "slab.vtu", pts, tets, point_data={"s": 0.5 + 0.4 * pts[:, 0]})
+    vol = api.import_volume(path, field="s", colormap="viridis", opacity_points=[(0.1, 0.1), (0.9, 0.7)])
+    api.set_scene_camera(scene, Camera("persp", position=[2.5, -3.0, 2.0], target=[0, 0, 0], up=[0, 0, 1],
+                                       fov_deg=40, width=20, height=20))
+    scene.render.resolution_x = scene.render.resolution_y = 20
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed, s.render_path = 4, 1, 2, "STORED"
+    vol.keyframe_insert("location", frame=1)
+    vol.location = (-1.5, 2.0, -1.0)  # farther from the camera: a larger automatic radius
+    vol.keyframe_insert("location", frame=2)
+    stills = {}
+    for frame in (1, 2):
+        scene.frame_set(frame)
+        image = api.render(scene)
+        assert image.meta["path"] == "stored"
+        stills[frame] = image.rgba
+    for frame, got in animation_frames(scene, tmp_path, 1, 2).items():
+        assert np.array_equal(got, stills[frame]), frame
