@@ -102,19 +102,14 @@ def _poisson_tail(mean: float, b: int) -> float:
 
 
 def cycles_radius(obj, scene, cam: camera_mod.Camera, depsgraph=None) -> float:
-    """r in the volume's local units: the scene's Particle Radius when set, else half a pixel of the
-    Cycles camera at the volume (auto_radius at the render size, Ls = 1)."""
-    r = scene.pbvr.particle_radius
+    """r in the volume's local units: the volume's or the scene's Particle Radius when set, else half
+    a pixel of the Cycles camera at the volume (auto_radius at the render size, Ls = 1)."""
+    from . import particle_store
+
+    r = particle_store.radius_setting(obj, scene)
     if r > 0:
-        return float(r)
-    m = np.array(api.evaluated(obj, depsgraph).matrix_world, dtype=np.float64)
-    mesh = api.volume_mesh(obj.pbvr_volume, scene.frame_current)
-    local = mesh.bounds - api.volume_center(obj.pbvr_volume, mesh)
-    corners = np.array([[local[i][0], local[j][1], local[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-    world = corners @ m[:3, :3].T + m[:3, 3]
-    r_world = camera_mod.auto_radius(cam, np.array([world.min(0), world.max(0)]), 1)
-    scale = float(np.cbrt(abs(np.linalg.det(m[:3, :3])))) or 1.0
-    return r_world / scale
+        return r
+    return particle_store.auto_local_radius(obj, scene, cam, 1, depsgraph)
 
 
 def _material(name: str, lr: int, look: str, light_local=None):

@@ -13,7 +13,7 @@ import time
 import bpy
 import numpy as np
 
-from . import api, denoise, gpu_renderer
+from . import api, denoise, gpu_renderer, particle_store
 from .core import errors
 
 ERROR_PASS = "PBVR Error"
@@ -275,7 +275,7 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
     for obj, (m, light_obj, _), kinds in zip(vols, placed, tables):
         local_clip = clip.transformed(m) if clip else None  # the volume's local frame (issue 11 §5)
         for vol in kinds:  # tetrahedra and trilinear cells of one volume are drawn as two tables
-            r = float(obj.pbvr_volume.particle_radius or settings.particle_radius)
+            r = particle_store.radius_setting(obj, scene)
             d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=r,
                                     optical_depth_cut=float(settings.optical_depth_cut), clip=local_clip)
             d.view = streaming.view_tables(vol, d.model_view, cam.half_extent, cam.type == "ortho",

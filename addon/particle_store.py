@@ -25,18 +25,30 @@ def volume_radius(obj, scene, cam: camera_mod.Camera) -> float:
     Automatic r is half a subpixel at the volume (camera.auto_radius), rounded to a power of √2
     (camera.quantize_radius) so that small camera moves reuse the particles already made.
     """
-    r = obj.pbvr_volume.particle_radius or scene.pbvr.particle_radius
+    r = radius_setting(obj, scene)
     if r > 0:
-        return float(r)
+        return r
     # where the render's depsgraph puts the volume (an animation render moves only evaluated copies)
-    m = np.array(evaluated(obj, STATE.eval_depsgraph).matrix_world, dtype=np.float64)
+    return camera_mod.quantize_radius(auto_local_radius(obj, scene, cam, scene.pbvr.subpixel_level,
+                                                        STATE.eval_depsgraph))
+
+
+def radius_setting(obj, scene) -> float:
+    """The radius set for this volume (its own, else the scene's); 0: automatic."""
+    return float(obj.pbvr_volume.particle_radius or scene.pbvr.particle_radius)
+
+
+def auto_local_radius(obj, scene, cam: camera_mod.Camera, subpixel_level: int, depsgraph=None) -> float:
+    """Half a subpixel of ``cam`` at the volume (camera.auto_radius over its world box, the object
+    as ``depsgraph`` evaluates it), in the volume's local units."""
+    m = np.array(evaluated(obj, depsgraph).matrix_world, dtype=np.float64)
     mesh = volume_mesh(obj.pbvr_volume, scene.frame_current)
     local = mesh.bounds - volume_center(obj.pbvr_volume, mesh)
     corners = np.array([[local[i][0], local[j][1], local[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
     world = corners @ m[:3, :3].T + m[:3, 3]
-    r_world = camera_mod.auto_radius(cam, np.array([world.min(0), world.max(0)]), scene.pbvr.subpixel_level)
+    r_world = camera_mod.auto_radius(cam, np.array([world.min(0), world.max(0)]), subpixel_level)
     scale = float(np.cbrt(abs(np.linalg.det(m[:3, :3])))) or 1.0
-    return camera_mod.quantize_radius(r_world / scale)
+    return r_world / scale
 
 
 def particle_key(obj, tf: TransferFunction, radius: float, repetitions: int, seed: int, step=0, first: int = 0) -> str:

@@ -283,3 +283,20 @@ def test_animation_redoes_the_setup_per_frame(scene, tmp_path):
     stale = cycles.render(scene)[0]
     assert not np.array_equal(stale, stills[2])
     assert bpy.context.scene["pbvr_cycles_setup"]["per_frame"] is False
+
+
+def test_cycles_radius_takes_the_volume_radius_then_the_scene_one(scene, tmp_path):
+    """Issue 16 §1's per-volume Particle Radius holds for Cycles' point cloud too: the volume's
+    own radius, else the scene's, else half a pixel of the camera at the volume."""
+    from pbvr.addon import api, cycles, particle_store
+    from pbvr.addon.core import camera as C
+
+    pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(2, 2, 2))
+    vol = api.import_volume(save_tets(tmp_path / "v.vtu", pts, tets, point_data={"s": pts[:, 0]}), field="s")
+    cam = C.frame_bounds(api.volume_mesh(vol.pbvr_volume).bounds, 32, 32)
+    auto = particle_store.auto_local_radius(vol, scene, cam, 1)
+    assert auto > 0 and cycles.cycles_radius(vol, scene, cam) == auto
+    scene.pbvr.particle_radius = 0.07
+    assert cycles.cycles_radius(vol, scene, cam) == pytest.approx(0.07)
+    vol.pbvr_volume.particle_radius = 0.03
+    assert cycles.cycles_radius(vol, scene, cam) == pytest.approx(0.03)
