@@ -237,12 +237,15 @@ class EnsembleRenderer:
                  shading: str = "lambert", seed: int = 0, surfaces: list[SurfaceDraw] | None = None,
                  light_view: np.ndarray | None = None, max_tiles: int = MAX_TILES, features: bool = False,
                  method: str = "opbr", ipbr_kappa: float | None = None,
-                 sampling: str = "independent", strata: int = streaming.DEFAULT_STRATA):
+                 sampling: str = "independent", strata: int = streaming.DEFAULT_STRATA,
+                 ipbr_subpixel_strata: bool = True):
         """``features``: also average the first hit's albedo and normal (:meth:`image`'s
         ``features``, the denoiser's passes). ``method``: "opbr" (particles), "ipbr" or "hybrid"
         (ray events for some or all tetrahedra, ipbr_pass.py; ``ipbr_kappa`` the hybrid's cost ratio).
         ``sampling``: "independent" repetitions, or "stratified" in groups of ``strata``
-        (core/streaming.py; the particles' random numbers only)."""
+        (core/streaming.py: the particles' random numbers; core/ipbr.py: the I-PBR events').
+        ``ipbr_subpixel_strata``: the I-PBR events of a pixel's Ls² subpixels stratified (core/ipbr.py;
+        off only to measure what it gains)."""
         import gpu
 
         self.draws, self.camera, self.seed = draws, camera, int(seed) & 0x7FFFFFFF
@@ -255,6 +258,7 @@ class EnsembleRenderer:
         self.sampling = sampling
         self.strata = int(strata) if sampling == "stratified" else 0
         self.ls = int(subpixel_level)
+        self.ipbr_subpixel_strata = bool(ipbr_subpixel_strata)
         self.w, self.h = camera.width, camera.height
         self.W, self.H = self.w * self.ls, self.h * self.ls
         self.near, self.far = near, far

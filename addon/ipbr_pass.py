@@ -39,6 +39,11 @@ class IPBRPass:
                    ("AMBIENT", f"{AMBIENT:.6f}"),
                    # stream_lib's to_view() names ModelView, which these kernels never call nor declare
                    ("ModelView", "RayMatrix")] + precise + clip_d
+        # stratified events (core/ipbr.py): over a pixel's subpixels, and the repetitions of a group
+        if renderer.ls > 1 and getattr(renderer, "ipbr_subpixel_strata", True):
+            defines.append(("IPBR_SUBPIXEL_STRATA", "1"))
+        if renderer.strata:
+            defines.append(("STRATA", str(renderer.strata)))
         push = [("MAT4", "RayMatrix"), ("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams")]
         flags = ("R32UI", "UINT_2D", "img_flags", _RW)
         self.splat_shader = _shader(

@@ -180,6 +180,42 @@ bool ipbr_clip(IpbrFace f, inout float t0, inout float t1)
   return true;
 }
 
+/* The 24-bit uniform of the event of subpixel `sub` in `cell` at repetition `rep`, j its own
+ * 24 random bits (core/ipbr.py, "Stratified events"): stratified over the pair's slots, with
+ * IPBR_SUBPIXEL_STRATA the pixel's S = Ls² subpixels (Laine and Karras's stratification of a
+ * fragment's coverage), with STRATA times the G repetitions of the group; a Kensler permutation
+ * and a rotation keyed by (cell, pixel or subpixel, repetition or group, seed, volume) put the
+ * slots in distinct strata of width 1/(S·G). Each slot's uniform is exactly uniform (strat24n) and
+ * the keys of different cells are independent, so every ray of every repetition has the events
+ * of the independent draw. */
+uint ipbr_uniform24(int cell, ivec2 sub, uint rep, uint j)
+{
+#if defined(IPBR_SUBPIXEL_STRATA) || defined(STRATA)
+#ifdef IPBR_SUBPIXEL_STRATA
+  ivec2 px = sub / IPBR_LS;
+  ivec2 ab = sub - px * IPBR_LS;
+  uint slot = uint(ab.y * IPBR_LS + ab.x);
+  uint n = uint(IPBR_LS * IPBR_LS);
+  uint where = uint(px.y) * (uint(ViewParams.x) / uint(IPBR_LS)) + uint(px.x);
+#else
+  uint slot = 0u;
+  uint n = 1u;
+  uint where = uint(sub.y) * uint(ViewParams.x) + uint(sub.x);
+#endif
+  uint grp = rep;
+#ifdef STRATA
+  slot += (rep % uint(STRATA)) * n;
+  n *= uint(STRATA);
+  grp = rep / uint(STRATA);
+#endif
+  uvec3 k = pcg3d(uvec3(uint(cell), where, grp));
+  k = pcg3d(k ^ uvec3(uint(StreamParams.x), 0x4C4B5354u, uint(TileParams.z)));
+  return strat24n(slot, n, k.x, k.y, j);
+#else
+  return j;
+#endif
+}
+
 /* The segment of the ray of subpixel `sub` through `cell` (t >= 0, inside the clip region) and its
  * event of repetition `rep`: E ~ Exp(1) from the hash, an event where the optical depth from t0
  * reaches E when E < τ. Two shortcuts, each taken only where the event is surely none (so the
@@ -195,7 +231,7 @@ IpbrEvent ipbr_event(int cell, ivec2 sub, uint rep, float bound, float amax)
   vec2 size = ViewParams.xy;
   uvec3 hsh = pcg3d(uvec3(uint(cell), uint(sub.y) * uint(size.x) + uint(sub.x), rep));
   hsh = pcg3d(hsh ^ uvec3(uint(StreamParams.x), 0x49504252u, uint(TileParams.z)));
-  PRECISE float E = -log(1.0 - unit24(hsh.x));
+  PRECISE float E = -log(1.0 - float(ipbr_uniform24(cell, sub, rep, hsh.x >> 8u)) * (1.0 / 16777216.0));
   if (E >= bound) {
     return ev;
   }

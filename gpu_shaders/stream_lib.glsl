@@ -54,10 +54,9 @@ float unit24(uint h)
   return float(h >> 8u) * (1.0 / 16777216.0); /* [0, 1) on a 2^-24 grid, exact in float32 */
 }
 
-#ifdef STRATA
 /* Stratified repetitions (issue 12 §1, core/streaming.py explains them): STRATA = G repetitions
- * per group. permute() is Kensler's hashed permutation of [0, l) ("Correlated Multi-Jittered
- * Sampling", Pixar 2013): a bijection of [0, 2^⌈log2 l⌉) by invertible mixing of the masked bits,
+ * per group; I-PBR also stratifies the subpixels of a pixel (ipbr_lib.glsl). permute() is
+ * Kensler's hashed permutation of [0, l) ("Correlated Multi-Jittered Sampling", Pixar 2013): a bijection of [0, 2^⌈log2 l⌉) by invertible mixing of the masked bits,
  * cycle-walked until it lands below l, then rotated by p. */
 uint permute(uint i, uint l, uint p)
 {
@@ -99,12 +98,27 @@ uint uniform_below(uint l, uint h)
   w |= w >> 2u;
   w |= w >> 4u;
   w |= w >> 8u;
+  w |= w >> 16u;
   while ((h & w) >= l) {
     h = pcg3d(uvec3(h, l, 0x9E3779B9u)).x;
   }
   return h & w;
 }
 
+/* The 24-bit uniform of slot i of n (n ≤ 2²⁰) in one stratified set: stratum v = (π(i) + c) mod n as
+ * in strat24 below, then x = floor((v·2²⁴ + j)/n), by long division in two 12-bit digits (the
+ * numerator needs up to 44 bits): exactly uniform on the 2^-24 grid for each i, and the n slots
+ * of one set fall in n distinct strata of width 1/n. */
+uint strat24n(uint i, uint n, uint key, uint rot, uint j)
+{
+  uint v = (permute(i, n, key) + uniform_below(n, rot)) % n;
+  uint a = (v << 12u) + (j >> 12u); /* < n·2¹² */
+  uint q1 = a / n;
+  uint b = ((a - q1 * n) << 12u) + (j & 0xFFFu); /* < n·2¹² */
+  return (q1 << 12u) + b / n;
+}
+
+#ifdef STRATA
 /* The 24-bit uniform of repetition i of its group in one (block, rank, dimension): stratum
  * v = (π(i) + c) mod G, π Kensler's permutation for the key, c a uniform rotation of the strata
  * (so v is exactly uniform on [0, G) whatever π is), then x = floor((v·2²⁴ + j)/G) with the

@@ -28,6 +28,27 @@ a ray lying exactly in a face plane goes to the cell on the positive side of the
 edge (its diameter): E ≥ A_c·e_c/u rejects before any node is read, E ≥ A_c·ℓ/u before the TF
 walk (most pairs of optically thin cells). Both only skip events that cannot happen.
 
+**Stratified events** (§2's stratification over the subpixels, §1's over the repetitions). The
+kernel's E = −ln(1 − x), x a 24-bit uniform. With Ls > 1 the x of the S = Ls² subpixel rays of one
+(cell, pixel) pair in one repetition form a stratified set: subpixel i takes stratum
+v = (π(i) + c) mod S, π a Kensler permutation and c a uniform rotation, both keyed by (cell, pixel,
+repetition, seed, volume), and x = ⌊(v·2²⁴ + j)/S⌋·2⁻²⁴ with the ray's own hashed 24 bits j
+(``strat24n`` in stream_lib.glsl). With ``sampling="stratified"`` the set is the pair's S·G
+(subpixel, repetition) slots of a group of G repetitions, keyed by the group instead. An event
+happens when x < α = 1 − e^−τ, so where the S rays see the cell with one α (a cell large against a
+pixel: Laine and Karras's fragment), it covers ⌊αS⌋ or ⌈αS⌉ of them, a random subset.
+
+*Exact.* For each slot, x is exactly uniform on the 2⁻²⁴ grid (v is uniform whatever π is, and
+(v, j) runs once through [0, S·2²⁴)), and the keys of different cells are independent hashes, so
+each ray, in each repetition, sees exactly the independent draw's events: its expectation, and so
+each pixel's (the mean of its rays'), is unchanged. Only the correlations between the rays of a
+pixel, and with STRATA between the repetitions of a group, change, and with them the variance.
+Without STRATA the keys hold the repetition, so repetitions stay independent and the
+per-repetition standard error holds; with STRATA the group-based one (streaming.py). The early
+rejections compare the same E with bounds τ cannot exceed, so they stay exact. The gain is where
+α·S·G ≳ 1: cells far thinner than that (most of an optically thin volume's) keep their variance
+(bench/results/methods.md).
+
 **Pairs.** Per camera, each I-PBR cell's pixel bounding box (the projected nodes, widened by 1e-3
 subpixel; the whole image when a node is within ``NEAR_DEPTH`` of the eye plane in perspective)
 enumerates its (cell, pixel) pairs; an invocation takes one pair and its Ls² subpixel rays. The
