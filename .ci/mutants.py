@@ -17,7 +17,7 @@ error: a mutant cannot go stale silently. The baseline (no mutant) runs the unio
 first and must pass; then each mutant runs its tests (``-x``) and is *caught* when a test fails.
 The exit status is 1 if any mutant survives (or the baseline fails), 2 on a stale patch.
 
-Not part of CI's time: 19 mutants and the baseline in a few minutes on the 2-core llvmpipe machine.
+Not part of CI's time: 21 mutants and the baseline in a few minutes on the 2-core llvmpipe machine.
 """
 from __future__ import annotations
 
@@ -148,9 +148,19 @@ MUTANTS = [
     # -- the methods of issues 12 and 16 ------------------------------------------------------
     Mutant("ipbr_optical_depth", "I-PBR's exponential threshold E 3% too large (fewer ray events)",
            [("gpu_shaders/ipbr_lib.glsl",
-             "  PRECISE float E = -log(1.0 - unit24(hsh.x));",
-             "  PRECISE float E = -1.03 * log(1.0 - unit24(hsh.x));")],
+             "  PRECISE float E = -log(1.0 - float(ipbr_uniform24(cell, sub, rep, hsh.x >> 8u)) * (1.0 / 16777216.0));",
+             "  PRECISE float E = -1.03 * log(1.0 - float(ipbr_uniform24(cell, sub, rep, hsh.x >> 8u)) * (1.0 / 16777216.0));")],
            ["tests/test_ipbr.py::test_slab_alpha_matches_the_analytic_chord"]),
+    Mutant("ipbr_strata_shared_key", "stratified I-PBR events keyed without their cell (the cells of a ray share strata)",
+           [("gpu_shaders/ipbr_lib.glsl",
+             "  uvec3 k = pcg3d(uvec3(uint(cell), where, grp));",
+             "  uvec3 k = pcg3d(uvec3(0u, where, grp));")],
+           ["tests/test_ipbr.py::test_stratified_events_match_the_exact_reference"]),
+    Mutant("ipbr_strata_no_jitter", "stratified I-PBR events at their strata's midpoints (no jitter inside a stratum)",
+           [("gpu_shaders/stream_lib.glsl",
+             "  uint a = (v << 12u) + (j >> 12u); /* < n·2¹² */",
+             "  uint a = (v << 12u) + 2048u + 0u * (j >> 12u);")],
+           ["tests/test_ipbr.py::test_stratified_events_match_the_exact_reference"]),
     Mutant("stratified_no_jitter", "stratified block counts at the strata's midpoints (no jitter inside a stratum)",
            [("addon/core/streaming.py",
              "            out[k - first] = (perm[:, int(k - g * G)] + rk.random(n)) / G",

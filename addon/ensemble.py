@@ -637,11 +637,11 @@ class EnsembleRenderer:
     def _error(self, m2: np.ndarray | None = None, subvar: np.ndarray | None = None) -> np.ndarray:
         """The standard error of the mean per pixel and channel: Welford's for independent
         repetitions; for stratified ones from the spread between complete groups
-        (:func:`streaming.grouped_standard_error`), the independent formula until two are complete."""
+        (:func:`streaming.grouped_standard_error`), the independent formula until MIN_GROUPS are complete."""
         m2 = _read_texture(self.img_m2, self.w, self.h) if m2 is None else m2
         if self.strata and self.repetitions >= 2:
             complete, _ = streaming.group_counts(self.first_repetition, self.repetitions, self.strata)
-            gm2 = _read_texture(self.img_group, 3 * self.w, self.h)[:, 2 * self.w:] if complete >= 2 else None
+            gm2 = _read_texture(self.img_group, 3 * self.w, self.h)[:, 2 * self.w:] if complete >= streaming.MIN_GROUPS else None
             return streaming.grouped_standard_error(m2, gm2, self.repetitions, complete, self.strata)
         if subvar is None:
             subvar = _read_texture(self.img_subvar, self.w, self.h) if self.repetitions == 1 else np.zeros_like(m2)

@@ -80,6 +80,7 @@ def main(argv=None):
         save("sampling", rep, markdown(rep))
         return
     from pbvr.addon import gpu_context
+    from pbvr.addon.core import streaming
     from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.core.reference import render_reference
 
@@ -88,7 +89,8 @@ def main(argv=None):
     t_start = time.time()
     load0 = load()
     rep = {"machine": machine(), "commit": commit(), "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-           "load_start": load0, "size": size, "strata": args.strata, "seed": SEED, "lr_levels": lr_levels,
+           "load_start": load0, "size": size, "strata": args.strata, "min_groups": streaming.MIN_GROUPS, "seed": SEED,
+           "lr_levels": lr_levels,
            "ls_levels": LS_LEVELS, "cases": {}}
     rep["machine"]["gpu"] = gpu_context.run(gpu_renderer)
     for case in [c for c in CASES if c["name"] in args.data]:
@@ -164,7 +166,7 @@ def markdown(rep):
     G = rep["strata"]
     lines += [f"*t 2SE*: P(|t| ≤ 2) for Student's t with the error estimate's degrees of freedom, what "
               f"*within 2 SE* should be: Lr − 1 for independent repetitions; for stratified ones the number "
-              f"of complete groups less one (Lr/G − 1), or Lr − 1 with fewer than two groups (the "
+              f"of complete groups less one (Lr/G − 1), or Lr − 1 with fewer than {rep.get('min_groups', 2)} groups (the "
               f"independent formula). Fewer degrees of freedom make the per-pixel error noisier, not "
               f"biased: with G = {G} the stratified error needs Lr ≫ {G} to be as steady.", ""]
     for name, c in rep["cases"].items():

@@ -36,7 +36,8 @@ def graded_mesh(n=8, power=3.0, seed=2):
     return _mesh(pts, tets, s)
 
 
-def _render(mesh, tf, cam, method, lr, ls=1, seed=1, kappa=None, shading="none", sampling="independent"):
+def _render(mesh, tf, cam, method, lr, ls=1, seed=1, kappa=None, shading="none", sampling="independent",
+            strata=16):
     """(EnsembleImage, renderer facts) of the streaming ensemble with ``method``."""
     from pbvr.addon import ensemble, gpu_context
     from pbvr.addon.core import streaming
@@ -46,7 +47,7 @@ def _render(mesh, tf, cam, method, lr, ls=1, seed=1, kappa=None, shading="none",
         d = ensemble.StreamDraw(vol, cam.view_matrix(mesh.center), np.array([0.3, -0.4, 0.866]))
         near, far = cam.clip_range(mesh.bounds)
         r = ensemble.EnsembleRenderer([d], cam, near, far, ls, shading=shading, seed=seed, method=method,
-                                      ipbr_kappa=kappa, sampling=sampling)
+                                      ipbr_kappa=kappa, sampling=sampling, strata=strata)
         img, _ = r.render(lr)
         img.meta.update({"repetition_level": lr, "subpixel_level": ls})
         facts = {"ipbr_cells": d.ipbr.n_cells if d.ipbr is not None else 0, "particle_cells": len(d.view.slots),
@@ -215,8 +216,8 @@ def test_ipbr_matches_the_exact_reference(blender, case):
 def test_hybrid_on_a_graded_mesh_matches_the_reference(blender, sampling):
     """A strongly graded mesh (cells from ~0.002 near the peak to ~0.7 far away): the hybrid draws
     the big cells as ray events and the small ones as particles, and the union is unbiased; also
-    with the particles' stratified repetitions (issue 12 §1: the ray events stay independent per
-    repetition, the error estimate comes from groups of repetitions)."""
+    with stratified repetitions (issue 12 §1: particles and ray events stratified over groups of 16;
+    with 4 groups the error estimate is the conservative per-repetition one)."""
     from pbvr.addon.core import camera as C
 
     mesh = graded_mesh()
@@ -226,6 +227,97 @@ def test_hybrid_on_a_graded_mesh_matches_the_reference(blender, sampling):
     img, facts = _render(mesh, tf, cam, "hybrid", lr=64, ls=1, seed=5, kappa=0.05, sampling=sampling)
     assert facts["ipbr_cells"] > 200 and facts["particle_cells"] > 1000, facts
     assert_agrees(img, _reference(mesh, tf, cam))
+
+
+@pytest.mark.parametrize("case", ["inside_G8", "ortho_ls2_G4"])
+def test_stratified_events_match_the_exact_reference(blender, case):
+    """Stratified events (core/ipbr.py): the event uniforms of a (cell, pixel) pair stratified over
+    the G repetitions of a group (and, at Ls 2, the pixel's subpixels too): unbiased, and the
+    group-based error calibrated (12 complete groups), camera inside the mesh and orthographic."""
+    from pbvr.addon.core import camera as C
+
+    mesh = _blob(n=6)
+    tf = _tf([(0.0, 0.0), (0.3, 0.05), (0.3, 0.4), (0.7, 0.5), (0.95, 1.0), (1.0, 1.0)], unit=0.6)
+    w = 32
+    cam, ls, G = {
+        "inside_G8": (C.Camera("persp", position=[0.1, -0.4, 0.05], target=[0.2, 1.0, 0.1], fov_deg=70,
+                               width=w, height=w), 1, 8),
+        "ortho_ls2_G4": (C.Camera("ortho", position=[2.5, -3, 1.7], target=[0, 0, 0], ortho_scale=2.4,
+                                  width=w, height=w), 2, 4),
+    }[case]
+    img, facts = _render(mesh, tf, cam, "ipbr", lr=12 * G, ls=ls, seed=4, sampling="stratified", strata=G)
+    assert facts["ipbr_cells"] > 0 and facts["candidates"] == 0
+    ref = _reference(mesh, tf, cam, ls)
+    assert ref.rgba[..., 3].mean() > 0.05
+    assert_agrees(img, ref)
+
+
+@pytest.fixture(scope="module")
+def seeds_thick(blender):
+    """16 seeds of I-PBR at M = 64 on a coarse, optically thick blob (a ray's α per cell 0.2-0.6),
+    with independent and stratified repetitions (G 8) at Ls 1, and at Ls 2 with and without the
+    subpixel strata: {config: (rgba, error)} over the seeds, and the exact references."""
+    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.core import camera as C
+    from pbvr.addon.core import streaming
+
+    mesh = _blob(n=4, jitter=0.2)
+    tf = _tf([(0.0, 0.3), (1.0, 0.9)], unit=0.5)
+    cam = C.frame_bounds(mesh.bounds, 16, 16)
+    configs = {"independent": (1, "independent", True), "stratified": (1, "stratified", True),
+               "ls2_plain": (2, "independent", False), "ls2_subpixels": (2, "independent", True)}
+
+    def fn():
+        vol = streaming.StreamVolume.build(mesh, mesh.scalar_field("s", None), tf)
+        near, far = cam.clip_range(mesh.bounds)
+        out = {}
+        for name, (ls, sampling, sub) in configs.items():
+            imgs = []
+            for seed in range(16):
+                d = ensemble.StreamDraw(vol, cam.view_matrix(mesh.center), np.array([0.0, 0.0, 1.0]))
+                r = ensemble.EnsembleRenderer([d], cam, near, far, ls, shading="none", seed=seed, method="ipbr",
+                                              sampling=sampling, strata=8, ipbr_subpixel_strata=sub)
+                imgs.append(r.render(64 // (ls * ls))[0])
+            out[name] = (np.array([i.rgba for i in imgs], np.float64), np.array([i.error for i in imgs], np.float64))
+        return out
+
+    out = gpu_context.run(fn)
+    return out, {ls: _reference(mesh, tf, cam, ls).rgba for ls in (1, 2)}
+
+
+def test_stratified_events_lower_the_variance(seeds_thick):
+    """At equal M the variance of a pixel's mean over 16 seeds: stratified repetitions against
+    independent ones, and the subpixel strata against none at Ls 2; every configuration unbiased
+    against the exact reference (the mean of the 16 seeds, in its standard error from the seeds)."""
+    out, refs = seeds_thick
+    var = {k: x.var(axis=0, ddof=1) for k, (x, _) in out.items()}
+    covered = refs[1][..., 3] > 0.02
+    ratio_g = var["stratified"][covered].mean() / var["independent"][covered].mean()
+    ratio_s = var["ls2_subpixels"][covered].mean() / var["ls2_plain"][covered].mean()
+    print("variance ratios: stratified/independent", round(ratio_g, 3), "subpixel strata/none", round(ratio_s, 3))
+    assert ratio_g < 0.6, ratio_g
+    assert ratio_s < 0.9, ratio_s
+    for name, (x, _) in out.items():
+        ref = refs[2 if name.startswith("ls2") else 1]
+        d = x.mean(axis=0) - ref
+        se = np.sqrt(x.var(axis=0, ddof=1) / len(x))
+        z = d[covered].mean(axis=0) / np.sqrt(np.mean(se[covered] ** 2, axis=0) / covered.sum())
+        assert np.all(np.abs(z) < 4), (name, z)
+
+
+def test_stratified_event_errors_are_calibrated(seeds_thick):
+    """Each render's estimated standard error against the spread of the 16 seeds (the truth):
+    mean estimated variance / observed variance in [0.75, 1.33] for the group-based error of
+    stratified repetitions (8 complete groups) and the per-repetition one with subpixel strata
+    (repetitions stay independent); the per-repetition formula would overstate the stratified
+    error."""
+    out, refs = seeds_thick
+    covered = refs[1][..., 3] > 0.02
+    for name in ("stratified", "ls2_subpixels", "independent"):
+        x, se = out[name]
+        ratio = (se ** 2).mean(axis=0)[covered].mean() / x.var(axis=0, ddof=1)[covered].mean()
+        print(name, "estimated / observed variance", round(ratio, 3))
+        assert 0.75 < ratio < 1.33, (name, ratio)
 
 
 def test_same_seed_same_image_other_seed_other_image(blender):

@@ -304,7 +304,7 @@ def test_cli_sampling_is_recorded_and_checked(tmp_path):
 
 
 def test_stratified_parts_merge_to_the_single_render(scene):
-    """Parts [0, 5) and [5, 16) of a stratified render (G = 4) through Blender's engine merge to the
+    """Parts [0, 5) and [5, 32) of a stratified render (G = 4: 8 complete groups) through Blender's engine merge to the
     single render's mean and M2 (float rounding): their repetitions are the whole render's. The
     merged error is the per-repetition formula (the group statistics do not travel with parts:
     conservative), the single render's the group-based one."""
@@ -325,13 +325,13 @@ def test_stratified_parts_merge_to_the_single_render(scene):
         api.STATE.results.clear()
         return api.render(scene)
 
-    whole = render(0, 16)
+    whole = render(0, 32)
     assert whole.meta["sampling"] == "stratified" and whole.meta["strata"] == 4
-    parts = [merge.Part.from_image(f"p{k}", render(k, n)) for k, n in ((0, 5), (5, 11))]
+    parts = [merge.Part.from_image(f"p{k}", render(k, n)) for k, n in ((0, 5), (5, 27))]
     assert len({p.header["pbvr.scene_hash"] for p in parts}) == 1
     merged = merge.merge(parts)
     np.testing.assert_allclose(merged.rgba, whole.rgba, rtol=0, atol=2e-7)
     np.testing.assert_allclose(merged.stats["M2"], whole.stats["M2"], rtol=1e-5, atol=4e-7)
-    per_rep = np.sqrt(np.maximum(whole.stats["M2"].astype(np.float64), 0) / (15 * 16))
+    per_rep = np.sqrt(np.maximum(whole.stats["M2"].astype(np.float64), 0) / (31 * 32))
     np.testing.assert_allclose(merged.error, per_rep, rtol=1e-5, atol=1e-8)
     assert not np.allclose(whole.error, per_rep)  # the single render's error is the group-based one

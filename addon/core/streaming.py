@@ -148,6 +148,10 @@ INTERIOR_GRID = 128  # at most this many voxels along the longest axis
 # issue 12 §1: repetitions independent, or stratified over groups of G (see the module docstring)
 SAMPLINGS = ("independent", "stratified")
 DEFAULT_STRATA = 16  # G: repetitions per stratified group
+# complete groups before the group-based standard error is used (before: the independent formula,
+# conservative where stratification helps): the per-pixel estimate has complete − 1 degrees of
+# freedom, so with 8 groups ±2 estimated SE hold 91% of the errors (Student's t), with 2 only 70%
+MIN_GROUPS = 8
 MAX_STRATA = 256  # the kernels form (π·2²⁴ + J)/G in 32-bit integers: π < G ≤ 256
 
 
@@ -714,10 +718,10 @@ def grouped_standard_error(m2: np.ndarray, gm2: np.ndarray, n: int, complete: in
     per-repetition variance (correlation between repetitions only inflates it: E[m2/(n − 1)] =
     (σ² − Var(mean))·n/(n − 1) ≥ σ² when Var(mean) ≤ σ²/n), and the r repetitions outside complete
     groups are counted as if independent (conservative where stratification helps). With fewer
-    than two complete groups there is no between-group estimate: the independent formula
-    √(m2/((n − 1)·n)) (again conservative)."""
+    than MIN_GROUPS complete groups the between-group estimate is too noisy per pixel (two groups:
+    one degree of freedom): the independent formula √(m2/((n − 1)·n)) (again conservative)."""
     m2 = np.maximum(np.asarray(m2, dtype=np.float64), 0.0)
-    if complete < 2:
+    if complete < MIN_GROUPS:
         return np.sqrt(m2 / ((n - 1) * n)).astype(np.float32)
     G = int(strata)
     r = n - G * complete
