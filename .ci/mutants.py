@@ -17,7 +17,7 @@ error: a mutant cannot go stale silently. The baseline (no mutant) runs the unio
 first and must pass; then each mutant runs its tests (``-x``) and is *caught* when a test fails.
 The exit status is 1 if any mutant survives (or the baseline fails), 2 on a stale patch.
 
-Not part of CI's time: 21 mutants and the baseline in a few minutes on the 2-core llvmpipe machine.
+Not part of CI's time: 22 mutants and the baseline in a few minutes on the 2-core llvmpipe machine.
 """
 from __future__ import annotations
 
@@ -156,6 +156,11 @@ MUTANTS = [
              "  uvec3 k = pcg3d(uvec3(uint(cell), where, grp));",
              "  uvec3 k = pcg3d(uvec3(0u, where, grp));")],
            ["tests/test_ipbr.py::test_stratified_events_match_the_exact_reference"]),
+    Mutant("ipbr_strata_in_order", "stratified I-PBR events in slot order (no permutation, no rotation): repetition k of a group always in its k-th strata",
+           [("gpu_shaders/stream_lib.glsl",
+             "  uint v = (permute(i, n, key) + uniform_below(n, rot)) % n;",
+             "  uint v = i % n + 0u * (permute(i, n, key) + uniform_below(n, rot));")],
+           ["tests/test_ipbr.py::test_each_stratified_repetition_is_marginally_exact"]),
     Mutant("ipbr_strata_no_jitter", "stratified I-PBR events at their strata's midpoints (no jitter inside a stratum)",
            [("gpu_shaders/stream_lib.glsl",
              "  uint a = (v << 12u) + (j >> 12u); /* < n·2¹² */",

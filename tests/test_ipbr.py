@@ -252,6 +252,46 @@ def test_stratified_events_match_the_exact_reference(blender, case):
     assert_agrees(img, ref)
 
 
+def test_each_stratified_repetition_is_marginally_exact(blender):
+    """Stratification must keep every repetition exact on its own, not only the group's mean:
+    repetitions 0 and 7 of a group of 8 (first_repetition, one repetition each, Ls 2: their slots
+    are the first and the last strata of the subpixels × repetitions), each over 48 seeds on a thick
+    coarse blob, against the exact reference (a slot-ordered stratum, unbiased over the group,
+    would put repetition 0 at the bottom of every event's uniform)."""
+    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.core import camera as C
+    from pbvr.addon.core import streaming
+
+    mesh = _blob(n=4, jitter=0.2)
+    tf = _tf([(0.0, 0.3), (1.0, 0.9)], unit=0.5)
+    cam = C.frame_bounds(mesh.bounds, 12, 12)
+
+    def fn():
+        vol = streaming.StreamVolume.build(mesh, mesh.scalar_field("s", None), tf)
+        near, far = cam.clip_range(mesh.bounds)
+        out = {}
+        for k in (0, 7):
+            imgs = []
+            for seed in range(48):
+                d = ensemble.StreamDraw(vol, cam.view_matrix(mesh.center), np.array([0.0, 0.0, 1.0]))
+                r = ensemble.EnsembleRenderer([d], cam, near, far, 2, shading="none", seed=seed, method="ipbr",
+                                              sampling="stratified", strata=8)
+                r.first_repetition = k
+                imgs.append(r.render(1)[0].rgba)
+            out[k] = np.array(imgs, np.float64)
+        return out
+
+    out = gpu_context.run(fn)
+    ref = _reference(mesh, tf, cam, 2).rgba
+    covered = ref[..., 3] > 0.02
+    assert covered.sum() > 40
+    for k, x in out.items():
+        d = (x.mean(axis=0) - ref)[covered]
+        se = np.sqrt(x.var(axis=0, ddof=1)[covered] / len(x))
+        z = d.mean(axis=0) / np.sqrt(np.mean(se ** 2, axis=0) / len(d))
+        assert np.all(np.abs(z) < 4), (k, z)
+
+
 @pytest.fixture(scope="module")
 def seeds_thick(blender):
     """16 seeds of I-PBR at M = 64 on a coarse, optically thick blob (a ray's α per cell 0.2-0.6),
