@@ -48,7 +48,8 @@ class IPBRPass:
         flags = ("R32UI", "UINT_2D", "img_flags", _RW)
         self.splat_shader = _shader(
             "ipbr_splat_comp.glsl", _TABLES + own + clip_s,
-            [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW), flags], push, defines)
+            [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW), flags], push,
+            defines + [("IPBR_SPLAT", "1")])
         feats = getattr(renderer, "features", False)  # the denoiser's albedo and normal (issue 13 §2)
         feat_w = [("RGBA32F", "FLOAT_2D", "img_albedo", {"WRITE"}), ("RGBA32F", "FLOAT_2D", "img_normal", {"WRITE"})]
         self.color_shader = _shader(

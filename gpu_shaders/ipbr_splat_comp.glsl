@@ -4,8 +4,9 @@
  * box, and the
  * events of the pixel's IPBR_LS² subpixel rays in the cell. Each event's depth goes into the
  * streaming path's depth image by an atomic minimum (pass 0, tentative ids, ties and races
- * counted in img_flags), or, in the exact id pass (pass 1), its id where its depth won; the same
- * rule as splat() in stream_lib.glsl, so particles, surfaces and I-PBR events share the buffers.
+ * counted in img_flags), or, in the exact id pass (pass 1), its id where its depth won:
+ * stream_lib.glsl's depth_id_write, as for particles, so particles, surfaces and I-PBR events share
+ * the buffers.
  * Ids: volume << 28 | IPBR_FLAG | cell. */
 int ipbr_first(int r)
 {
@@ -51,20 +52,7 @@ void main()
         if (!ev.hit) {
           continue;
         }
-        uint bits = floatBitsToUint(max(ev.t, 1e-30));
-        ivec2 q = origin + sub;
-        if (StreamParams.w == 0) {
-          uint old = imageAtomicMin(img_depth, q, bits);
-          if (old > bits) {
-            imageStore(img_id, q, uvec4(id));
-          }
-          else if (old == bits) {
-            imageAtomicAdd(img_flags, ivec2(0, tile), 1u);
-          }
-        }
-        else if (imageLoad(img_depth, q).r == bits) {
-          imageAtomicMin(img_id, q, id);
-        }
+        depth_id_write(origin + sub, floatBitsToUint(max(ev.t, 1e-30)), id, tile);
       }
     }
   }

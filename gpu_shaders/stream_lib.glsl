@@ -484,6 +484,28 @@ vec3 cell_normal(int cell, vec3 xi)
 
 #endif
 
+#if defined(STREAM_SPLAT) || defined(IPBR_SPLAT)
+/* The nearest-first write of a hit at subpixel q of `tile` (particles, I-PBR events): pass 0
+ * (StreamParams.w == 0) keeps the least depth bits by an atomic minimum with a tentative id, and
+ * counts ties and raced id writes in img_flags; pass 1 writes the least id among the hits whose
+ * depth won, so the winner does not depend on the order of the invocations. */
+void depth_id_write(ivec2 q, uint bits, uint id, int tile)
+{
+  if (StreamParams.w == 0) {
+    uint old = imageAtomicMin(img_depth, q, bits);
+    if (old > bits) {
+      imageStore(img_id, q, uvec4(id));
+    }
+    else if (old == bits) {
+      imageAtomicAdd(img_flags, ivec2(0, tile), 1u);
+    }
+  }
+  else if (imageLoad(img_depth, q).r == bits) {
+    imageAtomicMin(img_id, q, id);
+  }
+}
+#endif
+
 #ifdef STREAM_SPLAT
 /* Exact coverage (PBVR.md §2): every subpixel of the tile at `origin` whose centre ray passes
  * within r of the view-space centre c.
@@ -545,19 +567,7 @@ void splat(vec3 c, float r, uint id, int tile)
       if (d2 > r2) {
         continue;
       }
-      ivec2 q = origin + ivec2(x, y);
-      if (StreamParams.w == 0) {
-        uint old = imageAtomicMin(img_depth, q, bits);
-        if (old > bits) {
-          imageStore(img_id, q, uvec4(id));
-        }
-        else if (old == bits) {
-          imageAtomicAdd(img_flags, ivec2(0, tile), 1u);
-        }
-      }
-      else if (imageLoad(img_depth, q).r == bits) {
-        imageAtomicMin(img_id, q, id);
-      }
+      depth_id_write(origin + ivec2(x, y), bits, id, tile);
     }
   }
 }
