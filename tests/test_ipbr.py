@@ -229,23 +229,25 @@ def test_hybrid_on_a_graded_mesh_matches_the_reference(blender, sampling):
     assert_agrees(img, _reference(mesh, tf, cam))
 
 
-@pytest.mark.parametrize("case", ["inside_G8", "ortho_ls2_G4"])
+@pytest.mark.parametrize("case", ["inside_G8", "ortho_ls2_G4", "outside_G16_4_groups"])
 def test_stratified_events_match_the_exact_reference(blender, case):
     """Stratified events (core/ipbr.py): the event uniforms of a (cell, pixel) pair stratified over
     the G repetitions of a group (and, at Ls 2, the pixel's subpixels too): unbiased, and the
-    group-based error calibrated (12 complete groups), camera inside the mesh and orthographic."""
+    group-based error calibrated, with 12 complete groups (camera inside the mesh, orthographic)
+    and with 4 (the gain pooled over pixel blocks: about 95% within 2 SE, not t₃'s 86%)."""
     from pbvr.addon.core import camera as C
 
     mesh = _blob(n=6)
     tf = _tf([(0.0, 0.0), (0.3, 0.05), (0.3, 0.4), (0.7, 0.5), (0.95, 1.0), (1.0, 1.0)], unit=0.6)
     w = 32
-    cam, ls, G = {
+    cam, ls, G, groups = {
         "inside_G8": (C.Camera("persp", position=[0.1, -0.4, 0.05], target=[0.2, 1.0, 0.1], fov_deg=70,
-                               width=w, height=w), 1, 8),
+                               width=w, height=w), 1, 8, 12),
         "ortho_ls2_G4": (C.Camera("ortho", position=[2.5, -3, 1.7], target=[0, 0, 0], ortho_scale=2.4,
-                                  width=w, height=w), 2, 4),
+                                  width=w, height=w), 2, 4, 12),
+        "outside_G16_4_groups": (C.frame_bounds(mesh.bounds, w, w), 1, 16, 4),
     }[case]
-    img, facts = _render(mesh, tf, cam, "ipbr", lr=12 * G, ls=ls, seed=4, sampling="stratified", strata=G)
+    img, facts = _render(mesh, tf, cam, "ipbr", lr=groups * G, ls=ls, seed=4, sampling="stratified", strata=G)
     assert facts["ipbr_cells"] > 0 and facts["candidates"] == 0
     ref = _reference(mesh, tf, cam, ls)
     assert ref.rgba[..., 3].mean() > 0.05

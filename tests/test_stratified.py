@@ -106,7 +106,10 @@ def test_grouped_error_formula_on_simulated_groups(first, n):
     inner = (ks >= (first + G - 1) // G * G) & (ks < (first + n) // G * G)
     gm = x[:, inner].reshape(trials, complete, G).mean(axis=2)
     gm2 = ((gm - gm.mean(axis=1, keepdims=True)) ** 2).sum(axis=1)
-    se = streaming.grouped_standard_error(m2, gm2, n, complete, G).astype(np.float64)
+    # the trials as the pixels of a 40 × 100 image (the ratio to the independent formula is pooled
+    # over 8 × 8 blocks of it)
+    se = streaming.grouped_standard_error(m2.reshape(40, 100), gm2.reshape(40, 100), n, complete, G)
+    se = se.astype(np.float64).ravel()
     ratio = np.mean(se ** 2) / means.var()
     if rest == 0:
         assert 0.9 < ratio < 1.1, ratio

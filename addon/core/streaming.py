@@ -148,10 +148,8 @@ INTERIOR_GRID = 128  # at most this many voxels along the longest axis
 # issue 12 §1: repetitions independent, or stratified over groups of G (see the module docstring)
 SAMPLINGS = ("independent", "stratified")
 DEFAULT_STRATA = 16  # G: repetitions per stratified group
-# complete groups before the group-based standard error is used (before: the independent formula,
-# conservative where stratification helps): the per-pixel estimate has complete − 1 degrees of
-# freedom, so with 8 groups ±2 estimated SE hold 91% of the errors (Student's t), with 2 only 70%
-MIN_GROUPS = 8
+MIN_GROUPS = 2  # complete groups before the group-based standard error (before: the independent formula)
+ERROR_POOL = 8  # pixels: the side of the blocks over which the stratification's variance ratio is pooled
 MAX_STRATA = 256  # the kernels form (π·2²⁴ + J)/G in 32-bit integers: π < G ≤ 256
 
 
@@ -706,29 +704,53 @@ def group_counts(first: int, n: int, strata: int) -> tuple[int, int]:
     return nc, n - nc * G
 
 
-def grouped_standard_error(m2: np.ndarray, gm2: np.ndarray, n: int, complete: int, strata: int) -> np.ndarray:
-    """The standard error of the mean of n stratified repetitions (float64 in, float32 out).
+def grouped_standard_error(m2: np.ndarray, gm2: np.ndarray, n: int, complete: int, strata: int,
+                           pool: int = ERROR_POOL) -> np.ndarray:
+    """The standard error of the mean of n stratified repetitions per pixel and channel (``m2``,
+    ``gm2``: (h, w, ...) images; float64 in, float32 out).
 
     Repetitions of one group are correlated, groups are independent. The mean of all n is
     (Σ_g G·ȳ_g + Σ_rest x)/n over the ``complete`` groups and the r = n − G·complete others, so
 
-        Var(mean) ≈ (G²·complete·s_G² + r·s²)/n²,  s_G² = gm2/(complete − 1),  s² = m2/(n − 1)
+        v_G = Var(mean) ≈ (G²·complete·s_G² + r·s²)/n²,  s_G² = gm2/(complete − 1),  s² = m2/(n − 1)
 
     with gm2 the Welford M2 of the group means and m2 that of the repetitions. s² is the
     per-repetition variance (correlation between repetitions only inflates it: E[m2/(n − 1)] =
     (σ² − Var(mean))·n/(n − 1) ≥ σ² when Var(mean) ≤ σ²/n), and the r repetitions outside complete
-    groups are counted as if independent (conservative where stratification helps). With fewer
-    than MIN_GROUPS complete groups the between-group estimate is too noisy per pixel (two groups:
-    one degree of freedom): the independent formula √(m2/((n − 1)·n)) (again conservative)."""
+    groups are counted as if independent (conservative where stratification helps).
+
+    Per pixel v_G has only complete − 1 degrees of freedom (two groups: one), too few to put ±2 SE
+    around a pixel (Student's t: 70% for one, 91% for seven). So the stratification's gain, the
+    ratio φ = v_G / v_1 to the independent formula v_1 = s²/n, is pooled over ``pool`` × ``pool``
+    pixel blocks, per channel: φ_B = Σ_B v_G / Σ_B v_1, and the estimate is v_1·φ_B, with the
+    pixel's own v_1 (n − 1 degrees of freedom) and the block's gain (about pool²·(complete − 1)).
+    It is unbiased where the gain is constant over a block, and mixes the gains of a block where
+    it is not (tested for coverage in tests/test_stratified.py and tests/test_ipbr.py). With fewer
+    than MIN_GROUPS complete groups there is no between-group estimate: v_1 (conservative)."""
     m2 = np.maximum(np.asarray(m2, dtype=np.float64), 0.0)
+    v1 = m2 / ((n - 1) * n)
     if complete < MIN_GROUPS:
-        return np.sqrt(m2 / ((n - 1) * n)).astype(np.float32)
+        return np.sqrt(v1).astype(np.float32)
     G = int(strata)
     r = n - G * complete
-    var = G * G * complete * np.maximum(np.asarray(gm2, dtype=np.float64), 0.0) / (complete - 1)
+    vg = G * G * complete * np.maximum(np.asarray(gm2, dtype=np.float64), 0.0) / (complete - 1)
     if r > 0:
-        var = var + r * m2 / (n - 1)
-    return np.sqrt(var / (n * n)).astype(np.float32)
+        vg = vg + r * m2 / (n - 1)
+    vg /= n * n
+    s1, sg = _block_sums(v1, pool), _block_sums(vg, pool)
+    phi = np.divide(sg, s1, out=np.ones_like(s1), where=s1 > 0)
+    return np.sqrt(v1 * phi).astype(np.float32)
+
+
+def _block_sums(x: np.ndarray, p: int) -> np.ndarray:
+    """x's sums over p × p blocks of its first two axes (the last blocks cut by the edges), each
+    sum put back at every element of its block."""
+    h, w = x.shape[:2]
+    nh, nw = -(-h // p), -(-w // p)
+    pad = np.zeros((nh * p, nw * p) + x.shape[2:])
+    pad[:h, :w] = x
+    sums = pad.reshape((nh, p, nw, p) + x.shape[2:]).sum(axis=(1, 3))
+    return np.repeat(np.repeat(sums, p, axis=0), p, axis=1)[:h, :w]
 
 
 # the faces of a cell by its local nodes: a tetrahedron's triangles; a trilinear hexahedron's
