@@ -106,6 +106,18 @@ def box_tets(n: int, jitter: float = 0.15, seed: int = 0):
     return pts, tets
 
 
+def scene_tf_camera(mesh, field: str, size: int):
+    """This benchmark's scene for every data set: TF viridis, opacity 0 → 0.3 over the field's range,
+    unit length the mesh's default; camera ``frame_bounds`` at size² (also bench_grid.py's boxes)."""
+    from pbvr.addon.core import camera as C
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    lo, hi = mesh.scalar_field(field).range
+    tf = TransferFunction.from_colormap("viridis", (lo, hi), opacity_points=[(lo, 0.0), (hi, 0.3)],
+                                        unit_length=mesh.default_unit_length())
+    return tf, C.frame_bounds(mesh.bounds, size, size)
+
+
 def make_box(n: int, log) -> str:
     path = os.path.join(TMP, f"box{n}.vtu")
     if os.path.exists(path):
@@ -162,9 +174,7 @@ def child(spec: dict) -> dict:
 
     import pbvr
     from pbvr.addon import api
-    from pbvr.addon.core import camera as C
     from pbvr.addon.core.mesh import read_mesh
-    from pbvr.addon.core.transfer_function import TransferFunction
 
     pbvr.register()
     from pbvr.addon import ensemble
@@ -191,11 +201,7 @@ def child(spec: dict) -> dict:
         t0 = time.perf_counter()
         mesh = read_mesh(path)
         read_s = time.perf_counter() - t0
-        f = mesh.scalar_field(field)
-        lo, hi = f.range
-        tf = TransferFunction.from_colormap("viridis", (lo, hi), opacity_points=[(lo, 0.0), (hi, 0.3)],
-                                            unit_length=mesh.default_unit_length())
-        cam = C.frame_bounds(mesh.bounds, size, size)
+        tf, cam = scene_tf_camera(mesh, field, size)
         return mesh, tf, cam, read_s
 
     # warm-up: GPU context and kernels, on a tiny box
@@ -314,15 +320,10 @@ def run_child(spec: dict, log, timeout: float = 900.0) -> dict:
 # Bunyk
 # ---------------------------------------------------------------------------------------------
 def bunyk(ds: dict, size: int, log) -> dict:
-    from pbvr.addon.core import camera as C
     from pbvr.addon.core.mesh import read_mesh
-    from pbvr.addon.core.transfer_function import TransferFunction
 
     mesh = read_mesh(ds["path"])
-    lo, hi = mesh.scalar_field(ds["field"]).range
-    tf = TransferFunction.from_colormap("viridis", (lo, hi), opacity_points=[(lo, 0.0), (hi, 0.3)],
-                                        unit_length=mesh.default_unit_length())
-    cam = C.frame_bounds(mesh.bounds, size, size)
+    tf, cam = scene_tf_camera(mesh, ds["field"], size)
     spec = {"path": ds["path"], "field": ds["field"], "center": mesh.center.tolist(), "camera": cam.to_dict(),
             "width": size, "height": size, "tf": tf.to_paraview(), "tau_linear": {"raycast_linear": True}}
     spec_path = os.path.join(TMP, f"bunyk_{ds['name']}_{size}.json")
