@@ -24,7 +24,8 @@ set at 256²; for the boxes PEERS.md's 0.0037 at 256²; the graded meshes have n
 boxes' 0.0037 stands in) and for RMSE 0.01; and its ratio to configuration 1 (plain O-PBR).
 
 Writes bench/results/grid.md and grid.json. Run (take the bench lock first):
-``.venv/bin/python bench/bench_grid.py``; ``--quick``: demo only, 32², M ∈ {64, 128}, not written.
+``.venv/bin/python bench/bench_grid.py``; ``--quick``: demo only, 32², M ∈ {64, 128}, not written; ``--m``: other M
+(none: set-up and probe only; not written); ``--from-json``: grid.md again from a grid.json.
 """
 from __future__ import annotations
 
@@ -179,6 +180,12 @@ def summarise(cfgs, targets):
         # seconds per frame: per repetition (at the largest M made) × Lr = M(t)/Ls², M(t) = a/(t² − b²)
         cfg["at_error_s"] = {f"{t:.4g}": (last["s_per_rep"] * a / (t * t - b2) / cfg["Ls"] ** 2
                                           if t * t > b2 else math.inf) for t in targets}
+        # the same without a floor (RMSE² = a0/M): two points make the floor fit exact, so a floor
+        # there may be noise; this column shows what the times are without it
+        M = np.array([r["M"] for r in made], float)
+        e2 = np.array([r["rmse_all"] for r in made], float) ** 2
+        a0 = float(np.sum(e2 / M) / np.sum(1.0 / M ** 2))
+        cfg["at_error_s_no_floor"] = {f"{t:.4g}": last["s_per_rep"] * a0 / (t * t) / cfg["Ls"] ** 2 for t in targets}
     base = cfgs[CONFIGS[0][0]].get("at_error_s", {})
     for cfg in cfgs.values():
         cfg["speedup_vs_opbr"] = {k: (base[k] / v if k in base and v > 0 and math.isfinite(v) else math.nan)
@@ -207,6 +214,8 @@ def main(argv=None):
     if args.from_json:
         with open(args.from_json) as f:
             rep = json.load(f)
+        for e in rep["cases"].values():
+            summarise(e["configs"], e["targets"])
         save("grid", rep, markdown(rep))
         return rep
     import pbvr
@@ -259,8 +268,10 @@ def main(argv=None):
 
 
 def _s(v, fmt="{:.3g}"):
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+    if v is None or (isinstance(v, float) and math.isnan(v)):
         return "–"
+    if isinstance(v, float) and math.isinf(v):
+        return "never" if v > 0 else "–"
     return fmt.format(v)
 
 
@@ -273,7 +284,13 @@ def summary_rows(rep):
         opbr = e["configs"][CONFIGS[0][0]]
         t_o = opbr.get("at_error_s", {}).get(key0, math.nan)
         row = {"data": name, "cells": e["cells"], "Bunyk RMSE": f"{e['bunyk_rmse']:.4g}",
-               "O-PBR s at it": _s(t_o)}
+               "O-PBR s at it": _s(t_o) if math.isfinite(t_o) else f"never (bias floor {opbr['bias_floor']:.3g})"}
+
+        def faster(t):
+            if math.isinf(t_o) and math.isfinite(t):
+                return "∞"
+            return _s(t_o / t if t > 0 else math.nan)
+
         if best is None:
             row["best exact (M ≥ 256)"] = "none made at M ≥ 256"
         else:
@@ -283,11 +300,11 @@ def summary_rows(rep):
             row.update({"best exact (M ≥ 256)": key, "RMSE·√M": f"{r['rmse_sqrtM']:.3f}",
                         "bias z": f"{r['bias_z_alpha']:+.2f}",
                         "≤ 0.12, |z| < 3": "yes" if r["rmse_sqrtM"] <= 0.12 and abs(r["bias_z_alpha"]) < 3 else "no",
-                        "its s at Bunyk's RMSE": _s(t), "× faster than O-PBR": _s(t_o / t if t > 0 else math.nan)})
+                        "its s at Bunyk's RMSE": _s(t), "× faster than O-PBR": faster(t)})
         fastest = min(((k, c["at_error_s"][key0]) for k, c in e["configs"].items()
                        if c.get("at_error_s") and c["method"] in EXACT), key=lambda kv: kv[1], default=None)
         if fastest is not None and math.isfinite(fastest[1]):
-            row["fastest exact at Bunyk's RMSE"] = f"{fastest[0]}: {_s(fastest[1])} s (×{_s(t_o / fastest[1])})"
+            row["fastest exact at Bunyk's RMSE"] = f"{fastest[0]}: {_s(fastest[1])} s (×{faster(fastest[1])})"
         rows.append(row)
     return rows
 
@@ -310,7 +327,8 @@ def markdown(rep):
          "degrees of freedom gives (stratified: complete groups − 1). *seconds*: the render after a warm-up "
          f"repetition; a render predicted (from a {rep['probe_lr']}-repetition probe or the render before) over "
          f"{rep['cap_s']:.0f} s is left out and listed. *s at RMSE e*: seconds per repetition (at the largest M made) "
-         "× the Lr the fit RMSE² = a/M + b² needs (two points: the fit is exact; a floor b > e gives –); *×*: "
+         "× the Lr the fit RMSE² = a/M + b² needs (two points: the fit is exact, so a floor b may be the noise of "
+         "one render; b > e gives *never*); *b = 0*: the same from RMSE² = a/M; *×*: "
          "configuration 1's seconds over this one's at the same error. Bunyk's RMSE: the VTK Bunyk caster "
          "(linear integrator) measured at 256² (report.json; the boxes: PEERS.md), applied to this smaller "
          "image.", ""]
@@ -318,6 +336,14 @@ def markdown(rep):
           "seconds per frame at Bunyk's RMSE against plain O-PBR (goal ≥ 2× faster).", ""]
     rows = summary_rows(rep)
     L += [table(rows, list(dict.fromkeys(k for r in rows for k in r))), ""]
+    out = [f"{n} {k} M {r['M']} ({r['left_out']})" for n, e in rep["cases"].items()
+           for k, c in e["configs"].items() for r in c["rows"] if "left_out" in r]
+    made = [r for e in rep["cases"].values() for c in e["configs"].values() for r in c["rows"] if "left_out" not in r]
+    longest = max(made, key=lambda r: r["seconds"], default=None)
+    L += [f"Left out: {'; '.join(out) if out else 'none'} (cap {rep['cap_s']:.0f} s"
+          + (f"; the longest render made took {longest['seconds']:.0f} s, predicted {longest['predicted_s']:.0f} s"
+             if longest else "") + "). The hybrid's I-PBR cells (its rule's choice): "
+          + ", ".join(f"{n} {e['configs'][CONFIGS[-1][0]]['ipbr_cells']:,}" for n, e in rep["cases"].items()) + ".", ""]
     for name, e in rep["cases"].items():
         L += [f"## {name}", "", f"{e['cells']:,} cells, {e['size']}², mean reference alpha {e['alpha_mean']:.3f}; "
               f"references {', '.join(f'{k}: {v:.1f} s' for k, v in e['reference_s'].items())} (by Ls); Bunyk's RMSE "
@@ -341,6 +367,7 @@ def markdown(rep):
                          "RMSE·√M last": _s(c.get("rmse_sqrtM_last", math.nan)),
                          "bias floor": _s(c.get("bias_floor", math.nan)),
                          f"s at {k0}": _s(at.get(k0, math.nan)), f"× at {k0}": _s(sp.get(k0, math.nan)),
+                         f"s at {k0}, b = 0": _s(c.get("at_error_s_no_floor", {}).get(k0, math.nan)),
                          f"s at {k1}": _s(at.get(k1, math.nan)), f"× at {k1}": _s(sp.get(k1, math.nan))})
         L += [table(rows, list(rows[0])), ""]
     return "\n".join(L) + "\n"

@@ -521,6 +521,7 @@ def main(argv=None):
     ap.add_argument("--compare-json", help="with --from-json: an earlier run's report.json, for a timing-repeatability table")
     args = ap.parse_args(argv)
     if args.from_json:
+        os.makedirs(OUT, exist_ok=True)
         with open(args.from_json) as f:
             report = json.load(f)
         for name, c in report["cases"].items():
@@ -725,6 +726,7 @@ def markdown(rep: dict) -> str:
     L.append(_findings(rep))
     L.append(_denoised())
     L.append(_methods_and_sampling())
+    L.append(_grid())
     if rep.get("repeatability", {}).get("rows"):
         rp = rep["repeatability"]
         r = [x["ratio"] for x in rp["rows"]]
@@ -810,6 +812,27 @@ def _methods_and_sampling() -> str:
             rows.append(row)
         out.append(table(rows, list(dict.fromkeys(k for r in rows for k in r))) + "\n")
     return "\n".join(out)
+
+
+def _grid() -> str:
+    """Method × sampling on every data set (issue 12 §5), from ``bench/results/grid.json``
+    (bench_grid.py's own run; its summary rows, every render in grid.md)."""
+    d = _results_json("grid.json")
+    if d is None:
+        return ""
+    import bench_grid
+
+    sizes = ", ".join(f"{n} {c['size']}²" for n, c in d["cases"].items())
+    L = ["\n## Method × sampling on every data set\n",
+         f"From `bench/bench_grid.py` (its own run: commit {d['commit'][:10]}, {d.get('started', '')}, "
+         f"{d['minutes']:.0f} min; every render, fit and left-out render in [grid.md](grid.md)): {sizes}; M ∈ "
+         f"{d['m_levels']}; {len(d['configs'])} configurations ({'; '.join(d['configs'])}). Per data set the best "
+         "exact method (I-PBR) by RMSE·√M at M ≥ 256, the goal RMSE·√M ≤ 0.12 with |z| < 3, and seconds per "
+         "frame at the Bunyk caster's RMSE (its 256² error, applied to this smaller image) from the fit "
+         "RMSE² = a/M + b², against plain O-PBR on the same streaming path (goal ≥ 2× faster).\n"]
+    rows = bench_grid.summary_rows(d)
+    L.append(table(rows, list(dict.fromkeys(k for r in rows for k in r))) + "\n")
+    return "\n".join(L)
 
 
 def _method(rep):
