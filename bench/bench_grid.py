@@ -151,8 +151,9 @@ def run_configs(mesh, field, tf, cam, refs, m_levels, log):
                 img, _ = r.render(lr)
                 secs = time.perf_counter() - t0
                 per_rep = secs / lr
-                groups = lr // G if G else 0
-                dof = groups - 1 if G and groups >= 2 else lr - 1
+                # stratified too: each pixel's per-repetition variance (Lr − 1 degrees of freedom) times
+                # the stratification's gain pooled over blocks (streaming.grouped_standard_error)
+                dof = lr - 1
                 row = {"M": M, "Lr": lr, "seconds": secs, "s_per_rep": per_rep, "predicted_s": predicted,
                        "candidates_per_rep": r.candidates / lr, "load": load(), "t_2se": t_within(dof),
                        **measure(img, refs[ls], M)}
@@ -323,8 +324,9 @@ def markdown(rep):
          "repetitions; *strat G*: stratified in groups of G repetitions, particles and I-PBR events; *Ls2*: the "
          "I-PBR events of a pixel's 4 subpixels stratified, *no-sub*: not). Errors over RGBA against the exact "
          "reference (Ls 2: the (2w)² reference box-filtered). *z*: mean alpha error over its own standard error; "
-         "*2SE*: covered pixel channels within 2 estimated SE, *t2SE* what Student's t with the estimate's "
-         "degrees of freedom gives (stratified: complete groups − 1). *seconds*: the render after a warm-up "
+         "*2SE*: covered pixel channels within 2 estimated SE, *t2SE* what Student's t with Lr − 1 degrees of "
+         "freedom gives (stratified: the pixel's per-repetition variance times the group spread's gain pooled "
+         "over 8×8-pixel blocks, streaming.grouped_standard_error). *seconds*: the render after a warm-up "
          f"repetition; a render predicted (from a {rep['probe_lr']}-repetition probe or the render before) over "
          f"{rep['cap_s']:.0f} s is left out and listed. *s at RMSE e*: seconds per repetition (at the largest M made) "
          "× the Lr the fit RMSE² = a/M + b² needs (two points: the fit is exact, so a floor b may be the noise of "
