@@ -25,7 +25,9 @@ boxes' 0.0037 stands in) and for RMSE 0.01; and its ratio to configuration 1 (pl
 
 Writes bench/results/grid.md and grid.json. Run (take the bench lock first):
 ``.venv/bin/python bench/bench_grid.py``; ``--quick``: demo only, 32², M ∈ {64, 128}, not written; ``--m``: other M
-(none: set-up and probe only; not written); ``--from-json``: grid.md again from a grid.json.
+(none: set-up and probe only; not written); ``--from-json``: grid.md again from a grid.json;
+``--add 9``: run configuration 9 only and add it to the committed grid.json (recorded in its
+``added_runs``: commit, machine, load).
 """
 from __future__ import annotations
 
@@ -65,7 +67,20 @@ CONFIGS = (
     ("6 ipbr ind Ls2", "ipbr", "independent", 0, 2, True),
     ("7 ipbr strat G8 Ls2", "ipbr", "stratified", 8, 2, True),
     ("8 hybrid strat G32 Ls1", "hybrid", "stratified", 32, 1, True),
+    # G = M/2 (two groups whatever M): the strata grow with M, so the slope may be steeper than −0.5
+    ("9 ipbr strat G=M/2 Ls1", "ipbr", "stratified", -2, 1, True),
 )
+
+
+def strata_for(G: int, M: int, ls: int) -> int:
+    """A configuration's G at M: G itself, or for G = −k the group of Lr/k repetitions (≤ MAX_STRATA)."""
+    from pbvr.addon.core import streaming
+
+    if G > 0:
+        return G
+    if G == 0:
+        return streaming.DEFAULT_STRATA
+    return max(1, min(M // (ls * ls) // -G, streaming.MAX_STRATA))
 
 
 def datasets(quick: bool):
@@ -109,7 +124,7 @@ def references(mesh, field, tf, cam, log):
     return refs, secs
 
 
-def run_configs(mesh, field, tf, cam, refs, m_levels, log):
+def run_configs(mesh, field, tf, cam, refs, m_levels, log, configs=CONFIGS):
     """Every configuration's rows, in one GPU context."""
     from pbvr.addon import ensemble, gpu_context
     from pbvr.addon.core import streaming
@@ -120,13 +135,16 @@ def run_configs(mesh, field, tf, cam, refs, m_levels, log):
         log(f"  StreamVolume.build {time.perf_counter() - t0:.1f} s")
         near, far = cam.clip_range(mesh.bounds)
         out = {}
-        for key, method, sampling, G, ls, sub in CONFIGS:
-            t0 = time.perf_counter()
+        def renderer(method, sampling, G, ls, sub):
             d = ensemble.StreamDraw(vol, cam.view_matrix(mesh.center), np.array([0.0, 0.0, 1.0]))
             r = ensemble.EnsembleRenderer([d], cam, near, far, ls, shading="none", seed=SEED, method=method,
-                                          sampling=sampling, strata=G or streaming.DEFAULT_STRATA,
-                                          ipbr_subpixel_strata=sub)
+                                          sampling=sampling, strata=G, ipbr_subpixel_strata=sub)
             r.render(1)  # warm-up: tables and the kernels' first dispatch
+            return d, r
+
+        for key, method, sampling, G, ls, sub in configs:
+            t0 = time.perf_counter()
+            d, r = renderer(method, sampling, strata_for(G, m_levels[0] if m_levels else 64, ls), ls, sub)
             setup_s = time.perf_counter() - t0
             r.reset()
             t0 = time.perf_counter()
@@ -145,6 +163,8 @@ def run_configs(mesh, field, tf, cam, refs, m_levels, log):
                                  "predicted_s": predicted})
                     log(f"    M {M}: left out, predicted {predicted:.0f} s")
                     continue
+                if G < 0:  # G grows with M: a renderer of its own (its kernels compiled by a warm-up)
+                    d, r = renderer(method, sampling, strata_for(G, M, ls), ls, sub)
                 r.reset()
                 r.candidates = 0
                 t0 = time.perf_counter()
@@ -154,7 +174,7 @@ def run_configs(mesh, field, tf, cam, refs, m_levels, log):
                 # stratified too: each pixel's per-repetition variance (Lr − 1 degrees of freedom) times
                 # the stratification's gain pooled over blocks (streaming.grouped_standard_error)
                 dof = lr - 1
-                row = {"M": M, "Lr": lr, "seconds": secs, "s_per_rep": per_rep, "predicted_s": predicted,
+                row = {"M": M, "Lr": lr, "G": r.strata, "seconds": secs, "s_per_rep": per_rep, "predicted_s": predicted,
                        "candidates_per_rep": r.candidates / lr, "load": load(), "t_2se": t_within(dof),
                        **measure(img, refs[ls], M)}
                 rows.append(row)
@@ -211,6 +231,9 @@ def main(argv=None):
     ap.add_argument("--data", nargs="*", help="only these data sets")
     ap.add_argument("--m", type=int, nargs="*", help="these M instead of M_LEVELS (none: probes only; not written)")
     ap.add_argument("--from-json", help="rewrite grid.md from a grid.json")
+    ap.add_argument("--add", nargs="+", metavar="N",
+                    help="run only the configurations numbered N and add them to the committed grid.json (its "
+                         "other configurations, machine and load lines kept; the added ones' run is recorded)")
     args = ap.parse_args(argv)
     if args.from_json:
         with open(args.from_json) as f:
@@ -228,10 +251,20 @@ def main(argv=None):
     if args.m is not None:
         m_levels = tuple(args.m)
     t_start = time.time()
-    rep = {"machine": machine(), "commit": commit(), "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    configs = CONFIGS
+    run = {"machine": machine(), "commit": commit(), "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "load_start": os.getloadavg(), "seed": SEED, "m_levels": list(m_levels), "cap_s": CAP_S,
            "probe_lr": PROBE_LR, "configs": [c[0] for c in CONFIGS], "cases": {}}
-    rep["machine"]["gpu"] = gpu_context.run(gpu_renderer)
+    run["machine"]["gpu"] = gpu_context.run(gpu_renderer)
+    rep = run
+    if args.add:  # a later run of some configurations, added to the committed one
+        configs = tuple(c for c in CONFIGS if c[0].split()[0] in args.add)
+        rep = _results_json("grid.json")
+        if rep is None or not configs:
+            raise SystemExit("--add needs bench/results/grid.json and configuration numbers of CONFIGS")
+        rep["configs"] = list(dict.fromkeys(rep["configs"] + [c[0] for c in configs]))
+        rep.setdefault("added_runs", []).append({k: run[k] for k in ("machine", "commit", "started", "load_start")}
+                                                | {"added": [c[0] for c in configs]})
     os.makedirs(os.path.join(os.path.dirname(RESULTS), "out"), exist_ok=True)
     logf = open(os.path.join(os.path.dirname(RESULTS), "out", "grid_quick.log" if args.quick else "grid.log"), "w")
 
@@ -251,16 +284,21 @@ def main(argv=None):
         log(f"{name}: {mesh.n_cells:,} cells, {size}², loaded in {time.perf_counter() - t0:.1f} s")
         refs, ref_s = references(mesh, field, tf, cam, log)
         target, source = bunyk_rmse(name)
-        entry = {"cells": int(mesh.n_cells), "size": size, "reference_s": ref_s, "bunyk_rmse": target,
-                 "bunyk_source": source, "targets": [target, 0.01], "alpha_mean": float(refs[1][..., 3].mean()),
-                 "configs": run_configs(mesh, field, tf, cam, refs, m_levels, log)}
+        done = run_configs(mesh, field, tf, cam, refs, m_levels, log, configs)
+        if args.add:
+            entry = rep["cases"][name]
+            entry["configs"].update(done)
+        else:
+            entry = {"cells": int(mesh.n_cells), "size": size, "reference_s": ref_s, "bunyk_rmse": target,
+                     "bunyk_source": source, "targets": [target, 0.01], "alpha_mean": float(refs[1][..., 3].mean()),
+                     "configs": done}
         summarise(entry["configs"], entry["targets"])
         rep["cases"][name] = entry
         del mesh, field, refs
         with open(os.path.join(os.path.dirname(RESULTS), "out", "grid_partial.json"), "w") as f:
             json.dump(rep, f, indent=1, default=float)
-    rep["load_end"] = os.getloadavg()
-    rep["minutes"] = (time.time() - t_start) / 60.0
+    run_end = {"load_end": os.getloadavg(), "minutes": (time.time() - t_start) / 60.0}
+    (rep["added_runs"][-1] if args.add else rep).update(run_end)
     md = markdown(rep)
     print(md)
     if not args.quick and args.m is None:
@@ -318,7 +356,15 @@ def markdown(rep):
          f"average (1/5/15 min) {', '.join(f'{x:.2f}' for x in rep['load_start'])} at the start, "
          f"{', '.join(f'{x:.2f}' for x in rep['load_end'])} at the end (a shared 2-core machine: times are "
          "noisy by up to ±50%, errors are deterministic for the seed). Reproduce: `.venv/bin/python "
-         "bench/bench_grid.py` (under the bench lock).", "",
+         "bench/bench_grid.py` (under the bench lock).", ""]
+    for a in rep.get("added_runs", []):
+        L += [f"Added later: {', '.join(a['added'])}, by `bench_grid.py --add` (commit {a['commit']}, run {a['started']}, "
+              f"{a['minutes']:.1f} min; load {', '.join(f'{x:.2f}' for x in a['load_start'])} at the start, "
+              f"{', '.join(f'{x:.2f}' for x in a['load_end'])} at the end; its times compare with the rest only as "
+              "well as two runs on this shared machine do). *G=M/2*: two groups at every M, G (in the rows) "
+              "growing with M.", ""]
+    L += [
+
          f"The streaming EnsembleRenderer (no Blender scene), seed {rep['seed']}, automatic radius, shading none, "
          f"M = Lr·Ls² ∈ {rep['m_levels']}. Configurations: {'; '.join(rep['configs'])} (*ind*: independent "
          "repetitions; *strat G*: stratified in groups of G repetitions, particles and I-PBR events; *Ls2*: the "
@@ -356,10 +402,12 @@ def markdown(rep):
                 if "left_out" in r:
                     rows.append({"config": key, "M": r["M"], "Lr": r["Lr"], "RMSE": f"left out: {r['left_out']}"})
                 else:
-                    rows.append({"config": key, "M": r["M"], "Lr": r["Lr"], "RMSE": r["rmse_all"],
+                    rows.append({"config": key, "M": r["M"], "Lr": r["Lr"], "G": r.get("G", c["G"]) or "–",
+                                 "RMSE": r["rmse_all"],
                                  "RMSE·√M": r["rmse_sqrtM"], "z": r["bias_z_alpha"], "2SE": r["within_2se"],
                                  "t2SE": r["t_2se"], "seconds": r["seconds"], "s/rep": r["s_per_rep"], "load": r["load"]})
-        L += [table(rows, ["config", "M", "Lr", "RMSE", "RMSE·√M", "z", "2SE", "t2SE", "seconds", "s/rep", "load"]), ""]
+        L += [table(rows, ["config", "M", "Lr", "G", "RMSE", "RMSE·√M", "z", "2SE", "t2SE", "seconds", "s/rep",
+                           "load"]), ""]
         rows = []
         k0, k1 = (f"{t:.4g}" for t in e["targets"])
         for key, c in e["configs"].items():

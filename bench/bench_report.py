@@ -830,6 +830,9 @@ def _grid() -> str:
          "exact method (I-PBR) by RMSE·√M at M ≥ 256, the goal RMSE·√M ≤ 0.12 with |z| < 3, and seconds per "
          "frame at the Bunyk caster's RMSE (its 256² error, applied to this smaller image) from the fit "
          "RMSE² = a/M + b², against plain O-PBR on the same streaming path (goal ≥ 2× faster).\n"]
+    for a in d.get("added_runs", []):
+        L.append(f"{', '.join(a['added'])}: added by a later run (commit {a['commit'][:10]}, {a['started']}, "
+                 f"{a['minutes']:.0f} min; `bench_grid.py --add`).\n")
     rows = bench_grid.summary_rows(d)
     L.append(table(rows, list(dict.fromkeys(k for r in rows for k in r))) + "\n")
     return "\n".join(L)
