@@ -46,7 +46,7 @@ import bench_methods as bm  # noqa: E402
 import bench_streaming as bs  # noqa: E402
 from bench_report import _results_json, fit_slope, t_within  # noqa: E402
 from bench_sampling import measure  # noqa: E402
-from common import RESULTS, commit, gpu_renderer, load, machine, save, table  # noqa: E402
+from common import RESULTS, commit, gpu_renderer, load, load_span, machine, save, table  # noqa: E402
 
 SEED = 1
 SIZE, SIZE_BIG = 64, 48
@@ -353,14 +353,12 @@ def markdown(rep):
     L = ["# Method × sampling against the exact reference, every data set (issue 12 §5)", "",
          f"Machine: {mc['cpu']}, {mc['cores']} cores, {mc['memory_gib']} GiB, GPU: {mc.get('gpu', 'llvmpipe')}; "
          f"Python {mc['python']}. Commit {rep['commit']}, run {rep['started']}, {rep['minutes']:.1f} min; load "
-         f"average (1/5/15 min) {', '.join(f'{x:.2f}' for x in rep['load_start'])} at the start, "
-         f"{', '.join(f'{x:.2f}' for x in rep['load_end'])} at the end (a shared 2-core machine: times are "
+         f"average (1/5/15 min) {load_span(rep)} (a shared 2-core machine: times are "
          "noisy by up to ±50%, errors are deterministic for the seed). Reproduce: `.venv/bin/python "
          "bench/bench_grid.py` (under the bench lock).", ""]
     for a in rep.get("added_runs", []):
         L += [f"Added later: {', '.join(a['added'])}, by `bench_grid.py --add` (commit {a['commit']}, run {a['started']}, "
-              f"{a['minutes']:.1f} min; load {', '.join(f'{x:.2f}' for x in a['load_start'])} at the start, "
-              f"{', '.join(f'{x:.2f}' for x in a['load_end'])} at the end; its times compare with the rest only as "
+              f"{a['minutes']:.1f} min; load {load_span(a)}; its times compare with the rest only as "
               "well as two runs on this shared machine do). *G=M/2*: two groups at every M, G (in the rows) "
               "growing with M.", ""]
     L += [

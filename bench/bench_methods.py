@@ -38,7 +38,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
-from common import RESULTS, commit, load, machine, table  # noqa: E402
+from common import RESULTS, commit, load, load_span, machine, table  # noqa: E402
 
 METHODS = ("opbr", "ipbr", "hybrid")
 SEED = 1
@@ -258,8 +258,7 @@ def write_md(rep):
     lines = ["# O-PBR, I-PBR and the hybrid against the exact reference (issue 12 §5)", "",
              f"Machine: {mc['cpu']}, {mc['cores']} cores, {mc['memory_gib']} GiB, no GPU: llvmpipe (Mesa) through "
              f"Blender 5.0.1's gpu module; Python {mc['python']}. Run {mc['date']}, {rep['minutes']:.1f} min; load "
-             f"average (1/5/15 min) {', '.join(f'{x:.2f}' for x in rep['load_start'])} at the start, "
-             f"{', '.join(f'{x:.2f}' for x in rep['load_end'])} at the end (a 2-core machine shared with other "
+             f"average (1/5/15 min) {load_span(rep)} (a 2-core machine shared with other "
              f"agents: timings are noisy, ratios within one case are the measurement). Code: {rep['commit']}. "
              f"Reproduce: `.venv/bin/python bench/bench_methods.py`.", "",
              f"Image {rep['size']}², Ls = 1, seed {rep['seed']}, Lr ∈ {rep['lr']}, shading none, the streaming "

@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import REAL, RESULTS, ROOT, commit, load, machine, table  # noqa: E402
+from common import REAL, RESULTS, ROOT, commit, load, load_span, machine, table  # noqa: E402
 
 OUT = os.path.join(ROOT, "bench", "out")
 SEED = 1
@@ -708,8 +708,7 @@ def markdown(rep: dict) -> str:
     L.append(f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB, no GPU: every renderer draws on "
              f"{rep['gpu']} (Blender 5.0.1 as a module for PBVR, VTK 9.7.2 for the peers); Python {m['python']}. "
              f"Run {m['date']}, {rep['seconds'] / 60:.1f} min in all; load average (1/5/15 min) "
-             f"{', '.join(f'{x:.2f}' for x in rep['load_start'])} at the start, "
-             f"{', '.join(f'{x:.2f}' for x in rep['load_end'])} at the end (every timing's load is in "
+             f"{load_span(rep)} (every timing's load is in "
              f"report.json). Code measured: commit {rep.get('commit', 'unknown')}. "
              "Reproduce: `.venv/bin/python bench/bench_report.py`.\n")
     L.append(_method(rep))

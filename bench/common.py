@@ -102,3 +102,11 @@ def pbvr_scene(path: str, field: str, tf, cam, center, lr: int, ls: int = 1, rad
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.particle_radius, s.seed, s.shading = lr, ls, radius, seed, shading
     return scene, vol
+
+
+def load_span(run: dict) -> str:
+    """"X, Y, Z at the start, X, Y, Z at the end": a run's load averages (its load_start, load_end)."""
+    def avg(v):
+        return ", ".join(f"{x:.2f}" for x in v)
+
+    return f"{avg(run['load_start'])} at the start, {avg(run['load_end'])} at the end"
