@@ -40,7 +40,7 @@ class IPBRPass:
                    # stream_lib's to_view() names ModelView, which these kernels never call nor declare
                    ("ModelView", "RayMatrix")] + precise + clip_d
         # stratified events (core/ipbr.py): over a pixel's subpixels, and the repetitions of a group
-        if renderer.ls > 1 and getattr(renderer, "ipbr_subpixel_strata", True):
+        if renderer.ls > 1 and renderer.ipbr_subpixel_strata:
             defines.append(("IPBR_SUBPIXEL_STRATA", "1"))
         if renderer.strata:
             defines.append(("STRATA", str(renderer.strata)))

@@ -163,7 +163,7 @@ def run_configs(mesh, field, tf, cam, refs, m_levels, log, configs=CONFIGS):
                                  "predicted_s": predicted})
                     log(f"    M {M}: left out, predicted {predicted:.0f} s")
                     continue
-                if G < 0:  # G grows with M: a renderer of its own (its kernels compiled by a warm-up)
+                if G < 0 and strata_for(G, M, ls) != r.strata:  # G grows with M: a renderer of its own
                     d, r = renderer(method, sampling, strata_for(G, M, ls), ls, sub)
                 r.reset()
                 r.candidates = 0

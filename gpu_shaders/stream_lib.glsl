@@ -56,8 +56,9 @@ float unit24(uint h)
 
 /* Stratified repetitions (issue 12 §1, core/streaming.py explains them): STRATA = G repetitions
  * per group; I-PBR also stratifies the subpixels of a pixel (ipbr_lib.glsl). permute() is
- * Kensler's hashed permutation of [0, l) ("Correlated Multi-Jittered Sampling", Pixar 2013): a bijection of [0, 2^⌈log2 l⌉) by invertible mixing of the masked bits,
- * cycle-walked until it lands below l, then rotated by p. */
+ * Kensler's hashed permutation of [0, l) ("Correlated Multi-Jittered Sampling", Pixar 2013): a
+ * bijection of [0, 2^⌈log2 l⌉) by invertible mixing of the masked bits, cycle-walked until it
+ * lands below l, then rotated by p. */
 uint permute(uint i, uint l, uint p)
 {
   uint w = l - 1u;
@@ -105,10 +106,12 @@ uint uniform_below(uint l, uint h)
   return h & w;
 }
 
-/* The 24-bit uniform of slot i of n (n ≤ 2²⁰) in one stratified set: stratum v = (π(i) + c) mod n as
- * in strat24 below, then x = floor((v·2²⁴ + j)/n), by long division in two 12-bit digits (the
- * numerator needs up to 44 bits): exactly uniform on the 2^-24 grid for each i, and the n slots
- * of one set fall in n distinct strata of width 1/n. */
+/* The 24-bit uniform of slot i of n (n ≤ 2²⁰) in one stratified set: stratum v = (π(i) + c) mod n,
+ * π Kensler's permutation for the key, c a uniform rotation of the strata (so v is exactly uniform
+ * on [0, n) whatever π is), then x = floor((v·2²⁴ + j)/n) with the slot's own 24 bits j, by long
+ * division in two 12-bit digits (the numerator needs up to 44 bits). x is exactly uniform on the
+ * 2^-24 grid: over (v, j) the numerator runs through [0, n·2²⁴) once, n of them for each x; the n
+ * slots of one set fall in n distinct strata of width 1/n. */
 uint strat24n(uint i, uint n, uint key, uint rot, uint j)
 {
   uint v = (permute(i, n, key) + uniform_below(n, rot)) % n;
@@ -119,15 +122,11 @@ uint strat24n(uint i, uint n, uint key, uint rot, uint j)
 }
 
 #ifdef STRATA
-/* The 24-bit uniform of repetition i of its group in one (block, rank, dimension): stratum
- * v = (π(i) + c) mod G, π Kensler's permutation for the key, c a uniform rotation of the strata
- * (so v is exactly uniform on [0, G) whatever π is), then x = floor((v·2²⁴ + j)/G) with the
- * repetition's own 24 bits j (in 32 bits for G ≤ 256). x is exactly uniform on the 2^-24 grid:
- * over (v, j) the numerator runs through [0, G·2²⁴) once, G of them for each x. */
+/* The 24-bit uniform of repetition i of its group in one (block, rank, dimension): strat24n over
+ * the group's G = STRATA slots, with the repetition's own 24 bits j. */
 uint strat24(uint i, uint key, uint rot, uint j)
 {
-  uint v = (permute(i, uint(STRATA), key) + uniform_below(uint(STRATA), rot)) % uint(STRATA);
-  return ((v << 24u) + j) / uint(STRATA);
+  return strat24n(i, uint(STRATA), key, rot, j);
 }
 #endif
 

@@ -217,7 +217,7 @@ def test_hybrid_on_a_graded_mesh_matches_the_reference(blender, sampling):
     """A strongly graded mesh (cells from ~0.002 near the peak to ~0.7 far away): the hybrid draws
     the big cells as ray events and the small ones as particles, and the union is unbiased; also
     with stratified repetitions (issue 12 §1: particles and ray events stratified over groups of 16;
-    with 4 groups the error estimate is the conservative per-repetition one)."""
+    4 groups, the error from their spread with the gain pooled over pixel blocks)."""
     from pbvr.addon.core import camera as C
 
     mesh = graded_mesh()
@@ -256,8 +256,8 @@ def test_stratified_events_match_the_exact_reference(blender, case):
 
 def test_each_stratified_repetition_is_marginally_exact(blender):
     """Stratification must keep every repetition exact on its own, not only the group's mean:
-    repetitions 0 and 7 of a group of 8 (first_repetition, one repetition each, Ls 2: their slots
-    are the first and the last strata of the subpixels × repetitions), each over 48 seeds on a thick
+    repetitions 0 and 7 of a group of 8 (first_repetition, one repetition each, Ls 2: the first
+    and the last repetition's slots of the group's subpixels × repetitions), each over 48 seeds on a thick
     coarse blob, against the exact reference (a slot-ordered stratum, unbiased over the group,
     would put repetition 0 at the bottom of every event's uniform)."""
     from pbvr.addon import ensemble, gpu_context

@@ -307,10 +307,10 @@ def test_cli_sampling_is_recorded_and_checked(tmp_path):
 
 
 def test_stratified_parts_merge_to_the_single_render(scene):
-    """Parts [0, 5) and [5, 32) of a stratified render (G = 4: 8 complete groups) through Blender's engine merge to the
-    single render's mean and M2 (float rounding): their repetitions are the whole render's. The
-    merged error is the per-repetition formula (the group statistics do not travel with parts:
-    conservative), the single render's the group-based one."""
+    """Parts [0, 5) and [5, 32) of a stratified render (G = 4: 8 complete groups) through Blender's
+    engine merge to the single render's mean and M2 (float rounding): their repetitions are the
+    whole render's. The merged error is the per-repetition formula (the group statistics do not
+    travel with parts: conservative), the single render's the group-based one."""
     from pbvr.addon import api
     from pbvr.addon.core import merge
     from pbvr.addon.core.camera import frame_bounds

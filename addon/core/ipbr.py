@@ -47,7 +47,7 @@ Without STRATA the keys hold the repetition, so repetitions stay independent and
 per-repetition standard error holds; with STRATA the group-based one (streaming.py). The early
 rejections compare the same E with bounds τ cannot exceed, so they stay exact. The gain is where
 α·S·G ≳ 1: cells far thinner than that (most of an optically thin volume's) keep their variance
-(bench/results/methods.md).
+(bench/results/grid.md).
 
 **Pairs.** Per camera, each I-PBR cell's pixel bounding box (the projected nodes, widened by 1e-3
 subpixel; the whole image when a node is within ``NEAR_DEPTH`` of the eye plane in perspective)

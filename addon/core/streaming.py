@@ -148,9 +148,9 @@ INTERIOR_GRID = 128  # at most this many voxels along the longest axis
 # issue 12 §1: repetitions independent, or stratified over groups of G (see the module docstring)
 SAMPLINGS = ("independent", "stratified")
 DEFAULT_STRATA = 16  # G: repetitions per stratified group
-MIN_GROUPS = 2  # complete groups before the group-based standard error (before: the independent formula)
+MIN_GROUPS = 2  # complete groups for the group-based standard error (with fewer: the independent formula)
 ERROR_POOL = 8  # pixels: the side of the blocks over which the stratification's variance ratio is pooled
-MAX_STRATA = 256  # the kernels form (π·2²⁴ + J)/G in 32-bit integers: π < G ≤ 256
+MAX_STRATA = 256  # G's range (the setting's; the kernels' strat24n is exact for Ls²·G ≤ 2²⁰)
 
 
 class StreamingUnsupported(PBVRError):
