@@ -1,16 +1,17 @@
-# PBVR: developer commands. Everything runs in .venv (created by `make setup`).
+# PBVR: developer commands. One venv per tested Blender (.venvs/bpy-<version>, made by `make setup`
+# from .ci/blenders.txt); the tools run in the newest one's.
 SHELL := /bin/bash
 .DEFAULT_GOAL := help
 
-PY := .venv/bin/python
-PYTEST_FLAGS ?= -q -p no:cacheprovider --durations=15 --junitxml=out/junit.xml
+PY := .venvs/bpy-$(shell awk '!/^#/ && NF {print $$1; exit}' .ci/blenders.txt)/bin/python
 EXT_OUT ?= dist
 
 .PHONY: help setup test demo wheels extension validate clean mutants
 
 help:
-	@echo "make setup      system libraries (apt, only if missing), .venv with pinned packages, pbvr link"
-	@echo "make test       setup, then the whole test suite (pytest)"
+	@echo "make setup      system libraries (apt, only if missing), a venv per tested Blender (.ci/blenders.txt)"
+	@echo "make test       setup, then the test matrix: the whole suite on the newest Blender, the"
+	@echo "                Blender-facing tests on the others (PBVR_BLENDERS=\"5.3.1\" to run some only)"
 	@echo "make demo       setup, then render the demo data set to out/demo.exr and out/demo.png"
 	@echo "make wheels     download the wheels that blender_manifest.toml lists into wheels/"
 	@echo "make extension  wheels, then build and validate $(EXT_OUT)/pbvr-<version>-<platform>.zip (4 platforms)"
@@ -23,11 +24,7 @@ setup:
 # pytest's exit status is also written to out/pytest.rc (make itself exits 2 on any failure);
 # exit status 5 (no tests collected) is reported as an error.
 test: setup
-	@mkdir -p out; rm -f out/pytest.rc
-	@set -o pipefail; rc=0; $(PY) -m pytest $(PYTEST_FLAGS) tests || rc=$$?; \
-	  echo $$rc > out/pytest.rc; \
-	  if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests (exit code 5)" >&2; fi; \
-	  exit $$rc
+	@bash .ci/test.sh
 
 demo: setup
 	@mkdir -p out

@@ -11,8 +11,8 @@ extension CLI):
             platform's wheels only (``--platform P`` builds only P; repeatable)
   validate  ``blender_ext.py validate ZIP`` (default: every platform's zip in dist/)
   closure   print the wheel list for the manifest, computed from the packages installed in the
-            running Python (runtime dependencies of pyvista and OpenEXR, less what Blender ships),
-            for every platform
+            running Python (runtime dependencies of pyvista, OpenEXR, meshio, matplotlib and numba,
+            less what Blender ships), for every platform and both Pythons (3.11 and 3.13)
 
 The wheel pins live in the manifest only: ``name==version`` and the platform are read back from
 each filename, so ``wheels`` downloads exactly the listed files, whatever the platform. The
@@ -37,11 +37,12 @@ ROOT = Path(__file__).resolve().parent.parent
 MANIFEST = ROOT / "blender_manifest.toml"
 WHEEL_DIR = ROOT / "wheels"
 
-# The Python and platforms of the wheels we bundle (Blender 4.2 to 5.0 ship CPython 3.11; Blender
-# for Linux needs glibc 2.28, so manylinux_2_28 wheels and older are fine; Blender for macOS
-# needs macOS 11.2, so macosx_11_0 wheels and older).
-PYTHON_VERSION = "3.11"
-ABI = "cp311"
+# The Pythons and platforms of the wheels we bundle. Blender 4.2 to 5.0 run CPython 3.11, Blender
+# 5.1 to 5.3 CPython 3.13: every zip carries the wheels of both, and Blender installs those of its
+# own Python (it reads the Python versions a zip serves from its wheels' tags). Blender for Linux
+# needs glibc 2.28, so manylinux_2_28 wheels and older are fine; Blender for macOS needs macOS 11.2,
+# so macosx_11_0 wheels and older.
+PYTHONS = ("3.11", "3.13")
 PIP_PLATFORMS = ("manylinux_2_28_x86_64", "manylinux2014_x86_64")
 # Blender platform -> the pip platform tags `closure` resolves it with (universal2 wheels serve both
 # macOS platforms: Blender's split build packs one into each).
@@ -53,7 +54,7 @@ PLATFORM_TAGS = {
 }
 
 # Top-level runtime requirements of the add-on that Blender does not provide.
-RUNTIME_ROOTS = ("pyvista", "OpenEXR", "meshio")
+RUNTIME_ROOTS = ("pyvista", "OpenEXR", "meshio", "matplotlib", "numba")
 
 # Requirements of the closure on macOS only (pyvista: `pyobjc-framework-Cocoa; sys_platform ==
 # "darwin"`, for its plotting windows), pinned here because the venv (Linux) cannot resolve them.
@@ -162,12 +163,24 @@ def platform_wheels(platform: str, manifest: dict | None = None) -> list[str]:
     return [w for w in manifest_wheels(manifest) if (p := wheel_platforms(w)) is None or platform in p]
 
 
-def pip_download(requirements: list[str], dest: Path, platforms=PIP_PLATFORMS) -> None:
+def wheel_python(wheel: str) -> str:
+    """The Python a wheel filename is for: ``3.11`` for ``cp311``; the first of PYTHONS for a wheel
+    that serves any (``py3-none``, ``cp310-abi3``)."""
+    m = WHEEL_RE.match(wheel)
+    if not m:
+        raise SystemExit(f"error: {wheel!r} is not a wheel filename")
+    py = m["py"]
+    if m["abi"] in ("none", "abi3") or not py.startswith("cp"):
+        return PYTHONS[0]
+    return f"{py[2]}.{py[3:]}"
+
+
+def pip_download(requirements: list[str], dest: Path, platforms=PIP_PLATFORMS, python: str = PYTHONS[0]) -> None:
     cmd = [
         sys.executable, "-m", "pip", "download", "--quiet",
         "--only-binary=:all:", "--no-deps",
         *[arg for plat in platforms for arg in ("--platform", plat)],
-        "--python-version", PYTHON_VERSION, "--implementation", "cp", "--abi", ABI,
+        "--python-version", python, "--implementation", "cp",
         "-d", str(dest), *requirements,
     ]
     print("+", " ".join(cmd), file=sys.stderr, flush=True)
@@ -193,9 +206,13 @@ def fetch_wheels(wheel_dir: Path = WHEEL_DIR, platforms: list[str] | None = None
             groups: dict[tuple, list[str]] = {}
             for w in missing:
                 plat = WHEEL_RE.match(w)["plat"]
-                groups.setdefault(PIP_PLATFORMS if plat == "any" else tuple(plat.split(".")), []).append(w)
-            for plats, group in sorted(groups.items()):
-                pip_download([requirement_of(w) for w in group], Path(tmp), plats)
+                plats = PIP_PLATFORMS if plat == "any" else tuple(plat.split("."))
+                groups.setdefault((plats, wheel_python(w)), []).append(w)
+            for (plats, python), group in sorted(groups.items()):
+                with tempfile.TemporaryDirectory(dir=tmp) as one:  # one Python's pick at a time
+                    pip_download([requirement_of(w) for w in group], Path(one), plats, python)
+                    for f in Path(one).glob("*.whl"):
+                        os.replace(f, Path(tmp) / f.name)
             got = sorted(p.name for p in Path(tmp).glob("*.whl"))
             if sorted(missing) != got:
                 raise SystemExit(
@@ -227,7 +244,7 @@ def validate(zip_path: Path) -> None:
 
 
 # Top-level paths never copied into the staging folder (the manifest's excludes drop the rest).
-STAGE_SKIP = {".git", ".venv", "wheels", "dist", "out", "build", "bench", "tests", ".ci", ".hypothesis",
+STAGE_SKIP = {".git", ".venv", ".venvs", "wheels", "dist", "out", "build", "bench", "tests", ".ci", ".hypothesis",
               ".pytest_cache", "__pycache__"}
 
 
@@ -337,10 +354,11 @@ def main(argv: list[str] | None = None) -> int:
         reqs = closure()
         seen: dict[str, str] = {}
         for plat, tags in PLATFORM_TAGS.items():
-            with tempfile.TemporaryDirectory() as tmp:
-                pip_download(reqs + (MACOS_EXTRA if plat.startswith("macos") else []), Path(tmp), tags)
-                for name in sorted(p.name for p in Path(tmp).glob("*.whl")):
-                    seen.setdefault(name, plat)
+            for python in PYTHONS:
+                with tempfile.TemporaryDirectory() as tmp:
+                    pip_download(reqs + (MACOS_EXTRA if plat.startswith("macos") else []), Path(tmp), tags, python)
+                    for name in sorted(p.name for p in Path(tmp).glob("*.whl")):
+                        seen.setdefault(name, plat)
         mac_universal = {requirement_of(n) for n in seen if n.endswith("universal2.whl")}
         print("wheels = [")
         for name in sorted(seen):

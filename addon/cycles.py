@@ -41,7 +41,7 @@ import time
 import bpy
 import numpy as np
 
-from . import api
+from . import api, compat
 from .core import camera as camera_mod
 from .core import sampling
 from .core.errors import PBVRError
@@ -117,9 +117,7 @@ def _material(name: str, lr: int, look: str, light_local=None):
     ``light_local`` (a unit vector in the volume's frame) the emission strength is the PBVR engine's
     Lambert factor 0.25 + 0.75·|n·l| of the 'normal' attribute (1 where the normal is 0)."""
     mat = bpy.data.materials.new(name)
-    if mat.node_tree is None:  # Blender < 5: node trees are switched on (5.0 deprecates use_nodes)
-        mat.use_nodes = True
-    nt = mat.node_tree
+    nt = compat.material_node_tree(mat)
     nt.nodes.clear()
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     mix = nt.nodes.new("ShaderNodeMixShader")
@@ -178,8 +176,7 @@ def remove_cycles_particles(obj) -> None:
             data = child.data
             mats = [m for m in getattr(data, "materials", []) if m is not None]
             bpy.data.objects.remove(child)
-            if data is not None and data.users == 0:
-                bpy.data.pointclouds.remove(data)
+            compat.remove_data(data)
             for m in mats:
                 if m.users == 0:
                     bpy.data.materials.remove(m)
@@ -258,7 +255,7 @@ def setup(scene=None, lr: int | None = None, samples: int = 16, seed: int | None
             l_world = api.light_direction(scene, cam, depsgraph)
             v = m[:3, :3].T @ l_world  # uniform scale: the local frame's light direction
             light_local = v / np.linalg.norm(v)
-        pc.materials.append(_material(f"{obj.name} PBVR Cycles", lr, look, light_local))
+        compat.set_points_material(pc_obj, _material(f"{obj.name} PBVR Cycles", lr, look, light_local))
         pc_obj.parent = obj
         pc_obj[TAG] = True
         pc_obj["pbvr_radius"] = float(p.radius)

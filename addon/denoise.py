@@ -27,6 +27,8 @@ import tempfile
 import bpy
 import numpy as np
 
+from . import compat
+
 ALBEDO_PASS = "Denoising Albedo"
 NORMAL_PASS = "Denoising Normal"
 GROUP_NAME = "PBVR Denoise"
@@ -37,27 +39,19 @@ def setup_compositor(scene, force: bool = False):
     Layers' Alpha → Denoise) → Group Output as the scene's compositor (returned).
     A compositor the scene already has that is not ours is left alone unless ``force``. The scene's
     engine becomes PBVR unless it is PBVR or Cycles (whose own passes are then switched on)."""
-    current = getattr(scene, "compositing_node_group", None)
-    if current is not None and current.name != GROUP_NAME and not force:
+    current = compat.compositor(scene)
+    if current is not None and compat.compositor_owner(current) != GROUP_NAME and not force:
         return None
     if scene.render.engine == "CYCLES":  # Cycles writes the same passes when asked to
         for vl in scene.view_layers:
             vl.cycles.denoising_store_passes = True
     elif scene.render.engine != "PBVR":  # the Render Layers node's outputs follow the engine
         scene.render.engine = "PBVR"
-    ng = bpy.data.node_groups.get(GROUP_NAME)
-    if ng is None or ng.bl_idname != "CompositorNodeTree":
-        ng = bpy.data.node_groups.new(GROUP_NAME, "CompositorNodeTree")
-    ng.nodes.clear()
-    ng.links.clear()
-    if not any(i.in_out == "OUTPUT" for i in ng.interface.items_tree if hasattr(i, "in_out")):
-        ng.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
-    scene.compositing_node_group = ng
+    ng, out = compat.new_compositor(scene, GROUP_NAME)
     rl = ng.nodes.new("CompositorNodeRLayers")
     rl.scene = scene
     rl.location = (-300, 0)
     dn = ng.nodes.new("CompositorNodeDenoise")
-    out = ng.nodes.new("NodeGroupOutput")
     out.location = (300, 0)
     ng.links.new(rl.outputs["Image"], dn.inputs["Image"])
     for name, socket in ((ALBEDO_PASS, "Albedo"), (NORMAL_PASS, "Normal")):
@@ -71,7 +65,7 @@ def setup_compositor(scene, force: bool = False):
     ng.links.new(rl.outputs["Alpha"], da.inputs["Image"])
     sa = ng.nodes.new("CompositorNodeSetAlpha")
     sa.location = (150, 0)
-    sa.inputs["Type"].default_value = "Replace Alpha"
+    compat.set_alpha_replace(sa)
     ng.links.new(dn.outputs["Image"], sa.inputs["Image"])
     ng.links.new(da.outputs["Image"], sa.inputs["Alpha"])
     ng.links.new(sa.outputs["Image"], out.inputs[0])
@@ -81,9 +75,7 @@ def setup_compositor(scene, force: bool = False):
 
 def remove_compositor(scene) -> None:
     """Take our node group off the scene (a compositor of the user's own stays)."""
-    current = getattr(scene, "compositing_node_group", None)
-    if current is not None and current.name == GROUP_NAME:
-        scene.compositing_node_group = None
+    compat.remove_compositor(scene, GROUP_NAME)
 
 
 def on_denoise_changed(settings, context) -> None:

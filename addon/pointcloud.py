@@ -5,6 +5,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from . import compat
 from .core import camera as camera_mod
 from .core import sampling
 from .core.errors import PBVRError
@@ -14,22 +15,8 @@ from .volumes import is_volume, volume_inputs, volume_mesh
 
 
 def pointcloud_from_arrays(name: str, positions: np.ndarray, collection):
-    """A PointCloud object from numpy positions (mesh + convert: no PointCloud resize in the API)."""
-    me = bpy.data.meshes.new(name)
-    me.vertices.add(len(positions))
-    me.vertices.foreach_set("co", np.ascontiguousarray(positions, dtype=np.float32).ravel())
-    obj = bpy.data.objects.new(name, me)
-    collection.objects.link(obj)
-    view_layer = bpy.context.view_layer
-    with bpy.context.temp_override(active_object=obj, object=obj, selected_objects=[obj],
-                                   selected_editable_objects=[obj]):
-        prev = view_layer.objects.active
-        view_layer.objects.active = obj
-        bpy.ops.object.convert(target="POINTCLOUD")
-        view_layer.objects.active = prev
-    if me.users == 0:
-        bpy.data.meshes.remove(me)
-    return obj
+    """A point-cloud object from numpy positions (see :func:`compat.points_object`)."""
+    return compat.points_object(name, positions, collection)
 
 
 def set_attribute(pc, name: str, kind: str, values: np.ndarray) -> None:
@@ -70,8 +57,7 @@ def generate_particles(obj, scene=None, progress=None):
     if old is not None and old.name in bpy.data.objects and old != pc_obj:
         data = old.data
         bpy.data.objects.remove(old)
-        if data is not None and data.users == 0:
-            bpy.data.pointclouds.remove(data)
+        compat.remove_data(data)
     obj.pbvr_volume.particles = pc_obj
     obj.pbvr_volume.particles_key = key
     return pc_obj
@@ -79,9 +65,9 @@ def generate_particles(obj, scene=None, progress=None):
 
 def particles_from_pointcloud(pc_obj, center, radius: float, seed: int) -> sampling.Particles | None:
     pc = pc_obj.data
-    if not hasattr(pc, "points") or "repetition" not in pc.attributes:
+    n = compat.point_count(pc)
+    if n is None or "repetition" not in pc.attributes:
         return None
-    n = len(pc.points)
     pos = np.empty(n * 3, np.float32)
     pc.attributes["position"].data.foreach_get("vector", pos)
     vals = np.empty(n, np.float32)

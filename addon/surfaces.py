@@ -29,7 +29,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from . import volumes
+from . import compat, volumes
 from .core import geometry
 from .core.errors import PBVRError, about
 from .volumes import volume_of  # noqa: F401  (surfaces.volume_of: the volume a surface belongs to)
@@ -112,7 +112,7 @@ def _link(obj, volume, props: dict) -> None:
 def _attribute_material(name: str, opacity: float):
     """A material whose base colour is the ``color`` attribute (for Cycles/EEVEE/Workbench)."""
     mat = bpy.data.materials.new(name)
-    tree = mat.node_tree
+    tree = compat.material_node_tree(mat)
     bsdf = next((n for n in tree.nodes if n.type == "BSDF_PRINCIPLED"), None)
     if bsdf is not None:
         attr = tree.nodes.new("ShaderNodeAttribute")

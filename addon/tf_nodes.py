@@ -51,6 +51,7 @@ import json
 import bpy
 import numpy as np
 
+from . import compat
 from .core import tf_graph
 from .core.colormaps import COLORMAPS
 
@@ -295,23 +296,14 @@ def keyframe_curve(obj, frame: float | None = None) -> int:
     """Keyframe every point of the volume's opacity curve (x and y) at ``frame`` (default: the
     current frame) through F-Curves on the node group; returns the number of keys set. Keys belong
     to point indices: keep the number of points once it is keyed."""
-    from bpy_extras import anim_utils
-
     tree = ensure_tree(obj)
     frame = float(bpy.context.scene.frame_current if frame is None else frame)
-    ad = tree.animation_data or tree.animation_data_create()
-    if ad.action is None:
-        ad.action = bpy.data.actions.new(tree.name + " Action")
-    if ad.action_slot is None:
-        slot = next((sl for sl in ad.action.slots if sl.target_id_type == "NODETREE"), None)
-        ad.action_slot = slot or ad.action.slots.new(id_type="NODETREE", name=tree.name)
-    bag = anim_utils.action_ensure_channelbag_for_slot(ad.action, ad.action_slot)
     pts = tree.nodes[OPACITY_NODE].mapping.curves[0].points
     n = 0
     for i, p in enumerate(pts):
         path = f'nodes["{OPACITY_NODE}"].mapping.curves[0].points[{i}].location'
         for j in (0, 1):
-            fc = bag.fcurves.find(path, index=j) or bag.fcurves.new(path, index=j)
+            fc = compat.fcurve_ensure(tree, path, j)
             k = fc.keyframe_points.insert(frame, float(p.location[j]))  # or replaces the key there
             k.interpolation = "LINEAR"
             n += 1

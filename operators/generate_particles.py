@@ -2,7 +2,7 @@
 import bpy
 from bpy.props import BoolProperty
 
-from ..addon import api
+from ..addon import api, compat
 from .common import ProgressBar, reports_errors
 
 
@@ -30,7 +30,7 @@ class PBVR_OT_generate_particles(bpy.types.Operator):
         with ProgressBar(context) as bar:
             for i, obj in enumerate(targets):
                 pc = api.generate_particles(obj, scene, progress=lambda f, i=i: bar((i + f) / len(targets)))
-                total += len(pc.data.points)
+                total += compat.point_count(pc.data)
         self.report({"INFO"}, f"{total:,} particles in {len(targets)} point cloud(s)")
         return {"FINISHED"}
 

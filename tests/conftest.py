@@ -55,6 +55,26 @@ def pytest_terminal_summary(terminalreporter):
             f"beside ../shared/data/real to run them; CI has it)", yellow=True, bold=True)
 
 
+# The Blender-facing tests: what `make test` runs on every supported Blender (the whole suite runs
+# on the newest). A module is Blender-facing when it drives Blender's own objects: the render
+# engine, the viewport, panels, transfer-function nodes, the compositor (denoise), Cycles, .blend
+# files, the command line (which runs Blender) and the installed extension.
+BLENDER_FACING = {
+    "test_render_pbvr", "test_viewport", "test_viewport_legend", "test_panels", "test_tf_graph",
+    "test_denoise", "test_cycles", "test_blend", "test_cli", "test_extension_package", "test_animation",
+}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "blender: a Blender-facing test, run on every supported Blender")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module.__name__.rpartition(".")[2] in BLENDER_FACING:
+            item.add_marker(pytest.mark.blender)
+
+
 @pytest.fixture
 def real():
     return real_file

@@ -24,7 +24,7 @@ def test_save_reopen_renders_the_same_image(tmp_path):
     first = _run(f"""
         import json, bpy, numpy as np, pbvr
         pbvr.register()
-        from pbvr.addon import api
+        from pbvr.addon import api, compat
         from pbvr.addon.core import camera as C
         bpy.ops.wm.read_factory_settings(use_empty=True)
         vol = api.import_volume({DEMO!r}, field="density", colormap="plasma",
@@ -40,12 +40,12 @@ def test_save_reopen_renders_the_same_image(tmp_path):
         img = api.render()
         np.save({str(tmp_path / 'c.npy')!r}, img.rgba)
         bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
-        print(json.dumps({{"n": len(vol.pbvr_volume.particles.data.points), "drawn": img.meta["particles"]}}))
+        print(json.dumps({{"n": compat.point_count(vol.pbvr_volume.particles.data), "drawn": img.meta["particles"]}}))
     """)
     second = _run(f"""
         import json, bpy, numpy as np, pbvr
         pbvr.register()
-        from pbvr.addon import api
+        from pbvr.addon import api, compat
         bpy.ops.wm.open_mainfile(filepath={str(blend)!r})
         vol = api.volumes()[0]
         s = vol.pbvr_volume
@@ -53,7 +53,7 @@ def test_save_reopen_renders_the_same_image(tmp_path):
         info = {{"field": s.field, "colormap": s.colormap, "unit_length": s.unit_length,
                  "lr": sc.pbvr.repetition_level, "ls": sc.pbvr.subpixel_level, "seed": sc.pbvr.seed,
                  "points": [(p.position, p.alpha) for p in s.opacity_points],
-                 "n": len(s.particles.data.points), "engine": sc.render.engine, "path": sc.pbvr.render_path}}
+                 "n": compat.point_count(s.particles.data), "engine": sc.render.engine, "path": sc.pbvr.render_path}}
         img = api.render()
         np.save({str(tmp_path / 'd.npy')!r}, img.rgba)
         info["drawn"] = img.meta["particles"]
@@ -82,7 +82,7 @@ def test_background_render_of_saved_file_writes_frame(tmp_path):
     _run(f"""
         import json, bpy, pbvr
         pbvr.register()
-        from pbvr.addon import api
+        from pbvr.addon import api, compat
         from pbvr.addon.core import camera as C
         bpy.ops.wm.read_factory_settings(use_empty=True)
         vol = api.import_volume({DEMO!r}, field="density", opacity=0.5, unit_length=0.1)

@@ -20,8 +20,10 @@ def _slab(tmp_path, half=(0.8, 0.8), s=None, n=(4, 4, 2)):
 
 
 def _pointcloud_world(bpy, api):
+    from pbvr.addon import compat
+
     pc = [o for o in bpy.data.objects if o.get("pbvr_cycles")][0]
-    n = len(pc.data.points)
+    n = compat.point_count(pc.data)
     pos = np.empty(n * 3, np.float32)
     pc.data.attributes["position"].data.foreach_get("vector", pos)
     m = np.array(pc.matrix_world, dtype=np.float64)
@@ -196,7 +198,7 @@ def test_operator_sets_up_cycles_and_warns(scene, tmp_path):
     renders it; an Lr whose crossings exceed Cycles' 1024 transparent bounces warns."""
     import bpy
 
-    from pbvr.addon import api
+    from pbvr.addon import api, compat
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -207,7 +209,7 @@ def test_operator_sets_up_cycles_and_warns(scene, tmp_path):
     for _ in range(2):
         assert bpy.ops.pbvr.setup_cycles(repetitions=4, samples=1) == {"FINISHED"}
     clouds = [o for o in bpy.data.objects if o.get("pbvr_cycles")]
-    assert len(clouds) == 1 and clouds[0].type == "POINTCLOUD" and not clouds[0].hide_render
+    assert len(clouds) == 1 and compat.point_count(clouds[0].data) > 0 and not clouds[0].hide_render
     c = scene.cycles
     assert scene.render.engine == "CYCLES" and c.samples == 1 and not c.use_adaptive_sampling
     assert c.transparent_max_bounces == c.min_transparent_bounces == scene["pbvr_cycles_report"]["transparent_bounces"]

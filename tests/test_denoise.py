@@ -33,7 +33,7 @@ def test_albedo_of_a_constant_slab(scene, tmp_path, path):
     alpha (particles are opaque); its image mean is c(s)·(1 − (1 − α)^(L/u)) within the noise; it is
     unshaded, while Combined carries the Lambert shade of the scene's light (ambient where there is no
     gradient: here shade 1, so Combined equals it); the passes are off by default."""
-    from pbvr.addon import api
+    from pbvr.addon import api, compat
     from pbvr.addon.core.transfer_function import TransferFunction
 
     s0 = 0.7
@@ -44,9 +44,9 @@ def test_albedo_of_a_constant_slab(scene, tmp_path, path):
     st.repetition_level, st.render_path = 8, path
     assert api.render(scene).features is None  # off unless asked for
     st.denoise = True
-    ng = scene.compositing_node_group  # the setting's compositor: the passes into a Denoise node
+    ng = compat.compositor(scene)  # the setting's compositor: the passes into a Denoise node
     dn = [n for n in ng.nodes if n.bl_idname == "CompositorNodeDenoise"][0]
-    assert ng.name == "PBVR Denoise" and scene.render.use_compositing
+    assert compat.compositor_owner(ng) == "PBVR Denoise" and scene.render.use_compositing
     assert {lk.from_socket.name for lk in ng.links if lk.to_node == dn} == {"Image", "Denoising Albedo",
                                                                              "Denoising Normal"}
     img = api.render(scene)
@@ -63,7 +63,7 @@ def test_albedo_of_a_constant_slab(scene, tmp_path, path):
     nor = img.features["normal"]
     np.testing.assert_allclose(nor[..., :3], np.array([0, 0, -1.0]) * a[..., None], atol=2e-6)
     st.denoise = False
-    assert scene.compositing_node_group is None
+    assert compat.compositor(scene) is None
 
 
 @pytest.mark.parametrize("path", PATHS)

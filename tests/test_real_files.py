@@ -38,7 +38,7 @@ CASES = [
 def test_real_file_imports_and_renders_through_operators(scene, tmp_path, name, field, component):
     import bpy
 
-    from pbvr.addon import api
+    from pbvr.addon import api, compat
     from pbvr.addon.core import camera as C
 
     path = real_file(name)
@@ -54,7 +54,7 @@ def test_real_file_imports_and_renders_through_operators(scene, tmp_path, name, 
     api.set_scene_camera(scene, C.frame_bounds(mesh.bounds, 32, 32))
     scene.pbvr.repetition_level, scene.pbvr.subpixel_level = 2, 1
     assert bpy.ops.pbvr.generate_particles() == {"FINISHED"}
-    n = len(vol.pbvr_volume.particles.data.points)
+    n = compat.point_count(vol.pbvr_volume.particles.data)
     scene.render.engine = "PBVR"
     bpy.ops.render.render()
     first = api.STATE.results[scene.name]
@@ -98,7 +98,7 @@ def test_cell_types_agree_with_the_exact_reference(scene, name, field, component
     of the automatic one: these meshes are a few pixels thick, and the finite-radius bias (measured
     on AngularSector: +5.6% of the mean alpha at the automatic radius, +2.2% at half, +0.4% at a
     quarter) is then below the statistical tolerance."""
-    from pbvr.addon import api
+    from pbvr.addon import api, compat
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.core.reference import render_reference

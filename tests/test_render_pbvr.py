@@ -169,7 +169,7 @@ def test_target_error_adds_repetitions_until_reached(scene, slab_file):
 def test_operators_on_demo(scene, tmp_path):
     import bpy
 
-    from pbvr.addon import api
+    from pbvr.addon import api, compat
     from pbvr.addon.core import camera as C
 
     assert bpy.ops.pbvr.import_volume(filepath=DEMO, field="density") == {"FINISHED"}
@@ -179,7 +179,7 @@ def test_operators_on_demo(scene, tmp_path):
     scene.pbvr.repetition_level, scene.pbvr.subpixel_level = 4, 1
     assert bpy.ops.pbvr.generate_particles() == {"FINISHED"}
     pc = vol.pbvr_volume.particles
-    n = len(pc.data.points)
+    n = compat.point_count(pc.data)
     assert n > 100
     rep = np.empty(n, np.int32)
     pc.data.attributes["repetition"].data.foreach_get("value", rep)
