@@ -49,7 +49,7 @@ PIP_PLATFORMS = ("manylinux_2_28_x86_64", "manylinux2014_x86_64")
 PLATFORM_TAGS = {
     "linux-x64": PIP_PLATFORMS,
     "windows-x64": ("win_amd64",),
-    "macos-arm64": ("macosx_11_0_arm64", "macosx_10_9_universal2"),
+    "macos-arm64": ("macosx_12_0_arm64", "macosx_11_0_arm64", "macosx_10_9_universal2"),
     "macos-x64": ("macosx_10_9_universal2", "macosx_11_0_x86_64"),
 }
 
@@ -59,6 +59,11 @@ RUNTIME_ROOTS = ("pyvista", "OpenEXR", "meshio", "matplotlib", "numba")
 # Requirements of the closure on macOS only (pyvista: `pyobjc-framework-Cocoa; sys_platform ==
 # "darwin"`, for its plotting windows), pinned here because the venv (Linux) cannot resolve them.
 MACOS_EXTRA = ["pyobjc-core==13.1", "pyobjc-framework-cocoa==13.1"]
+
+# Runtime packages a platform goes without: llvmlite (and so numba, the CPU engine's compiler) has
+# no macOS x86_64 wheels of this version; there the engine reports that it is missing and renders
+# on the GPU, which an Intel Mac has. (Its arm64 wheels need macOS 12.)
+NOT_ON = {"macos-x64": {"numba", "llvmlite"}}
 
 # Modules that Blender bundles in its own Python (so never as wheels of an extension).
 BLENDER_BUNDLED = {
@@ -356,14 +361,18 @@ def main(argv: list[str] | None = None) -> int:
         for plat, tags in PLATFORM_TAGS.items():
             for python in PYTHONS:
                 with tempfile.TemporaryDirectory() as tmp:
-                    pip_download(reqs + (MACOS_EXTRA if plat.startswith("macos") else []), Path(tmp), tags, python)
+                    plat_reqs = [r for r in reqs if norm_name(r.partition("==")[0]) not in NOT_ON.get(plat, ())]
+                    pip_download(plat_reqs + (MACOS_EXTRA if plat.startswith("macos") else []), Path(tmp), tags, python)
                     for name in sorted(p.name for p in Path(tmp).glob("*.whl")):
                         seen.setdefault(name, plat)
-        mac_universal = {requirement_of(n) for n in seen if n.endswith("universal2.whl")}
+        def key(name):  # one distribution for one Python
+            return requirement_of(name), WHEEL_RE.match(name)["py"]
+
+        mac_universal = {key(n) for n in seen if n.endswith("universal2.whl")}
         print("wheels = [")
         for name in sorted(seen):
-            if name.endswith("x86_64.whl") and "macosx" in name and requirement_of(name) in mac_universal:
-                continue  # the universal2 wheel serves macos-x64 too: one per zip
+            if name.endswith(("x86_64.whl", "arm64.whl")) and "macosx" in name and key(name) in mac_universal:
+                continue  # the universal2 wheel serves both macOS zips: one per zip and Python
             print(f'  "./wheels/{name}",')
         print("]")
     return 0

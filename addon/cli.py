@@ -374,7 +374,10 @@ def scene_of_args(args, mesh, field, tf, cam):
     from .. import register
     from . import api
 
-    bpy.ops.wm.read_factory_settings(use_empty=True)
+    # The factory start-up file, empty; not read_factory_settings, which resets the preferences
+    # too: in a Blender with the extension installed that disables it, and Blender then removes
+    # the extension's wheels from the user's folder.
+    bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
     register()
     scene = bpy.context.scene
     api.import_volume(args.input, field=field.name, component=field.component or None, tf=tf,

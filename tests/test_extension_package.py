@@ -71,15 +71,17 @@ def extension_zip(extension_zips) -> Path:
     return extension_zips["linux-x64"]
 
 
-def _run_blender_script(script: str, *args: str, cwd: Path, timeout: int = 900) -> tuple[dict, str]:
+def _run_blender_script(script: str, *args: str, cwd: Path, timeout: int = 900,
+                        isolated: bool = False) -> tuple[dict, str]:
     """Run ``script`` in a fresh Python of the venv; it prints one JSON line prefixed RESULT:.
 
-    ``cwd`` is a scratch folder, so that nothing is imported from the repository by accident."""
+    ``cwd`` is a scratch folder, so that nothing is imported from the repository by accident;
+    ``isolated``: without the venv's site-packages and PYTHON* variables (-S -I)."""
     env = dict(os.environ)
     env.pop("BLENDER_USER_RESOURCES", None)
     env["PYTHONDONTWRITEBYTECODE"] = "1"
     proc = subprocess.run(
-        [sys.executable, "-c", script, *args], cwd=cwd,
+        [sys.executable, *(["-S", "-I"] if isolated else []), "-c", script, *args], cwd=cwd,
         capture_output=True, text=True, timeout=timeout, env=env,
     )
     log = f"--- stdout\n{proc.stdout[-20000:]}\n--- stderr\n{proc.stderr[-20000:]}"
@@ -95,11 +97,16 @@ def test_manifest_fields(manifest):
     assert manifest["name"] == "PBVR"
     assert manifest["type"] == "add-on"
     assert manifest["version"] == "0.1.0"
+    # 4.2 LTS up to and including 5.3 (blender_version_max is the first version not supported)
     assert manifest["blender_version_min"] == "4.2.0"
+    assert manifest["blender_version_max"] == "5.4.0"
     assert manifest["license"] == ["SPDX:GPL-3.0-or-later"]
     assert manifest["platforms"] == PLATFORMS
     assert manifest["permissions"]["files"]
     assert manifest["tagline"] and len(manifest["tagline"]) <= 64
+    assert manifest["website"].startswith("https://")
+    assert manifest["copyright"] and all(c.split(" ", 1)[0].replace("-", "").isdigit() for c in manifest["copyright"])
+    assert "GNU GENERAL PUBLIC LICENSE" in (ROOT / "LICENSE").read_text()[:200]
 
 
 def _expected_platforms(plat: str) -> set[str]:
@@ -122,7 +129,18 @@ def _expected_platforms(plat: str) -> set[str]:
     return out
 
 
-def test_manifest_wheels_are_cp311_for_the_listed_platforms_and_not_blender_bundled(manifest):
+PYTHON_TAGS = ("cp311", "cp313")  # Blender 4.2-5.0, Blender 5.1-5.3
+# llvmlite's arm64 wheels (and so numba's) need macOS 12; every other wheel runs on Blender's
+# oldest macOS, 11.2. numba and llvmlite have no macOS x86_64 wheels (that zip goes without).
+MACOS_12 = {"llvmlite", "numba"}
+
+
+def _python_of(m) -> str | None:
+    """The Python tag a wheel is for, None for one that serves every Python (pure or abi3)."""
+    return None if m["abi"] in {"none", "abi3"} else m["py"]
+
+
+def test_manifest_wheels_are_cp311_and_cp313_for_the_listed_platforms_and_not_blender_bundled(manifest):
     wheels = ext.manifest_wheels(manifest)
     assert wheels, "no wheels listed"
     assert len(set(wheels)) == len(wheels)
@@ -131,27 +149,37 @@ def test_manifest_wheels_are_cp311_for_the_listed_platforms_and_not_blender_bund
         m = ext.WHEEL_RE.match(w)
         assert m, w
         names.add(ext.norm_name(m["name"]))
-        assert m["py"] in {"py3", "py2.py3", "cp311", "cp310", "cp39", "cp38"} or m["py"].startswith("cp3"), w
-        assert m["abi"] in {"none", "cp311", "abi3"}, w
+        assert m["py"] in {"py3", "py2.py3", "cp310", *PYTHON_TAGS}, w
+        assert m["abi"] in {"none", "abi3", *PYTHON_TAGS}, w
         assert _expected_platforms(m["plat"]) <= set(PLATFORMS), w
         if "macosx" in m["plat"]:  # Blender for macOS needs macOS 11.2: no wheel for a newer one
+            bound = (12, 0) if ext.norm_name(m["name"]) in MACOS_12 else (11, 2)
             for tag in m["plat"].split("."):
-                assert tuple(map(int, tag.split("_")[1:3])) <= (11, 2), w
+                assert tuple(map(int, tag.split("_")[1:3])) <= bound, w
     assert not names & {ext.norm_name(n) for n in BLENDER_BUNDLED}, "Blender ships these already"
-    assert {"pyvista", "vtk", "openexr"} <= names
-    # every platform gets exactly one wheel of each distribution
+    assert {"pyvista", "vtk", "openexr", "numba"} <= names
+    # every platform gets exactly one wheel of each distribution for each Python, and a binary
+    # distribution has a wheel for both Pythons
     for plat in PLATFORMS:
-        mine = [ext.norm_name(ext.WHEEL_RE.match(w)["name"]) for w in wheels
-                if plat in _expected_platforms(ext.WHEEL_RE.match(w)["plat"])]
-        assert len(mine) == len(set(mine)), (plat, sorted(mine))
-        assert {"pyvista", "vtk", "openexr", "matplotlib", "pillow"} <= set(mine), plat
+        for py in PYTHON_TAGS:
+            mine = [ext.norm_name(m["name"]) for m in map(ext.WHEEL_RE.match, wheels)
+                    if plat in _expected_platforms(m["plat"]) and _python_of(m) in (None, py)]
+            assert len(mine) == len(set(mine)), (plat, py, sorted(mine))
+            want = {"pyvista", "vtk", "openexr", "matplotlib", "pillow"}
+            if plat != "macos-x64":
+                want |= MACOS_12
+            assert want <= set(mine), (plat, py)
+        binary = {(ext.norm_name(m["name"]), _python_of(m)) for m in map(ext.WHEEL_RE.match, wheels)
+                  if plat in _expected_platforms(m["plat"]) and _python_of(m)}
+        assert {n for n, py in binary if py == "cp311"} == {n for n, py in binary if py == "cp313"}, plat
 
 
 def test_manifest_wheels_match_the_runtime_closure_of_the_venv(manifest):
     """The bundled wheels are exactly pyvista's and OpenEXR's installed dependency closure (less
     Blender's own modules), at the installed versions; a dependency bump must update both."""
-    listed = {ext.norm_name(r.split("==")[0]): r.split("==")[1]
+    listed = {ext.norm_name(r.split("==")[0]): r.split("==")[1]  # one version for both Pythons
               for r in map(ext.requirement_of, ext.manifest_wheels(manifest))}
+    assert len(listed) == len({ext.requirement_of(w) for w in ext.manifest_wheels(manifest)})
     installed = {ext.norm_name(r.split("==")[0]): r.split("==")[1] for r in ext.closure()}
     macos_only = {ext.norm_name(r.split("==")[0]): r.split("==")[1] for r in ext.MACOS_EXTRA}
     assert listed == {**installed, **macos_only}
@@ -163,7 +191,7 @@ def test_manifest_wheels_match_the_runtime_closure_of_the_venv(manifest):
 
 def test_build_excludes_development_folders(manifest):
     patterns = manifest["build"]["paths_exclude_pattern"]
-    for p in ("/tests/", "/bench/", "/.ci/", "/.venv/", "/out/", "/dist/", "__pycache__/", "/.git/", "/.github/",
+    for p in ("/tests/", "/bench/", "/.ci/", "/.venv/", "/.venvs/", "/out/", "/dist/", "__pycache__/", "/.git/", "/.github/",
               "/wheels/"):
         assert p in patterns, p
 
@@ -184,6 +212,7 @@ def test_zip_contents(extension_zip, manifest):
         packed_manifest = tomllib.loads(zf.read("blender_manifest.toml").decode())
     assert "blender_manifest.toml" in names, "the manifest must be at the top of the zip"
     assert "__init__.py" in names
+    assert "LICENSE" in names
     assert packed_manifest["id"] == manifest["id"] and packed_manifest["version"] == manifest["version"]
     packed_wheels = {n for n in names if n.endswith(".whl")}
     assert packed_wheels == {w.removeprefix("./") for w in manifest["wheels"]
@@ -215,11 +244,17 @@ def test_each_platform_zip_holds_exactly_its_wheels(extension_zips, manifest, pl
     expected = {w.removeprefix("./") for w in manifest["wheels"]
                 if platform in _expected_platforms(ext.WHEEL_RE.match(w.split("/")[-1])["plat"])}
     assert wheels == expected, (sorted(wheels ^ expected))
+    for py in PYTHON_TAGS:  # each distribution once for each Python
+        dists_py = [ext.norm_name(m["name"]) for m in (ext.WHEEL_RE.match(w.split("/")[-1]) for w in wheels)
+                    if _python_of(m) in (None, py)]
+        assert len(dists_py) == len(set(dists_py)), (py, sorted(dists_py))
     dists = [ext.norm_name(ext.WHEEL_RE.match(w.split("/")[-1])["name"]) for w in wheels]
-    assert len(dists) == len(set(dists)), sorted(dists)
     listed = {ext.norm_name(ext.WHEEL_RE.match(w.split("/")[-1])["name"]) for w in manifest["wheels"]}
     macos_only = {ext.norm_name(r.split("==")[0]) for r in ext.MACOS_EXTRA}
-    assert set(dists) == (listed if platform.startswith("macos") else listed - macos_only)
+    absent = {ext.norm_name(n) for n in ext.NOT_ON.get(platform, ())}
+    assert set(dists) == (listed if platform.startswith("macos") else listed - macos_only) - absent
+    # Blender reads the Pythons a zip serves from its wheels: both, so 4.2-5.0 and 5.1-5.3 install it
+    assert {_python_of(ext.WHEEL_RE.match(w.split("/")[-1])) for w in wheels} >= set(PYTHON_TAGS)
     for w in wheels:
         plat = ext.WHEEL_RE.match(w.split("/")[-1])["plat"]
         if plat != "any":
@@ -244,7 +279,8 @@ def test_each_platform_zip_holds_exactly_its_wheels(extension_zips, manifest, pl
 # -- install into a scratch Blender user folder and render through it ---------------------------
 INSTALL_AND_RENDER = textwrap.dedent(r'''
     import json, math, os, sys, tempfile, time
-    repo, zip_path, demo, work = sys.argv[1:5]
+    repo, zip_path, demo, work, blender_python = sys.argv[1:6]
+    sys.path.insert(0, blender_python)  # bpy and what Blender ships, nothing else of the venv
     user = os.path.join(work, "blender-user")
     os.makedirs(user, exist_ok=True)
     os.environ["BLENDER_USER_RESOURCES"] = user     # before bpy is imported
@@ -309,19 +345,56 @@ INSTALL_AND_RENDER = textwrap.dedent(r'''
     exr_path = os.path.join(work, "x.exr")
     bpy.ops.pbvr.export_exr(filepath=exr_path)
     result["exr"] = exr_path
+    # `blender -c pbvr render ...`: the command the extension registers, run as Blender runs it
+    from bl_ext.user_default.pbvr.addon import registration
+    result["cli_registered"] = registration._cli_handle is not None
+    cli_exr = os.path.join(work, "cli.exr")
+    result["cli_rc"] = registration.cli_command(["render", demo, "--field", "density", "--size", "32", "24",
+                                                 "--lr", "2", "--quiet", "--out", cli_exr])
+    result["cli_exr"] = cli_exr
+    # the command keeps the extension's wheels installed (a reset of the preferences would disable
+    # the extension, and Blender then deletes them)
+    result["wheel_site_after_cli"] = sorted(os.listdir(site))
     result["pbvr_in_sys_modules"] = "pbvr" in sys.modules
+    mods = {"pyvista": "pyvista", "vtk": "vtkmodules", "OpenEXR": "OpenEXR", "numba": "numba",
+            "matplotlib": "matplotlib"}
+    for m in mods.values():
+        __import__(m)
+    result["module_files"] = {k: os.path.realpath(sys.modules[m].__file__) for k, m in mods.items()}
     result["wheel_site_path"] = site
     result["pyvista_file"] = getattr(sys.modules.get("pyvista"), "__file__", None)
     print("RESULT:" + json.dumps(result), flush=True)
 ''')
 
 
+# What Blender itself ships in its Python (the bpy wheel gets them from pip instead).
+BLENDER_SHIPPED_MODULES = ("numpy", "numpy.libs", "requests", "certifi", "urllib3", "idna", "charset_normalizer",
+                           "zstandard", "Cython", "cython.py", "cattrs", "attrs", "attr", "typing_extensions.py")
+
+
+def blender_python(folder: Path) -> Path:
+    """A folder that holds only what a Blender's own Python has: the bpy module and the modules
+    Blender ships (links into the venv), none of the venv's pyvista, vtk, OpenEXR or numba."""
+    import numpy
+
+    venv_site = Path(numpy.__file__).resolve().parent.parent
+    folder.mkdir(exist_ok=True)
+    for name in ("bpy", *BLENDER_SHIPPED_MODULES):
+        if (venv_site / name).exists():
+            (folder / name).symlink_to(venv_site / name)
+    return folder
+
+
 @pytest.fixture(scope="session")
 def installed_render(extension_zip, tmp_path_factory):
+    """Install the zip with Blender's own operator into a scratch user folder, enable it, render
+    the demo (F12 and the `pbvr` command line), all in a Python that has only bpy and Blender's
+    own modules (-S -I: no site-packages, no PYTHONPATH): the bundled wheels are all it uses."""
     assert DEMO.is_file(), f"{DEMO} is missing"
     work = tmp_path_factory.mktemp("blender-install")
+    shim = blender_python(work / "blender-python")
     result, log = _run_blender_script(INSTALL_AND_RENDER, str(ROOT), str(extension_zip), str(DEMO), str(work),
-                                      cwd=work)
+                                      str(shim), cwd=work, isolated=True)
     return result, log
 
 
@@ -340,11 +413,8 @@ def test_zip_installs_into_scratch_user_folder(installed_render):
         assert top in site, (top, site)
     assert any(n.startswith("OpenEXR") for n in site), site
     assert not result["pbvr_in_sys_modules"], "the venv's pbvr link was imported next to the installed add-on"
-
-
-# What Blender itself ships in its Python (the bpy wheel gets them from pip instead).
-BLENDER_SHIPPED_MODULES = ("numpy", "numpy.libs", "requests", "certifi", "urllib3", "idna", "charset_normalizer",
-                           "zstandard", "Cython", "cython.py")
+    for name, path in result["module_files"].items():  # the bundled wheels, not the venv's packages
+        assert path.startswith(os.path.realpath(result["wheel_site_path"]) + os.sep), (name, path)
 
 
 def test_bundled_wheels_work_with_only_what_blender_ships(installed_render, tmp_path):
@@ -352,14 +422,7 @@ def test_bundled_wheels_work_with_only_what_blender_ships(installed_render, tmp_
     venv's pyvista/vtk/OpenEXR), import and read the demo mesh: the wheel list is complete."""
     result, log = installed_render
     site = result["wheel_site_path"]
-    import numpy
-
-    venv_site = Path(numpy.__file__).resolve().parent.parent
-    shim = tmp_path / "blender-python"
-    shim.mkdir()
-    for name in BLENDER_SHIPPED_MODULES:
-        if (venv_site / name).exists():
-            (shim / name).symlink_to(venv_site / name)
+    shim = blender_python(tmp_path / "blender-python")
     code = textwrap.dedent("""
         import sys
         sys.path[:0] = [sys.argv[1], sys.argv[2]]
@@ -374,6 +437,20 @@ def test_bundled_wheels_work_with_only_what_blender_ships(installed_render, tmp_
                           capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "cells" in proc.stdout
+
+
+def test_installed_cli_command_renders(installed_render):
+    """`blender -c pbvr render ...`: the command the installed extension registers writes the EXR."""
+    from pbvr.addon.core.exr import read_exr
+
+    result, log = installed_render
+    assert result["cli_registered"], log
+    assert result["cli_rc"] == 0, log
+    kept = set(result["wheel_site_after_cli"]) - {"__pycache__"}
+    assert kept == set(result["wheel_site"]) - {"__pycache__"}, log
+    chans, _ = read_exr(result["cli_exr"])
+    assert chans["A"].shape == (24, 32)
+    assert 0.01 < float(chans["A"].mean()) < 1.0
 
 
 def test_installed_addon_renders_demo_to_exr(installed_render):
