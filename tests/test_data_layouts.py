@@ -134,15 +134,21 @@ def test_scene_frames_map_to_time_steps_lazily(scene):
 def test_meshio_formats_and_coordinate_field(tmp_path):
     """meshio's formats come through pyvista (Gmsh here); every mesh has a 'Coordinates' field, so
     files with ids only (AngularSector.vtk, mesh_fs8.exo) can be rendered by position."""
-    import meshio
-
     from conftest import box_tets
     from pbvr.addon.core.mesh import read_mesh
 
     pts, tets = box_tets((0, 0, 0), (1, 2, 3), n=(2, 2, 2))
     path = tmp_path / "box.msh"
-    meshio.Mesh(pts, [("tetra", tets)], point_data={"s": pts[:, 0]}).write(str(path), file_format="gmsh22",
-                                                                           binary=False)
+    # Gmsh 2.2 ASCII, written here (meshio's own writer puts numpy 2's repr, "np.float64(0.5)",
+    # into the file): nodes, tetrahedra (element type 4), one node field
+    n = len(pts)
+    path.write_text("\n".join([
+        "$MeshFormat", "2.2 0 8", "$EndMeshFormat", "$Nodes", str(n),
+        *(f"{i + 1} {x!r} {y!r} {z!r}" for i, (x, y, z) in enumerate(pts.tolist())), "$EndNodes",
+        "$Elements", str(len(tets)),
+        *(f"{k + 1} 4 2 0 0 " + " ".join(str(v + 1) for v in t) for k, t in enumerate(tets.tolist())),
+        "$EndElements", "$NodeData", "1", '"s"', "1", "0.0", "3", "0", "1", str(n),
+        *(f"{i + 1} {x!r}" for i, x in enumerate(pts[:, 0].tolist())), "$EndNodeData", ""]))
     mesh = read_mesh(path)
     assert mesh.n_cells == len(tets) and np.allclose(mesh.scalar_field("s").values, mesh.points[:, 0])
     z = mesh.scalar_field("Coordinates", "2").values
