@@ -215,7 +215,7 @@ def connect(spec: str):
 
         from distributed import Client, LocalCluster
     except ImportError:
-        raise CLIError("--dask needs dask.distributed: .venv/bin/pip install -r .ci/requirements.txt") from None
+        raise CLIError("--dask needs dask.distributed: pip install 'dask[distributed]'") from None
     if spec.startswith("local:"):
         try:
             n = int(spec[len("local:"):])
