@@ -13,7 +13,7 @@ rm -f out/pytest.rc out/pytest-*.rc
 # Two workers on two cores: most of a test's time is Blender's start-up, file I/O and llvmpipe's
 # single-threaded stretches, so the second worker fills them (`--durations` lists each test's time).
 XDIST=(-n "${PBVR_TEST_WORKERS:-2}")
-FLAGS=(-q -p no:cacheprovider --durations=25 "${XDIST[@]}")
+FLAGS=(-q -rs -p no:cacheprovider --durations=25 "${XDIST[@]}")  # -rs: every skip with its reason
 overall=0
 summary=()
 while read -r bpy_version py_version what; do
