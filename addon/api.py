@@ -9,7 +9,14 @@ and the command line alike (operators stay thin; scripts call these directly).
     image = api.render()                    # EnsembleImage: rgba, error, depth
     api.export_exr("out.exr", png="out.png")
 
+Colour maps are matplotlib's, by name (``api.colormap_names()``: viridis, plasma, twilight_shifted,
+the reversed *_r ones, ...). Colours are scene-linear everywhere in PBVR; colour maps and presets
+hold display (sRGB) values, converted once by ``api.display_to_linear`` (and back by
+``api.linear_to_display``).
+
 This module only gathers the public names; they live in
+
+- :mod:`.core.colormaps`: colour maps by name and the display ↔ linear conversion;
 
 - :mod:`.volumes`: volume settings and the core objects they stand for (mesh, field, ranges, TF),
   importing a volume, the active volume;
@@ -24,6 +31,8 @@ This module only gathers the public names; they live in
 """
 from __future__ import annotations
 
+from .core.colormaps import colormap_knots, display_to_linear, linear_to_display  # noqa: F401
+from .core.colormaps import names as colormap_names  # noqa: F401
 from .core.errors import PBVRError, about, user_message  # noqa: F401
 from .particle_store import particle_key, particles_for, stream_volume_for, volume_radius  # noqa: F401
 from .pointcloud import generate_particles, particles_from_pointcloud, pointcloud_from_arrays, set_attribute  # noqa: F401

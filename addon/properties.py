@@ -7,11 +7,32 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
-from .core.colormaps import COLORMAPS
+from .core import colormaps
 
-COLORMAP_ITEMS = [(name, name.capitalize(), f"Built-in {name} colour map") for name in COLORMAPS] + [
-    ("CUSTOM", "Custom", "Colour knots loaded from a ParaView preset")
-]
+_MAP_ITEMS: list = []  # Blender needs a dynamic enum's strings kept alive: built once, kept here
+
+
+def map_items(self=None, context=None) -> list:
+    """Every colour map (matplotlib's, read when a menu first needs them), numbered stably."""
+    if not _MAP_ITEMS:
+        for n in colormaps.names():
+            what = f"matplotlib's {colormaps.ALIASES[n]}" if n in colormaps.ALIASES else f"matplotlib's {n}"
+            _MAP_ITEMS.append((n, n, f"The {what} colour map", "NONE", colormaps.enum_number(n)))
+    return _MAP_ITEMS
+
+
+_COLORMAP_ITEMS: list = []
+
+
+def colormap_items(self=None, context=None) -> list:
+    """:func:`map_items` and Custom (colour knots from a preset or a script)."""
+    if not _COLORMAP_ITEMS:
+        _COLORMAP_ITEMS.extend(map_items())
+        _COLORMAP_ITEMS.append(("CUSTOM", "Custom", "Colour knots loaded from a ParaView preset (scene-linear)",
+                                "NONE", colormaps.LEGACY_NUMBERS["CUSTOM"]))
+    return _COLORMAP_ITEMS
+
+
 COMPONENT_ITEMS = [("magnitude", "Magnitude", "Euclidean norm of a vector, Frobenius norm of a tensor")] + [
     (str(i), str(i), f"Component {i}") for i in range(9)
 ] + [
@@ -74,10 +95,12 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
                                                 description="Field range over every time step (computed once)")
     series_range_key: StringProperty(name="Series Range Key", default="",
                                      description="File, field and component the series range was computed for")
-    colormap: EnumProperty(name="Colour Map", items=COLORMAP_ITEMS, default="viridis", update=_colors_changed,
-                           description="Built-in colour map (choosing one loads it into the colour ramp)")
+    colormap: EnumProperty(name="Colour Map", items=colormap_items, default=colormaps.LEGACY_NUMBERS["viridis"],
+                           update=_colors_changed,
+                           description="Colour map, any of matplotlib's (choosing one loads it into the colour ramp)")
     custom_colors: StringProperty(name="Custom Colours", default="", update=_colors_changed,
-                                  description="JSON [x, r, g, b, ...] on [0, 1] from a loaded preset")
+                                  description="JSON [x, r, g, b, ...] on [0, 1], scene-linear colours (a loaded "
+                                              "preset's, converted from its display values)")
     opacity_points: CollectionProperty(type=PBVROpacityPoint, name="Opacity Curve")
     tf_tree: PointerProperty(name="Transfer Function Nodes", type=bpy.types.NodeTree,
                              description="Hidden node group with the colour ramp and the opacity curve "

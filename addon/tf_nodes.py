@@ -5,8 +5,10 @@ curve (``ShaderNodeFloatCurve``, node "Opacity"), drawn in the volume panel with
 ``template_color_ramp`` and ``template_curve_mapping``.
 
 Mapping. The ramp's and the curve's x in [0, 1] span the TF's scalar range [min, max] (Auto Range
-or Min/Max); the ramp gives the colour (its RGB as scene-linear values, as the colour maps store
-them; its alpha is not used), the curve's y the opacity α per unit length (``unit_length``).
+or Min/Max); the ramp gives the colour (its RGB scene-linear, as Blender's ramps hold colours and as
+the TF uses them: a colour map enters through :func:`.core.colormaps.display_to_linear`, so the
+widget shows the map as matplotlib draws it; its alpha is not used), the curve's y the opacity α
+per unit length (``unit_length``).
 
 Reading them into the core's piecewise-linear TF:
 
@@ -22,9 +24,9 @@ Reading them into the core's piecewise-linear TF:
   uses the polyline.
 
 Writing: a colour map with more than 32 knots (Blender's limit on ramp elements) is reduced to 32
-with :func:`.core.tf_graph.reduce_knots` (the built-in maps: max error 3.1e-3 in any channel,
-:data:`.core.tf_graph.COLORMAP_RAMP_ERROR`); opacity knots go into the curve as Vector-handle
-points (coincident x, a step, are pulled 1e-6 apart).
+with :func:`.core.tf_graph.ramp_fit`, by the error as displayed (viridis, plasma, magma, coolwarm:
+under one 8-bit step; :data:`.core.tf_graph.COLORMAP_RAMP_ERROR`); opacity knots go into the curve
+as Vector-handle points (coincident x, a step, are pulled 1e-6 apart).
 
 Exactness and old files. The numeric properties (``colormap``, ``custom_colors``,
 ``opacity_points``) stay and are kept in step: whatever writes them (the colour-map menu, a preset,
@@ -35,6 +37,14 @@ stays 65 knots); once it is edited, keyframed to another value or animated, it i
 ramp (curve). A volume without a node group (a file saved before it existed) renders from its
 properties as it did, and gets its node group when the file is opened (a ``load_post`` handler) or
 with *Create Graphical TF*.
+
+Colour space of old files. Files saved before the colours were converted at the door hold display
+(sRGB-encoded) values in their ramps and in ``custom_colors`` (a loaded preset's ``RGBPoints`` as
+they were), taken as linear. The node group carries :data:`COLOR_VERSION` under
+:data:`COLOR_VERSION_KEY`; a file opened whose node group has none (or a volume without a node
+group) is migrated once (:func:`migrate_colors`): ramp elements, their keyframes and
+``custom_colors`` become linear, the signature is recorded again if the ramp was untouched, and the
+stamp is set, so opening it again changes nothing.
 
 Keyframes. Ramp elements' ``position`` and ``color`` take keyframes the usual way (I over the
 field). Blender cannot keyframe curve-mapping points (``keyframe_insert`` on
@@ -53,12 +63,14 @@ import numpy as np
 
 from . import compat
 from .core import tf_graph
-from .core.colormaps import COLORMAPS
+from .core import colormaps
 
 TREE_PREFIX = ".PBVR TF "
 COLOR_NODE = "Color Map"
 OPACITY_NODE = "Opacity"
 RAMP_SIG = "pbvr_ramp_signature"
+COLOR_VERSION_KEY = "pbvr_color_version"
+COLOR_VERSION = 1  # 1: the ramp and custom_colors hold scene-linear colours
 CURVE_SIG = "pbvr_curve_signature"
 STEP_GAP = 1e-6  # coincident opacity knots (a step) are pulled this far apart in the curve
 _syncing = 0  # > 0 while this module writes properties: their update callbacks do nothing
@@ -86,6 +98,7 @@ def ensure_tree(obj):
     curve = tree.nodes.new("ShaderNodeFloatCurve")
     curve.name = curve.label = OPACITY_NODE
     curve.location = (0.0, -300.0)
+    tree[COLOR_VERSION_KEY] = COLOR_VERSION  # made from the properties, which are linear by now
     s.tf_tree = tree
     sync_from_properties(obj)
     return tree
@@ -97,9 +110,8 @@ def property_colors(s) -> tuple[np.ndarray, np.ndarray]:
     if s.colormap == "CUSTOM" and s.custom_colors:
         knots = np.asarray(json.loads(s.custom_colors), dtype=np.float64).reshape(-1, 4)
         return knots[:, 0], knots[:, 1:]
-    name = s.colormap if s.colormap in COLORMAPS else "viridis"
-    rgb = np.asarray(COLORMAPS[name], dtype=np.float64)
-    return np.linspace(0.0, 1.0, len(rgb)), rgb
+    name = s.colormap if colormaps.is_colormap(s.colormap) else "viridis"
+    return colormaps.colormap_knots(name)
 
 
 def property_opacity(s) -> tuple[np.ndarray, np.ndarray]:
@@ -118,10 +130,11 @@ def ramp_signature(node) -> str:
 
 
 def write_ramp(node, x, rgb) -> float:
-    """Colour knots into the ramp (Linear, RGB), reduced to 32; returns the reduction's max error."""
+    """Scene-linear colour knots into the ramp (Linear, RGB: Blender's ramps hold scene-linear
+    colours), reduced to 32; returns the reduction's max error in display values."""
     x = np.asarray(x, dtype=np.float64)
     rgb = np.asarray(rgb, dtype=np.float64).reshape(-1, 3)
-    idx, err = tf_graph.reduce_knots(x, rgb, tf_graph.RAMP_MAX_ELEMENTS)
+    idx, err = tf_graph.ramp_fit(x, rgb)
     cr = node.color_ramp
     cr.color_mode = "RGB"
     cr.interpolation = "LINEAR"
@@ -354,14 +367,64 @@ def histogram_icon(obj) -> int | None:
     return _previews[entry[2]].icon_id
 
 
-# -- opening files saved before the node group --------------------------------------------------
+# -- opening files saved before the node group, or before linear colours ----------------------
+_RAMP_COLOR_PATH = f'nodes["{COLOR_NODE}"].color_ramp.elements['
+
+
+def migrate_colors(obj) -> bool:
+    """Make an old volume's colours linear, once (see the module's docstring): its
+    ``custom_colors`` and, when it has a node group without the colour-version stamp, the ramp's
+    elements and their keyframes. Returns whether anything was migrated."""
+    from .core.colormaps import display_to_linear
+
+    s = obj.pbvr_volume
+    tree = tree_of(s)
+    if tree is not None and tree.get(COLOR_VERSION_KEY, 0) >= COLOR_VERSION:
+        return False
+    with syncing():
+        if s.custom_colors:
+            knots = np.asarray(json.loads(s.custom_colors), dtype=np.float64).reshape(-1, 4)
+            knots[:, 1:] = display_to_linear(knots[:, 1:])
+            s.custom_colors = json.dumps(knots.ravel().round(7).tolist())
+    if tree is not None:
+        ramp = tree.nodes[COLOR_NODE]
+        untouched = ramp_signature(ramp) == tree.get(RAMP_SIG)
+        for e in ramp.color_ramp.elements:
+            e.color = (*display_to_linear(tuple(e.color)[:3]).tolist(), e.color[3])
+        ad = tree.animation_data
+        for fc in (ad.action.fcurves if ad is not None and ad.action is not None
+                   and hasattr(ad.action, "fcurves") else _channelbag_fcurves(ad)):
+            if fc.data_path.startswith(_RAMP_COLOR_PATH) and fc.data_path.endswith("].color") and fc.array_index < 3:
+                for k in fc.keyframe_points:
+                    k.co[1] = float(display_to_linear(k.co[1]))
+                    k.handle_left[1] = float(display_to_linear(k.handle_left[1]))
+                    k.handle_right[1] = float(display_to_linear(k.handle_right[1]))
+                fc.update()
+        if untouched:
+            tree[RAMP_SIG] = ramp_signature(ramp)
+        tree[COLOR_VERSION_KEY] = COLOR_VERSION
+    return True
+
+
+def _channelbag_fcurves(ad):
+    """The F-Curves of a node group's action (slotted actions: in its slot's channel bag)."""
+    if ad is None or ad.action is None or ad.action_slot is None:
+        return []
+    from bpy_extras import anim_utils
+
+    bag = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
+    return list(bag.fcurves) if bag is not None else []
+
+
 @bpy.app.handlers.persistent
 def migrate_on_load(*_args):
     HISTOGRAMS.clear()  # another file: its volumes' histograms are computed again
     for obj in bpy.data.objects:
         s = getattr(obj, "pbvr_volume", None)
-        if s is not None and s.enabled and tree_of(s) is None:
-            ensure_tree(obj)
+        if s is not None and s.enabled:
+            migrate_colors(obj)
+            if tree_of(s) is None:
+                ensure_tree(obj)
 
 
 def register():

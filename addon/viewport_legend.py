@@ -17,6 +17,7 @@ import bpy
 import numpy as np
 
 from .core import legend as legend_mod
+from .core.colormaps import linear_to_display
 from .render_state import STATE
 
 FONT_ID = 0  # Blender's default UI font
@@ -39,8 +40,7 @@ def layout(width: int, height: int, source, position: str, size: float):
 def linear_to_srgb(rgb: np.ndarray) -> np.ndarray:
     """Scene-linear colours as sRGB-encoded ones: what Blender's built-in shaders take (they
     convert back to linear for an sRGB framebuffer such as the viewport's)."""
-    c = np.clip(np.asarray(rgb, np.float64), 0.0, 1.0)
-    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055).astype(np.float32)
+    return linear_to_display(rgb).astype(np.float32)
 
 
 def _rect_tris(boxes, height: int) -> np.ndarray:

@@ -12,7 +12,7 @@ import bpy
 import numpy as np
 
 from .core import mesh as mesh_mod
-from .core.colormaps import COLORMAPS
+from .core import colormaps
 from .core.errors import PBVRError, about
 from .core.transfer_function import TransferFunction, check_range, data_range
 from .render_state import STATE
@@ -186,12 +186,12 @@ def set_transfer_function(obj, tf: TransferFunction, colormap: str | None = None
     with tf_nodes.syncing():
         s.use_auto_range = False
         s.range_min, s.range_max = lo, hi
-        if colormap in COLORMAPS:
+        if colormap is not None and colormaps.is_colormap(colormap):
             s.colormap = colormap
             s.custom_colors = ""
         else:
             knots = np.column_stack([(tf.color_x - lo) / (hi - lo), tf.color_rgb])
-            s.custom_colors = json.dumps(knots.ravel().round(7).tolist())
+            s.custom_colors = json.dumps(knots.ravel().round(9).tolist())
             s.colormap = "CUSTOM"
         s.opacity_points.clear()
         for x, a in zip(tf.opacity_x, tf.opacity_a):
@@ -237,8 +237,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     ul = unit_length if unit_length is not None else (tf.unit_length if tf else mesh.default_unit_length())
     built_here = tf is None
     if tf is None:
-        if colormap not in COLORMAPS:
-            raise PBVRError(f"unknown colour map {colormap!r}; built in: {', '.join(sorted(COLORMAPS))}")
+        colormaps.check_name(colormap)
         tf = TransferFunction.from_colormap(colormap, (lo, hi), opacity_points=opacity_points,
                                             opacity=opacity, unit_length=ul)
     else:

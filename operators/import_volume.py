@@ -4,7 +4,8 @@ from bpy.props import EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
 from ..addon import api
-from ..addon.properties import COLORMAP_ITEMS, COMPONENT_ITEMS
+from ..addon.core import colormaps
+from ..addon.properties import COMPONENT_ITEMS, map_items
 from .common import reports_errors
 
 
@@ -19,8 +20,8 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
                                 options={"HIDDEN"})
     field: StringProperty(name="Field", description="Scalar field (empty: the first array in the file)")
     component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude")
-    colormap: EnumProperty(name="Colour Map", items=[i for i in COLORMAP_ITEMS if i[0] != "CUSTOM"],
-                           default="viridis")
+    colormap: EnumProperty(name="Colour Map", items=map_items, default=colormaps.LEGACY_NUMBERS["viridis"],
+                           description="Colour map, any of matplotlib's")
     opacity: FloatProperty(name="Max Opacity", default=0.1, min=0.0, max=1.0,
                            description="The opacity ramp rises linearly from 0 to this over the range")
     unit_length: FloatProperty(name="Unit Length", default=0.0, min=0.0,

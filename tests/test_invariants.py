@@ -121,28 +121,31 @@ def test_perspective_depth_is_planar_at_the_corners(scene, tmp_path, render_path
 
 # -- §3: the colour maps against matplotlib's tables ---------------------------------------------
 MPL_NAMES = {"viridis": "viridis", "plasma": "plasma", "inferno": "inferno", "magma": "magma",
-             "coolwarm": "coolwarm", "grayscale": "gray", "jet": "jet"}
+             "coolwarm": "coolwarm", "grayscale": "gray", "jet": "jet", "twilight_shifted": "twilight_shifted"}
 
 
 @pytest.mark.parametrize("name", sorted(MPL_NAMES))
 def test_colormaps_match_matplotlib(name):
-    """The knots are matplotlib's cmap(k/(n−1)) to the 5 decimals stored, and the TF's linear
-    interpolation between them is within one step of matplotlib's 256-entry table everywhere."""
+    """The knots are matplotlib's table entries (display values) made scene-linear: displayed again
+    (sRGB-encoded), the TF is matplotlib's colour at every entry's centre to float rounding, within
+    one table step of matplotlib's stepped lookup everywhere, and clamped to the end colours."""
     import matplotlib
 
-    from pbvr.addon.core.colormaps import COLORMAPS
+    from pbvr.addon.core.colormaps import linear_to_display
     from pbvr.addon.core.transfer_function import TransferFunction
 
     cm = matplotlib.colormaps[MPL_NAMES[name]]
-    knots = np.asarray(COLORMAPS[name], dtype=np.float64)
-    k = np.linspace(0.0, 1.0, len(knots))
-    assert np.abs(knots - cm(k)[:, :3]).max() <= 5.1e-6
-    table = cm(np.linspace(0.0, 1.0, cm.N))[:, :3]
-    step = np.abs(np.diff(table, axis=0)).max()
     tf = TransferFunction.from_colormap(name, (-3.0, 5.0), opacity=0.5, unit_length=1.0)
+    centres = (np.arange(cm.N) + 0.5) / cm.N
+    shown = linear_to_display(tf.color(-3.0 + 8.0 * centres))
+    assert np.abs(shown - cm(centres)[:, :3]).max() < 1e-12
+    assert np.abs(tf.color(-3.0 + 8.0 * centres) - cm(centres)[:, :3]).max() > 0.05  # linear is not display
+    table = cm(np.arange(cm.N))[:, :3]
+    step = np.abs(np.diff(table, axis=0)).max()
     x = np.linspace(0.0, 1.0, 4001)
-    assert np.abs(tf.color(-3.0 + 8.0 * x) - cm(x)[:, :3]).max() <= step + 1e-5
-    assert np.allclose(tf.color(np.array([-10.0, 10.0])), cm(np.array([0.0, 1.0]))[:, :3], atol=1e-5)  # clamped
+    assert np.abs(linear_to_display(tf.color(-3.0 + 8.0 * x)) - cm(x)[:, :3]).max() <= step + 1e-9
+    ends = linear_to_display(tf.color(np.array([-10.0, 10.0])))
+    assert np.allclose(ends, cm(np.array([0.0, 1.0]))[:, :3], atol=1e-12)  # clamped
 
 
 # -- the rendered colour, shade and alpha of a known field -------------------------------------

@@ -41,7 +41,7 @@ def test_legend_goes_in_its_corner_and_nowhere_else(position):
     assert np.allclose(col[:, 3], 1.0)
     assert np.allclose(col[:, :3], _tf().color(lg.bar_values), atol=1e-6)
     assert lg.bar_values[0] > lg.bar_values[-1] and lg.bar_values[0] == pytest.approx(2.5, rel=0.01)
-    assert [t for _, t, _ in lg.ticks] == ["0", "0.625", "1.25", "1.875", "2.5"]
+    assert [t for _, t, _ in lg.ticks] == ["0.0", "0.5", "1.0", "1.5", "2.0", "2.5"]
     for v, _, row in lg.ticks:
         k = int(np.argmin(np.abs(lg.bar_values - v)))
         assert abs((by0 + k) - row) <= 1

@@ -14,18 +14,24 @@ from test_hard_cases import assert_agrees, cam_persp, reference, small_radius
 
 # -- core: ramp fitting and the histogram (no Blender) -----------------------------------------
 def test_colormaps_fit_32_ramp_elements_with_the_stated_error():
+    """The ramp's 32 elements are chosen by the error as displayed (sRGB-encoded): the returned
+    error is the largest at the map's own knots, and between them it is hardly larger."""
     from pbvr.addon.core import tf_graph
-    from pbvr.addon.core.colormaps import COLORMAPS
+    from pbvr.addon.core.colormaps import colormap_knots, linear_to_display
 
-    dense = np.linspace(0.0, 1.0, 64 * 50 + 1)  # holds every knot k/64
-    for name, rgb in COLORMAPS.items():
-        rgb = np.asarray(rgb, float)
-        x = np.linspace(0.0, 1.0, len(rgb))
-        idx, err = tf_graph.reduce_knots(x, rgb, 32)
+    for name, stated in tf_graph.COLORMAP_RAMP_ERROR.items():
+        x, rgb = colormap_knots(name)
+        idx, err = tf_graph.ramp_fit(x, rgb)
         assert len(idx) <= 32 and idx[0] == 0 and idx[-1] == len(x) - 1
-        true = np.abs(tf_graph.interp_rows(dense, x[idx], rgb[idx]) - tf_graph.interp_rows(dense, x, rgb)).max()
-        assert true == pytest.approx(err, abs=1e-12)  # the returned error is the exact maximum
-        assert err <= tf_graph.COLORMAP_RAMP_ERROR[name] < 1 / 255, name
+        at_knots = np.abs(linear_to_display(tf_graph.interp_rows(x, x[idx], rgb[idx])) - linear_to_display(rgb)).max()
+        assert at_knots == pytest.approx(err, abs=1e-12)
+        dense = np.linspace(0.0, 1.0, 20001)
+        between = np.abs(linear_to_display(tf_graph.interp_rows(dense, x[idx], rgb[idx]))
+                         - linear_to_display(tf_graph.interp_rows(dense, x, rgb))).max()
+        assert between <= err + 0.05 / 255, (name, between * 255, err * 255)
+        assert err * 255 <= stated, (name, err * 255)
+    for name in ("viridis", "plasma", "magma", "coolwarm"):
+        assert tf_graph.COLORMAP_RAMP_ERROR[name] < 1.0  # under one 8-bit step as displayed
     x = np.linspace(0, 1, 10)
     assert tf_graph.reduce_knots(x, np.c_[x, x, x])[1] == 0.0  # few knots: kept as they are
 
@@ -64,15 +70,15 @@ def boxfile(tmp_path_factory):
 
 def _legacy_tf(s, lo, hi):
     """The TF exactly as api.transfer_function computed it from the properties before the node group."""
-    from pbvr.addon.core.colormaps import COLORMAPS
+    from pbvr.addon.core.colormaps import colormap_knots
     from pbvr.addon.core.transfer_function import TransferFunction
 
     if s.colormap == "CUSTOM" and s.custom_colors:
         k = np.asarray(json.loads(s.custom_colors), float).reshape(-1, 4)
         cx, rgb = lo + (hi - lo) * k[:, 0], k[:, 1:]
     else:
-        rgb = np.asarray(COLORMAPS[s.colormap], float)
-        cx = lo + (hi - lo) * np.linspace(0.0, 1.0, len(rgb))
+        x01, rgb = colormap_knots(s.colormap)
+        cx = lo + (hi - lo) * x01
     pts = sorted(((p.position, p.alpha) for p in s.opacity_points), key=lambda pa: pa[0])
     ox = lo + (hi - lo) * np.array([p[0] for p in pts])
     return TransferFunction(cx, rgb, ox, np.array([p[1] for p in pts]), unit_length=s.unit_length)
@@ -94,8 +100,15 @@ def _same_tf(a, b):
 
 
 def _tf_distance(a, b, lo, hi):
+    """The largest colour difference as displayed (sRGB-encoded, [0, 1]) and opacity difference."""
+    from pbvr.addon.core.colormaps import linear_to_display
+
     s = np.linspace(lo, hi, 20001)
-    return float(np.abs(a.color(s) - b.color(s)).max()), float(np.abs(a.alpha(s) - b.alpha(s)).max())
+    dc = np.abs(linear_to_display(a.color(s)) - linear_to_display(b.color(s))).max()
+    return float(dc), float(np.abs(a.alpha(s) - b.alpha(s)).max())
+
+
+RAMP_SLACK = 0.05 / 255  # between the map's knots the displayed ramp errs a little more (test above)
 
 
 def test_import_makes_a_hidden_node_group_and_renders_the_tf_as_before(scene, boxfile):
@@ -115,13 +128,13 @@ def test_import_makes_a_hidden_node_group_and_renders_the_tf_as_before(scene, bo
     tf = api.transfer_function(s)
     assert _same_tf(tf, _legacy_tf(s, 0.0, 1.0))  # untouched ramp and curve: bit for bit the properties' TF
     dc, da = _tf_distance(_tree_tf(s, 0, 1), tf, 0, 1)
-    assert dc <= COLORMAP_RAMP_ERROR["inferno"] + 1e-6 and da < 1e-6
+    assert dc <= COLORMAP_RAMP_ERROR["inferno"] / 255 + RAMP_SLACK and da < 1e-6
     # the colour-map menu loads the map into the ramp; the numeric points rewrite the curve
     s.colormap = "plasma"
     s.opacity_points[1].alpha = 0.7
     assert _same_tf(api.transfer_function(s), _legacy_tf(s, 0.0, 1.0))
     dc, da = _tf_distance(_tree_tf(s, 0, 1), api.transfer_function(s), 0, 1)
-    assert dc <= COLORMAP_RAMP_ERROR["plasma"] + 1e-6 and da < 1e-6
+    assert dc <= COLORMAP_RAMP_ERROR["plasma"] / 255 + RAMP_SLACK and da < 1e-6
     assert pts[1].location[1] == pytest.approx(0.7)
     # an edited ramp is the TF
     ramp.elements[0].color = (1.0, 0.0, 0.0, 1.0)
@@ -163,11 +176,11 @@ def test_paraview_preset_round_trip_through_ramp_and_curve(scene, boxfile, tmp_p
     want = TransferFunction.load_paraview(path, unit_length=s.unit_length, scalar_range=(lo, hi))
     assert len(want.opacity_x) > 4  # midpoint/sharpness resampled into linear pieces
     x01 = (want.color_x - lo) / (hi - lo)
-    fit = tf_graph.reduce_knots(x01, want.color_rgb)[1]
+    fit = tf_graph.ramp_fit(x01, want.color_rgb)[1]
     assert (fit == 0.0) == (n_colors <= 32)
     dc, da = _tf_distance(_tree_tf(s, lo, hi), want, lo, hi)
     # float32 knots (properties and Blender's ramp and curve) times the curves' steepest slopes
-    assert dc <= fit + 2e-6 and da <= 2e-5, (dc, da, fit)
+    assert dc <= fit + (RAMP_SLACK if fit else 2e-5) and da <= 2e-5, (dc, da, fit)
     assert _tf_distance(api.transfer_function(s), want, lo, hi)[0] <= 1e-6  # unedited: the preset's own knots
     # save from an edited ramp: what is saved is the ramp
     ramp = s.tf_tree.nodes["Color Map"].color_ramp
@@ -226,7 +239,7 @@ def test_file_saved_with_numeric_points_opens_migrated_and_renders_the_same(scen
         [(round(float((x - lo) / (hi - lo)), 6), round(float(a), 6)) for x, a in zip(before.opacity_x, before.opacity_a)]
     assert _same_tf(api.transfer_function(s), before)  # renders the same, bit for bit
     dc, da = _tf_distance(_tree_tf(s, lo, hi), before, lo, hi)
-    assert dc <= COLORMAP_RAMP_ERROR["magma"] + 1e-6
+    assert dc <= COLORMAP_RAMP_ERROR["magma"] / 255 + RAMP_SLACK
     # the step at 0.5 is a 1e-6 wide ramp in the curve (the knot after it moves by 1e-6): away from
     # it the opacities agree to that shift times the next piece's slope (1.4)
     sv = np.linspace(lo, hi, 5001)

@@ -89,7 +89,7 @@ def test_blf_layout_sits_in_its_corner(blender, position):
     assert (y0 == margin) if position.startswith("top") else (y1 == H - margin)
     assert lay.bar[3] - lay.bar[1] == round(0.4 * H)
     assert all(b.w > 0 and b.h > 0 and x0 <= b.x and b.x + b.w <= x1 and y0 <= b.y for b in lay.labels)
-    assert [t for _, t, _, _ in lay.ticks] == ["0", "0.625", "1.25", "1.875", "2.5"]
+    assert [t for _, t, _, _ in lay.ticks] == ["0.0", "0.5", "1.0", "1.5", "2.0", "2.5"]
     # the same bar and ticks as the rendered legend's layout (its texts are sized by FreeType)
     ref = legend.legend_layout(W, H, _tf(), "density", position, 0.4, "t = 2")
     assert np.allclose(lay.bar_values, ref.bar_values) and lay.font_px == ref.font_px

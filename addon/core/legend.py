@@ -1,7 +1,12 @@
 """The colour legend (scalar bar), rasterised in numpy (no bpy, no GPU): a vertical bar of the
 transfer function's colours from the range's minimum (bottom) to its maximum (top), tick marks and
-labels at evenly spaced values, the field name (and component) above it, and the data time below
-it for a time series, on a dark translucent panel in one corner of the image.
+labels at round values inside the range (:func:`tick_values`: matplotlib's ``MaxNLocator``, as its
+own colour bars place them), the field name (and component) above it, and the data time below it
+for a time series, on a dark translucent panel in one corner of the image.
+
+Colours: the bar holds the TF's own scene-linear colours (``tf.color``), premultiplied like the
+render it is laid over; the PNG writer (:func:`.exr.to_srgb8`) and Blender's *Standard* view
+transform encode both alike for display, so the bar shows a colour map as matplotlib draws it.
 
 Text is drawn with matplotlib's FreeType binding (``matplotlib.ft2font``, DejaVu Sans, shipped with
 matplotlib, which pyvista needs anyway): Blender's ``blf`` draws only into a GPU context, and the
@@ -51,6 +56,36 @@ def text_mask(text: str, px: int) -> np.ndarray:
 def format_value(v: float) -> str:
     s = f"{v:.4g}"
     return "0" if s in ("-0", "0") else s
+
+
+def tick_values(lo: float, hi: float, n_ticks: int = 5) -> np.ndarray:
+    """Round values in [lo, hi] for the ticks: matplotlib's ``MaxNLocator`` with at most
+    ``n_ticks`` intervals (steps 1, 2, 2.5, 5 times a power of ten); the range's ends where fewer
+    than two fall inside."""
+    from matplotlib.ticker import MaxNLocator  # matplotlib draws the legend's text too (see _font)
+
+    n = max(1, int(n_ticks))
+    if not hi > lo:
+        return np.array([lo, hi], dtype=np.float64)
+    v = MaxNLocator(nbins=n, steps=[1, 2, 2.5, 5, 10]).tick_values(lo, hi)
+    eps = 1e-9 * (hi - lo)
+    v = v[(v >= lo - eps) & (v <= hi + eps)]
+    return np.clip(v, lo, hi) if len(v) >= 2 else np.array([lo, hi], dtype=np.float64)
+
+
+def tick_labels(values) -> list[str]:
+    """Labels of evenly spaced round tick values, all with the decimals their step needs (0.25 →
+    two); scientific notation, with the digits the step needs, for very large or small values."""
+    v = np.asarray(values, dtype=np.float64)
+    step = float(np.min(np.diff(v))) if len(v) > 1 else 0.0
+    big = float(np.abs(v).max()) if len(v) else 0.0
+    if step <= 0:
+        return [format_value(x) for x in v]
+    if big >= 1e6 or big < 1e-3:
+        sig = max(1, int(np.ceil(np.log10(big / step) + 1e-9)) + 1)
+        return [f"{x:.{sig}g}" for x in v]
+    d = next((d for d in range(13) if abs(step * 10 ** d - round(step * 10 ** d)) < 1e-6 * step * 10 ** d), 12)
+    return [f"{0.0 if abs(x) < 1e-9 * step else x:.{d}f}" for x in v]
 
 
 @dataclass
@@ -127,9 +162,8 @@ def legend_layout(width: int, height: int, tf, title: str, position: str = "top-
     bar_w = max(4, int(round(font_px * 1.2)))
     pad = max(2, font_px // 2)
     tick_len = max(2, bar_w // 3)
-    values = np.linspace(lo, hi, max(2, int(n_ticks)))
-    span = abs(hi - lo) or 1.0
-    labels = [format_value(0.0 if abs(v) < 1e-6 * span else v) for v in values]
+    values = tick_values(lo, hi, n_ticks)
+    labels = tick_labels(values)
     sizes = [sized(t, font_px) for t in labels]
     title_w, title_h = sized(title, font_px)
     time_w, time_h = sized(time_label, font_px)

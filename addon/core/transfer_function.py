@@ -10,9 +10,17 @@ Conventions (PBVR.md §1):
   an infinite extinction and an unbounded particle count. The cap bounds τ at
   −ln(ε)/unit_length ≈ 13.8/unit_length, i.e. a slab of one unit length transmits at most 1e-6.
 
-ParaView presets (JSON) are read and written: ``RGBPoints`` (x, r, g, b, ...) and ``Points``
-(x, α, midpoint, sharpness, ...). Midpoint/sharpness other than 0.5/0 are evaluated with VTK's
-piecewise-function formula and resampled into linear pieces (32 per interval).
+Colours are scene-linear RGB (``color_rgb``), interpolated linearly in that space between knots.
+Colour maps and presets hold display (sRGB-encoded) colours: they enter through
+:func:`.colormaps.display_to_linear` (``from_colormap``, ``from_paraview``) and leave through
+:func:`.colormaps.linear_to_display` (``to_paraview``).
+
+ParaView presets (JSON) are read and written: ``RGBPoints`` (x, r, g, b, ...: display colours)
+and ``Points`` (x, α, midpoint, sharpness, ...). Midpoint/sharpness other than 0.5/0 are evaluated
+with VTK's piecewise-function formula and resampled into linear pieces (32 per interval). A
+preset's ``ColorSpace`` (RGB, Lab, Diverging, ...) is not followed: its knots are interpolated in
+linear RGB, like every TF here (the difference from ParaView's display-RGB interpolation is
+stated in :mod:`.colormaps`).
 """
 from __future__ import annotations
 
@@ -23,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .colormaps import COLORMAPS
+from .colormaps import colormap_knots, display_to_linear, linear_to_display
 from .errors import PBVRError
 
 OPACITY_EPSILON = 1e-6
@@ -46,7 +54,7 @@ def _check_knots(x: np.ndarray, what: str) -> None:
 @dataclass
 class TransferFunction:
     color_x: np.ndarray  # (kc,) data values
-    color_rgb: np.ndarray  # (kc, 3) linear RGB in [0, 1]
+    color_rgb: np.ndarray  # (kc, 3) scene-linear RGB in [0, 1]
     opacity_x: np.ndarray  # (ko,) data values
     opacity_a: np.ndarray  # (ko,) α per unit_length, in [0, 1]
     unit_length: float = 1.0
@@ -76,18 +84,18 @@ class TransferFunction:
         unit_length: float = 1.0,
         normalized_opacity: bool = False,
     ) -> "TransferFunction":
-        """A built-in colour map stretched over ``scalar_range`` with an opacity curve.
+        """A colour map (any of :func:`.colormaps.names`: matplotlib's) stretched over
+        ``scalar_range`` with an opacity curve; its colours scene-linear (:func:`.colormaps.colormap_knots`).
 
         ``opacity_points`` are (s, α) pairs in data units (or in [0, 1] of the range with
         ``normalized_opacity``); ``opacity`` is a constant. Default: a linear ramp 0 → 0.5.
         """
         lo, hi = check_range(scalar_range)
-        if colormap not in COLORMAPS:
-            raise TransferFunctionError(
-                f"unknown colour map {colormap!r}; built in: {', '.join(sorted(COLORMAPS))}"
-            )
-        rgb = np.array(COLORMAPS[colormap], dtype=np.float64)
-        cx = lo + (hi - lo) * np.linspace(0.0, 1.0, len(rgb))
+        try:
+            x01, rgb = colormap_knots(colormap)
+        except PBVRError as exc:
+            raise TransferFunctionError(str(exc)) from None
+        cx = lo + (hi - lo) * x01
         if opacity is not None:
             ox, oa = np.array([lo, hi]), np.array([opacity, opacity], dtype=np.float64)
         elif opacity_points:
@@ -162,7 +170,8 @@ class TransferFunction:
 
     # -- ParaView JSON presets ----------------------------------------------------------------
     def to_paraview(self) -> dict:
-        rgbp = np.column_stack([self.color_x, self.color_rgb]).ravel().tolist()
+        """The TF as a ParaView preset: ``RGBPoints`` in display (sRGB-encoded) colours."""
+        rgbp = np.column_stack([self.color_x, linear_to_display(self.color_rgb)]).ravel().tolist()
         pts = np.column_stack(
             [self.opacity_x, self.opacity_a, np.full(len(self.opacity_x), 0.5), np.zeros(len(self.opacity_x))]
         ).ravel().tolist()
@@ -185,6 +194,7 @@ class TransferFunction:
     def from_paraview(cls, preset: dict | list, unit_length: float | None = None,
                       scalar_range: tuple[float, float] | None = None) -> "TransferFunction":
         """A TF from a ParaView preset (a dict, or the list a preset file holds: the first entry).
+        Its ``RGBPoints`` colours are display (sRGB-encoded) values, made scene-linear here.
 
         ``scalar_range`` rescales the preset's knots onto the data range, as ParaView does when
         "rescale to data range" is on; without it the knots are taken as data values.
@@ -216,7 +226,8 @@ class TransferFunction:
             ox = lo + (ox - x0) / span * (hi - lo)
         if unit_length is None:
             unit_length = float(preset.get("pbvr_unit_length", 1.0))
-        return cls(cx, rgbp[:, 1:], ox, oa, unit_length=unit_length, name=str(preset.get("Name", "preset")))
+        return cls(cx, display_to_linear(rgbp[:, 1:]), ox, oa, unit_length=unit_length,
+                   name=str(preset.get("Name", "preset")))
 
     @classmethod
     def load_paraview(cls, path: str | os.PathLike, **kw) -> "TransferFunction":
