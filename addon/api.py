@@ -37,7 +37,8 @@ from .core.errors import PBVRError, about, user_message  # noqa: F401
 from .particle_store import particle_key, particles_for, stream_volume_for, volume_radius  # noqa: F401
 from .pointcloud import generate_particles, particles_from_pointcloud, pointcloud_from_arrays, set_attribute  # noqa: F401
 from .render_state import STATE  # noqa: F401
-from .rendering import add_legend, export_exr, legend_for, render  # noqa: F401
+from .rendering import (add_legend, export_exr, legend_for, render, set_view_transform,  # noqa: F401
+                        view_warning)
 from .scene_camera import (camera_from_blender, evaluated, light_direction, render_size,  # noqa: F401
                            set_scene_camera)
 from .volumes import (abspath, active_volume, auto_range, evaluated_in, import_volume, is_volume,  # noqa: F401

@@ -148,6 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--eigen", choices=("major", "medium", "minor"), default="major")
     g.add_argument("--line-width", type=float, default=2.0, help="line width in pixels")
     g.add_argument("--line-opacity", type=float, default=1.0)
+    r.add_argument("--view-transform", default="Standard", metavar="NAME",
+                   help="the Blender scene's view transform (default Standard: the PNG shows the colour map's "
+                        "colours as matplotlib draws them; AgX, Filmic, ... change them, and the PNG is then "
+                        "written through it); the EXR stays scene-linear")
     lg = r.add_argument_group("colour legend, composited into the image")
     lg.add_argument("--legend", action="store_true", help="draw a scalar bar (field, range, ticks, data time)")
     lg.add_argument("--legend-position", choices=("top-left", "top-right", "bottom-left", "bottom-right"),
@@ -336,7 +340,11 @@ def cmd_render(args) -> dict:
         out = dataclasses.replace(image, rgba=image.meta.pop("denoised_rgba"))
         out.meta["denoised"] = "R G B A: the Denoise nodes' output (colour with albedo and normal, alpha alone); raw.*: the render itself"
     exr.write_exr(args.out, out, stats=args.stats or part, extra=denoise_channels(image) if args.denoise else None)
-    if args.png:
+    if args.png and getattr(args, "view_transform", "Standard") != "Standard":  # through Blender's colour management
+        from .rendering import save_png_viewed
+
+        save_png_viewed(args.png, out.rgba)
+    elif args.png:
         exr.write_png(args.png, out.rgba)
     m = image.meta
     note(args, f"{m['path']} path, {m['repetition_level']} repetitions, RMS error {m['rms_error']:.4g}, "
@@ -390,6 +398,7 @@ def scene_of_args(args, mesh, field, tf, cam):
                     args.opacity_expr or "", args.opacity_curve)
     api.set_scene_camera(scene, cam, offset=mesh.center)
     add_clipping(args, scene, mesh.center)
+    api.set_view_transform(scene, getattr(args, "view_transform", "Standard"))
     return scene
 
 

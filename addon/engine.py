@@ -391,11 +391,15 @@ def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_wo
 
 
 def _compatible_panels():
-    """Blender's own panels that make sense with this engine (output, dimensions, camera...)."""
+    """Blender's own panels that make sense with this engine (output, dimensions, camera, colour
+    management: the render is scene-linear and shown through the scene's view transform)."""
     wanted = ("RENDER_PT_format", "RENDER_PT_frame_range", "RENDER_PT_output", "RENDER_PT_encoding",
               "RENDER_PT_stamp", "RENDER_PT_post_processing", "DATA_PT_camera", "DATA_PT_lens",
               "DATA_PT_camera_display", "DATA_PT_light", "DATA_PT_context_light", "DATA_PT_sunlight",
-              "RENDER_PT_dimensions", "RENDER_PT_format_presets", "RENDER_PT_time_stretching")
+              "RENDER_PT_dimensions", "RENDER_PT_format_presets", "RENDER_PT_time_stretching",
+              "RENDER_PT_color_management", "RENDER_PT_color_management_curves",
+              "RENDER_PT_color_management_white_balance", "RENDER_PT_color_management_working_space",
+              "RENDER_PT_color_management_advanced", "RENDER_PT_output_color_management")
     for name in wanted:
         panel = getattr(bpy.types, name, None)
         if panel is not None and hasattr(panel, "COMPAT_ENGINES"):

@@ -49,6 +49,9 @@ class PBVR_PT_render(bpy.types.Panel):
 
     def draw(self, context):
         s = context.scene.pbvr
+        warning = api.view_warning(context.scene)
+        if warning:
+            self.layout.label(text=warning, icon="ERROR")
         col = self.layout.column(align=True)
         col.use_property_split = True
         col.prop(s, "repetition_level")

@@ -1,6 +1,13 @@
 """Rendering and output, for scripts and the command line: render a scene with the PBVR engine
-(as F12 does) and get its image back, the colour legend, and OpenEXR/PNG export. Results and
-errors come back through :data:`.render_state.STATE` (``bpy.ops.render.render`` returns neither)."""
+(as F12 does) and get its image back, the colour legend, OpenEXR/PNG export and the scene's view
+transform. Results and errors come back through :data:`.render_state.STATE`
+(``bpy.ops.render.render`` returns neither).
+
+Colour management. The render is scene-linear (the EXR keeps it so). Blender shows it, and saves
+8-bit images, through the scene's view transform: *Standard* is the plain sRGB curve, under which
+a colour map's colours come out as matplotlib draws them; AgX (Blender's default) and Filmic
+compress and desaturate them. :func:`set_view_transform` sets it (import and the command line
+set Standard); the PNG the core writes (:func:`.core.exr.write_png`) is what Standard shows."""
 from __future__ import annotations
 
 import bpy
@@ -28,6 +35,51 @@ def render(scene=None) -> EnsembleImage:
             raise KeyboardInterrupt  # Ctrl-C in a background render: hand it back to the script
         raise PBVRError(err or "the PBVR render produced no image")
     return image
+
+
+STANDARD_VIEW = "Standard"
+
+
+def set_view_transform(scene=None, name: str = STANDARD_VIEW) -> None:
+    """The scene's view transform ``name`` with no look, exposure 0 and gamma 1: with Standard,
+    the pixels Blender shows and saves are the sRGB encoding of the linear render."""
+    vs = (scene or bpy.context.scene).view_settings
+    try:
+        vs.view_transform = name
+    except TypeError:
+        names = [i.identifier for i in vs.bl_rna.properties["view_transform"].enum_items]
+        raise PBVRError(f"unknown view transform {name!r}; this display offers {', '.join(names)}") from None
+    vs.look, vs.exposure, vs.gamma = "None", 0.0, 1.0
+
+
+def save_png_viewed(path: str, rgba, scene=None) -> None:
+    """Write premultiplied linear RGBA (h, w, 4), rows top-down, as an 8-bit RGB PNG through the
+    scene's view transform, as Blender saves a render (over black). Under Standard this is the
+    core's :func:`.core.exr.write_png`, byte for byte (tested)."""
+    import numpy as np
+
+    scene = scene or bpy.context.scene
+    h, w = rgba.shape[:2]
+    img = bpy.data.images.new(".pbvr png", w, h, alpha=True, float_buffer=True)
+    st = scene.render.image_settings
+    old = (st.file_format, st.color_mode, st.color_depth)
+    try:
+        img.alpha_mode = "PREMUL"
+        img.pixels.foreach_set(np.ascontiguousarray(rgba[::-1], dtype=np.float32).ravel())
+        st.file_format, st.color_mode, st.color_depth = "PNG", "RGB", "8"
+        img.save_render(abspath(path), scene=scene)
+    finally:
+        st.file_format, st.color_mode, st.color_depth = old
+        bpy.data.images.remove(img)
+
+
+def view_warning(scene=None) -> str | None:
+    """One line when the view transform is not Standard (AgX, Filmic, ...), else None."""
+    vs = (scene or bpy.context.scene).view_settings
+    if vs.view_transform == STANDARD_VIEW and vs.look in ("None", ""):
+        return None
+    what = vs.view_transform if vs.view_transform != STANDARD_VIEW else f"look {vs.look}"
+    return f"{what}: colors will not match the color map (use Standard)"
 
 
 def legend_source(scene, obj=None):

@@ -1,6 +1,6 @@
 """PBVR > Import Volume: read a mesh file and create the volume object."""
 import bpy
-from bpy.props import EnumProperty, FloatProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
 from ..addon import api
@@ -30,6 +30,9 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
         ("error", "Error", "Refuse a field with NaN or inf values"),
         ("skip", "Skip Cells", "Leave out the cells touching non-finite values"),
     ])
+    standard_view: BoolProperty(name="Standard View Transform", default=True,
+                                description="Set the scene's view transform to Standard, so that colors show as "
+                                            "the color map defines them (AgX and Filmic change them)")
 
     @reports_errors
     def execute(self, context):
@@ -42,6 +45,8 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
         for x, a in ((0.0, 0.0), (1.0, self.opacity)):
             p = s.opacity_points.add()
             p.position, p.alpha = x, a
+        if self.standard_view:
+            api.set_view_transform(context.scene)
         for o in context.view_layer.objects:
             o.select_set(False)
         obj.select_set(True)
