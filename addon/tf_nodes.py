@@ -385,7 +385,7 @@ def migrate_colors(obj) -> bool:
         if s.custom_colors:
             knots = np.asarray(json.loads(s.custom_colors), dtype=np.float64).reshape(-1, 4)
             knots[:, 1:] = display_to_linear(knots[:, 1:])
-            s.custom_colors = json.dumps(knots.ravel().round(7).tolist())
+            s.custom_colors = json.dumps(knots.ravel().round(9).tolist())
     if tree is not None:
         ramp = tree.nodes[COLOR_NODE]
         untouched = ramp_signature(ramp) == tree.get(RAMP_SIG)

@@ -59,17 +59,22 @@ def format_value(v: float) -> str:
 
 
 def tick_values(lo: float, hi: float, n_ticks: int = 5) -> np.ndarray:
-    """Round values in [lo, hi] for the ticks: matplotlib's ``MaxNLocator`` with at most
-    ``n_ticks`` intervals (steps 1, 2, 2.5, 5 times a power of ten); the range's ends where fewer
-    than two fall inside."""
+    """Round values in [lo, hi] for the ticks: matplotlib's ``MaxNLocator`` (steps 1, 2, 2.5, 5
+    times a power of ten) with ``n_ticks`` intervals, or up to twice as many where fewer than
+    ``n_ticks − 1`` ticks fall inside the range (its ends are not ticks unless round); the
+    range's ends where fewer than two do."""
     from matplotlib.ticker import MaxNLocator  # matplotlib draws the legend's text too (see _font)
 
     n = max(1, int(n_ticks))
     if not hi > lo:
         return np.array([lo, hi], dtype=np.float64)
-    v = MaxNLocator(nbins=n, steps=[1, 2, 2.5, 5, 10]).tick_values(lo, hi)
     eps = 1e-9 * (hi - lo)
-    v = v[(v >= lo - eps) & (v <= hi + eps)]
+    v = np.empty(0)
+    for bins in range(n, 2 * n + 1):
+        v = MaxNLocator(nbins=bins, steps=[1, 2, 2.5, 5, 10]).tick_values(lo, hi)
+        v = v[(v >= lo - eps) & (v <= hi + eps)]
+        if len(v) >= n - 1:
+            break
     return np.clip(v, lo, hi) if len(v) >= 2 else np.array([lo, hi], dtype=np.float64)
 
 
