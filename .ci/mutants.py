@@ -176,6 +176,13 @@ MUTANTS = [
              "        return self._combine([c.max_alpha(_col(lo, i), _col(hi, i)) for c, i in zip(self.curves, self.field_of)])",
              "        return self._combine([c.min_alpha(_col(lo, i), _col(hi, i)) for c, i in zip(self.curves, self.field_of)])")],
            ["tests/test_multifield.py::test_sampler_candidates_never_exceed_their_bound_and_count_matches"]),
+    Mutant("colour_no_conversion", "colour maps and presets taken as linear (the display-to-linear conversion skipped)",
+           [("addon/core/colormaps.py",
+             "    c = np.clip(np.asarray(rgb, dtype=np.float64), 0.0, 1.0)\n    return np.where(c <= 0.04045,",
+             "    c = np.clip(np.asarray(rgb, dtype=np.float64), 0.0, 1.0)\n    return c + 0.0 * np.where(c <= 0.04045,")],
+           ["tests/test_colour.py::test_opaque_plasma_regions_are_matplotlibs_bytes",
+            "tests/test_colour.py::test_cli_png_of_opaque_plasma_regions_is_matplotlibs_bytes",
+            "tests/test_colour.py::test_preset_with_three_knots_round_trips_through_the_ramp_and_renders_its_bytes"]),
 ]
 
 
