@@ -3,7 +3,9 @@
 A volume's particles for Lr repetitions together (a Poisson process of Lr times the one-repetition
 density ρ) are stored as a PointCloud that Cycles renders as spheres of radius r, with a material
 that mixes a Transparent BSDF (weight 1 − 1/Lr) with the transfer-function colour (weight 1/Lr) as
-an Emission (the unshaded or Lambert look of the PBVR engine) or a Diffuse BSDF (lit scenes).
+an Emission (the unshaded or Lambert look of the PBVR engine) or a Diffuse BSDF (lit scenes). The
+colour (the 'pbvr_color' attribute: emission colour or albedo) is the TF's, scene-linear, as Cycles
+takes it.
 
 Why it is exact. Along one ray the parent particles crossed are N ~ Poisson(Lr·T), T = ∫ρπr² dt
 the optical depth of the PBVR model. Cycles weights the transparent closure by 1 − p (p = 1/Lr)
@@ -335,8 +337,7 @@ def _settings(scene, samples, seed, bounces, pixel_filter, film_transparent, loo
         c.pixel_filter_type, c.filter_width = "GAUSSIAN", 0.01  # the pixel-centre ray
     scene.render.film_transparent = bool(film_transparent)
     if look == "EMISSION":  # the PBVR engine's look: linear colours, the Standard transform
-        vs = scene.view_settings
-        vs.view_transform, vs.look, vs.exposure, vs.gamma = "Standard", "None", 0.0, 1.0
+        api.set_view_transform(scene)
 
 
 def render(scene=None, filepath: str | None = None):

@@ -3,9 +3,9 @@
 With ``scene.pbvr.denoise`` on, the engine also writes the two passes Blender's Denoise node
 (OpenImageDenoise) takes, averaged over the repetitions like Combined:
 
-- ``Denoising Albedo``: the first hit's unshaded transfer-function colour, so per pixel
-  E[c(s_first) · 1{hit}] (a slab of constant colour c reads c · P(hit)); 0 where nothing is hit, as
-  Cycles writes for a transparent background (checked in bpy 5.0.1);
+- ``Denoising Albedo``: the first hit's unshaded transfer-function colour (scene-linear, as the
+  TF holds it), so per pixel E[c(s_first) · 1{hit}] (a slab of constant colour c reads c · P(hit));
+  0 where nothing is hit, as Cycles writes for a transparent background (checked in bpy 5.0.1);
 - ``Denoising Normal``: the first hit's gradient direction, turned to face the eye (the view
   direction where the gradient is zero), in the space Cycles writes this pass in: its camera space
   (x right, y up, z into the view; checked in bpy 5.0.1: a sphere's centre reads (0, 0, −1)),

@@ -1,4 +1,5 @@
-"""OpenEXR output of an :class:`EnsembleImage`, and an 8-bit PNG preview.
+"""OpenEXR output of an :class:`EnsembleImage` (scene-linear), and an 8-bit PNG preview (sRGB, as
+Blender's *Standard* view transform shows the render).
 
 Channels, all float32: ``R G B A`` (linear, premultiplied), ``Z`` (view depth of the nearest hit
 along the camera axis, as Blender's Z pass; +inf where no particle was hit), and
@@ -97,7 +98,9 @@ def read_exr(path: str) -> tuple[dict[str, np.ndarray], dict]:
 
 
 def to_srgb8(rgba: np.ndarray, background=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """Premultiplied linear RGBA over a background, sRGB-encoded to 8 bits."""
+    """Premultiplied scene-linear RGBA over a (linear) background, sRGB-encoded to 8 bits, rounded:
+    what Blender's *Standard* view transform shows and saves (tested byte for byte), so a colour
+    map's colour comes out as matplotlib's bytes."""
     a = np.clip(rgba[..., 3:4], 0.0, 1.0)
     rgb = np.clip(rgba[..., :3] + (1.0 - a) * np.asarray(background, dtype=np.float32), 0.0, 1.0)
     srgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(rgb, 1 / 2.4) - 0.055)
