@@ -66,7 +66,8 @@ def test_slab_alpha_and_exact_per_path(scene, tmp_path):
         assert not rep["warnings"] and rep["transparent_bounces"] == scene.cycles.transparent_max_bounces
         rgba, _ = cycles.render(scene)
         means.append(rgba[..., 3].mean())
-        assert np.allclose(rgba[..., :3], 0.5 * rgba[..., 3:4], atol=1e-4)  # grey 0.5, premultiplied
+        grey = tf.color(np.array([1.0]))[0]  # mid-grey as displayed, scene-linear: 0.214
+        assert np.allclose(rgba[..., :3], grey * rgba[..., 3:4], atol=1e-4)  # premultiplied
         if seed == 1:
             pw = _pointcloud_world(bpy, api)
             assert len(pw) == rep["particles"]
