@@ -53,7 +53,9 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
                         "for 0, 1, 2), or for tensors von_mises, eigen_max, eigen_mid, eigen_min")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--tf", metavar="PRESET.json", help="ParaView colour/opacity preset (rescaled to the range)")
-    g.add_argument("--colormap", default="viridis", help="built-in colour map (default viridis)")
+    g.add_argument("--colormap", default="viridis",
+                   help="any of matplotlib's colour maps by name, e.g. plasma, twilight_shifted, viridis_r "
+                        "(default viridis)")
     o = p.add_mutually_exclusive_group()
     o.add_argument("--opacity", type=float, help="constant opacity per unit length")
     o.add_argument("--opacity-points", metavar="s0,a0,s1,a1,...",

@@ -14,6 +14,9 @@ import pytest
 from conftest import DEMO, box_tets, save_tets
 
 ALPHA, UNIT, THICK = 0.3, 0.25, 0.5  # opacity per unit length, unit length, slab thickness
+# grayscale at the middle of its range, scene-linear: halfway between matplotlib's gray entries 127
+# and 128 (display values 127/255 and 128/255, their centres either side of 0.5), 0.2140 (0.5 displayed)
+GREY = 0.5 * sum(((c / 255 + 0.055) / 1.055) ** 2.4 for c in (127, 128))
 
 
 @pytest.fixture(scope="module")
@@ -84,9 +87,9 @@ def test_slab_mean_alpha_matches_transmittance(scene, slab_file, camera):
            "persp_far": persp_down(height=40.0, fov=1.5)}[camera]
     image = render_file(slab_file, cam, lr=16, ls=2)
     assert_matches(image, expected_alpha_map(cam))
-    # grayscale TF at s = 1 of [0, 2]: colour 0.5, premultiplied colour = 0.5·alpha
+    # grayscale TF at s = 1 of [0, 2]: colour GREY, premultiplied colour = GREY·alpha
     rgb = image.rgba[..., :3].mean(axis=(0, 1))
-    assert np.allclose(rgb, 0.5 * image.rgba[..., 3].mean(), atol=1e-4)
+    assert np.allclose(rgb, GREY * image.rgba[..., 3].mean(), atol=1e-4)
     assert image.meta["repetition_level"] == 16 and image.meta["particles"] > 0
 
 
@@ -161,8 +164,10 @@ def test_target_error_adds_repetitions_until_reached(scene, slab_file):
     image = render_file(slab_file, cam, lr=4, ls=1, target_error=0.03, max_repetitions=400)
     m = image.meta
     assert m["reached_target"] and m["rms_error"] <= 0.03
-    # σ of a pixel is about √(A(1 − A)) ≈ 0.5 here: ≈ (0.5/0.03)² ≈ 280 repetitions are needed
-    assert 120 <= m["repetition_level"] <= 400, m["repetition_level"]
+    # σ of a pixel's alpha is about √(A(1 − A)) ≈ 0.5 here, its colour's GREY times that; the RMS
+    # over the four channels reaches 0.03 after about (0.5·√((1 + 3·GREY²)/4)/0.03)² ≈ 79 repetitions
+    need = (0.5 * math.sqrt((1 + 3 * GREY ** 2) / 4) / 0.03) ** 2
+    assert 0.6 * need <= m["repetition_level"] <= 400, (m["repetition_level"], need)
     assert_matches(image, expected_alpha_map(cam))
 
 
@@ -228,9 +233,9 @@ def _plane(z, color, opacity, half=0.7):
 
 @pytest.mark.parametrize("where", ["front", "behind"])
 def test_semi_transparent_plane_composites_like_sorted_blending(scene, slab_file, where):
-    """A red plane of opacity a in front of / behind the grey slab (colour 0.5, alpha A):
-    front:  alpha = a + (1 − a)A,  R = a + (1 − a)·0.5A,  G = (1 − a)·0.5A
-    behind: alpha = A + (1 − A)a,  R = 0.5A + (1 − A)a,   G = 0.5A"""
+    """A red plane of opacity a in front of / behind the grey slab (colour g = GREY, alpha A):
+    front:  alpha = a + (1 − a)A,  R = a + (1 − a)·gA,  G = (1 − a)·gA
+    behind: alpha = A + (1 − A)a,  R = gA + (1 − A)a,   G = gA"""
     a = 0.4
     # slab spans z in [0, 0.5] (recentred to [-0.25, 0.25]); camera looks down from +z
     _plane(0.6 if where == "front" else -0.6, (1.0, 0.0, 0.0), a)
@@ -238,9 +243,9 @@ def test_semi_transparent_plane_composites_like_sorted_blending(scene, slab_file
     image = render_file(slab_file, cam, lr=64, ls=2)
     A = 1.0 - (1.0 - ALPHA) ** (THICK / UNIT)
     if where == "front":
-        exp = (a + (1 - a) * A, a + (1 - a) * 0.5 * A, (1 - a) * 0.5 * A)
+        exp = (a + (1 - a) * A, a + (1 - a) * GREY * A, (1 - a) * GREY * A)
     else:
-        exp = (A + (1 - A) * a, 0.5 * A + (1 - A) * a, 0.5 * A)
+        exp = (A + (1 - A) * a, GREY * A + (1 - A) * a, GREY * A)
     got = image.rgba[..., 3].mean(), image.rgba[..., 0].mean(), image.rgba[..., 1].mean()
     se = [math.sqrt(np.mean(image.error[..., c] ** 2) / image.error[..., c].size) for c in (3, 0, 1)]
     for g, e, s in zip(got, exp, se):
@@ -250,7 +255,7 @@ def test_semi_transparent_plane_composites_like_sorted_blending(scene, slab_file
 
 def test_opaque_plane_occludes_exactly_the_particles_behind(scene, slab_file):
     """An opaque red plane through the middle of the slab: only the upper half of the slab is seen,
-    alpha = 1, R = A_top·0.5 + (1 − A_top), G = 0.5·A_top with A_top = 1 − (1 − α)^(L/2u)."""
+    alpha = 1, R = A_top·GREY + (1 − A_top), G = GREY·A_top with A_top = 1 − (1 − α)^(L/2u)."""
     _plane(0.0, (1.0, 0.0, 0.0), 1.0)  # recentred slab: z in [-0.25, 0.25]
     cam = ortho_down(size=32)
     image = render_file(slab_file, cam, lr=32, ls=2)
@@ -258,5 +263,5 @@ def test_opaque_plane_occludes_exactly_the_particles_behind(scene, slab_file):
     assert np.all(image.rgba[..., 3] == 1.0)
     g = image.rgba[..., 1].mean()
     se = math.sqrt(np.mean(image.error[..., 1] ** 2) / image.error[..., 1].size)
-    assert abs(g - 0.5 * a_top) < 5 * se + 1e-3
-    assert abs(image.rgba[..., 0].mean() - (0.5 * a_top + 1 - a_top)) < 5 * se + 1e-3
+    assert abs(g - GREY * a_top) < 5 * se + 1e-3
+    assert abs(image.rgba[..., 0].mean() - (GREY * a_top + 1 - a_top)) < 5 * se + 1e-3
