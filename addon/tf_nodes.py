@@ -393,7 +393,7 @@ def migrate_colors(obj) -> bool:
             e.color = (*display_to_linear(tuple(e.color)[:3]).tolist(), e.color[3])
         ad = tree.animation_data
         for fc in (ad.action.fcurves if ad is not None and ad.action is not None
-                   and hasattr(ad.action, "fcurves") else _channelbag_fcurves(ad)):
+                   and hasattr(ad.action, "fcurves") else channelbag_fcurves(ad)):
             if fc.data_path.startswith(_RAMP_COLOR_PATH) and fc.data_path.endswith("].color") and fc.array_index < 3:
                 for k in fc.keyframe_points:
                     k.co[1] = float(display_to_linear(k.co[1]))
@@ -406,7 +406,7 @@ def migrate_colors(obj) -> bool:
     return True
 
 
-def _channelbag_fcurves(ad):
+def channelbag_fcurves(ad):
     """The F-Curves of a node group's action (slotted actions: in its slot's channel bag)."""
     if ad is None or ad.action is None or ad.action_slot is None:
         return []

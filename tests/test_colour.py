@@ -295,6 +295,11 @@ def test_old_display_valued_ramp_becomes_linear_once(scene, tmp_path):
     tf_nodes.write_tree(vol, colors=(old[:, 0], old[:, 1:]))  # display values in the ramp
     tree = s.tf_tree
     del tree[tf_nodes.COLOR_VERSION_KEY]
+    el = tree.nodes[tf_nodes.COLOR_NODE].color_ramp.elements[1]
+    el.keyframe_insert("color", frame=1)  # a keyframed display value too
+    el.color = (0.2, 0.7, 0.9, 1.0)
+    el.keyframe_insert("color", frame=9)
+    el.color = (0.5, 0.5, 0.5, 1.0)
     path = str(tmp_path / "old.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path)
 
@@ -307,7 +312,16 @@ def test_old_display_valued_ramp_becomes_linear_once(scene, tmp_path):
         custom = np.asarray(json.loads(s.custom_colors)).reshape(-1, 4)[:, 1:]
         return s, els, custom, ramp
 
+    def keys(s):
+        fcs = tf_nodes.channelbag_fcurves(s.tf_tree.animation_data)
+        return {(fc.array_index, round(k.co[0])): k.co[1] for fc in fcs for k in fc.keyframe_points}
+
     s, els, custom, ramp = opened()
+    k = keys(s)
+    assert len(k) == 8  # r, g, b, a at frames 1 and 9
+    for frame, rgb in ((1, (0.5, 0.5, 0.5)), (9, (0.2, 0.7, 0.9))):
+        assert np.allclose([k[(c, frame)] for c in range(3)], display_to_linear(rgb), atol=1e-6), frame
+        assert k[(3, frame)] == 1.0  # alpha is not a colour
     lin = display_to_linear(old[:, 1:])
     assert np.abs(els - lin).max() < 1e-6 and np.abs(custom - lin).max() < 1e-8
     assert s.tf_tree[tf_nodes.COLOR_VERSION_KEY] == tf_nodes.COLOR_VERSION
@@ -315,7 +329,7 @@ def test_old_display_valued_ramp_becomes_linear_once(scene, tmp_path):
     assert np.abs(api.transfer_function(s).color_rgb - lin).max() < 1e-8
     bpy.ops.wm.save_as_mainfile(filepath=path)
     s, els2, custom2, _ = opened()
-    assert np.array_equal(els2, els) and np.array_equal(custom2, custom)  # once only
+    assert np.array_equal(els2, els) and np.array_equal(custom2, custom) and keys(s) == k  # once only
 
 
 def test_blender_standard_view_saves_the_core_png_bytes(scene, tmp_path):
