@@ -140,7 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--surface", action="append", default=[], metavar="FILE",
                    help="a surface mesh file (anything pyvista reads), in the volume's coordinates; repeatable")
     g.add_argument("--surface-opacity", type=float, default=1.0, metavar="A")
-    g.add_argument("--surface-color", nargs=3, type=float, default=[0.8, 0.8, 0.8], metavar=("R", "G", "B"))
+    g.add_argument("--surface-color", nargs=3, type=float, default=[0.8, 0.8, 0.8], metavar=("R", "G", "B"),
+                   help="scene-linear RGB, as Blender's colour fields hold (0.8 shows as 231 of 255)")
     g.add_argument("--boundary", type=float, metavar="A", help="the volume's external faces at opacity A")
     g.add_argument("--isosurface", metavar="VALUE[,VALUE]", help="isosurfaces of the field (TF colours)")
     g.add_argument("--streamlines", action="store_true", help="streamlines of a vector field")
