@@ -138,7 +138,7 @@ def colormap_ramp_errors(names=None) -> dict[str, float]:
 
 # The largest colour error, in 8-bit display steps, of some maps reduced to 32 ramp elements
 # (display values at the original knots, rounded up); tests/test_tf_graph.py recomputes them.
-# Of all 183 maps, 109 fit under one step (median 0.57); a map with more detail than 32 linear
+# Of all 183 names (matplotlib 3.11's 182 and grayscale), 109 fit under one step (median 0.57); a map with more detail than 32 linear
 # pieces can hold errs more (jet's corners, turbo; the qualitative tab20 and the striped flag and
 # prism not at all). The transfer function keeps the map's own knots until the ramp is edited.
 COLORMAP_RAMP_ERROR = {"viridis": 0.88, "plasma": 0.68, "inferno": 1.62, "magma": 0.92, "coolwarm": 0.79,
