@@ -391,9 +391,7 @@ def migrate_colors(obj) -> bool:
         untouched = ramp_signature(ramp) == tree.get(RAMP_SIG)
         for e in ramp.color_ramp.elements:
             e.color = (*display_to_linear(tuple(e.color)[:3]).tolist(), e.color[3])
-        ad = tree.animation_data
-        for fc in (ad.action.fcurves if ad is not None and ad.action is not None
-                   and hasattr(ad.action, "fcurves") else channelbag_fcurves(ad)):
+        for fc in action_fcurves(tree.animation_data):
             if fc.data_path.startswith(_RAMP_COLOR_PATH) and fc.data_path.endswith("].color") and fc.array_index < 3:
                 for k in fc.keyframe_points:
                     k.co[1] = float(display_to_linear(k.co[1]))
@@ -406,9 +404,14 @@ def migrate_colors(obj) -> bool:
     return True
 
 
-def channelbag_fcurves(ad):
-    """The F-Curves of a node group's action (slotted actions: in its slot's channel bag)."""
-    if ad is None or ad.action is None or ad.action_slot is None:
+def action_fcurves(ad) -> list:
+    """The F-Curves of an ID's action (None or no action: none): in its slot's channel bag where
+    actions have slots (4.4 on), else the action's own."""
+    if ad is None or ad.action is None:
+        return []
+    if not hasattr(ad, "action_slot"):
+        return list(ad.action.fcurves)
+    if ad.action_slot is None:
         return []
     from bpy_extras import anim_utils
 

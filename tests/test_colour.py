@@ -313,7 +313,7 @@ def test_old_display_valued_ramp_becomes_linear_once(scene, tmp_path):
         return s, els, custom, ramp
 
     def keys(s):
-        fcs = tf_nodes.channelbag_fcurves(s.tf_tree.animation_data)
+        fcs = tf_nodes.action_fcurves(s.tf_tree.animation_data)
         return {(fc.array_index, round(k.co[0])): k.co[1] for fc in fcs for k in fc.keyframe_points}
 
     s, els, custom, ramp = opened()
