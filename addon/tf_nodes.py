@@ -24,7 +24,7 @@ Reading them into the core's piecewise-linear TF:
   uses the polyline.
 
 Writing: a colour map with more than 32 knots (Blender's limit on ramp elements) is reduced to 32
-with :func:`.core.tf_graph.ramp_fit`, by the error as displayed (viridis, plasma, magma, coolwarm:
+with :func:`.core.colormaps.ramp_fit`, by the error as displayed (viridis, plasma, magma, coolwarm:
 under one 8-bit step; :data:`.core.tf_graph.COLORMAP_RAMP_ERROR`); opacity knots go into the curve
 as Vector-handle points (coincident x, a step, are pulled 1e-6 apart).
 
@@ -32,8 +32,8 @@ Exactness and old files. The numeric properties (``colormap``, ``custom_colors``
 ``opacity_points``) stay and are kept in step: whatever writes them (the colour-map menu, a preset,
 ``api.set_transfer_function``, scripts) rewrites the ramp/curve, and the node group records the
 signature of what it wrote. While the ramp (or the curve) still has that signature the TF is
-taken from the properties, bit for bit as before this node group existed (a 65-knot colour map
-stays 65 knots); once it is edited, keyframed to another value or animated, it is taken from the
+taken from the properties, bit for bit as before this node group existed (plasma keeps its 57
+knots); once it is edited, keyframed to another value or animated, it is taken from the
 ramp (curve). A volume without a node group (a file saved before it existed) renders from its
 properties as it did, and gets its node group when the file is opened (a ``load_post`` handler) or
 with *Create Graphical TF*.
@@ -134,7 +134,7 @@ def write_ramp(node, x, rgb) -> float:
     colours), reduced to 32; returns the reduction's max error in display values."""
     x = np.asarray(x, dtype=np.float64)
     rgb = np.asarray(rgb, dtype=np.float64).reshape(-1, 3)
-    idx, err = tf_graph.ramp_fit(x, rgb)
+    idx, err = colormaps.ramp_fit(x, rgb)
     cr = node.color_ramp
     cr.color_mode = "RGB"
     cr.interpolation = "LINEAR"

@@ -39,8 +39,8 @@ def test_display_to_linear_is_the_srgb_curve_and_inverts():
 
 def test_every_matplotlib_colour_map_by_name_shows_matplotlibs_bytes():
     """All of matplotlib's maps (the reversed ones too), by name, at every table entry's centre:
-    the TF's linear colour, displayed and rounded as the PNG writer does, is matplotlib's
-    ``to_rgba(..., bytes=True)`` within 1 (matplotlib truncates, the PNG rounds)."""
+    the TF's linear colour, displayed, is matplotlib's to KNOT_TOLERANCE_8BIT, and rounded as the
+    PNG writer does, matplotlib's ``to_rgba(..., bytes=True)`` within 1 (matplotlib truncates)."""
     import matplotlib
 
     from pbvr.addon.core import colormaps
@@ -54,8 +54,9 @@ def test_every_matplotlib_colour_map_by_name_shows_matplotlibs_bytes():
         cm = matplotlib.colormaps[name]
         tf = TransferFunction.from_colormap(name, (-1.0, 3.0), opacity=1.0)
         x = (np.arange(cm.N) + 0.5) / cm.N
-        shown = np.floor(colormaps.linear_to_display(tf.color(-1.0 + 4.0 * x)) * 255 + 0.5).astype(int)
-        worst = max(worst, int(np.abs(shown - _mpl_bytes(name, x)).max()))
+        shown = colormaps.linear_to_display(tf.color(-1.0 + 4.0 * x))
+        assert np.abs(shown - cm(x)[:, :3]).max() * 255 <= colormaps.KNOT_TOLERANCE_8BIT + 1e-9, name
+        worst = max(worst, int(np.abs(np.floor(shown * 255 + 0.5).astype(int) - _mpl_bytes(name, x)).max()))
     assert worst <= 1, worst
     with pytest.raises(Exception, match="twilight_shifted"):
         TransferFunction.from_colormap("twilight_shiftd", (0, 1))  # a close name is suggested
@@ -63,27 +64,41 @@ def test_every_matplotlib_colour_map_by_name_shows_matplotlibs_bytes():
 
 def test_interpolation_in_linear_against_display_space_is_as_stated():
     """Between two knots the TF interpolates linear values, ParaView and matplotlib's segment data
-    display values: at the knot spacing of the maps (a knot per table entry) the largest
-    difference over matplotlib's smooth maps, but the striped ones, is under
-    INTERPOLATION_ERROR_8BIT 8-bit steps (viridis, plasma: under 0.1)."""
+    display values. Over matplotlib's smooth maps (the striped ones apart) the difference is under
+    TABLE_SPACING_ERROR_8BIT 8-bit steps at the spacing of matplotlib's table (viridis, plasma: under
+    0.1), and the TF as built (the kept knots) is within INTERPOLATION_ERROR_8BIT of matplotlib's
+    table interpolated in display values."""
+    import matplotlib
+
     from pbvr.addon.core import colormaps
     from pbvr.addon.core.tf_graph import interp_rows
 
     striped = {"flag", "prism", "gist_stern", "gist_earth", "gist_ncar", "nipy_spectral", "gnuplot2", "gnuplot"}
     s = np.linspace(0.0, 1.0, 8193)
-    errors = {}
+    spacing, built = {}, {}
     for name in colormaps.names():
-        x, lin = colormaps.colormap_knots(name)
-        if len(x) < 2 * colormaps.MIN_SMOOTH:
+        cm = matplotlib.colormaps[colormaps.ALIASES.get(name, name)]
+        if cm.N < colormaps.MIN_SMOOTH:
             continue  # qualitative maps are steps: no interpolation
-        disp = interp_rows(s, x, colormaps.linear_to_display(lin))
-        errors[name] = float(np.abs(colormaps.linear_to_display(interp_rows(s, x, lin)) - disp).max() * 255)
-    smooth = {n: e for n, e in errors.items() if n.removesuffix("_r") not in striped}
-    print("display vs linear interpolation, 8-bit steps: max", max(smooth.values()),
-          {n: round(errors[n], 3) for n in ("viridis", "plasma", "inferno", "magma", "coolwarm", "jet", "turbo")},
-          "striped maps up to", round(max(errors.values()), 1))
-    assert max(smooth.values()) <= colormaps.INTERPOLATION_ERROR_8BIT
-    assert errors["viridis"] < 0.1 and errors["plasma"] < 0.1
+        x = np.concatenate([[0.0], (np.arange(cm.N) + 0.5) / cm.N, [1.0]])
+        lut = cm(np.arange(cm.N))[:, :3]
+        table = np.concatenate([lut[:1], lut, lut[-1:]])  # display values at the entries' centres
+        disp = interp_rows(s, x, table)
+        lin = colormaps.linear_to_display(interp_rows(s, x, colormaps.display_to_linear(table)))
+        spacing[name] = float(np.abs(lin - disp).max() * 255)
+        kx, krgb = colormaps.colormap_knots(name)
+        built[name] = float(np.abs(colormaps.linear_to_display(interp_rows(s, kx, krgb)) - disp).max() * 255)
+        assert len(kx) <= len(x)
+
+    def smooth(d):
+        return max(e for n, e in d.items() if n.removesuffix("_r") not in striped)
+
+    print("display vs linear interpolation, 8-bit steps: at the table's spacing max", round(smooth(spacing), 3),
+          {n: round(spacing[n], 3) for n in ("viridis", "plasma", "inferno", "magma", "coolwarm", "jet", "turbo")},
+          "striped up to", round(max(spacing.values()), 1), "; the TF as built, max", round(smooth(built), 3))
+    assert smooth(spacing) <= colormaps.TABLE_SPACING_ERROR_8BIT
+    assert smooth(built) <= colormaps.INTERPOLATION_ERROR_8BIT
+    assert spacing["viridis"] < 0.1 and spacing["plasma"] < 0.1
 
 
 def test_preset_colours_enter_linear_and_leave_as_they_came():

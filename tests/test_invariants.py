@@ -127,23 +127,25 @@ MPL_NAMES = {"viridis": "viridis", "plasma": "plasma", "inferno": "inferno", "ma
 @pytest.mark.parametrize("name", sorted(MPL_NAMES))
 def test_colormaps_match_matplotlib(name):
     """The knots are matplotlib's table entries (display values) made scene-linear: displayed again
-    (sRGB-encoded), the TF is matplotlib's colour at every entry's centre to float rounding, within
-    one table step of matplotlib's stepped lookup everywhere, and clamped to the end colours."""
+    (sRGB-encoded), the TF is matplotlib's colour at every entry's centre to a quarter of an 8-bit
+    step (the knots kept), within one table step of matplotlib's stepped lookup everywhere, and
+    clamped to the end colours exactly."""
     import matplotlib
 
-    from pbvr.addon.core.colormaps import linear_to_display
+    from pbvr.addon.core.colormaps import KNOT_TOLERANCE_8BIT, linear_to_display
     from pbvr.addon.core.transfer_function import TransferFunction
 
     cm = matplotlib.colormaps[MPL_NAMES[name]]
     tf = TransferFunction.from_colormap(name, (-3.0, 5.0), opacity=0.5, unit_length=1.0)
     centres = (np.arange(cm.N) + 0.5) / cm.N
     shown = linear_to_display(tf.color(-3.0 + 8.0 * centres))
-    assert np.abs(shown - cm(centres)[:, :3]).max() < 1e-12
+    tol = KNOT_TOLERANCE_8BIT / 255
+    assert np.abs(shown - cm(centres)[:, :3]).max() <= tol + 1e-12
     assert np.abs(tf.color(-3.0 + 8.0 * centres) - cm(centres)[:, :3]).max() > 0.05  # linear is not display
     table = cm(np.arange(cm.N))[:, :3]
     step = np.abs(np.diff(table, axis=0)).max()
     x = np.linspace(0.0, 1.0, 4001)
-    assert np.abs(linear_to_display(tf.color(-3.0 + 8.0 * x)) - cm(x)[:, :3]).max() <= step + 1e-9
+    assert np.abs(linear_to_display(tf.color(-3.0 + 8.0 * x)) - cm(x)[:, :3]).max() <= step + tol + 1e-9
     ends = linear_to_display(tf.color(np.array([-10.0, 10.0])))
     assert np.allclose(ends, cm(np.array([0.0, 1.0]))[:, :3], atol=1e-12)  # clamped
 

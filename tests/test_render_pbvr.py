@@ -14,9 +14,18 @@ import pytest
 from conftest import DEMO, box_tets, save_tets
 
 ALPHA, UNIT, THICK = 0.3, 0.25, 0.5  # opacity per unit length, unit length, slab thickness
-# grayscale at the middle of its range, scene-linear: halfway between matplotlib's gray entries 127
-# and 128 (display values 127/255 and 128/255, their centres either side of 0.5), 0.2140 (0.5 displayed)
-GREY = 0.5 * sum(((c / 255 + 0.055) / 1.055) ** 2.4 for c in (127, 128))
+
+
+def _grey() -> float:
+    """The grayscale TF's colour at the middle of its range: mid-grey as displayed, scene-linear."""
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    g = float(TransferFunction.from_colormap("grayscale", (0.0, 2.0)).color(np.array([1.0]))[0, 0])
+    assert abs(g - 0.2140) < 1e-3  # ((0.5 + 0.055)/1.055)^2.4
+    return g
+
+
+GREY = _grey()
 
 
 @pytest.fixture(scope="module")

@@ -16,12 +16,12 @@ from test_hard_cases import assert_agrees, cam_persp, reference, small_radius
 def test_colormaps_fit_32_ramp_elements_with_the_stated_error():
     """The ramp's 32 elements are chosen by the error as displayed (sRGB-encoded): the returned
     error is the largest at the map's own knots, and between them it is hardly larger."""
-    from pbvr.addon.core import tf_graph
+    from pbvr.addon.core import colormaps, tf_graph
     from pbvr.addon.core.colormaps import colormap_knots, linear_to_display
 
     for name, stated in tf_graph.COLORMAP_RAMP_ERROR.items():
         x, rgb = colormap_knots(name)
-        idx, err = tf_graph.ramp_fit(x, rgb)
+        idx, err = colormaps.ramp_fit(x, rgb)
         assert len(idx) <= 32 and idx[0] == 0 and idx[-1] == len(x) - 1
         at_knots = np.abs(linear_to_display(tf_graph.interp_rows(x, x[idx], rgb[idx])) - linear_to_display(rgb)).max()
         assert at_knots == pytest.approx(err, abs=1e-12)
@@ -163,7 +163,7 @@ def test_paraview_preset_round_trip_through_ramp_and_curve(scene, boxfile, tmp_p
     import bpy
 
     from pbvr.addon import api
-    from pbvr.addon.core import tf_graph
+    from pbvr.addon.core import colormaps
     from pbvr.addon.core.transfer_function import TransferFunction
 
     vol = api.import_volume(boxfile[0], field="s")
@@ -176,7 +176,7 @@ def test_paraview_preset_round_trip_through_ramp_and_curve(scene, boxfile, tmp_p
     want = TransferFunction.load_paraview(path, unit_length=s.unit_length, scalar_range=(lo, hi))
     assert len(want.opacity_x) > 4  # midpoint/sharpness resampled into linear pieces
     x01 = (want.color_x - lo) / (hi - lo)
-    fit = tf_graph.ramp_fit(x01, want.color_rgb)[1]
+    fit = colormaps.ramp_fit(x01, want.color_rgb)[1]
     assert (fit == 0.0) == (n_colors <= 32)
     dc, da = _tf_distance(_tree_tf(s, lo, hi), want, lo, hi)
     # float32 knots (properties and Blender's ramp and curve) times the curves' steepest slopes

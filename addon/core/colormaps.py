@@ -13,18 +13,22 @@ for an sRGB display, so a linear colour from a colour map comes out as matplotli
 
 Interpolation. The transfer function interpolates between knots in linear RGB (as Blender's ramp
 does); matplotlib interpolates its segment data, and ParaView its ``RGBPoints``, in display values.
-At the knot spacing of the maps here (matplotlib's own table, 256 entries for most maps) the two
-differ by at most :data:`INTERPOLATION_ERROR_8BIT` 8-bit steps over the smooth maps
-(tests/test_colour.py measures it).
+At the spacing of matplotlib's own table (256 entries for most maps) the two ways differ by at most
+:data:`TABLE_SPACING_ERROR_8BIT` 8-bit steps over the smooth maps (plasma 0.07, viridis 0.02); the
+TF as built here, from the kept knots, differs from matplotlib's table interpolated in display
+values by at most :data:`INTERPOLATION_ERROR_8BIT` (tests/test_colour.py measures both).
 
 Maps. :func:`names` lists matplotlib's registry (``matplotlib.colormaps``, the reversed ``_r`` maps
 included) and ``grayscale`` (matplotlib's ``gray``, the name older files use). :func:`colormap_knots`
 samples a map from matplotlib when it is first asked for, never from a copy in this source:
 
-- a map with at least :data:`MIN_SMOOTH` entries (``cmap.N``, 256 for most) gets a knot at the
-  centre of each entry, x = (i + ½)/N, holding matplotlib's entry i, and knots at 0 and 1 holding
-  the end entries: at every entry's centre the TF is matplotlib's colour exactly, in between it is
-  linear (matplotlib steps from entry to entry there);
+- a map with at least :data:`MIN_SMOOTH` entries (``cmap.N``, 256 for most) is read as a knot at
+  the centre of each entry, x = (i + ½)/N, holding matplotlib's entry i, and knots at 0 and 1
+  holding the end entries; of these, as few are kept as hold every entry's colour, as displayed,
+  to :data:`KNOT_TOLERANCE_8BIT` of an 8-bit step (:func:`.tf_graph.reduce_knots`, greedy: 57 of
+  258 for plasma, 58 viridis, 32 gray, 117 jet), so at every entry's centre the TF shows
+  matplotlib's colour to within that, and in between it is linear (matplotlib steps from entry to
+  entry there);
 - a map with fewer entries (the qualitative ``tab10``, ``Set1``, ...) is held constant over each
   entry, a step at each boundary (two knots at x = i/N), as matplotlib draws it.
 """
@@ -35,14 +39,18 @@ import zlib
 
 import numpy as np
 
+from .tf_graph import RAMP_MAX_ELEMENTS, reduce_knots
+
 ALIASES = {"grayscale": "gray"}  # names of earlier versions → matplotlib's
 MIN_SMOOTH = 64  # maps with fewer entries are drawn as steps (qualitative maps)
-# The largest difference, in 8-bit steps, between interpolating a smooth map's knots in display
-# values (as ParaView and matplotlib's segment data do) and in linear values (as PBVR and
-# Blender's ramp do), over every smooth map of matplotlib's registry except the deliberately
-# high-frequency ones (flag, prism, gist_stern, gist_earth, gist_ncar, nipy_spectral, gnuplot2,
-# gnuplot), at the knots of colormap_knots; tests/test_colour.py recomputes it.
-INTERPOLATION_ERROR_8BIT = 0.25
+KNOT_TOLERANCE_8BIT = 0.25  # the kept knots hold every table entry's displayed colour to this
+# The largest differences, in 8-bit steps, over every smooth map of matplotlib's registry except
+# the deliberately striped ones (flag, prism, gist_stern, gist_earth, gist_ncar, nipy_spectral,
+# gnuplot2, gnuplot: up to 24 steps, their entries jump), between interpolating in linear values
+# (PBVR, Blender's ramp) and in display values (ParaView, matplotlib's segment data): at the table's
+# own spacing, and for the TF as built (the kept knots) against the table; tests/test_colour.py.
+TABLE_SPACING_ERROR_8BIT = 0.25
+INTERPOLATION_ERROR_8BIT = 0.3
 # the built-in names of earlier versions keep their place in saved files (Blender stores an enum
 # by number); every other map is numbered from its name (zlib.crc32), stable across versions
 LEGACY_NUMBERS = {"viridis": 0, "plasma": 1, "inferno": 2, "magma": 3, "coolwarm": 4, "grayscale": 5, "jet": 6,
@@ -110,12 +118,13 @@ def _knots(name: str) -> tuple[np.ndarray, np.ndarray]:
     lut = np.asarray(cmap(np.arange(n)), dtype=np.float64)[:, :3]  # matplotlib's own table, display values
     if n >= MIN_SMOOTH:
         x = np.concatenate([[0.0], (np.arange(n) + 0.5) / n, [1.0]])
-        display = np.concatenate([lut[:1], lut, lut[-1:]])
+        rgb = display_to_linear(np.concatenate([lut[:1], lut, lut[-1:]]))
+        keep, _ = reduce_knots(x, rgb, len(x), encode=linear_to_display, tol=KNOT_TOLERANCE_8BIT / 255)
+        x, rgb = x[keep], rgb[keep]
     else:  # steps: entry i over [i/N, (i+1)/N]
         edges = np.arange(n + 1) / n
         x = np.repeat(edges, 2)[1:-1]
-        display = np.repeat(lut, 2, axis=0)
-    rgb = display_to_linear(display)
+        rgb = display_to_linear(np.repeat(lut, 2, axis=0))
     x.flags.writeable = rgb.flags.writeable = False
     return x, rgb
 
@@ -124,3 +133,16 @@ def colormap_knots(name: str) -> tuple[np.ndarray, np.ndarray]:
     """(x on [0, 1], scene-linear rgb (k, 3)) of a colour map, sampled from matplotlib (cached;
     read-only arrays). Raises a PBVRError for an unknown name."""
     return _knots(check_name(name))
+
+
+def ramp_fit(x, rgb):
+    """The ColorRamp's elements for scene-linear colour knots: (indices, max error in display
+    values, [0, 1]). At most the ramp's 32, chosen by their error as displayed (sRGB-encoded, as the
+    Standard view transform shows them), so dark colours, where the display curve is steep, stay
+    close."""
+    return reduce_knots(x, rgb, RAMP_MAX_ELEMENTS, encode=linear_to_display)
+
+
+def ramp_errors(names_=None) -> dict[str, float]:
+    """The display error (8-bit steps) of each colour map fitted into the ramp (:func:`ramp_fit`)."""
+    return {n: ramp_fit(*colormap_knots(n))[1] * 255 for n in (names_ or names())}

@@ -5,8 +5,8 @@ field histogram drawn behind the curve.
 - :func:`reduce_knots` keeps at most ``max_knots`` of a piecewise-linear function's knots (greedy
   insertion of the knot with the largest error, ends always kept) and returns the largest error of
   the reduced function against the original one, exact for piecewise-linear functions (it is
-  attained at one of the original knots). :func:`ramp_fit` measures colours as displayed
-  (sRGB-encoded): the colour maps (258 knots for most) reduce to 32 with the errors of
+  attained at one of the original knots). :func:`.colormaps.ramp_fit` measures colours as
+  displayed (sRGB-encoded): the colour maps reduce to the ramp's 32 elements with the errors of
   :data:`COLORMAP_RAMP_ERROR` (under one 8-bit step for viridis, plasma, magma, coolwarm; tested).
 - :func:`histogram` counts a field's finite values in the TF range (values outside it are counted
   apart, not clamped into the end bins); :func:`histogram_heights` scales the counts to [0, 1],
@@ -29,8 +29,9 @@ def interp_rows(x: np.ndarray, xs: np.ndarray, vs: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(x, xs, vs[:, c]) for c in range(vs.shape[1])], axis=-1)
 
 
-def reduce_knots(x, values, max_knots: int = RAMP_MAX_ELEMENTS, encode=None):
-    """At most ``max_knots`` of the knots (x, values) of a piecewise-linear function.
+def reduce_knots(x, values, max_knots: int = RAMP_MAX_ELEMENTS, encode=None, tol: float = 0.0):
+    """At most ``max_knots`` of the knots (x, values) of a piecewise-linear function, or fewer:
+    as soon as the error is at most ``tol``.
 
     Returns (indices into the original knots, max error): the largest absolute difference, over
     every channel and every s, between the reduced and the original function. Both are linear
@@ -47,14 +48,14 @@ def reduce_knots(x, values, max_knots: int = RAMP_MAX_ELEMENTS, encode=None):
     n = len(x)
     if max_knots < 2:
         raise ValueError("at least two knots are kept")
-    if n <= max_knots:
+    if n <= max_knots and tol <= 0.0:
         return np.arange(n), 0.0
     keep = [0, n - 1]
     while True:
         idx = np.array(sorted(keep))
         err = np.abs(enc(interp_rows(x, x[idx], v[idx])) - ve).max(axis=1)
         worst = int(np.argmax(err))
-        if len(keep) >= max_knots or err[worst] == 0.0:
+        if len(keep) >= max_knots or err[worst] <= tol:
             return idx, float(err.max())
         keep.append(worst)
 
@@ -120,26 +121,10 @@ def histogram_image(heights, width: int = 256, height: int = 64,
     return img
 
 
-def ramp_fit(x, rgb):
-    """The ramp's elements for scene-linear colour knots: (indices, max error in display values,
-    [0, 1]). Knots are chosen by their error as displayed (sRGB-encoded, as the Standard view
-    transform shows them), so dark colours, where the display curve is steep, are kept close."""
-    from .colormaps import linear_to_display
-
-    return reduce_knots(x, rgb, RAMP_MAX_ELEMENTS, encode=linear_to_display)
-
-
-def colormap_ramp_errors(names=None) -> dict[str, float]:
-    """The display error (8-bit steps) of each colour map reduced to the ramp's 32 elements."""
-    from . import colormaps
-
-    return {n: ramp_fit(*colormaps.colormap_knots(n))[1] * 255 for n in (names or colormaps.names())}
-
-
 # The largest colour error, in 8-bit display steps, of some maps reduced to 32 ramp elements
 # (display values at the original knots, rounded up); tests/test_tf_graph.py recomputes them.
 # Of all 183 names (matplotlib 3.11's 182 and grayscale), 109 fit under one step (median 0.57); a map with more detail than 32 linear
 # pieces can hold errs more (jet's corners, turbo; the qualitative tab20 and the striped flag and
 # prism not at all). The transfer function keeps the map's own knots until the ramp is edited.
 COLORMAP_RAMP_ERROR = {"viridis": 0.88, "plasma": 0.68, "inferno": 1.62, "magma": 0.92, "coolwarm": 0.79,
-                       "grayscale": 0.24, "jet": 4.31, "twilight_shifted": 1.92}
+                       "grayscale": 0.01, "jet": 4.31, "twilight_shifted": 1.92}
