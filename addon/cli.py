@@ -53,7 +53,9 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
                         "for 0, 1, 2), or for tensors von_mises, eigen_max, eigen_mid, eigen_min")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--tf", metavar="PRESET.json", help="ParaView colour/opacity preset (rescaled to the range)")
-    g.add_argument("--colormap", default="viridis", help="built-in colour map (default viridis)")
+    g.add_argument("--colormap", default="viridis",
+                   help="any of matplotlib's colour maps by name, e.g. plasma, twilight_shifted, viridis_r "
+                        "(default viridis)")
     o = p.add_mutually_exclusive_group()
     o.add_argument("--opacity", type=float, help="constant opacity per unit length")
     o.add_argument("--opacity-points", metavar="s0,a0,s1,a1,...",
@@ -138,7 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--surface", action="append", default=[], metavar="FILE",
                    help="a surface mesh file (anything pyvista reads), in the volume's coordinates; repeatable")
     g.add_argument("--surface-opacity", type=float, default=1.0, metavar="A")
-    g.add_argument("--surface-color", nargs=3, type=float, default=[0.8, 0.8, 0.8], metavar=("R", "G", "B"))
+    g.add_argument("--surface-color", nargs=3, type=float, default=[0.8, 0.8, 0.8], metavar=("R", "G", "B"),
+                   help="scene-linear RGB, as Blender's colour fields hold (0.8 shows as 231 of 255)")
     g.add_argument("--boundary", type=float, metavar="A", help="the volume's external faces at opacity A")
     g.add_argument("--isosurface", metavar="VALUE[,VALUE]", help="isosurfaces of the field (TF colours)")
     g.add_argument("--streamlines", action="store_true", help="streamlines of a vector field")
@@ -148,6 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--eigen", choices=("major", "medium", "minor"), default="major")
     g.add_argument("--line-width", type=float, default=2.0, help="line width in pixels")
     g.add_argument("--line-opacity", type=float, default=1.0)
+    r.add_argument("--view-transform", default="Standard", metavar="NAME",
+                   help="the Blender scene's view transform (default Standard: the PNG shows the colour map's "
+                        "colours as matplotlib draws them; AgX, Filmic, ... change them, and the PNG is then "
+                        "written through it); the EXR stays scene-linear")
     lg = r.add_argument_group("colour legend, composited into the image")
     lg.add_argument("--legend", action="store_true", help="draw a scalar bar (field, range, ticks, data time)")
     lg.add_argument("--legend-position", choices=("top-left", "top-right", "bottom-left", "bottom-right"),
@@ -336,7 +343,11 @@ def cmd_render(args) -> dict:
         out = dataclasses.replace(image, rgba=image.meta.pop("denoised_rgba"))
         out.meta["denoised"] = "R G B A: the Denoise nodes' output (colour with albedo and normal, alpha alone); raw.*: the render itself"
     exr.write_exr(args.out, out, stats=args.stats or part, extra=denoise_channels(image) if args.denoise else None)
-    if args.png:
+    if args.png and getattr(args, "view_transform", "Standard") != "Standard":  # through Blender's colour management
+        from .rendering import save_png_viewed
+
+        save_png_viewed(args.png, out.rgba)
+    elif args.png:
         exr.write_png(args.png, out.rgba)
     m = image.meta
     note(args, f"{m['path']} path, {m['repetition_level']} repetitions, RMS error {m['rms_error']:.4g}, "
@@ -390,6 +401,7 @@ def scene_of_args(args, mesh, field, tf, cam):
                     args.opacity_expr or "", args.opacity_curve)
     api.set_scene_camera(scene, cam, offset=mesh.center)
     add_clipping(args, scene, mesh.center)
+    api.set_view_transform(scene, getattr(args, "view_transform", "Standard"))
     return scene
 
 

@@ -1,10 +1,11 @@
 """PBVR > Import Volume: read a mesh file and create the volume object."""
 import bpy
-from bpy.props import EnumProperty, FloatProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
 from ..addon import api
-from ..addon.properties import COLORMAP_ITEMS, COMPONENT_ITEMS
+from ..addon.core import colormaps
+from ..addon.properties import COMPONENT_ITEMS, map_items
 from .common import reports_errors
 
 
@@ -19,8 +20,8 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
                                 options={"HIDDEN"})
     field: StringProperty(name="Field", description="Scalar field (empty: the first array in the file)")
     component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude")
-    colormap: EnumProperty(name="Colour Map", items=[i for i in COLORMAP_ITEMS if i[0] != "CUSTOM"],
-                           default="viridis")
+    colormap: EnumProperty(name="Colour Map", items=map_items, default=colormaps.LEGACY_NUMBERS["viridis"],
+                           description="Colour map, any of matplotlib's")
     opacity: FloatProperty(name="Max Opacity", default=0.1, min=0.0, max=1.0,
                            description="The opacity ramp rises linearly from 0 to this over the range")
     unit_length: FloatProperty(name="Unit Length", default=0.0, min=0.0,
@@ -29,6 +30,9 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
         ("error", "Error", "Refuse a field with NaN or inf values"),
         ("skip", "Skip Cells", "Leave out the cells touching non-finite values"),
     ])
+    standard_view: BoolProperty(name="Standard View Transform", default=True,
+                                description="Set the scene's view transform to Standard, so that colors show as "
+                                            "the color map defines them (AgX and Filmic change them)")
 
     @reports_errors
     def execute(self, context):
@@ -41,6 +45,8 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
         for x, a in ((0.0, 0.0), (1.0, self.opacity)):
             p = s.opacity_points.add()
             p.position, p.alpha = x, a
+        if self.standard_view:
+            api.set_view_transform(context.scene)
         for o in context.view_layer.objects:
             o.select_set(False)
         obj.select_set(True)

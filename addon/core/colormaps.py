@@ -1,155 +1,148 @@
-"""Built-in colour maps: evenly spaced knots on [0, 1], linear in RGB between them.
+"""Colour maps and colour spaces: every matplotlib colour map by name, in scene-linear RGB.
 
-Sampled once from matplotlib's tables (viridis, plasma, inferno, magma, jet; coolwarm is
-Moreland's diverging map, the same as ParaView's 'Cool to Warm'; grayscale is matplotlib's gray) at
-65 knots, ``cmap(k/64)``; linear interpolation between them differs from matplotlib's 256-entry
-nearest-neighbour lookup by less than one table step (tests/test_invariants.py compares them).
+Colour spaces. A colour map as matplotlib defines it, and a ParaView preset's ``RGBPoints``, hold
+*display* colours: sRGB-encoded values, the numbers a PNG stores and a screen shows. PBVR renders
+*scene-linear* RGB (the Rec.709 primaries of sRGB, without its transfer curve), as Blender does:
+light adds up linearly, and Blender's ColorRamp, Emission colour and images are scene-linear.
+:func:`display_to_linear` is the one door between the two: everything that reads a colour map or a
+preset passes its colours through it once, and everything downstream (the transfer function, the
+ColorRamp, the GPU tables, the reference, Cycles' emission and albedo, the denoiser's albedo pass)
+is linear. :func:`linear_to_display` is the way back (saving a preset, the 8-bit PNG, the viewport
+legend). Both are the IEC 61966-2-1 sRGB curve, the one Blender's *Standard* view transform applies
+for an sRGB display, so a linear colour from a colour map comes out as matplotlib's bytes.
+
+Interpolation. The transfer function interpolates between knots in linear RGB (as Blender's ramp
+does); matplotlib interpolates its segment data, and ParaView its ``RGBPoints``, in display values.
+At the spacing of matplotlib's own table (256 entries for most maps) the two ways differ by at most
+:data:`TABLE_SPACING_ERROR_8BIT` 8-bit steps over the smooth maps (plasma 0.07, viridis 0.02); the
+TF as built here, from the kept knots, differs from matplotlib's table interpolated in display
+values by at most :data:`INTERPOLATION_ERROR_8BIT` (tests/test_colour.py measures both).
+
+Maps. :func:`names` lists matplotlib's registry (``matplotlib.colormaps``, the reversed ``_r`` maps
+included) and ``grayscale`` (matplotlib's ``gray``, the name older files use). :func:`colormap_knots`
+samples a map from matplotlib when it is first asked for, never from a copy in this source:
+
+- a map with at least :data:`MIN_SMOOTH` entries (``cmap.N``, 256 for most) is read as a knot at
+  the centre of each entry, x = (i + ½)/N, holding matplotlib's entry i, and knots at 0 and 1
+  holding the end entries; of these, as few are kept as hold every entry's colour, as displayed,
+  to :data:`KNOT_TOLERANCE_8BIT` of an 8-bit step (:func:`.tf_graph.reduce_knots`, greedy: 57 of
+  258 for plasma, 58 viridis, 32 gray, 117 jet), so at every entry's centre the TF shows
+  matplotlib's colour to within that, and in between it is linear (matplotlib steps from entry to
+  entry there);
+- a map with fewer entries (the qualitative ``tab10``, ``Set1``, ...) is held constant over each
+  entry, a step at each boundary (two knots at x = i/N), as matplotlib draws it.
 """
+from __future__ import annotations
 
-COLORMAPS = {
-    'viridis': [
-        (0.26700, 0.00487, 0.32942), (0.27259, 0.02556, 0.35309), (0.27702, 0.05034, 0.37572),
-        (0.28027, 0.07342, 0.39716), (0.28233, 0.09495, 0.41733), (0.28320, 0.11568, 0.43611),
-        (0.28288, 0.13592, 0.45343), (0.28141, 0.15583, 0.46920), (0.27883, 0.17549, 0.48340),
-        (0.27519, 0.19490, 0.49600), (0.27059, 0.21407, 0.50705), (0.26515, 0.23296, 0.51660),
-        (0.25897, 0.25154, 0.52474), (0.25219, 0.26978, 0.53158), (0.24497, 0.28768, 0.53726),
-        (0.23744, 0.30520, 0.54192), (0.22974, 0.32236, 0.54571), (0.22199, 0.33916, 0.54875),
-        (0.21430, 0.35562, 0.55118), (0.20676, 0.37176, 0.55312), (0.19943, 0.38761, 0.55464),
-        (0.19236, 0.40320, 0.55584), (0.18556, 0.41857, 0.55675), (0.17902, 0.43376, 0.55743),
-        (0.17272, 0.44879, 0.55788), (0.16662, 0.46371, 0.55812), (0.16067, 0.47854, 0.55812),
-        (0.15482, 0.49331, 0.55784), (0.14904, 0.50805, 0.55725), (0.14334, 0.52277, 0.55629),
-        (0.13777, 0.53749, 0.55491), (0.13244, 0.55222, 0.55302), (0.12757, 0.56695, 0.55056),
-        (0.12346, 0.58169, 0.54744), (0.12057, 0.59642, 0.54361), (0.11942, 0.61114, 0.53898),
-        (0.12064, 0.62583, 0.53349), (0.12478, 0.64046, 0.52707), (0.13227, 0.65501, 0.51966),
-        (0.14330, 0.66946, 0.51121), (0.15785, 0.68376, 0.50169), (0.17571, 0.69790, 0.49103),
-        (0.19657, 0.71183, 0.47922), (0.22012, 0.72551, 0.46623), (0.24607, 0.73891, 0.45202),
-        (0.27415, 0.75199, 0.43660), (0.30415, 0.76470, 0.41994), (0.33588, 0.77702, 0.40205),
-        (0.36921, 0.78889, 0.38291), (0.40400, 0.80027, 0.36255), (0.44014, 0.81114, 0.34097),
-        (0.47750, 0.82144, 0.31820), (0.51599, 0.83116, 0.29428), (0.55548, 0.84025, 0.26928),
-        (0.59584, 0.84872, 0.24333), (0.63690, 0.85654, 0.21662), (0.67849, 0.86374, 0.18950),
-        (0.72039, 0.87035, 0.16260), (0.76237, 0.87642, 0.13706), (0.80418, 0.88205, 0.11496),
-        (0.84556, 0.88732, 0.09970), (0.88627, 0.89237, 0.09537), (0.92611, 0.89733, 0.10407),
-        (0.96489, 0.90232, 0.12394), (0.99325, 0.90616, 0.14394),
-    ],
-    'plasma': [
-        (0.05038, 0.02980, 0.52797), (0.09638, 0.02516, 0.54710), (0.13238, 0.02226, 0.56325),
-        (0.16407, 0.02017, 0.57748), (0.19337, 0.01835, 0.59033), (0.22120, 0.01650, 0.60208),
-        (0.24803, 0.01444, 0.61287), (0.27419, 0.01211, 0.62272), (0.29985, 0.00956, 0.63162),
-        (0.32515, 0.00692, 0.63951), (0.35015, 0.00438, 0.64630), (0.37490, 0.00225, 0.65188),
-        (0.39941, 0.00086, 0.65613), (0.42369, 0.00065, 0.65896), (0.44771, 0.00208, 0.66024),
-        (0.47146, 0.00568, 0.65990), (0.49488, 0.01199, 0.65787), (0.51793, 0.02156, 0.65411),
-        (0.54057, 0.03495, 0.64864), (0.56274, 0.05155, 0.64151), (0.58439, 0.06858, 0.63281),
-        (0.60549, 0.08585, 0.62269), (0.62599, 0.10331, 0.61130), (0.64587, 0.12090, 0.59887),
-        (0.66513, 0.13857, 0.58558), (0.68376, 0.15628, 0.57166), (0.70177, 0.17400, 0.55730),
-        (0.71918, 0.19173, 0.54266), (0.73602, 0.20944, 0.52791), (0.75231, 0.22713, 0.51315),
-        (0.76809, 0.24482, 0.49846), (0.78338, 0.26250, 0.48392), (0.79822, 0.28020, 0.46954),
-        (0.81261, 0.29793, 0.45534), (0.82659, 0.31571, 0.44132), (0.84015, 0.33358, 0.42745),
-        (0.85332, 0.35155, 0.41373), (0.86608, 0.36966, 0.40013), (0.87842, 0.38793, 0.38660),
-        (0.89034, 0.40640, 0.37313), (0.90181, 0.42509, 0.35969), (0.91280, 0.44403, 0.34625),
-        (0.92329, 0.46325, 0.33280), (0.93323, 0.48278, 0.31933), (0.94260, 0.50264, 0.30582),
-        (0.95134, 0.52285, 0.29228), (0.95942, 0.54343, 0.27870), (0.96680, 0.56440, 0.26512),
-        (0.97342, 0.58576, 0.25154), (0.97923, 0.60753, 0.23801), (0.98420, 0.62972, 0.22459),
-        (0.98826, 0.65233, 0.21136), (0.99137, 0.67536, 0.19845), (0.99346, 0.69881, 0.18604),
-        (0.99447, 0.72269, 0.17438), (0.99435, 0.74699, 0.16382), (0.99303, 0.77172, 0.15481),
-        (0.99044, 0.79686, 0.14787), (0.98651, 0.82240, 0.14356), (0.98119, 0.84833, 0.14228),
-        (0.97444, 0.87462, 0.14406), (0.96627, 0.90125, 0.14818), (0.95681, 0.92815, 0.15241),
-        (0.94660, 0.95519, 0.15033), (0.94002, 0.97516, 0.13133),
-    ],
-    'inferno': [
-        (0.00146, 0.00047, 0.01387), (0.00601, 0.00469, 0.03856), (0.01400, 0.01123, 0.07186),
-        (0.02579, 0.01933, 0.10593), (0.04225, 0.02814, 0.14114), (0.06134, 0.03659, 0.17764),
-        (0.08196, 0.04333, 0.21529), (0.10455, 0.04701, 0.25343), (0.12929, 0.04729, 0.29079),
-        (0.15585, 0.04456, 0.32534), (0.18343, 0.04033, 0.35497), (0.21110, 0.03703, 0.37856),
-        (0.23827, 0.03662, 0.39635), (0.26481, 0.03965, 0.40935), (0.29076, 0.04564, 0.41864),
-        (0.31628, 0.05349, 0.42512), (0.34150, 0.06232, 0.42943), (0.36653, 0.07158, 0.43199),
-        (0.39145, 0.08093, 0.43311), (0.41633, 0.09020, 0.43294), (0.44121, 0.09934, 0.43159),
-        (0.46610, 0.10832, 0.42912), (0.49102, 0.11718, 0.42555), (0.51597, 0.12596, 0.42089),
-        (0.54092, 0.13473, 0.41512), (0.56585, 0.14357, 0.40826), (0.59073, 0.15256, 0.40029),
-        (0.61551, 0.16182, 0.39122), (0.64014, 0.17144, 0.38106), (0.66454, 0.18154, 0.36985),
-        (0.68865, 0.19224, 0.35760), (0.71240, 0.20366, 0.34438), (0.73568, 0.21591, 0.33025),
-        (0.75842, 0.22910, 0.31527), (0.78052, 0.24333, 0.29952), (0.80187, 0.25867, 0.28310),
-        (0.82239, 0.27520, 0.26609), (0.84197, 0.29293, 0.24856), (0.86053, 0.31189, 0.23061),
-        (0.87800, 0.33206, 0.21227), (0.89431, 0.35340, 0.19358), (0.90939, 0.37586, 0.17456),
-        (0.92322, 0.39936, 0.15519), (0.93575, 0.42383, 0.13544), (0.94696, 0.44919, 0.11527),
-        (0.95685, 0.47536, 0.09470), (0.96540, 0.50225, 0.07386), (0.97259, 0.52980, 0.05332),
-        (0.97842, 0.55794, 0.03493), (0.98288, 0.58661, 0.02466), (0.98595, 0.61575, 0.02559),
-        (0.98762, 0.64532, 0.03989), (0.98787, 0.67527, 0.06526), (0.98669, 0.70554, 0.09569),
-        (0.98408, 0.73609, 0.12953), (0.98003, 0.76684, 0.16635), (0.97464, 0.79769, 0.20633),
-        (0.96804, 0.82852, 0.24997), (0.96063, 0.85907, 0.29801), (0.95322, 0.88894, 0.35137),
-        (0.94759, 0.91740, 0.41067), (0.94690, 0.94335, 0.47497), (0.95453, 0.96590, 0.54036),
-        (0.97116, 0.98528, 0.60215), (0.98836, 0.99836, 0.64492),
-    ],
-    'magma': [
-        (0.00146, 0.00047, 0.01387), (0.00595, 0.00484, 0.03713), (0.01371, 0.01177, 0.06867),
-        (0.02479, 0.02072, 0.10068), (0.03961, 0.03109, 0.13351), (0.05661, 0.04216, 0.16745),
-        (0.07426, 0.05202, 0.20266), (0.09295, 0.05990, 0.23916), (0.11309, 0.06549, 0.27678),
-        (0.13505, 0.06839, 0.31500), (0.15902, 0.06835, 0.35269), (0.18480, 0.06573, 0.38797),
-        (0.21172, 0.06199, 0.41865), (0.23883, 0.05952, 0.44326), (0.26545, 0.06024, 0.46184),
-        (0.29137, 0.06455, 0.47546), (0.31665, 0.07169, 0.48538), (0.34148, 0.08056, 0.49263),
-        (0.36601, 0.09031, 0.49796), (0.39038, 0.10038, 0.50186), (0.41471, 0.11043, 0.50466),
-        (0.43906, 0.12030, 0.50655), (0.46351, 0.12989, 0.50765), (0.48809, 0.13919, 0.50801),
-        (0.51283, 0.14818, 0.50765), (0.53775, 0.15689, 0.50655), (0.56287, 0.16537, 0.50469),
-        (0.58816, 0.17365, 0.50204), (0.61362, 0.18181, 0.49854), (0.63922, 0.18992, 0.49415),
-        (0.66492, 0.19808, 0.48884), (0.69066, 0.20638, 0.48256), (0.71639, 0.21498, 0.47529),
-        (0.74200, 0.22403, 0.46702), (0.76740, 0.23370, 0.45776), (0.79243, 0.24424, 0.44754),
-        (0.81691, 0.25589, 0.43646), (0.84064, 0.26895, 0.42467), (0.86332, 0.28373, 0.41240),
-        (0.88465, 0.30053, 0.40005), (0.90428, 0.31961, 0.38814), (0.92188, 0.34110, 0.37738),
-        (0.93722, 0.36493, 0.36857), (0.95021, 0.39082, 0.36247), (0.96095, 0.41832, 0.35963),
-        (0.96968, 0.44694, 0.36031), (0.97669, 0.47623, 0.36447), (0.98228, 0.50585, 0.37187),
-        (0.98670, 0.53558, 0.38221), (0.99014, 0.56530, 0.39512), (0.99279, 0.59489, 0.41028),
-        (0.99474, 0.62435, 0.42740), (0.99610, 0.65366, 0.44621), (0.99692, 0.68283, 0.46653),
-        (0.99733, 0.71185, 0.48815), (0.99728, 0.74077, 0.51098), (0.99690, 0.76959, 0.53489),
-        (0.99616, 0.79835, 0.55982), (0.99513, 0.82705, 0.58570), (0.99387, 0.85571, 0.61248),
-        (0.99244, 0.88433, 0.64010), (0.99093, 0.91292, 0.66848), (0.98943, 0.94147, 0.69752),
-        (0.98803, 0.97001, 0.72708), (0.98705, 0.99144, 0.74950),
-    ],
-    'coolwarm': [
-        (0.22981, 0.29872, 0.75368), (0.24809, 0.32601, 0.77767), (0.26638, 0.35330, 0.80164),
-        (0.28527, 0.38013, 0.82347), (0.30417, 0.40694, 0.84526), (0.32372, 0.43316, 0.86472),
-        (0.34328, 0.45935, 0.88412), (0.36346, 0.48478, 0.90102), (0.38366, 0.51018, 0.91783),
-        (0.40442, 0.53464, 0.93200), (0.42520, 0.55906, 0.94606), (0.44643, 0.58236, 0.95737),
-        (0.46768, 0.60559, 0.96855), (0.48925, 0.62754, 0.97690), (0.51082, 0.64940, 0.98508),
-        (0.53257, 0.66980, 0.99039), (0.55431, 0.69010, 0.99552), (0.57605, 0.70878, 0.99775),
-        (0.59778, 0.72733, 0.99978), (0.61932, 0.74412, 0.99893), (0.64083, 0.76075, 0.99785),
-        (0.66197, 0.77549, 0.99394), (0.68306, 0.79004, 0.98977), (0.70359, 0.80259, 0.98285),
-        (0.72404, 0.81491, 0.97565), (0.74375, 0.82513, 0.96580), (0.76336, 0.83509, 0.95566),
-        (0.78205, 0.84286, 0.94298), (0.80060, 0.85036, 0.93001), (0.81806, 0.85559, 0.91464),
-        (0.83534, 0.86051, 0.89897), (0.85137, 0.86313, 0.88106), (0.86743, 0.86438, 0.86260),
-        (0.88369, 0.85611, 0.84026), (0.89954, 0.84750, 0.81779), (0.91277, 0.83668, 0.79451),
-        (0.92556, 0.82552, 0.77114), (0.93577, 0.81224, 0.74716), (0.94554, 0.79861, 0.72311),
-        (0.95276, 0.78296, 0.69865), (0.95952, 0.76697, 0.67414), (0.96377, 0.74909, 0.64942),
-        (0.96754, 0.73085, 0.62469), (0.96886, 0.71084, 0.59990), (0.96968, 0.69048, 0.57514),
-        (0.96811, 0.66848, 0.55049), (0.96602, 0.64613, 0.52589), (0.96160, 0.62225, 0.50155),
-        (0.95665, 0.59803, 0.47730), (0.94945, 0.57239, 0.45344), (0.94173, 0.54641, 0.42971),
-        (0.93183, 0.51909, 0.40648), (0.92141, 0.49142, 0.38341), (0.90891, 0.46243, 0.36095),
-        (0.89588, 0.43307, 0.33868), (0.88090, 0.40233, 0.31712), (0.86539, 0.37113, 0.29577),
-        (0.84804, 0.33828, 0.27521), (0.83019, 0.30473, 0.25489), (0.81062, 0.26880, 0.23543),
-        (0.79056, 0.23140, 0.21624), (0.76893, 0.18921, 0.19797), (0.74684, 0.14002, 0.18000),
-        (0.72332, 0.06890, 0.16299), (0.70567, 0.01556, 0.15023),
-    ],
-    'grayscale': [(0.0, 0.0, 0.0), (1.0, 1.0, 1.0)],
-    'jet': [
-        (0.00000, 0.00000, 0.50000), (0.00000, 0.00000, 0.57130), (0.00000, 0.00000, 0.64260),
-        (0.00000, 0.00000, 0.71390), (0.00000, 0.00000, 0.78520), (0.00000, 0.00000, 0.85651),
-        (0.00000, 0.00000, 0.92781), (0.00000, 0.00000, 0.99911), (0.00000, 0.00196, 1.00000),
-        (0.00000, 0.06471, 1.00000), (0.00000, 0.12745, 1.00000), (0.00000, 0.19020, 1.00000),
-        (0.00000, 0.25294, 1.00000), (0.00000, 0.31569, 1.00000), (0.00000, 0.37843, 1.00000),
-        (0.00000, 0.44118, 1.00000), (0.00000, 0.50392, 1.00000), (0.00000, 0.56667, 1.00000),
-        (0.00000, 0.62941, 1.00000), (0.00000, 0.69216, 1.00000), (0.00000, 0.75490, 1.00000),
-        (0.00000, 0.81765, 1.00000), (0.00000, 0.88039, 0.98355), (0.03479, 0.94314, 0.93295),
-        (0.08539, 1.00000, 0.88235), (0.13599, 1.00000, 0.83175), (0.18659, 1.00000, 0.78115),
-        (0.23719, 1.00000, 0.73055), (0.28779, 1.00000, 0.67995), (0.33839, 1.00000, 0.62935),
-        (0.38899, 1.00000, 0.57875), (0.43960, 1.00000, 0.52815), (0.49020, 1.00000, 0.47755),
-        (0.54080, 1.00000, 0.42694), (0.59140, 1.00000, 0.37634), (0.64200, 1.00000, 0.32574),
-        (0.69260, 1.00000, 0.27514), (0.74320, 1.00000, 0.22454), (0.79380, 1.00000, 0.17394),
-        (0.84440, 1.00000, 0.12334), (0.89500, 1.00000, 0.07274), (0.94560, 0.98838, 0.02214),
-        (0.99620, 0.93028, 0.00000), (1.00000, 0.87219, 0.00000), (1.00000, 0.81409, 0.00000),
-        (1.00000, 0.75599, 0.00000), (1.00000, 0.69789, 0.00000), (1.00000, 0.63980, 0.00000),
-        (1.00000, 0.58170, 0.00000), (1.00000, 0.52360, 0.00000), (1.00000, 0.46550, 0.00000),
-        (1.00000, 0.40741, 0.00000), (1.00000, 0.34931, 0.00000), (1.00000, 0.29121, 0.00000),
-        (1.00000, 0.23312, 0.00000), (1.00000, 0.17502, 0.00000), (1.00000, 0.11692, 0.00000),
-        (0.98128, 0.05882, 0.00000), (0.90998, 0.00073, 0.00000), (0.83868, 0.00000, 0.00000),
-        (0.76738, 0.00000, 0.00000), (0.69608, 0.00000, 0.00000), (0.62478, 0.00000, 0.00000),
-        (0.55348, 0.00000, 0.00000), (0.50000, 0.00000, 0.00000),
-    ],
-}
+import functools
+import zlib
+
+import numpy as np
+
+from .tf_graph import RAMP_MAX_ELEMENTS, reduce_knots
+
+ALIASES = {"grayscale": "gray"}  # names of earlier versions → matplotlib's
+MIN_SMOOTH = 64  # maps with fewer entries are drawn as steps (qualitative maps)
+KNOT_TOLERANCE_8BIT = 0.25  # the kept knots hold every table entry's displayed colour to this
+# The largest differences, in 8-bit steps, over every smooth map of matplotlib's registry except
+# the deliberately striped ones (flag, prism, gist_stern, gist_earth, gist_ncar, nipy_spectral,
+# gnuplot2, gnuplot: up to 24 steps, their entries jump), between interpolating in linear values
+# (PBVR, Blender's ramp) and in display values (ParaView, matplotlib's segment data): at the table's
+# own spacing, and for the TF as built (the kept knots) against the table; tests/test_colour.py.
+TABLE_SPACING_ERROR_8BIT = 0.25
+INTERPOLATION_ERROR_8BIT = 0.3
+# the built-in names of earlier versions keep their place in saved files (Blender stores an enum
+# by number); every other map is numbered from its name (zlib.crc32), stable across versions
+LEGACY_NUMBERS = {"viridis": 0, "plasma": 1, "inferno": 2, "magma": 3, "coolwarm": 4, "grayscale": 5, "jet": 6,
+                  "CUSTOM": 7}
+
+
+def display_to_linear(rgb) -> np.ndarray:
+    """sRGB-encoded display colours (a colour map's, a preset's ``RGBPoints``) as scene-linear RGB,
+    in float64: the one conversion at the door (IEC 61966-2-1)."""
+    c = np.clip(np.asarray(rgb, dtype=np.float64), 0.0, 1.0)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_display(rgb) -> np.ndarray:
+    """Scene-linear RGB as sRGB-encoded display values in [0, 1] (float64): what Blender's
+    *Standard* view transform shows, what a PNG stores and a preset's ``RGBPoints`` hold."""
+    c = np.clip(np.asarray(rgb, dtype=np.float64), 0.0, 1.0)
+    out = np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+    return np.where(c >= 1.0, 1.0, out)  # white stays exactly 1 (1.055 − 0.055 rounds below it)
+
+
+def _registry():
+    # matplotlib is imported here, when a colour map is first asked for, not when the add-on loads:
+    # it takes a noticeable part of a second, and most sessions use one or two maps
+    import matplotlib
+
+    return matplotlib.colormaps
+
+
+@functools.lru_cache(maxsize=1)
+def names() -> tuple[str, ...]:
+    """Every colour map's name: matplotlib's registry (sorted, case-insensitively) and the aliases."""
+    return tuple(sorted(set(_registry()) | set(ALIASES), key=lambda n: (n.lower(), n)))
+
+
+def is_colormap(name: str) -> bool:
+    return name in ALIASES or name in _registry()
+
+
+def check_name(name: str) -> str:
+    """``name`` if it is a colour map, else a PBVRError naming a few close ones."""
+    if is_colormap(name):
+        return name
+    import difflib
+
+    from .errors import PBVRError
+
+    close = difflib.get_close_matches(name, names(), n=5)
+    hint = f"; did you mean {', '.join(close)}?" if close else ""
+    raise PBVRError(f"unknown colour map {name!r} (matplotlib's colour maps, e.g. viridis, plasma, "
+                    f"twilight_shifted, and their reversed *_r){hint}")
+
+
+def enum_number(name: str) -> int:
+    """The stable number of a colour map in Blender's enum (what a .blend file stores)."""
+    if name in LEGACY_NUMBERS:
+        return LEGACY_NUMBERS[name]
+    return 1000 + zlib.crc32(name.encode()) % (2 ** 30)
+
+
+@functools.lru_cache(maxsize=None)
+def _knots(name: str) -> tuple[np.ndarray, np.ndarray]:
+    cmap = _registry()[ALIASES.get(name, name)]
+    n = int(cmap.N)
+    lut = np.asarray(cmap(np.arange(n)), dtype=np.float64)[:, :3]  # matplotlib's own table, display values
+    if n >= MIN_SMOOTH:
+        x = np.concatenate([[0.0], (np.arange(n) + 0.5) / n, [1.0]])
+        rgb = display_to_linear(np.concatenate([lut[:1], lut, lut[-1:]]))
+        keep, _ = reduce_knots(x, rgb, len(x), encode=linear_to_display, tol=KNOT_TOLERANCE_8BIT / 255)
+        x, rgb = x[keep], rgb[keep]
+    else:  # steps: entry i over [i/N, (i+1)/N]
+        edges = np.arange(n + 1) / n
+        x = np.repeat(edges, 2)[1:-1]
+        rgb = display_to_linear(np.repeat(lut, 2, axis=0))
+    x.flags.writeable = rgb.flags.writeable = False
+    return x, rgb
+
+
+def colormap_knots(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(x on [0, 1], scene-linear rgb (k, 3)) of a colour map, sampled from matplotlib (cached;
+    read-only arrays). Raises a PBVRError for an unknown name."""
+    return _knots(check_name(name))
+
+
+def ramp_fit(x, rgb):
+    """The ColorRamp's elements for scene-linear colour knots: (indices, max error in display
+    values, [0, 1]). At most the ramp's 32, chosen by their error as displayed (sRGB-encoded, as the
+    Standard view transform shows them), so dark colours, where the display curve is steep, stay
+    close."""
+    return reduce_knots(x, rgb, RAMP_MAX_ELEMENTS, encode=linear_to_display)
+
+
+def ramp_errors(names_=None) -> dict[str, float]:
+    """The display error (8-bit steps) of each colour map fitted into the ramp (:func:`ramp_fit`)."""
+    return {n: ramp_fit(*colormap_knots(n))[1] * 255 for n in (names_ or names())}
