@@ -127,6 +127,21 @@ def fcurve_ensure(id_data, path: str, index: int):
     return fcurves.find(path, index=index) or fcurves.new(path, index=index)
 
 
+def action_fcurves(ad) -> list:
+    """The F-Curves of an ID's action (none where ``ad`` or its action is None): in its slot's
+    channel bag where actions have slots (4.4 on), else the action's own."""
+    if ad is None or ad.action is None:
+        return []
+    if not hasattr(ad, "action_slot"):
+        return list(ad.action.fcurves)
+    if ad.action_slot is None:
+        return []
+    from bpy_extras import anim_utils
+
+    bag = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
+    return list(bag.fcurves) if bag is not None else []
+
+
 # -- materials -----------------------------------------------------------------------------------
 def material_node_tree(mat):
     """``mat``'s shader node tree, switched on where a new material has none (before 5.0)."""

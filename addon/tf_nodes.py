@@ -391,7 +391,7 @@ def migrate_colors(obj) -> bool:
         untouched = ramp_signature(ramp) == tree.get(RAMP_SIG)
         for e in ramp.color_ramp.elements:
             e.color = (*display_to_linear(tuple(e.color)[:3]).tolist(), e.color[3])
-        for fc in action_fcurves(tree.animation_data):
+        for fc in compat.action_fcurves(tree.animation_data):
             if fc.data_path.startswith(_RAMP_COLOR_PATH) and fc.data_path.endswith("].color") and fc.array_index < 3:
                 for k in fc.keyframe_points:
                     k.co[1] = float(display_to_linear(k.co[1]))
@@ -402,21 +402,6 @@ def migrate_colors(obj) -> bool:
             tree[RAMP_SIG] = ramp_signature(ramp)
         tree[COLOR_VERSION_KEY] = COLOR_VERSION
     return True
-
-
-def action_fcurves(ad) -> list:
-    """The F-Curves of an ID's action (None or no action: none): in its slot's channel bag where
-    actions have slots (4.4 on), else the action's own."""
-    if ad is None or ad.action is None:
-        return []
-    if not hasattr(ad, "action_slot"):
-        return list(ad.action.fcurves)
-    if ad.action_slot is None:
-        return []
-    from bpy_extras import anim_utils
-
-    bag = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
-    return list(bag.fcurves) if bag is not None else []
 
 
 @bpy.app.handlers.persistent

@@ -299,7 +299,7 @@ def test_old_display_valued_ramp_becomes_linear_once(scene, tmp_path):
     no colour-version stamp) opens with them linear; saved and opened again it stays so."""
     import bpy
 
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api, compat, tf_nodes
     from pbvr.addon.core.colormaps import display_to_linear
 
     vol = _import_boxes(scene, tmp_path, colormap="plasma")
@@ -328,7 +328,7 @@ def test_old_display_valued_ramp_becomes_linear_once(scene, tmp_path):
         return s, els, custom, ramp
 
     def keys(s):
-        fcs = tf_nodes.action_fcurves(s.tf_tree.animation_data)
+        fcs = compat.action_fcurves(s.tf_tree.animation_data)
         return {(fc.array_index, round(k.co[0])): k.co[1] for fc in fcs for k in fc.keyframe_points}
 
     s, els, custom, ramp = opened()
