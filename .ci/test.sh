@@ -10,9 +10,13 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd -P)"
 cd "$ROOT"
 mkdir -p out
 rm -f out/pytest.rc out/pytest-*.rc
+# The extension zips: built by the first Blender's run (tests/test_extension_package.py), installed
+# by every Blender's run from there.
+export PBVR_EXTENSION_DIST="$ROOT/out/extension-dist"
+rm -rf "$PBVR_EXTENSION_DIST"
 # Two workers on two cores: most of a test's time is Blender's start-up, file I/O and llvmpipe's
 # single-threaded stretches, so the second worker fills them (`--durations` lists each test's time).
-XDIST=(-n "${PBVR_TEST_WORKERS:-2}")
+XDIST=(-n "${PBVR_TEST_WORKERS:-2}" --dist loadgroup)
 FLAGS=(-q -rs -p no:cacheprovider --durations=25 "${XDIST[@]}")  # -rs: every skip with its reason
 overall=0
 summary=()

@@ -9,6 +9,7 @@ package (``bl_ext.user_default.pbvr``) is a different module from the venv's ``p
 """
 from __future__ import annotations
 
+import fcntl
 import importlib.util
 import json
 import os
@@ -20,6 +21,9 @@ import zipfile
 from pathlib import Path
 
 import pytest
+
+# one xdist worker runs this module (`--dist loadgroup`): the zips are built once per run
+pytestmark = pytest.mark.xdist_group("extension")
 
 ROOT = Path(__file__).resolve().parent.parent
 MANIFEST_PATH = ROOT / "blender_manifest.toml"
@@ -51,13 +55,20 @@ PLATFORMS = ["linux-x64", "windows-x64", "macos-arm64", "macos-x64"]
 @pytest.fixture(scope="session")
 def extension_zips(tmp_path_factory) -> dict[str, Path]:
     """Build (and validate) the extension once per session into a temporary folder: one zip per
-    platform (Blender's split-platforms build)."""
-    out = tmp_path_factory.mktemp("extension-dist")
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / ".ci" / "extension.py"), "build", "--output-dir", str(out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=1200,
-    )
-    assert proc.returncode == 0, f"extension build failed:\n{proc.stdout}\n{proc.stderr}"
+    platform (Blender's split-platforms build). With PBVR_EXTENSION_DIST set (the test matrix
+    does), the zips are built there by the first Blender's run and the other Blenders install
+    those same files."""
+    shared = os.environ.get("PBVR_EXTENSION_DIST")
+    out = Path(shared) if shared else tmp_path_factory.mktemp("extension-dist")
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / ".lock", "w") as lock:  # one build at a time into a shared folder
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (shared and all((out / ext.zip_name(p)).is_file() for p in PLATFORMS)):
+            proc = subprocess.run(
+                [sys.executable, str(ROOT / ".ci" / "extension.py"), "build", "--output-dir", str(out)],
+                cwd=ROOT, capture_output=True, text=True, timeout=1200,
+            )
+            assert proc.returncode == 0, f"extension build failed:\n{proc.stdout}\n{proc.stderr}"
     zips = {p: out / ext.zip_name(p) for p in PLATFORMS}
     for p, z in zips.items():
         assert z.is_file(), (p, proc.stdout)
