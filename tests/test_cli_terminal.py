@@ -60,6 +60,7 @@ def test_clean_run_into_pipes_has_no_progress_no_driver_lines_and_json_last(tmp_
     assert "EGL Error" not in stderr
     assert "\r" not in stderr and "%" not in stderr  # no bar into a pipe
     assert stderr.strip() == "", stderr
+    assert len(stdout.strip().splitlines()) == 1, stdout  # stdout holds only the summary
     s = _last_json(stdout)
     assert s["command"] == "render" and s["lr"] == 4
 
@@ -115,7 +116,7 @@ def test_quiet_and_verbose_exclude_each_other(tmp_path):
 
 
 def test_driver_lines_filter_keeps_other_output_in_order():
-    """core.terminal.DriverLines on fd 2 itself (what a C library writes), in a child process."""
+    """core.terminal.DriverLines on fds 2 and 1 themselves (what a C library writes), in a child process."""
     code = r"""
 import os, sys
 from pbvr.addon.core.terminal import DriverLines
@@ -124,8 +125,11 @@ with DriverLines() as d:
     os.write(2, b"EGL Error (0x3009): EGL_BAD_MATCH: Arguments are inconsistent\n")
     print("second", file=sys.stderr)
     os.write(2, b"EGL Error (0x300c): EGL_BAD_PARAMETER\nthird\n")
+    os.write(1, b"00:00.438  gpu.vulkan       | WARNING Unable to initialize a Vulkan 1.1 instance.\nout\n")
+    os.write(1, b"Fra:1 Mem:10.93M (Peak 10.93M) | Time:00:00.35 | streaming 2,788 candidates per repetition\n")
 print("dropped", d.dropped, file=sys.stderr)
 """
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
-    assert p.stderr.splitlines() == ["first", "second", "third", "dropped 2"]
+    assert p.stderr.splitlines() == ["first", "second", "third", "dropped 4"]
+    assert p.stdout.splitlines() == ["out"]  # Blender 5.3's Vulkan note goes to stdout

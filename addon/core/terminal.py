@@ -4,11 +4,13 @@ kept out of a clean run.
 - :class:`Progress` draws one line ``label [#####.....]  42%  3.1 s`` on the terminal's file
   descriptor, redrawn in place with ``\\r`` at most every 0.1 s, and finished with a newline. It
   draws nothing when that descriptor is not a terminal (a pipe, a file, CI), or when quiet.
-- :class:`DriverLines` runs a block with file descriptor 2 sent to a temporary file and writes the
-  captured text back to the real stderr afterwards, less the lines that Mesa's EGL prints while
-  Blender creates its GPU context (``EGL Error (0x3009): EGL_BAD_MATCH ...``: Blender tries
-  several context configurations and Mesa reports each refused one; the context it keeps works, so
-  they are noise). Everything else Blender or Python printed meanwhile is written back, in order.
+- :class:`DriverLines` runs a block with file descriptors 1 and 2 sent to temporary files and
+  writes the captured text back to the real stdout and stderr afterwards, less the lines that Mesa's
+  EGL prints while Blender creates its GPU context (``EGL Error (0x3009): EGL_BAD_MATCH ...``:
+  Blender tries several context configurations and Mesa reports each refused one; the context it
+  keeps works, so they are noise) and Blender 5.3's note on stdout that it found no Vulkan driver
+  before falling back to OpenGL, and Blender 4.x's render status lines (``Fra:1 Mem:...``). Everything else Blender or Python printed meanwhile is written
+  back, in order.
   With ``keep=True`` (``--verbose``) nothing is filtered or redirected.
 """
 from __future__ import annotations
@@ -19,7 +21,12 @@ import sys
 import tempfile
 import time
 
-DRIVER_LINE = re.compile(rb"^(EGL Error \(0x[0-9A-Fa-f]+\)|libEGL warning:|MESA-LOADER:).*$")
+# Mesa's EGL while Blender picks a context configuration, Blender 5.3's note (on stdout) that no
+# Vulkan driver is there before it falls back to OpenGL, and the render status lines that Blender
+# 4.x prints on stdout in the background ("Fra:1 Mem:10.93M (Peak 10.93M) | Time:00:00.35 | ...").
+DRIVER_LINE = re.compile(rb"^(EGL Error \(0x[0-9A-Fa-f]+\)|libEGL warning:|MESA-LOADER:"
+                         rb"|[0-9:.]+ +gpu\.vulkan +\| WARNING Unable to initialize a Vulkan"
+                         rb"|Fra:[0-9]+ Mem:[0-9.]+[KMG]? \(Peak [0-9.]+[KMG]?\) \|).*$")
 
 
 class Progress:
@@ -80,43 +87,45 @@ class Progress:
 
 
 class DriverLines:
-    """``with DriverLines():`` fd 2 goes to a temporary file; on exit the captured text, less the
-    driver's EGL lines, goes to the real stderr. ``dropped`` counts the lines left out."""
+    """``with DriverLines():`` fds 1 and 2 go to temporary files; on exit the captured text, less
+    the driver's lines (DRIVER_LINE), goes back to the real stdout and stderr. ``dropped`` counts
+    the lines left out."""
 
     def __init__(self, keep: bool = False):
         self.keep = keep
         self.dropped = 0
-        self._saved = None
-        self._tmp = None
+        self._saved: dict[int, tuple[int, object]] = {}
 
     def __enter__(self):
         if self.keep:
             return self
-        sys.stderr.flush()
-        self._tmp = tempfile.TemporaryFile(prefix="pbvr-stderr-")
-        self._saved = os.dup(2)
-        os.dup2(self._tmp.fileno(), 2)
+        for fd, stream in ((1, sys.stdout), (2, sys.stderr)):
+            stream.flush()
+            tmp = tempfile.TemporaryFile(prefix="pbvr-capture-")
+            self._saved[fd] = (os.dup(fd), tmp)
+            os.dup2(tmp.fileno(), fd)
         return self
 
     def __exit__(self, *exc):
-        if self._saved is None:
-            return False
-        try:
-            sys.stderr.flush()
-        except Exception:
-            pass
-        os.dup2(self._saved, 2)
-        os.close(self._saved)
-        self._saved = None
-        self._tmp.seek(0)
-        data = self._tmp.read()
-        self._tmp.close()
-        kept = []
-        for ln in data.splitlines(keepends=True):
-            if DRIVER_LINE.match(ln.rstrip(b"\r\n")):
-                self.dropped += 1
-            else:
-                kept.append(ln)
-        if kept:
-            os.write(2, b"".join(kept))
+        for fd, stream in ((1, sys.stdout), (2, sys.stderr)):
+            if fd not in self._saved:
+                continue
+            try:
+                stream.flush()
+            except Exception:
+                pass
+            saved, tmp = self._saved.pop(fd)
+            os.dup2(saved, fd)
+            os.close(saved)
+            tmp.seek(0)
+            data = tmp.read()
+            tmp.close()
+            kept = []
+            for ln in data.splitlines(keepends=True):
+                if DRIVER_LINE.match(ln.rstrip(b"\r\n")):
+                    self.dropped += 1
+                else:
+                    kept.append(ln)
+            if kept:
+                os.write(fd, b"".join(kept))
         return False
