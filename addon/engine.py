@@ -13,7 +13,7 @@ import time
 import bpy
 import numpy as np
 
-from . import api, denoise, gpu_renderer, particle_store
+from . import api, denoise, gpu_renderer, particle_store, scene_camera
 from .core import errors
 
 ERROR_PASS = "PBVR Error"
@@ -110,6 +110,8 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
             self.report({"ERROR"}, msg)
             return
         api.STATE.succeed(scene.name, image)
+        for warning in image.meta.get("warnings", ()):
+            self.report({"WARNING"}, warning)
         h, w = image.height, image.width
         result = self.begin_result(0, 0, w, h)
         layer = result.layers[0]
@@ -158,6 +160,8 @@ def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=No
     else:
         image = _render_stored(scene, frame.vols, frame.placed, **frame.common, **common, clip=frame.clip)
     image.meta.update({"path": frame.path, "path_reason": frame.reason, **frame.counts})
+    # what of the camera and the render settings the image does not show (reported by the engine)
+    image.meta["warnings"] = scene_camera.camera_warnings(scene, depsgraph, frame.near, frame.far)
     if frame.clip:  # world-space half-spaces (n, d): n·x + d ≥ 0 is kept
         image.meta.update({"clip_planes": len(frame.clip), "clip": frame.clip.to_list()})
     from . import parts

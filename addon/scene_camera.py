@@ -52,6 +52,33 @@ def camera_from_blender(scene, width: int | None = None, height: int | None = No
     return camera_mod.Camera("persp", pos, pos + forward, up, fov_deg=fov, width=w, height=h)
 
 
+def camera_warnings(scene, depsgraph=None, near: float | None = None, far: float | None = None) -> list[str]:
+    """One line for each setting of the scene camera (as ``depsgraph`` evaluates it) and render that
+    PBVR does not draw, so that such a render says how it differs instead of being silently wrong.
+    ``near``/``far``: the depth range the render covers, checked against the camera's clipping."""
+    obj = evaluated(scene.camera, depsgraph)
+    if obj is None or obj.type != "CAMERA":
+        return []
+    d, r = obj.data, scene.render
+    out = []
+    if d.type == "PANO":
+        out.append("Panoramic camera drawn as a perspective one: the image is not the panorama")
+    if d.shift_x or d.shift_y:
+        out.append("Lens shift is ignored: the volume will not line up with other renders of this camera")
+    if getattr(d, "dof", None) is not None and d.dof.use_dof:
+        out.append("Depth of field is not rendered: the image is in focus everywhere")
+    if r.use_motion_blur:
+        out.append("Motion blur is not rendered: the image is the frame's instant")
+    if r.use_multiview:
+        out.append("Stereo and multiview: only one view is rendered")
+    if r.pixel_aspect_x != r.pixel_aspect_y:
+        out.append("Non-square pixel aspect is drawn with square pixels")
+    if near is not None and far is not None and (near < d.clip_start or far > d.clip_end):
+        out.append(f"The camera's clipping range ({d.clip_start:g} to {d.clip_end:g}) is ignored: "
+                   f"the render covers depths {near:.3g} to {far:.3g}")
+    return out
+
+
 def set_scene_camera(scene, cam: camera_mod.Camera, offset=None):
     """Create (or reuse) the scene camera from a core Camera; ``offset`` is subtracted (recentring)."""
     from mathutils import Matrix

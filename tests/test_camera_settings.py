@@ -1,0 +1,64 @@
+"""Camera and render settings the engine does not draw yet are named in the render's report (one
+line each, also in the image's meta), never a silently different image; a plain camera has none."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import box_tets, save_tets
+
+
+@pytest.fixture
+def slab_scene(scene, tmp_path):
+    from pbvr.addon import api
+    from pbvr.addon.core.camera import Camera
+
+    pts, tets = box_tets((-1, -1, -0.5), (1, 1, 0.5), n=(2, 2, 1))
+    path = save_tets(tmp_path / "slab.vtu", pts, tets, point_data={"s": np.ones(len(pts))})
+    api.import_volume(path, field="s", colormap="viridis", opacity=0.5)
+    api.set_scene_camera(scene, Camera("persp", position=[0.3, -0.4, 4.0], target=[0, 0, 0], up=[0, 1, 0],
+                                       fov_deg=40.0, width=16, height=12))
+    scene.pbvr.repetition_level, scene.pbvr.subpixel_level = 2, 1
+    return scene
+
+
+def _warnings(scene):
+    from pbvr.addon import api
+
+    img = api.render(scene)
+    assert img.rgba[..., 3].max() > 0  # the slab is in view
+    return img.meta["warnings"]
+
+
+def test_plain_camera_has_no_warnings(slab_scene):
+    assert _warnings(slab_scene) == []
+
+
+@pytest.mark.parametrize("setting, words", [
+    ("shift", "Lens shift is ignored"),
+    ("pano", "Panoramic camera"),
+    ("dof", "Depth of field is not rendered"),
+    ("motion_blur", "Motion blur is not rendered"),
+    ("stereo", "only one view is rendered"),
+    ("pixel_aspect", "Non-square pixel aspect"),
+    ("clip_end", "clipping range (0.1 to 2) is ignored"),
+])
+def test_each_unsupported_setting_is_one_warning(slab_scene, setting, words):
+    scene = slab_scene
+    cam, r = scene.camera.data, scene.render
+    if setting == "shift":
+        cam.shift_x = 0.1
+    elif setting == "pano":
+        cam.type = "PANO"
+    elif setting == "dof":
+        cam.dof.use_dof = True
+    elif setting == "motion_blur":
+        r.use_motion_blur = True
+    elif setting == "stereo":
+        r.use_multiview = True
+    elif setting == "pixel_aspect":
+        r.pixel_aspect_x = 2.0
+    elif setting == "clip_end":
+        cam.clip_start, cam.clip_end = 0.1, 2.0  # the slab is about 3.5 to 4.5 away
+    warnings = _warnings(scene)
+    assert len(warnings) == 1 and words in warnings[0], warnings
