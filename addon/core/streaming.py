@@ -36,6 +36,12 @@ cell and the sampling table.
   any radius, as PBVR.md §2 shows; particles are half a subpixel wide at the far side of their
   cell, a little more nearer the eye, and never the 255-pixel sprites of a fixed radius near the
   eye. Cells behind the eye are culled; cells reaching up to the eye take z_max,c ≥ ``z_floor``.
+  A cell that lies mostly behind the eye plane (an eye on one of its nodes, edges or faces, or
+  inside it) takes, instead of its farthest depth, half its depth span, z_c = max(z_max,c,
+  (z_max,c − z_min,c)/2): where z_max,c → 0 (the eye on a node of cells behind it) the count
+  τV/(π r_c²) would grow without bound, yet only the part of the cell within r_c of the eye plane
+  can cover a ray. Any radius is exact, so this changes only the cost (it is what an eye a hair
+  inside the cells gives); cells in front of the eye keep z_max,c (z_max,c ≥ the span there).
 - *Sampling table*: visible cells in Morton order are cut into blocks of consecutive cells with
   about ``block_target`` expected candidates (and at most ``block_cells`` cells). A repetition
   draws, per block, Poisson(Λ_b) candidates (numpy, float64; the sum over blocks is Poisson(Λ),
@@ -905,7 +911,8 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
             if z_floor is None:
                 ext = np.ptp(vol.nodes[:, :3], axis=0).max() if len(vol.nodes) else 1.0
                 z_floor = 1e-4 * max(float(ext) * s, 1e-300)
-            rc = k * np.maximum(zmax, z_floor)
+            zmin = depth[conn].min(axis=1)
+            rc = k * np.maximum(np.maximum(zmax, 0.5 * (zmax - zmin)), z_floor)
         # outside one plane by more than the radius, with every node: no centre ray within r_c
         outside = np.any(dist[conn].min(axis=1) > rc[:, None], axis=1)
         n_truncated = n_clipped = 0
