@@ -1,0 +1,289 @@
+"""The native CPU engine: streaming O-PBR compiled with numba, for machines without a GPU.
+
+:class:`CpuEngine` renders the streaming path's volumes (``core/streaming.py``'s tables, the same
+ones the GPU kernels read) on the CPU, the same process as the GPU: the same counter-based random
+streams, cell choice, point, thinning, radius, culling and optical-depth truncation, the same
+nearest-first rule with its ties, and Welford's mean and M2 with the same error channel
+(``core/cpu_kernels.py`` has the kernels and says how they are laid out for the CPU).
+
+``counts``: ``"hash"`` (default) draws each block's Poisson count inside the kernel from the hash
+(:func:`cpu_kernels.block_counts`): an exact Poisson process, a different draw from the GPU's;
+``"gpu"`` takes the GPU path's counts (``ViewTables.offsets``, numpy), so that with the same seed
+a render is the GPU's, repetition for repetition, up to float rounding where the two compilers
+round differently (tests/test_cpu_engine.py measures where).
+
+What it does not do (yet): clip regions, surfaces and lines, stratified repetitions, opacity from
+another field or an expression, the denoiser's feature passes, I-PBR: :func:`unsupported` says
+which, for the caller to fall back with the reason.
+
+The numba cache: :func:`set_cache_dir` (or ``NUMBA_CACHE_DIR``) before the first render puts the
+compiled kernels under the given folder (the extension's user folder), so later processes load
+them instead of compiling. No bpy here.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import numpy as np
+
+from . import streaming
+from .accumulation import EnsembleImage, rms_error, standard_error
+from .shading import AMBIENT
+
+NO_HIT_DEPTH = 3.0e38  # the GPU path's "no hit" depth (gpu_renderer.NO_HIT_DEPTH)
+REPS_PER_TASK = 4  # repetitions one thread makes together, block by block
+COUNT_MODES = ("hash", "gpu")
+_KERNELS = None
+
+
+def set_cache_dir(path: str) -> None:
+    """Keep numba's compiled kernels under ``path`` (before the kernels are first imported)."""
+    os.makedirs(path, exist_ok=True)
+    os.environ["NUMBA_CACHE_DIR"] = path
+    try:
+        import numba
+
+        numba.config.CACHE_DIR = path
+    except ImportError:
+        pass
+
+
+def available() -> str | None:
+    """None where numba imports, else why the CPU engine cannot run."""
+    try:
+        import numba  # noqa: F401
+    except ImportError as e:
+        return f"numba is not installed ({e})"
+    return None
+
+
+def kernels():
+    """The compiled kernels module (imported, and compiled or loaded from the cache, on first use)."""
+    global _KERNELS
+    if _KERNELS is None:
+        from . import cpu_kernels
+
+        _KERNELS = cpu_kernels
+    return _KERNELS
+
+
+def unsupported(draws, surfaces=(), sampling: str = "independent", features: bool = False,
+                method: str = "opbr") -> str | None:
+    """Why the CPU engine cannot render this scene, or None."""
+    why = available()
+    if why:
+        return why
+    if method != "opbr":
+        return f"method {method} (the CPU engine draws particles only)"
+    if sampling != "independent":
+        return "stratified repetitions"
+    if features:
+        return "the denoiser's feature passes"
+    if surfaces:
+        return "surfaces or lines in the scene"
+    if len(draws) > streaming.MAX_VOLUMES:
+        return f"{len(draws)} volumes"
+    for d in draws:
+        v = d.volume
+        if d.clip is not None and len(d.clip):
+            return "clip planes or boxes"
+        if v.color_nodes is not None or v.opacity_nodes is not None:
+            return "opacity from another field than the colour"
+    return None
+
+
+class _Tables:
+    """One volume's tables in the kernels' layout (integers as integers, rows contiguous)."""
+
+    def __init__(self, d, W: int, hx: float, hy: float, ortho: bool):
+        vol = d.volume
+        if d.view is None:
+            d.view = streaming.view_tables(vol, d.model_view, (hx, hy), ortho, W, d.radius,
+                                           optical_depth_cut=d.optical_depth_cut, clip=d.clip)
+        v = d.view
+        width = 4 if vol.kind == "tet" else 8
+        self.nodes = np.ascontiguousarray(vol.nodes, dtype=np.float32)
+        self.cells = np.ascontiguousarray(vol.cell_nodes.reshape(-1, width).astype(np.int32))
+        self.cellval = (np.ascontiguousarray(vol.cell_values, dtype=np.float32) if vol.cell_values is not None
+                        else np.zeros(0, np.float32))
+        sl = v.slots
+        self.slot_cell = np.ascontiguousarray(sl[:, 0].astype(np.int32))
+        self.slot_frac = np.ascontiguousarray(sl[:, 1])
+        self.slot_r = np.ascontiguousarray(sl[:, 2])
+        self.slot_a = np.ascontiguousarray(sl[:, 3])
+        self.guide = np.ascontiguousarray(v.guide.astype(np.int32))
+        self.bfirst = np.ascontiguousarray(v.blocks[:, 0].astype(np.int32))
+        self.bcount = np.ascontiguousarray(v.blocks[:, 1].astype(np.int32))
+        self.block_lam = np.ascontiguousarray(v.block_lambda, dtype=np.float64)
+        self.block_exp = np.exp(-self.block_lam)
+        self.tf = np.ascontiguousarray(vol.tf_knots, dtype=np.float32)
+        self.n_knots = int(vol.n_knots)
+        self.mv = np.ascontiguousarray(np.asarray(d.model_view, dtype=np.float64).astype(np.float32))
+        self.light = np.ascontiguousarray(np.asarray(d.light_object, dtype=np.float64).astype(np.float32))
+        self.is_hex = vol.kind != "tet"
+        if len(self.bfirst) >= 1 << 24:
+            raise streaming.StreamingUnsupported(f"{len(self.bfirst):,} blocks (the CPU engine's count streams hold 2²⁴)")
+
+
+def subpixel_rays(W: int, H: int, hx: float, hy: float, ortho: bool) -> np.ndarray:
+    """(H, W, 3) float32 per subpixel (row 0 at the bottom): the unit direction of its centre ray
+    (perspective) or its point on the image plane (orthographic), computed as coverage_d2 does."""
+    f = np.float32
+    ndx = (np.arange(W, dtype=f) + f(0.5)) / f(W) * f(2.0) - f(1.0)
+    ndy = (np.arange(H, dtype=f) + f(0.5)) / f(H) * f(2.0) - f(1.0)
+    X, Y = np.meshgrid(ndx * f(hx), ndy * f(hy))
+    out = np.empty((H, W, 3), np.float32)
+    if ortho:
+        out[..., 0], out[..., 1], out[..., 2] = X, Y, 0.0
+        return out
+    Z = np.full_like(X, -1.0)
+    inv = f(1.0) / np.sqrt(X * X + Y * Y + Z * Z)
+    out[..., 0], out[..., 1], out[..., 2] = X * inv, Y * inv, Z * inv
+    return out
+
+
+class CpuEngine:
+    """The streaming ensemble on the CPU for one scene and camera: ``step(n)``, ``reset()``,
+    ``image()``, ``render(lr)`` (the interface of ``ensemble.EnsembleRenderer``).
+
+    ``draws``: objects with ``volume`` (:class:`streaming.StreamVolume`), ``model_view`` (4×4, local
+    relative to the volume centre → view), ``light_object`` (unit light in local space), ``radius``,
+    ``optical_depth_cut``, ``view`` (:class:`streaming.ViewTables` or None: built here) and ``clip``
+    (``ensemble.StreamDraw`` is one). ``threads``: numba threads (default: numba's).
+    """
+
+    def __init__(self, draws, camera, subpixel_level: int, shading: str = "lambert", seed: int = 0,
+                 counts: str = "hash", reps_per_task: int = REPS_PER_TASK, threads: int | None = None):
+        why = unsupported(draws)
+        if why:
+            raise streaming.StreamingUnsupported(f"the CPU engine cannot render this: {why}")
+        if counts not in COUNT_MODES:
+            raise ValueError(f"counts must be one of {', '.join(COUNT_MODES)}, not {counts!r}")
+        import numba
+
+        self.k = kernels()
+        if threads:
+            numba.set_num_threads(int(threads))
+        self.threads = numba.get_num_threads()
+        self.draws, self.seed, self.counts = draws, int(seed) & 0x7FFFFFFF, counts
+        self.ls = int(subpixel_level)
+        self.w, self.h = camera.width, camera.height
+        self.W, self.H = self.w * self.ls, self.h * self.ls
+        self.hx, self.hy = (float(np.float32(x)) for x in camera.half_extent)
+        self.ortho = camera.type == "ortho"
+        self.lambert = shading == "lambert"
+        self.R = max(1, int(reps_per_task))
+        self.K = self.R * self.threads  # repetitions per batch
+        self.first_repetition = 0
+        t0 = time.perf_counter()
+        self.tables = [_Tables(d, self.W, self.hx, self.hy, self.ortho) for d in draws]
+        self.rays = subpixel_rays(self.W, self.H, self.hx, self.hy, self.ortho)
+        self.keys = np.empty((self.K, self.W * self.H), np.uint64)
+        self.setup_s = time.perf_counter() - t0
+        self.reset()
+
+    @property
+    def expected_candidates(self) -> float:
+        return float(sum(d.view.expected_candidates for d in self.draws))
+
+    def reset(self) -> None:
+        self.repetitions = 0
+        self.candidates = 0
+        self.mean = np.zeros((self.h, self.w, 4), np.float32)
+        self.m2 = np.zeros((self.h, self.w, 4), np.float32)
+        self.aux = np.full((self.h, self.w), NO_HIT_DEPTH, np.float32)
+        self.subvar = np.zeros((self.h, self.w, 4), np.float32)
+
+    def offsets(self, vi: int, k0: int, m: int) -> np.ndarray:
+        """(m, n_blocks + 1) prefix sums of volume vi's block counts of repetitions [k0, k0 + m)."""
+        t = self.tables[vi]
+        if self.counts == "gpu":
+            return self.draws[vi].view.offsets(self.seed, k0, m, vi)
+        off = np.empty((m, len(t.bfirst) + 1), np.int64)
+        self.k.block_counts(t.block_lam, t.block_exp, self.seed, k0, m, vi, off)
+        return off
+
+    def step(self, n: int, cancelled=None) -> None:
+        """Add n repetitions, a batch of up to K (threads × reps_per_task) at a time."""
+        done = 0
+        while done < n:
+            if cancelled is not None and cancelled():
+                from .errors import PBVRError
+
+                raise PBVRError("render cancelled")
+            m = min(self.K, n - done)
+            self._batch(self.repetitions, m)
+            self.repetitions += m
+            done += m
+
+    def _batch(self, e0: int, m: int) -> None:
+        kk = self.k
+        k0 = self.first_repetition + e0
+        offs = [self.offsets(vi, k0, m) for vi in range(len(self.draws))]
+        limit = min(streaming.MAX_INDEX, 1 << streaming.ID_BITS)
+        tops = [int(o[:, -1].max(initial=0)) for o in offs]
+        if max(tops, default=0) >= limit:
+            raise streaming.StreamingUnsupported(
+                f"{max(tops):,} candidates in one repetition (the streaming ids hold at most {limit - 1:,}): "
+                "raise the particle radius or lower the opacity")
+        self.candidates += int(sum(int(o[:, -1].sum()) for o in offs))
+        vbase = np.zeros(16, np.int64)
+        vbase[1:len(tops) + 1] = np.cumsum(tops)
+        colors = np.empty((m, max(int(vbase[len(tops)]), 1), 3), np.float32)
+        keys = self.keys[:m]
+        cleared = False
+        for vi, (t, off) in enumerate(zip(self.tables, offs)):
+            if len(t.bfirst) == 0:
+                continue
+            kk.splat_batch(keys, colors, off, int(vbase[vi]), self.R, t.nodes, t.cells, t.cellval, t.slot_cell,
+                           t.slot_frac, t.slot_r, t.slot_a, t.guide, t.bfirst, t.bcount, t.tf, t.n_knots,
+                           streaming.TF_BINS, t.mv, t.light, self.lambert, np.float32(float(f"{AMBIENT:.6f}")),
+                           self.seed, k0, vi, t.is_hex, self.W, self.H, np.float32(self.hx), np.float32(self.hy),
+                           self.ortho, self.rays, not cleared)
+            cleared = True
+        if not cleared:
+            keys.fill(np.uint64(kk.EMPTY_KEY))
+        kk.accumulate(keys.view(np.uint32), keys.view(np.float32), colors, vbase, self.ls, self.w, self.h, e0,
+                      self.mean, self.m2, self.aux, self.subvar)
+
+    def image(self) -> EnsembleImage:
+        """The ensemble: mean, standard error, nearest depth (+inf where nothing was hit), rows top-down."""
+        mean = self.mean[::-1].copy()
+        m2 = self.m2[::-1].copy()
+        subvar = self.subvar[::-1].copy()
+        err = standard_error(m2, subvar, self.repetitions, self.ls)
+        depth = self.aux[::-1].copy()
+        depth[depth >= NO_HIT_DEPTH * 0.5] = np.inf
+        stats = {"n": np.full(mean.shape, self.repetitions, np.float32), "mean": mean.copy(), "M2": m2,
+                 "subvar": subvar if self.repetitions >= 1 and self.ls > 1 else np.zeros_like(m2)}
+        meta = {"device": "cpu", "cpu_threads": self.threads, "cpu_counts": self.counts}
+        return EnsembleImage(rgba=mean, error=err, depth=depth, meta=meta, stats=stats)
+
+    def rms_error(self) -> float:
+        return rms_error(standard_error(self.m2, self.subvar, self.repetitions, self.ls))
+
+    def render(self, repetition_level: int, target_error: float = 0.0, max_repetitions: int = 1024,
+               progress=None, cancelled=None) -> tuple[EnsembleImage, dict]:
+        """Lr repetitions, or with ``target_error`` > 0 until the RMS standard error is ≤ it."""
+        t0 = time.perf_counter()
+        target = float(target_error) if target_error and target_error > 0 else 0.0
+        cap = max(int(max_repetitions), int(repetition_level)) if target else int(repetition_level)
+        next_check = int(repetition_level)
+        while self.repetitions < cap:
+            n = (next_check if target else cap) - self.repetitions
+            self.step(max(1, min(n, self.K)), cancelled)
+            if progress is not None:
+                progress(self.repetitions / (cap if target else repetition_level))
+            if target and self.repetitions >= next_check:
+                e = self.rms_error()
+                if e <= target:
+                    break
+                need = int(math.ceil(self.repetitions * (e / target) ** 2))
+                next_check = min(cap, max(self.repetitions + 1, min(2 * self.repetitions, need)))
+        image = self.image()
+        dt = time.perf_counter() - t0
+        stats = {"repetitions": self.repetitions, "candidates": self.candidates, "render_s": dt,
+                 "per_repetition_s": dt / max(self.repetitions, 1), "rms_error": rms_error(image.error)}
+        return image, stats

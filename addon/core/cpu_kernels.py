@@ -1,0 +1,527 @@
+"""The CPU engine's compiled kernels (numba): O-PBR streaming of one batch of repetitions.
+
+The same process as the GPU kernels (``gpu_shaders/stream_lib.glsl``), operation for operation in
+float32 where the GPU works in float32, so that a candidate made here has the GPU's bits:
+
+- the counter-based hash pcg3d of (candidate id, repetition, 2·seed [+ 1]), in uint32 arithmetic
+  (kept in uint64 and masked: numba has no wrapping uint32 scalars);
+- the cell by the block's guide table and a forward scan of its float32 cumulative fractions,
+  a uniform point (folded barycentrics; trilinear cells: uniform ξ with |det J| thinning), the
+  scalar, the thinning u·A_c < a(s) by the per-bin bound table, else the TF;
+- the exact coverage splat (the same cone box and per-subpixel distance test) and the
+  nearest-first rule: one packed 64-bit key per subpixel, depth bits << 32 | id, kept by a
+  minimum, so the winner is the nearest candidate, ties to the smallest id, as the GPU's exact
+  id pass makes it; the winner's colour is written when it is made (no colour pass);
+- Welford's mean and M2 over the repetitions in order, per pixel, as ``stream_accumulate_comp``.
+
+Designed for the CPU: a batch is split into tasks of R consecutive repetitions, one thread each
+(``prange``), with its own key images; a task walks the blocks in order and makes each block's
+candidates for its R repetitions together, so the block's cells and nodes stay in cache. Block
+counts are Poisson(Λ_b) drawn from the hash inside the kernel (:func:`block_counts`), or given
+(the GPU's numpy counts, for a render bit-equal with the GPU's).
+
+No bpy; numba is imported here only (core/cpu_engine.py imports this module lazily).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+F = np.float32
+U64 = np.uint64
+M32 = U64(0xFFFFFFFF)
+C_MUL = U64(1664525)
+C_ADD = U64(1013904223)
+S16 = U64(16)
+S8 = U64(8)
+S32 = U64(32)
+U24 = F(1.0 / 16777216.0)
+ONE = F(1.0)
+ZERO = F(0.0)
+HALF = F(0.5)
+TWO = F(2.0)
+MAX_OPACITY = F(1.0 - 1.0e-6)
+EPS_BOX = F(1e-3)
+NO_ID = U64(0xFFFFFFFF)
+EMPTY_KEY = U64((0x7F7FFFFF << 32) | 0xFFFFFFFF)
+POISSON_MARK = U64(0xF0000000)  # block-count streams: ids 0xF....... are no candidate's
+GOLDEN = U64(0x9E3779B9)
+
+
+@njit(cache=True, inline="always")
+def pcg3d(x, y, z):
+    """pcg3d (Jarzynski & Olano 2020) of three uint32 held in uint64, as stream_lib.glsl."""
+    x = (x * C_MUL + C_ADD) & M32
+    y = (y * C_MUL + C_ADD) & M32
+    z = (z * C_MUL + C_ADD) & M32
+    x = (x + y * z) & M32
+    y = (y + z * x) & M32
+    z = (z + x * y) & M32
+    x ^= x >> S16
+    y ^= y >> S16
+    z ^= z >> S16
+    x = (x + y * z) & M32
+    y = (y + z * x) & M32
+    z = (z + x * y) & M32
+    return x, y, z
+
+
+# -- block counts -----------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def _uniform53(kx, ky, kz, t):
+    a, b, _ = pcg3d(kx, ky, (kz + t) & M32)
+    return (float(a >> U64(5)) * 67108864.0 + float(b >> U64(6))) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True)
+def _poisson(lam, exp_neg, kx, ky, kz):
+    """Poisson(lam) from the uniforms of the stream (kx, ky, kz): inversion from 0 below 10
+    (exp_neg = e^-lam), else Hörmann's PTRS (transformed rejection, as numpy's), float64."""
+    if lam <= 0.0:
+        return 0
+    t = U64(0)
+    if lam < 10.0:
+        u = _uniform53(kx, ky, kz, t)
+        k = 0
+        p = exp_neg
+        c = p
+        while u >= c and k < 1000:
+            k += 1
+            p *= lam / k
+            c += p
+        return k
+    slam = math.sqrt(lam)
+    loglam = math.log(lam)
+    b = 0.931 + 2.53 * slam
+    a = -0.059 + 0.02483 * b
+    invalpha = 1.1239 + 1.1328 / (b - 3.4)
+    vr = 0.9277 - 3.6224 / (b - 2.0)
+    while True:
+        U = _uniform53(kx, ky, kz, t) - 0.5
+        V = _uniform53(kx, ky, kz, t + U64(1))
+        t += U64(2)
+        us = 0.5 - abs(U)
+        k = math.floor((2.0 * a / us + b) * U + lam + 0.43)
+        if us >= 0.07 and V <= vr:
+            return int(k)
+        if k < 0 or (us < 0.013 and V > us):
+            continue
+        if math.log(V) + math.log(invalpha) - math.log(a / (us * us) + b) <= -lam + k * loglam - math.lgamma(k + 1.0):
+            return int(k)
+
+
+@njit(cache=True, parallel=True)
+def block_counts(block_lam, block_exp, seed, first_rep, count, volume_index, off):
+    """off[i] = prefix sums of the block counts of repetition first_rep + i: block b's count is
+    Poisson(Λ_b) from the stream pcg3d(0xF0000000 | volume << 24 | b, repetition, 2·seed)
+    (no candidate id has the top nibble 0xF), so any range of repetitions gives the same counts."""
+    nb = block_lam.shape[0]
+    seed2 = (U64(seed) * U64(2)) & M32
+    vb = POISSON_MARK | (U64(volume_index) << U64(24))
+    for i in prange(count):
+        rep = U64(first_rep + i) & M32
+        off[i, 0] = 0
+        acc = 0
+        for b in range(nb):
+            kx, ky, kz = pcg3d(vb | U64(b), rep, seed2)
+            acc += _poisson(block_lam[b], block_exp[b], kx, ky, kz)
+            off[i, b + 1] = acc
+
+
+# -- the transfer function ---------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def _tf_lookup(tf, row, n, s):
+    """Piecewise-linear TF row at s (held at the ends): (c1, c2, c3) = mix of channels 1..3."""
+    k0 = tf[row, 0]
+    kn = tf[row, n - 1]
+    if not (s > k0[0]):
+        return k0[1], k0[2], k0[3]
+    if not (s < kn[0]):
+        return kn[1], kn[2], kn[3]
+    lo = 0
+    hi = n - 1
+    while hi - lo > 1:
+        mid = (lo + hi) >> 1
+        if tf[row, mid, 0] <= s:
+            lo = mid
+        else:
+            hi = mid
+    ax = tf[row, lo, 0]
+    bx = tf[row, hi, 0]
+    w = (s - ax) / (bx - ax) if bx > ax else ONE
+    w1 = ONE - w
+    return (tf[row, lo, 1] * w1 + tf[row, hi, 1] * w, tf[row, lo, 2] * w1 + tf[row, hi, 2] * w,
+            tf[row, lo, 3] * w1 + tf[row, hi, 3] * w)
+
+
+@njit(cache=True, inline="always")
+def _optical_depth(tf, n, s):
+    al, om, _ = _tf_lookup(tf, 0, n, s)
+    a = min(al, MAX_OPACITY)
+    if a < F(0.05):
+        return a * (ONE + a * (HALF + a * (F(1.0 / 3.0) + a * (F(0.25) + a * (F(0.2) + a * F(1.0 / 6.0))))))
+    if a < HALF:
+        return -np.log(ONE - a)
+    return -np.log(max(om, F(1.0e-6)))
+
+
+@njit(cache=True, inline="always")
+def _thin_accept(tf, n, bins, x, s):
+    b = min(int(min(max(s, ZERO), ONE) * F(bins)), bins - 1)
+    if x < tf[2, b, 0]:
+        return True
+    if x >= tf[2, b, 1]:
+        return False
+    return x < _optical_depth(tf, n, s)
+
+
+# -- candidates ---------------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def _pick_slot(first, n, r0, guide, frac):
+    u = F(r0) * U24
+    bn = int((r0 * U64(n)) >> U64(24))  # floor(u·n) exactly: the high word of (r0·2⁸)·n
+    i = first + guide[first + bn]
+    last = first + n - 1
+    while not (u < frac[i]) and i < last:
+        i += 1
+    return i
+
+
+@njit(cache=True, inline="always")
+def _tri(n0, n1, n2, n3, n4, n5, n6, n7, r, s, t, r1, s1, t1):
+    """One component of the trilinear map (VTK hexahedron order) at ξ and its ξ-derivatives, as
+    hex_eval of stream_lib.glsl."""
+    q = t1 * (s1 * (r1 * n0 + r * n1) + s * (r * n2 + r1 * n3)) + t * (s1 * (r1 * n4 + r * n5) + s * (r * n6 + r1 * n7))
+    dr = t1 * (s1 * (n1 - n0) + s * (n2 - n3)) + t * (s1 * (n5 - n4) + s * (n6 - n7))
+    ds = t1 * (r1 * (n3 - n0) + r * (n2 - n1)) + t * (r1 * (n7 - n4) + r * (n6 - n5))
+    dt = s1 * (r1 * (n4 - n0) + r * (n5 - n1)) + s * (r * (n6 - n2) + r1 * (n7 - n3))
+    return q, dr, ds, dt
+
+
+@njit(cache=True, inline="always")
+def _hex_comp(nodes, cn, c, r, s, t, r1, s1, t1):
+    return _tri(nodes[cn[0], c], nodes[cn[1], c], nodes[cn[2], c], nodes[cn[3], c], nodes[cn[4], c],
+                nodes[cn[5], c], nodes[cn[6], c], nodes[cn[7], c], r, s, t, r1, s1, t1)
+
+
+@njit(cache=True, inline="always")
+def _cross(ax, ay, az, bx, by, bz):
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
+@njit(cache=True, inline="always")
+def _tet_point(r1, r2, r3):
+    """Folded barycentric coordinates (Rocchini and Cignoni 2000), as make_candidate."""
+    s = F(r1) * U24
+    t = F(r2) * U24
+    v = F(r3) * U24
+    if s + t > ONE:
+        s = ONE - s
+        t = ONE - t
+    if t + v > ONE:
+        tmp = v
+        v = ONE - s - t
+        t = ONE - tmp
+    elif s + t + v > ONE:
+        tmp = v
+        v = s + t + v - ONE
+        s = ONE - t - tmp
+    return s, t, v
+
+
+@njit(cache=True, inline="always")
+def _make_tet(nodes, cn, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, tf, n_knots, bins, lambert):
+    """A uniform point of the tetrahedron, its scalar and thinning; (accepted, p, s, gradient)."""
+    ps, pt, pv = _tet_point(h0y >> S8, h0z >> S8, r3)
+    a = cn[0]
+    b = cn[1]
+    c = cn[2]
+    d = cn[3]
+    px = nodes[a, 0] + ps * (nodes[b, 0] - nodes[a, 0]) + pt * (nodes[c, 0] - nodes[a, 0]) + pv * (nodes[d, 0] - nodes[a, 0])
+    py = nodes[a, 1] + ps * (nodes[b, 1] - nodes[a, 1]) + pt * (nodes[c, 1] - nodes[a, 1]) + pv * (nodes[d, 1] - nodes[a, 1])
+    pz = nodes[a, 2] + ps * (nodes[b, 2] - nodes[a, 2]) + pt * (nodes[c, 2] - nodes[a, 2]) + pv * (nodes[d, 2] - nodes[a, 2])
+    if celldata:
+        sv = cellval[cell]
+    else:
+        sv = nodes[a, 3] + ps * (nodes[b, 3] - nodes[a, 3]) + pt * (nodes[c, 3] - nodes[a, 3]) + pv * (nodes[d, 3] - nodes[a, 3])
+    ok = _thin_accept(tf, n_knots, bins, F(r4) * U24 * slot_a, sv)
+    gx = ZERO
+    gy = ZERO
+    gz = ZERO
+    if ok and lambert and not celldata:
+        gx, gy, gz = _normal_tet(nodes, cn)
+    return ok, px, py, pz, sv, gx, gy, gz
+
+
+@njit(cache=True, inline="always")
+def _make_hex(nodes, cn, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, tf, n_knots, bins, lambert):
+    """A uniform ξ of the trilinear cell, kept with probability |det J| a(s) / (H_c A_c)."""
+    r = F(h0y >> S8) * U24
+    s = F(h0z >> S8) * U24
+    t = F(r3) * U24
+    r1 = ONE - r
+    s1 = ONE - s
+    t1 = ONE - t
+    px, xr, xs, xt = _hex_comp(nodes, cn, 0, r, s, t, r1, s1, t1)
+    py, yr, ys, yt = _hex_comp(nodes, cn, 1, r, s, t, r1, s1, t1)
+    pz, zr, zs, zt = _hex_comp(nodes, cn, 2, r, s, t, r1, s1, t1)
+    qw, wr, ws, wt = _hex_comp(nodes, cn, 3, r, s, t, r1, s1, t1)
+    sv = cellval[cell] if celldata else qw
+    ax, ay, az = _cross(xs, ys, zs, xt, yt, zt)
+    hj = abs(xr * ax + yr * ay + zr * az)
+    ok = hj > ZERO and _thin_accept(tf, n_knots, bins, F(r4) * U24 * slot_a / hj, sv)
+    gx = ZERO
+    gy = ZERO
+    gz = ZERO
+    if ok and lambert and not celldata:
+        bx, by, bz = _cross(xt, yt, zt, xr, yr, zr)
+        cx, cy, cz = _cross(xr, yr, zr, xs, ys, zs)
+        gx = wr * ax + ws * bx + wt * cx
+        gy = wr * ay + ws * by + wt * cy
+        gz = wr * az + ws * bz + wt * cz
+    return ok, px, py, pz, sv, gx, gy, gz
+
+
+@njit(cache=True, inline="always")
+def _normal_tet(nodes, cn):
+    e1x = nodes[cn[1], 0] - nodes[cn[0], 0]
+    e1y = nodes[cn[1], 1] - nodes[cn[0], 1]
+    e1z = nodes[cn[1], 2] - nodes[cn[0], 2]
+    e2x = nodes[cn[2], 0] - nodes[cn[0], 0]
+    e2y = nodes[cn[2], 1] - nodes[cn[0], 1]
+    e2z = nodes[cn[2], 2] - nodes[cn[0], 2]
+    e3x = nodes[cn[3], 0] - nodes[cn[0], 0]
+    e3y = nodes[cn[3], 1] - nodes[cn[0], 1]
+    e3z = nodes[cn[3], 2] - nodes[cn[0], 2]
+    s0 = nodes[cn[0], 3]
+    d1 = nodes[cn[1], 3] - s0
+    d2 = nodes[cn[2], 3] - s0
+    d3 = nodes[cn[3], 3] - s0
+    ax, ay, az = _cross(e2x, e2y, e2z, e3x, e3y, e3z)
+    bx, by, bz = _cross(e3x, e3y, e3z, e1x, e1y, e1z)
+    cx, cy, cz = _cross(e1x, e1y, e1z, e2x, e2y, e2z)
+    return d1 * ax + d2 * bx + d3 * cx, d1 * ay + d2 * by + d3 * cy, d1 * az + d2 * bz + d3 * cz
+
+
+# -- the splat ------------------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def _splat(keys, k, cx, cy, cz, r, key_lo, W, H, hx, hy, ortho, dirs, bits_f, bits_u):
+    """Every subpixel whose centre ray passes within r of the view-space centre c: its key lowered
+    to (depth bits << 32 | id) where that is less (splat() of stream_lib.glsl)."""
+    depth = -cz
+    fw = F(W)
+    fh = F(H)
+    if ortho:
+        if not (depth > ZERO):
+            return
+        lox = cx - r
+        loy = cy - r
+        hix = cx + r
+        hiy = cy + r
+    else:
+        if not (depth > -r):
+            return
+        L2 = max(cx * cx + cy * cy + cz * cz, F(1e-37))
+        sn = r * r / L2
+        inv = ONE / np.sqrt(L2)
+        chx = cx * inv
+        chy = cy * inv
+        chz = cz * inv
+        den = chz * chz - sn
+        if den > F(1e-7) and -cz > ZERO:
+            dx = np.sqrt(max(sn * (chz * chz + chx * chx - sn), ZERO))
+            dy = np.sqrt(max(sn * (chz * chz + chy * chy - sn), ZERO))
+            mx = -chx * chz
+            my = -chy * chz
+            lox = (mx - dx) / den
+            hix = (mx + dx) / den
+            loy = (my - dy) / den
+            hiy = (my + dy) / den
+        else:
+            lox = -hx
+            loy = -hy
+            hix = hx
+            hiy = hy
+    p0x = (lox / hx * HALF + HALF) * fw - HALF - EPS_BOX
+    p0y = (loy / hy * HALF + HALF) * fh - HALF - EPS_BOX
+    p1x = (hix / hx * HALF + HALF) * fw - HALF + EPS_BOX
+    p1y = (hiy / hy * HALF + HALF) * fh - HALF + EPS_BOX
+    p0x = min(max(np.ceil(p0x), ZERO), fw)
+    p0y = min(max(np.ceil(p0y), ZERO), fh)
+    p1x = min(max(np.floor(p1x), F(-1.0)), fw - ONE)
+    p1y = min(max(np.floor(p1y), F(-1.0)), fh - ONE)
+    i0x = int(p0x)
+    i0y = int(p0y)
+    i1x = int(p1x)
+    i1y = int(p1y)
+    if i0x > i1x or i0y > i1y:
+        return
+    bits_f[0] = max(depth, F(1e-30))
+    key = (U64(bits_u[0]) << S32) | key_lo
+    r2 = r * r
+    for y in range(i0y, i1y + 1):
+        row = y * W
+        for x in range(i0x, i1x + 1):
+            if ortho:
+                ex = cx - dirs[y, x, 0]
+                ey = cy - dirs[y, x, 1]
+                d2 = ex * ex + ey * ey
+            else:
+                ux = dirs[y, x, 0]
+                uy = dirs[y, x, 1]
+                uz = dirs[y, x, 2]
+                if cx * ux + cy * uy + cz * uz <= ZERO:
+                    continue
+                qx, qy, qz = _cross(cx, cy, cz, ux, uy, uz)
+                d2 = qx * qx + qy * qy + qz * qz
+            if d2 > r2:
+                continue
+            if key < keys[k, row + x]:
+                keys[k, row + x] = key
+
+
+@njit(cache=True, parallel=True)
+def splat_batch(keys, colors, off, base, R, nodes, cells, cellval, slot_cell, slot_frac, slot_r, slot_a, guide,
+                bfirst, bcount, tf, n_knots, bins, mv, light, lambert, ambient, seed, first_rep, volume_index,
+                is_hex, W, H, hx, hy, ortho, dirs, clear):
+    """The candidates of repetitions first_rep + [0, K) of one volume (K = off.shape[0]) splatted
+    into keys[k] (W·H packed keys each), their colours (r, g, b, premultiplied α = 1 implied) in
+    colors[k, base + j]; tasks of R repetitions in parallel, blocks outermost within a task.
+    Returns nothing; ``clear`` resets the task's key images first."""
+    K = off.shape[0]
+    nb = bfirst.shape[0]
+    ntask = (K + R - 1) // R
+    seed2 = (U64(seed) * U64(2)) & M32
+    vbits = U64(volume_index) << U64(28)
+    celldata = cellval.shape[0] > 0
+    for task in prange(ntask):
+        k0 = task * R
+        k1 = min(K, k0 + R)
+        if clear:
+            for k in range(k0, k1):
+                keys[k, :] = EMPTY_KEY
+        bits_f = np.empty(1, np.float32)
+        bits_u = bits_f.view(np.uint32)
+        for b in range(nb):
+            first = bfirst[b]
+            n = bcount[b]
+            for k in range(k0, k1):
+                rep = U64(first_rep + k) & M32
+                j0 = off[k, b]
+                j1 = off[k, b + 1]
+                for j in range(j0, j1):
+                    cid = vbits | U64(j)
+                    h0x, h0y, h0z = pcg3d(cid, rep, seed2)
+                    h1x, h1y, _ = pcg3d(cid, rep, (seed2 + U64(1)) & M32)
+                    i = _pick_slot(first, n, h0x >> S8, guide, slot_frac)
+                    cell = slot_cell[i]
+                    cn = cells[cell]
+                    if is_hex:
+                        ok, px, py, pz, sv, gx, gy, gz = _make_hex(nodes, cn, cellval, cell, celldata, h0y, h0z,
+                                                                   h1x >> S8, h1y >> S8, slot_a[i], tf, n_knots,
+                                                                   bins, lambert)
+                    else:
+                        ok, px, py, pz, sv, gx, gy, gz = _make_tet(nodes, cn, cellval, cell, celldata, h0y, h0z,
+                                                                   h1x >> S8, h1y >> S8, slot_a[i], tf, n_knots,
+                                                                   bins, lambert)
+                    if not ok:
+                        continue
+                    # view space (ModelView * vec4(p, 1))
+                    vx = mv[0, 0] * px + mv[0, 1] * py + mv[0, 2] * pz + mv[0, 3]
+                    vy = mv[1, 0] * px + mv[1, 1] * py + mv[1, 2] * pz + mv[1, 3]
+                    vz = mv[2, 0] * px + mv[2, 1] * py + mv[2, 2] * pz + mv[2, 3]
+                    # the colour: TF row 1 at s, Lambert by the cell's gradient direction
+                    cr, cg, cb = _tf_lookup(tf, 1, n_knots, sv)
+                    shade = ONE
+                    ll = np.sqrt(gx * gx + gy * gy + gz * gz)
+                    if ll > ZERO:
+                        shade = ambient + (ONE - ambient) * abs(gx / ll * light[0] + gy / ll * light[1] + gz / ll * light[2])
+                    colors[k, base + j, 0] = cr * shade
+                    colors[k, base + j, 1] = cg * shade
+                    colors[k, base + j, 2] = cb * shade
+                    _splat(keys, k, vx, vy, vz, slot_r[i], vbits | U64(j), W, H, hx, hy, ortho, dirs, bits_f, bits_u)
+
+
+@njit(cache=True, parallel=True)
+def accumulate(keys32, keysf, colors, vbase, ls, w, h, count0, mean, m2, aux, subvar):
+    """Fold repetitions [0, K) of the batch into the running mean and M2 (Welford, in order), per
+    pixel: the Ls × Ls subpixels' winners' colours (transparent black where none) box-filtered.
+    count0 repetitions are already in (mean, m2, aux); the first repetition of an ensemble with
+    Ls > 1 also stores the variance of its subpixels. keys32/keysf: the keys as (id, depth bits)
+    uint32 pairs and as floats (depth at 2i + 1)."""
+    K = keys32.shape[0]
+    W = w * ls
+    n = F(ls * ls)
+    for py in prange(h):
+        for px in range(w):
+            m0 = mean[py, px, 0]
+            m1 = mean[py, px, 1]
+            mm2 = mean[py, px, 2]
+            m3 = mean[py, px, 3]
+            q0 = m2[py, px, 0]
+            q1 = m2[py, px, 1]
+            q2 = m2[py, px, 2]
+            q3 = m2[py, px, 3]
+            dmin = aux[py, px]
+            for k in range(K):
+                s0 = ZERO
+                s1 = ZERO
+                s2 = ZERO
+                s3 = ZERO
+                t0 = ZERO
+                t1 = ZERO
+                t2 = ZERO
+                t3 = ZERO
+                for jj in range(ls):
+                    for ii in range(ls):
+                        q = (py * ls + jj) * W + px * ls + ii
+                        cid = keys32[k, 2 * q]
+                        if cid != NO_ID:
+                            d = keysf[k, 2 * q + 1]
+                            dmin = min(dmin, d)
+                            j = vbase[cid >> U64(28)] + (cid & U64(0x0FFFFFFF))
+                            c0 = colors[k, j, 0]
+                            c1 = colors[k, j, 1]
+                            c2 = colors[k, j, 2]
+                            s0 += c0
+                            s1 += c1
+                            s2 += c2
+                            s3 += ONE
+                            t0 += c0 * c0
+                            t1 += c1 * c1
+                            t2 += c2 * c2
+                            t3 += ONE
+                x0 = s0 / n
+                x1 = s1 / n
+                x2 = s2 / n
+                x3 = s3 / n
+                cnt = count0 + k + 1
+                if cnt == 1 and ls > 1:
+                    subvar[py, px, 0] = max((t0 - s0 * s0 / n) / (n - ONE), ZERO)
+                    subvar[py, px, 1] = max((t1 - s1 * s1 / n) / (n - ONE), ZERO)
+                    subvar[py, px, 2] = max((t2 - s2 * s2 / n) / (n - ONE), ZERO)
+                    subvar[py, px, 3] = max((t3 - s3 * s3 / n) / (n - ONE), ZERO)
+                fc = F(cnt)
+                d0 = x0 - m0
+                m0 += d0 / fc
+                q0 += d0 * (x0 - m0)
+                d1 = x1 - m1
+                m1 += d1 / fc
+                q1 += d1 * (x1 - m1)
+                d2 = x2 - mm2
+                mm2 += d2 / fc
+                q2 += d2 * (x2 - mm2)
+                d3 = x3 - m3
+                m3 += d3 / fc
+                q3 += d3 * (x3 - m3)
+            mean[py, px, 0] = m0
+            mean[py, px, 1] = m1
+            mean[py, px, 2] = mm2
+            mean[py, px, 3] = m3
+            m2[py, px, 0] = q0
+            m2[py, px, 1] = q1
+            m2[py, px, 2] = q2
+            m2[py, px, 3] = q3
+            aux[py, px] = dmin
