@@ -33,8 +33,13 @@ from .accumulation import EnsembleImage, rms_error, standard_error
 from .shading import AMBIENT
 
 NO_HIT_DEPTH = 3.0e38  # the GPU path's "no hit" depth (gpu_renderer.NO_HIT_DEPTH)
-REPS_PER_TASK = 4  # repetitions one thread makes together, block by block
+# repetitions one thread makes together, block by block (more: a block's cells are reused by more
+# candidates while in cache; measured 190 ns per candidate at 2, 128 at 8, 113 at 32 with one thread
+# at 1M tets, 256²), as many as fit IMAGE_BUDGET of key and colour images per thread, at most 32
+IMAGE_BUDGET = 24 << 20
+MAX_REPS_PER_TASK = 32
 COUNT_MODES = ("hash", "gpu")
+TF_GUIDE_BINS = 1024  # bins of the TF knots' guide table
 _KERNELS = None
 
 
@@ -120,11 +125,31 @@ class _Tables:
         self.block_exp = np.exp(-self.block_lam)
         self.tf = np.ascontiguousarray(vol.tf_knots, dtype=np.float32)
         self.n_knots = int(vol.n_knots)
+        self.tfg, self.tfsc = tf_guide(self.tf, self.n_knots)
         self.mv = np.ascontiguousarray(np.asarray(d.model_view, dtype=np.float64).astype(np.float32))
         self.light = np.ascontiguousarray(np.asarray(d.light_object, dtype=np.float64).astype(np.float32))
         self.is_hex = vol.kind != "tet"
         if len(self.bfirst) >= 1 << 24:
             raise streaming.StreamingUnsupported(f"{len(self.bfirst):,} blocks (the CPU engine's count streams hold 2²⁴)")
+
+
+def tf_guide(tf: np.ndarray, n: int, bins: int = TF_GUIDE_BINS) -> tuple[np.ndarray, np.ndarray]:
+    """Per TF row, the knot at or before each of ``bins`` equal bins of [x_0, x_{n-1}] (taken at the
+    bin before's lower edge, so that a scalar rounded into a neighbouring bin still starts at or
+    before its own knot), and the float32 bins per unit scalar: the kernels start their knot scan
+    there."""
+    rows = tf.shape[0]
+    guide = np.zeros((rows, bins), np.int32)
+    scale = np.zeros(rows, np.float32)
+    for r in range(rows):  # a few rows
+        x = tf[r, :n, 0].astype(np.float64)
+        span = x[-1] - x[0]
+        if n < 2 or not span > 0:
+            continue
+        scale[r] = np.float32(bins / span)
+        edges = x[0] + (np.arange(bins) - 1.0) * span / bins
+        guide[r] = np.clip(np.searchsorted(x, edges, side="right") - 1, 0, n - 2)
+    return guide, scale
 
 
 def subpixel_rays(W: int, H: int, hx: float, hy: float, ortho: bool) -> np.ndarray:
@@ -151,11 +176,12 @@ class CpuEngine:
     ``draws``: objects with ``volume`` (:class:`streaming.StreamVolume`), ``model_view`` (4×4, local
     relative to the volume centre → view), ``light_object`` (unit light in local space), ``radius``,
     ``optical_depth_cut``, ``view`` (:class:`streaming.ViewTables` or None: built here) and ``clip``
-    (``ensemble.StreamDraw`` is one). ``threads``: numba threads (default: numba's).
+    (``ensemble.StreamDraw`` is one). ``threads``: numba threads (default: numba's);
+    ``reps_per_task``: repetitions per thread and pass over the blocks (default: from IMAGE_BUDGET).
     """
 
     def __init__(self, draws, camera, subpixel_level: int, shading: str = "lambert", seed: int = 0,
-                 counts: str = "hash", reps_per_task: int = REPS_PER_TASK, threads: int | None = None):
+                 counts: str = "hash", reps_per_task: int | None = None, threads: int | None = None):
         why = unsupported(draws)
         if why:
             raise streaming.StreamingUnsupported(f"the CPU engine cannot render this: {why}")
@@ -174,13 +200,15 @@ class CpuEngine:
         self.hx, self.hy = (float(np.float32(x)) for x in camera.half_extent)
         self.ortho = camera.type == "ortho"
         self.lambert = shading == "lambert"
-        self.R = max(1, int(reps_per_task))
+        per_rep = self.W * self.H * 20  # 8 B key + 12 B colour per subpixel
+        self.R = max(1, int(reps_per_task) if reps_per_task else min(MAX_REPS_PER_TASK, IMAGE_BUDGET // per_rep))
         self.K = self.R * self.threads  # repetitions per batch
         self.first_repetition = 0
         t0 = time.perf_counter()
         self.tables = [_Tables(d, self.W, self.hx, self.hy, self.ortho) for d in draws]
         self.rays = subpixel_rays(self.W, self.H, self.hx, self.hy, self.ortho)
-        self.keys = np.empty((self.K, self.W * self.H), np.uint64)
+        self.keys = np.empty((self.K, self.W * self.H), np.uint64)  # depth bits << 32 | id per subpixel
+        self.colimg = np.empty((self.K, self.W * self.H, 3), np.float32)  # the winners' colours
         self.setup_s = time.perf_counter() - t0
         self.reset()
 
@@ -229,23 +257,21 @@ class CpuEngine:
                 f"{max(tops):,} candidates in one repetition (the streaming ids hold at most {limit - 1:,}): "
                 "raise the particle radius or lower the opacity")
         self.candidates += int(sum(int(o[:, -1].sum()) for o in offs))
-        vbase = np.zeros(16, np.int64)
-        vbase[1:len(tops) + 1] = np.cumsum(tops)
-        colors = np.empty((m, max(int(vbase[len(tops)]), 1), 3), np.float32)
         keys = self.keys[:m]
+        R = min(self.R, -(-m // self.threads))  # a short batch still uses every thread
         cleared = False
         for vi, (t, off) in enumerate(zip(self.tables, offs)):
             if len(t.bfirst) == 0:
                 continue
-            kk.splat_batch(keys, colors, off, int(vbase[vi]), self.R, t.nodes, t.cells, t.cellval, t.slot_cell,
-                           t.slot_frac, t.slot_r, t.slot_a, t.guide, t.bfirst, t.bcount, t.tf, t.n_knots,
+            kk.splat_batch(keys, self.colimg, off, R, t.nodes, t.cells, t.cellval, t.slot_cell, t.slot_frac,
+                           t.slot_r, t.slot_a, t.guide, t.bfirst, t.bcount, t.tf, t.tfg, t.tfsc, t.n_knots,
                            streaming.TF_BINS, t.mv, t.light, self.lambert, np.float32(float(f"{AMBIENT:.6f}")),
                            self.seed, k0, vi, t.is_hex, self.W, self.H, np.float32(self.hx), np.float32(self.hy),
                            self.ortho, self.rays, not cleared)
             cleared = True
         if not cleared:
             keys.fill(np.uint64(kk.EMPTY_KEY))
-        kk.accumulate(keys.view(np.uint32), keys.view(np.float32), colors, vbase, self.ls, self.w, self.h, e0,
+        kk.accumulate(keys.view(np.uint32), keys.view(np.float32), self.colimg, self.ls, self.w, self.h, e0,
                       self.mean, self.m2, self.aux, self.subvar)
 
     def image(self) -> EnsembleImage:

@@ -43,7 +43,7 @@ ZERO = F(0.0)
 HALF = F(0.5)
 TWO = F(2.0)
 MAX_OPACITY = F(1.0 - 1.0e-6)
-EPS_BOX = F(1e-3)
+EPS_BOX = F(2e-3)
 NO_ID = U64(0xFFFFFFFF)
 EMPTY_KEY = U64((0x7F7FFFFF << 32) | 0xFFFFFFFF)
 POISSON_MARK = U64(0xF0000000)  # block-count streams: ids 0xF....... are no candidate's
@@ -132,33 +132,33 @@ def block_counts(block_lam, block_exp, seed, first_rep, count, volume_index, off
 
 # -- the transfer function ---------------------------------------------------------------------------
 @njit(cache=True, inline="always")
-def _tf_lookup(tf, row, n, s):
-    """Piecewise-linear TF row at s (held at the ends): (c1, c2, c3) = mix of channels 1..3."""
-    k0 = tf[row, 0]
-    kn = tf[row, n - 1]
-    if not (s > k0[0]):
-        return k0[1], k0[2], k0[3]
-    if not (s < kn[0]):
-        return kn[1], kn[2], kn[3]
-    lo = 0
-    hi = n - 1
-    while hi - lo > 1:
-        mid = (lo + hi) >> 1
-        if tf[row, mid, 0] <= s:
-            lo = mid
-        else:
-            hi = mid
+def _tf_lookup(tf, tfg, tfsc, row, n, s):
+    """Piecewise-linear TF row at s (held at the ends): channels 1..3 mixed as llvmpipe mixes
+    them, a + w·(b − a). The knot interval (the largest lo with x[lo] ≤ s) is found from the guide
+    row tfg (the knot at or before each of its bins' lower edges, one bin early) and a forward
+    scan: the same interval as the GPU's binary search, which is unique."""
+    if not (s > tf[row, 0, 0]):
+        return tf[row, 0, 1], tf[row, 0, 2], tf[row, 0, 3]
+    if not (s < tf[row, n - 1, 0]):
+        return tf[row, n - 1, 1], tf[row, n - 1, 2], tf[row, n - 1, 3]
+    g = tfg.shape[1]
+    b = int(min(max((s - tf[row, 0, 0]) * tfsc[row], ZERO), F(g - 1)))
+    lo = tfg[row, b]
+    while tf[row, lo + 1, 0] <= s:
+        lo += 1
+    hi = lo + 1
     ax = tf[row, lo, 0]
     bx = tf[row, hi, 0]
     w = (s - ax) / (bx - ax) if bx > ax else ONE
-    w1 = ONE - w
-    return (tf[row, lo, 1] * w1 + tf[row, hi, 1] * w, tf[row, lo, 2] * w1 + tf[row, hi, 2] * w,
-            tf[row, lo, 3] * w1 + tf[row, hi, 3] * w)
+    a1 = tf[row, lo, 1]
+    a2 = tf[row, lo, 2]
+    a3 = tf[row, lo, 3]
+    return a1 + w * (tf[row, hi, 1] - a1), a2 + w * (tf[row, hi, 2] - a2), a3 + w * (tf[row, hi, 3] - a3)
 
 
 @njit(cache=True, inline="always")
-def _optical_depth(tf, n, s):
-    al, om, _ = _tf_lookup(tf, 0, n, s)
+def _optical_depth(tf, tfg, tfsc, n, s):
+    al, om, _ = _tf_lookup(tf, tfg, tfsc, 0, n, s)
     a = min(al, MAX_OPACITY)
     if a < F(0.05):
         return a * (ONE + a * (HALF + a * (F(1.0 / 3.0) + a * (F(0.25) + a * (F(0.2) + a * F(1.0 / 6.0))))))
@@ -168,13 +168,13 @@ def _optical_depth(tf, n, s):
 
 
 @njit(cache=True, inline="always")
-def _thin_accept(tf, n, bins, x, s):
+def _thin_accept(tf, tfg, tfsc, n, bins, x, s):
     b = min(int(min(max(s, ZERO), ONE) * F(bins)), bins - 1)
     if x < tf[2, b, 0]:
         return True
     if x >= tf[2, b, 1]:
         return False
-    return x < _optical_depth(tf, n, s)
+    return x < _optical_depth(tf, tfg, tfsc, n, s)
 
 
 # -- candidates ---------------------------------------------------------------------------------------
@@ -201,9 +201,10 @@ def _tri(n0, n1, n2, n3, n4, n5, n6, n7, r, s, t, r1, s1, t1):
 
 
 @njit(cache=True, inline="always")
-def _hex_comp(nodes, cn, c, r, s, t, r1, s1, t1):
-    return _tri(nodes[cn[0], c], nodes[cn[1], c], nodes[cn[2], c], nodes[cn[3], c], nodes[cn[4], c],
-                nodes[cn[5], c], nodes[cn[6], c], nodes[cn[7], c], r, s, t, r1, s1, t1)
+def _hex_comp(nodes, cells, cell, c, r, s, t, r1, s1, t1):
+    return _tri(nodes[cells[cell, 0], c], nodes[cells[cell, 1], c], nodes[cells[cell, 2], c],
+                nodes[cells[cell, 3], c], nodes[cells[cell, 4], c], nodes[cells[cell, 5], c],
+                nodes[cells[cell, 6], c], nodes[cells[cell, 7], c], r, s, t, r1, s1, t1)
 
 
 @njit(cache=True, inline="always")
@@ -232,13 +233,13 @@ def _tet_point(r1, r2, r3):
 
 
 @njit(cache=True, inline="always")
-def _make_tet(nodes, cn, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, tf, n_knots, bins, lambert):
+def _make_tet(nodes, cells, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, tf, tfg, tfsc, n_knots, bins, lambert):
     """A uniform point of the tetrahedron, its scalar and thinning; (accepted, p, s, gradient)."""
     ps, pt, pv = _tet_point(h0y >> S8, h0z >> S8, r3)
-    a = cn[0]
-    b = cn[1]
-    c = cn[2]
-    d = cn[3]
+    a = cells[cell, 0]
+    b = cells[cell, 1]
+    c = cells[cell, 2]
+    d = cells[cell, 3]
     px = nodes[a, 0] + ps * (nodes[b, 0] - nodes[a, 0]) + pt * (nodes[c, 0] - nodes[a, 0]) + pv * (nodes[d, 0] - nodes[a, 0])
     py = nodes[a, 1] + ps * (nodes[b, 1] - nodes[a, 1]) + pt * (nodes[c, 1] - nodes[a, 1]) + pv * (nodes[d, 1] - nodes[a, 1])
     pz = nodes[a, 2] + ps * (nodes[b, 2] - nodes[a, 2]) + pt * (nodes[c, 2] - nodes[a, 2]) + pv * (nodes[d, 2] - nodes[a, 2])
@@ -246,17 +247,12 @@ def _make_tet(nodes, cn, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, tf, 
         sv = cellval[cell]
     else:
         sv = nodes[a, 3] + ps * (nodes[b, 3] - nodes[a, 3]) + pt * (nodes[c, 3] - nodes[a, 3]) + pv * (nodes[d, 3] - nodes[a, 3])
-    ok = _thin_accept(tf, n_knots, bins, F(r4) * U24 * slot_a, sv)
-    gx = ZERO
-    gy = ZERO
-    gz = ZERO
-    if ok and lambert and not celldata:
-        gx, gy, gz = _normal_tet(nodes, cn)
-    return ok, px, py, pz, sv, gx, gy, gz
+    ok = _thin_accept(tf, tfg, tfsc, n_knots, bins, F(r4) * U24 * slot_a, sv)
+    return ok, px, py, pz, sv, ZERO, ZERO, ZERO  # the gradient: made when the candidate wins
 
 
 @njit(cache=True, inline="always")
-def _make_hex(nodes, cn, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, tf, n_knots, bins, lambert):
+def _make_hex(nodes, cells, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, tf, tfg, tfsc, n_knots, bins, lambert):
     """A uniform ξ of the trilinear cell, kept with probability |det J| a(s) / (H_c A_c)."""
     r = F(h0y >> S8) * U24
     s = F(h0z >> S8) * U24
@@ -264,14 +260,14 @@ def _make_hex(nodes, cn, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, tf, 
     r1 = ONE - r
     s1 = ONE - s
     t1 = ONE - t
-    px, xr, xs, xt = _hex_comp(nodes, cn, 0, r, s, t, r1, s1, t1)
-    py, yr, ys, yt = _hex_comp(nodes, cn, 1, r, s, t, r1, s1, t1)
-    pz, zr, zs, zt = _hex_comp(nodes, cn, 2, r, s, t, r1, s1, t1)
-    qw, wr, ws, wt = _hex_comp(nodes, cn, 3, r, s, t, r1, s1, t1)
+    px, xr, xs, xt = _hex_comp(nodes, cells, cell, 0, r, s, t, r1, s1, t1)
+    py, yr, ys, yt = _hex_comp(nodes, cells, cell, 1, r, s, t, r1, s1, t1)
+    pz, zr, zs, zt = _hex_comp(nodes, cells, cell, 2, r, s, t, r1, s1, t1)
+    qw, wr, ws, wt = _hex_comp(nodes, cells, cell, 3, r, s, t, r1, s1, t1)
     sv = cellval[cell] if celldata else qw
     ax, ay, az = _cross(xs, ys, zs, xt, yt, zt)
     hj = abs(xr * ax + yr * ay + zr * az)
-    ok = hj > ZERO and _thin_accept(tf, n_knots, bins, F(r4) * U24 * slot_a / hj, sv)
+    ok = hj > ZERO and _thin_accept(tf, tfg, tfsc, n_knots, bins, F(r4) * U24 * slot_a / hj, sv)
     gx = ZERO
     gy = ZERO
     gz = ZERO
@@ -285,20 +281,20 @@ def _make_hex(nodes, cn, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, tf, 
 
 
 @njit(cache=True, inline="always")
-def _normal_tet(nodes, cn):
-    e1x = nodes[cn[1], 0] - nodes[cn[0], 0]
-    e1y = nodes[cn[1], 1] - nodes[cn[0], 1]
-    e1z = nodes[cn[1], 2] - nodes[cn[0], 2]
-    e2x = nodes[cn[2], 0] - nodes[cn[0], 0]
-    e2y = nodes[cn[2], 1] - nodes[cn[0], 1]
-    e2z = nodes[cn[2], 2] - nodes[cn[0], 2]
-    e3x = nodes[cn[3], 0] - nodes[cn[0], 0]
-    e3y = nodes[cn[3], 1] - nodes[cn[0], 1]
-    e3z = nodes[cn[3], 2] - nodes[cn[0], 2]
-    s0 = nodes[cn[0], 3]
-    d1 = nodes[cn[1], 3] - s0
-    d2 = nodes[cn[2], 3] - s0
-    d3 = nodes[cn[3], 3] - s0
+def _normal_tet(nodes, i0, i1, i2, i3):
+    e1x = nodes[i1, 0] - nodes[i0, 0]
+    e1y = nodes[i1, 1] - nodes[i0, 1]
+    e1z = nodes[i1, 2] - nodes[i0, 2]
+    e2x = nodes[i2, 0] - nodes[i0, 0]
+    e2y = nodes[i2, 1] - nodes[i0, 1]
+    e2z = nodes[i2, 2] - nodes[i0, 2]
+    e3x = nodes[i3, 0] - nodes[i0, 0]
+    e3y = nodes[i3, 1] - nodes[i0, 1]
+    e3z = nodes[i3, 2] - nodes[i0, 2]
+    s0 = nodes[i0, 3]
+    d1 = nodes[i1, 3] - s0
+    d2 = nodes[i2, 3] - s0
+    d3 = nodes[i3, 3] - s0
     ax, ay, az = _cross(e2x, e2y, e2z, e3x, e3y, e3z)
     bx, by, bz = _cross(e3x, e3y, e3z, e1x, e1y, e1z)
     cx, cy, cz = _cross(e1x, e1y, e1z, e2x, e2y, e2z)
@@ -307,22 +303,36 @@ def _normal_tet(nodes, cn):
 
 # -- the splat ------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
-def _splat(keys, k, cx, cy, cz, r, key_lo, W, H, hx, hy, ortho, dirs, bits_f, bits_u):
-    """Every subpixel whose centre ray passes within r of the view-space centre c: its key lowered
-    to (depth bits << 32 | id) where that is less (splat() of stream_lib.glsl)."""
+def _box(cx, cy, cz, r, fw, fh, sx, sy, ox, oy, hx, hy, kp, ortho):
+    """The subpixels [i0x, i1x] × [i0y, i1y] whose centre rays may pass within r of the view-space
+    centre c (empty: i0 > i1), grown by 2·10⁻³ subpixel: a bound from c's projection where c is
+    more than 2r in front of the eye, else the cone's tangent-plane box (cone_box of
+    coverage_lib.glsl); the image-plane box for orthographic views. It only bounds the
+    per-subpixel test, which decides; with a margin over the GPU's 10⁻³, rounding differences here
+    change no decision. Subpixel x = p·sx + ox (sx = W/(2·hx), ox = W/2 − ½), likewise y."""
     depth = -cz
-    fw = F(W)
-    fh = F(H)
     if ortho:
         if not (depth > ZERO):
-            return
+            return 1, 1, 0, 0
         lox = cx - r
         loy = cy - r
         hix = cx + r
         hiy = cy + r
+    elif depth > TWO * r:
+        # |c × d̂| ≥ depth·|p − p_c| / √(1 + |p|²) for the ray through the image-plane point p
+        # (p_c = c's projection): a covered subpixel has |p − p_c| ≤ r·√(1 + hx² + hy²)/depth
+        # (kp = that root, with a relative margin). Two divisions instead of the cone box's eight.
+        idp = ONE / depth
+        e = r * kp * idp
+        pcx = cx * idp
+        pcy = cy * idp
+        lox = pcx - e
+        hix = pcx + e
+        loy = pcy - e
+        hiy = pcy + e
     else:
         if not (depth > -r):
-            return
+            return 1, 1, 0, 0
         L2 = max(cx * cx + cy * cy + cz * cz, F(1e-37))
         sn = r * r / L2
         inv = ONE / np.sqrt(L2)
@@ -330,66 +340,37 @@ def _splat(keys, k, cx, cy, cz, r, key_lo, W, H, hx, hy, ortho, dirs, bits_f, bi
         chy = cy * inv
         chz = cz * inv
         den = chz * chz - sn
-        if den > F(1e-7) and -cz > ZERO:
+        if den > F(1e-7) and depth > ZERO:
+            idn = ONE / den
             dx = np.sqrt(max(sn * (chz * chz + chx * chx - sn), ZERO))
             dy = np.sqrt(max(sn * (chz * chz + chy * chy - sn), ZERO))
             mx = -chx * chz
             my = -chy * chz
-            lox = (mx - dx) / den
-            hix = (mx + dx) / den
-            loy = (my - dy) / den
-            hiy = (my + dy) / den
+            lox = (mx - dx) * idn
+            hix = (mx + dx) * idn
+            loy = (my - dy) * idn
+            hiy = (my + dy) * idn
         else:
             lox = -hx
             loy = -hy
             hix = hx
             hiy = hy
-    p0x = (lox / hx * HALF + HALF) * fw - HALF - EPS_BOX
-    p0y = (loy / hy * HALF + HALF) * fh - HALF - EPS_BOX
-    p1x = (hix / hx * HALF + HALF) * fw - HALF + EPS_BOX
-    p1y = (hiy / hy * HALF + HALF) * fh - HALF + EPS_BOX
-    p0x = min(max(np.ceil(p0x), ZERO), fw)
-    p0y = min(max(np.ceil(p0y), ZERO), fh)
-    p1x = min(max(np.floor(p1x), F(-1.0)), fw - ONE)
-    p1y = min(max(np.floor(p1y), F(-1.0)), fh - ONE)
-    i0x = int(p0x)
-    i0y = int(p0y)
-    i1x = int(p1x)
-    i1y = int(p1y)
-    if i0x > i1x or i0y > i1y:
-        return
-    bits_f[0] = max(depth, F(1e-30))
-    key = (U64(bits_u[0]) << S32) | key_lo
-    r2 = r * r
-    for y in range(i0y, i1y + 1):
-        row = y * W
-        for x in range(i0x, i1x + 1):
-            if ortho:
-                ex = cx - dirs[y, x, 0]
-                ey = cy - dirs[y, x, 1]
-                d2 = ex * ex + ey * ey
-            else:
-                ux = dirs[y, x, 0]
-                uy = dirs[y, x, 1]
-                uz = dirs[y, x, 2]
-                if cx * ux + cy * uy + cz * uz <= ZERO:
-                    continue
-                qx, qy, qz = _cross(cx, cy, cz, ux, uy, uz)
-                d2 = qx * qx + qy * qy + qz * qz
-            if d2 > r2:
-                continue
-            if key < keys[k, row + x]:
-                keys[k, row + x] = key
+    p0x = min(max(np.ceil(lox * sx + ox - EPS_BOX), ZERO), fw)
+    p0y = min(max(np.ceil(loy * sy + oy - EPS_BOX), ZERO), fh)
+    p1x = min(max(np.floor(hix * sx + ox + EPS_BOX), F(-1.0)), fw - ONE)
+    p1y = min(max(np.floor(hiy * sy + oy + EPS_BOX), F(-1.0)), fh - ONE)
+    return int(p0x), int(p0y), int(p1x), int(p1y)
 
 
 @njit(cache=True, parallel=True)
-def splat_batch(keys, colors, off, base, R, nodes, cells, cellval, slot_cell, slot_frac, slot_r, slot_a, guide,
-                bfirst, bcount, tf, n_knots, bins, mv, light, lambert, ambient, seed, first_rep, volume_index,
+def splat_batch(keys, colimg, off, R, nodes, cells, cellval, slot_cell, slot_frac, slot_r, slot_a, guide,
+                bfirst, bcount, tf, tfg, tfsc, n_knots, bins, mv, light, lambert, ambient, seed, first_rep, volume_index,
                 is_hex, W, H, hx, hy, ortho, dirs, clear):
     """The candidates of repetitions first_rep + [0, K) of one volume (K = off.shape[0]) splatted
-    into keys[k] (W·H packed keys each), their colours (r, g, b, premultiplied α = 1 implied) in
-    colors[k, base + j]; tasks of R repetitions in parallel, blocks outermost within a task.
-    Returns nothing; ``clear`` resets the task's key images first."""
+    into keys[k] (W·H packed keys each), and the colour (r, g, b; α = 1) of the candidate that
+    holds a subpixel's key into colimg[k] (one thread per image: no races); tasks of R
+    repetitions in parallel, blocks outermost within a task. ``clear`` resets the task's key
+    images first (the first volume of a batch)."""
     K = off.shape[0]
     nb = bfirst.shape[0]
     ntask = (K + R - 1) // R
@@ -404,6 +385,14 @@ def splat_batch(keys, colors, off, base, R, nodes, cells, cellval, slot_cell, sl
                 keys[k, :] = EMPTY_KEY
         bits_f = np.empty(1, np.float32)
         bits_u = bits_f.view(np.uint32)
+        fw = F(W)
+        fh = F(H)
+        # subpixel coordinate of an image-plane point: (p / h · ½ + ½) · size − ½
+        sx = HALF * fw / hx
+        sy = HALF * fh / hy
+        ox = HALF * fw - HALF
+        oy = HALF * fh - HALF
+        kp = np.sqrt(ONE + hx * hx + hy * hy) * F(1.0001)
         for b in range(nb):
             first = bfirst[b]
             n = bcount[b]
@@ -417,14 +406,13 @@ def splat_batch(keys, colors, off, base, R, nodes, cells, cellval, slot_cell, sl
                     h1x, h1y, _ = pcg3d(cid, rep, (seed2 + U64(1)) & M32)
                     i = _pick_slot(first, n, h0x >> S8, guide, slot_frac)
                     cell = slot_cell[i]
-                    cn = cells[cell]
                     if is_hex:
-                        ok, px, py, pz, sv, gx, gy, gz = _make_hex(nodes, cn, cellval, cell, celldata, h0y, h0z,
-                                                                   h1x >> S8, h1y >> S8, slot_a[i], tf, n_knots,
+                        ok, px, py, pz, sv, gx, gy, gz = _make_hex(nodes, cells, cellval, cell, celldata, h0y, h0z,
+                                                                   h1x >> S8, h1y >> S8, slot_a[i], tf, tfg, tfsc, n_knots,
                                                                    bins, lambert)
                     else:
-                        ok, px, py, pz, sv, gx, gy, gz = _make_tet(nodes, cn, cellval, cell, celldata, h0y, h0z,
-                                                                   h1x >> S8, h1y >> S8, slot_a[i], tf, n_knots,
+                        ok, px, py, pz, sv, gx, gy, gz = _make_tet(nodes, cells, cellval, cell, celldata, h0y, h0z,
+                                                                   h1x >> S8, h1y >> S8, slot_a[i], tf, tfg, tfsc, n_knots,
                                                                    bins, lambert)
                     if not ok:
                         continue
@@ -432,20 +420,55 @@ def splat_batch(keys, colors, off, base, R, nodes, cells, cellval, slot_cell, sl
                     vx = mv[0, 0] * px + mv[0, 1] * py + mv[0, 2] * pz + mv[0, 3]
                     vy = mv[1, 0] * px + mv[1, 1] * py + mv[1, 2] * pz + mv[1, 3]
                     vz = mv[2, 0] * px + mv[2, 1] * py + mv[2, 2] * pz + mv[2, 3]
-                    # the colour: TF row 1 at s, Lambert by the cell's gradient direction
-                    cr, cg, cb = _tf_lookup(tf, 1, n_knots, sv)
-                    shade = ONE
-                    ll = np.sqrt(gx * gx + gy * gy + gz * gz)
-                    if ll > ZERO:
-                        shade = ambient + (ONE - ambient) * abs(gx / ll * light[0] + gy / ll * light[1] + gz / ll * light[2])
-                    colors[k, base + j, 0] = cr * shade
-                    colors[k, base + j, 1] = cg * shade
-                    colors[k, base + j, 2] = cb * shade
-                    _splat(keys, k, vx, vy, vz, slot_r[i], vbits | U64(j), W, H, hx, hy, ortho, dirs, bits_f, bits_u)
+                    i0x, i0y, i1x, i1y = _box(vx, vy, vz, slot_r[i], fw, fh, sx, sy, ox, oy, hx, hy, kp, ortho)
+                    if i0x > i1x or i0y > i1y:
+                        continue
+                    # the exact coverage test per subpixel; the key: depth bits << 32 | id
+                    bits_f[0] = max(-vz, F(1e-30))
+                    key = (U64(bits_u[0]) << S32) | vbits | U64(j)
+                    rr = slot_r[i] * slot_r[i]
+                    coloured = False
+                    cr = cg = cb = ZERO
+                    for y in range(i0y, i1y + 1):
+                        for x in range(i0x, i1x + 1):
+                            if ortho:
+                                ex = vx - dirs[y, x, 0]
+                                ey = vy - dirs[y, x, 1]
+                                d2 = ex * ex + ey * ey
+                            else:
+                                ux = dirs[y, x, 0]
+                                uy = dirs[y, x, 1]
+                                uz = dirs[y, x, 2]
+                                if vx * ux + vy * uy + vz * uz <= ZERO:
+                                    continue
+                                qx, qy, qz = _cross(vx, vy, vz, ux, uy, uz)
+                                d2 = qx * qx + qy * qy + qz * qz
+                            if d2 > rr:
+                                continue
+                            q = y * W + x
+                            if key < keys[k, q]:
+                                if not coloured:  # the colour, made once the candidate wins a subpixel
+                                    coloured = True
+                                    cr, cg, cb = _tf_lookup(tf, tfg, tfsc, 1, n_knots, sv)
+                                    if lambert and not celldata:
+                                        if not is_hex:
+                                            gx, gy, gz = _normal_tet(nodes, cells[cell, 0], cells[cell, 1],
+                                                                     cells[cell, 2], cells[cell, 3])
+                                        ll = np.sqrt(gx * gx + gy * gy + gz * gz)
+                                        if ll > ZERO:
+                                            shade = ambient + (ONE - ambient) * abs(
+                                                gx / ll * light[0] + gy / ll * light[1] + gz / ll * light[2])
+                                            cr *= shade
+                                            cg *= shade
+                                            cb *= shade
+                                keys[k, q] = key
+                                colimg[k, q, 0] = cr
+                                colimg[k, q, 1] = cg
+                                colimg[k, q, 2] = cb
 
 
 @njit(cache=True, parallel=True)
-def accumulate(keys32, keysf, colors, vbase, ls, w, h, count0, mean, m2, aux, subvar):
+def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar):
     """Fold repetitions [0, K) of the batch into the running mean and M2 (Welford, in order), per
     pixel: the Ls × Ls subpixels' winners' colours (transparent black where none) box-filtered.
     count0 repetitions are already in (mean, m2, aux); the first repetition of an ensemble with
@@ -481,10 +504,9 @@ def accumulate(keys32, keysf, colors, vbase, ls, w, h, count0, mean, m2, aux, su
                         if cid != NO_ID:
                             d = keysf[k, 2 * q + 1]
                             dmin = min(dmin, d)
-                            j = vbase[cid >> U64(28)] + (cid & U64(0x0FFFFFFF))
-                            c0 = colors[k, j, 0]
-                            c1 = colors[k, j, 1]
-                            c2 = colors[k, j, 2]
+                            c0 = colimg[k, q, 0]
+                            c1 = colimg[k, q, 1]
+                            c2 = colimg[k, q, 2]
                             s0 += c0
                             s1 += c1
                             s2 += c2
