@@ -157,24 +157,33 @@ def test_block_counts_are_poisson():
 
 
 def test_cpu_repetitions_do_not_depend_on_the_batches():
-    """Repetitions in batches of 1, 3 and the engine's own give the same image bit for bit (the
-    random streams are keyed by repetition); another seed gives another image."""
+    """Repetitions in batches of 1, 3 and the engine's own: with the per-repetition Welford steps
+    the same image bit for bit (the random streams are keyed by repetition); with the batches
+    merged by Chan's formula (the default) the same to float32 rounding, with the exact steps'
+    statistics; another seed gives another image."""
     from pbvr.addon.core import camera as C
 
     mesh, tf, vol = _tet_scene(n=5)
     cam = C.frame_bounds(mesh.bounds, 32, 24)
     mv = cam.view_matrix(mesh.center)
-    runs = []
-    for reps_per_task, steps in ((None, [20]), (1, [1] * 20), (2, [3, 5, 12])):
-        e = _engine([Draw(vol, mv)], cam, ls=2, seed=3, shading="lambert", reps_per_task=reps_per_task)
-        for s in steps:
-            e.step(s)
-        runs.append(e.image())
-    for r in runs[1:]:
-        assert np.array_equal(runs[0].rgba, r.rgba) and np.array_equal(runs[0].error, r.error)
+    runs = {True: [], False: []}
+    for exact in (True, False):
+        for reps_per_task, steps in ((None, [20]), (1, [1] * 20), (2, [3, 5, 12])):
+            e = _engine([Draw(vol, mv)], cam, ls=2, seed=3, shading="lambert", reps_per_task=reps_per_task,
+                        exact_welford=exact)
+            for s in steps:
+                e.step(s)
+            runs[exact].append(e.image())
+    a = runs[True][0]
+    for r in runs[True][1:]:
+        assert np.array_equal(a.rgba, r.rgba) and np.array_equal(a.error, r.error)
+    for r in runs[False]:
+        assert np.allclose(a.rgba, r.rgba, rtol=0, atol=1e-6)
+        assert np.allclose(a.stats["M2"], r.stats["M2"], rtol=0, atol=1e-5)
+        assert np.allclose(a.error, r.error, rtol=1e-4, atol=1e-7)
     other = _engine([Draw(vol, mv)], cam, ls=2, seed=4, shading="lambert").render(20)[0]
-    assert not np.array_equal(runs[0].rgba, other.rgba)
-    assert abs(runs[0].rgba[..., 3].mean() - other.rgba[..., 3].mean()) < 0.03
+    assert not np.array_equal(a.rgba, other.rgba)
+    assert abs(a.rgba[..., 3].mean() - other.rgba[..., 3].mean()) < 0.03
 
 
 @pytest.mark.parametrize("case", ["tet", "tet_ortho", "tet_lambert", "hex"])

@@ -8,9 +8,11 @@ nearest-first rule with its ties, and Welford's mean and M2 with the same error 
 
 ``counts``: ``"hash"`` (default) draws each block's Poisson count inside the kernel from the hash
 (:func:`cpu_kernels.block_counts`): an exact Poisson process, a different draw from the GPU's;
-``"gpu"`` takes the GPU path's counts (``ViewTables.offsets``, numpy), so that with the same seed
-a render is the GPU's, repetition for repetition, up to float rounding where the two compilers
-round differently (tests/test_cpu_engine.py measures where).
+``"gpu"`` takes the GPU path's counts (``ViewTables.offsets``, numpy) and accumulates with the
+GPU's float32 Welford steps, so that with the same seed a render is the GPU's, repetition for
+repetition and bit for bit (tests/test_cpu_engine.py; Lambert shading within a few ulp). With
+``"hash"`` a batch's repetitions are merged into the mean and M2 at once (Chan's formula, float64
+sums): the same statistics to float32 rounding, without a division per repetition.
 
 What it does not do (yet): clip regions, surfaces and lines, stratified repetitions, opacity from
 another field or an expression, the denoiser's feature passes, I-PBR: :func:`unsupported` says
@@ -177,11 +179,13 @@ class CpuEngine:
     relative to the volume centre → view), ``light_object`` (unit light in local space), ``radius``,
     ``optical_depth_cut``, ``view`` (:class:`streaming.ViewTables` or None: built here) and ``clip``
     (``ensemble.StreamDraw`` is one). ``threads``: numba threads (default: numba's);
-    ``reps_per_task``: repetitions per thread and pass over the blocks (default: from IMAGE_BUDGET).
+    ``reps_per_task``: repetitions per thread and pass over the blocks (default: from IMAGE_BUDGET);
+    ``exact_welford``: the GPU's per-repetition Welford steps (default: with ``counts="gpu"``).
     """
 
     def __init__(self, draws, camera, subpixel_level: int, shading: str = "lambert", seed: int = 0,
-                 counts: str = "hash", reps_per_task: int | None = None, threads: int | None = None):
+                 counts: str = "hash", reps_per_task: int | None = None, threads: int | None = None,
+                 exact_welford: bool | None = None):
         why = unsupported(draws)
         if why:
             raise streaming.StreamingUnsupported(f"the CPU engine cannot render this: {why}")
@@ -194,6 +198,7 @@ class CpuEngine:
             numba.set_num_threads(int(threads))
         self.threads = numba.get_num_threads()
         self.draws, self.seed, self.counts = draws, int(seed) & 0x7FFFFFFF, counts
+        self.exact_welford = counts == "gpu" if exact_welford is None else bool(exact_welford)
         self.ls = int(subpixel_level)
         self.w, self.h = camera.width, camera.height
         self.W, self.H = self.w * self.ls, self.h * self.ls
@@ -272,7 +277,7 @@ class CpuEngine:
         if not cleared:
             keys.fill(np.uint64(kk.EMPTY_KEY))
         kk.accumulate(keys.view(np.uint32), keys.view(np.float32), self.colimg, self.ls, self.w, self.h, e0,
-                      self.mean, self.m2, self.aux, self.subvar)
+                      self.mean, self.m2, self.aux, self.subvar, self.exact_welford)
 
     def image(self) -> EnsembleImage:
         """The ensemble: mean, standard error, nearest depth (+inf where nothing was hit), rows top-down."""

@@ -468,12 +468,17 @@ def splat_batch(keys, colimg, off, R, nodes, cells, cellval, slot_cell, slot_fra
 
 
 @njit(cache=True, parallel=True)
-def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar):
+def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar, exact):
     """Fold repetitions [0, K) of the batch into the running mean and M2 (Welford, in order), per
     pixel: the Ls × Ls subpixels' winners' colours (transparent black where none) box-filtered.
     count0 repetitions are already in (mean, m2, aux); the first repetition of an ensemble with
     Ls > 1 also stores the variance of its subpixels. keys32/keysf: the keys as (id, depth bits)
-    uint32 pairs and as floats (depth at 2i + 1)."""
+    uint32 pairs and as floats (depth at 2i + 1).
+
+    ``exact``: Welford per repetition in float32, stream_accumulate_comp's operations (the GPU's
+    bits); else the batch's sums and sums of squares in float64, merged into (mean, M2) once per
+    batch by Chan's parallel formula (no division per repetition: the same statistics to float32
+    rounding, several times faster)."""
     K = keys32.shape[0]
     W = w * ls
     n = F(ls * ls)
@@ -488,6 +493,8 @@ def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar):
             q2 = m2[py, px, 2]
             q3 = m2[py, px, 3]
             dmin = aux[py, px]
+            b0 = b1 = b2 = b3 = 0.0
+            e0 = e1 = e2 = e3 = 0.0
             for k in range(K):
                 s0 = ZERO
                 s1 = ZERO
@@ -525,19 +532,46 @@ def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar):
                     subvar[py, px, 1] = max((t1 - s1 * s1 / n) / (n - ONE), ZERO)
                     subvar[py, px, 2] = max((t2 - s2 * s2 / n) / (n - ONE), ZERO)
                     subvar[py, px, 3] = max((t3 - s3 * s3 / n) / (n - ONE), ZERO)
-                fc = F(cnt)
-                d0 = x0 - m0
-                m0 += d0 / fc
-                q0 += d0 * (x0 - m0)
-                d1 = x1 - m1
-                m1 += d1 / fc
-                q1 += d1 * (x1 - m1)
-                d2 = x2 - mm2
-                mm2 += d2 / fc
-                q2 += d2 * (x2 - mm2)
-                d3 = x3 - m3
-                m3 += d3 / fc
-                q3 += d3 * (x3 - m3)
+                if exact:
+                    fc = F(cnt)
+                    d0 = x0 - m0
+                    m0 += d0 / fc
+                    q0 += d0 * (x0 - m0)
+                    d1 = x1 - m1
+                    m1 += d1 / fc
+                    q1 += d1 * (x1 - m1)
+                    d2 = x2 - mm2
+                    mm2 += d2 / fc
+                    q2 += d2 * (x2 - mm2)
+                    d3 = x3 - m3
+                    m3 += d3 / fc
+                    q3 += d3 * (x3 - m3)
+                else:
+                    b0 += x0
+                    b1 += x1
+                    b2 += x2
+                    b3 += x3
+                    e0 += float(x0) * x0
+                    e1 += float(x1) * x1
+                    e2 += float(x2) * x2
+                    e3 += float(x3) * x3
+            if not exact:  # Chan et al.: (n_a, mean_a, M2_a) + the batch (K, B/K, E − B²/K)
+                na = float(count0)
+                nn = na + K
+                fb = float(K) / nn
+                ab = na * K / nn
+                d = b0 / K - m0
+                m0 = F(m0 + d * fb)
+                q0 = F(q0 + (e0 - b0 * b0 / K) + d * d * ab)
+                d = b1 / K - m1
+                m1 = F(m1 + d * fb)
+                q1 = F(q1 + (e1 - b1 * b1 / K) + d * d * ab)
+                d = b2 / K - mm2
+                mm2 = F(mm2 + d * fb)
+                q2 = F(q2 + (e2 - b2 * b2 / K) + d * d * ab)
+                d = b3 / K - m3
+                m3 = F(m3 + d * fb)
+                q3 = F(q3 + (e3 - b3 * b3 / K) + d * d * ab)
             mean[py, px, 0] = m0
             mean[py, px, 1] = m1
             mean[py, px, 2] = mm2

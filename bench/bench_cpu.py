@@ -1,0 +1,253 @@
+"""The CPU engine (core/cpu_engine.py, numba) against the llvmpipe streaming path, per repetition,
+in one run and one process.
+
+Data: jittered tetrahedral boxes with the two-Gaussian-blob field of bench_streaming.py (n³
+hexahedra × 6 tetrahedra: n = 14, 32, 56, 90 → 16k, 197k, 1.05M, 4.37M tets), built in memory.
+Scene: bench_streaming's (viridis, opacity ramp 0 → 0.3, default unit length, ``frame_bounds``
+camera), 256², Ls 1, Lambert shading, seed 1, automatic radius. Both paths read the same view tables
+(one ``streaming.view_tables`` per mesh, its numpy time reported as the per-camera cost).
+
+- CPU engine: hash block counts in the kernel, numba's threads (2 here), default repetitions
+  per task; one warm-up batch, then N repetitions timed (N for about 2 s).
+- llvmpipe: ``ensemble.EnsembleRenderer`` with K = 8 tiles per dispatch (bench_streaming's choice
+  at 256²: the best K on this machine), one warm-up step of K, then N repetitions timed.
+- the two alternate: CPU, GPU, CPU; the CPU row is the better of its two timings (the machine is
+  shared: each timing's 1-min load is recorded).
+
+Compile time: a child process imports the kernels and renders a 48-tet box with an empty numba
+cache directory (first compile), then a second child with that cache (cached load).
+
+Writes bench/results/cpu.{md,json}. Run: ``.venv/bin/python bench/bench_cpu.py`` (``--quick``: the
+two small meshes only).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import commit, gpu_renderer, load_span, machine, save, table  # noqa: E402
+from bench_streaming import box_tets, scene_tf_camera  # noqa: E402
+
+sys.path.append(os.path.join(os.path.dirname(os.path.abspath(__file__)), "gpu"))
+from blob_field import blobs  # noqa: E402
+
+SIZE, LS, SEED = 256, 1, 1
+BOXES = {"box16k": 14, "box197k": 32, "box1m": 56, "box4m": 90}
+GPU_TILES = 8
+TARGET_S = 2.0
+LLVMPIPE_ISSUE_MCAND_S = 3.4  # llvmpipe's splat at 1M tets in bench/results/streaming.md
+BUNYK_NEXT_S = {"box1m": 1.46, "box4m": 3.69}  # PEERS.md, 2026-12-22 (not this run)
+EQUAL_ERROR_M = 1550  # repetitions for Bunyk's RMSE at Ls 1 (PEERS.md)
+
+COMPILE_CHILD = r"""
+import sys, time, numpy as np
+t0 = time.perf_counter()
+from pbvr.addon.core import cpu_engine
+cpu_engine.set_cache_dir(sys.argv[1])
+sys.path.insert(0, sys.argv[2])
+from conftest import box_tets
+from pbvr.addon.core import camera as C, streaming
+from pbvr.addon.core.mesh import VolumeMesh
+from pbvr.addon.core.transfer_function import TransferFunction
+pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(2, 2, 2))
+mesh = VolumeMesh(points=pts, cells={10: tets}, cell_ids={10: np.arange(len(tets))}, point_data={"s": pts[:, 0]})
+tf = TransferFunction.from_colormap("viridis", (-1, 1), opacity=0.3, unit_length=0.5)
+cam = C.frame_bounds(mesh.bounds, 32, 32)
+class D: pass
+d = D(); d.volume = streaming.StreamVolume.build(mesh, mesh.scalar_field("s", None), tf)
+d.model_view = cam.view_matrix(mesh.center); d.light_object = np.array([0, 0, 1.0]); d.radius = 0.0
+d.optical_depth_cut = streaming.OPTICAL_DEPTH_CUT; d.view = None; d.clip = None
+t1 = time.perf_counter()
+e = cpu_engine.CpuEngine([d], cam, 1, shading="lambert", seed=1)
+e.step(1)
+print(time.perf_counter() - t1, t1 - t0)
+"""
+
+
+def compile_times(log) -> dict:
+    """First compile (empty cache folder) and cached load, each in a fresh process: the seconds from
+    the engine's construction to its first repetition done."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="pbvr_numba_") as cache:
+        for name in ("first_compile_s", "cached_s"):
+            r = subprocess.run([sys.executable, "-c", COMPILE_CHILD, cache, os.path.join(root, "tests")],
+                               capture_output=True, text=True, env=dict(os.environ))
+            if r.returncode:
+                raise RuntimeError(r.stderr[-2000:])
+            out[name] = float(r.stdout.split()[0])
+            log(f"  {name}: {out[name]:.2f} s (load {os.getloadavg()[0]:.2f})")
+    return out
+
+
+class Draw:
+    def __init__(self, vol, mv, view):
+        from pbvr.addon.core import streaming
+
+        self.volume, self.model_view, self.view = vol, mv, view
+        self.light_object = np.array([0.0, 0.0, 1.0])
+        self.radius, self.optical_depth_cut, self.clip = 0.0, streaming.OPTICAL_DEPTH_CUT, None
+
+
+def time_cpu(draw, cam) -> dict:
+    from pbvr.addon.core import cpu_engine
+
+    t0 = time.perf_counter()
+    e = cpu_engine.CpuEngine([draw], cam, LS, shading="lambert", seed=SEED)
+    setup = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    e.step(e.K)  # warm-up batch
+    warm = (time.perf_counter() - t0) / e.K
+    n = int(max(e.K, min(2048, TARGET_S / max(warm, 1e-5))))
+    e.reset()
+    l0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    e.step(n)
+    dt = time.perf_counter() - t0
+    return {"ms_rep": 1e3 * dt / n, "mcand_s": e.candidates / dt / 1e6, "cand_rep": e.candidates / n, "reps": n,
+            "setup_s": setup, "threads": e.threads, "reps_per_task": e.R, "load": max(l0, os.getloadavg()[0])}
+
+
+def time_gpu(draw, cam, near, far) -> dict:
+    from pbvr.addon import ensemble, gpu_context
+
+    def fn():
+        d = ensemble.StreamDraw(draw.volume, draw.model_view, draw.light_object, view=draw.view)
+        t0 = time.perf_counter()
+        r = ensemble.EnsembleRenderer([d], cam, near, far, LS, shading="lambert", seed=SEED, max_tiles=GPU_TILES)
+        setup = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        r.step(r.K)
+        warm = (time.perf_counter() - t0) / r.K
+        n = int(max(r.K, min(1024, TARGET_S / max(warm, 1e-5))))
+        r.reset()
+        l0 = os.getloadavg()[0]
+        t0 = time.perf_counter()
+        r.step(n)
+        r.image()  # waits for the GPU
+        dt = time.perf_counter() - t0
+        return {"ms_rep": 1e3 * dt / n, "mcand_s": r.candidates / dt / 1e6, "cand_rep": r.candidates / n, "reps": n,
+                "setup_s": setup, "K": r.K, "load": max(l0, os.getloadavg()[0])}
+
+    return gpu_context.run(fn)
+
+
+def run_box(name: str, n: int, log) -> dict:
+    from pbvr.addon.core import streaming
+    from pbvr.addon.core.mesh import VolumeMesh
+
+    t0 = time.perf_counter()
+    pts, tets = box_tets(n)
+    mesh = VolumeMesh(points=pts, cells={10: tets}, cell_ids={10: np.arange(len(tets))},
+                      point_data={"density": blobs(pts)})
+    tf, cam = scene_tf_camera(mesh, "density", SIZE)
+    t1 = time.perf_counter()
+    vol = streaming.StreamVolume.build(mesh, mesh.scalar_field("density", None), tf)
+    t2 = time.perf_counter()
+    mv = cam.view_matrix(mesh.center)
+    view = streaming.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", SIZE * LS)
+    t3 = time.perf_counter()
+    near, far = cam.clip_range(mesh.bounds)
+    draw = Draw(vol, mv, view)
+    log(f"{name}: {len(tets):,} tets, mesh {t1 - t0:.1f} s, static tables {t2 - t1:.1f} s, view tables {t3 - t2:.2f} s, "
+        f"{view.n_blocks:,} blocks, Λ {view.expected_candidates:,.0f}")
+    c1 = time_cpu(draw, cam)
+    log(f"  cpu  {c1['ms_rep']:.2f} ms/rep  {c1['mcand_s']:.1f} M cand/s  (load {c1['load']:.2f})")
+    g = time_gpu(draw, cam, near, far)
+    log(f"  gpu  {g['ms_rep']:.2f} ms/rep  {g['mcand_s']:.2f} M cand/s  (load {g['load']:.2f})")
+    c2 = time_cpu(draw, cam)
+    log(f"  cpu  {c2['ms_rep']:.2f} ms/rep  {c2['mcand_s']:.1f} M cand/s  (load {c2['load']:.2f})")
+    c = min(c1, c2, key=lambda r: r["ms_rep"])
+    row = {"data": name, "tets": len(tets), "static_s": t2 - t1, "view_s": t3 - t2, "blocks": view.n_blocks,
+           "cand_rep": view.expected_candidates, "cpu": c, "cpu_runs": [c1, c2], "gpu": g,
+           "speedup": g["ms_rep"] / c["ms_rep"]}
+    if name in BUNYK_NEXT_S:
+        row["cpu_frame_est_s"] = (t3 - t2) + EQUAL_ERROR_M * c["ms_rep"] / 1e3
+        row["gpu_frame_est_s"] = (t3 - t2) + EQUAL_ERROR_M * g["ms_rep"] / 1e3
+        row["bunyk_next_s"] = BUNYK_NEXT_S[name]
+    return row
+
+
+def markdown(rep: dict) -> str:
+    m = rep["machine"]
+    rows = []
+    for r in rep["rows"]:
+        c, g = r["cpu"], r["gpu"]
+        rows.append({"data": r["data"], "tets": f"{r['tets']:,}", "cand/rep": f"{r['cand_rep']:,.0f}",
+                     "CPU ms/rep": c["ms_rep"], "llvmpipe ms/rep": g["ms_rep"], "CPU / llvmpipe speed": r["speedup"],
+                     "CPU Mcand/s": c["mcand_s"], "llvmpipe Mcand/s": g["mcand_s"],
+                     "load (CPU, llvmpipe)": f"{c['load']:.2f}, {g['load']:.2f}",
+                     "view tables s": r["view_s"], "static tables s": r["static_s"]})
+    est = [{"data": r["data"], "view tables s": r["view_s"],
+            f"CPU frame at M {EQUAL_ERROR_M} (s)": r["cpu_frame_est_s"],
+            f"llvmpipe frame at M {EQUAL_ERROR_M} (s)": r["gpu_frame_est_s"],
+            "Bunyk next frame (PEERS.md) s": r["bunyk_next_s"],
+            "CPU vs Bunyk": r["bunyk_next_s"] / r["cpu_frame_est_s"]} for r in rep["rows"] if "bunyk_next_s" in r]
+    ct = rep["compile"]
+    L = ["# The CPU engine against the llvmpipe streaming path\n",
+         f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB; GPU: {rep['gpu']}; Python {m['python']}, "
+         f"numba {rep['numba']}, llvmlite {rep['llvmlite']}, numpy {rep['numpy']}; {m['date']}; commit {rep['commit']}. "
+         f"Load average (1/5/15 min) {load_span(rep)}; {rep['seconds'] / 60:.1f} min in all. The machine is "
+         "shared by four sessions: per-timing 1-min loads are in the table; a load above 2 on 2 cores means the "
+         "timings had less than the whole machine.\n",
+         f"Scene: jittered blob boxes (bench_streaming.py), viridis, opacity ramp 0 → 0.3, frame_bounds camera, "
+         f"{SIZE}², Ls {LS}, Lambert, seed {SEED}, automatic radius; the same view tables for both paths. CPU engine: "
+         f"{rep['rows'][0]['cpu']['threads']} threads, block counts from the hash in the kernel; the better of two "
+         f"timings (before and after llvmpipe's). llvmpipe: EnsembleRenderer, K = {GPU_TILES} tiles per dispatch. "
+         "ms/rep = seconds for N repetitions / N after a warm-up (N for about 2 s).\n",
+         "## Per repetition\n",
+         table(rows, list(rows[0])), "",
+         f"Goal: ≥ 30 M candidates/s on these two cores (llvmpipe: ~{LLVMPIPE_ISSUE_MCAND_S} M/s in streaming.md).\n",
+         "## Compile time (a fresh process, a 48-tet box, construction to the first repetition)\n",
+         f"First compile (empty numba cache): {ct['first_compile_s']:.1f} s; from the cache: {ct['cached_s']:.2f} s "
+         f"(load {rep['compile_load']:.2f}).\n"]
+    if est:
+        L += ["## A frame at Bunyk's error, estimated\n",
+              f"View tables (numpy, this run) + {EQUAL_ERROR_M} repetitions × ms/rep (this run), against the Bunyk "
+              "caster's next frame from shared/PEERS.md (2026-12-22, another run: a ratio across runs, not a "
+              "measurement side by side).\n", table(est, list(est[0])), ""]
+    return "\n".join(L) + "\n"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    import bpy  # noqa: F401  (Blender's GPU module for the llvmpipe path)
+    import llvmlite
+    import numba
+
+    import pbvr
+
+    pbvr.register()
+    t_start = time.time()
+
+    def log(msg):
+        print(f"[{time.time() - t_start:7.1f} s] {msg}", flush=True)
+
+    rep = {"machine": machine(), "commit": commit(), "load_start": list(os.getloadavg()), "numba": numba.__version__,
+           "llvmlite": llvmlite.__version__, "numpy": np.__version__, "size": SIZE, "ls": LS, "seed": SEED}
+    from pbvr.addon import gpu_context
+
+    rep["gpu"] = gpu_context.run(gpu_renderer)
+    log("compile times")
+    rep["compile"] = compile_times(log)
+    rep["compile_load"] = os.getloadavg()[0]
+    boxes = dict(list(BOXES.items())[:2]) if args.quick else BOXES
+    rep["rows"] = [run_box(name, n, log) for name, n in boxes.items()]
+    rep["load_end"] = list(os.getloadavg())
+    rep["seconds"] = time.time() - t_start
+    save("cpu" if not args.quick else "cpu_quick", rep, markdown(rep))
+    print(markdown(rep))
+
+
+if __name__ == "__main__":
+    main()
