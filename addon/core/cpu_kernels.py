@@ -51,6 +51,13 @@ GOLDEN = U64(0x9E3779B9)
 
 
 @njit(cache=True, inline="always")
+def _f24(u):
+    """A 24-bit integer held in uint64 as float32, exactly (through int64: x86 converts signed
+    integers in one instruction, unsigned 64-bit ones in a branchy sequence)."""
+    return F(np.int64(u))
+
+
+@njit(cache=True, inline="always")
 def pcg3d(x, y, z):
     """pcg3d (Jarzynski & Olano 2020) of three uint32 held in uint64, as stream_lib.glsl."""
     x = (x * C_MUL + C_ADD) & M32
@@ -180,7 +187,7 @@ def _thin_accept(tf, tfg, tfsc, n, bins, x, s):
 # -- candidates ---------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
 def _pick_slot(first, n, r0, guide, frac):
-    u = F(r0) * U24
+    u = _f24(r0) * U24
     bn = int((r0 * U64(n)) >> U64(24))  # floor(u·n) exactly: the high word of (r0·2⁸)·n
     i = first + guide[first + bn]
     last = first + n - 1
@@ -215,9 +222,9 @@ def _cross(ax, ay, az, bx, by, bz):
 @njit(cache=True, inline="always")
 def _tet_point(r1, r2, r3):
     """Folded barycentric coordinates (Rocchini and Cignoni 2000), as make_candidate."""
-    s = F(r1) * U24
-    t = F(r2) * U24
-    v = F(r3) * U24
+    s = _f24(r1) * U24
+    t = _f24(r2) * U24
+    v = _f24(r3) * U24
     if s + t > ONE:
         s = ONE - s
         t = ONE - t
@@ -247,16 +254,16 @@ def _make_tet(nodes, cells, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, t
         sv = cellval[cell]
     else:
         sv = nodes[a, 3] + ps * (nodes[b, 3] - nodes[a, 3]) + pt * (nodes[c, 3] - nodes[a, 3]) + pv * (nodes[d, 3] - nodes[a, 3])
-    ok = _thin_accept(tf, tfg, tfsc, n_knots, bins, F(r4) * U24 * slot_a, sv)
+    ok = _thin_accept(tf, tfg, tfsc, n_knots, bins, _f24(r4) * U24 * slot_a, sv)
     return ok, px, py, pz, sv, ZERO, ZERO, ZERO  # the gradient: made when the candidate wins
 
 
 @njit(cache=True, inline="always")
 def _make_hex(nodes, cells, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, tf, tfg, tfsc, n_knots, bins, lambert):
     """A uniform ξ of the trilinear cell, kept with probability |det J| a(s) / (H_c A_c)."""
-    r = F(h0y >> S8) * U24
-    s = F(h0z >> S8) * U24
-    t = F(r3) * U24
+    r = _f24(h0y >> S8) * U24
+    s = _f24(h0z >> S8) * U24
+    t = _f24(r3) * U24
     r1 = ONE - r
     s1 = ONE - s
     t1 = ONE - t
@@ -267,7 +274,7 @@ def _make_hex(nodes, cells, cellval, cell, celldata, h0y, h0z, r3, r4, slot_a, t
     sv = cellval[cell] if celldata else qw
     ax, ay, az = _cross(xs, ys, zs, xt, yt, zt)
     hj = abs(xr * ax + yr * ay + zr * az)
-    ok = hj > ZERO and _thin_accept(tf, tfg, tfsc, n_knots, bins, F(r4) * U24 * slot_a / hj, sv)
+    ok = hj > ZERO and _thin_accept(tf, tfg, tfsc, n_knots, bins, _f24(r4) * U24 * slot_a / hj, sv)
     gx = ZERO
     gy = ZERO
     gz = ZERO
@@ -469,11 +476,12 @@ def splat_batch(keys, colimg, off, R, nodes, cells, cellval, slot_cell, slot_fra
 
 @njit(cache=True, parallel=True)
 def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar, exact):
-    """Fold repetitions [0, K) of the batch into the running mean and M2 (Welford, in order), per
-    pixel: the Ls × Ls subpixels' winners' colours (transparent black where none) box-filtered.
-    count0 repetitions are already in (mean, m2, aux); the first repetition of an ensemble with
-    Ls > 1 also stores the variance of its subpixels. keys32/keysf: the keys as (id, depth bits)
-    uint32 pairs and as floats (depth at 2i + 1).
+    """Fold repetitions [0, K) of the batch into the running mean and M2, per pixel: the Ls × Ls
+    subpixels' winners' colours (transparent black where none) box-filtered. count0 repetitions
+    are already in (mean, m2, aux); the first repetition of an ensemble with Ls > 1 also stores
+    the variance of its subpixels. keys32/keysf: the keys as (id, depth bits) uint32 pairs and as
+    floats (depth at 2i + 1). One pixel row per iteration, the repetitions outer and the row's
+    pixels inner (each repetition's images read in order, the row's state in a small buffer).
 
     ``exact``: Welford per repetition in float32, stream_accumulate_comp's operations (the GPU's
     bits); else the batch's sums and sums of squares in float64, merged into (mean, M2) once per
@@ -483,19 +491,15 @@ def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar, e
     W = w * ls
     n = F(ls * ls)
     for py in prange(h):
-        for px in range(w):
-            m0 = mean[py, px, 0]
-            m1 = mean[py, px, 1]
-            mm2 = mean[py, px, 2]
-            m3 = mean[py, px, 3]
-            q0 = m2[py, px, 0]
-            q1 = m2[py, px, 1]
-            q2 = m2[py, px, 2]
-            q3 = m2[py, px, 3]
-            dmin = aux[py, px]
-            b0 = b1 = b2 = b3 = 0.0
-            e0 = e1 = e2 = e3 = 0.0
-            for k in range(K):
+        lm = mean[py].copy()
+        lq = m2[py].copy()
+        ld = aux[py].copy()
+        sb = np.zeros((w, 4))
+        se = np.zeros((w, 4))
+        for k in range(K):
+            cnt = count0 + k + 1
+            fc = F(cnt)
+            for px in range(w):
                 s0 = ZERO
                 s1 = ZERO
                 s2 = ZERO
@@ -504,13 +508,12 @@ def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar, e
                 t1 = ZERO
                 t2 = ZERO
                 t3 = ZERO
+                dmin = ld[px]
                 for jj in range(ls):
                     for ii in range(ls):
                         q = (py * ls + jj) * W + px * ls + ii
-                        cid = keys32[k, 2 * q]
-                        if cid != NO_ID:
-                            d = keysf[k, 2 * q + 1]
-                            dmin = min(dmin, d)
+                        if keys32[k, 2 * q] != NO_ID:
+                            dmin = min(dmin, keysf[k, 2 * q + 1])
                             c0 = colimg[k, q, 0]
                             c1 = colimg[k, q, 1]
                             c2 = colimg[k, q, 2]
@@ -522,62 +525,41 @@ def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar, e
                             t1 += c1 * c1
                             t2 += c2 * c2
                             t3 += ONE
+                ld[px] = dmin
                 x0 = s0 / n
                 x1 = s1 / n
                 x2 = s2 / n
                 x3 = s3 / n
-                cnt = count0 + k + 1
                 if cnt == 1 and ls > 1:
                     subvar[py, px, 0] = max((t0 - s0 * s0 / n) / (n - ONE), ZERO)
                     subvar[py, px, 1] = max((t1 - s1 * s1 / n) / (n - ONE), ZERO)
                     subvar[py, px, 2] = max((t2 - s2 * s2 / n) / (n - ONE), ZERO)
                     subvar[py, px, 3] = max((t3 - s3 * s3 / n) / (n - ONE), ZERO)
                 if exact:
-                    fc = F(cnt)
-                    d0 = x0 - m0
-                    m0 += d0 / fc
-                    q0 += d0 * (x0 - m0)
-                    d1 = x1 - m1
-                    m1 += d1 / fc
-                    q1 += d1 * (x1 - m1)
-                    d2 = x2 - mm2
-                    mm2 += d2 / fc
-                    q2 += d2 * (x2 - mm2)
-                    d3 = x3 - m3
-                    m3 += d3 / fc
-                    q3 += d3 * (x3 - m3)
+                    for c, x in ((0, x0), (1, x1), (2, x2), (3, x3)):
+                        d = x - lm[px, c]
+                        lm[px, c] += d / fc
+                        lq[px, c] += d * (x - lm[px, c])
                 else:
-                    b0 += x0
-                    b1 += x1
-                    b2 += x2
-                    b3 += x3
-                    e0 += float(x0) * x0
-                    e1 += float(x1) * x1
-                    e2 += float(x2) * x2
-                    e3 += float(x3) * x3
-            if not exact:  # Chan et al.: (n_a, mean_a, M2_a) + the batch (K, B/K, E − B²/K)
-                na = float(count0)
-                nn = na + K
-                fb = float(K) / nn
-                ab = na * K / nn
-                d = b0 / K - m0
-                m0 = F(m0 + d * fb)
-                q0 = F(q0 + (e0 - b0 * b0 / K) + d * d * ab)
-                d = b1 / K - m1
-                m1 = F(m1 + d * fb)
-                q1 = F(q1 + (e1 - b1 * b1 / K) + d * d * ab)
-                d = b2 / K - mm2
-                mm2 = F(mm2 + d * fb)
-                q2 = F(q2 + (e2 - b2 * b2 / K) + d * d * ab)
-                d = b3 / K - m3
-                m3 = F(m3 + d * fb)
-                q3 = F(q3 + (e3 - b3 * b3 / K) + d * d * ab)
-            mean[py, px, 0] = m0
-            mean[py, px, 1] = m1
-            mean[py, px, 2] = mm2
-            mean[py, px, 3] = m3
-            m2[py, px, 0] = q0
-            m2[py, px, 1] = q1
-            m2[py, px, 2] = q2
-            m2[py, px, 3] = q3
-            aux[py, px] = dmin
+                    sb[px, 0] += x0
+                    sb[px, 1] += x1
+                    sb[px, 2] += x2
+                    sb[px, 3] += x3
+                    se[px, 0] += float(x0) * x0
+                    se[px, 1] += float(x1) * x1
+                    se[px, 2] += float(x2) * x2
+                    se[px, 3] += float(x3) * x3
+        if not exact:  # Chan et al.: (n_a, mean_a, M2_a) + the batch (K, B/K, E − B²/K)
+            na = float(count0)
+            nn = na + K
+            fb = float(K) / nn
+            ab = na * K / nn
+            for px in range(w):
+                for c in range(4):
+                    b = sb[px, c]
+                    d = b / K - lm[px, c]
+                    lm[px, c] = F(lm[px, c] + d * fb)
+                    lq[px, c] = F(lq[px, c] + (se[px, c] - b * b / K) + d * d * ab)
+        mean[py] = lm
+        m2[py] = lq
+        aux[py] = ld
