@@ -109,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "error of I-PBR's ray events, and of particles only where they are large against their "
                         "cells' blocks, see README)")
     r.add_argument("--strata", type=int, default=16, help="repetitions per stratified group G (1..256)")
+    r.add_argument("--device", choices=("auto", "gpu", "cpu"), default=None,
+                   help="streaming path: the GPU's kernels, the CPU engine (numba), or auto: the CPU engine where "
+                        "the GPU is a software rasteriser such as llvmpipe (default: PBVR_DEVICE, else gpu)")
     r.add_argument("--max-particles", type=int, default=0,
                    help="budget of expected particles (streaming: candidates) per frame, checked before any work "
                         "(default: streaming 2e9 candidates, a time bound; stored: tied to free memory)")
@@ -366,7 +369,7 @@ def cmd_render(args) -> dict:
             "surfaces": m.get("surfaces", 0), "triangles": m.get("triangles", 0),
             "lines": m.get("lines", 0), "legend": m.get("legend"), "clip_planes": len(args.clip),
             "clipped_cells": m.get("clipped_cells"), "denoised": bool(args.denoise),
-            "method": m.get("method", "opbr")}
+            "method": m.get("method", "opbr"), "device": m.get("device"), "device_reason": m.get("device_reason")}
 
 
 def denoise_channels(image) -> dict:
@@ -421,6 +424,8 @@ def _render_in_blender(args, mesh, field, tf, cam, radius, budget):
             raise CLIError("--sampling stratified runs on the streaming path only (not with --path stored)")
         s.sampling, s.strata = "STRATIFIED", args.strata
     s.first_repetition = getattr(args, "first_repetition", 0)
+    if getattr(args, "device", None):
+        os.environ["PBVR_DEVICE"] = args.device  # read by cpu_device.requested() when the frame renders
     s.render_path = args.path.upper()
     s.method = getattr(args, "method", "opbr").upper()
     s.target_error, s.max_repetitions = args.target_error, args.max_repetitions

@@ -293,11 +293,12 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
             f"repetition level or the opacity, or raise Max Particles")
     if status:
         status(f"streaming {expected:,.0f} candidates per repetition")
-    renderer = ensemble.EnsembleRenderer(draws, cam, frame.near, frame.far, settings.subpixel_level,
-                                         shading=settings.shading.lower(), seed=settings.seed,
-                                         sampling=settings.sampling.lower(), strata=settings.strata,
-                                         surfaces=frame.surfaces, light_view=view[:3, :3] @ frame.light_world,
-                                         features=features, method=settings.method.lower())
+    from . import cpu_device  # the GPU's kernels or the CPU engine (PBVR_DEVICE: auto, gpu, cpu)
+
+    renderer = cpu_device.streaming_renderer(draws, cam, settings, frame.surfaces, features, lambda: ensemble.EnsembleRenderer(
+        draws, cam, frame.near, frame.far, settings.subpixel_level, shading=settings.shading.lower(), seed=settings.seed,
+        sampling=settings.sampling.lower(), strata=settings.strata, surfaces=frame.surfaces,
+        light_view=view[:3, :3] @ frame.light_world, features=features, method=settings.method.lower()))
     return renderer, time.perf_counter() - t0
 
 
@@ -331,6 +332,7 @@ def _render_streaming(scene, frame: Frame, progress, cancelled, status):
         "optical_depth_cut": float(settings.optical_depth_cut),
         "depth": "view z (distance along the camera axis)",
         "method": renderer.method,  # issue 12: opbr, ipbr or hybrid (I-PBR cells and pairs below)
+        "device": renderer.device, "device_reason": renderer.device_reason,
         "ipbr_cells": int(sum(d.ipbr.n_cells for d in draws if d.ipbr is not None)),
         "ipbr_pairs": int(renderer.ipbr.pairs) if renderer.ipbr is not None else 0,
     })

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import box_tets
+from conftest import box_tets, save_tets
 from test_streaming import _box_cells, _mesh, _read_uint, _reference_check
 
 pytest.importorskip("numba", reason="numba is not installed (the CPU engine needs it)")
@@ -251,3 +251,84 @@ def test_cpu_engine_is_bit_equal_to_the_gpu_path(blender, case):
               f"{float((diff / np.maximum(ulp, 1e-45)).max()):.1f} ulp")
         assert np.all(diff <= 4 * ulp)  # a colour 1-2 ulp off, carried through Welford's mean
         assert np.mean(diff > 0) < 0.1
+
+
+def test_device_setting_picks_the_cpu_engine_and_says_why(scene, tmp_path, monkeypatch):
+    """PBVR_DEVICE: cpu renders with the CPU engine (meta and EXR header say so), auto picks it on
+    this machine's software rasteriser, and where the engine lacks something (stratified
+    repetitions) auto takes the GPU with the reason while cpu is an error; the CPU engine's image
+    agrees with the GPU's within their standard errors."""
+    from pbvr.addon import api, cpu_device
+    from pbvr.addon.core import camera as C
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(5, 5, 5), jitter=0.2)
+    path = save_tets(tmp_path / "blob.vtu", pts, tets, point_data={"s": np.exp(-np.sum(pts ** 2, axis=1))})
+    tf = TransferFunction.from_colormap("viridis", (0, 1), opacity_points=[(0, 0.05), (1, 0.5)], unit_length=0.5)
+    api.import_volume(path, field="s", tf=tf, unit_length=0.5)
+    api.set_scene_camera(scene, C.frame_bounds(np.array([[-1, -1, -1], [1, 1, 1.0]]), 32, 32))
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed = 48, 1, 2
+    images = {}
+    for dev in ("gpu", "cpu", "auto"):
+        monkeypatch.setenv("PBVR_DEVICE", dev)
+        images[dev] = api.render(scene)
+        assert images[dev].meta["path"] == "streaming"
+    assert images["gpu"].meta["device"] == "gpu" and images["cpu"].meta["device"] == "cpu"
+    software = cpu_device.is_software(images["auto"].meta["device_reason"])
+    assert images["auto"].meta["device"] == ("cpu" if software else "gpu"), images["auto"].meta["device_reason"]
+    a, b = images["gpu"], images["cpu"]
+    se = np.sqrt(a.error.astype(np.float64) ** 2 + b.error.astype(np.float64) ** 2)
+    m = se[..., 3] > 0
+    d = (b.rgba - a.rgba.astype(np.float64))[m]
+    assert np.all(np.abs(d.mean(axis=0)) < 4.5 * np.sqrt(np.mean(se[m] ** 2, axis=0) / m.sum()))
+    from pbvr.addon.core import exr
+
+    exr.write_exr(str(tmp_path / "cpu.exr"), b)
+    header = exr.read_exr(str(tmp_path / "cpu.exr"))[1]
+    assert "cpu" in str(header["pbvr.device"]) and "device" in str(header["pbvr.device_reason"])
+    s.sampling = "STRATIFIED"
+    monkeypatch.setenv("PBVR_DEVICE", "auto")
+    img = api.render(scene)
+    assert img.meta["device"] == "gpu" and "stratified" in img.meta["device_reason"]
+    monkeypatch.setenv("PBVR_DEVICE", "cpu")
+    with pytest.raises(Exception, match="CPU engine cannot render this scene: stratified"):
+        api.render(scene)
+
+
+@pytest.mark.parametrize("where", ["outside", "near", "inside", "ortho", "radius"])
+def test_compiled_view_tables_equal_numpys(where):
+    """cpu_engine.view_tables (culling, radius and optical-depth truncation compiled) gives the
+    tables of streaming.view_tables exactly, on an opaque blob where the truncation drops cells."""
+    from pbvr.addon.core import camera as C
+    from pbvr.addon.core import cpu_engine, streaming
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = _mesh(n=8, jitter=0.25)
+    tf = TransferFunction.from_colormap("plasma", (0, 1), opacity_points=[(0, 0.9), (1, 0.99)], unit_length=0.05)
+    cam = {"outside": C.frame_bounds(mesh.bounds, 40, 40),
+           "near": C.Camera("persp", position=[0.4, -1.3, 0.3], target=[0, 0, 0], fov_deg=60, width=40, height=40),
+           "inside": C.Camera("persp", position=[0.1, -0.4, 0.05], target=[0.2, 1.0, 0.1], fov_deg=70,
+                              width=40, height=40),
+           "ortho": C.Camera("ortho", position=[3, -2, 1.5], target=[0, 0, 0], ortho_scale=2.6, width=40, height=36),
+           "radius": C.frame_bounds(mesh.bounds, 40, 40)}[where]
+    radius = 0.02 if where == "radius" else 0.0
+    for kind in ("tet", "hex"):
+        if kind == "hex":
+            from pbvr.addon.core.mesh import VolumeMesh
+
+            pts, cells, _ = _box_cells("hex", n=6)
+            hexes = cells.reshape(-1, 9)[:, 1:]
+            m = VolumeMesh(points=pts, cells={12: hexes}, cell_ids={12: np.arange(len(hexes))},
+                           point_data={"s": np.exp(-np.sum(pts ** 2, axis=1))})
+        else:
+            m = mesh
+        vol = streaming.StreamVolume.build(m, m.scalar_field("s", None), tf, kind=kind)
+        mv = cam.view_matrix(m.center)
+        a = streaming.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", 2 * cam.width, radius)
+        b = cpu_engine.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", 2 * cam.width, radius)
+        # the cut drops cells (not from inside, where every cell is near the eye; the 6³ hexahedra are too few)
+        assert a.n_truncated > 0 or kind == "hex" or where == "inside", where
+        for name in ("slots", "guide", "blocks", "block_lambda", "groups"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (kind, name)
+        assert (a.n_culled, a.n_truncated, a.expected_particles) == (b.n_culled, b.n_truncated, b.expected_particles)

@@ -101,6 +101,38 @@ def unsupported(draws, surfaces=(), sampling: str = "independent", features: boo
     return None
 
 
+def view_tables(vol, model_view: np.ndarray, half_extent: tuple[float, float], ortho: bool, width: int,
+                radius: float = 0.0, optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT) -> streaming.ViewTables:
+    """:func:`streaming.view_tables` (no clip region, nothing excluded) with the per-cell culling,
+    radius and optical-depth truncation compiled (:func:`cpu_kernels.cell_pass`, in parallel), the
+    nodes' view positions and the sampling tables as numpy computes them: the same tables."""
+    k_ = kernels()
+    mv = np.asarray(model_view, dtype=np.float64)
+    hx, _ = half_extent
+    s = float(np.cbrt(abs(np.linalg.det(mv[:3, :3])))) or 1.0
+    constant = radius > 0
+    k = float(radius) * s if constant else hx / float(width)
+    pv = vol.nodes[:, :3].astype(np.float64) @ mv[:3, :3].T + mv[:3, 3]
+    dist = np.ascontiguousarray(streaming.frustum_distances(pv, half_extent, ortho))
+    n = vol.n_cells
+    ext = np.ptp(vol.nodes[:, :3], axis=0).max() if len(vol.nodes) else 1.0
+    z_floor = 1e-4 * max(float(ext) * s, 1e-300)
+    truncate = optical_depth_cut > 0 and vol.cell_od_min.max(initial=0.0) > 0
+    taus, dl = streaming.interior_depths(vol) if truncate else (np.zeros(0), np.zeros((n, 0)))
+    truncate = truncate and bool(dl.any())
+    state = np.empty(n, np.int8)
+    rc = np.empty(n, np.float64)
+    width_nodes = 4 if vol.kind == "tet" else 8
+    conn = np.ascontiguousarray(vol.cell_nodes.reshape(-1, width_nodes).astype(np.int64))
+    k_.cell_pass(pv, dist, conn, k, z_floor, not (constant or ortho), ortho, vol.cell_od,
+                 np.ascontiguousarray(dl, dtype=np.float64), np.asarray(taus, dtype=np.float64),
+                 float(optical_depth_cut), s, truncate, state, rc)
+    vis = np.flatnonzero(state == 0)
+    n_truncated = int(np.count_nonzero(state == 2))
+    n_culled = int(streaming.n_active_cells(vol) - len(vis) - n_truncated)
+    return streaming.sampling_tables(vol, vis, rc, s, k, constant or ortho, n_culled, n_truncated)
+
+
 class _Tables:
     """One volume's tables in the kernels' layout (integers as integers, rows contiguous)."""
 

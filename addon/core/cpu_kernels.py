@@ -563,3 +563,64 @@ def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar, e
         mean[py] = lm
         m2[py] = lq
         aux[py] = ld
+
+
+# -- the per-camera culling (core/streaming.py's view_tables, per cell, in one pass) -----------------
+@njit(cache=True, parallel=True)
+def cell_pass(pv, dist, conn, k, z_floor, per_cell, ortho, od, dl, taus, cut, s, truncate, out_state, rc):
+    """Per cell: its radius rc (k·max(z_max, z_floor), or k), outside the frustum by more than rc
+    with every node (out_state 1), else hidden behind more optical depth than ``cut`` (2), else
+    visible with A_c > 0 (0) or inactive (3); numpy's float64 operations in numpy's order, so the
+    same decisions as view_tables'. pv, dist: the nodes' view positions and frustum distances."""
+    n = conn.shape[0]
+    w = conn.shape[1]
+    nl = taus.shape[0]
+    for c in prange(n):
+        zmax = -pv[conn[c, 0], 2]
+        for i in range(1, w):
+            zmax = max(zmax, -pv[conn[c, i], 2])
+        r = k * max(zmax, z_floor) if per_cell else k
+        rc[c] = r
+        outside = False
+        for p in range(5):
+            m = dist[conn[c, 0], p]
+            for i in range(1, w):
+                m = min(m, dist[conn[c, i], p])
+            if m > r:
+                outside = True
+        if outside:
+            out_state[c] = 1
+            continue
+        if not od[c] > 0:
+            out_state[c] = 3
+            continue
+        hidden = False
+        if truncate:
+            if ortho:
+                zmin = pv[conn[c, 0], 2]
+                for i in range(1, w):
+                    zmin = min(zmin, pv[conn[c, i], 2])
+                e = max(-zmin, 0.0) / s
+            else:
+                cx = pv[conn[c, 0], 0]
+                cy = pv[conn[c, 0], 1]
+                cz = pv[conn[c, 0], 2]
+                for i in range(1, w):
+                    cx += pv[conn[c, i], 0]
+                    cy += pv[conn[c, i], 1]
+                    cz += pv[conn[c, i], 2]
+                cx /= w
+                cy /= w
+                cz /= w
+                rad = 0.0
+                for i in range(w):
+                    dx = pv[conn[c, i], 0] - cx
+                    dy = pv[conn[c, i], 1] - cy
+                    dz = pv[conn[c, i], 2] - cz
+                    rad = max(rad, math.sqrt(dx * dx + dy * dy + dz * dz))
+                e = max(math.sqrt(cx * cx + cy * cy + cz * cz) - rad, 0.0) / s
+            r_loc = r / s
+            for li in range(nl):
+                if taus[li] * (min(dl[c, li], e) - r_loc) > cut:
+                    hidden = True
+        out_state[c] = 2 if hidden else 0

@@ -947,6 +947,23 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
         vis = np.zeros(0, dtype=np.int64)
         rc = np.zeros(0)
         n_truncated = n_clipped = n_excluded = 0
+    return sampling_tables(vol, vis, rc, s, k, constant or ortho,
+                           int(n_active_cells(vol) - len(vis) - n_truncated - n_clipped - n_excluded), n_truncated,
+                           n_clipped, block_target, block_cells)
+
+
+def n_active_cells(vol: StreamVolume) -> int:
+    return int(np.count_nonzero(vol.cell_od > 0))
+
+
+def sampling_tables(vol: StreamVolume, vis: np.ndarray, rc: np.ndarray, s: float, k: float, constant: bool,
+                    n_culled: int, n_truncated: int = 0, n_clipped: int = 0, block_target: float = BLOCK_TARGET,
+                    block_cells: int = BLOCK_CELLS) -> ViewTables:
+    """The view tables from the visible cells ``vis`` (indices, increasing) and every cell's radius
+    ``rc`` (view units; s the view's length scale, k the radius scale): each visible cell's λ_c, the
+    blocks, cumulative fractions, guide table and work groups (see :func:`view_tables`). Shared by
+    the numpy culling of :func:`view_tables` and the CPU engine's compiled one."""
+    ul = vol.tf.unit_length
     per_od = vol.cell_volume[vis] / (ul * math.pi * (rc[vis] / s) ** 2)
     expected_particles = float(np.sum(vol.cell_od_mean[vis] * per_od))
     thin = vol.cell_od[vis] if vol.kind == "tet" else vol.cell_od[vis] * vol.cell_jacobian[vis]
@@ -993,7 +1010,6 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     blocks[:, 0] = first
     blocks[:, 1] = counts
     blocks[:, 2] = block_lam
-    n_active = int(np.count_nonzero(vol.cell_od > 0))
     # work groups: runs of consecutive blocks with about block_target expected candidates together
     # (blocks are capped at block_cells cells, so where cells are small a block alone would leave
     # most of a group's invocations idle)
@@ -1006,8 +1022,7 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     else:
         groups = np.zeros(1, dtype=np.int64)
     return ViewTables(slots, groups, guide.astype(np.float32), blocks, block_lam, expected_particles, k,
-                      constant or ortho, int(n_active - len(vis) - n_truncated - n_clipped - n_excluded), ul, n_truncated,
-                      n_clipped)
+                      constant, n_culled, ul, n_truncated, n_clipped)
 
 
 def nominal_radius(view: ViewTables, model_view: np.ndarray) -> float:
