@@ -104,8 +104,9 @@ def unsupported(draws, surfaces=(), sampling: str = "independent", features: boo
 def view_tables(vol, model_view: np.ndarray, half_extent: tuple[float, float], ortho: bool, width: int,
                 radius: float = 0.0, optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT) -> streaming.ViewTables:
     """:func:`streaming.view_tables` (no clip region, nothing excluded) with the per-cell culling,
-    radius and optical-depth truncation compiled (:func:`cpu_kernels.cell_pass`, in parallel), the
-    nodes' view positions and the sampling tables as numpy computes them: the same tables."""
+    radius and optical-depth truncation (:func:`cpu_kernels.cell_pass`) and the blocks' fractions
+    and guide tables (:func:`cpu_kernels.block_fractions`) compiled and parallel, the rest as numpy
+    computes it: the same tables, bit for bit (tests/test_cpu_engine.py)."""
     k_ = kernels()
     mv = np.asarray(model_view, dtype=np.float64)
     hx, _ = half_extent
@@ -130,7 +131,16 @@ def view_tables(vol, model_view: np.ndarray, half_extent: tuple[float, float], o
     vis = np.flatnonzero(state == 0)
     n_truncated = int(np.count_nonzero(state == 2))
     n_culled = int(streaming.n_active_cells(vol) - len(vis) - n_truncated)
-    return streaming.sampling_tables(vol, vis, rc, s, k, constant or ortho, n_culled, n_truncated)
+    return streaming.sampling_tables(vol, vis, rc, s, k, constant or ortho, n_culled, n_truncated,
+                                     fractions=_block_fractions)
+
+
+def _block_fractions(cum, lam, first, counts, block_lam):
+    frac = np.empty(len(lam), np.float32)
+    guide = np.empty(len(lam), np.int64)
+    kernels().block_fractions(cum, lam, np.ascontiguousarray(first, dtype=np.int64),
+                              np.ascontiguousarray(counts, dtype=np.int64), block_lam, frac, guide)
+    return frac, guide
 
 
 class _Tables:

@@ -624,3 +624,25 @@ def cell_pass(pv, dist, conn, k, z_floor, per_cell, ortho, od, dl, taus, cut, s,
                 if taus[li] * (min(dl[c, li], e) - r_loc) > cut:
                     hidden = True
         out_state[c] = 2 if hidden else 0
+
+
+@njit(cache=True, parallel=True)
+def block_fractions(cum, lam, first, counts, block_lam, frac, guide):
+    """streaming.block_fractions per block in parallel, with numpy's float64 operations: the
+    cumulative fractions (float32, the last of a block exactly 1) and the guide tables (the first
+    cell whose 2b + F reaches 2b + g/n·(1 − 10⁻¹²) − 10⁻¹², by a forward scan instead of a search)."""
+    for b in prange(first.shape[0]):
+        f = first[b]
+        n = counts[b]
+        base = cum[f] - lam[f]
+        den = block_lam[b] if block_lam[b] > 0 else 1.0
+        for i in range(f, f + n):
+            v = 1.0 if i == f + n - 1 else (cum[i] - base) / den
+            frac[i] = np.float32(min(v, 1.0))
+        twob = 2.0 * b
+        j = f
+        for g in range(n):
+            q = twob + g / n * (1.0 - 1e-12) - 1e-12
+            while j < f + n and twob + float(frac[j]) < q:
+                j += 1
+            guide[f + g] = min(j - f, n - 1)

@@ -956,9 +956,31 @@ def n_active_cells(vol: StreamVolume) -> int:
     return int(np.count_nonzero(vol.cell_od > 0))
 
 
+def block_fractions(cum: np.ndarray, lam: np.ndarray, first: np.ndarray, counts: np.ndarray,
+                    block_lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each visible cell's float32 cumulative fraction F_c within its block (the last one exactly 1)
+    and the blocks' guide tables, from cum = cumsum(λ) over the visible cells, the blocks' first
+    cells, cell counts and Λ_b."""
+    within = cum - np.repeat(cum[first] - lam[first], counts)
+    frac = within / np.repeat(np.where(block_lam > 0, block_lam, 1.0), counts)
+    frac[first + counts - 1] = 1.0
+    frac = np.minimum(frac, 1.0).astype(np.float32)
+    # guide table (Chen and Asau's indexed search): for bin g of n_b equal bins of [0, 1),
+    # the first cell whose stored F exceeds g/n_b. A candidate with u in bin g starts there
+    # and steps forward while F ≤ u: about two reads instead of a binary search. Taken a
+    # hair early (never late), so the forward scan always reaches the exact cell.
+    block_id = np.repeat(np.arange(len(first)), counts)
+    keys = 2.0 * block_id + frac.astype(np.float64)
+    g = np.arange(len(lam)) - np.repeat(first, counts)
+    query = 2.0 * block_id + g / np.repeat(counts, counts) * (1.0 - 1e-12) - 1e-12
+    guide = np.searchsorted(keys, query, side="left") - np.repeat(first, counts)
+    guide = np.clip(guide, 0, np.repeat(counts, counts) - 1)
+    return frac, guide
+
+
 def sampling_tables(vol: StreamVolume, vis: np.ndarray, rc: np.ndarray, s: float, k: float, constant: bool,
                     n_culled: int, n_truncated: int = 0, n_clipped: int = 0, block_target: float = BLOCK_TARGET,
-                    block_cells: int = BLOCK_CELLS) -> ViewTables:
+                    block_cells: int = BLOCK_CELLS, fractions=None) -> ViewTables:
     """The view tables from the visible cells ``vis`` (indices, increasing) and every cell's radius
     ``rc`` (view units; s the view's length scale, k the radius scale): each visible cell's λ_c, the
     blocks, cumulative fractions, guide table and work groups (see :func:`view_tables`). Shared by
@@ -982,20 +1004,7 @@ def sampling_tables(vol: StreamVolume, vis: np.ndarray, rc: np.ndarray, s: float
         first = np.flatnonzero(start)
         counts = np.diff(np.append(first, len(vis)))
         block_lam = np.add.reduceat(lam, first)
-        within = np.cumsum(lam) - np.repeat(cum[first] - lam[first], counts)
-        frac = within / np.repeat(np.where(block_lam > 0, block_lam, 1.0), counts)
-        frac[first + counts - 1] = 1.0
-        frac = np.minimum(frac, 1.0).astype(np.float32)
-        # guide table (Chen and Asau's indexed search): for bin g of n_b equal bins of [0, 1),
-        # the first cell whose stored F exceeds g/n_b. A candidate with u in bin g starts there
-        # and steps forward while F ≤ u: about two reads instead of a binary search. Taken a
-        # hair early (never late), so the forward scan always reaches the exact cell.
-        block_id = np.repeat(np.arange(len(first)), counts)
-        keys = 2.0 * block_id + frac.astype(np.float64)
-        g = np.arange(len(vis)) - np.repeat(first, counts)
-        query = 2.0 * block_id + g / np.repeat(counts, counts) * (1.0 - 1e-12) - 1e-12
-        guide = np.searchsorted(keys, query, side="left") - np.repeat(first, counts)
-        guide = np.clip(guide, 0, np.repeat(counts, counts) - 1)
+        frac, guide = (fractions or block_fractions)(cum, lam, first, counts, block_lam)
     else:
         first = counts = np.zeros(0, dtype=np.int64)
         block_lam = np.zeros(0)
