@@ -261,7 +261,7 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
     """The :class:`ensemble.EnsembleRenderer` of a streaming frame (view tables built, tables
     uploaded), after the candidate budget check; and the seconds that took. ``features``: it also
     averages the denoiser's albedo and normal."""
-    from . import ensemble
+    from . import cpu_device, ensemble  # cpu_device: the GPU's kernels or the CPU engine (PBVR_DEVICE)
     from .core import streaming
 
     settings = scene.pbvr
@@ -278,9 +278,9 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
             r = particle_store.radius_setting(obj, scene)
             d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=r,
                                     optical_depth_cut=float(settings.optical_depth_cut), clip=local_clip)
-            d.view = streaming.view_tables(vol, d.model_view, cam.half_extent, cam.type == "ortho",
-                                           cam.width * settings.subpixel_level, d.radius,
-                                           optical_depth_cut=settings.optical_depth_cut, clip=local_clip)
+            d.view = cpu_device.view_tables(vol, d.model_view, cam.half_extent, cam.type == "ortho",
+                                            cam.width * settings.subpixel_level, d.radius,
+                                            optical_depth_cut=settings.optical_depth_cut, clip=local_clip)
             draws.append(d)
     expected = sum(d.view.expected_candidates for d in draws)
     budget = settings.max_particles or streaming.DEFAULT_CANDIDATE_BUDGET
@@ -293,8 +293,6 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
             f"repetition level or the opacity, or raise Max Particles")
     if status:
         status(f"streaming {expected:,.0f} candidates per repetition")
-    from . import cpu_device  # the GPU's kernels or the CPU engine (PBVR_DEVICE: auto, gpu, cpu)
-
     renderer = cpu_device.streaming_renderer(draws, cam, settings, frame.surfaces, features, lambda: ensemble.EnsembleRenderer(
         draws, cam, frame.near, frame.far, settings.subpixel_level, shading=settings.shading.lower(), seed=settings.seed,
         sampling=settings.sampling.lower(), strata=settings.strata, surfaces=frame.surfaces,
