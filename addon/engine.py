@@ -265,7 +265,7 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
     """The :class:`ensemble.EnsembleRenderer` of a streaming frame (view tables built, tables
     uploaded), after the candidate budget check; and the seconds that took. ``features``: it also
     averages the denoiser's albedo and normal."""
-    from . import ensemble
+    from . import cpu_device, ensemble  # cpu_device: the GPU's kernels or the CPU engine (PBVR_DEVICE)
     from .core import streaming
 
     settings = scene.pbvr
@@ -282,9 +282,9 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
             r = particle_store.radius_setting(obj, scene)
             d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=r,
                                     optical_depth_cut=float(settings.optical_depth_cut), clip=local_clip)
-            d.view = streaming.view_tables(vol, d.model_view, cam.half_extent, cam.type == "ortho",
-                                           cam.width * settings.subpixel_level, d.radius,
-                                           optical_depth_cut=settings.optical_depth_cut, clip=local_clip)
+            d.view = cpu_device.view_tables(vol, d.model_view, cam.half_extent, cam.type == "ortho",
+                                            cam.width * settings.subpixel_level, d.radius,
+                                            optical_depth_cut=settings.optical_depth_cut, clip=local_clip)
             draws.append(d)
     expected = sum(d.view.expected_candidates for d in draws)
     budget = settings.max_particles or streaming.DEFAULT_CANDIDATE_BUDGET
@@ -297,11 +297,10 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
             f"repetition level or the opacity, or raise Max Particles")
     if status:
         status(f"streaming {expected:,.0f} candidates per repetition")
-    renderer = ensemble.EnsembleRenderer(draws, cam, frame.near, frame.far, settings.subpixel_level,
-                                         shading=settings.shading.lower(), seed=settings.seed,
-                                         sampling=settings.sampling.lower(), strata=settings.strata,
-                                         surfaces=frame.surfaces, light_view=view[:3, :3] @ frame.light_world,
-                                         features=features, method=settings.method.lower())
+    renderer = cpu_device.streaming_renderer(draws, cam, settings, frame.surfaces, features, lambda: ensemble.EnsembleRenderer(
+        draws, cam, frame.near, frame.far, settings.subpixel_level, shading=settings.shading.lower(), seed=settings.seed,
+        sampling=settings.sampling.lower(), strata=settings.strata, surfaces=frame.surfaces,
+        light_view=view[:3, :3] @ frame.light_world, features=features, method=settings.method.lower()))
     return renderer, time.perf_counter() - t0
 
 
@@ -335,6 +334,7 @@ def _render_streaming(scene, frame: Frame, progress, cancelled, status):
         "optical_depth_cut": float(settings.optical_depth_cut),
         "depth": "view z (distance along the camera axis)",
         "method": renderer.method,  # issue 12: opbr, ipbr or hybrid (I-PBR cells and pairs below)
+        "device": renderer.device, "device_reason": renderer.device_reason,
         "ipbr_cells": int(sum(d.ipbr.n_cells for d in draws if d.ipbr is not None)),
         "ipbr_pairs": int(renderer.ipbr.pairs) if renderer.ipbr is not None else 0,
     })
