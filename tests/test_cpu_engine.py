@@ -296,7 +296,7 @@ def test_device_setting_picks_the_cpu_engine_and_says_why(scene, tmp_path, monke
         api.render(scene)
 
 
-@pytest.mark.parametrize("where", ["outside", "near", "inside", "ortho", "radius"])
+@pytest.mark.parametrize("where", ["outside", "near", "inside", "node", "ortho", "radius"])
 def test_compiled_view_tables_equal_numpys(where):
     """cpu_engine.view_tables (culling, radius and optical-depth truncation compiled) gives the
     tables of streaming.view_tables exactly, on an opaque blob where the truncation drops cells."""
@@ -311,8 +311,13 @@ def test_compiled_view_tables_equal_numpys(where):
            "inside": C.Camera("persp", position=[0.1, -0.4, 0.05], target=[0.2, 1.0, 0.1], fov_deg=70,
                               width=40, height=40),
            "ortho": C.Camera("ortho", position=[3, -2, 1.5], target=[0, 0, 0], ortho_scale=2.6, width=40, height=36),
-           "radius": C.frame_bounds(mesh.bounds, 40, 40)}[where]
+           "radius": C.frame_bounds(mesh.bounds, 40, 40),
+           # the eye exactly on a node (the radius rule of the cells mostly behind the eye)
+           "node": None}[where]
     radius = 0.02 if where == "radius" else 0.0
+    if where == "node":
+        eye = mesh.points[np.argmin(np.linalg.norm(mesh.points - mesh.center, axis=1))]
+        cam = C.Camera("persp", position=eye, target=eye + [0.3, 1.0, 0.2], fov_deg=70, width=40, height=40)
     for kind in ("tet", "hex"):
         if kind == "hex":
             from pbvr.addon.core.mesh import VolumeMesh
@@ -328,7 +333,7 @@ def test_compiled_view_tables_equal_numpys(where):
         a = streaming.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", 2 * cam.width, radius)
         b = cpu_engine.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", 2 * cam.width, radius)
         # the cut drops cells (not from inside, where every cell is near the eye; the 6³ hexahedra are too few)
-        assert a.n_truncated > 0 or kind == "hex" or where == "inside", where
+        assert a.n_truncated > 0 or kind == "hex" or where in ("inside", "node"), where
         for name in ("slots", "guide", "blocks", "block_lambda", "groups"):
             assert np.array_equal(getattr(a, name), getattr(b, name)), (kind, name)
         assert (a.n_culled, a.n_truncated, a.expected_particles) == (b.n_culled, b.n_truncated, b.expected_particles)

@@ -568,7 +568,7 @@ def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar, e
 # -- the per-camera culling (core/streaming.py's view_tables, per cell, in one pass) -----------------
 @njit(cache=True, parallel=True)
 def cell_pass(pv, dist, conn, k, z_floor, per_cell, ortho, od, dl, taus, cut, s, truncate, out_state, rc):
-    """Per cell: its radius rc (k·max(z_max, z_floor), or k), outside the frustum by more than rc
+    """Per cell: its radius rc (k·max(z_max, (z_max − z_min)/2, z_floor), or k), outside the frustum by more than rc
     with every node (out_state 1), else hidden behind more optical depth than ``cut`` (2), else
     visible with A_c > 0 (0) or inactive (3); numpy's float64 operations in numpy's order, so the
     same decisions as view_tables'. pv, dist: the nodes' view positions and frustum distances."""
@@ -577,9 +577,11 @@ def cell_pass(pv, dist, conn, k, z_floor, per_cell, ortho, od, dl, taus, cut, s,
     nl = taus.shape[0]
     for c in prange(n):
         zmax = -pv[conn[c, 0], 2]
+        zlo = zmax
         for i in range(1, w):
             zmax = max(zmax, -pv[conn[c, i], 2])
-        r = k * max(zmax, z_floor) if per_cell else k
+            zlo = min(zlo, -pv[conn[c, i], 2])
+        r = k * max(max(zmax, 0.5 * (zmax - zlo)), z_floor) if per_cell else k
         rc[c] = r
         outside = False
         for p in range(5):
