@@ -1,15 +1,19 @@
-"""The README's pictures of the viewport, the legend and clipping, made from the demo data set:
+"""The README's and docs' pictures, made by the project itself:
 
-    .venv/bin/python assets/make_readme_images.py [--only viewport|legend|clipped ...]
+    .venv/bin/python assets/make_readme_images.py [--only bluntfin|viewport|legend|clipped ...]
 
+* ``bluntfin.png`` (the README's first picture): real simulation data, ``bluntfin_tet.vtu`` from
+  ``../shared/data/real`` next to the repository (``PBVR_REAL_DATA`` to point elsewhere; read in
+  place, never copied into the project): Density as the volume, a semi-transparent isosurface of
+  Density and streamlines of Velocity seeded upstream near the plate, in one PBVR render;
 * ``viewport_moving.png`` / ``viewport_still.png``: the live viewport's stepper
   (``addon/viewport.py``) driven with a region-like camera, as the engine's ``view_draw`` drives it:
   the reduced-resolution ensemble while the view moves, then the refined one when it stops;
 * ``legend.png``: ``python -m pbvr render ... --legend``;
 * ``clipped.png``: ``python -m pbvr render ... --clip-plane``;
 * ``two_fields.png``: coloured by the density gradient's x component, opacity from the density
-  (``--opacity-expr a --opacity-curve a=density:...``, issue 16 §2);
-* ``fused.png``: the demo and a rotated, shifted copy of it with its own TF, overlapping (issue 16 §1).
+  (``--opacity-expr a --opacity-curve a=density:...``);
+* ``fused.png``: the demo and a rotated, shifted copy of it with its own TF, overlapping.
 
 Everything is written to ``assets/readme/`` (256² images, a few hundred kB in all).
 """
@@ -128,11 +132,65 @@ def fused(size: int = 256) -> list[str]:
     return [png]
 
 
+REAL = os.environ.get("PBVR_REAL_DATA") or os.path.join(os.path.dirname(ROOT), "shared", "data", "real")
+BLUNTFIN = dict(
+    opacity=[(0.19, 0.0), (1.0, 0.0), (2.0, 0.12), (3.5, 0.45), (4.98, 0.8)],  # free stream clear
+    iso=2.4, iso_opacity=0.35, boundary_opacity=0.12,
+    seeds=[((-7.0, 0.3, 0.2), (-7.0, 7.0, 0.2)), ((-7.0, 0.3, 1.5), (-7.0, 7.0, 1.5))], n_seeds=12,
+    line_color=(0.45, 0.85, 0.75), position=(-18.0, -6.0, 14.0), target=(2.5, 3.0, 1.8), fov=36.0,
+    legend="BOTTOM_RIGHT")
+
+
+def bluntfin(size: int = 320, lr: int = 48, cfg: dict | None = None, png: str | None = None) -> list[str]:
+    """Real data: the blunt-fin flow (Density volume, Density isosurface, Velocity streamlines)."""
+    import bpy
+    import numpy as np
+
+    import pbvr
+    from pbvr.addon import api, surfaces
+    from pbvr.addon.core import exr, geometry
+    from pbvr.addon.core.camera import Camera
+
+    c = dict(BLUNTFIN, **(cfg or {}))
+    path = os.path.join(REAL, "bluntfin_tet.vtu")
+    if not os.path.exists(path):
+        raise SystemExit(f"{path}: not found (set PBVR_REAL_DATA to the folder of the real data sets)")
+    pbvr.register()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    vol = api.import_volume(path, field="Density", colormap="plasma", opacity_points=c["opacity"])
+    if c["iso"]:
+        surfaces.isosurface_object(vol, [c["iso"]], opacity=c["iso_opacity"])
+    if c["boundary_opacity"]:
+        surfaces.boundary_surface_object(vol, opacity=c["boundary_opacity"])
+    if c["n_seeds"]:
+        seeds = np.concatenate([geometry.line_seeds(a, b, c["n_seeds"]) for a, b in c["seeds"]])
+        lines = surfaces.streamlines_object(vol, "Velocity", seeds, line_width=1.5)
+        lines["pbvr_color"] = list(c["line_color"])
+    cam = Camera("persp", position=list(c["position"]), target=list(c["target"]), up=[0, 0, 1],
+                 fov_deg=c["fov"], width=size, height=size)
+    api.set_scene_camera(scene, cam)
+    scene.render.resolution_x = scene.render.resolution_y = size
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level = lr, 2
+    if c["legend"]:
+        s.legend, s.legend_position, s.legend_size = True, c["legend"], 0.35
+    img = api.render(scene)
+    os.makedirs(OUT, exist_ok=True)
+    png = png or os.path.join(OUT, "bluntfin.png")
+    exr.write_png(png, img.rgba)
+    print(f"{png}: {img.meta['path']} path, {img.meta.get('lines')} lines, {img.meta.get('triangles')} triangles, "
+          f"RMS error {img.meta['rms_error']:.3g}")
+    return [png]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="*", choices=("viewport", "legend", "clipped", "two_fields", "fused"))
+    ap.add_argument("--only", nargs="*", choices=("bluntfin", "viewport", "legend", "clipped", "two_fields", "fused"))
     args = ap.parse_args(argv)
-    want = set(args.only or ("viewport", "legend", "clipped", "two_fields", "fused"))
+    want = set(args.only or ("bluntfin", "viewport", "legend", "clipped", "two_fields", "fused"))
+    if "bluntfin" in want:
+        bluntfin()
     if "legend" in want:
         cli("legend", ["--legend", "--legend-position", "top-right"])
     if "clipped" in want:
