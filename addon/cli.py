@@ -107,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stratified: repetitions in groups of --strata drawn as a Latin hypercube, each still "
                         "exact, the error from the spread between groups (streaming path only; it lowers the "
                         "error of I-PBR's ray events, and of particles only where they are large against their "
-                        "cells' blocks, see README)")
+                        "cells' blocks)")
     r.add_argument("--strata", type=int, default=16, help="repetitions per stratified group G (1..256)")
     r.add_argument("--max-particles", type=int, default=0,
                    help="budget of expected particles (streaming: candidates) per frame, checked before any work "

@@ -37,7 +37,7 @@ from .core.errors import PBVRError
 
 # -- command line -----------------------------------------------------------------------------------
 def add_render_options(r: argparse.ArgumentParser) -> None:
-    g = r.add_argument_group("parts and many machines (README: Rendering on many machines)")
+    g = r.add_argument_group("parts and many machines (docs/farms.md)")
     g.add_argument("--first-repetition", type=int, default=0, metavar="K",
                    help="render repetitions [K, K + N) of the seed's streams: a part, merged exactly by 'merge'")
     g.add_argument("--repetitions", type=int, metavar="N", help="the part's repetition count N (default: --lr)")

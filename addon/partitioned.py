@@ -341,7 +341,7 @@ def render_dask(scene: PieceScene, client, repetitions: int, first: int = 0, blo
 
 # -- the command line -------------------------------------------------------------------------------
 def add_render_options(r) -> None:
-    g = r.add_argument_group("partitioned meshes (.pvtu, .vtm): README, Rendering on many machines")
+    g = r.add_argument_group("partitioned meshes (.pvtu, .vtm): docs/farms.md")
     g.add_argument("--pieces", action="store_true",
                    help="render a multi-block file's (.vtm) blocks as the pieces of one mesh, piece by piece "
                         "(a .pvtu always is)")

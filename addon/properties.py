@@ -181,8 +181,8 @@ class PBVRRenderSettings(bpy.types.PropertyGroup):
         ("INDEPENDENT", "Independent", "Independent repetitions"),
         ("STRATIFIED", "Stratified", "Repetitions in groups of Strata drawn as a Latin hypercube (streaming path; "
                                      "each repetition still exact; lowers the error of I-PBR's ray events, and of "
-                                     "particles only where they are large against their cells' blocks, see README)"),
-    ], description="How the repetitions' random numbers relate (issue 12)")
+                                     "particles only where they are large against their cells' blocks)"),
+    ], description="How the repetitions' random numbers relate")
     strata: IntProperty(name="Strata", default=16, min=1, max=256,
                         description="G: repetitions per stratified group; the error comes from the spread "
                                     "between groups")
