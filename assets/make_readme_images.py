@@ -5,7 +5,8 @@
 * ``bluntfin.png`` (the README's first picture): real simulation data, ``bluntfin_tet.vtu`` from
   ``../shared/data/real`` next to the repository (``PBVR_REAL_DATA`` to point elsewhere; read in
   place, never copied into the project): Density as the volume, a semi-transparent isosurface of
-  Density and streamlines of Velocity seeded upstream near the plate, in one PBVR render;
+  Density, the domain's boundary faintly and streamlines of Velocity seeded on two rows upstream,
+  in one PBVR render (320², with the Density legend);
 * ``viewport_moving.png`` / ``viewport_still.png``: the live viewport's stepper
   (``addon/viewport.py``) driven with a region-like camera, as the engine's ``view_draw`` drives it:
   the reduced-resolution ensemble while the view moves, then the refined one when it stops;
@@ -15,7 +16,8 @@
   (``--opacity-expr a --opacity-curve a=density:...``);
 * ``fused.png``: the demo and a rotated, shifted copy of it with its own TF, overlapping.
 
-Everything is written to ``assets/readme/`` (256² images, a few hundred kB in all).
+Everything is written to ``assets/readme/`` (256² images and the 320² ``bluntfin.png``, a few hundred
+kB in all). Without the real data, a run of all pictures says so and makes the others.
 """
 from __future__ import annotations
 
@@ -136,9 +138,9 @@ REAL = os.environ.get("PBVR_REAL_DATA") or os.path.join(os.path.dirname(ROOT), "
 BLUNTFIN = dict(
     opacity=[(0.19, 0.0), (1.0, 0.0), (2.0, 0.12), (3.5, 0.45), (4.98, 0.8)],  # free stream clear
     iso=2.4, iso_opacity=0.35, boundary_opacity=0.12,
-    seeds=[((-7.0, 0.3, 0.2), (-7.0, 7.0, 0.2)), ((-7.0, 0.3, 1.5), (-7.0, 7.0, 1.5))], n_seeds=12,
-    line_color=(0.45, 0.85, 0.75), position=(-18.0, -6.0, 14.0), target=(2.5, 3.0, 1.8), fov=36.0,
-    legend="BOTTOM_RIGHT")
+    seeds=[((-5.5, 0.3, 0.2), (-5.5, 7.0, 0.2)), ((-5.5, 0.3, 1.5), (-5.5, 7.0, 1.5))], n_seeds=9,
+    line_color=(0.45, 0.85, 0.75), position=(-12.0, -14.0, 16.0), target=(2.5, 3.0, 1.8), fov=38.0,
+    legend="TOP_RIGHT")
 
 
 def bluntfin(size: int = 320, lr: int = 48, cfg: dict | None = None, png: str | None = None) -> list[str]:
@@ -190,7 +192,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     want = set(args.only or ("bluntfin", "viewport", "legend", "clipped", "two_fields", "fused"))
     if "bluntfin" in want:
-        bluntfin()
+        if args.only or os.path.exists(os.path.join(REAL, "bluntfin_tet.vtu")):
+            bluntfin()
+        else:
+            print(f"bluntfin.png: not made, no {os.path.join(REAL, 'bluntfin_tet.vtu')} (PBVR_REAL_DATA)")
     if "legend" in want:
         cli("legend", ["--legend", "--legend-position", "top-right"])
     if "clipped" in want:
