@@ -120,8 +120,8 @@ missing_py=()
 first=""
 while read -r bpy_version py_version _what; do
   case "$bpy_version" in ""|\#*) continue;; esac
-  if [ -n "${PBVR_BLENDERS:-}" ] && [[ " $PBVR_BLENDERS " != *" $bpy_version "* ]]; then continue; fi
   [ -n "$first" ] || first="$bpy_version"
+  if [ -n "${PBVR_BLENDERS:-}" ] && [[ " $PBVR_BLENDERS " != *" $bpy_version "* ]]; then continue; fi
   venv="$ROOT/.venvs/bpy-$bpy_version"
   reqs="$ROOT/.ci/requirements-py${py_version/./}.txt"
   vpy="$venv/bin/python"
@@ -157,7 +157,7 @@ done < "$ROOT/.ci/blenders.txt"
 
 # .venv: the newest Blender's venv, for the README's `.venv/bin/python -m pbvr ...` (a real folder
 # that a developer made by hand is left alone).
-if [ ${#ready[@]} -gt 0 ] && [ "${ready[0]}" = "$first" ]; then
+if [ ${#ready[@]} -gt 0 ] && [ "${ready[0]}" = "$first" ]; then  # (the newest is among those set up)
   if [ -L "$ROOT/.venv" ] || [ ! -e "$ROOT/.venv" ]; then
     ln -sfn ".venvs/bpy-$first" "$ROOT/.venv"
   elif [ "$(readlink -f "$ROOT/.venv")" != "$ROOT/.venvs/bpy-$first" ]; then

@@ -10,8 +10,9 @@ branch by itself. What differs:
   holds a stack of compositor effects (``scene.compositor_effects``), each with a node group (5.3
   keeps ``compositing_node_group`` with a warning that it goes away in 6.0).
 - **The Set Alpha node's mode**: a ``mode`` property before 5.0, a ``Type`` menu socket after.
-- **F-Curves of an action**: layered actions with slots and channel bags from 4.4
-  (``AnimData.action_slot``); ``action.fcurves`` before.
+- **F-Curves of an action**: layered actions with slots and channel bags, reached through
+  ``bpy_extras.anim_utils`` from 5.0; ``action.fcurves`` before (4.4 and 4.5 have slots, and their
+  ``action.fcurves`` reaches the first slot's channel bag).
 - **A new material's node tree**: ``None`` before 5.0 until ``use_nodes`` is set (5.0 always has
   one and deprecates ``use_nodes``).
 - **Point clouds from Python**: a mesh converts to a PointCloud object where the Convert operator
@@ -115,16 +116,21 @@ def fcurve_ensure(id_data, path: str, index: int):
     ad = id_data.animation_data or id_data.animation_data_create()
     if ad.action is None:
         ad.action = bpy.data.actions.new(id_data.name + " Action")
-    if hasattr(ad, "action_slot"):
-        from bpy_extras import anim_utils  # 4.4+: channel bags per slot
+    from bpy_extras import anim_utils
 
+    if hasattr(ad, "action_slot") and hasattr(anim_utils, "action_ensure_channelbag_for_slot"):
+        # 5.0+: channel bags per slot (4.4 and 4.5 have slots, but their action.fcurves still
+        # reaches the first slot's channel bag and their anim_utils lacks these helpers)
         if ad.action_slot is None:
             slot = next((sl for sl in ad.action.slots if sl.target_id_type == id_data.id_type), None)
             ad.action_slot = slot or ad.action.slots.new(id_type=id_data.id_type, name=id_data.name)
         fcurves = anim_utils.action_ensure_channelbag_for_slot(ad.action, ad.action_slot).fcurves
     else:
         fcurves = ad.action.fcurves
-    return fcurves.find(path, index=index) or fcurves.new(path, index=index)
+    fc = fcurves.find(path, index=index) or fcurves.new(path, index=index)
+    if getattr(ad, "action_slot", "none") is None and len(ad.action.slots):  # 4.4, 4.5: the slot that
+        ad.action_slot = ad.action.slots[0]  # action.fcurves made, else the curves are not evaluated
+    return fc
 
 
 def action_fcurves(ad) -> list:
@@ -132,12 +138,12 @@ def action_fcurves(ad) -> list:
     channel bag where actions have slots (4.4 on), else the action's own."""
     if ad is None or ad.action is None:
         return []
-    if not hasattr(ad, "action_slot"):
+    from bpy_extras import anim_utils
+
+    if not (hasattr(ad, "action_slot") and hasattr(anim_utils, "action_get_channelbag_for_slot")):
         return list(ad.action.fcurves)
     if ad.action_slot is None:
         return []
-    from bpy_extras import anim_utils
-
     bag = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
     return list(bag.fcurves) if bag is not None else []
 
