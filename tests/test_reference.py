@@ -12,6 +12,7 @@ import pytest
 
 from conftest import box_tets
 from pbvr.addon.core import reference as ref
+from pbvr.addon.core import reference_kernels as kernels
 from pbvr.addon.core.camera import Camera, frame_bounds
 from pbvr.addon.core.mesh import VolumeMesh, read_mesh
 from pbvr.addon.core.reference import ReferenceRenderError, render_reference, render_tetrahedra
@@ -222,14 +223,14 @@ def test_in_face_rays_are_counted_once(slab, monkeypatch):
     mesh = make_mesh(pts, tets, point_data={"s": np.full(len(pts), 0.5)})
     tf = const_tf(0.3, unit_length=0.5)
     good = render_reference(mesh, mesh.scalar_field("s"), tf, cam).rgba[..., 3]
-    orig = ref._prepare
+    orig = ref.prepare_tets
 
     def no_tie(view, xyz, vals, light=None):
         c = orig(view, xyz, vals, light)
         c["tie"] = np.ones_like(c["tie"])  # every cell accepts an in-face ray
         return c
 
-    monkeypatch.setattr(ref, "_prepare", no_tie)
+    monkeypatch.setattr(ref, "prepare_tets", no_tie)
     bad = render_reference(mesh, mesh.scalar_field("s"), tf, cam).rgba[..., 3]
     expected = 1.0 - 0.7 ** 2
     assert np.abs(good - expected).max() < 1e-6
@@ -343,7 +344,7 @@ def test_piece_integration_tolerance():
     ell, a0, a1, u = (np.array(v) for v in zip(*HARD_PIECES))
     worst = 0.0
     for k in range(len(HARD_PIECES)):
-        od, rgb = ref._integrate_pieces(ell[k:k + 1], a0[k:k + 1], a1[k:k + 1], c0[None], c1[None], float(u[k]))
+        od, rgb = kernels.integrate_pieces(ell[k:k + 1], a0[k:k + 1], a1[k:k + 1], c0[None], c1[None], float(u[k]))
         od_b, rgb_b = brute_piece(ell[k], a0[k], a1[k], c0, c1, u[k], 1_000_000)
         _, rgb_c = brute_piece(ell[k], a0[k], a1[k], c0, c1, u[k], 250_000)
         assert np.abs(rgb_b - rgb_c).max() < 1e-6
@@ -354,11 +355,11 @@ def test_piece_integration_tolerance():
 
 def test_tolerance_test_has_teeth(monkeypatch):
     """A one-point rule without sub-division fails the same check (so the check can fail)."""
-    monkeypatch.setattr(ref, "_GL_X", np.array([0.5]))
-    monkeypatch.setattr(ref, "_GL_W", np.array([1.0]))
-    monkeypatch.setattr(ref, "OD_PER_SUBPIECE", 1e9)
+    monkeypatch.setattr(kernels, "_GL_X", np.array([0.5]))
+    monkeypatch.setattr(kernels, "_GL_W", np.array([1.0]))
+    monkeypatch.setattr(kernels, "OD_PER_SUBPIECE", 1e9)
     c0, c1 = np.array([1.0, 0.0, 0.3]), np.array([0.0, 1.0, 0.7])
-    od, rgb = ref._integrate_pieces(np.array([1.0]), np.array([MAX_OPACITY]), np.array([0.0]),
+    od, rgb = kernels.integrate_pieces(np.array([1.0]), np.array([MAX_OPACITY]), np.array([0.0]),
                                     c0[None], c1[None], 1.0)
     _, rgb_b = brute_piece(1.0, MAX_OPACITY, 0.0, c0, c1, 1.0, 1_000_000)
     assert np.abs(rgb[0] - rgb_b).max() > 1e-4

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import cells as cellmod
-from . import reference as ref
+from . import reference_kernels as ref
 from .accumulation import EnsembleImage
 from .camera import Camera
 from .mesh import ScalarField, VolumeMesh
@@ -53,7 +53,7 @@ class FusedVolume:
     matrix: np.ndarray | None = None
 
 
-def _tet_source(v: FusedVolume, center: np.ndarray) -> ref._TetSource:
+def _tet_source(v: FusedVolume, center: np.ndarray) -> ref.TetSource:
     pts = np.asarray(v.mesh.points, dtype=np.float64)
     if v.matrix is not None:
         m = np.asarray(v.matrix, dtype=np.float64).reshape(4, 4)
@@ -72,11 +72,11 @@ def _tet_source(v: FusedVolume, center: np.ndarray) -> ref._TetSource:
             cvals.append(np.asarray(v.field.values, dtype=np.float64)[v.mesh.cell_ids[vtk_type][parent]])
     conn = np.concatenate(conns) if conns else np.zeros((0, 4), np.int64)
     point = v.field.association == "point"
-    return ref._TetSource(pts - center, conn, np.asarray(v.field.values, np.float64) if point else None,
+    return ref.TetSource(pts - center, conn, np.asarray(v.field.values, np.float64) if point else None,
                           None if point else (np.concatenate(cvals) if cvals else np.zeros(0)))
 
 
-def _segments(src: ref._TetSource, tf: TransferFunction, view: ref._View, light) -> dict:
+def _segments(src: ref.TetSource, tf: TransferFunction, view: ref.View, light) -> dict:
     """Every (pixel, tetrahedron) segment of one volume: pix, t_in, t_out, s_in, s_out, dlen, shade."""
     out = {k: [] for k in ("pix", "t_in", "t_out", "s_in", "s_out", "dlen", "shade")}
     n = len(src)
@@ -90,14 +90,14 @@ def _segments(src: ref._TetSource, tf: TransferFunction, view: ref._View, light)
         if not lit.any():
             continue
         idx, xyz, vals = idx[lit], xyz[lit], vals[lit]
-        i0, i1, j0, j1, on = ref._bbox(view, xyz)
+        i0, i1, j0, j1, on = ref.bbox(view, xyz)
         box = np.stack([i0[on], i1[on], j0[on], j1[on]], axis=1).astype(np.int32)
         xyz, vals = xyz[on], vals[on]
         sel = np.arange(len(box))
-        for chunk, ci0, ci1, cj0, cj1, _ in ref._band_chunks(box, sel, 0, view.height - 1):
-            coef = ref._prepare(view, xyz[chunk], vals[chunk], light)
-            cell, row, col = ref._expand(ci0, ci1, cj0, cj1)
-            valid, t_in, t_out, s_in, s_out = ref._clip_candidates(view, coef, cell, row, col)
+        for chunk, ci0, ci1, cj0, cj1, _ in ref.band_chunks(box, sel, 0, view.height - 1):
+            coef = ref.prepare_tets(view, xyz[chunk], vals[chunk], light)
+            cell, row, col = ref.expand(ci0, ci1, cj0, cj1)
+            valid, t_in, t_out, s_in, s_out = ref.clip_candidates(view, coef, cell, row, col)
             # empty segments (a ray through an edge or a vertex, length ~1e-16) add nothing, and
             # would hide the segment that starts where they do from _covering
             v = np.nonzero(valid & (t_out - t_in > 1e-12 * np.maximum(np.abs(t_out), 1.0)))[0]
@@ -151,7 +151,7 @@ def render_fused(volumes: list[FusedVolume], camera: Camera, center=None, shadin
     """The exact fused image of overlapping ``volumes`` (premultiplied RGBA, depth of the first
     non-zero extinction, zero error channels). ``shading`` and ``light`` as :func:`reference.render_reference`."""
     t_start = time.perf_counter()
-    light = ref._light_of(shading, light, camera)
+    light = ref.light_of(shading, light, camera)
     H, W = camera.height, camera.width
     if center is None:
         lo, hi = [], []
@@ -166,8 +166,8 @@ def render_fused(volumes: list[FusedVolume], camera: Camera, center=None, shadin
     center = np.asarray(center, np.float64).reshape(3)
     srcs = [_tet_source(v, center) for v in volumes]
     scale = max([float(np.abs(s.points).max()) for s in srcs if len(s.points)] or [1.0])
-    view = ref._View.build(camera, center, scale)
-    ptfs = [ref._PiecewiseTF.build(v.tf) for v in volumes]
+    view = ref.View.build(camera, center, scale)
+    ptfs = [ref.PiecewiseTF.build(v.tf) for v in volumes]
     segs = [_segments(s, v.tf, view, light) for s, v in zip(srcs, volumes)]
 
     # 2. breakpoints: segment ends and TF-knot crossings of every volume, per pixel
@@ -211,7 +211,7 @@ def render_fused(volumes: list[FusedVolume], camera: Camera, center=None, shadin
             a = np.nonzero(active[:, v])[0]
             k = cover[v][a]
             dl = seg["dlen"][k]
-            kp, o, c, _ = ref._integrate_segments(ptf, x0[a], x1[a], _s_at(seg, k, x0[a]), _s_at(seg, k, x1[a]), dl)
+            kp, o, c, _ = ref.integrate_segments(ptf, x0[a], x1[a], _s_at(seg, k, x0[a]), _s_at(seg, k, x1[a]), dl)
             od[a] += o
             rgb[a] += np.where(na[a, None] == 1, c * seg["shade"][k][:, None], 0.0)
             lit[a] |= kp
@@ -240,7 +240,7 @@ def render_fused(volumes: list[FusedVolume], camera: Camera, center=None, shadin
                 start = np.repeat(x0[iv[r]], GL_NODES)
                 s_node = _s_at(seg, k_rep, tt)
                 dl = seg["dlen"][k_rep]
-                _, o, _, _ = ref._integrate_segments(ptf, start, tt, _s_at(seg, k_rep, start), s_node, dl)
+                _, o, _, _ = ref.integrate_segments(ptf, start, tt, _s_at(seg, k_rep, start), s_node, dl)
                 od_to[r] += o.reshape(-1, GL_NODES)
                 alpha, col = ptf.evaluate(ptf.interval(s_node), s_node)
                 tau = -np.log1p(-np.minimum(alpha, 1.0 - 1e-15)) / ptf.unit_length * dl  # per unit t
@@ -255,7 +255,7 @@ def render_fused(volumes: list[FusedVolume], camera: Camera, center=None, shadin
         if pix.size:
             starts = np.concatenate([[0], np.nonzero(np.diff(pix))[0] + 1])
             group = np.repeat(np.arange(starts.size), np.diff(np.concatenate([starts, [pix.size]])))
-            tot, col_sum = ref._segmented_composite(group, starts, od, rgb, starts.size)
+            tot, col_sum = ref.segmented_composite(group, starts, od, rgb, starts.size)
             up = pix[starts]
             rgba[up, :3] = col_sum
             rgba[up, 3] = -np.expm1(-tot)

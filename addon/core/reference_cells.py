@@ -62,7 +62,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import cells as cellmod
-from . import reference as ref
+from . import reference_kernels as ref
 from .shading import lambert
 
 M_SUB = 4  # equal sub-intervals per inside interval (coarse samples of the inverse map)
@@ -532,7 +532,7 @@ def prepare(view, tf, cls, xyz: np.ndarray, vals: np.ndarray, counts: dict) -> C
             continue
         cp = np.einsum("bk,nkd->nbd", spec.hull, x[idx])  # (m, b, 3)
         rel = cp - view.cam
-        zv = ref._dot3(rel, view.f)
+        zv = ref.dot3(rel, view.f)
         straddle = (zv.min(axis=1) <= view.z_near) if view.persp else np.zeros(len(idx), bool)
         i0 = np.zeros(len(idx), np.int64)
         i1, j0, j1 = i0.copy(), i0.copy(), i0.copy()
@@ -541,7 +541,7 @@ def prepare(view, tf, cls, xyz: np.ndarray, vals: np.ndarray, counts: dict) -> C
         for sel, edges in ((~straddle, np.zeros((0, 2), np.int64)),
                            (straddle, np.array([(a, c) for a in range(b) for c in range(a + 1, b)]))):
             if sel.any():
-                r = ref._bbox(view, cp[sel], edges)
+                r = ref.bbox(view, cp[sel], edges)
                 i0[sel], i1[sel], j0[sel], j1[sel], on[sel] = r
         idx, cp = idx[on], cp[on]
         keep.append(c0 + idx)
@@ -560,7 +560,7 @@ def band_records(view, ptf, light, cs: CellSet, b0: int, b1: int, hits, on_chunk
     """Segment records of the cells of ``cs`` in image rows b0..b1: yields dicts with pix, t, od,
     rgb, z (as the tetrahedron path's). ``hits``: None or (hfirst, hcount, ht) of the band."""
     sel = np.nonzero((cs.box[:, 0] <= b1) & (cs.box[:, 1] >= b0))[0]
-    for chunk, i0, i1, j0, j1, n_cand in ref._band_chunks(cs.box, sel, b0, b1, PAIRS_PER_CHUNK):
+    for chunk, i0, i1, j0, j1, n_cand in ref.band_chunks(cs.box, sel, b0, b1, PAIRS_PER_CHUNK):
         idx = sel[chunk]
         rec = _chunk_records(view, ptf, light, cs, idx, i0, i1, j0, j1, b0, hits, stats)
         on_chunk(n_cand)
@@ -573,7 +573,7 @@ def _chunk_records(view, ptf, light, cs: CellSet, idx, i0, i1, j0, j1, b0, hits,
     W = view.width
     xyz, vals = cs.xyz[idx], cs.vals[idx]
     ev = _Cells(cs.cls, xyz, vals)
-    cell, row, col = ref._expand(i0, i1, j0, j1)
+    cell, row, col = ref.expand(i0, i1, j0, j1)
     X, Y = view.xs[col], view.ys[row]
     # rays: origin O, direction D (t is the view depth)
     if view.persp:
@@ -586,7 +586,7 @@ def _chunk_records(view, ptf, light, cs: CellSet, idx, i0, i1, j0, j1, b0, hits,
         dlen = np.ones(cell.size)
     # faces' control points projected on the camera frame
     ctrl = np.einsum("fbk,nkd->nfbd", spec.Mf, xyz) - view.cam
-    cr, cu, cf = ref._dot3(ctrl, view.r), ref._dot3(ctrl, view.u), ref._dot3(ctrl, view.f)
+    cr, cu, cf = ref.dot3(ctrl, view.r), ref.dot3(ctrl, view.u), ref.dot3(ctrl, view.f)
     rp, rt, rxi = _face_roots(spec, view, cr, cu, cf, cell, X, Y)
     stats["roots"] += int(rp.size)
     # intervals between consecutive roots of a pair, and [0, first root] where the origin may be inside
@@ -739,8 +739,8 @@ def _chunk_records(view, ptf, light, cs: CellSet, idx, i0, i1, j0, j1, b0, hits,
         f_, e_ = hfirst[loc], hfirst[loc] + hcount[loc]
         has = np.nonzero(hcount[loc] > 0)[0]
         if has.size:
-            lo_h = ref._first_index(ht, f_[has], e_[has], ta[has], right=True)
-            hi_h = ref._first_index(ht, f_[has], e_[has], tb[has], right=False)
+            lo_h = ref.first_index(ht, f_[has], e_[has], ta[has], right=True)
+            hi_h = ref.first_index(ht, f_[has], e_[has], tb[has], right=False)
             cnt = np.maximum(hi_h - lo_h, 0)
             rep = np.repeat(np.arange(has.size), cnt)
             off = np.arange(rep.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
@@ -786,7 +786,7 @@ def _chunk_records(view, ptf, light, cs: CellSet, idx, i0, i1, j0, j1, b0, hits,
     _u, grp = np.unique(group_key, return_inverse=True)
     ng = _u.size
     gstart = np.concatenate([[0], np.nonzero(np.diff(grp))[0] + 1]) if grp.size else np.zeros(0, np.int64)
-    g_od, g_rgb = ref._segmented_composite(grp, gstart, od, rgb, ng)
+    g_od, g_rgb = ref.segmented_composite(grp, gstart, od, rgb, ng)
     z = np.where(live, p_ta, np.inf)
     g_z = np.minimum.reduceat(z, gstart) if grp.size else np.zeros(0)
     g_t = p_ta[gstart]
@@ -837,7 +837,7 @@ def _integrate(ev, ptf, light, csub, xa, ta, Os, Ds, dl, p_sub, p_ta, p_tb, stat
         b_t[k == mm - 1] = t1[k == mm - 1]
         q_od, q_rgb, q_live, _ = _integrate_parts(ev, ptf, light, csub, xa, ta, Os, Ds, dl, p_sub[h][grp],
                                                   a_t, b_t, stats)
-        s_od, s_rgb = ref._segmented_composite(grp, first, q_od, q_rgb, h.size)
+        s_od, s_rgb = ref.segmented_composite(grp, first, q_od, q_rgb, h.size)
         od[h], rgb[h] = s_od, s_rgb
         live[h] = np.bincount(grp, weights=q_live.astype(float), minlength=h.size) > 0
     return od, rgb, live

@@ -34,7 +34,7 @@ import time
 import numpy as np
 
 from . import cells as cellmod
-from . import reference as ref
+from . import reference_kernels as ref
 from .accumulation import EnsembleImage
 from .camera import Camera
 from .mesh import ScalarField, VolumeMesh
@@ -85,13 +85,13 @@ def _segments(xyz, vals, op, view, light) -> dict:
         if not lit.any():
             continue
         x, v = x[lit], v[lit]
-        i0, i1, j0, j1, on = ref._bbox(view, x)
+        i0, i1, j0, j1, on = ref.bbox(view, x)
         box = np.stack([i0[on], i1[on], j0[on], j1[on]], axis=1).astype(np.int32)
         x, v = x[on], v[on]
-        for chunk, ci0, ci1, cj0, cj1, _ in ref._band_chunks(box, np.arange(len(box)), 0, view.height - 1):
-            coefs = [ref._prepare(view, x[chunk], v[chunk][..., f], light if f == 0 else None) for f in range(F)]
-            cell, row, col = ref._expand(ci0, ci1, cj0, cj1)
-            ends = [ref._clip_candidates(view, c, cell, row, col) for c in coefs]
+        for chunk, ci0, ci1, cj0, cj1, _ in ref.band_chunks(box, np.arange(len(box)), 0, view.height - 1):
+            coefs = [ref.prepare_tets(view, x[chunk], v[chunk][..., f], light if f == 0 else None) for f in range(F)]
+            cell, row, col = ref.expand(ci0, ci1, cj0, cj1)
+            ends = [ref.clip_candidates(view, c, cell, row, col) for c in coefs]
             valid, t_in, t_out = ends[0][:3]
             keep = np.nonzero(valid & (t_out - t_in > 1e-12 * np.maximum(np.abs(t_out), 1.0)))[0]
             pix = (row * view.width + col)[keep]
@@ -177,7 +177,7 @@ def _integrate(seg, tf: TransferFunction, op, k, wa, wb):
         rgb_sub[c0:c0 + it.size] = (c * wt[..., None]).sum(axis=1) * seg["shade"][kk][:, None]
     # sub-pieces of one piece front to back
     starts = np.concatenate([[0], np.cumsum(m)[:-1]])
-    od, rgb = ref._segmented_composite(item, starts, od_sub, rgb_sub, k.size)
+    od, rgb = ref.segmented_composite(item, starts, od_sub, rgb_sub, k.size)
     return od, rgb
 
 
@@ -192,11 +192,11 @@ def render_reference_fields(mesh: VolumeMesh, field: ScalarField, tf: TransferFu
     op = opacity_of(tf)
     if op is None:
         raise ref.ReferenceRenderError("render_reference_fields needs a TF with a combined opacity")
-    light = ref._light_of(shading, light, camera)
+    light = ref.light_of(shading, light, camera)
     center = mesh.center if center is None else np.asarray(center, dtype=np.float64).reshape(3)
     xyz, vals = _tets(mesh, [field] + op.fields_on(mesh), center)
     scale = float(np.abs(xyz).max()) if xyz.size else 1.0
-    view = ref._View.build(camera, center, scale)
+    view = ref.View.build(camera, center, scale)
     view.set_clip(clip.translated(center) if clip is not None and len(clip) else None)
     seg = _segments(xyz, vals, op, view, light)
     knots = [np.unique(tf.color_x)] + [op.knots_of_field(i) for i in range(op.n_fields)]
@@ -214,7 +214,7 @@ def render_reference_fields(mesh: VolumeMesh, field: ScalarField, tf: TransferFu
         pix, t_a, od, rgb = pix[order], t_a[order], od[order], rgb[order]
         starts = np.concatenate([[0], np.nonzero(np.diff(pix))[0] + 1])
         group = np.repeat(np.arange(starts.size), np.diff(np.concatenate([starts, [pix.size]])))
-        tot, col = ref._segmented_composite(group, starts, od, rgb, starts.size)
+        tot, col = ref.segmented_composite(group, starts, od, rgb, starts.size)
         up = pix[starts]
         rgba[up, :3] = col
         rgba[up, 3] = -np.expm1(-tot)
