@@ -34,8 +34,9 @@ from __future__ import annotations
 from .core.colormaps import colormap_knots, display_to_linear, linear_to_display  # noqa: F401
 from .core.colormaps import names as colormap_names  # noqa: F401
 from .core.errors import PBVRError, about, user_message  # noqa: F401
-from .particle_store import particle_key, particles_for, stream_volume_for, volume_radius  # noqa: F401
-from .pointcloud import generate_particles, particles_from_pointcloud, pointcloud_from_arrays, set_attribute  # noqa: F401
+from .particle_store import (particle_key, particles_for, particles_from_pointcloud, stream_volume_for,  # noqa: F401
+                             volume_radius)
+from .pointcloud import generate_particles, pointcloud_from_arrays, set_attribute  # noqa: F401
 from .render_state import STATE  # noqa: F401
 from .rendering import (add_legend, export_exr, legend_for, render, set_view_transform,  # noqa: F401
                         view_warning)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from . import volumes
 from .core.clipping import ClipError, ClipRegion
 
 
@@ -130,9 +131,7 @@ def add_clip_box(lo, hi, scene=None, name: str = "PBVR Clip Box"):
 # -- UI -------------------------------------------------------------------------------------------
 def _volume_box(context):
     """World centre and half size of the active volume's box (or of the first volume), or None."""
-    from . import api
-
-    obj = context.active_object if api.is_volume(context.active_object) else next(iter(api.volumes(context.scene)), None)
+    obj = context.active_object if volumes.is_volume(context.active_object) else next(iter(volumes.volumes(context.scene)), None)
     if obj is None:
         return None
     c = np.array([tuple(v) for v in obj.bound_box], dtype=np.float64)
@@ -157,13 +156,11 @@ class PBVR_OT_clip_add(bpy.types.Operator):
     ], default="PLANE")
 
     def execute(self, context):
-        from . import api
-
         scene = context.scene
         try:
             if self.kind == "ACTIVE":
                 obj = context.active_object
-                if obj is None or api.is_volume(obj) or obj.type not in ("EMPTY", "MESH"):
+                if obj is None or volumes.is_volume(obj) or obj.type not in ("EMPTY", "MESH"):
                     raise ClipError("select an Empty or a mesh (not a PBVR volume) to clip with")
                 if is_clip_object(scene, obj):
                     raise ClipError(f"{obj.name!r} already clips the scene")

@@ -43,9 +43,10 @@ import time
 import bpy
 import numpy as np
 
-from . import api, compat
+from . import clip_objects, compat, particle_store, pointcloud, rendering, scene_camera, volumes
 from .core import camera as camera_mod
 from .core import sampling
+from .core.clipping import filter_particles
 from .core.errors import PBVRError
 
 EPSILON = 1e-4  # truncation bias bound per path that the transparent bounces are chosen for
@@ -106,8 +107,6 @@ def _poisson_tail(mean: float, b: int) -> float:
 def cycles_radius(obj, scene, cam: camera_mod.Camera, depsgraph=None) -> float:
     """r in the volume's local units: the volume's or the scene's Particle Radius when set, else half
     a pixel of the Cycles camera at the volume (auto_radius at the render size, Ls = 1)."""
-    from . import particle_store
-
     r = particle_store.radius_setting(obj, scene)
     if r > 0:
         return r
@@ -212,24 +211,24 @@ def setup(scene=None, lr: int | None = None, samples: int = 16, seed: int | None
         raise PBVRError(f"pixel filter must be box or center, not {pixel_filter!r}")
     if lr < 1 or samples < 1:
         raise PBVRError(f"Lr and the sample count must be ≥ 1, not {lr} and {samples}")
-    vols = api.volumes(scene)
+    vols = volumes.volumes(scene)
     if not vols:
         raise PBVRError("no PBVR volume to render: import one first")
     if depsgraph is None:
         for layer in scene.view_layers:  # objects just made or moved from a script: their matrix_world
             layer.update()
-    cam = api.camera_from_blender(scene, depsgraph=depsgraph)
+    cam = scene_camera.camera_from_blender(scene, depsgraph=depsgraph)
     t0 = time.perf_counter()
     total, radii, max_depth, warnings = 0, [], 0.0, []
     for i, obj in enumerate(vols):
-        mesh, field, tf = api.volume_inputs(obj, scene.frame_current)
-        center = api.volume_center(obj.pbvr_volume, mesh)
+        mesh, field, tf = volumes.volume_inputs(obj, scene.frame_current)
+        center = volumes.volume_center(obj.pbvr_volume, mesh)
         radius = cycles_radius(obj, scene, cam, depsgraph)
         sampler = sampling.ParticleSampler(mesh, field, tf, radius, center=center)
         sampler.check_budget(lr, scene.pbvr.max_particles or sampling.default_particle_budget())
         p = sampler.generate(range(lr), seed=seed,
                              progress=(lambda f, i=i: progress((i + f) / len(vols))) if progress else None)
-        m = np.array(api.evaluated(obj, depsgraph).matrix_world, dtype=np.float64)
+        m = np.array(scene_camera.evaluated(obj, depsgraph).matrix_world, dtype=np.float64)
         p = _clip(scene, p, m, depsgraph)
         # the longest optical depth of a straight ray: the largest extinction over the box diagonal
         try:
@@ -241,20 +240,20 @@ def setup(scene=None, lr: int | None = None, samples: int = 16, seed: int | None
         diag = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
         max_depth = max(max_depth, tau_max * diag)
         remove_cycles_particles(obj)
-        pc_obj = api.pointcloud_from_arrays(f"{obj.name} cycles particles",
+        pc_obj = pointcloud.pointcloud_from_arrays(f"{obj.name} cycles particles",
                                              p.positions if p.count else np.zeros((0, 3)), scene.collection)
         pc = pc_obj.data
         if p.count:
-            api.set_attribute(pc, "value", "FLOAT", p.values)
+            pointcloud.set_attribute(pc, "value", "FLOAT", p.values)
             # Cycles' Attribute node reads nothing from an attribute named 'color' (checked in bpy
             # 5.0.1; 'normal' reads fine), hence pbvr_color
-            api.set_attribute(pc, "normal", "FLOAT_VECTOR", p.normals)
-            api.set_attribute(pc, "pbvr_color", "FLOAT_COLOR", np.column_stack([p.colors, np.ones(p.count, np.float32)]))
-            api.set_attribute(pc, "repetition", "INT", p.repetition.astype(np.int32))
-            api.set_attribute(pc, "radius", "FLOAT", np.full(p.count, p.radius, np.float32))
+            pointcloud.set_attribute(pc, "normal", "FLOAT_VECTOR", p.normals)
+            pointcloud.set_attribute(pc, "pbvr_color", "FLOAT_COLOR", np.column_stack([p.colors, np.ones(p.count, np.float32)]))
+            pointcloud.set_attribute(pc, "repetition", "INT", p.repetition.astype(np.int32))
+            pointcloud.set_attribute(pc, "radius", "FLOAT", np.full(p.count, p.radius, np.float32))
         light_local = None
         if look == "EMISSION" and shading == "LAMBERT":
-            l_world = api.light_direction(scene, cam, depsgraph)
+            l_world = scene_camera.light_direction(scene, cam, depsgraph)
             v = m[:3, :3].T @ l_world  # uniform scale: the local frame's light direction
             light_local = v / np.linalg.norm(v)
         compat.set_points_material(pc_obj, _material(f"{obj.name} PBVR Cycles", lr, look, light_local))
@@ -313,9 +312,6 @@ def unregister():
 
 
 def _clip(scene, p, m, depsgraph=None):
-    from . import clip_objects
-    from .core.clipping import filter_particles
-
     region = clip_objects.scene_region(scene, depsgraph)
     return filter_particles(p, region.transformed(m) if region else None)
 
@@ -337,7 +333,7 @@ def _settings(scene, samples, seed, bounces, pixel_filter, film_transparent, loo
         c.pixel_filter_type, c.filter_width = "GAUSSIAN", 0.01  # the pixel-centre ray
     scene.render.film_transparent = bool(film_transparent)
     if look == "EMISSION":  # the PBVR engine's look: linear colours, the Standard transform
-        api.set_view_transform(scene)
+        rendering.set_view_transform(scene)
 
 
 def render(scene=None, filepath: str | None = None):

@@ -13,6 +13,11 @@ import time
 
 import numpy as np
 
+from .cli_common import CLIError, note, prepare, progress
+from .core import exr
+from .core.accumulation import EnsembleImage
+from .core.terminal import DriverLines
+
 
 def add_render_options(r: argparse.ArgumentParser) -> None:
     g = r.add_argument_group("Cycles: path-traced PBVR (--renderer cycles)")
@@ -29,8 +34,6 @@ def add_render_options(r: argparse.ArgumentParser) -> None:
 
 
 def _check(args) -> None:
-    from .cli import CLIError
-
     if args.samples < 1:
         raise CLIError(f"--samples must be ≥ 1, not {args.samples}")
     if args.lr < 1:
@@ -73,17 +76,12 @@ class _Stdout:
 
 
 def cmd_render_cycles(args) -> dict:
-    from . import cli
-    from .core import exr
-    from .core.accumulation import EnsembleImage
-    from .core.terminal import DriverLines
-
     _check(args)
-    mesh, field, tf, cam = cli.prepare(args)
+    mesh, field, tf, cam = prepare(args)
     t0 = time.perf_counter()
     with DriverLines(keep=args.verbose), _Stdout(args.verbose):
         rgba, report, render_s = _render(args, mesh, field, tf, cam)
-    cli.note(args, f"Cycles: {report['particles']:,} particles, {report['transparent_bounces']} transparent bounces, "
+    note(args, f"Cycles: {report['particles']:,} particles, {report['transparent_bounces']} transparent bounces, "
                    f"{args.samples} samples ({time.perf_counter() - t0:.2f} s)")
     for w in report["warnings"]:
         print(f"pbvr: warning: {w}", file=sys.stderr)
@@ -115,10 +113,10 @@ def cmd_render_cycles(args) -> dict:
 def _render(args, mesh, field, tf, cam):
     import bpy
 
-    from . import cli, cycles
+    from . import cli_render, cycles  # bpy: the command line's other commands run without Blender
 
     # --clip-plane/--clip-box become clip objects there: the setup drops the particles outside
-    scene = cli.scene_of_args(args, mesh, field, tf, cam)
+    scene = cli_render.scene_of_args(args, mesh, field, tf, cam)
     s = scene.pbvr
     s.particle_radius, s.seed, s.max_particles = args.radius, args.seed, args.max_particles
     if args.look == "diffuse":
@@ -126,7 +124,7 @@ def _render(args, mesh, field, tf, cam):
     scene.cycles.device = "CPU"
     report = cycles.setup(scene, lr=args.lr, samples=args.samples, seed=args.seed, look=args.look.upper(),
                           shading=args.shading.upper(), pixel_filter=args.pixel_filter,
-                          film_transparent=True, progress=cli._progress("particles"))
+                          film_transparent=True, progress=progress("particles"))
     rgba, dt = cycles.render(scene)
     return rgba, report, dt
 

@@ -28,6 +28,7 @@ import bpy
 import numpy as np
 
 from . import compat
+from .core import exr
 
 ALBEDO_PASS = "Denoising Albedo"
 NORMAL_PASS = "Denoising Normal"
@@ -90,8 +91,6 @@ def on_denoise_changed(settings, context) -> None:
 def denoised_rgba(scene) -> np.ndarray:
     """The composited Render Result of the last render (h, w, 4) float32, rows top-down: saved as a
     32-bit EXR (linear: no view transform) and read back."""
-    from .core import exr
-
     img = bpy.data.images.get("Render Result")
     if img is None:
         raise RuntimeError("no Render Result to read the denoised image from")

@@ -17,7 +17,7 @@ parts are checked to cover its repetitions exactly (``merge.check``): none is me
 none goes missing silently.
 
 Blender's ``bpy`` module segfaults when a second thread touches it, so a worker runs every render
-on one thread of its own (:func:`_on_bpy_thread`), whichever executor thread the task came on.
+on one thread of its own (:func:`on_bpy_thread`), whichever executor thread the task came on.
 """
 from __future__ import annotations
 
@@ -32,6 +32,8 @@ import tempfile
 import threading
 import time
 
+from .cli_common import CLIError, check_levels, check_output, prepare, progress
+from .core import exr, merge
 from .core.errors import PBVRError
 
 
@@ -65,8 +67,6 @@ def add_merge_parser(sub, add_output_options) -> None:
 
 def check_part_args(args) -> bool:
     """Validate the part options; set ``args.lr`` to the part's repetitions. True for a part."""
-    from .cli import CLIError
-
     if args.first_repetition < 0:
         raise CLIError(f"--first-repetition must be ≥ 0, not {args.first_repetition}")
     if args.repetitions is not None:
@@ -83,8 +83,6 @@ def check_part_args(args) -> bool:
 
 
 def _range(text: str, what: str) -> tuple[int, int]:
-    from .cli import CLIError
-
     m = re.fullmatch(r"\s*(-?\d+)\s*:\s*(-?\d+)\s*", text or "")
     if not m:
         raise CLIError(f"{what} must be A:B (integers), not {text!r}")
@@ -102,12 +100,10 @@ def frame_path(pattern: str | None, frame: int | None) -> str | None:
 
 
 def cmd_merge(args) -> dict:
-    from .cli import CLIError, _check_output
-    from .core import exr, merge
 
-    _check_output(args.out)
+    check_output(args.out)
     if args.png:
-        _check_output(args.png)
+        check_output(args.png)
     expect = _range(args.expect, "--expect") if args.expect else None
     try:
         image = merge.merge_files(args.parts, expect)
@@ -140,7 +136,7 @@ def _bpy_loop(q: queue.Queue) -> None:
                 fut.set_exception(exc)
 
 
-def _on_bpy_thread(fn, *a):
+def on_bpy_thread(fn, *a):
     """Run ``fn(*a)`` on this process's one bpy thread and wait for it."""
     global _BPY_QUEUE
     with _BPY_LOCK:
@@ -153,13 +149,12 @@ def _on_bpy_thread(fn, *a):
 
 
 def _render_part_here(args) -> dict:
-    from . import cli
-    from .core import exr
+    from . import cli_render  # bpy: the client side and the merge run without Blender
 
     folder = tempfile.mkdtemp(prefix="pbvr-part-")
     args.out = os.path.join(folder, "part.exr")
     try:
-        summary = cli.cmd_render(args)
+        summary = cli_render.render_here(args, check_part_args(args))
         chans, header = exr.read_exr(args.out)
     finally:
         if os.path.exists(args.out):
@@ -171,7 +166,7 @@ def _render_part_here(args) -> dict:
     return {"chans": keep, "header": header, "summary": summary}
 
 
-def _unshadow_bpy() -> None:
+def unshadow_bpy() -> None:
     """A worker spawned by a process that already runs Blender (a test session, a script inside
     Blender) inherits its ``sys.path``, Blender's script folders included; their
     ``scripts/modules/bpy`` (the Python half of Blender's own bpy, which needs the ``_bpy`` built
@@ -186,7 +181,7 @@ def render_task(args, frame, first: int, count: int) -> dict:
     command line ``args``, rendered in this worker process; its part (merge channels, header)."""
     import socket
 
-    _unshadow_bpy()
+    unshadow_bpy()
 
     a = copy.copy(args)
     a.first_repetition, a.repetitions, a.lr = int(first), int(count), int(count)
@@ -194,7 +189,7 @@ def render_task(args, frame, first: int, count: int) -> dict:
     a.time = None if frame is not None else args.time
     a.dask, a.frames, a.png, a.stats, a.quiet, a.verbose = None, None, None, True, True, False
     t0 = time.perf_counter()
-    out = _on_bpy_thread(_render_part_here, a)
+    out = on_bpy_thread(_render_part_here, a)
     out.update({"pid": os.getpid(), "host": socket.gethostname(), "seconds": time.perf_counter() - t0})
     try:
         from distributed import get_worker
@@ -208,8 +203,6 @@ def render_task(args, frame, first: int, count: int) -> dict:
 # -- the client side --------------------------------------------------------------------------------
 def connect(spec: str):
     """(dask Client, LocalCluster or None) for ``--dask``."""
-    from .cli import CLIError
-
     try:
         import logging
 
@@ -241,8 +234,6 @@ def render_distributed(args, client, progress=None, on_part=None) -> dict:
     merged frames; ``on_part(record, done, total)`` is called as each part arrives (tests)."""
     from distributed import as_completed
 
-    from .cli import CLIError
-    from .core import exr, merge
 
     frames = [args.step]
     if args.frames:
@@ -320,12 +311,9 @@ def render_distributed(args, client, progress=None, on_part=None) -> dict:
 
 
 def cmd_render_dask(args) -> dict:
-    from .cli import CLIError, _check_output, _progress, prepare
-
     if args.target_error:
         raise CLIError("--target-error cannot be split across a cluster: give --lr")
-    if args.lr < 1 or args.ls < 1 or args.ls > 8:
-        raise CLIError("--lr must be ≥ 1 and --ls in 1..8")
+    check_levels(args)
     check_part_args(args)
     if args.frames:
         a, _ = _range(args.frames, "--frames")
@@ -335,10 +323,10 @@ def cmd_render_dask(args) -> dict:
         prepare(probe)  # the inputs' one-line errors before any cluster starts
     else:
         prepare(args)
-    _check_output(args.out)
+    check_output(args.out)
     client, cluster = connect(args.dask)
     try:
-        return render_distributed(args, client, progress=_progress("cluster"))
+        return render_distributed(args, client, progress=progress("cluster"))
     finally:
         client.close()
         if cluster is not None:

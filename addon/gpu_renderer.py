@@ -16,7 +16,6 @@ This module needs a GPU context: call it from ``RenderEngine.render()`` of an en
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -27,10 +26,8 @@ from .core.accumulation import EnsembleImage, rms_error, standard_error
 from .core.camera import Camera
 from .core.sampling import Particles
 from .core.shading import AMBIENT
+from .gpu_resources import GROUP, NO_HIT_DEPTH, bind_shader, read_texture, shader_source  # noqa: F401  (gpu_renderer.bind_shader)
 
-SHADER_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "gpu_shaders")
-NO_HIT_DEPTH = 3.0e38
-GROUP = 8
 # Largest point sprite drawn (pixels): llvmpipe's limit is 255. A particle whose candidate box is
 # wider (it lies within about (depth of the volume)/MAX_POINT_SIZE of the eye at the automatic
 # radius, and only when the (sub)pixel viewport is wider than that) is also drawn as a quad over
@@ -42,27 +39,6 @@ _QUAD_CORNERS = np.array([[0, 0], [1, 0], [1, 1], [0, 0], [1, 1], [0, 1]], dtype
 
 class RenderCancelled(Exception):
     pass
-
-
-def _source(name: str) -> str:
-    with open(os.path.join(SHADER_DIR, name)) as f:
-        return f.read()
-
-
-def bind_shader(shader) -> None:
-    """``shader.bind()``, safe against a freed shader that was still bound (issue 9's race).
-
-    Blender's GPU context remembers the bound shader by its address and skips the program switch
-    when asked to bind that address again; freeing a GPUShader while it is bound (as every render
-    does with its kernels) leaves the address behind. A new shader allocated at that address then
-    never becomes current: its first dispatch or draw runs the freed program, with the new
-    shader's uniforms set at the freed one's locations (bpy 5.0.1 on llvmpipe: 4 to 9 of 150 first
-    binds of new shaders, tests/test_gpu_binding.py). ``gpu.shader.unbind()`` clears the remembered
-    shader, so the bind that follows always switches the program."""
-    import gpu
-
-    gpu.shader.unbind()
-    shader.bind()
 
 
 def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=(), features: bool = False):
@@ -91,9 +67,9 @@ def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=(), feature
         info.define("FEATURES", "1")
         info.fragment_out(2, "VEC4", "out_albedo")
         info.fragment_out(3, "VEC4", "out_normal")
-    lib = _source("coverage_lib.glsl") + "\n" if name == "particle" else ""  # the shared coverage rule
-    info.vertex_source(lib + _source(f"{name}_vert.glsl"))
-    info.fragment_source(lib + _source(f"{name}_frag.glsl"))
+    lib = shader_source("coverage_lib.glsl") + "\n" if name == "particle" else ""  # the shared coverage rule
+    info.vertex_source(lib + shader_source(f"{name}_vert.glsl"))
+    info.fragment_source(lib + shader_source(f"{name}_frag.glsl"))
     return gpu.shader.create_from_info(info)
 
 
@@ -139,7 +115,7 @@ def big_particle_distance(camera: Camera, width: int, height: int, radius: float
     return 1.01 * radius / math.sin(lo) if lo > 0 else math.inf
 
 
-def _surface_shader(features: bool = False):
+def surface_shader(features: bool = False):
     return _pass_shader("surface", [("smooth", "VEC3", "v_normal"), ("smooth", "VEC4", "v_color"),
                                     ("smooth", "FLOAT", "v_depth")],
                         [("VEC3", "pos"), ("VEC3", "nor"), ("VEC4", "col")], extra_push=[("IVEC4", "SurfParams")],
@@ -165,15 +141,8 @@ def _accumulate_shader(features: bool = False):
     info.sampler(1, "FLOAT_2D", "sub_depth")
     info.push_constant("IVEC4", "Params")
     info.local_group_size(GROUP, GROUP, 1)
-    info.compute_source(_source("accumulate_comp.glsl"))
+    info.compute_source(shader_source("accumulate_comp.glsl"))
     return gpu.shader.create_from_info(info)
-
-
-def _read_texture(tex, w: int, h: int) -> np.ndarray:
-    """RGBA32F texture to a (h, w, 4) array, rows flipped to top-down."""
-    buf = tex.read()
-    buf.dimensions = w * h * 4  # a flat buffer: multi-dimensional views are wrongly strided here
-    return np.asarray(buf, dtype=np.float32).reshape(h, w, 4)[::-1].copy()
 
 
 @dataclass
@@ -362,7 +331,7 @@ def render_ensemble(
         if big > 0 and v.particles is not None and any(b[0] == v.particles.first_repetition for b in v.blocks):
             v.upload_big(v.particles)
     surfaces = [sf for sf in (surfaces or []) if len(sf.triangles)]
-    sshader = _surface_shader(features) if surfaces else None
+    sshader = surface_shader(features) if surfaces else None
     for sf in surfaces:
         sf.upload()
     smvs = [mathutils.Matrix(sf.model_view.tolist()) for sf in surfaces]
@@ -465,8 +434,8 @@ def render_ensemble(
         if progress is not None:
             progress(k / (cap if target else repetition_level))
         if target and k >= next_check:
-            m2 = _read_texture(img_m2, w, h)
-            sv = _read_texture(img_subvar, w, h) if k == 1 else np.zeros_like(m2)
+            m2 = read_texture(img_m2, w, h)
+            sv = read_texture(img_subvar, w, h) if k == 1 else np.zeros_like(m2)
             stats.rms_error = rms_error(standard_error(m2, sv, k, ls))
             if stats.rms_error <= target:
                 stats.reached_target = True
@@ -476,10 +445,10 @@ def render_ensemble(
             next_check = min(cap, max(k + 1, min(2 * k, need)))
     gpu.state.depth_mask_set(False)
 
-    mean = _read_texture(img_mean, w, h)
-    m2 = _read_texture(img_m2, w, h)
-    aux = _read_texture(img_aux, w, h)
-    subvar = _read_texture(img_subvar, w, h)
+    mean = read_texture(img_mean, w, h)
+    m2 = read_texture(img_m2, w, h)
+    aux = read_texture(img_aux, w, h)
+    subvar = read_texture(img_subvar, w, h)
     err = standard_error(m2, subvar, k, ls)
     depth = aux[..., 0].copy()
     depth[depth >= NO_HIT_DEPTH * 0.5] = np.inf
@@ -493,5 +462,5 @@ def render_ensemble(
                           stats={"n": np.full(mean.shape, k, np.float32), "mean": mean.copy(), "M2": m2,
                                  "subvar": subvar if ls > 1 else np.zeros_like(m2)})
     if features:
-        image.features = {"albedo": _read_texture(img_albedo, w, h), "normal": _read_texture(img_normal, w, h)}
+        image.features = {"albedo": read_texture(img_albedo, w, h), "normal": read_texture(img_normal, w, h)}
     return image, stats

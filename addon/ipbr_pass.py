@@ -10,28 +10,34 @@ from __future__ import annotations
 import numpy as np
 
 from .core import ipbr, streaming
-from .gpu_renderer import AMBIENT, GROUP, bind_shader
+from .core.shading import AMBIENT
+from .ensemble_passes import Block, RenderPass
+from .gpu_resources import (GROUP, RW, SPLAT_GROUP, STREAM_LIBS, TABLE_SAMPLERS, bind_shader, compute_shader,
+                            dispatch_groups, float_texture, table_texture)
 
 
 def _shader(main: str, samplers, images, push, defines):
     """An I-PBR kernel: the streaming kernels' libraries and ipbr_lib.glsl, then ``main``."""
-    from .ensemble import STREAM_LIBS, _compute_shader
-
-    local = (64, 1) if main == "ipbr_splat_comp.glsl" else (GROUP, GROUP)
-    return _compute_shader(main, samplers, images, push, defines, local=local, libs=(*STREAM_LIBS, "ipbr_lib.glsl"))
+    local = (SPLAT_GROUP, 1) if main == "ipbr_splat_comp.glsl" else (GROUP, GROUP)
+    return compute_shader(main, samplers, images, push, defines, local=local, libs=(*STREAM_LIBS, "ipbr_lib.glsl"))
 
 
-class IPBRPass:
-    """I-PBR for the draws of one :class:`~ensemble.EnsembleRenderer` (see the module docstring)."""
+class IPBRPass(RenderPass):
+    """I-PBR for the draws of one :class:`~ensemble.EnsembleRenderer` (see the module docstring): a
+    pass of :mod:`.ensemble_passes`' protocol, set up for its renderer."""
 
-    def __init__(self, renderer, method: str, kappa: float = ipbr.KAPPA):
-        import gpu
-
-        from .ensemble import _RW, _TABLES
-
+    def __init__(self, method: str, kappa: float = ipbr.KAPPA):
         if method not in ("ipbr", "hybrid"):
             raise ValueError(f"the I-PBR pass runs for method ipbr or hybrid, not {method!r}")
-        self.r, self.method, self.kappa = renderer, method, float(kappa)
+        self.method, self.kappa = method, float(kappa)
+        self.pairs = 0  # (cell, pixel) pairs drawn, all repetitions
+        self.events = 0
+
+    def setup(self, renderer) -> None:
+        """Compile the I-PBR kernels for the renderer's settings (clip, Ls, strata, features)."""
+        import gpu
+
+        super().setup(renderer)
         precise = [("PRECISE", "precise")] if gpu.platform.backend_type_get() == "OPENGL" else []
         clip_s, clip_d = ([("FLOAT_2D", "t_clip")], [("STREAM_CLIP", "1")]) if renderer.clip else ([], [])
         own = [("FLOAT_2D", "t_ipbr_tf"), ("FLOAT_2D", "t_ipbr_rec"), ("FLOAT_2D", "t_ipbr_groups")]
@@ -45,29 +51,24 @@ class IPBRPass:
         if renderer.strata:
             defines.append(("STRATA", str(renderer.strata)))
         push = [("MAT4", "RayMatrix"), ("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams")]
-        flags = ("R32UI", "UINT_2D", "img_flags", _RW)
+        flags = ("R32UI", "UINT_2D", "img_flags", RW)
         self.splat_shader = _shader(
-            "ipbr_splat_comp.glsl", _TABLES + own + clip_s,
-            [("R32UI", "UINT_2D", "img_depth", _RW), ("R32UI", "UINT_2D", "img_id", _RW), flags], push,
+            "ipbr_splat_comp.glsl", TABLE_SAMPLERS + own + clip_s,
+            [("R32UI", "UINT_2D", "img_depth", RW), ("R32UI", "UINT_2D", "img_id", RW), flags], push,
             defines + [("IPBR_SPLAT", "1")])
         feats = getattr(renderer, "features", False)  # the denoiser's albedo and normal (issue 13 §2)
         feat_w = [("RGBA32F", "FLOAT_2D", "img_albedo", {"WRITE"}), ("RGBA32F", "FLOAT_2D", "img_normal", {"WRITE"})]
         self.color_shader = _shader(
-            "ipbr_color_comp.glsl", _TABLES + own + clip_s + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")],
+            "ipbr_color_comp.glsl", TABLE_SAMPLERS + own + clip_s + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")],
             [("RGBA32F", "FLOAT_2D", "img_color", {"WRITE"}), flags] + (feat_w if feats else []),
-            push + [("VEC4", "LightParams")], defines + ([("STREAM_FEATURES", "1")] if feats else []))
+            push + [("VEC4", "LightParams")],
+            defines + [("STREAM_COLOR", "1")] + ([("STREAM_FEATURES", "1")] if feats else []))
         self.features = feats
-        from .ensemble import float_texture
-
         self.t_dummy = float_texture(np.zeros((1, 1, 1)))
-        self.pairs = 0  # (cell, pixel) pairs drawn, all repetitions
-        self.events = 0
 
     # -- per camera ---------------------------------------------------------------------------------
     def plan(self, d) -> None:
         """Choose d's I-PBR cells, take them out of its particle view tables, build its pair tables."""
-        from .ensemble import float_texture, table_texture
-
         r = self.r
         vol = d.volume
         d.ipbr = None
@@ -97,34 +98,39 @@ class IPBRPass:
         d.ipbr_ray = np.linalg.inv(mv) @ np.diag([r.hx, r.hy, 1.0, 1.0])
 
     # -- per dispatch -------------------------------------------------------------------------------
+    def draw(self, block: Block, stage: str) -> None:
+        tiles = block.tiles(self.r.images.tiles_x)
+        if stage in ("splat", "exact_ids"):
+            self.splat(0 if stage == "splat" else 1, block.k0, tiles)
+        elif stage == "color":
+            self.color(block.k0, tiles)
+
     def _bind(self, s, d, vi, k0, tiles, count, pass_):
         import mathutils
 
         r = self.r
         bind_shader(s)
-        s.image("img_flags", r.t_flags)
-        r._bind_tables(s, d, self.t_dummy)
+        s.image("img_flags", r.images.t_flags)
+        r.bind_tables(s, d, self.t_dummy)
         for name in ("t_ipbr_tf", "t_ipbr_rec", "t_ipbr_groups"):
             s.uniform_sampler(name, d.textures[name])
         if r.clip:
             s.uniform_sampler("t_clip", d.textures["t_clip"])
         s.uniform_float("RayMatrix", mathutils.Matrix(d.ipbr_ray.tolist()))
-        s.uniform_float("ViewParams", r._view_params(d))
+        s.uniform_float("ViewParams", r.view_params(d))
         s.uniform_int("StreamParams", (r.seed, k0, count, pass_))
         s.uniform_int("TileParams", tiles + (vi, d.volume.n_knots))
 
     def splat(self, pass_: int, k0: int, tiles) -> None:
         import gpu
 
-        from .ensemble import dispatch_groups
-
         for vi, d in enumerate(self.r.draws):
             if d.ipbr is None or d.ipbr.n_groups == 0:
                 continue
             s = self.splat_shader
             self._bind(s, d, vi, k0, tiles, d.ipbr.n_groups, pass_)
-            s.image("img_depth", self.r.t_depth)
-            s.image("img_id", self.r.t_id)
+            s.image("img_depth", self.r.images.t_depth)
+            s.image("img_id", self.r.images.t_id)
             gpu.compute.dispatch(s, *dispatch_groups(tiles[1] * d.ipbr.n_groups), 1)
             if pass_ == 0:
                 self.pairs += tiles[1] * d.ipbr.n_pairs
@@ -139,7 +145,11 @@ class IPBRPass:
             s = self.color_shader
             self._bind(s, d, vi, k0, tiles, d.ipbr.n_groups, 0)
             r.bind_color_targets(s, d)
-            gpu.compute.dispatch(s, *r._tile_groups(tiles[1]), 1)
+            gpu.compute.dispatch(s, *r.images.tile_groups(tiles[1]), 1)
 
     def resident_bytes(self) -> int:
         return int(sum(d.ipbr.resident_bytes() for d in self.r.draws if getattr(d, "ipbr", None) is not None))
+
+    def release(self) -> None:
+        self.splat_shader = self.color_shader = self.t_dummy = None
+        super().release()

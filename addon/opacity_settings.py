@@ -7,10 +7,12 @@
   ``a=density:0,0,1,0.8; b=vorticity:0,0,5,1`` (``;`` or new lines between curves, knots in data
   units, ``FIELD[COMPONENT]`` picks a component). It takes the place of the opacity field.
 
-Scripts set them with :func:`set_opacity`; renders read them through :func:`apply`.
+Scripts set them with :func:`set_opacity`; renders read them through
+:func:`.volumes.settings_opacity`.
 """
 from __future__ import annotations
 
+from . import volumes
 from .core import opacity as core_opacity
 
 
@@ -19,8 +21,6 @@ def set_opacity(obj, field: str = "", component: str = "", expression: str = "",
     ``curves`` (specs ``name=FIELD:s0,a0,...`` or :class:`~.core.opacity.OpacityCurve`), or
     nothing (the colour field's own opacity). Checked against the volume's mesh first: a bad
     expression, curve or field name raises and leaves the settings as they were."""
-    from . import volumes
-
     specs = [c if isinstance(c, str) else _spec(c) for c in (curves or ())]
     s = obj.pbvr_volume
     mesh = volumes.volume_mesh(s)
@@ -35,14 +35,3 @@ def set_opacity(obj, field: str = "", component: str = "", expression: str = "",
 def _spec(c: core_opacity.OpacityCurve) -> str:
     fld = f"{c.field}[{c.component}]" if c.component else c.field
     return f"{c.name}={fld}:" + ",".join(repr(float(v)) for v in c.describe()["points"])
-
-
-def apply(settings, mesh, field, tf):
-    """The TF a volume renders with: ``tf`` (its colours) with the opacity its settings give."""
-    expr = getattr(settings, "opacity_expression", "")
-    ofield = getattr(settings, "opacity_field", "")
-    if not expr and not ofield:
-        return tf
-    comp = settings.opacity_component if ofield else ""
-    return core_opacity.build(tf, mesh, ofield if not expr else "", comp, expr,
-                              core_opacity.split_curves(settings.opacity_curves), color_field=field)

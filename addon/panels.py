@@ -9,7 +9,7 @@ import functools
 
 import bpy
 
-from . import api, volumes
+from . import rendering, volumes
 
 _PENDING: dict = {}  # volume object name -> its scheduled read (a bpy.app.timers function)
 
@@ -18,7 +18,7 @@ def _read_later(name):
     """Timer: read the file of volume ``name`` into the cache (outside draw()), then redraw."""
     _PENDING.pop(name, None)
     obj = bpy.data.objects.get(name)
-    if obj is not None and api.is_volume(obj):
+    if obj is not None and volumes.is_volume(obj):
         volumes.read_file_info(obj.pbvr_volume)
         for window in getattr(bpy.context.window_manager, "windows", ()):
             for area in window.screen.areas:
@@ -49,7 +49,7 @@ class PBVR_PT_render(bpy.types.Panel):
 
     def draw(self, context):
         s = context.scene.pbvr
-        warning = api.view_warning(context.scene)
+        warning = rendering.view_warning(context.scene)
         if warning:
             self.layout.label(text=warning, icon="ERROR")
         col = self.layout.column(align=True)
@@ -186,7 +186,7 @@ class PBVR_PT_volume(bpy.types.Panel):
 
     @classmethod
     def poll(cls, context):
-        return api.is_volume(context.object)
+        return volumes.is_volume(context.object)
 
     def draw(self, context):
         draw_volume_settings(self.layout, context.object)
@@ -202,7 +202,7 @@ class PBVR_PT_sidebar(bpy.types.Panel):
         layout = self.layout
         layout.operator("pbvr.import_volume", icon="IMPORT")
         obj = context.active_object
-        if api.is_volume(obj):
+        if volumes.is_volume(obj):
             draw_volume_settings(layout, obj)
         layout.separator()
         layout.operator("pbvr.export_exr", icon="IMAGE_DATA")

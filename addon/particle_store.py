@@ -10,8 +10,9 @@ import time
 
 import numpy as np
 
+from . import compat
 from .core import camera as camera_mod
-from .core import sampling
+from .core import sampling, streaming
 from .core.transfer_function import TransferFunction
 from .render_state import STATE
 from .scene_camera import evaluated
@@ -81,8 +82,6 @@ def particles_for(obj, scene, cam: camera_mod.Camera, repetitions: int | None = 
     t0 = time.perf_counter()
     p = STATE.particles.get(key)
     if p is None and obj.pbvr_volume.particles_key == key and obj.pbvr_volume.particles is not None:
-        from .pointcloud import particles_from_pointcloud
-
         p = particles_from_pointcloud(obj.pbvr_volume.particles, center, radius, settings.seed)
     if p is None:
         sampler = sampling.ParticleSampler(mesh, field, tf, radius, center=center)
@@ -94,13 +93,32 @@ def particles_for(obj, scene, cam: camera_mod.Camera, repetitions: int | None = 
     return p, sampler, time.perf_counter() - t0
 
 
+def particles_from_pointcloud(pc_obj, center, radius: float, seed: int) -> sampling.Particles | None:
+    """The particles a volume's point cloud (:mod:`.pointcloud`) holds, or None if it holds none."""
+    pc = pc_obj.data
+    n = compat.point_count(pc)
+    if n is None or "repetition" not in pc.attributes:
+        return None
+    pos = np.empty(n * 3, np.float32)
+    pc.attributes["position"].data.foreach_get("vector", pos)
+    vals = np.empty(n, np.float32)
+    pc.attributes["value"].data.foreach_get("value", vals)
+    nor = np.empty(n * 3, np.float32)
+    pc.attributes["normal"].data.foreach_get("vector", nor)
+    col = np.empty(n * 4, np.float32)
+    pc.attributes["color"].data.foreach_get("color", col)
+    rep = np.empty(n, np.int32)
+    pc.attributes["repetition"].data.foreach_get("value", rep)
+    lr = int(pc_obj.get("pbvr_repetition_level", rep.max() + 1 if n else 1))
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(rep, minlength=lr))]).astype(np.int64)
+    return sampling.Particles(pos.reshape(-1, 3), vals, col.reshape(-1, 4)[:, :3].copy(), nor.reshape(-1, 3),
+                              offsets, float(radius), np.asarray(center), int(seed))
+
 
 def stream_volume_for(obj, scene) -> list:
     """The streaming tables of a volume at the scene's frame, one per kind of cell (cached per file,
     field, TF and step), or a :class:`~.core.streaming.StreamingUnsupported` with the reason it
     cannot stream."""
-    from .core import streaming
-
     mesh, field, tf = volume_inputs(obj, scene.frame_current)
     center = volume_center(obj.pbvr_volume, mesh)
     s = obj.pbvr_volume

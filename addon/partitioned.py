@@ -3,7 +3,7 @@ multi-block file) rendered piece by piece on the streaming path and composited e
 repetition (the maths and the exactness argument: ``core/partition.py``).
 
 - :class:`PieceRenderer` is the streaming :class:`~.ensemble.EnsembleRenderer` with its
-  accumulation pass replaced by a read-back: after the splat, exact-id and colour passes of a
+  accumulation pass replaced by a read-back (:class:`ReadBackPass`): after the splat, exact-id and colour passes of a
   dispatch, the K tiles hold each repetition's nearest depth, id and colour per subpixel, and
   they come back as :class:`~.core.partition.PieceBuffers` instead of being folded into the
   ensemble on the GPU.
@@ -29,14 +29,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .core import partition, streaming
+from . import distributed
+from .cli_common import CLIError, check_image_args, check_levels, progress, tf_of_args
+from .core import camera as cam_mod
+from .core import exr, merge, partition, streaming
 from .core.accumulation import rms_error
 from .core.camera import Camera
 from .core.errors import PBVRError
-from .core.transfer_function import TransferFunction
+from .core.ipbr import DEFAULT_METHOD
+from .core.transfer_function import TransferFunction, check_range, data_range
 from .distributed import chunks
 from .ensemble import EnsembleRenderer, StreamDraw
-from .gpu_renderer import _read_texture
+from .ensemble_passes import Block, RenderPass
+from .gpu_resources import read_texture
 
 DEFAULT_BLOCK_BYTES = 64 << 20  # a block's composite buffers (18 B per subpixel and repetition)
 # A piece's tiles (24 B per subpixel on the GPU, 40 B more read back per dispatch): a piece renderer
@@ -80,27 +85,37 @@ def make_scene(sv: partition.Survey, pieces, tf, cam, ls, seed, shading="lambert
                       shading, float(radius), float(optical_depth_cut), 1e-4 * max(ext, 1e-300))
 
 
+class ReadBackPass(RenderPass):
+    """The last pass of a piece's ensemble: each dispatch's tiles read back (nearest depth, id and
+    colour per subpixel) into the renderer's ``dispatches``, in place of the GPU's Welford pass."""
+
+    def draw(self, block: Block, stage: str) -> None:
+        if stage != "accumulate":
+            return
+        r, im, m = self.r, self.r.images, block.m
+        TW, TH, W, H = im.TW, im.TH, im.W, im.H
+        depth = _read_uint(im.t_depth, TW, TH)
+        ids = _read_uint(im.t_id, TW, TH)
+        color = read_texture(im.t_color, TW, TH)[::-1]  # back to GL rows (row 0 at the bottom)
+        d = np.empty((m, H, W), np.uint32)
+        i = np.empty((m, H, W), np.uint32)
+        c = np.empty((m, H, W, 4), np.float32)
+        for t in range(m):  # the tiles of this dispatch (tile t at ((t % tiles_x)·W, (t // tiles_x)·H))
+            ox, oy = (t % im.tiles_x) * W, (t // im.tiles_x) * H
+            d[t], i[t], c[t] = depth[oy:oy + H, ox:ox + W], ids[oy:oy + H, ox:ox + W], color[oy:oy + H, ox:ox + W]
+        hit = i != streaming.NO_ID
+        r.dispatches.append((r.first_repetition + block.e0, hit, d[hit], c[hit][:, :3].copy()))
+
+
 class PieceRenderer(EnsembleRenderer):
     """The streaming ensemble of one piece, handing back every repetition's subpixel buffers."""
+
+    accumulation = ReadBackPass
 
     def __init__(self, *a, piece: int = 0, **kw):
         self.piece = piece
         self.dispatches: list = []  # (first repetition, hit mask, depth bits, rgb) per dispatch
         super().__init__(*a, **kw)
-
-    def _accumulate(self, e0: int, m: int) -> None:  # replaces the GPU's Welford pass
-        TW, TH, W, H = self.TW, self.TH, self.W, self.H
-        depth = _read_uint(self.t_depth, TW, TH)
-        ids = _read_uint(self.t_id, TW, TH)
-        color = _read_texture(self.t_color, TW, TH)[::-1]  # back to GL rows (row 0 at the bottom)
-        d = np.empty((m, H, W), np.uint32)
-        i = np.empty((m, H, W), np.uint32)
-        c = np.empty((m, H, W, 4), np.float32)
-        for t in range(m):  # the tiles of this dispatch (tile t at ((t % tiles_x)·W, (t // tiles_x)·H))
-            ox, oy = (t % self.tiles_x) * W, (t // self.tiles_x) * H
-            d[t], i[t], c[t] = depth[oy:oy + H, ox:ox + W], ids[oy:oy + H, ox:ox + W], color[oy:oy + H, ox:ox + W]
-        hit = i != streaming.NO_ID
-        self.dispatches.append((self.first_repetition + e0, hit, d[hit], c[hit][:, :3].copy()))
 
     def buffers(self, first: int, count: int) -> partition.PieceBuffers:
         """The dispatches so far as one :class:`PieceBuffers` of repetitions [first, first + count)."""
@@ -162,7 +177,7 @@ def render_piece(scene: PieceScene, piece: int, first: int, count: int) -> parti
 def render_block(scene: PieceScene, pieces, first: int, count: int) -> list:
     """``pieces`` (indices) for repetitions [first, first + count), one after another, in one GPU
     context: a list of PieceBuffers."""
-    from . import gpu_context
+    from . import gpu_context  # bpy, imported late: see render_task
 
     return gpu_context.run(lambda: [render_piece(scene, p, first, count) for p in pieces])
 
@@ -193,8 +208,6 @@ def scene_hash(scene: PieceScene) -> str:
 
 def finish(scene: PieceScene, done: dict) -> "EnsembleImage":  # noqa: F821
     """The blocks' images (first repetition -> image), merged in repetition order."""
-    from .core import merge
-
     order = [done[a] for a in sorted(done)]
     if len(order) == 1:
         return order[0]
@@ -213,8 +226,6 @@ def render_streamed(scene: PieceScene, repetitions: int, first: int = 0, block: 
                     progress=None) -> tuple:
     """The single-machine mode: every block, every piece one after another (each read, drawn and
     dropped). Returns (image, info) with the bytes the pieces handed over and the peak RSS."""
-    from . import gpu_context
-
     block = block or default_block(scene, repetitions)
     W, H = scene.camera.width * scene.subpixel_level, scene.camera.height * scene.subpixel_level
     todo = chunks(first, repetitions, block)
@@ -246,6 +257,8 @@ def render_streamed(scene: PieceScene, repetitions: int, first: int = 0, block: 
         return done
 
     t0 = time.perf_counter()
+    from . import gpu_context  # bpy, imported late: see render_task
+
     done = gpu_context.run(run)
     image = finish(scene, done)
     info["render_s"] = time.perf_counter() - t0
@@ -265,14 +278,15 @@ def survey_task(paths, field, component) -> list:
 
 
 def render_task(scene: PieceScene, pieces, first: int, count: int) -> dict:
-    """A Dask task: ``pieces`` for repetitions [first, first + count), on this worker's bpy thread."""
+    """A Dask task: ``pieces`` for repetitions [first, first + count), on this worker's bpy thread.
+    This module imports no bpy when loaded: a worker unpickling this task drops Blender's script
+    folders from its path first (``distributed.unshadow_bpy``), and the command line reads it
+    before Blender starts."""
     import socket
 
-    from . import distributed
-
-    distributed._unshadow_bpy()
+    distributed.unshadow_bpy()
     t0 = time.perf_counter()
-    bufs = distributed._on_bpy_thread(render_block, scene, list(pieces), first, count)
+    bufs = distributed.on_bpy_thread(render_block, scene, list(pieces), first, count)
     return {"buffers": bufs, "pid": os.getpid(), "host": socket.gethostname(), "seconds": time.perf_counter() - t0,
             "peak_rss": peak_rss()}
 
@@ -355,15 +369,11 @@ REFUSED = (("surface", "--surface"), ("boundary", "--boundary"), ("isosurface", 
            ("frames", "--frames"), ("step", "--step"), ("time", "--time"), ("opacity_field", "--opacity-field"),
            ("opacity_expr", "--opacity-expr"), ("opacity_curve", "--opacity-curve"), ("denoise", "--denoise"))
 # options whose non-default values a partitioned render does not take (yet)
-REFUSED_VALUES = (("sampling", "independent", "--sampling"), ("method", "opbr", "--method"))
+REFUSED_VALUES = (("sampling", "independent", "--sampling"), ("method", DEFAULT_METHOD, "--method"))
 
 
 def prepare(args, summaries=None):
     """(survey, PieceScene) of a partitioned command line; every check before any GPU work."""
-    from .cli import CLIError, _check_output, tf_of_args
-    from .core import camera as cam_mod
-    from .core.transfer_function import check_range, data_range
-
     for attr, flag in REFUSED:
         if getattr(args, attr, None):
             raise CLIError(f"{flag} is not supported with a partitioned input ({os.path.basename(args.input)}) yet")
@@ -375,16 +385,10 @@ def prepare(args, summaries=None):
         raise CLIError("a partitioned input renders with the PBVR streaming path only (not --renderer cycles)")
     if args.path == "stored":
         raise CLIError("a partitioned input renders on the streaming path (not --path stored)")
-    if args.lr < 1 or args.ls < 1 or args.ls > 8:
-        raise CLIError("--lr must be ≥ 1 and --ls in 1..8")
+    check_levels(args)
     if args.pieces_per_task < 1:
         raise CLIError(f"--pieces-per-task must be ≥ 1, not {args.pieces_per_task}")
-    w, h = args.size
-    if w < 1 or h < 1 or w > 16384 or h > 16384:
-        raise CLIError(f"--size must be between 1 and 16384, not {w} {h}")
-    _check_output(args.out)
-    if args.png:
-        _check_output(args.png)
+    w, h = check_image_args(args)
     pieces = partition.piece_files(args.input, args.block)
     sv = partition.survey(pieces, args.field, args.component, summaries)
     sv.check_ownership()
@@ -404,10 +408,6 @@ def prepare(args, summaries=None):
 
 def cmd_render(args) -> dict:
     """``python -m pbvr render FILE.pvtu ...`` (and ``--dask``): the summary JSON."""
-    from . import distributed
-    from .cli import _progress
-    from .core import exr
-
     part = distributed.check_part_args(args)
     client = cluster = None
     try:
@@ -419,11 +419,11 @@ def cmd_render(args) -> dict:
             summaries = [s for f in futs for s in f.result()]
             sv, scene = prepare(args, summaries)
             image, info = render_dask(scene, client, args.lr, args.first_repetition, args.chunk or None,
-                                      args.pieces_per_task, quiet=args.quiet, progress=_progress("cluster"))
+                                      args.pieces_per_task, quiet=args.quiet, progress=progress("cluster"))
         else:
             sv, scene = prepare(args)
             image, info = render_streamed(scene, args.lr, args.first_repetition, args.chunk or None,
-                                          progress=_progress("render"))
+                                          progress=progress("render"))
     finally:
         if client is not None:
             client.close()

@@ -15,6 +15,9 @@ import os
 
 import numpy as np
 
+from . import rendering, volumes
+from .core import exr, merge
+
 _FILE_HASHES: dict[tuple, str] = {}
 
 
@@ -51,14 +54,12 @@ def identity(scene, frame) -> dict:
     """Meta entries of a render of ``scene`` through ``frame`` (engine.prepare_frame): its first
     repetition, the scene hash and the identity's pieces (``id.input``, ``id.field``, ``id.tf``,
     ``id.camera``, ``id.size``, ``id.ls``, ``id.seed``, ``id.radius``, ...)."""
-    from . import api
-
     s = scene.pbvr
     vols = []
     for obj in frame.vols:
         v = obj.pbvr_volume
-        mesh, field, tf = api.volume_inputs(obj, scene.frame_current)
-        path = api.abspath(v.filepath)
+        mesh, field, tf = volumes.volume_inputs(obj, scene.frame_current)
+        path = volumes.abspath(v.filepath)
         data = file_sha256(path) if os.path.isfile(path) else "no single file"
         if mesh.time_values or not os.path.isfile(path):  # a step of a series: that step's data too
             data += ":" + _arrays_hash([mesh.points, field.values])
@@ -66,7 +67,7 @@ def identity(scene, frame) -> dict:
                      "field": [field.name, v.component, v.block, v.nan_policy, mesh.step],
                      "tf": tf.to_paraview(),
                      "placement": np.asarray(obj.matrix_world, dtype=np.float64).round(12).tolist()
-                     + np.asarray(api.volume_center(v, mesh), dtype=np.float64).tolist()})
+                     + np.asarray(volumes.volume_center(v, mesh), dtype=np.float64).tolist()})
     cam = frame.cam
     ident = {
         "input": _short([x["input"] for x in vols]),
@@ -103,21 +104,17 @@ def render_part(out: str, first: int, repetitions: int, frame: int | None = None
     """Render repetitions [first, first + repetitions) of the open .blend's scene (at ``frame``)
     and write them, merge channels included, to ``out`` (what a farm task runs in Blender)."""
     import bpy
-
-    from . import api
-    from .core import exr
-
     scene = scene or bpy.context.scene
     if frame is not None:
         scene.frame_set(int(frame))
     s = scene.pbvr
     s.first_repetition, s.repetition_level = int(first), int(repetitions)
     s.target_error = 0.0  # a part has a fixed range of repetitions
-    image = api.render(scene)
-    os.makedirs(os.path.dirname(api.abspath(out)), exist_ok=True)  # a farm's parts/ folder
-    exr.write_exr(api.abspath(out), image, stats=True)
+    image = rendering.render(scene)
+    os.makedirs(os.path.dirname(volumes.abspath(out)), exist_ok=True)  # a farm's parts/ folder
+    exr.write_exr(volumes.abspath(out), image, stats=True)
     if png:
-        exr.write_png(api.abspath(png), image.rgba)
+        exr.write_png(volumes.abspath(png), image.rgba)
     return {"out": out, "first_repetition": int(first), "repetitions": int(repetitions),
             "frame": int(scene.frame_current), "rms_error": image.meta.get("rms_error")}
 
@@ -125,8 +122,6 @@ def render_part(out: str, first: int, repetitions: int, frame: int | None = None
 def merge_parts(paths: list[str], out: str, png: str | None = None, expect: tuple[int, int] | None = None,
                 remove: bool = False) -> dict:
     """Merge part files into ``out`` (no Blender needed: a farm's merge task)."""
-    from .core import exr, merge
-
     image = merge.merge_files(list(paths), expect)
     exr.write_exr(out, image, stats=True)
     if png:

@@ -7,7 +7,6 @@ import numpy as np
 
 from . import compat
 from .core import camera as camera_mod
-from .core import sampling
 from .core.errors import PBVRError
 from .particle_store import particle_key, particles_for
 from .scene_camera import camera_from_blender
@@ -61,25 +60,3 @@ def generate_particles(obj, scene=None, progress=None):
     obj.pbvr_volume.particles = pc_obj
     obj.pbvr_volume.particles_key = key
     return pc_obj
-
-
-def particles_from_pointcloud(pc_obj, center, radius: float, seed: int) -> sampling.Particles | None:
-    pc = pc_obj.data
-    n = compat.point_count(pc)
-    if n is None or "repetition" not in pc.attributes:
-        return None
-    pos = np.empty(n * 3, np.float32)
-    pc.attributes["position"].data.foreach_get("vector", pos)
-    vals = np.empty(n, np.float32)
-    pc.attributes["value"].data.foreach_get("value", vals)
-    nor = np.empty(n * 3, np.float32)
-    pc.attributes["normal"].data.foreach_get("vector", nor)
-    col = np.empty(n * 4, np.float32)
-    pc.attributes["color"].data.foreach_get("color", col)
-    rep = np.empty(n, np.int32)
-    pc.attributes["repetition"].data.foreach_get("value", rep)
-    lr = int(pc_obj.get("pbvr_repetition_level", rep.max() + 1 if n else 1))
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(rep, minlength=lr))]).astype(np.int64)
-    return sampling.Particles(pos.reshape(-1, 3), vals, col.reshape(-1, 4)[:, :3].copy(), nor.reshape(-1, 3),
-                              offsets, float(radius), np.asarray(center), int(seed))
-

@@ -8,6 +8,7 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
                        PointerProperty, StringProperty)
 
 from .core import colormaps
+from .core.ipbr import DEFAULT_METHOD, METHOD_TABLE
 
 _MAP_ITEMS: list = []  # Blender needs a dynamic enum's strings kept alive: built once, kept here
 
@@ -210,12 +211,8 @@ class PBVRRenderSettings(bpy.types.PropertyGroup):
         ("STREAMING", "Streaming", "Particles made and drawn on the GPU per repetition, never stored (tetrahedra)"),
         ("STORED", "Stored Particles", "Particles generated on the CPU, stored, uploaded and drawn as point sprites"),
     ], description="How particles are made and drawn; every render reports the path it took")
-    method: EnumProperty(name="Method", default="OPBR", items=[
-        ("OPBR", "Particles (O-PBR)", "Object-space particles: every cell drawn as Poisson particles"),
-        ("IPBR", "Image Space (I-PBR)", "Streaming: every tetrahedron drawn as exact per-ray events (its rays' "
-                                         "segments, optical depth and depth of the first event), no particles"),
-        ("HYBRID", "Hybrid", "Streaming: I-PBR for the cells whose rays cost less than their particles (large "
-                             "on screen), particles for the rest"),
+    method: EnumProperty(name="Method", default=DEFAULT_METHOD.upper(), items=[
+        (m.name.upper(), m.label, m.description) for m in METHOD_TABLE.values()
     ], description="How the streaming path draws tetrahedra; every method converges to the same exact image")
     target_error: FloatProperty(name="Target Error", default=0.0, min=0.0, precision=5,
                                 description="Add repetitions until the RMS standard error is at most this; 0 = off")

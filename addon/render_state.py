@@ -18,6 +18,8 @@ import os
 from collections import OrderedDict
 from dataclasses import dataclass
 
+from .core.errors import user_message
+
 CACHE_LIMIT = 4  # particle sets, streaming volumes, streaming geometries kept
 
 
@@ -140,8 +142,6 @@ class RenderState:
             n_steps, fields = read()
             info = FileInfo(n_steps=int(n_steps), fields=tuple(fields))
         except Exception as exc:  # noqa: BLE001  (shown in the panel, the operators report it)
-            from .core.errors import user_message
-
             info = FileInfo(error=user_message(exc) or f"{type(exc).__name__}: {exc}")
         self.file_infos[key] = info
         return info

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import bpy
 
+from .core import exr, legend
 from .core.accumulation import EnsembleImage
 from .core.errors import PBVRError
 from .render_state import STATE
@@ -86,8 +87,6 @@ def legend_source(scene, obj=None):
     """What a legend shows, (TF, title, time label), for a volume (the first rendered one by
     default; None without one), and kept in ``STATE.legend_sources`` for the viewport's draw
     handler, which reads no file (addon/viewport_legend.py)."""
-    from .core import legend
-
     vols = [obj] if obj is not None else volumes(scene)
     if not vols:
         STATE.legend_sources.pop(scene.name, None)
@@ -110,8 +109,6 @@ def legend_for(scene, width: int, height: int, obj=None):
     """The colour legend (:class:`.core.legend.Legend`) of a volume's TF (the first rendered
     volume by default) for a ``width`` × ``height`` image with the scene's legend settings: field
     and component, range, ticks, and the data time for a series."""
-    from .core import legend
-
     src = legend_source(scene, obj)
     if src is None:
         return None
@@ -124,8 +121,6 @@ def add_legend(scene, image) -> None:
     the error and depth passes stay as rendered. ``image.meta['legend']`` records where it went."""
     if not scene.pbvr.legend:
         return
-    from .core import legend
-
     lg = legend_for(scene, image.width, image.height)
     if lg is None:
         return
@@ -136,8 +131,6 @@ def add_legend(scene, image) -> None:
 
 def export_exr(filepath: str, scene=None, png: str | None = None) -> EnsembleImage:
     """Write the scene's last PBVR render (rendering first if there is none) to OpenEXR."""
-    from .core import exr
-
     scene = scene or bpy.context.scene
     image = STATE.result(scene.name) or render(scene)
     try:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import api, clip_objects
+from . import clip_objects, volumes
 from .core.camera import Camera
 from .gpu_renderer import SurfaceDraw
 
@@ -91,7 +91,7 @@ def collect(depsgraph, scene, cam: Camera, view: np.ndarray, subpixel_level: int
         if obj_eval.type not in ("MESH", "CURVE"):
             continue
         obj = obj_eval.original
-        if api.is_volume(obj) or obj.hide_render or clip_objects.is_clip_object(scene, obj):
+        if volumes.is_volume(obj) or obj.hide_render or clip_objects.is_clip_object(scene, obj):
             continue  # a clip box's mesh cuts the volume, it is not drawn
         me = obj_eval.to_mesh()
         try:

@@ -335,18 +335,13 @@ def histogram_key(obj) -> str:
                        s.range_mode, s.range_min, s.range_max, s.histogram_log, bpy.context.scene.frame_current])
 
 
-def make_histogram(obj, bins: int = 64, width: int = 256, height: int = 64):
-    """Count the volume's field over its TF range (core/tf_graph.histogram) and put the bars into a
-    preview image (``bpy.utils.previews``); returns the core Histogram."""
+def make_histogram(obj, h, width: int = 256, height: int = 64):
+    """Put the bars of ``h``, the volume's core Histogram (``volumes.field_histogram``), into a
+    preview image (``bpy.utils.previews``); returns ``h``."""
     import bpy.utils.previews
-
-    from . import api
 
     global _previews
     s = obj.pbvr_volume
-    mesh = api.volume_mesh(s)
-    lo, hi = api.tf_range(s, mesh)
-    h = tf_graph.histogram(api.volume_field(s, mesh).values, lo, hi, bins)
     img = tf_graph.histogram_image(tf_graph.histogram_heights(h.counts, s.histogram_log), width, height)
     if _previews is None:
         _previews = bpy.utils.previews.new()

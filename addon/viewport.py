@@ -6,7 +6,7 @@ depsgraph update) and ``view_draw`` on every redraw, also when only the view mov
 * ``view_update`` → :meth:`ViewportSession.data_changed` if the update touches what PBVR draws
   (:func:`relevant_update`): the scene's settings, a volume, a surface object or its data, the frame.
   The ensemble is rebuilt on the next draw, and the scene's data are prepared there (mesh, field,
-  streaming tables: cached per mesh and step, see ``api.stream_volume_for``).
+  streaming tables: cached per mesh and step, see ``particle_store.stream_volume_for``).
 * ``view_draw`` compares the fingerprint as well (a property set from a script tags no depsgraph
   update), then :meth:`ViewportSession.sync` with the region's camera: a new view matrix,
   projection or region size starts a new ensemble (view tables are per camera). While the view keeps
@@ -27,7 +27,10 @@ import time
 
 import numpy as np
 
+from . import clip_objects, rendering, tf_nodes, volumes
+from . import frame as frame_mod
 from .core import camera as camera_mod
+from .render_state import STATE
 
 SLICE_S = 0.03  # GPU time per redraw, about one display frame
 
@@ -57,8 +60,6 @@ def relevant_update(update, scene) -> bool:
         vol = getattr(obj, "pbvr_volume", None)
         if vol is not None and vol.enabled:
             return True
-        from . import clip_objects
-
         if clip_objects.is_clip_object(scene, obj):  # a clip plane or box moved (issue 11 §5)
             return True
         return obj.type in ("MESH", "CURVE", "LIGHT") and (update.is_updated_transform or update.is_updated_geometry
@@ -95,8 +96,6 @@ def _props(group) -> tuple:
 def fingerprint(scene) -> tuple:
     """What a viewport ensemble depends on besides the view: render settings, frame, volumes
     (settings, placement) and the visible objects' placements and data names."""
-    from . import api
-
     objs = []
     for o in scene.objects:
         if o.hide_render or o.type not in ("MESH", "CURVE", "LIGHT", "EMPTY"):
@@ -104,19 +103,15 @@ def fingerprint(scene) -> tuple:
         vol = getattr(o, "pbvr_volume", None)
         vol_props = _props(vol) if vol is not None and vol.enabled else None
         if vol_props is not None:  # the colour ramp and opacity curve (addon/tf_nodes.py) are part of the TF
-            from . import tf_nodes
-
             vol_props = (vol_props, tf_nodes.state(vol))
         objs.append((o.name, o.type, tuple(np.array(o.matrix_world).ravel().round(12)),
                      getattr(o.data, "name", None), vol_props,
                      tuple(sorted((k, str(o[k])) for k in o.keys() if k.startswith("pbvr_") and k != "pbvr_import_report"))))
-    from . import clip_objects
-
     try:  # the clip region itself: clip objects may be hidden, or meshes PBVR does not draw
         clip = tuple(map(tuple, clip_objects.scene_region(scene).to_list()))
     except Exception as exc:  # a degenerate clip object: the render reports it
         clip = str(exc)
-    return (_props(scene.pbvr), scene.frame_current, tuple(objs), len(api.volumes(scene)), clip)
+    return (_props(scene.pbvr), scene.frame_current, tuple(objs), len(volumes.volumes(scene)), clip)
 
 
 class ViewportSession:
@@ -168,26 +163,20 @@ class ViewportSession:
         return True
 
     def _build(self, scene, depsgraph, cam, divisor, status):
-        from . import engine
-
         self.renderer, self.frame, self.message = None, None, ""
         self.rebuilds += 1
         small = cam.with_size(max(1, cam.width // divisor), max(1, cam.height // divisor))
-        frame = engine.prepare_frame(scene, depsgraph, small)
+        frame = frame_mod.prepare_frame(scene, depsgraph, small)
         # what the legend's draw handler shows (addon/viewport_legend.py): made again when the data,
         # TF or settings changed, not when only the view moved
-        from .render_state import STATE
-
         if scene.pbvr.legend and (self.dirty or scene.name not in STATE.legend_sources):
-            from . import rendering, volumes
-
             with volumes.evaluated_in(depsgraph):
                 rendering.legend_source(scene)
         if frame.path != "streaming":
             self.message = f"the viewport shows streaming volumes only ({frame.reason}); render with F12"
             return
         self.frame = frame
-        self.renderer, _ = engine.streaming_renderer(scene, frame, status)
+        self.renderer, _ = frame_mod.streaming_renderer(scene, frame, status)
 
     # -- repetitions ---------------------------------------------------------------------------
     def done(self, scene) -> bool:

@@ -19,6 +19,7 @@ import numpy as np
 from .core import legend as legend_mod
 from .core.colormaps import linear_to_display
 from .render_state import STATE
+from .rendering import legend_settings
 
 FONT_ID = 0  # Blender's default UI font
 _handle = None
@@ -97,8 +98,6 @@ def should_draw(context) -> bool:
 def draw_handler(context=None) -> None:
     """The ``POST_PIXEL`` callback (Blender calls it without arguments: ``bpy.context`` is the
     region's): the legend of the scene's viewport ensemble in the region."""
-    from .rendering import legend_settings
-
     context = context or bpy.context
     if not should_draw(context):
         return

@@ -11,10 +11,15 @@ import os
 import bpy
 import numpy as np
 
+from . import tf_nodes
 from .core import mesh as mesh_mod
 from .core import colormaps
+from .core import opacity as opacity_mod
+from .core import series
+from .core import tf_graph
 from .core.errors import PBVRError, about
 from .core.transfer_function import TransferFunction, check_range, data_range
+from .core.validation import check_field, mesh_report
 from .render_state import STATE
 
 
@@ -87,8 +92,6 @@ def volume_center(settings, mesh=None) -> np.ndarray:
 
 
 def volume_field(settings, mesh=None) -> mesh_mod.ScalarField:
-    from .core.validation import check_field
-
     mesh = mesh or volume_mesh(settings)
     f = mesh.scalar_field(settings.field, settings.component)
     check_field(mesh, f, settings.nan_policy)
@@ -100,8 +103,6 @@ def series_range(settings, store: bool = False) -> tuple[float, float] | None:
     stored ``series_range`` while its key (files, field, component, block) still matches, else
     read once through the child reader (:func:`.core.series.series_range`, cached in memory) and,
     with ``store``, written back to the settings (not from inside a render)."""
-    from .core import series
-
     path, block = abspath(settings.filepath), settings.block or None
     if series.step_count(path, block) <= 1:
         return None
@@ -161,12 +162,18 @@ def tf_range(settings, mesh=None) -> tuple[float, float]:
     return check_range((settings.range_min, settings.range_max))
 
 
+def field_histogram(obj, bins: int = 64):
+    """The volume's field counted over its TF range (a core/tf_graph Histogram)."""
+    s = obj.pbvr_volume
+    mesh = volume_mesh(s)
+    lo, hi = tf_range(s, mesh)
+    return tf_graph.histogram(volume_field(s, mesh).values, lo, hi, bins)
+
+
 def transfer_function(settings, mesh=None) -> TransferFunction:
     """The TF of a volume: colour knots and opacity curve on [min, max], from its colour ramp and
     opacity curve (addon/tf_nodes.py: the numeric properties while those are as last written), as
     evaluated in the render's depsgraph during a render."""
-    from . import tf_nodes
-
     settings = _evaluated_settings(settings)
     lo, hi = tf_range(settings, mesh)
     (cx, rgb), (ox, oa) = tf_nodes.normalized_knots(settings)
@@ -177,8 +184,6 @@ def transfer_function(settings, mesh=None) -> TransferFunction:
 def set_transfer_function(obj, tf: TransferFunction, colormap: str | None = None) -> None:
     """Store a TF on a volume object (range, colour knots, opacity curve, unit length): in the
     numeric properties and in its colour ramp and opacity curve."""
-    from . import tf_nodes
-
     s = obj.pbvr_volume
     lo, hi = tf.scalar_range
     if not hi > lo:
@@ -230,8 +235,6 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     mesh = mesh_mod.read_mesh(path, step=step, block=block)
     field = field or mesh.default_field()
     sf = mesh.scalar_field(field, component)
-    from .core.validation import mesh_report
-
     report = mesh_report(mesh, sf, nan_policy)
     lo, hi = check_range(scalar_range if scalar_range is not None else data_range(*sf.range))
     ul = unit_length if unit_length is not None else (tf.unit_length if tf else mesh.default_unit_length())
@@ -282,11 +285,21 @@ def volume_inputs(obj, frame: int | None = None) -> tuple[mesh_mod.VolumeMesh, m
     with about(obj.name):
         mesh = volume_mesh(s, frame)
         field = volume_field(s, mesh)
-        tf = transfer_function(s, mesh)
-        from . import opacity_settings  # opacity from other fields (issue 16 §2)
-        tf = opacity_settings.apply(s, mesh, field, tf)
+        tf = settings_opacity(s, mesh, field, transfer_function(s, mesh))
     return mesh, field, tf
 
+
+
+def settings_opacity(settings, mesh, field, tf):
+    """The TF a volume renders with: ``tf`` (its colours) with the opacity its settings give (the
+    opacity from other fields of :mod:`.opacity_settings`)."""
+    expr = getattr(settings, "opacity_expression", "")
+    ofield = getattr(settings, "opacity_field", "")
+    if not expr and not ofield:
+        return tf
+    comp = settings.opacity_component if ofield else ""
+    return opacity_mod.build(tf, mesh, ofield if not expr else "", comp, expr,
+                              opacity_mod.split_curves(settings.opacity_curves), color_field=field)
 
 
 def file_info(settings):

@@ -97,7 +97,7 @@ def splat_time(r, repeat=3, budget_s=20.0):
     r._init(1, ids_only=False)
     r._flags()
     t0 = time.perf_counter()
-    r._splat(0, 0, (r.tiles_x, 1), [ensemble.table_texture(d.view.offsets(r.seed, 0, 1, vi).ravel()
+    r.particles.splat(0, 0, (r.tiles_x, 1), [ensemble.table_texture(d.view.offsets(r.seed, 0, 1, vi).ravel()
                                                            .astype(np.float64), 1) for vi, d in enumerate(r.draws)],
              [mathutils.Matrix(d.model_view.tolist()) for d in r.draws])
     if r.ipbr is not None:
@@ -114,7 +114,7 @@ def splat_time(r, repeat=3, budget_s=20.0):
         r._init(m, ids_only=False)
         r._flags()
         t0 = time.perf_counter()
-        r._splat(0, 0, tiles, offsets, mvs)
+        r.particles.splat(0, 0, tiles, offsets, mvs)
         if r.ipbr is not None:
             r.ipbr.splat(0, 0, tiles)
         r._flags()

@@ -6,14 +6,10 @@
  * per subpixel of all tiles. */
 void main()
 {
-  ivec2 q = ivec2(gl_GlobalInvocationID.xy);
-  int W = int(ViewParams.x), H = int(ViewParams.y);
-  int tile = (q.y / H) * TileParams.x + q.x / W;
-  if (q.x >= W * TileParams.x || tile >= TileParams.y || !tile_active(tile)) {
-    return;
-  }
-  uint id = texelFetch(t_id, q, 0).r;
-  if (id == NO_ID || (id >> 28) != uint(TileParams.z) || (id & IPBR_FLAG) == 0u) {
+  ivec2 q;
+  int tile;
+  uint id;
+  if (!tile_winner(q, tile, id) || (id & IPBR_FLAG) == 0u) {
     return;
   }
   int cell = int(id & IPBR_CELL_MASK);

@@ -1,6 +1,6 @@
 /* Image-space PBVR (I-PBR, issue 12 §2): the event of one subpixel-centre ray in one tetrahedron
  * (addon/core/ipbr.py explains the method and the tables). Included after coverage_lib.glsl and
- * stream_lib.glsl (with STREAM_CANDIDATES: pcg3d, unit24, tf_lookup, cell_normal, tile_active).
+ * stream_lib.glsl (with STREAM_CANDIDATES: pcg3d, unit24, tf_lookup, cell_normal) and tile_lib.glsl (tile_active).
  *
  * Interface (besides stream_lib's tables):
  *   samplers t_ipbr_tf (texel 0 = (knots, 1/u, hx, hy), texel 1 + i = (s'_i, α_i, 1 − α_i, 0)),

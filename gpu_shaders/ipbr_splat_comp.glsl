@@ -5,7 +5,7 @@
  * events of the pixel's IPBR_LS² subpixel rays in the cell. Each event's depth goes into the
  * streaming path's depth image by an atomic minimum (pass 0, tentative ids, ties and races
  * counted in img_flags), or, in the exact id pass (pass 1), its id where its depth won:
- * stream_lib.glsl's depth_id_write, as for particles, so particles, surfaces and I-PBR events share
+ * tile_lib.glsl's depth_id_write, as for particles, so particles, surfaces and I-PBR events share
  * the buffers.
  * Ids: volume << 28 | IPBR_FLAG | cell. */
 int ipbr_first(int r)
@@ -16,11 +16,9 @@ int ipbr_first(int r)
 
 void main()
 {
-  int g = int(gl_WorkGroupID.x + gl_WorkGroupID.y * gl_NumWorkGroups.x);
   int ng = StreamParams.z;
-  int tile = g / ng;
-  int grp = g - tile * ng;
-  if (tile >= TileParams.y || !tile_active(tile)) {
+  int tile, grp;
+  if (!group_tile(tile, grp)) {
     return;
   }
   int nrec = int(FETCH(t_ipbr_groups, ng).x);

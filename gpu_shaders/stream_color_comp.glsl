@@ -10,14 +10,10 @@
  * negated), the view direction where the gradient is zero; w = 1 marks a particle. */
 void main()
 {
-  ivec2 q = ivec2(gl_GlobalInvocationID.xy);
-  int W = int(ViewParams.x), H = int(ViewParams.y);
-  int tile = (q.y / H) * TileParams.x + q.x / W;
-  if (q.x >= W * TileParams.x || tile >= TileParams.y || !tile_active(tile)) {
-    return;
-  }
-  uint id = texelFetch(t_id, q, 0).r;
-  if (id == NO_ID || (id >> 28) != uint(TileParams.z) || (id & 0x08000000u) != 0u) { /* I-PBR ids: ipbr_color */
+  ivec2 q;
+  int tile;
+  uint id;
+  if (!tile_winner(q, tile, id) || (id & 0x08000000u) != 0u) { /* I-PBR ids: ipbr_color */
     return;
   }
   int j = int(id & ID_MASK);

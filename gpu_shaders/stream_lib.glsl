@@ -1,6 +1,6 @@
 /* Streaming PBVR: functions shared by the stream_* kernels (issue 9; tables built by
- * addon/core/streaming.py, which explains them). Only this file and the kernels' main() bodies
- * hold GLSL; the interface (samplers, images, push constants) is declared by the host: Blender's
+ * addon/core/streaming.py, which explains them). Only this file, tile_lib.glsl (the repetition
+ * tiles and the depth/id write) and the kernels' main() bodies hold GLSL; the interface (samplers, images, push constants) is declared by the host: Blender's
  * GPUShaderCreateInfo (addon/ensemble.py) or the moderngl harness (bench/gpu/harness.py).
  *
  * Interface used here:
@@ -24,7 +24,6 @@
  * t_nodes' s' is the opacity field (the thinning is unchanged) and sampler t_colnodes holds the
  * colour field's s' per node: color_value() and cell_normal() read it.
  */
-#define NO_ID 0xFFFFFFFFu
 #define EMPTY_DEPTH 0x7F7FFFFFu
 #define ID_MASK 0x0FFFFFFFu
 #define MAX_OPACITY (1.0 - 1.0e-6)
@@ -128,20 +127,6 @@ uint strat24(uint i, uint key, uint rot, uint j)
 {
   return strat24n(i, uint(STRATA), key, rot, j);
 }
-#endif
-
-#if defined(STREAM_CANDIDATES) || defined(STREAM_SPLAT)
-bool tile_active(int tile)
-{
-  return texelFetch(t_mask, ivec2(tile, 0), 0).x != 0.0;
-}
-
-ivec2 tile_origin(int tile)
-{
-  int tx = TileParams.x;
-  return ivec2((tile % tx) * int(ViewParams.x), (tile / tx) * int(ViewParams.y));
-}
-
 #endif
 
 #ifdef STREAM_CANDIDATES
@@ -481,28 +466,6 @@ vec3 cell_normal(int cell, vec3 xi)
   return l > 0.0 ? g / l : vec3(0.0);
 }
 
-#endif
-
-#if defined(STREAM_SPLAT) || defined(IPBR_SPLAT)
-/* The nearest-first write of a hit at subpixel q of `tile` (particles, I-PBR events): pass 0
- * (StreamParams.w == 0) keeps the least depth bits by an atomic minimum with a tentative id, and
- * counts ties and raced id writes in img_flags; pass 1 writes the least id among the hits whose
- * depth won, so the winner does not depend on the order of the invocations. */
-void depth_id_write(ivec2 q, uint bits, uint id, int tile)
-{
-  if (StreamParams.w == 0) {
-    uint old = imageAtomicMin(img_depth, q, bits);
-    if (old > bits) {
-      imageStore(img_id, q, uvec4(id));
-    }
-    else if (old == bits) {
-      imageAtomicAdd(img_flags, ivec2(0, tile), 1u);
-    }
-  }
-  else if (imageLoad(img_depth, q).r == bits) {
-    imageAtomicMin(img_id, q, id);
-  }
-}
 #endif
 
 #ifdef STREAM_SPLAT

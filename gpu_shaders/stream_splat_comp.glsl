@@ -6,11 +6,9 @@
  * (only after a tie or a race) the exact ids; see splat() in stream_lib.glsl. */
 void main()
 {
-  int g = int(gl_WorkGroupID.x + gl_WorkGroupID.y * gl_NumWorkGroups.x);
   int ng = StreamParams.z; /* work groups per tile (the other kernels get blocks here) */
-  int tile = g / ng;
-  int group = g - tile * ng;
-  if (tile >= TileParams.y || !tile_active(tile)) {
+  int tile, group;
+  if (!group_tile(tile, group)) {
     return;
   }
   int nb = int(FETCH(t_groups, ng).x); /* blocks */

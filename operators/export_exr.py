@@ -3,8 +3,8 @@ import bpy
 from bpy.props import BoolProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
-from ..addon import api
 from .common import reports_errors
+from ..addon import render_state, rendering
 
 
 class PBVR_OT_export_exr(bpy.types.Operator, ExportHelper):
@@ -22,9 +22,9 @@ class PBVR_OT_export_exr(bpy.types.Operator, ExportHelper):
     @reports_errors
     def execute(self, context):
         if self.rerender:
-            api.STATE.forget(context.scene.name)
+            render_state.STATE.forget(context.scene.name)
         png = self.filepath[:-4] + ".png" if self.png and self.filepath.lower().endswith(".exr") else None
-        image = api.export_exr(self.filepath, context.scene, png=png)
+        image = rendering.export_exr(self.filepath, context.scene, png=png)
         self.report({"INFO"}, f"wrote {self.filepath} ({image.width}x{image.height}, "
                     f"{image.meta.get('repetition_level')} repetitions)")
         return {"FINISHED"}

@@ -2,7 +2,7 @@
 import bpy
 from bpy.props import BoolProperty
 
-from ..addon import api, compat
+from ..addon import compat, pointcloud, volumes
 from .common import ProgressBar, reports_errors
 
 
@@ -19,8 +19,8 @@ class PBVR_OT_generate_particles(bpy.types.Operator):
     @reports_errors
     def execute(self, context):
         scene = context.scene
-        if self.all_volumes or not api.is_volume(context.active_object):
-            targets = api.volumes(scene, render_only=False)
+        if self.all_volumes or not volumes.is_volume(context.active_object):
+            targets = volumes.volumes(scene, render_only=False)
         else:
             targets = [context.active_object]
         if not targets:
@@ -29,7 +29,7 @@ class PBVR_OT_generate_particles(bpy.types.Operator):
         total = 0
         with ProgressBar(context) as bar:
             for i, obj in enumerate(targets):
-                pc = api.generate_particles(obj, scene, progress=lambda f, i=i: bar((i + f) / len(targets)))
+                pc = pointcloud.generate_particles(obj, scene, progress=lambda f, i=i: bar((i + f) / len(targets)))
                 total += compat.point_count(pc.data)
         self.report({"INFO"}, f"{total:,} particles in {len(targets)} point cloud(s)")
         return {"FINISHED"}

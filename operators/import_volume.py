@@ -3,7 +3,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
-from ..addon import api
+from ..addon import rendering, volumes
 from ..addon.core import colormaps
 from ..addon.properties import COMPONENT_ITEMS, map_items
 from .common import reports_errors
@@ -36,7 +36,7 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
 
     @reports_errors
     def execute(self, context):
-        obj = api.import_volume(
+        obj = volumes.import_volume(
             self.filepath, field=self.field or None, component=self.component,
             colormap=self.colormap, opacity_points=None, unit_length=self.unit_length or None,
             nan_policy=self.nan_policy)
@@ -46,7 +46,7 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
             p = s.opacity_points.add()
             p.position, p.alpha = x, a
         if self.standard_view:
-            api.set_view_transform(context.scene)
+            rendering.set_view_transform(context.scene)
         for o in context.view_layer.objects:
             o.select_set(False)
         obj.select_set(True)

@@ -3,9 +3,9 @@ import bpy
 from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..addon import api
 from ..addon.core.transfer_function import TransferFunction
 from .common import reports_errors
+from ..addon import volumes
 
 
 class PBVR_OT_load_preset(bpy.types.Operator, ImportHelper):
@@ -18,12 +18,12 @@ class PBVR_OT_load_preset(bpy.types.Operator, ImportHelper):
 
     @reports_errors
     def execute(self, context):
-        obj = api.active_volume(context)
+        obj = volumes.active_volume(context)
         s = obj.pbvr_volume
-        lo, hi = api.transfer_function(s).scalar_range
+        lo, hi = volumes.transfer_function(s).scalar_range
         tf = TransferFunction.load_paraview(self.filepath, unit_length=s.unit_length, scalar_range=(lo, hi))
         auto = s.use_auto_range
-        api.set_transfer_function(obj, tf)
+        volumes.set_transfer_function(obj, tf)
         s.use_auto_range = auto
         self.report({"INFO"}, f"loaded preset {tf.name!r}")
         return {"FINISHED"}
@@ -39,8 +39,8 @@ class PBVR_OT_save_preset(bpy.types.Operator, ExportHelper):
 
     @reports_errors
     def execute(self, context):
-        obj = api.active_volume(context)
-        api.transfer_function(obj.pbvr_volume).save_paraview(self.filepath)
+        obj = volumes.active_volume(context)
+        volumes.transfer_function(obj.pbvr_volume).save_paraview(self.filepath)
         self.report({"INFO"}, f"saved {self.filepath}")
         return {"FINISHED"}
 
@@ -54,7 +54,7 @@ class PBVR_OT_opacity_point_add(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        s = api.active_volume(context).pbvr_volume
+        s = volumes.active_volume(context).pbvr_volume
         p = s.opacity_points.add()
         p.position, p.alpha = 0.5, 0.05
         return {"FINISHED"}
@@ -69,7 +69,7 @@ class PBVR_OT_opacity_point_remove(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        s = api.active_volume(context).pbvr_volume
+        s = volumes.active_volume(context).pbvr_volume
         if len(s.opacity_points) > 1:
             s.opacity_points.remove(len(s.opacity_points) - 1)
         return {"FINISHED"}

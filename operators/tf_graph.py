@@ -2,7 +2,7 @@
 saved before it existed, compute the histogram behind the opacity curve, keyframe the curve."""
 import bpy
 
-from ..addon import api, tf_nodes
+from ..addon import tf_nodes, volumes
 from .common import reports_errors
 
 
@@ -15,7 +15,7 @@ class PBVR_OT_tf_graph_create(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        tf_nodes.ensure_tree(api.active_volume(context))
+        tf_nodes.ensure_tree(volumes.active_volume(context))
         return {"FINISHED"}
 
 
@@ -27,8 +27,8 @@ class PBVR_OT_histogram(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        obj = api.active_volume(context)
-        h = tf_nodes.make_histogram(obj)
+        obj = volumes.active_volume(context)
+        h = tf_nodes.make_histogram(obj, volumes.field_histogram(obj))
         extra = f", {h.below} below and {h.above} above the range" if h.below or h.above else ""
         self.report({"INFO"}, f"{int(h.counts.sum())} values in {h.bins} bins{extra}")
         return {"FINISHED"}
@@ -43,7 +43,7 @@ class PBVR_OT_keyframe_opacity_curve(bpy.types.Operator):
 
     @reports_errors
     def execute(self, context):
-        n = tf_nodes.keyframe_curve(api.active_volume(context), context.scene.frame_current)
+        n = tf_nodes.keyframe_curve(volumes.active_volume(context), context.scene.frame_current)
         self.report({"INFO"}, f"{n} keys at frame {context.scene.frame_current}")
         return {"FINISHED"}
 

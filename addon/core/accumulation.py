@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import PBVRError
+
 NO_ESTIMATE = 0.5
 
 
@@ -71,3 +73,22 @@ def standard_error(m2: np.ndarray, sub_var: np.ndarray, count: int, ls: int) -> 
 def rms_error(error: np.ndarray) -> float:
     """Image-wide RMS of the per-pixel standard error over the four channels."""
     return float(np.sqrt(np.mean(np.square(error.astype(np.float64)))))
+
+
+# the merge channels of a part (core/merge.py), written to and read from EXR files (core/exr.py)
+RGBA = ("R", "G", "B", "A")
+STATS = ("n", "mean", "M2", "subvar")
+STAT_CHANNELS = tuple(f"stat.{s}.{c}" for s in STATS for c in RGBA)
+
+
+def stat_channels(image: EnsembleImage) -> dict[str, np.ndarray]:
+    """The merge channels of a rendered image (``image.stats``, set by both GPU paths)."""
+    st = image.stats
+    if st is None:
+        raise PBVRError("this image has no ensemble statistics (only PBVR renders carry them)")
+    out = {}
+    for s in STATS:
+        a = np.broadcast_to(np.asarray(st[s], dtype=np.float32), image.rgba.shape)
+        for i, c in enumerate(RGBA):
+            out[f"stat.{s}.{c}"] = np.ascontiguousarray(a[..., i])
+    return out

@@ -17,7 +17,7 @@ import tempfile
 
 import numpy as np
 
-from .accumulation import EnsembleImage
+from .accumulation import EnsembleImage, stat_channels
 from .errors import PBVRError
 
 CHANNELS = ("R", "G", "B", "A", "Z", "error.R", "error.G", "error.B", "error.A")
@@ -64,8 +64,6 @@ def write_exr(path: str, image: EnsembleImage, stats: bool = False, extra: dict 
         "error.B": image.error[..., 2], "error.A": image.error[..., 3],
     }
     if stats:
-        from .merge import stat_channels
-
         chans.update(stat_channels(image))
     if extra:
         chans.update(extra)

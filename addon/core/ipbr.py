@@ -84,7 +84,6 @@ import numpy as np
 
 from .transfer_function import MAX_OPACITY, TransferFunction
 
-METHODS = ("opbr", "ipbr", "hybrid")
 PAIR_GROUP = 1024  # pairs per work group (64 invocations stride over them)
 NEAR_DEPTH = 1e-6  # (relative to the view-space extent) nodes this near the eye plane: whole image
 BOX_MARGIN = 1e-3  # subpixels
@@ -95,6 +94,33 @@ BOX_MARGIN = 1e-3  # subpixels
 # error, a ray event not
 KAPPA = 0.5
 MAX_PAIRS = 1 << 30  # pairs per repetition (invocation ids and group ids stay exact)
+
+
+@dataclass(frozen=True)
+class Method:
+    """A way the streaming path draws a volume's cells: its name (the command line's ``--method``,
+    lower case; the Method setting's, upper case), its label and description in the interface, and
+    the passes of the ensemble that draw it (names of ``addon/ensemble.py``'s PASSES, in order)."""
+
+    name: str
+    label: str
+    description: str
+    passes: tuple[str, ...]
+
+
+# every method, in the order the interface lists them: the command line, the Method setting and the
+# partitioned path's refusals read them from here, the ensemble runs their passes
+METHOD_TABLE = {m.name: m for m in (
+    Method("opbr", "Particles (O-PBR)", "Object-space particles: every cell drawn as Poisson particles",
+           ("particles",)),
+    Method("ipbr", "Image Space (I-PBR)", "Streaming: every tetrahedron drawn as exact per-ray events (its rays' "
+                                          "segments, optical depth and depth of the first event), no particles",
+           ("particles", "ipbr")),  # the particles draw what I-PBR does not (trilinear cells, colour fields)
+    Method("hybrid", "Hybrid", "Streaming: I-PBR for the cells whose rays cost less than their particles (large "
+                               "on screen), particles for the rest", ("particles", "ipbr")),
+)}
+METHODS = tuple(METHOD_TABLE)
+DEFAULT_METHOD = "opbr"
 
 
 class IPBRUnsupported(ValueError):

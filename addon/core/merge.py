@@ -35,14 +35,15 @@ stratified run writes the group-based error, ``streaming.grouped_standard_error`
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
-from .accumulation import NO_ESTIMATE, EnsembleImage, rms_error
+from . import exr
+from .accumulation import (NO_ESTIMATE, RGBA, STAT_CHANNELS, STATS, EnsembleImage,  # noqa: F401  (merge.STAT_CHANNELS)
+                           rms_error, stat_channels)
 from .errors import PBVRError
 
-RGBA = ("R", "G", "B", "A")
-STATS = ("n", "mean", "M2", "subvar")
-STAT_CHANNELS = tuple(f"stat.{s}.{c}" for s in STATS for c in RGBA)
 # header keys that are not part of a scene's identity but of one run (summed or recomputed)
 SUMMED = ("particles", "candidates", "render_s", "generate_s")
 
@@ -53,19 +54,6 @@ class MergeError(PBVRError):
     def __init__(self, problems: list[str]):
         self.problems = list(problems)
         super().__init__("\n".join(self.problems))
-
-
-def stat_channels(image: EnsembleImage) -> dict[str, np.ndarray]:
-    """The merge channels of a rendered image (``image.stats``, set by both GPU paths)."""
-    st = image.stats
-    if st is None:
-        raise PBVRError("this image has no ensemble statistics (only PBVR renders carry them)")
-    out = {}
-    for s in STATS:
-        a = np.broadcast_to(np.asarray(st[s], dtype=np.float32), image.rgba.shape)
-        for i, c in enumerate(RGBA):
-            out[f"stat.{s}.{c}"] = np.ascontiguousarray(a[..., i])
-    return out
 
 
 def _stack(chans: dict, name: str) -> np.ndarray:
@@ -96,10 +84,6 @@ class Part:
 
     @classmethod
     def read(cls, path: str) -> "Part":
-        import os
-
-        from . import exr
-
         if not os.path.isfile(path):
             raise MergeError([f"{path}: no such file"])
         try:

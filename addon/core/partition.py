@@ -44,6 +44,7 @@ import numpy as np
 
 from .errors import PBVRError
 from .mesh import MeshError, VolumeMesh
+from .streaming import morton_order
 
 GHOST = "vtkGhostType"
 GLOBAL_IDS = "vtkOriginalCellIds"  # what the partitioner writes (pyvista's extract_cells name)
@@ -254,8 +255,6 @@ def split_mesh(source, pieces: int, out: str, ghost_layers: int = 0, fmt: str | 
     cells, as VTK's distributed filters write them). Returns the piece paths."""
     import pyvista as pv
 
-    from .streaming import _morton_order
-
     grid = pv.read(source) if isinstance(source, (str, os.PathLike)) else source
     if not isinstance(grid, pv.UnstructuredGrid):
         grid = grid.cast_to_unstructured_grid()
@@ -265,7 +264,7 @@ def split_mesh(source, pieces: int, out: str, ghost_layers: int = 0, fmt: str | 
     n = grid.n_cells
     if not 1 <= pieces <= max(n, 1):
         raise PartitionError(f"cannot split {n} cells into {pieces} pieces")
-    order = _morton_order(np.asarray(grid.cell_centers().points, dtype=np.float64))
+    order = morton_order(np.asarray(grid.cell_centers().points, dtype=np.float64))
     owner = np.empty(n, dtype=np.int64)
     owner[order] = np.arange(n) * pieces // n
     stem = os.path.splitext(os.path.abspath(out))[0]

@@ -163,7 +163,7 @@ class StreamingUnsupported(PBVRError):
     """The volume cannot go through the streaming path (the caller falls back to stored particles)."""
 
 
-def _morton_order(points: np.ndarray) -> np.ndarray:
+def morton_order(points: np.ndarray) -> np.ndarray:
     """Indices sorting ``points`` (n, 3) along a 3-D Morton (Z-order) curve, 10 bits per axis."""
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
@@ -321,7 +321,7 @@ class StreamGeometry:
             hexc = cellmod.CELL_TYPES[cellmod.VTK_HEXAHEDRON]
             jac = hexc.jacobian_bound(xyz) if len(xyz) else np.zeros(0)
         idx = np.nonzero(~degenerate)[0]
-        order = idx[_morton_order(xyz[idx].mean(axis=1))] if len(idx) else idx
+        order = idx[morton_order(xyz[idx].mean(axis=1))] if len(idx) else idx
         sorted_conn = conn[order]
         used, first_use = np.unique(sorted_conn.ravel(), return_index=True)
         node_order = used[np.argsort(first_use, kind="stable")]
