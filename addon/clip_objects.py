@@ -25,6 +25,7 @@ import numpy as np
 
 from . import volumes
 from .core.clipping import ClipError, ClipRegion
+from .panel_base import RenderPropertiesPanel
 
 
 def _matrix(obj) -> np.ndarray:
@@ -196,17 +197,9 @@ class PBVR_OT_clip_remove(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class PBVR_PT_clipping(bpy.types.Panel):
+class PBVR_PT_clipping(RenderPropertiesPanel, bpy.types.Panel):
     bl_label = "Clipping"
-    bl_space_type = "PROPERTIES"
-    bl_region_type = "WINDOW"
-    bl_context = "render"
     bl_parent_id = "PBVR_PT_render"
-    COMPAT_ENGINES = {"PBVR"}
-
-    @classmethod
-    def poll(cls, context):
-        return context.engine in cls.COMPAT_ENGINES
 
     def draw(self, context):
         layout = self.layout

@@ -229,6 +229,20 @@ def chunks(first: int, total: int, chunk: int) -> list[tuple[int, int]]:
     return [(a, min(chunk, first + total - a)) for a in range(first, first + total, chunk)]
 
 
+def task_result(fut, client, submitted, what: str):
+    """The result of the completed Dask task ``fut``; if it failed, or its result cannot be read,
+    every task of ``submitted`` is cancelled and a PBVRError says which (``what``) and why."""
+    if fut.status != "finished":
+        exc = fut.exception()
+        client.cancel(submitted)
+        raise PBVRError(f"{what} failed on the cluster: {type(exc).__name__}: {exc}")
+    try:
+        return fut.result()
+    except Exception as exc:
+        client.cancel(submitted)
+        raise PBVRError(f"{what}: its result did not arrive: {type(exc).__name__}: {exc}") from None
+
+
 def render_distributed(args, client, progress=None, on_part=None) -> dict:
     """Render ``args`` (a parsed ``render`` command line) on ``client``'s cluster and write the
     merged frames; ``on_part(record, done, total)`` is called as each part arrives (tests)."""
@@ -260,17 +274,7 @@ def render_distributed(args, client, progress=None, on_part=None) -> dict:
     done = 0
     for fut in as_completed(submitted):
         f, a, n = futures[fut.key]
-        if fut.status != "finished":
-            exc = fut.exception()
-            client.cancel(submitted)
-            raise PBVRError(f"frame {f} repetitions [{a}, {a + n}) failed on the cluster: "
-                            f"{type(exc).__name__}: {exc}")
-        try:
-            rec = fut.result()
-        except Exception as exc:
-            client.cancel(submitted)
-            raise PBVRError(f"frame {f} repetitions [{a}, {a + n}): its result did not arrive: "
-                            f"{type(exc).__name__}: {exc}") from None
+        rec = task_result(fut, client, submitted, f"frame {f} repetitions [{a}, {a + n})")
         if (f, a) in parts:  # a future yields once; a part is never merged twice
             raise PBVRError(f"internal error: frame {f} repetitions [{a}, {a + n}) arrived twice")
         parts[(f, a)] = rec

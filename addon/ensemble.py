@@ -1,7 +1,9 @@
-"""Streaming PBVR on the GPU: :class:`EnsembleRenderer` (issue 9).
+"""Streaming PBVR on the GPU: :class:`EnsembleRenderer`, the render loop (issue 9).
 
 Set up once for a scene and a camera, it keeps the volumes' tables (``core/streaming.py``) and
-the ensemble's mean, M2 and depth images on the GPU. ``step(n)`` adds n repetitions, K at a time:
+the ensemble's mean, M2 and depth images on the GPU (:class:`~.gpu_resources.TileImages`, shared
+by its passes, :mod:`.ensemble_passes`; the kernels and textures: :mod:`.gpu_resources`).
+``step(n)`` adds n repetitions, K at a time, each dispatch running the passes' stages:
 
 1. surfaces and lines are rasterised into K tiles of one tiled image (stochastic transparency,
    repetition k in tile k), and the init pass starts each tile's depth at the surfaces' depth;

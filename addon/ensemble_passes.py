@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .gpu_renderer import surface_shader
 from .gpu_resources import GROUP, bind_shader, dispatch_groups, kernel_key, table_texture
 
 STAGES = ("surfaces", "splat", "color", "exact_ids", "accumulate")
@@ -66,8 +67,6 @@ class SurfacePass(RenderPass):
     """Surfaces and lines, rasterised into the tiles before the volumes (stochastic transparency)."""
 
     def setup(self, r) -> None:
-        from .gpu_renderer import surface_shader
-
         super().setup(r)
         self.shader = surface_shader()
         for sf in r.surfaces:

@@ -26,7 +26,8 @@ from .core.accumulation import EnsembleImage, rms_error, standard_error
 from .core.camera import Camera
 from .core.sampling import Particles
 from .core.shading import AMBIENT
-from .gpu_resources import GROUP, NO_HIT_DEPTH, bind_shader, read_texture, shader_source  # noqa: F401  (gpu_renderer.bind_shader)
+from .gpu_resources import (GROUP, NO_HIT_DEPTH, bind_shader, read_texture,  # noqa: F401  (gpu_renderer.bind_shader)
+                            shader_source)
 
 # Largest point sprite drawn (pixels): llvmpipe's limit is 255. A particle whose candidate box is
 # wider (it lies within about (depth of the volume)/MAX_POINT_SIZE of the eye at the automatic
@@ -282,6 +283,25 @@ class RenderStats:
     reached_target: bool = False
 
 
+def _draw_ranges(shader, proj, volumes, range_of, mvs, lights, views) -> int:
+    """Bind ``shader`` and draw ``range_of(v)`` (batch, first element, count; None: nothing) of each
+    volume v with its matrix, light and view parameters; the elements drawn."""
+    bind_shader(shader)
+    shader.uniform_float("ProjParams", proj)
+    drawn = 0
+    for v, mv, light, vp in zip(volumes, mvs, lights, views):
+        rng = range_of(v)
+        if rng is None:
+            continue
+        batch, start, count = rng
+        shader.uniform_float("ViewParams", vp)
+        shader.uniform_float("ModelView", mv)
+        shader.uniform_float("LightParams", light)
+        batch.draw_range(shader, elem_start=start, elem_count=count)
+        drawn += count
+    return drawn
+
+
 def render_ensemble(
     volumes: list[VolumeDraw],
     camera: Camera,
@@ -367,6 +387,10 @@ def render_ensemble(
     next_check = int(repetition_level)
     stats = RenderStats()
     k = 0
+    def particle_range(v):  # repetition k's particles of v, None if it has none
+        rng = v.range_for(first_repetition + k)
+        return None if rng is None or rng[2] == 0 else rng
+
     while k < cap:
         if cancelled is not None and cancelled():
             raise RenderCancelled()
@@ -377,34 +401,14 @@ def render_ensemble(
             gpu.state.depth_mask_set(True)
             gpu.state.blend_set("NONE")
             gpu.state.program_point_size_set(True)
-            bind_shader(pshader)
-            pshader.uniform_float("ProjParams", proj)
-            for v, mv, light, vp in zip(volumes, mvs, lights, views):
-                rng = v.range_for(first_repetition + k)
-                if rng is None or rng[2] == 0:
-                    continue
-                batch, start, count = rng
-                pshader.uniform_float("ViewParams", vp)
-                pshader.uniform_float("ModelView", mv)
-                pshader.uniform_float("LightParams", light)
-                batch.draw_range(pshader, elem_start=start, elem_count=count)
-                stats.particles_drawn += count
+            stats.particles_drawn += _draw_ranges(pshader, proj, volumes, particle_range, mvs, lights, views)
             gpu.state.program_point_size_set(False)
             if qshader is not None:
                 # the particles near the eye whose sprite the point-size limit would cut, in full
                 # (the same opaque fragments twice where the point already covered them)
                 gpu.state.face_culling_set("NONE")
-                bind_shader(qshader)
-                qshader.uniform_float("ProjParams", proj)
-                for v, mv, light, vp in zip(volumes, mvs, lights, views):
-                    rng = v.big_range_for(first_repetition + k)
-                    if rng is None:
-                        continue
-                    batch, start, count = rng
-                    qshader.uniform_float("ViewParams", vp)
-                    qshader.uniform_float("ModelView", mv)
-                    qshader.uniform_float("LightParams", light)
-                    batch.draw_range(qshader, elem_start=start, elem_count=count)
+                _draw_ranges(qshader, proj, volumes, lambda v: v.big_range_for(first_repetition + k), mvs, lights,
+                             views)
             if surfaces:
                 gpu.state.face_culling_set("NONE")
                 bind_shader(sshader)

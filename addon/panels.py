@@ -10,6 +10,7 @@ import functools
 import bpy
 
 from . import rendering, volumes
+from .panel_base import RenderPropertiesPanel, SidebarPanel
 
 _PENDING: dict = {}  # volume object name -> its scheduled read (a bpy.app.timers function)
 
@@ -36,16 +37,8 @@ def volume_file_info(obj):
     return info
 
 
-class PBVR_PT_render(bpy.types.Panel):
+class PBVR_PT_render(RenderPropertiesPanel, bpy.types.Panel):
     bl_label = "PBVR"
-    bl_space_type = "PROPERTIES"
-    bl_region_type = "WINDOW"
-    bl_context = "render"
-    COMPAT_ENGINES = {"PBVR"}
-
-    @classmethod
-    def poll(cls, context):
-        return context.engine in cls.COMPAT_ENGINES
 
     def draw(self, context):
         s = context.scene.pbvr
@@ -192,11 +185,8 @@ class PBVR_PT_volume(bpy.types.Panel):
         draw_volume_settings(self.layout, context.object)
 
 
-class PBVR_PT_sidebar(bpy.types.Panel):
+class PBVR_PT_sidebar(SidebarPanel, bpy.types.Panel):
     bl_label = "PBVR"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "PBVR"
 
     def draw(self, context):
         layout = self.layout

@@ -319,12 +319,8 @@ def render_dask(scene: PieceScene, client, repetitions: int, first: int = 0, blo
     t0 = time.perf_counter()
     for k, fut in enumerate(as_completed(submitted), 1):
         gi, a, n = futures[fut.key]
-        try:
-            rec = fut.result()
-        except Exception as exc:
-            client.cancel(submitted)
-            raise PBVRError(f"pieces {gs[gi][0]}..{gs[gi][-1]} repetitions [{a}, {a + n}) failed on the cluster: "
-                            f"{type(exc).__name__}: {exc}") from None
+        rec = distributed.task_result(fut, client, submitted,
+                                      f"pieces {gs[gi][0]}..{gs[gi][-1]} repetitions [{a}, {a + n})")
         comp = comps[a]
         tc = time.perf_counter()
         for b in rec["buffers"]:

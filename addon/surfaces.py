@@ -387,15 +387,8 @@ def streamlines_object(volume, vector_field: str = "", seeds=None, *, integrator
                   direction=direction, initial_step=initial_step, min_step=min_step, max_step=max_step,
                   max_length=max_length or None, max_steps=max_steps, terminal_speed=terminal_speed,
                   locator=locator, fields=_fields_for(grid, cfield))
-    if lines.n_lines == 0:
-        raise PBVRError(f"no streamline: none of the {len(seeds)} seeds is inside the mesh "
-                            f"where {vector_field!r} is non-zero")
-    label, colors = _line_colors(volume, grid, lines, cfield, ccomp)
-    obj = add_lines_object(volume, lines, f"{volume.name} streamlines", colors, opacity, line_width,
-                           tube_radius, {"pbvr_source": "streamlines", "pbvr_color_field": label,
-                                         "pbvr_field": vector_field})
-    obj["pbvr_seed_count"] = int(len(seeds))
-    return obj
+    return _seeded_lines_object(volume, grid, lines, "streamline", f"where {vector_field!r} is non-zero", seeds,
+                                (cfield, ccomp), opacity, line_width, tube_radius, {"pbvr_field": vector_field})
 
 
 def hyperstreamlines_object(volume, tensor_field: str = "", seeds=None, eigen: str = "major", *,
@@ -415,12 +408,19 @@ def hyperstreamlines_object(volume, tensor_field: str = "", seeds=None, eigen: s
                   step_length=step_length, max_length=max_length or None, max_steps=max_steps,
                   degenerate_tolerance=degenerate_tolerance, fields=_fields_for(grid, cfield),
                   progress=progress)
+    return _seeded_lines_object(volume, grid, lines, "hyperstreamline",
+                                f"at a non-degenerate point of {tensor_field!r}", seeds, (cfield, ccomp), opacity,
+                                line_width, tube_radius, {"pbvr_field": tensor_field, "pbvr_eigen": eigen.lower()})
+
+
+def _seeded_lines_object(volume, grid, lines, kind: str, where: str, seeds, color, opacity, line_width, tube_radius,
+                         props: dict):
+    """The Curve object of ``lines`` traced from ``seeds`` (``kind``: streamline, hyperstreamline),
+    coloured by ``color`` (field, component); an error saying ``where`` the seeds found nothing."""
     if lines.n_lines == 0:
-        raise PBVRError(f"no hyperstreamline: none of the {len(seeds)} seeds is inside the mesh "
-                            f"at a non-degenerate point of {tensor_field!r}")
-    label, colors = _line_colors(volume, grid, lines, cfield, ccomp)
-    obj = add_lines_object(volume, lines, f"{volume.name} hyperstreamlines", colors, opacity, line_width,
-                           tube_radius, {"pbvr_source": "hyperstreamlines", "pbvr_color_field": label,
-                                         "pbvr_field": tensor_field, "pbvr_eigen": eigen.lower()})
+        raise PBVRError(f"no {kind}: none of the {len(seeds)} seeds is inside the mesh {where}")
+    label, colors = _line_colors(volume, grid, lines, *color)
+    obj = add_lines_object(volume, lines, f"{volume.name} {kind}s", colors, opacity, line_width, tube_radius,
+                           {"pbvr_source": f"{kind}s", "pbvr_color_field": label, **props})
     obj["pbvr_seed_count"] = int(len(seeds))
     return obj

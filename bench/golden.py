@@ -1,17 +1,22 @@
 """Golden check: a fixed set of scenes rendered with fixed seeds, compared bit for bit between two
 checkouts (a refactoring must not change a single pixel).
 
-    python bench/golden.py render OUTDIR        # with PYTHONPATH selecting the checkout to run
+    python bench/golden.py render OUTDIR [NAME...]  # with PYTHONPATH selecting the checkout to run
     python bench/golden.py compare DIR_A DIR_B  # every channel of every scene, bit for bit
 
 ``render`` runs ``python -m pbvr`` once per scene (the streaming path with O-PBR, I-PBR, hybrid and
-stratified sampling, the stored path, surfaces, clipping, the exact reference) and writes
+stratified sampling, the stored path, surfaces, clipping, the denoiser's passes, an orthographic
+camera, the exact reference) and writes
 OUTDIR/NAME.exr; ``compare`` prints, per scene, ``same`` or the channels that differ with their
 largest difference, and exits 1 if any differ. The scenes are small (64 × 48, a few repetitions):
-the check is about identity, not quality.
+the check is about identity, not quality. Render both checkouts in the same session, one after the
+other: renders of one checkout made an hour apart on this machine differed once in the streaming
+scene with surfaces (the same triangle count; the isosurface's triangle order, which sets the
+surfaces' stochastic-transparency draws, may follow VTK's threads under load).
 """
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -32,13 +37,23 @@ SCENES = {
     "stored": ["render", *BASE, *PBVR, "--path", "stored"],
     "surfaces_clip": ["render", *BASE, *PBVR, *CLIP, "--boundary", "0.3", "--isosurface", "0.5"],
     "stored_surfaces_clip": ["render", *BASE, *PBVR, "--path", "stored", *CLIP, "--boundary", "0.3"],
+    "denoise": ["render", *BASE, *PBVR, "--denoise"],
+    "ipbr_denoise_ortho": ["render", *BASE, *PBVR, "--method", "ipbr", "--denoise", "--camera", "@ortho"],
     "reference": ["reference", *BASE, *CLIP],
 }
+ORTHO = {"type": "ortho", "position": [3.0, -4.0, 2.0], "target": [0.0, 0.0, 0.0], "up": [0.0, 0.0, 1.0],
+         "ortho_scale": 3.0}
 
 
-def render(out_dir: str) -> None:
+def render(out_dir: str, names=()) -> None:
     os.makedirs(out_dir, exist_ok=True)
+    cam = os.path.join(out_dir, "ortho_camera.json")
+    with open(cam, "w") as f:
+        json.dump(ORTHO, f)
     for name, argv in SCENES.items():
+        if names and name not in names:
+            continue
+        argv = [cam if a == "@ortho" else a for a in argv]
         out = os.path.join(out_dir, f"{name}.exr")
         r = subprocess.run([sys.executable, "-m", "pbvr", *argv, "--out", out], capture_output=True, text=True)
         if r.returncode:
@@ -67,8 +82,8 @@ def compare(a: str, b: str) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "render":
-        render(sys.argv[2])
+    if len(sys.argv) >= 3 and sys.argv[1] == "render":
+        render(sys.argv[2], sys.argv[3:])
     elif len(sys.argv) == 4 and sys.argv[1] == "compare":
         sys.exit(compare(sys.argv[2], sys.argv[3]))
     else:

@@ -35,17 +35,11 @@ void main()
     vec3 nv = (transpose(mat3(RayMatrix)) * g) / vec3(he, 1.0);
     vec2 ndc = (vec2(sub) + 0.5) / ViewParams.xy * 2.0 - 1.0;
     vec3 eye = ViewParams.z > 0.5 ? vec3(0.0, 0.0, 1.0) : vec3(-ndc * he, 1.0);
-    nv = dot(nv, nv) > 0.0 ? normalize(nv) : normalize(eye);
-    nv = dot(nv, eye) < 0.0 ? -nv : nv;
-    imageStore(img_albedo, q, vec4(rgb, 1.0));
-    imageStore(img_normal, q, vec4(nv.x, nv.y, -nv.z, 1.0));
+    write_features(q, rgb, nv, eye);
   }
 #endif
   if (LightParams.w > 0.5) {
-    vec3 n = cell_normal(cell, vec3(0.0));
-    if (dot(n, n) > 0.0) {
-      shade = AMBIENT + (1.0 - AMBIENT) * abs(dot(n, LightParams.xyz));
-    }
+    shade = lambert_shade(cell_normal(cell, vec3(0.0)));
   }
   imageStore(img_color, q, vec4(rgb * shade, 1.0));
 }

@@ -67,6 +67,22 @@ vec2 ipbr_alpha(int i, float s)
   return vec2(mix(a.y, b.y, w), mix(a.z, b.z, w));
 }
 
+/* The first of the n TF knots above s (n: none), by bisection. */
+int ipbr_knot_above(float s, int n)
+{
+  int lo = 0, hi = n;
+  while (lo < hi) {
+    int mid = (lo + hi) >> 1;
+    if (ipbr_knot(mid).x > s) {
+      hi = mid;
+    }
+    else {
+      lo = mid + 1;
+    }
+  }
+  return lo;
+}
+
 /* Optical depth of the segment from s_lo to s_hi (s linear along it, L = its length in unit
  * lengths), walked upwards in s piece by piece between TF knots; with target >= 0, the fraction
  * f_hit (from the s_lo end) where the optical depth from the s_lo end reaches target. */
@@ -74,18 +90,7 @@ float ipbr_walk(float slo, float shi, float L, float target, out float f_hit)
 {
   int n = int(texelFetch(t_ipbr_tf, ivec2(0, 0), 0).x);
   PRECISE float span = shi - slo;
-  /* the first knot above slo */
-  int lo = 0, hi = n;
-  while (lo < hi) {
-    int mid = (lo + hi) >> 1;
-    if (ipbr_knot(mid).x > slo) {
-      hi = mid;
-    }
-    else {
-      lo = mid + 1;
-    }
-  }
-  int i = lo;
+  int i = ipbr_knot_above(slo, n);
   PRECISE float sa = slo;
   PRECISE float total = 0.0;
   f_hit = -1.0;
@@ -328,16 +333,7 @@ IpbrEvent ipbr_event(int cell, ivec2 sub, uint rep, float bound, float amax)
   else {
     vec2 ab = ipbr_alpha(0, slo);
     int n = int(texelFetch(t_ipbr_tf, ivec2(0, 0), 0).x);
-    int lo = 0, hi = n; /* the knot interval of slo (the first knot above it) */
-    while (lo < hi) {
-      int mid = (lo + hi) >> 1;
-      if (ipbr_knot(mid).x > slo) {
-        hi = mid;
-      }
-      else {
-        lo = mid + 1;
-      }
-    }
+    int lo = ipbr_knot_above(slo, n); /* the knot interval of slo */
     ab = ipbr_alpha(lo, slo);
     tau = L * ipbr_a(ab.x, ab.y);
     if (!(E < tau)) {

@@ -34,18 +34,11 @@ void main()
   {
     vec3 g = cell_normal(cd.cell, cd.xi); /* local frame: to view space by the inverse transpose */
     vec3 eye = ViewParams.z > 0.5 ? vec3(0.0, 0.0, 1.0) : -to_view(cd.p);
-    vec3 nv = transpose(inverse(mat3(ModelView))) * g;
-    nv = dot(nv, nv) > 0.0 ? normalize(nv) : normalize(eye);
-    nv = dot(nv, eye) < 0.0 ? -nv : nv;
-    imageStore(img_albedo, q, vec4(rgb, 1.0));
-    imageStore(img_normal, q, vec4(nv.x, nv.y, -nv.z, 1.0));
+    write_features(q, rgb, transpose(inverse(mat3(ModelView))) * g, eye);
   }
 #endif
   if (LightParams.w > 0.5) {
-    vec3 n = cell_normal(cd.cell, cd.xi);
-    if (dot(n, n) > 0.0) {
-      shade = AMBIENT + (1.0 - AMBIENT) * abs(dot(n, LightParams.xyz));
-    }
+    shade = lambert_shade(cell_normal(cd.cell, cd.xi));
   }
   imageStore(img_color, q, vec4(rgb * shade, 1.0));
 }

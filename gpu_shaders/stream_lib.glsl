@@ -53,12 +53,8 @@ float unit24(uint h)
   return float(h >> 8u) * (1.0 / 16777216.0); /* [0, 1) on a 2^-24 grid, exact in float32 */
 }
 
-/* Stratified repetitions (issue 12 §1, core/streaming.py explains them): STRATA = G repetitions
- * per group; I-PBR also stratifies the subpixels of a pixel (ipbr_lib.glsl). permute() is
- * Kensler's hashed permutation of [0, l) ("Correlated Multi-Jittered Sampling", Pixar 2013): a
- * bijection of [0, 2^⌈log2 l⌉) by invertible mixing of the masked bits, cycle-walked until it
- * lands below l, then rotated by p. */
-uint permute(uint i, uint l, uint p)
+/* The mask of the bits below the next power of two of l ≥ 1: 2^⌈log2 l⌉ − 1. */
+uint pow2_mask(uint l)
 {
   uint w = l - 1u;
   w |= w >> 1u;
@@ -66,6 +62,17 @@ uint permute(uint i, uint l, uint p)
   w |= w >> 4u;
   w |= w >> 8u;
   w |= w >> 16u;
+  return w;
+}
+
+/* Stratified repetitions (issue 12 §1, core/streaming.py explains them): STRATA = G repetitions
+ * per group; I-PBR also stratifies the subpixels of a pixel (ipbr_lib.glsl). permute() is
+ * Kensler's hashed permutation of [0, l) ("Correlated Multi-Jittered Sampling", Pixar 2013): a
+ * bijection of [0, 2^⌈log2 l⌉) by invertible mixing of the masked bits, cycle-walked until it
+ * lands below l, then rotated by p. */
+uint permute(uint i, uint l, uint p)
+{
+  uint w = pow2_mask(l);
   do {
     i ^= p;
     i *= 0xe170893du;
@@ -93,12 +100,7 @@ uint permute(uint i, uint l, uint p)
  * again from a rehash of h until below l (rejection: exactly uniform if the hash bits are). */
 uint uniform_below(uint l, uint h)
 {
-  uint w = l - 1u;
-  w |= w >> 1u;
-  w |= w >> 2u;
-  w |= w >> 4u;
-  w |= w >> 8u;
-  w |= w >> 16u;
+  uint w = pow2_mask(l);
   while ((h & w) >= l) {
     h = pcg3d(uvec3(h, l, 0x9E3779B9u)).x;
   }

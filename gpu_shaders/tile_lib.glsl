@@ -49,6 +49,25 @@ bool tile_winner(out ivec2 q, out int tile, out uint id)
   id = texelFetch(t_id, q, 0).r;
   return id != NO_ID && (id >> 28) == uint(TileParams.z);
 }
+
+/* The winner's shade: Lambert by its cell's normal n (LightParams = (light, on)), ambient AMBIENT. */
+float lambert_shade(vec3 n)
+{
+  return dot(n, n) > 0.0 ? AMBIENT + (1.0 - AMBIENT) * abs(dot(n, LightParams.xyz)) : 1.0;
+}
+
+#ifdef STREAM_FEATURES
+/* The denoiser's passes of the winner at q: its unshaded colour, and its view-space normal nv
+ * turned to face the eye (the view direction `eye` where nv is zero), in Cycles' camera space
+ * (z negated); w = 1 marks a hit. */
+void write_features(ivec2 q, vec3 rgb, vec3 nv, vec3 eye)
+{
+  nv = dot(nv, nv) > 0.0 ? normalize(nv) : normalize(eye);
+  nv = dot(nv, eye) < 0.0 ? -nv : nv;
+  imageStore(img_albedo, q, vec4(rgb, 1.0));
+  imageStore(img_normal, q, vec4(nv.x, nv.y, -nv.z, 1.0));
+}
+#endif
 #endif
 
 #endif

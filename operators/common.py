@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 
+from ..addon import volumes
 from ..addon.core import errors
 
 
@@ -48,3 +49,17 @@ class ProgressBar:
         if self.wm is not None:
             self.wm.progress_end()
         return False
+
+
+class VolumeOperator:
+    """Mixin of an operator on the active PBVR volume: ``run(context, volume)`` does the work and
+    returns the line to report (or None); errors are reported as by :func:`reports_errors`."""
+
+    bl_options = {"REGISTER", "UNDO"}
+
+    @reports_errors
+    def execute(self, context):
+        text = self.run(context, volumes.active_volume(context))
+        if text:
+            self.report({"INFO"}, text)
+        return {"FINISHED"}

@@ -3,6 +3,7 @@ import bpy
 from bpy.props import EnumProperty, IntProperty
 
 from ..addon import cycles
+from ..addon.panel_base import SidebarPanel
 from .common import ProgressBar, reports_errors
 
 
@@ -42,11 +43,8 @@ class PBVR_OT_setup_cycles(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class PBVR_PT_cycles(bpy.types.Panel):
+class PBVR_PT_cycles(SidebarPanel, bpy.types.Panel):
     bl_label = "PBVR in Cycles"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "PBVR"
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):

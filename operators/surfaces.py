@@ -10,16 +10,22 @@ from bpy.props import (EnumProperty, FloatProperty, FloatVectorProperty, IntProp
 from ..addon.properties import COMPONENT_ITEMS
 from ..addon.surfaces import (SEED_TYPES, boundary_surface_object, hyperstreamlines_object,
                               isosurface_object, seed_points, streamlines_object)
-from ..addon.volumes import active_volume
-from .common import ProgressBar, reports_errors
+from .common import ProgressBar, VolumeOperator
 
 
 # -- operators ----------------------------------------------------------------------------------
-def _select_only(context, obj) -> None:
+def _select_only(context, obj):
+    """``obj`` selected alone and active; returned."""
     for o in context.view_layer.objects:
         o.select_set(False)
     obj.select_set(True)
     context.view_layer.objects.active = obj
+    return obj
+
+
+def _lines_report(context, obj) -> str:
+    _select_only(context, obj)
+    return f"{obj.name}: {len(obj.data.splines):,} lines from {obj['pbvr_seed_count']:,} seeds"
 
 
 class _ColorProps:
@@ -62,51 +68,40 @@ class _LineProps(_ColorProps):
                            self.seed_size, self.seed_object, self.seed)
 
 
-class PBVR_OT_boundary_surface(bpy.types.Operator, _ColorProps):
+class PBVR_OT_boundary_surface(VolumeOperator, bpy.types.Operator, _ColorProps):
     """Make the boundary surface of the active PBVR volume (a mesh object, child of the volume)"""
 
     bl_idname = "pbvr.boundary_surface"
     bl_label = "Boundary Surface"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @reports_errors
-    def execute(self, context):
-        volume = active_volume(context)
-        obj = boundary_surface_object(volume, self.color_field, self.color_component, self.opacity)
-        _select_only(context, obj)
-        self.report({"INFO"}, f"{obj.name}: {len(obj.data.polygons):,} triangles")
-        return {"FINISHED"}
+    def run(self, context, volume):
+        obj = _select_only(context, boundary_surface_object(volume, self.color_field, self.color_component,
+                                                            self.opacity))
+        return f"{obj.name}: {len(obj.data.polygons):,} triangles"
 
 
-class PBVR_OT_isosurface(bpy.types.Operator, _ColorProps):
+class PBVR_OT_isosurface(VolumeOperator, bpy.types.Operator, _ColorProps):
     """Make isosurfaces of a field of the active PBVR volume (a mesh object, child of the volume)"""
 
     bl_idname = "pbvr.isosurface"
     bl_label = "Isosurface"
-    bl_options = {"REGISTER", "UNDO"}
 
     values: StringProperty(name="Values", default="",
                            description="Iso values, comma separated (empty: the middle of the field's range)")
     field: StringProperty(name="Field", default="", description="Field to contour (empty: the volume's field)")
     component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude")
 
-    @reports_errors
-    def execute(self, context):
-        volume = active_volume(context)
-        obj = isosurface_object(volume, self.values, self.field, self.component, self.color_field,
-                                self.color_component, self.opacity)
-        _select_only(context, obj)
-        self.report({"INFO"}, f"{obj.name}: {len(obj.data.polygons):,} triangles at "
-                    f"{', '.join(f'{v:g}' for v in obj['pbvr_values'])}")
-        return {"FINISHED"}
+    def run(self, context, volume):
+        obj = _select_only(context, isosurface_object(volume, self.values, self.field, self.component,
+                                                      self.color_field, self.color_component, self.opacity))
+        return f"{obj.name}: {len(obj.data.polygons):,} triangles at {', '.join(f'{v:g}' for v in obj['pbvr_values'])}"
 
 
-class PBVR_OT_streamlines(bpy.types.Operator, _LineProps):
+class PBVR_OT_streamlines(VolumeOperator, bpy.types.Operator, _LineProps):
     """Trace streamlines of a vector field of the active PBVR volume (a curve object, child of the volume)"""
 
     bl_idname = "pbvr.streamlines"
     bl_label = "Streamlines"
-    bl_options = {"REGISTER", "UNDO"}
 
     vector_field: StringProperty(name="Vector Field", default="",
                                  description="3-component field (empty: the first one in the file)")
@@ -125,9 +120,7 @@ class PBVR_OT_streamlines(bpy.types.Operator, _LineProps):
         ("point", "Point Walk", "Jump and walk from the nearest point (ParaView's default)"),
     ])
 
-    @reports_errors
-    def execute(self, context):
-        volume = active_volume(context)
+    def run(self, context, volume):
         with ProgressBar(context) as bar:
             bar(0.0)
             obj = streamlines_object(
@@ -139,17 +132,14 @@ class PBVR_OT_streamlines(bpy.types.Operator, _LineProps):
                 color_component=self.color_component, tube_radius=self.tube_radius,
                 line_width=self.line_width, opacity=self.opacity)
             bar(1.0)
-        _select_only(context, obj)
-        self.report({"INFO"}, f"{obj.name}: {len(obj.data.splines):,} lines from {obj['pbvr_seed_count']:,} seeds")
-        return {"FINISHED"}
+        return _lines_report(context, obj)
 
 
-class PBVR_OT_hyperstreamlines(bpy.types.Operator, _LineProps):
+class PBVR_OT_hyperstreamlines(VolumeOperator, bpy.types.Operator, _LineProps):
     """Trace lines along an eigenvector of a tensor field of the active PBVR volume (a curve object)"""
 
     bl_idname = "pbvr.hyperstreamlines"
     bl_label = "Hyperstreamlines"
-    bl_options = {"REGISTER", "UNDO"}
 
     tensor_field: StringProperty(name="Tensor Field", default="",
                                  description="Symmetric tensor: 6 components xx yy zz xy yz xz, or 9 "
@@ -163,9 +153,7 @@ class PBVR_OT_hyperstreamlines(bpy.types.Operator, _LineProps):
     degenerate_tolerance: FloatProperty(name="Degenerate Tolerance", default=1e-3, min=0.0, max=1.0,
                                         description="Stop where the eigenvalue gap is below this times max |λ|")
 
-    @reports_errors
-    def execute(self, context):
-        volume = active_volume(context)
+    def run(self, context, volume):
         with ProgressBar(context) as bar:
             obj = hyperstreamlines_object(
                 volume, self.tensor_field, self.seeds(volume), self.eigen, direction=self.direction,
@@ -173,9 +161,7 @@ class PBVR_OT_hyperstreamlines(bpy.types.Operator, _LineProps):
                 degenerate_tolerance=self.degenerate_tolerance, color_field=self.color_field,
                 color_component=self.color_component, tube_radius=self.tube_radius,
                 line_width=self.line_width, opacity=self.opacity, progress=bar)
-        _select_only(context, obj)
-        self.report({"INFO"}, f"{obj.name}: {len(obj.data.splines):,} lines from {obj['pbvr_seed_count']:,} seeds")
-        return {"FINISHED"}
+        return _lines_report(context, obj)
 
 
 CLASSES = (PBVR_OT_boundary_surface, PBVR_OT_isosurface, PBVR_OT_streamlines, PBVR_OT_hyperstreamlines)

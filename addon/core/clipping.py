@@ -43,6 +43,15 @@ def _normalised(planes: np.ndarray) -> np.ndarray:
     return p / n[:, None]
 
 
+def _finite_vectors(a, b, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """``a`` and ``b`` as float64 3-vectors, or a ClipError: ``what`` (formatted with both) is not finite."""
+    a = np.asarray(a, dtype=np.float64).reshape(3)
+    b = np.asarray(b, dtype=np.float64).reshape(3)
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ClipError(what.format(a.tolist(), b.tolist()) + " is not finite")
+    return a, b
+
+
 @dataclass
 class ClipRegion:
     """The intersection of the half-spaces ``planes[:, :3]·x + planes[:, 3] ≥ 0``."""
@@ -56,10 +65,7 @@ class ClipRegion:
     @classmethod
     def plane(cls, point, normal) -> "ClipRegion":
         """Keep the side of the plane through ``point`` that ``normal`` points to."""
-        p = np.asarray(point, dtype=np.float64).reshape(3)
-        n = np.asarray(normal, dtype=np.float64).reshape(3)
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(n))):
-            raise ClipError(f"clip plane point {p.tolist()} / normal {n.tolist()} is not finite")
+        p, n = _finite_vectors(point, normal, "clip plane point {} / normal {}")
         if not np.linalg.norm(n) > 0:
             raise ClipError(f"clip plane normal {n.tolist()} is zero")
         return cls(np.concatenate([n, [-float(n @ p)]])[None])
@@ -67,10 +73,7 @@ class ClipRegion:
     @classmethod
     def box(cls, lo, hi) -> "ClipRegion":
         """Keep the axis-aligned box [lo, hi] (xmin ≤ x ≤ xmax, ...)."""
-        lo = np.asarray(lo, dtype=np.float64).reshape(3)
-        hi = np.asarray(hi, dtype=np.float64).reshape(3)
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            raise ClipError(f"clip box {lo.tolist()} .. {hi.tolist()} is not finite")
+        lo, hi = _finite_vectors(lo, hi, "clip box {} .. {}")
         if np.any(hi <= lo):
             raise ClipError(f"clip box {lo.tolist()} .. {hi.tolist()} needs min < max on every axis")
         rows = []

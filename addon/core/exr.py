@@ -12,6 +12,7 @@ leaves a partial file in place of an existing one.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 
@@ -40,6 +41,23 @@ def _atomic_target(path: str, suffix: str) -> tuple[str, str]:
     os.umask(umask)
     os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a finished image gets the usual mode
     return path, tmp
+
+
+@contextlib.contextmanager
+def _atomic_write(path: str, suffix: str):
+    """A temporary file beside ``path`` for the block to write (yielded), which then replaces
+    ``path``; on an error it is removed, and the error is an OSError or an :class:`OutputError`
+    (a writer's RuntimeError: OpenEXR reports a full disk or a file size limit so)."""
+    path, tmp = _atomic_target(path, suffix)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except Exception as exc:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise
+        raise OutputError(f"{path}: cannot write the file ({exc})") from None
 
 
 def _header_value(v):
@@ -71,18 +89,8 @@ def write_exr(path: str, image: EnsembleImage, stats: bool = False, extra: dict 
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     for k, v in image.meta.items():
         header[f"pbvr.{k}"] = _header_value(v)
-    path, tmp = _atomic_target(path, ".exr")
-    try:
-        with OpenEXR.File(header, chans) as f:
-            f.write(tmp)
-        os.replace(tmp, path)
-    except Exception as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise
-        # OpenEXR reports a failed write (a full disk, a file size limit) as a RuntimeError
-        raise OutputError(f"{path}: cannot write the file ({exc})") from None
+    with _atomic_write(path, ".exr") as tmp, OpenEXR.File(header, chans) as f:
+        f.write(tmp)
 
 
 def read_exr(path: str) -> tuple[dict[str, np.ndarray], dict]:
@@ -108,13 +116,5 @@ def to_srgb8(rgba: np.ndarray, background=(0.0, 0.0, 0.0)) -> np.ndarray:
 def write_png(path: str, rgba: np.ndarray, background=(0.0, 0.0, 0.0)) -> None:
     from PIL import Image
 
-    path, tmp = _atomic_target(path, ".png")
-    try:
+    with _atomic_write(path, ".png") as tmp:
         Image.fromarray(to_srgb8(rgba, background), "RGB").save(tmp, format="PNG")
-        os.replace(tmp, path)
-    except Exception as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise
-        raise OutputError(f"{path}: cannot write the file ({exc})") from None

@@ -58,22 +58,11 @@ def _tet_source(v: FusedVolume, center: np.ndarray) -> ref.TetSource:
     if v.matrix is not None:
         m = np.asarray(v.matrix, dtype=np.float64).reshape(4, 4)
         pts = pts @ m[:3, :3].T + m[:3, 3]
-    conns, cvals = [], []
-    for vtk_type, conn in v.mesh.cells.items():
-        ctype = cellmod.cell_class(vtk_type)
-        split = None if ctype is None else ctype.tets_on_nodes(np.asarray(conn))
-        if split is None:
-            raise ref.ReferenceRenderError(
-                f"the fused reference renders tetrahedra (and polyhedra and prisms, split when read); "
-                f"not {cellmod.vtk_type_name(vtk_type)} cells")
-        tets, parent = split
-        conns.append(np.asarray(tets, dtype=np.int64))
-        if v.field.association == "cell":
-            cvals.append(np.asarray(v.field.values, dtype=np.float64)[v.mesh.cell_ids[vtk_type][parent]])
-    conn = np.concatenate(conns) if conns else np.zeros((0, 4), np.int64)
+    conn, cid, _ = ref.mesh_tetrahedra(v.mesh, "the fused reference renders tetrahedra (and polyhedra and prisms, "
+                                              "split when read); not {name} cells")
     point = v.field.association == "point"
-    return ref.TetSource(pts - center, conn, np.asarray(v.field.values, np.float64) if point else None,
-                          None if point else (np.concatenate(cvals) if cvals else np.zeros(0)))
+    values = np.asarray(v.field.values, np.float64)
+    return ref.TetSource(pts - center, conn, values if point else None, None if point else values[cid])
 
 
 def _segments(src: ref.TetSource, tf: TransferFunction, view: ref.View, light) -> dict:

@@ -86,8 +86,8 @@ from .mesh import ScalarField, VolumeMesh
 from .reference_kernels import (  # noqa: F401  (ReferenceRenderError, TETRAHEDRALIZE: imported from here)
     CANDIDATES_PER_BAND, CELLS_PER_PREP_CHUNK, GL_ORDER, OD_PER_SUBPIECE, PiecewiseTF, ReferenceRenderError,
     TETRAHEDRALIZE, TetSource, TriSource, View, band_chunks, band_hits, bbox, clip_candidates, clip_segments,
-    expand, integrate_segments, light_of, prepare_tets, segmented_composite, split_at_hits, surface_boxes,
-    surface_od, surface_source)
+    expand, integrate_segments, light_of, mesh_tetrahedra, prepare_tets, segmented_composite, split_at_hits,
+    surface_boxes, surface_od, surface_source)
 from .reference_fields import render_reference_fields
 from .shading import lambert
 from .transfer_function import TransferFunction
@@ -141,32 +141,18 @@ def render_reference(mesh: VolumeMesh | None, field: ScalarField | None, tf: Tra
     if field is None:  # the mesh only sets the centre: surfaces only
         src = TetSource(np.zeros((0, 3)), np.zeros((0, 4), np.int64), np.zeros(0), None)
         return _render(src, tf, camera, center, progress, surf_src, light, clip=clip)
-    conns, cvals, curved = [], [], []
     n_expected = mesh.n_source_cells if field.association == "cell" else len(mesh.points)
     if len(field.values) < n_expected:
         raise ReferenceRenderError(f"field {field.name!r} has {len(field.values)} values; the mesh needs "
                              f"{n_expected} ({field.association} data)")
-    for vtk_type, conn in mesh.cells.items():
-        ctype = cellmod.cell_class(vtk_type)  # the cell registry
-        split = None if ctype is None else ctype.tets_on_nodes(np.asarray(conn))
-        if split is None and ctype is not None and ctype.n_nodes == np.asarray(conn).shape[1]:
-            curved.append(_cells_of(ctype, mesh, field, vtk_type, conn, center))  # exact, on the cell
-            continue
-        if split is None:
-            raise ReferenceRenderError(
-                f"the reference renderer has no tetrahedral split for {cellmod.vtk_type_name(vtk_type)} "
-                f"cells yet (supported: {', '.join(cellmod.vtk_type_name(t) for t in TETRAHEDRALIZE)})")
-        tets, parent = split
-        conns.append(np.asarray(tets, dtype=np.int64))
-        if field.association == "cell":
-            cvals.append(np.asarray(field.values, dtype=np.float64)[mesh.cell_ids[vtk_type][parent]])
-    conn = np.concatenate(conns) if conns else np.zeros((0, 4), np.int64)
-    src = TetSource(
-        points=np.asarray(mesh.points, dtype=np.float64) - center,
-        conn=conn,
-        point_values=np.asarray(field.values, dtype=np.float64) if field.association == "point" else None,
-        cell_values=(np.concatenate(cvals) if cvals else np.zeros(0)) if field.association == "cell" else None,
-    )
+    supported = ", ".join(cellmod.vtk_type_name(t) for t in TETRAHEDRALIZE)
+    conn, cid, kept = mesh_tetrahedra(mesh, "the reference renderer has no tetrahedral split for {name} cells yet "
+                                      f"(supported: {supported})", curved=True)
+    curved = [_cells_of(ctype, mesh, field, vtk_type, c, center) for ctype, vtk_type, c in kept]
+    values = np.asarray(field.values, dtype=np.float64)
+    src = TetSource(points=np.asarray(mesh.points, dtype=np.float64) - center, conn=conn,
+                    point_values=values if field.association == "point" else None,
+                    cell_values=values[cid] if field.association == "cell" else None)
     image = _render(src, tf, camera, center, progress, surf_src, light, curved, clip=clip)
     image.meta["field"] = field.name + (f"[{field.component}]" if field.component else "")
     image.meta["association"] = field.association

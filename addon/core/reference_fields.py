@@ -51,19 +51,8 @@ _X, _W = 0.5 * (_X + 1.0), 0.5 * _W
 
 def _tets(mesh: VolumeMesh, fields: list[ScalarField], center: np.ndarray):
     """(points relative to the centre (n, 4, 3), values (n, 4, F)) of the mesh as tetrahedra."""
-    conns, cids = [], []
-    for vtk_type, conn in mesh.cells.items():
-        ctype = cellmod.cell_class(vtk_type)
-        split = None if ctype is None else ctype.tets_on_nodes(np.asarray(conn))
-        if split is None:
-            raise ref.ReferenceRenderError(
-                f"the reference of a combined opacity renders tetrahedra (and polyhedra and prisms, split "
-                f"when read); not {cellmod.vtk_type_name(vtk_type)} cells")
-        tets, parent = split
-        conns.append(np.asarray(tets, dtype=np.int64))
-        cids.append(np.asarray(mesh.cell_ids[vtk_type])[parent])
-    conn = np.concatenate(conns) if conns else np.zeros((0, 4), np.int64)
-    cid = np.concatenate(cids) if cids else np.zeros(0, np.int64)
+    conn, cid, _ = ref.mesh_tetrahedra(mesh, "the reference of a combined opacity renders tetrahedra (and polyhedra "
+                                            "and prisms, split when read); not {name} cells")
     cols = []
     for f in fields:
         v = np.asarray(f.values, dtype=np.float64)

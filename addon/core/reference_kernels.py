@@ -42,6 +42,29 @@ class ReferenceRenderError(MeshError):
 TETRAHEDRALIZE = {t: c.tets_on_nodes for t, c in cellmod.CELL_TYPES.items() if c.tets_on_nodes(np.zeros((0, c.n_nodes), np.int64)) is not None}
 
 
+def mesh_tetrahedra(mesh, refusal: str, curved: bool = False):
+    """The mesh's cells as tetrahedra on its own points (the cell registry's ``tets_on_nodes``):
+    (connectivity (n, 4), the index of each tetrahedron's cell in the mesh's cell order (n,), and
+    the (cell class, vtk type, connectivity) of the types with no such split that ``curved`` keeps
+    for rendering on the cells themselves). A type it can neither split nor keep raises
+    :class:`ReferenceRenderError` with ``refusal`` (``{name}``: the type's name)."""
+    conns, cids, kept = [], [], []
+    for vtk_type, conn in mesh.cells.items():
+        ctype = cellmod.cell_class(vtk_type)  # the cell registry
+        split = None if ctype is None else ctype.tets_on_nodes(np.asarray(conn))
+        if split is None and curved and ctype is not None and ctype.n_nodes == np.asarray(conn).shape[1]:
+            kept.append((ctype, vtk_type, conn))  # exact, on the cell
+            continue
+        if split is None:
+            raise ReferenceRenderError(refusal.format(name=cellmod.vtk_type_name(vtk_type)))
+        tets, parent = split
+        conns.append(np.asarray(tets, dtype=np.int64))
+        cids.append(np.asarray(mesh.cell_ids[vtk_type])[parent])
+    conn = np.concatenate(conns) if conns else np.zeros((0, 4), np.int64)
+    cid = np.concatenate(cids) if cids else np.zeros(0, np.int64)
+    return conn, cid, kept
+
+
 @dataclass
 class TetSource:
     """Tetrahedra as connectivity into a float64 point array (relative to the centre)."""
