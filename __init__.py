@@ -6,12 +6,14 @@ import ``bpy`` (the numerical core in ``addon.core`` works without Blender).
 
 
 def register():
-    from .addon import registration
+    from .addon import blender_command, registration
 
     registration.register()
+    blender_command.register()  # blender -c pbvr ...
 
 
 def unregister():
-    from .addon import registration
+    from .addon import blender_command, registration
 
+    blender_command.unregister()
     registration.unregister()

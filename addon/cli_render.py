@@ -11,9 +11,8 @@ import time
 
 import numpy as np
 
-from .. import register
 from . import cli_common as common
-from . import clip_objects, denoise, rendering, scene_camera, surfaces, volumes
+from . import clip_objects, denoise, registration, rendering, scene_camera, surfaces, volumes
 from .core import camera as cam_mod
 from .core import exr, geometry, sampling, streaming
 from .core.errors import PBVRError
@@ -101,7 +100,7 @@ def scene_of_args(args, mesh, field, tf, cam):
     # too: in a Blender with the extension installed that disables it, and Blender then removes
     # the extension's wheels from the user's folder.
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
-    register()
+    registration.register()
     scene = bpy.context.scene
     volumes.import_volume(args.input, field=field.name, component=field.component or None, tf=tf,
                       unit_length=tf.unit_length, recenter=True, nan_policy=args.nan_policy,

@@ -1,24 +1,15 @@
-"""Register and unregister every Blender class of the extension, in dependency order, and the
-``blender -c pbvr ...`` command line."""
+"""Register and unregister every Blender class of the extension, in dependency order (the
+``blender -c pbvr ...`` command: :mod:`.blender_command`, registered by the package with these)."""
 import atexit
 
 import bpy
 
 from .. import operators
-from . import clip_objects, compat, engine, panels, properties
+from . import clip_objects, engine, panels, properties
 from ..operators import import_volume
 from . import tf_nodes, viewport_legend
 
 _registered = False
-_cli_handle = None
-
-
-def cli_command(argv) -> int:
-    """``blender -c pbvr render|reference|info|merge ...``: the same command line as ``python -m
-    pbvr``, run by the Blender that has the extension installed (no other Python needed)."""
-    from . import cli  # the command line is imported only when a command runs
-
-    return cli.main(list(argv))
 
 
 def _unregister_at_exit():
@@ -32,7 +23,7 @@ def _unregister_at_exit():
 
 
 def register():
-    global _registered, _cli_handle
+    global _registered
     if _registered:
         return
     properties.register()
@@ -45,19 +36,16 @@ def register():
 
     cycles.register()  # an animation render of a Cycles-set-up scene redoes the set-up per frame
     bpy.types.TOPBAR_MT_file_import.append(import_volume.menu_func)
-    _cli_handle = compat.register_cli_command("pbvr", cli_command)
     _registered = True
     if bpy.app.background:
         atexit.register(_unregister_at_exit)
 
 
 def unregister():
-    global _registered, _cli_handle
+    global _registered
     if not _registered:
         return
     atexit.unregister(_unregister_at_exit)
-    compat.unregister_cli_command(_cli_handle)
-    _cli_handle = None
     bpy.types.TOPBAR_MT_file_import.remove(import_volume.menu_func)
     viewport_legend.unregister()
     tf_nodes.unregister()

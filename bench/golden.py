@@ -10,9 +10,10 @@ camera, the exact reference) and writes
 OUTDIR/NAME.exr; ``compare`` prints, per scene, ``same`` or the channels that differ with their
 largest difference, and exits 1 if any differ. The scenes are small (64 × 48, a few repetitions):
 the check is about identity, not quality. Render both checkouts in the same session, one after the
-other: renders of one checkout made an hour apart on this machine differed once in the streaming
-scene with surfaces (the same triangle count; the isosurface's triangle order, which sets the
-surfaces' stochastic-transparency draws, may follow VTK's threads under load).
+other, and render a differing scene again: the streaming scene with surfaces (surfaces_clip) came
+out as one of two images in runs of one and the same checkout on this machine (the same scene hash
+and triangle count; the isosurface's triangles were identical in every run; cause not found, see
+bench/results/golden.md).
 """
 from __future__ import annotations
 

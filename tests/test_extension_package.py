@@ -357,11 +357,11 @@ INSTALL_AND_RENDER = textwrap.dedent(r'''
     bpy.ops.pbvr.export_exr(filepath=exr_path)
     result["exr"] = exr_path
     # `blender -c pbvr render ...`: the command the extension registers, run as Blender runs it
-    from bl_ext.user_default.pbvr.addon import registration
-    result["cli_registered"] = registration._cli_handle is not None
+    from bl_ext.user_default.pbvr.addon import blender_command
+    result["cli_registered"] = blender_command.handle is not None
     cli_exr = os.path.join(work, "cli.exr")
-    result["cli_rc"] = registration.cli_command(["render", demo, "--field", "density", "--size", "32", "24",
-                                                 "--lr", "2", "--quiet", "--out", cli_exr])
+    result["cli_rc"] = blender_command.cli_command(["render", demo, "--field", "density", "--size", "32", "24",
+                                                    "--lr", "2", "--quiet", "--out", cli_exr])
     result["cli_exr"] = cli_exr
     # the command keeps the extension's wheels installed (a reset of the preferences would disable
     # the extension, and Blender then deletes them)
