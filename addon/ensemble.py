@@ -164,6 +164,16 @@ class EnsembleRenderer:
 
     accumulation = AccumulatePass  # the last pass (the partitioned path reads the tiles back instead)
 
+    @property
+    def t_depth(self):
+        """The tiles' nearest-depth image (``images.t_depth``), for checks that read a dispatch."""
+        return self.images.t_depth
+
+    @property
+    def t_id(self):
+        """The tiles' winner-id image (``images.t_id``)."""
+        return self.images.t_id
+
     # -- tables -----------------------------------------------------------------------------------
     def _upload(self, d: StreamDraw) -> None:
         vol = d.volume

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import PBVRError
+from .sampling import Particles
 
 
 class ClipError(PBVRError):
@@ -184,8 +185,6 @@ def filter_particles(particles, region: ClipRegion | None):
     keep = region.contains(particles.positions)
     if keep.all():
         return particles
-    from .sampling import Particles
-
     rep = np.repeat(np.arange(particles.repetition_level), np.diff(particles.offsets))
     counts = np.bincount(rep[keep], minlength=particles.repetition_level)
     return Particles(positions=particles.positions[keep], values=particles.values[keep],

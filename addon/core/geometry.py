@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import fields as fields_mod
+from . import mesh as mesh_mod
 from .errors import PBVRError
 
 
@@ -167,8 +168,6 @@ def _read_file(path: str, output: str = "grid"):
     """A file read by the crash-isolated child reader (:func:`.mesh.read_isolated`, the one the
     volumes use): its grid, or its triangulated surface; a refused or crashing file is one
     GeometryError naming it."""
-    from . import mesh as mesh_mod
-
     try:
         return mesh_mod.read_isolated(path, output)
     except mesh_mod.MeshError as exc:
@@ -188,8 +187,6 @@ def as_grid(source):
     size): several surfaces and lines from one volume read it once.
     """
     import pyvista as pv
-
-    from . import mesh as mesh_mod
 
     if isinstance(source, mesh_mod.VolumeMesh):
         hit = _GRID_OF_MESH.get(id(source))

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field as dc_field
 import numpy as np
 
 from . import fields
-from .transfer_function import MAX_OPACITY, TransferFunction, TransferFunctionError
+from .transfer_function import MAX_OPACITY, TransferFunction, TransferFunctionError, data_range
 
 MAX_EXPRESSION_LENGTH = 400
 MAX_CURVES = 8
@@ -431,8 +431,6 @@ def build(tf: TransferFunction, mesh, field: str = "", component: str = "", expr
     - else ``tf`` unchanged.
 
     Fields are checked against ``mesh`` here, so a wrong name fails before any work."""
-    from .transfer_function import data_range
-
     curves = [c if isinstance(c, OpacityCurve) else parse_curve(c) for c in (curves or ())]
     if expression and str(expression).strip():
         if field:

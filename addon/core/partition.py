@@ -42,8 +42,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .accumulation import EnsembleImage, standard_error
 from .errors import PBVRError
-from .mesh import MeshError, VolumeMesh
+from .mesh import MeshError, VolumeMesh, from_arrays, read_isolated
 from .streaming import morton_order
 
 GHOST = "vtkGhostType"
@@ -112,8 +113,6 @@ def read_piece(path: str) -> tuple[VolumeMesh, np.ndarray | None]:
     render holds one piece at a time), its ghost cells dropped. Returns (mesh, the global id of
     each kept cell in the order of ``mesh.cells`` types, or None without ``vtkOriginalCellIds``).
     The bookkeeping arrays (ghost flags, global ids) are taken out of the mesh's fields."""
-    from .mesh import from_arrays, read_isolated
-
     mesh = from_arrays(read_isolated(path, "arrays"), source=path)  # ghosts dropped by the reader
     gids = mesh.cell_data.get(GLOBAL_IDS)
     for name in BOOKKEEPING:
@@ -443,8 +442,6 @@ class Accumulator:
             self.m2 = self.m2 + delta * (x - self.mean)
 
     def image(self, meta: dict | None = None):
-        from .accumulation import EnsembleImage, standard_error
-
         mean, m2, sv = self.mean[::-1].copy(), self.m2[::-1].copy(), self.subvar[::-1].copy()
         err = standard_error(m2, sv, self.count, self.ls)
         depth = self.depth[::-1].copy()

@@ -14,13 +14,13 @@ import os
 
 import numpy as np
 
+from .mesh import read_mesh, series_files
+
 _RANGES: dict[str, tuple[float, float]] = {}
 
 
 def source_signature(path: str) -> list:
     """(file, mtime, size) of a file, or of each file of a numbered series (``name_#.vtu``)."""
-    from .mesh import series_files
-
     path = os.path.abspath(path)
     files = [path] if os.path.exists(path) else series_files(path)
     out = []
@@ -36,8 +36,6 @@ def range_key(path: str, field: str, component, block=None) -> str:
 
 
 def step_count(path: str, block=None) -> int:
-    from .mesh import read_mesh
-
     return max(1, len(read_mesh(path, step=None, block=block).time_values))
 
 
@@ -45,8 +43,6 @@ def series_range(path: str, field: str, component=None, block=None, keep_steps: 
                  progress=None) -> tuple[float, float]:
     """(min, max) of the scalar ``field``/``component`` over every time step of ``path`` (one
     step for a file without time steps). Non-finite values are left out, as for one step."""
-    from .mesh import read_mesh
-
     key = range_key(path, field, component, block)
     if key in _RANGES:
         return _RANGES[key]
