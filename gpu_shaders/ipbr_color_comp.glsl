@@ -6,14 +6,10 @@
  * per subpixel of all tiles. */
 void main()
 {
-  ivec2 q = ivec2(gl_GlobalInvocationID.xy);
-  int W = int(ViewParams.x), H = int(ViewParams.y);
-  int tile = (q.y / H) * TileParams.x + q.x / W;
-  if (q.x >= W * TileParams.x || tile >= TileParams.y || !tile_active(tile)) {
-    return;
-  }
-  uint id = texelFetch(t_id, q, 0).r;
-  if (id == NO_ID || (id >> 28) != uint(TileParams.z) || (id & IPBR_FLAG) == 0u) {
+  ivec2 q;
+  int tile;
+  uint id;
+  if (!tile_winner(q, tile, id) || (id & IPBR_FLAG) == 0u) {
     return;
   }
   int cell = int(id & IPBR_CELL_MASK);
@@ -39,17 +35,11 @@ void main()
     vec3 nv = (transpose(mat3(RayMatrix)) * g) / vec3(he, 1.0);
     vec2 ndc = (vec2(sub) + 0.5) / ViewParams.xy * 2.0 - 1.0;
     vec3 eye = ViewParams.z > 0.5 ? vec3(0.0, 0.0, 1.0) : vec3(-ndc * he, 1.0);
-    nv = dot(nv, nv) > 0.0 ? normalize(nv) : normalize(eye);
-    nv = dot(nv, eye) < 0.0 ? -nv : nv;
-    imageStore(img_albedo, q, vec4(rgb, 1.0));
-    imageStore(img_normal, q, vec4(nv.x, nv.y, -nv.z, 1.0));
+    write_features(q, rgb, nv, eye);
   }
 #endif
   if (LightParams.w > 0.5) {
-    vec3 n = cell_normal(cell, vec3(0.0));
-    if (dot(n, n) > 0.0) {
-      shade = AMBIENT + (1.0 - AMBIENT) * abs(dot(n, LightParams.xyz));
-    }
+    shade = lambert_shade(cell_normal(cell, vec3(0.0)));
   }
   imageStore(img_color, q, vec4(rgb * shade, 1.0));
 }

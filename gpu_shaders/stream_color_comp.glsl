@@ -10,14 +10,10 @@
  * negated), the view direction where the gradient is zero; w = 1 marks a particle. */
 void main()
 {
-  ivec2 q = ivec2(gl_GlobalInvocationID.xy);
-  int W = int(ViewParams.x), H = int(ViewParams.y);
-  int tile = (q.y / H) * TileParams.x + q.x / W;
-  if (q.x >= W * TileParams.x || tile >= TileParams.y || !tile_active(tile)) {
-    return;
-  }
-  uint id = texelFetch(t_id, q, 0).r;
-  if (id == NO_ID || (id >> 28) != uint(TileParams.z) || (id & 0x08000000u) != 0u) { /* I-PBR ids: ipbr_color */
+  ivec2 q;
+  int tile;
+  uint id;
+  if (!tile_winner(q, tile, id) || (id & 0x08000000u) != 0u) { /* I-PBR ids: ipbr_color */
     return;
   }
   int j = int(id & ID_MASK);
@@ -38,18 +34,11 @@ void main()
   {
     vec3 g = cell_normal(cd.cell, cd.xi); /* local frame: to view space by the inverse transpose */
     vec3 eye = ViewParams.z > 0.5 ? vec3(0.0, 0.0, 1.0) : -to_view(cd.p);
-    vec3 nv = transpose(inverse(mat3(ModelView))) * g;
-    nv = dot(nv, nv) > 0.0 ? normalize(nv) : normalize(eye);
-    nv = dot(nv, eye) < 0.0 ? -nv : nv;
-    imageStore(img_albedo, q, vec4(rgb, 1.0));
-    imageStore(img_normal, q, vec4(nv.x, nv.y, -nv.z, 1.0));
+    write_features(q, rgb, transpose(inverse(mat3(ModelView))) * g, eye);
   }
 #endif
   if (LightParams.w > 0.5) {
-    vec3 n = cell_normal(cd.cell, cd.xi);
-    if (dot(n, n) > 0.0) {
-      shade = AMBIENT + (1.0 - AMBIENT) * abs(dot(n, LightParams.xyz));
-    }
+    shade = lambert_shade(cell_normal(cd.cell, cd.xi));
   }
   imageStore(img_color, q, vec4(rgb * shade, 1.0));
 }

@@ -42,8 +42,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .accumulation import EnsembleImage, standard_error
 from .errors import PBVRError
-from .mesh import MeshError, VolumeMesh
+from .mesh import MeshError, VolumeMesh, from_arrays, read_isolated
+from .streaming import morton_order
 
 GHOST = "vtkGhostType"
 GLOBAL_IDS = "vtkOriginalCellIds"  # what the partitioner writes (pyvista's extract_cells name)
@@ -111,8 +113,6 @@ def read_piece(path: str) -> tuple[VolumeMesh, np.ndarray | None]:
     render holds one piece at a time), its ghost cells dropped. Returns (mesh, the global id of
     each kept cell in the order of ``mesh.cells`` types, or None without ``vtkOriginalCellIds``).
     The bookkeeping arrays (ghost flags, global ids) are taken out of the mesh's fields."""
-    from .mesh import from_arrays, read_isolated
-
     mesh = from_arrays(read_isolated(path, "arrays"), source=path)  # ghosts dropped by the reader
     gids = mesh.cell_data.get(GLOBAL_IDS)
     for name in BOOKKEEPING:
@@ -254,8 +254,6 @@ def split_mesh(source, pieces: int, out: str, ghost_layers: int = 0, fmt: str | 
     cells, as VTK's distributed filters write them). Returns the piece paths."""
     import pyvista as pv
 
-    from .streaming import _morton_order
-
     grid = pv.read(source) if isinstance(source, (str, os.PathLike)) else source
     if not isinstance(grid, pv.UnstructuredGrid):
         grid = grid.cast_to_unstructured_grid()
@@ -265,7 +263,7 @@ def split_mesh(source, pieces: int, out: str, ghost_layers: int = 0, fmt: str | 
     n = grid.n_cells
     if not 1 <= pieces <= max(n, 1):
         raise PartitionError(f"cannot split {n} cells into {pieces} pieces")
-    order = _morton_order(np.asarray(grid.cell_centers().points, dtype=np.float64))
+    order = morton_order(np.asarray(grid.cell_centers().points, dtype=np.float64))
     owner = np.empty(n, dtype=np.int64)
     owner[order] = np.arange(n) * pieces // n
     stem = os.path.splitext(os.path.abspath(out))[0]
@@ -444,8 +442,6 @@ class Accumulator:
             self.m2 = self.m2 + delta * (x - self.mean)
 
     def image(self, meta: dict | None = None):
-        from .accumulation import EnsembleImage, standard_error
-
         mean, m2, sv = self.mean[::-1].copy(), self.m2[::-1].copy(), self.subvar[::-1].copy()
         err = standard_error(m2, sv, self.count, self.ls)
         depth = self.depth[::-1].copy()
