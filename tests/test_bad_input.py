@@ -139,7 +139,7 @@ def test_regression_bit_flipped_legacy_file_that_segfaults_vtk(tmp_path):
 def test_cancelled_render_leaves_the_scene_as_it_was(scene):
     import bpy
 
-    from pbvr.addon import api, engine, gpu_renderer
+    from pbvr.addon import api, frame, gpu_renderer
     from pbvr.addon.core import camera as C
 
     vol = api.import_volume(DEMO, field="density", opacity=0.3, unit_length=0.1)
@@ -152,17 +152,17 @@ def test_cancelled_render_leaves_the_scene_as_it_was(scene):
         calls.append(1)
         return len(calls) > 2
 
-    original = engine.render_scene
+    original = frame.render_scene  # what the engine's render() calls
 
     def render_then_cancel(scene_, depsgraph=None, progress=None, cancelled=None, status=None):
         return original(scene_, depsgraph, progress=progress, cancelled=cancel_after_two, status=status)
 
-    engine.render_scene = render_then_cancel
+    frame.render_scene = render_then_cancel
     try:
         with pytest.raises(api.PBVRError, match="cancelled"):
             api.render(scene)
     finally:
-        engine.render_scene = original
+        frame.render_scene = original
     after = (set(bpy.data.objects.keys()), set(bpy.data.pointclouds.keys()), set(bpy.data.meshes.keys()))
     assert before == after and api.STATE.result(scene.name) is None
     assert vol.pbvr_volume.particles is None  # a render never writes particles into the scene
