@@ -35,15 +35,33 @@ def _material_color(obj) -> tuple[tuple[float, float, float], float]:
     return (c[0], c[1], c[2]), float(c[3])
 
 
+def _line_colors(obj, n: int) -> np.ndarray | None:
+    """(n, k ≥ 3) per-point linear colours of a lines object (streamlines, hyperstreamlines: a
+    Curve whose data keeps them as the ID-property attribute ``color``, surfaces.add_lines_object),
+    when its mesh has one vertex per stored point, in order (a curve without bevel converts point
+    by point); else None."""
+    cu = obj.data
+    if obj.type != "CURVE" or "pbvr_attributes" not in cu or "color" not in cu["pbvr_attributes"]:
+        return None
+    k = int(cu["pbvr_components"].get("color", 1)) if "pbvr_components" in cu else 1
+    c = np.asarray(cu["pbvr_attributes"]["color"], np.float32)
+    if k < 3 or c.size != n * k:
+        return None
+    return c.reshape(n, k)
+
+
 def _object_style(obj, me, n: int) -> np.ndarray:
     """(n, 4) per-vertex linear RGB and opacity."""
     base, alpha = _material_color(obj)
     rgba = np.empty((n, 4), np.float32)
     attr = me.attributes.get("color")
+    lines = _line_colors(obj, n)
     if attr is not None and attr.domain == "POINT" and attr.data_type in ("FLOAT_COLOR", "BYTE_COLOR"):
         buf = np.empty(n * 4, np.float32)
         attr.data.foreach_get("color", buf)
         rgba[:] = buf.reshape(n, 4)
+    elif lines is not None:
+        rgba[:, :3] = lines[:, :3]
     else:
         rgba[:, :3] = base
     if "pbvr_color" in obj:
