@@ -73,7 +73,8 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
                         "of an animation hold still) or the rendered step's own")
     p.add_argument("--unit-length", type=float, help="opacity unit length (default: about one cell)")
     p.add_argument("--camera", metavar="CAMERA.json", help="camera description (default: frame the volume)")
-    p.add_argument("--size", nargs=2, type=int, default=[256, 256], metavar=("W", "H"))
+    p.add_argument("--size", nargs=2, type=int, default=[256, 256], metavar=("W", "H"),
+                   help="image width and height in pixels")
     p.add_argument("--step", type=int, help="time step index (PVD, Exodus, OpenFOAM, numbered series name_#.vtu)")
     p.add_argument("--time", type=float, help="time value: the nearest time step")
     p.add_argument("--block", help="block of a multi-block file ('/'-separated names)")
@@ -81,7 +82,8 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
                    help="non-finite field values: an error (default), or skip the cells touching them")
     p.add_argument("--shading", choices=("none", "lambert"), default="lambert",
                    help="Lambert shading by the field's gradient under a headlight (default), or none")
-    p.add_argument("--out", required=True, metavar="OUT.exr")
+    p.add_argument("--out", required=True, metavar="OUT.exr",
+                   help="the image to write: float32 EXR, scene-linear, with the error and depth channels")
     p.add_argument("--png", metavar="OUT.png", help="also write an 8-bit preview")
     c = p.add_argument_group("clipping: the volume is kept inside every plane and box (the mesh's coordinates)")
     c.add_argument("--clip-plane", action="append", nargs=6, type=float, default=[],
@@ -94,13 +96,14 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="pbvr", description="Particle-based volume rendering of unstructured meshes")
+    parser.add_argument("--version", action="version", version=f"pbvr {common.version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("render", help="render with the PBVR engine (Blender, GPU module)")
     _add_scene_options(r)
     r.add_argument("--lr", type=int, default=32, help="repetition level Lr")
     r.add_argument("--ls", type=int, default=2, help="subpixel level Ls")
     r.add_argument("--radius", type=float, default=0.0, help="particle radius (default: half a subpixel)")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=int, default=0, help="random seed: the same seed gives the same image")
     r.add_argument("--sampling", choices=("independent", "stratified"), default="independent",
                    help="stratified: repetitions in groups of --strata drawn as a Latin hypercube, each still "
                         "exact, the error from the spread between groups (streaming path only; it lowers the "
@@ -134,7 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = r.add_argument_group("surfaces and lines, drawn in the same passes (stochastic transparency)")
     g.add_argument("--surface", action="append", default=[], metavar="FILE",
                    help="a surface mesh file (anything pyvista reads), in the volume's coordinates; repeatable")
-    g.add_argument("--surface-opacity", type=float, default=1.0, metavar="A")
+    g.add_argument("--surface-opacity", type=float, default=1.0, metavar="A",
+                   help="opacity of --surface meshes (below 1: stochastic transparency)")
     g.add_argument("--surface-color", nargs=3, type=float, default=[0.8, 0.8, 0.8], metavar=("R", "G", "B"),
                    help="scene-linear RGB, as Blender's colour fields hold (0.8 shows as 231 of 255)")
     g.add_argument("--boundary", type=float, metavar="A", help="the volume's external faces at opacity A")
@@ -143,9 +147,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seeds", type=int, default=100, help="seed count for streamlines (random cell centres)")
     g.add_argument("--vector", help="vector field for --streamlines (default: the first 3-component one)")
     g.add_argument("--hyperstreamlines", metavar="TENSOR", help="hyperstreamlines of a symmetric tensor field")
-    g.add_argument("--eigen", choices=("major", "medium", "minor"), default="major")
+    g.add_argument("--eigen", choices=("major", "medium", "minor"), default="major",
+                   help="the eigenvector that --hyperstreamlines follow")
     g.add_argument("--line-width", type=float, default=2.0, help="line width in pixels")
-    g.add_argument("--line-opacity", type=float, default=1.0)
+    g.add_argument("--line-opacity", type=float, default=1.0, help="opacity of the lines")
     r.add_argument("--view-transform", default="Standard", metavar="NAME",
                    help="the Blender scene's view transform (default Standard: the PNG shows the colour map's "
                         "colours as matplotlib draws them; AgX, Filmic, ... change them, and the PNG is then "
@@ -153,15 +158,16 @@ def build_parser() -> argparse.ArgumentParser:
     lg = r.add_argument_group("colour legend, composited into the image")
     lg.add_argument("--legend", action="store_true", help="draw a scalar bar (field, range, ticks, data time)")
     lg.add_argument("--legend-position", choices=("top-left", "top-right", "bottom-left", "bottom-right"),
-                    default="top-right")
+                    default="top-right", help="the image corner the bar stands in")
     lg.add_argument("--legend-size", type=float, default=0.4, metavar="F",
                     help="bar height as a fraction of the image height (default 0.4)")
     f = sub.add_parser("reference", help="exact emission-absorption reference (no Blender)")
     _add_scene_options(f)
     d = sub.add_parser("demo", help="render the bundled demo to out/demo.exr and out/demo.png")
     _add_output_options(d)
-    d.add_argument("--out-dir", default="out")
-    d.add_argument("--size", nargs=2, type=int, default=[512, 512], metavar=("W", "H"))
+    d.add_argument("--out-dir", default="out", help="folder of demo.exr and demo.png")
+    d.add_argument("--size", nargs=2, type=int, default=[512, 512], metavar=("W", "H"),
+                   help="image width and height in pixels")
     distributed.add_merge_parser(sub, _add_output_options)
     i = sub.add_parser("info", help="list a mesh's cells and fields")
     _add_output_options(i)

@@ -27,9 +27,38 @@ class CLIError(PBVRError):
     """A bad command line (a PBVRError, reported like the core's)."""
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default, unless the help already says it or there is
+    none to say (a flag, a required option, no default)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        d = action.default
+        if ("default" in text or d is None or d is False or d is argparse.SUPPRESS or d == []
+                or action.required or not action.option_strings):
+            return text
+        shown = " ".join(map(str, d)) if isinstance(d, (list, tuple)) else str(d)
+        shown = shown.replace("%", "%%")  # argparse %-formats the help
+        return f"{text} (default: {shown})" if text else f"(default: {shown})"
+
+
 class Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line, exit 2 (argparse's own prints the whole usage)
         raise CLIError(message)
+
+
+def version() -> str:
+    """The extension's version, from its manifest (the package root holds it, in a checkout and in
+    the installed extension alike)."""
+    import tomllib
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(os.path.join(root, "blender_manifest.toml"), "rb") as f:
+        return str(tomllib.load(f)["version"])
 
 
 # -- terminal output ----------------------------------------------------------------------------

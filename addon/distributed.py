@@ -59,7 +59,7 @@ def add_merge_parser(sub, add_output_options) -> None:
     m = sub.add_parser("merge", help="merge partial renders (EXR files with merge channels) into one run's image")
     add_output_options(m)
     m.add_argument("parts", nargs="+", metavar="PART.exr")
-    m.add_argument("--out", required=True, metavar="OUT.exr")
+    m.add_argument("--out", required=True, metavar="OUT.exr", help="the merged image (float32 EXR)")
     m.add_argument("--png", metavar="OUT.png", help="also write an 8-bit preview")
     m.add_argument("--expect", metavar="K:L", help="refuse unless the parts hold exactly repetitions [K, L)")
     m.add_argument("--stats", action="store_true", help="keep the merge channels in OUT (to merge it again)")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -119,3 +120,30 @@ def test_render_with_surfaces_and_lines_counts_them(tmp_path):
     assert chans["A"].mean() > exr.read_exr(str(plain))[0]["A"].mean() + 0.1
     rc, _, stderr = run_cli("render", DEMO, "--surface", tmp_path / "missing.vtk", "--out", out)
     assert rc == 2 and "missing.vtk" in stderr
+
+
+def test_version_and_defaults_in_help():
+    """--version prints the manifest's version; every option of render's --help that has a value
+    to default to says it, and --size, --out and --seed say what they are."""
+    import argparse
+    import tomllib
+
+    from pbvr.addon import cli
+
+    rc, stdout, stderr = run_cli("--version")
+    with open(os.path.join(os.path.dirname(DEMO), "..", "blender_manifest.toml"), "rb") as f:
+        assert rc == 0 and stdout.strip() == f"pbvr {tomllib.load(f)['version']}", (stdout, stderr)
+    parser = cli.build_parser()
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    text = commands["render"].format_help()
+    assert "--size W H" in text and "(default: 256 256)" in text and "(default: 32)" in text
+    for name, sub in commands.items():
+        fmt = sub._get_formatter()
+        for action in sub._actions:
+            if not action.option_strings or action.help == argparse.SUPPRESS:
+                continue
+            assert action.help, (name, action.option_strings)  # every option has a help line
+            has_default = not (action.default in (None, False, argparse.SUPPRESS) or action.default == []
+                               or action.required)
+            if has_default:
+                assert "default" in fmt._get_help_string(action), (name, action.option_strings)
