@@ -2,6 +2,7 @@
 a Blender session reset to a factory scene around each test that uses it."""
 from __future__ import annotations
 
+import gc
 import os
 import subprocess
 import sys
@@ -68,6 +69,19 @@ BLENDER_FACING = {
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "blender: a Blender-facing test, run on every supported Blender")
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # A pytest-xdist worker receives its tests on a thread of its own (execnet's), and Python's
+        # cyclic garbage collector runs on whichever thread happens to allocate; Blender aborts
+        # when one of its objects is freed off the main thread (seen with bpy 4.5.18: "Fatal
+        # Python error: Aborted" while garbage-collecting in execnet's thread). In a worker the
+        # collector runs on the main thread only, after each test (pytest_runtest_teardown).
+        gc.disable()
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_runtest_teardown(item, nextitem):
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        gc.collect()
 
 
 def pytest_collection_modifyitems(config, items):
