@@ -74,17 +74,14 @@ def pytest_configure(config):
         # cyclic garbage collector runs on whichever thread happens to allocate; Blender aborts
         # when one of its objects is freed off the main thread (seen with bpy 4.5.18: "Fatal
         # Python error: Aborted" while garbage-collecting in execnet's thread). In a worker the
-        # collector runs on the main thread only, after a test, on Python's own thresholds
-        # (pytest_runtest_teardown; a full collection after every test would cost minutes).
+        # collector runs on the main thread only, after each test (pytest_runtest_teardown).
         gc.disable()
 
 
 @pytest.hookimpl(trylast=True)
 def pytest_runtest_teardown(item, nextitem):
     if os.environ.get("PYTEST_XDIST_WORKER"):
-        counts, limits = gc.get_count(), gc.get_threshold()
-        if counts[0] > limits[0]:
-            gc.collect(2 if counts[2] > limits[2] else 1 if counts[1] > limits[1] else 0)
+        gc.collect()
 
 
 def pytest_collection_modifyitems(config, items):
