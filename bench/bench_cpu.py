@@ -97,23 +97,31 @@ class Draw:
         self.radius, self.optical_depth_cut, self.clip = 0.0, streaming.OPTICAL_DEPTH_CUT, None
 
 
+def _timed_steps(r, cap: int, finish=None) -> tuple[int, float, float]:
+    """A warm-up batch of r.K repetitions, then n (about TARGET_S seconds' worth, r.K to cap) timed
+    from a reset: (n, seconds, the higher 1-min load of start and end)."""
+    t0 = time.perf_counter()
+    r.step(r.K)
+    warm = (time.perf_counter() - t0) / r.K
+    n = int(max(r.K, min(cap, TARGET_S / max(warm, 1e-5))))
+    r.reset()
+    l0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    r.step(n)
+    if finish is not None:
+        finish()
+    return n, time.perf_counter() - t0, max(l0, os.getloadavg()[0])
+
+
 def time_cpu(draw, cam) -> dict:
     from pbvr.addon.core import cpu_engine
 
     t0 = time.perf_counter()
     e = cpu_engine.CpuEngine([draw], cam, LS, shading="lambert", seed=SEED)
     setup = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    e.step(e.K)  # warm-up batch
-    warm = (time.perf_counter() - t0) / e.K
-    n = int(max(e.K, min(2048, TARGET_S / max(warm, 1e-5))))
-    e.reset()
-    l0 = os.getloadavg()[0]
-    t0 = time.perf_counter()
-    e.step(n)
-    dt = time.perf_counter() - t0
+    n, dt, load = _timed_steps(e, 2048)
     return {"ms_rep": 1e3 * dt / n, "mcand_s": e.candidates / dt / 1e6, "cand_rep": e.candidates / n, "reps": n,
-            "setup_s": setup, "threads": e.threads, "reps_per_task": e.R, "load": max(l0, os.getloadavg()[0])}
+            "setup_s": setup, "threads": e.threads, "reps_per_task": e.R, "load": load}
 
 
 def time_gpu(draw, cam, near, far) -> dict:
@@ -124,18 +132,9 @@ def time_gpu(draw, cam, near, far) -> dict:
         t0 = time.perf_counter()
         r = ensemble.EnsembleRenderer([d], cam, near, far, LS, shading="lambert", seed=SEED, max_tiles=GPU_TILES)
         setup = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        r.step(r.K)
-        warm = (time.perf_counter() - t0) / r.K
-        n = int(max(r.K, min(1024, TARGET_S / max(warm, 1e-5))))
-        r.reset()
-        l0 = os.getloadavg()[0]
-        t0 = time.perf_counter()
-        r.step(n)
-        r.image()  # waits for the GPU
-        dt = time.perf_counter() - t0
+        n, dt, load = _timed_steps(r, 1024, finish=r.image)  # image() waits for the GPU
         return {"ms_rep": 1e3 * dt / n, "mcand_s": r.candidates / dt / 1e6, "cand_rep": r.candidates / n, "reps": n,
-                "setup_s": setup, "K": r.K, "load": max(l0, os.getloadavg()[0])}
+                "setup_s": setup, "K": r.K, "load": load}
 
     return gpu_context.run(fn)
 
