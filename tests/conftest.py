@@ -81,7 +81,11 @@ def pytest_configure(config):
 @pytest.hookimpl(trylast=True)
 def pytest_runtest_teardown(item, nextitem):
     if os.environ.get("PYTEST_XDIST_WORKER"):
+        # Collect what this test left, then freeze the survivors (modules, session fixtures,
+        # Blender's own data) into the permanent generation, so that the next collection walks
+        # only what the next test allocates instead of the whole heap again.
         gc.collect()
+        gc.freeze()
 
 
 def pytest_collection_modifyitems(config, items):
