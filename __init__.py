@@ -6,14 +6,16 @@ import ``bpy`` (the numerical core in ``addon.core`` works without Blender).
 
 
 def register():
-    from .addon import blender_command, registration
+    from .addon.cli import blender_command
+    from .addon import registration
 
     registration.register()
     blender_command.register()  # blender -c pbvr ...
 
 
 def unregister():
-    from .addon import blender_command, registration
+    from .addon.cli import blender_command
+    from .addon import registration
 
     blender_command.unregister()
     registration.unregister()

@@ -10,8 +10,8 @@ on PYTHONPATH (the venv's own ``pbvr`` link points at this checkout), so the tes
 ``python -m pbvr`` children all run the copy. ``PBVR_REAL_DATA`` points at ../shared/data/real.
 
 Each mutant is a list of (file, old text, new text) patches on the code that actually renders:
-the streaming kernels (gpu_shaders/stream_*.glsl, addon/ensemble.py, addon/core/streaming.py) or
-the stored-particle path (gpu_shaders/particle_*.glsl, addon/gpu_renderer.py,
+the streaming kernels (gpu_shaders/stream_*.glsl, addon/render/ensemble.py, addon/core/streaming.py) or
+the stored-particle path (gpu_shaders/particle_*.glsl, addon/render/gpu_renderer.py,
 addon/core/sampling.py). Every old text must occur exactly once, or the script stops with an
 error: a mutant cannot go stale silently. The baseline (no mutant) runs the union of the tests
 first and must pass; then each mutant runs its tests (``-x``) and is *caught* when a test fails.
@@ -84,7 +84,7 @@ MUTANTS = [
            ["tests/test_hard_cases.py::test_stored_particles_near_the_eye_cover_exactly"]),
     # -- radial instead of planar depth ----------------------------------------------------------
     Mutant("radial_depth_streaming", "Z is the distance along the pixel ray, not the planar view depth",
-           [("addon/ensemble.py",
+           [("addon/render/ensemble.py",
              "        depth = aux[..., 0].copy()",
              "        depth = aux[..., 0] / np.abs(self.camera.pixel_rays()[1] @ self.camera.forward).astype(np.float32)")],
            [f"{INV}::test_perspective_depth_is_planar_at_the_corners[AUTO]"]),
@@ -126,7 +126,7 @@ MUTANTS = [
              "  if (floatBitsToUint(1.0 / max(-to_view(cd.p).z, 1e-30)) != texelFetch(t_depth, q, 0).r) {")],
            [f"{STREAM}::test_streaming_matches_reference"]),
     Mutant("farthest_stored", "the point sprites' depth test is GREATER against a buffer cleared to 0",
-           [("addon/gpu_renderer.py",
+           [("addon/render/gpu_renderer.py",
              "            fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)\n            gpu.state.depth_test_set(\"LESS\")",
              "            fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=0.0)\n            gpu.state.depth_test_set(\"GREATER\")")],
            [f"{INV}::test_perspective_depth_is_planar_at_the_corners[STORED]",

@@ -27,21 +27,19 @@ This module only gathers the public names; they live in
 - :mod:`.rendering`: render, legend, EXR/PNG export;
 - :mod:`.render_state`: :data:`STATE`, the last results and errors per scene and the caches;
 - :mod:`.surfaces`: boundary surfaces, isosurfaces, streamlines and hyperstreamlines as objects
-  (``from pbvr.addon import surfaces``; the PBVR > Surfaces and Lines operators call it).
+  (``from pbvr.addon.scene import surfaces``; the PBVR > Surfaces and Lines operators call it).
 """
 from __future__ import annotations
 
 from .core.colormaps import colormap_knots, display_to_linear, linear_to_display  # noqa: F401
 from .core.colormaps import names as colormap_names  # noqa: F401
 from .core.errors import PBVRError, about, user_message  # noqa: F401
-from .particle_store import (particle_key, particles_for, particles_from_pointcloud, stream_volume_for,  # noqa: F401
-                             volume_radius)
-from .pointcloud import generate_particles, pointcloud_from_arrays, set_attribute  # noqa: F401
-from .render_state import STATE  # noqa: F401
-from .rendering import (add_legend, export_exr, legend_for, render, set_view_transform,  # noqa: F401
-                        view_warning)
-from .scene_camera import (camera_from_blender, evaluated, light_direction, render_size,  # noqa: F401
-                           set_scene_camera)
-from .volumes import (abspath, active_volume, auto_range, evaluated_in, import_volume, is_volume,  # noqa: F401
-                      series_range, set_transfer_function, tf_range, transfer_function, volume_center,
-                      volume_field, volume_inputs, volume_mesh, volume_of, volume_step, volumes)
+from .scene.particle_store import (particle_key, particles_for, particles_from_pointcloud, stream_volume_for,
+                                   volume_radius)
+from .scene.pointcloud import generate_particles, pointcloud_from_arrays, set_attribute  # noqa: F401
+from .scene.render_state import STATE  # noqa: F401
+from .render.rendering import add_legend, export_exr, legend_for, render, set_view_transform, view_warning
+from .scene.camera import camera_from_blender, evaluated, light_direction, render_size, set_scene_camera
+from .scene.volumes import (abspath, active_volume, auto_range, evaluated_in, import_volume, is_volume,
+                            series_range, set_transfer_function, tf_range, transfer_function, volume_center,
+                            volume_field, volume_inputs, volume_mesh, volume_of, volume_step, volumes)

@@ -5,9 +5,10 @@ import atexit
 import bpy
 
 from .. import operators
-from . import clip_objects, engine, panels, properties
 from ..operators import import_volume
-from . import tf_nodes, viewport_legend
+from .render import cycles, engine
+from .scene import tf_nodes
+from .ui import panels, properties, viewport_legend
 
 _registered = False
 
@@ -27,13 +28,11 @@ def register():
     if _registered:
         return
     properties.register()
-    for cls in operators.CLASSES + panels.CLASSES + clip_objects.CLASSES:
+    for cls in operators.CLASSES + panels.CLASSES:
         bpy.utils.register_class(cls)
     engine.register()
     tf_nodes.register()  # migrates files saved before the graphical TF on load
     viewport_legend.register()  # the legend's POST_PIXEL draw handler in the 3D view
-    from . import cycles
-
     cycles.register()  # an animation render of a Cycles-set-up scene redoes the set-up per frame
     bpy.types.TOPBAR_MT_file_import.append(import_volume.menu_func)
     _registered = True
@@ -49,11 +48,9 @@ def unregister():
     bpy.types.TOPBAR_MT_file_import.remove(import_volume.menu_func)
     viewport_legend.unregister()
     tf_nodes.unregister()
-    from . import cycles
-
     cycles.unregister()
     engine.unregister()
-    for cls in reversed(operators.CLASSES + panels.CLASSES + clip_objects.CLASSES):
+    for cls in reversed(operators.CLASSES + panels.CLASSES):
         bpy.utils.unregister_class(cls)
     properties.unregister()
     _registered = False

@@ -30,7 +30,8 @@ def main() -> None:
     from PIL import Image
 
     import pbvr
-    from pbvr.addon import api, cycles
+    from pbvr.addon import api
+    from pbvr.addon.render import cycles
     from pbvr.addon.core import exr
     from pbvr.addon.core.camera import Camera
 

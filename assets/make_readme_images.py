@@ -8,7 +8,7 @@
   Density, the domain's boundary faintly and streamlines of Velocity seeded on two rows upstream,
   in one PBVR render (320², with the Density legend);
 * ``viewport_moving.png`` / ``viewport_still.png``: the live viewport's stepper
-  (``addon/viewport.py``) driven with a region-like camera, as the engine's ``view_draw`` drives it:
+  (``addon/render/viewport.py``) driven with a region-like camera, as the engine's ``view_draw`` drives it:
   the reduced-resolution ensemble while the view moves, then the refined one when it stops;
 * ``legend.png``: ``python -m pbvr render ... --legend``;
 * ``clipped.png``: ``python -m pbvr render ... --clip-plane``;
@@ -40,7 +40,8 @@ def viewport(size: int = 256) -> list[str]:
     import numpy as np
 
     import pbvr
-    from pbvr.addon import api, gpu_context, viewport as vp
+    from pbvr.addon import api
+    from pbvr.addon.render import gpu_context, viewport as vp
     from pbvr.addon.core import exr
     from pbvr.addon.core.camera import Camera
 
@@ -149,7 +150,8 @@ def bluntfin(size: int = 320, lr: int = 48, cfg: dict | None = None, png: str | 
     import numpy as np
 
     import pbvr
-    from pbvr.addon import api, surfaces
+    from pbvr.addon import api
+    from pbvr.addon.scene import surfaces
     from pbvr.addon.core import exr, geometry
     from pbvr.addon.core.camera import Camera
 

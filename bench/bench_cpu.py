@@ -125,7 +125,7 @@ def time_cpu(draw, cam) -> dict:
 
 
 def time_gpu(draw, cam, near, far) -> dict:
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
 
     def fn():
         d = ensemble.StreamDraw(draw.volume, draw.model_view, draw.light_object, view=draw.view)
@@ -234,7 +234,7 @@ def main(argv=None):
 
     rep = {"machine": machine(), "commit": commit(), "load_start": list(os.getloadavg()), "numba": numba.__version__,
            "llvmlite": llvmlite.__version__, "numpy": np.__version__, "size": SIZE, "ls": LS, "seed": SEED}
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
 
     rep["gpu"] = gpu_context.run(gpu_renderer)
     log("compile times")

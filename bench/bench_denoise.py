@@ -121,7 +121,8 @@ def scene_for(case, mesh, tf, cam):
 
 def render_pair(scene, lr):
     """(raw RGBA, denoised RGBA, wall seconds, engine render seconds) of one render at Lr."""
-    from pbvr.addon import api, denoise
+    from pbvr.addon import api
+    from pbvr.addon.render import denoise
 
     scene.pbvr.repetition_level = lr
     t0 = time.perf_counter()

@@ -126,7 +126,7 @@ def references(mesh, field, tf, cam, log):
 
 def run_configs(mesh, field, tf, cam, refs, m_levels, log, configs=CONFIGS):
     """Every configuration's rows, in one GPU context."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import streaming
 
     def fn():
@@ -245,7 +245,7 @@ def main(argv=None):
     import pbvr
 
     pbvr.register()
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
 
     m_levels = (64, 128) if args.quick else M_LEVELS
     if args.m is not None:

@@ -91,7 +91,7 @@ def splat_time(r, repeat=3, budget_s=20.0):
     m is what one repetition's time allows within ``budget_s`` for all runs."""
     import mathutils
 
-    from pbvr.addon import ensemble
+    from pbvr.addon.render import ensemble
 
     m = 1
     r._init(1, ids_only=False)
@@ -124,7 +124,7 @@ def splat_time(r, repeat=3, budget_s=20.0):
 
 def render_all(case, cam, lrs, repeat, kappa=None, methods=METHODS):
     """{method: {lr: (rgba, error, seconds)}, facts} in one GPU context."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import streaming
 
     def fn():

@@ -56,7 +56,7 @@ def main():
             n_tri = len(tris)
         if "line" in case or "both" in case:
             from pbvr.addon.core import geometry
-            from pbvr.addon import surfaces
+            from pbvr.addon.scene import surfaces
 
             seeds = geometry.cell_seeds(mesh, 100, seed=1)
             lines_obj = surfaces.streamlines_object(vol, "Velocity", seeds, line_width=2.0, opacity=0.8)

@@ -45,7 +45,8 @@ def child(argv: list[str]) -> None:
 
     import bpy  # noqa: F401
 
-    from pbvr.addon import cli, gpu_context
+    from pbvr.addon.cli import main as cli
+    from pbvr.addon.render import gpu_context
 
     gpu_context.run(lambda: None)
     base = vm("VmHWM")
@@ -174,7 +175,7 @@ def main():
     # Dask: a task per piece and block, after a warm-up task per worker
     from distributed import Client, LocalCluster
 
-    from pbvr.addon import cli, partitioned
+    from pbvr.addon.cli import main as cli, partitioned
 
     os.environ["PBVR_READ_IN_PROCESS"] = "1"  # the workers inherit it
     dask_rows = []

@@ -35,7 +35,7 @@ COVERED = 1e-3
 
 
 def render(mesh, field, tf, cam, ls, lr, sampling, strata):
-    from pbvr.addon import ensemble
+    from pbvr.addon.render import ensemble
     from pbvr.addon.core import streaming
 
     vol = streaming.StreamVolume.build(mesh, field, tf)
@@ -79,7 +79,7 @@ def main(argv=None):
             rep = json.load(f)
         save("sampling", rep, markdown(rep))
         return
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
     from pbvr.addon.core import streaming
     from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.core.reference import render_reference

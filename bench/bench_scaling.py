@@ -32,7 +32,7 @@ def main():
     a = ap.parse_args()
     from distributed import Client, LocalCluster
 
-    from pbvr.addon import cli, distributed
+    from pbvr.addon.cli import main as cli, distributed
 
     demo = os.path.join(ROOT, "assets", "demo.vtu")
     out = os.path.join(ROOT, "out")

@@ -62,7 +62,7 @@ BUNYK_PEERS_MD = {"box1m": 1.75, "box4m": 3.0}  # s per frame at 256², PEERS.md
 GPU_BYTES_PER_PARTICLE = 36  # stored path: position, colour, normal (3 × vec3 float32) per vertex
 BOXES = {"box1m": 56, "box4m": 90}
 # K, the repetitions per streaming dispatch, is min(64, TILE_BUDGET_BYTES / (24 B × subpixels)) in
-# addon/ensemble.py (256 MiB: tiled images of up to ~11 M subpixels). On llvmpipe the per-repetition
+# addon/render/ensemble.py (256 MiB: tiled images of up to ~11 M subpixels). On llvmpipe the per-repetition
 # cost grows steeply with the tiled image (cache misses in the full-image init/colour/accumulate
 # passes), and step() keeps one repetition per dispatch once a dispatch takes > 0.125 s while the
 # init and colour passes still cover all K tiles: 10–40× slower per repetition at 256²–512² than
@@ -177,7 +177,7 @@ def child(spec: dict) -> dict:
     from pbvr.addon.core.mesh import read_mesh
 
     pbvr.register()
-    from pbvr.addon import ensemble
+    from pbvr.addon.render import ensemble
 
     shipped_budget = ensemble.TILE_BUDGET_BYTES
     if spec.get("tile_budget"):

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import functools
 
-from ..addon import volumes
+from ..addon.scene import volumes
 from ..addon.core import errors
 
 

@@ -1,9 +1,8 @@
-"""PBVR > Set Up Cycles: path-traced PBVR (issue 13 §1; addon/cycles.py) from the UI."""
+"""PBVR > Set Up Cycles: path-traced PBVR (issue 13 §1; addon/render/cycles.py) from the UI."""
 import bpy
 from bpy.props import EnumProperty, IntProperty
 
-from ..addon import cycles
-from ..addon.panel_base import SidebarPanel
+from ..addon.render import cycles
 from .common import ProgressBar, reports_errors
 
 
@@ -43,18 +42,4 @@ class PBVR_OT_setup_cycles(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class PBVR_PT_cycles(SidebarPanel, bpy.types.Panel):
-    bl_label = "PBVR in Cycles"
-    bl_options = {"DEFAULT_CLOSED"}
-
-    def draw(self, context):
-        layout = self.layout
-        layout.operator("pbvr.setup_cycles", icon="SHADING_RENDERED")
-        rep = context.scene.get("pbvr_cycles_report")
-        if rep:
-            col = layout.column(align=True)
-            col.label(text=f"{int(rep['particles']):,} particles, Lr {int(rep['lr'])}")
-            col.label(text=f"{int(rep['transparent_bounces'])} transparent bounces, {int(rep['samples'])} samples")
-
-
-CLASSES = (PBVR_OT_setup_cycles, PBVR_PT_cycles)
+CLASSES = (PBVR_OT_setup_cycles,)

@@ -4,7 +4,8 @@ from bpy.props import BoolProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
 from .common import reports_errors
-from ..addon import render_state, rendering
+from ..addon.scene import render_state
+from ..addon.render import rendering
 
 
 class PBVR_OT_export_exr(bpy.types.Operator, ExportHelper):

@@ -2,7 +2,7 @@
 import bpy
 from bpy.props import BoolProperty
 
-from ..addon import compat, pointcloud, volumes
+from ..addon.scene import compat, pointcloud, volumes
 from .common import ProgressBar, reports_errors
 
 

@@ -3,9 +3,10 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
-from ..addon import rendering, volumes
+from ..addon.render import rendering
+from ..addon.scene import volumes
 from ..addon.core import colormaps
-from ..addon.properties import COMPONENT_ITEMS, map_items
+from ..addon.ui.properties import COMPONENT_ITEMS, map_items
 from .common import reports_errors
 
 

@@ -5,7 +5,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..addon.core.transfer_function import TransferFunction
 from .common import reports_errors
-from ..addon import volumes
+from ..addon.scene import volumes
 
 
 class PBVR_OT_load_preset(bpy.types.Operator, ImportHelper):

@@ -1,15 +1,15 @@
 """PBVR > Surfaces and Lines: the operators that make the boundary surface, isosurfaces,
 streamlines and hyperstreamlines of the active volume. What they make, and how, is
-:mod:`addon.surfaces` (also the command line's and scripts' way in)."""
+:mod:`addon.scene.surfaces` (also the command line's and scripts' way in)."""
 from __future__ import annotations
 
 import bpy
 from bpy.props import (EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
                        StringProperty)
 
-from ..addon.properties import COMPONENT_ITEMS
-from ..addon.surfaces import (SEED_TYPES, boundary_surface_object, hyperstreamlines_object,
-                              isosurface_object, seed_points, streamlines_object)
+from ..addon.ui.properties import COMPONENT_ITEMS
+from ..addon.scene.surfaces import (SEED_TYPES, boundary_surface_object, hyperstreamlines_object,
+                                    isosurface_object, seed_points, streamlines_object)
 from .common import ProgressBar, VolumeOperator
 
 

@@ -1,8 +1,8 @@
-"""Operators of the graphical transfer function (addon/tf_nodes.py): make the node group of a volume
+"""Operators of the graphical transfer function (addon/scene/tf_nodes.py): make the node group of a volume
 saved before it existed, compute the histogram behind the opacity curve, keyframe the curve."""
 import bpy
 
-from ..addon import tf_nodes, volumes
+from ..addon.scene import tf_nodes, volumes
 from .common import VolumeOperator
 
 

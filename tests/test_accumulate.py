@@ -30,8 +30,8 @@ def _uint_texture(a: np.ndarray):
     float data only, so the two 16-bit halves go up as floats and a kernel puts them together."""
     import gpu
 
-    from pbvr.addon import ensemble
-    from pbvr.addon.gpu_renderer import bind_shader
+    from pbvr.addon.render import ensemble
+    from pbvr.addon.render.gpu_renderer import bind_shader
 
     H, W = a.shape
     info = gpu.types.GPUShaderCreateInfo()
@@ -95,9 +95,9 @@ def test_stream_accumulate_kernel_against_float64_welford(blender):
     """Two dispatches (5 tiles, then 4, on a 3-tile-wide tiled image) of the streaming kernel."""
     import gpu
 
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core.accumulation import standard_error
-    from pbvr.addon.gpu_renderer import bind_shader
+    from pbvr.addon.render.gpu_renderer import bind_shader
 
     w, h, ls = 5, 4, 2
     W, H = w * ls, h * ls
@@ -156,9 +156,9 @@ def test_stored_accumulate_kernel_against_float64_welford(blender):
     """The stored path's kernel, one repetition per dispatch; depth 0 means no hit."""
     import gpu
 
-    from pbvr.addon import ensemble, gpu_context, gpu_renderer
+    from pbvr.addon.render import ensemble, gpu_context, gpu_renderer
     from pbvr.addon.core.accumulation import standard_error
-    from pbvr.addon.gpu_renderer import bind_shader
+    from pbvr.addon.render.gpu_renderer import bind_shader
 
     w, h, ls = 6, 5, 3
     W, H = w * ls, h * ls

@@ -40,7 +40,8 @@ def test_animation_render_follows_a_keyframed_camera_and_volume(scene, tmp_path)
 def test_frames_whose_camera_alone_moves_reuse_the_volume_textures(scene, tmp_path, monkeypatch):
     """Issue 11 §3: an animation whose camera alone moves uploads the volume's static tables (nodes,
     cells, TF) once; the later frames reuse those textures and equal stills from a fresh upload."""
-    from pbvr.addon import api, ensemble
+    from pbvr.addon import api
+    from pbvr.addon.render import ensemble
     from pbvr.addon.core.camera import Camera
 
     pts, tets = box_tets((-1, -1, -0.5), (1, 1, 0.5), n=(4, 4, 2), jitter=0.2, seed=8)

@@ -139,7 +139,8 @@ def test_regression_bit_flipped_legacy_file_that_segfaults_vtk(tmp_path):
 def test_cancelled_render_leaves_the_scene_as_it_was(scene):
     import bpy
 
-    from pbvr.addon import api, frame, gpu_renderer
+    from pbvr.addon import api
+    from pbvr.addon.render import frame, gpu_renderer
     from pbvr.addon.core import camera as C
 
     vol = api.import_volume(DEMO, field="density", opacity=0.3, unit_length=0.1)

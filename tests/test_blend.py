@@ -24,7 +24,8 @@ def test_save_reopen_renders_the_same_image(tmp_path):
     first = _run(f"""
         import json, bpy, numpy as np, pbvr
         pbvr.register()
-        from pbvr.addon import api, compat
+        from pbvr.addon import api
+        from pbvr.addon.scene import compat
         from pbvr.addon.core import camera as C
         bpy.ops.wm.read_factory_settings(use_empty=True)
         vol = api.import_volume({DEMO!r}, field="density", colormap="plasma",
@@ -45,7 +46,8 @@ def test_save_reopen_renders_the_same_image(tmp_path):
     second = _run(f"""
         import json, bpy, numpy as np, pbvr
         pbvr.register()
-        from pbvr.addon import api, compat
+        from pbvr.addon import api
+        from pbvr.addon.scene import compat
         bpy.ops.wm.open_mainfile(filepath={str(blend)!r})
         vol = api.volumes()[0]
         s = vol.pbvr_volume
@@ -82,7 +84,8 @@ def test_background_render_of_saved_file_writes_frame(tmp_path):
     _run(f"""
         import json, bpy, pbvr
         pbvr.register()
-        from pbvr.addon import api, compat
+        from pbvr.addon import api
+        from pbvr.addon.scene import compat
         from pbvr.addon.core import camera as C
         bpy.ops.wm.read_factory_settings(use_empty=True)
         vol = api.import_volume({DEMO!r}, field="density", opacity=0.5, unit_length=0.1)

@@ -128,7 +128,7 @@ def test_version_and_defaults_in_help():
     import argparse
     import tomllib
 
-    from pbvr.addon import cli
+    from pbvr.addon.cli import main as cli
 
     rc, stdout, stderr = run_cli("--version")
     with open(os.path.join(os.path.dirname(DEMO), "..", "blender_manifest.toml"), "rb") as f:

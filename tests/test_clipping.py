@@ -105,7 +105,7 @@ def _scene_with_volume(scene, path, tf, cam, lr=64, ls=2, radius=0.0, path_setti
 
 
 def _add_clip(kind, center=(0.0, 0.0, 0.0), scene=None):
-    from pbvr.addon import clip_objects
+    from pbvr.addon.scene import clip_objects
 
     c = np.asarray(center)
     if kind == "plane":
@@ -257,7 +257,7 @@ def test_pbvr_matches_the_analytic_clipped_slab(scene, slab, kind, path_setting)
 def test_streaming_candidates_outside_are_rejected_and_cells_culled(blender, slab):
     """The splat kernel's candidates: every accepted one lies in the region (in the volume's local
     frame), rejected ones exist beyond it, and cells wholly beyond are not sampled at all."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import streaming
     from pbvr.addon.core.clipping import ClipRegion
     from pbvr.addon.core.mesh import read_mesh
@@ -298,7 +298,8 @@ def test_real_mesh_clipped_against_the_clipped_reference(scene, name, field):
     good part of the image."""
     from test_hard_cases import assert_agrees, small_radius
 
-    from pbvr.addon import api, clip_objects
+    from pbvr.addon import api
+    from pbvr.addon.scene import clip_objects
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.clipping import ClipRegion
     from pbvr.addon.core.mesh import read_mesh
@@ -342,7 +343,8 @@ def test_moving_the_clip_object_changes_the_image(scene, slab):
     renders the whole slab."""
     from test_hard_cases import assert_agrees, small_radius
 
-    from pbvr.addon import api, viewport
+    from pbvr.addon import api
+    from pbvr.addon.render import viewport
 
     cam = _ortho(24)
     tf = _tf()
@@ -386,7 +388,8 @@ def test_mesh_cube_clips_as_a_box_and_is_not_drawn(scene, slab):
 
     from test_hard_cases import assert_agrees, small_radius
 
-    from pbvr.addon import api, clip_objects
+    from pbvr.addon import api
+    from pbvr.addon.scene import clip_objects
     from pbvr.addon.core.clipping import ClipRegion
 
     cam = _ortho(24)
@@ -520,7 +523,7 @@ def test_optical_depth_cut_sees_through_a_clipped_front(scene, tmp_path):
     ref = _reference(path, tf, cam, ClipRegion.plane(*plane), ls=2)
     _, center = _scene_with_volume(scene, path, tf, cam, lr=16, ls=2,
                                    radius=small_radius(cam, bounds=(lo, hi)), path_setting="STREAMING")
-    from pbvr.addon import clip_objects
+    from pbvr.addon.scene import clip_objects
 
     clip_objects.add_clip_plane(np.asarray(plane[0]) - center, plane[1], scene)
     img = api.render(scene)
@@ -563,14 +566,14 @@ def test_keyframed_clip_object_follows_the_frame_in_an_animation(scene, slab, tm
 
 
 def test_viewport_shows_the_clip_and_restarts_when_it_moves(scene, slab):
-    """The live viewport's stepper (addon/viewport.py, driven without a window as tests/test_viewport.py
+    """The live viewport's stepper (addon/render/viewport.py, driven without a window as tests/test_viewport.py
     drives it) with a clip plane: its image is F12's streaming ensemble for the same camera bit for
     bit, the clipped side is empty, and moving the clip Empty restarts the ensemble on the new cut."""
     from types import SimpleNamespace
 
     from test_hard_cases import small_radius
 
-    from pbvr.addon import engine, gpu_context, viewport
+    from pbvr.addon.render import engine, gpu_context, viewport
 
     cam = _ortho(24)
     _scene_with_volume(scene, slab, _tf(), cam, lr=6, ls=2, radius=small_radius(cam, bounds=(SLAB_LO, SLAB_HI)))

@@ -195,7 +195,8 @@ def _centres(png, k):
 
 
 def _render_png(scene, tmp_path, render_path, through_ramp=False, lr=8):
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
 
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.seed, s.shading = lr, 1, 3, "NONE"
@@ -267,7 +268,8 @@ def _preset3():
 def test_preset_with_three_knots_round_trips_through_the_ramp_and_renders_its_bytes(scene, tmp_path, render_path):
     import bpy
 
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
     from pbvr.addon.core.transfer_function import TransferFunction
 
     # the knots at 0, 3/8 and 1 of the range: boxes at those values show the preset's own bytes
@@ -299,7 +301,8 @@ def test_old_display_valued_ramp_becomes_linear_once(scene, tmp_path):
     no colour-version stamp) opens with them linear; saved and opened again it stays so."""
     import bpy
 
-    from pbvr.addon import api, compat, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import compat, tf_nodes
     from pbvr.addon.core.colormaps import display_to_linear
 
     vol = _import_boxes(scene, tmp_path, colormap="plasma")
@@ -357,7 +360,7 @@ def test_blender_standard_view_saves_the_core_png_bytes(scene, tmp_path):
     rgba = rng.random((12, 20, 4)).astype(np.float32)
     rgba[..., :3] *= rgba[..., 3:]  # premultiplied
     api.set_view_transform(scene, "Standard")
-    from pbvr.addon.rendering import save_png_viewed
+    from pbvr.addon.render.rendering import save_png_viewed
 
     save_png_viewed(str(tmp_path / "b.png"), rgba, scene)
     exr.write_png(str(tmp_path / "c.png"), rgba)

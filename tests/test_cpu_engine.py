@@ -194,7 +194,7 @@ def test_cpu_engine_is_bit_equal_to_the_gpu_path(blender, case):
     bit for bit without shading. With Lambert shading the normal's float rounding differs on a few
     winners (the GPU's g/|g| and numba's): those colours differ by an ulp or two, the mean of
     6 repetitions by at most 4 ulp, on under 10% of the pixel channels (3.6% measured)."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core import streaming
     from pbvr.addon.core.mesh import VolumeMesh
@@ -258,7 +258,8 @@ def test_device_setting_picks_the_cpu_engine_and_says_why(scene, tmp_path, monke
     this machine's software rasteriser, and where the engine lacks something (stratified
     repetitions) auto takes the GPU with the reason while cpu is an error; the CPU engine's image
     agrees with the GPU's within their standard errors."""
-    from pbvr.addon import api, cpu_device
+    from pbvr.addon import api
+    from pbvr.addon.render import cpu_device
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.transfer_function import TransferFunction
 

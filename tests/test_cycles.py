@@ -20,7 +20,7 @@ def _slab(tmp_path, half=(0.8, 0.8), s=None, n=(4, 4, 2)):
 
 
 def _pointcloud_world(bpy, api):
-    from pbvr.addon import compat
+    from pbvr.addon.scene import compat
 
     pc = [o for o in bpy.data.objects if o.get("pbvr_cycles")][0]
     n = compat.point_count(pc.data)
@@ -31,7 +31,7 @@ def _pointcloud_world(bpy, api):
 
 
 def test_bounces_and_warning():
-    from pbvr.addon import cycles
+    from pbvr.addon.render import cycles
 
     b = cycles.transparent_bounces(32, 100.0)
     assert b["bounces"] == math.ceil(math.log(1e-4) / math.log1p(-1 / 32)) and not b["truncated"]
@@ -50,7 +50,8 @@ def test_slab_alpha_and_exact_per_path(scene, tmp_path):
     N the particles within r of the pixel-centre ray (counted in numpy)."""
     import bpy
 
-    from pbvr.addon import api, cycles
+    from pbvr.addon import api
+    from pbvr.addon.render import cycles
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -88,7 +89,8 @@ def test_emission_matches_pbvr_engine(scene, tmp_path, shading):
     """A varying field under a perspective camera: the Cycles emission image (pixel-centre rays)
     against the PBVR engine's unshaded (and Lambert-shaded, headlight) stored-particle image of the same scene and radius, within
     the errors of both (each estimated from four seeds)."""
-    from pbvr.addon import api, cycles
+    from pbvr.addon import api
+    from pbvr.addon.render import cycles
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -130,7 +132,8 @@ def test_lit_scene_casts_a_volume_shadow(scene, tmp_path):
     import bpy
     from mathutils import Vector
 
-    from pbvr.addon import api, cycles
+    from pbvr.addon import api
+    from pbvr.addon.render import cycles
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -199,7 +202,8 @@ def test_operator_sets_up_cycles_and_warns(scene, tmp_path):
     renders it; an Lr whose crossings exceed Cycles' 1024 transparent bounces warns."""
     import bpy
 
-    from pbvr.addon import api, compat
+    from pbvr.addon import api
+    from pbvr.addon.scene import compat
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -219,7 +223,7 @@ def test_operator_sets_up_cycles_and_warns(scene, tmp_path):
     scene.render.image_settings.file_format = "OPEN_EXR"
     bpy.ops.render.render(write_still=True)
     assert (tmp_path / "f12.exr").exists()
-    from pbvr.addon import cycles
+    from pbvr.addon.render import cycles
 
     rep = cycles.setup(scene, lr=400, samples=1)
     assert rep["warnings"] and "1024" in rep["warnings"][0] and rep["transparent_bounces"] == 1024
@@ -230,7 +234,9 @@ def test_clip_plane_drops_the_particles_outside(scene, tmp_path):
     and the render's left part is empty."""
     import bpy
 
-    from pbvr.addon import api, clip_objects, cycles
+    from pbvr.addon import api
+    from pbvr.addon.scene import clip_objects
+    from pbvr.addon.render import cycles
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -256,7 +262,8 @@ def test_animation_redoes_the_setup_per_frame(scene, tmp_path):
     import bpy
 
     from conftest import animation_frames
-    from pbvr.addon import api, cycles
+    from pbvr.addon import api
+    from pbvr.addon.render import cycles
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -291,7 +298,9 @@ def test_animation_redoes_the_setup_per_frame(scene, tmp_path):
 def test_cycles_radius_takes_the_volume_radius_then_the_scene_one(scene, tmp_path):
     """Issue 16 §1's per-volume Particle Radius holds for Cycles' point cloud too: the volume's
     own radius, else the scene's, else half a pixel of the camera at the volume."""
-    from pbvr.addon import api, cycles, particle_store
+    from pbvr.addon import api
+    from pbvr.addon.render import cycles
+    from pbvr.addon.scene import particle_store
     from pbvr.addon.core import camera as C
 
     pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(2, 2, 2))

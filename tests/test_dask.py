@@ -15,7 +15,7 @@ import pytest
 
 from conftest import DEMO, box_tets, save_tets
 
-from pbvr.addon import cli, distributed
+from pbvr.addon.cli import main as cli, distributed
 from pbvr.addon.core import exr
 
 COMMON = ["--size", "16", "16", "--ls", "2", "--quiet"]

@@ -33,7 +33,8 @@ def test_albedo_of_a_constant_slab(scene, tmp_path, path):
     alpha (particles are opaque); its image mean is c(s)·(1 − (1 − α)^(L/u)) within the noise; it is
     unshaded, while Combined carries the Lambert shade of the scene's light (ambient where there is no
     gradient: here shade 1, so Combined equals it); the passes are off by default."""
-    from pbvr.addon import api, compat
+    from pbvr.addon import api
+    from pbvr.addon.scene import compat
     from pbvr.addon.core.transfer_function import TransferFunction
 
     s0 = 0.7
@@ -107,7 +108,8 @@ def test_passes_with_an_opaque_surface_in_front(scene, tmp_path, path):
     """An opaque boundary surface in front of the volume (the kernels' surface branch): where it is
     hit, the albedo is the surface's colour (Combined's where it faces the headlight) and the normal
     faces the camera, (0, 0, −1) in Cycles' camera space."""
-    from pbvr.addon import api, surfaces
+    from pbvr.addon import api
+    from pbvr.addon.scene import surfaces
     from pbvr.addon.core.transfer_function import TransferFunction
 
     tf = TransferFunction.from_colormap("viridis", (-1, 1), opacity=0.05, unit_length=UNIT)

@@ -9,7 +9,7 @@ from pbvr.addon.core import errors
 
 
 def test_every_core_error_is_a_pbvr_error():
-    from pbvr.addon import cli
+    from pbvr.addon.cli import main as cli
     from pbvr.addon.core import camera, exr, fields, geometry, mesh, reference, sampling, streaming
     from pbvr.addon.core import transfer_function, vtk_read
 

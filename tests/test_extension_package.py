@@ -357,7 +357,7 @@ INSTALL_AND_RENDER = textwrap.dedent(r'''
     bpy.ops.pbvr.export_exr(filepath=exr_path)
     result["exr"] = exr_path
     # `blender -c pbvr render ...`: the command the extension registers, run as Blender runs it
-    from bl_ext.user_default.pbvr.addon import blender_command
+    from bl_ext.user_default.pbvr.addon.cli import blender_command
     result["cli_registered"] = blender_command.handle is not None
     cli_exr = os.path.join(work, "cli.exr")
     result["cli_rc"] = blender_command.cli_command(["render", demo, "--field", "density", "--size", "32", "24",

@@ -172,7 +172,7 @@ def test_objects_coloured_by_a_von_mises_volume(scene, blender, tmp_path):
     """The volume's own field is the default colour of every surface and line object: a volume
     showing a von Mises stress colours them by it (geometry used to reject the component)."""
     from pbvr.addon import api
-    from pbvr.addon import surfaces
+    from pbvr.addon.scene import surfaces
 
     mesh, _ = _tensor_mesh(tmp_path, 6)
     vol = api.import_volume(mesh.source, field="T", component="von_mises")

@@ -79,7 +79,7 @@ def test_compiler_splits_frames_and_chunks(tmp_path):
     assert all(not t["dependencies"] for t in job["tasks"] if "merge" not in t["name"])
     expr = job["tasks"][1]["commands"][0]["parameters"]["args"]
     assert expr[:3] == ["--python-exit-code", "1", "--python-expr"]
-    assert ('importlib.import_module("bl_ext.user_default.pbvr.addon.parts").render_part('
+    assert ('importlib.import_module("bl_ext.user_default.pbvr.addon.render.parts").render_part('
             'out="/o/parts/pbvr_0003_rep_4-8.exr", first=4, repetitions=4, frame=3)') in expr[3]
     m = merge["commands"][0]["parameters"]["args"][3]
     assert '"/o/pbvr_0003.exr", png="/o/pbvr_0003.png", expect=(0, 10), remove=True' in m
@@ -91,7 +91,8 @@ def test_compiler_splits_frames_and_chunks(tmp_path):
 def test_compiled_tasks_render_and_merge_like_one_render(scene, tmp_path):
     import bpy
 
-    from pbvr.addon import api, parts
+    from pbvr.addon import api
+    from pbvr.addon.render import parts
     from pbvr.addon.core.camera import frame_bounds
     from pbvr.addon.core.mesh import read_mesh
 

@@ -1,5 +1,5 @@
 """Surfaces and lines from volume meshes (addon/core/geometry.py) and the operators that make them
-Blender objects (addon/surfaces.py): exact geometry on synthetic meshes, field-following on
+Blender objects (addon/scene/surfaces.py): exact geometry on synthetic meshes, field-following on
 real data, and the objects, attributes and error behaviour in Blender."""
 from __future__ import annotations
 
@@ -389,7 +389,7 @@ def test_boundary_and_isosurface_operators(demo_volume, blender):
     assert len(iso.data.polygons) == core.n_triangles and iso["pbvr_opacity"] == 0.5
     assert list(iso["pbvr_values"]) == [0.3, 0.6] and iso["pbvr_color_field"] == "gradient_2"
     assert np.allclose(_point_attr(iso.data, "gradient_2"), core.scalars["gradient_2"], atol=1e-5)
-    from pbvr.addon import surfaces
+    from pbvr.addon.scene import surfaces
 
     back = surfaces.read_triangle_mesh(iso)
     assert np.allclose(back.vertices, core.vertices, atol=1e-5) and np.array_equal(back.triangles, core.triangles)
@@ -416,7 +416,7 @@ def test_operators_leave_the_scene_unchanged_on_error(demo_volume, blender):
 
 def test_streamlines_operator_makes_a_curve_with_attributes(demo_volume, blender, tmp_path):
     bpy = blender
-    from pbvr.addon import surfaces
+    from pbvr.addon.scene import surfaces
 
     bpy.ops.pbvr.streamlines(vector_field="gradient", seed_type="SPHERE", seed_count=30, max_steps=200,
                              tube_radius=0.01, line_width=3.0, color_field="gradient")
@@ -449,7 +449,7 @@ def test_streamlines_operator_makes_a_curve_with_attributes(demo_volume, blender
 def test_hyperstreamlines_operator_on_a_recentred_volume(scene, blender, tmp_path):
     bpy = blender
     from pbvr.addon import api
-    from pbvr.addon import surfaces
+    from pbvr.addon.scene import surfaces
 
     far = np.array([1000.0, -2000.0, 500.0])
     pts, tets = box_tets(far - 1, far + 1, (4, 4, 4), jitter=0.2)

@@ -27,8 +27,8 @@ def test_bind_shader_runs_the_new_program_after_a_bound_shader_was_freed(blender
     to 9 of 150 rounds (four runs)."""
     import gpu
 
-    from pbvr.addon import gpu_context
-    from pbvr.addon.gpu_renderer import bind_shader
+    from pbvr.addon.render import gpu_context
+    from pbvr.addon.render.gpu_renderer import bind_shader
 
     def fn():
         out = gpu.types.GPUTexture((1, 1), format="RGBA32F")
@@ -69,7 +69,7 @@ def test_a_stale_bound_shader_leaves_the_render_unchanged(blender):
     shader's). The next dispatches must run the renderer's own kernels: the render equals one made
     without that state, bit for bit. With a plain ``shader.bind()`` the init dispatch is skipped
     and the tiles keep the previous dispatch's depths."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core import streaming
     from pbvr.addon.core.mesh import VolumeMesh

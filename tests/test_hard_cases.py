@@ -342,7 +342,7 @@ def test_stored_particles_near_the_eye_cover_exactly(blender, case):
     Before the fix a centre behind the eye plane (reaching forward rays from beside the eye) or
     nearer than the near plane was dropped, and a particle whose candidate box is wider than
     MAX_POINT_SIZE (viewports over 255 subpixels) only covered a 255-pixel square of it."""
-    from pbvr.addon import gpu_context, gpu_renderer
+    from pbvr.addon.render import gpu_context, gpu_renderer
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.sampling import Particles
 

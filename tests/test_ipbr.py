@@ -39,7 +39,7 @@ def graded_mesh(n=8, power=3.0, seed=2):
 def _render(mesh, tf, cam, method, lr, ls=1, seed=1, kappa=None, shading="none", sampling="independent",
             strata=16):
     """(EnsembleImage, renderer facts) of the streaming ensemble with ``method``."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import streaming
 
     def fn():
@@ -260,7 +260,7 @@ def test_each_stratified_repetition_is_marginally_exact(blender):
     and the last repetition's slots of the group's subpixels × repetitions), each over 48 seeds on a thick
     coarse blob, against the exact reference (a slot-ordered stratum, unbiased over the group,
     would put repetition 0 at the bottom of every event's uniform)."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core import streaming
 
@@ -299,7 +299,7 @@ def seeds_thick(blender):
     """16 seeds of I-PBR at M = 64 on a coarse, optically thick blob (a ray's α per cell 0.2-0.6),
     with independent and stratified repetitions (G 8) at Ls 1, and at Ls 2 with and without the
     subpixel strata: {config: (rgba, error)} over the seeds, and the exact references."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core import streaming
 

@@ -10,7 +10,9 @@ from conftest import DEMO
 def test_lines_are_drawn_in_their_point_colours(scene):
     import bpy
 
-    from pbvr.addon import api, scene_geometry, surfaces
+    from pbvr.addon import api
+    from pbvr.addon.render import scene_geometry
+    from pbvr.addon.scene import surfaces
     from pbvr.addon.core import camera as C
     from pbvr.addon.core import geometry
 

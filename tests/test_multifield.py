@@ -212,7 +212,8 @@ def test_slab_coloured_by_one_field_with_constant_opacity_field_is_analytic(scen
     """A slab z ∈ [0, L] seen from above: colour field s = x varies, opacity field o is constant, so
     the alpha is 1 − (1 − α)^(L/u) everywhere whatever the colour; the colour follows s. Set through
     the Python API (opacity_settings.set_opacity), on both paths."""
-    from pbvr.addon import api, opacity_settings
+    from pbvr.addon import api
+    from pbvr.addon.scene import opacity_settings
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -244,7 +245,8 @@ def test_two_field_product_matches_the_reference(scene, box, path_kind):
     """Colour by s, opacity a(p)·b(q) with steps and ramps: PBVR on both paths (the GPU sampler
     evaluates both curves and the product, compiled to GLSL, at each candidate) against the exact
     combined-opacity reference within its own statistical error."""
-    from pbvr.addon import api, opacity_settings
+    from pbvr.addon import api
+    from pbvr.addon.scene import opacity_settings
     from pbvr.addon.core.accumulation import box_filter
     from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.core.opacity import build
@@ -278,7 +280,7 @@ def test_two_field_product_matches_the_reference(scene, box, path_kind):
 
 def test_cli_reference_with_opacity_field_and_expression(tmp_path, box, capsys):
     """The command line's options (in process: the reference command needs no Blender)."""
-    from pbvr.addon import cli
+    from pbvr.addon.cli import main as cli
     from pbvr.addon.core import exr
 
     def run(*args):
@@ -317,7 +319,7 @@ def test_cli_render_with_an_opacity_field_matches_its_reference(tmp_path, box, c
     assert rc == 0, stderr
     got = json.loads(stdout.strip().splitlines()[-1])
     assert got["path"] == "streaming"
-    from pbvr.addon import cli
+    from pbvr.addon.cli import main as cli
 
     assert cli.main([str(a) for a in ["reference", *base, "--shading", "none", "--out", tmp_path / "r.exr"]]) == 0
     want = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["alpha_mean"]
@@ -338,7 +340,9 @@ def test_cli_render_with_an_opacity_field_matches_its_reference(tmp_path, box, c
 def test_volume_panel_shows_the_opacity_settings(scene, box):
     from test_tf_graph import _Layout
 
-    from pbvr.addon import api, opacity_settings, panels
+    from pbvr.addon import api
+    from pbvr.addon.scene import opacity_settings
+    from pbvr.addon.ui import panels
 
     vol = api.import_volume(box, field="s")
     calls = []
@@ -366,7 +370,8 @@ def test_streaming_opacity_field_with_lambert_matches_the_reference(scene, box, 
     the colour field's table): colour by s, opacity by p, Lambert shading by the colour field's
     gradient, against the exact combined-opacity reference shaded the same way. With method I-PBR
     such a volume's cells stay particles (the I-PBR colour pass reads one field)."""
-    from pbvr.addon import api, opacity_settings
+    from pbvr.addon import api
+    from pbvr.addon.scene import opacity_settings
     from pbvr.addon.core.accumulation import box_filter
     from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.core.opacity import build
@@ -402,7 +407,8 @@ def test_streaming_and_stored_agree_on_hexahedra_with_an_opacity_field(scene, tm
     ensembles' errors."""
     import pyvista as pv
 
-    from pbvr.addon import api, opacity_settings
+    from pbvr.addon import api
+    from pbvr.addon.scene import opacity_settings
     from pbvr.addon.core.transfer_function import TransferFunction
     from test_hard_cases import cam_persp
 
@@ -446,7 +452,7 @@ def test_streaming_and_stored_agree_on_hexahedra_with_an_opacity_field(scene, tm
 def test_a_preset_s_opacity_curve_moves_onto_the_opacity_field(tmp_path, box, capsys):
     """``--tf PRESET.json --opacity-field p``: the preset's opacity curve (over the colour range)
     keeps its shape on p's data range; the image is the reference of exactly that curve on p."""
-    from pbvr.addon import cli
+    from pbvr.addon.cli import main as cli
     from pbvr.addon.core import exr
     from pbvr.addon.core.camera import frame_bounds
     from pbvr.addon.core.mesh import read_mesh
@@ -476,7 +482,8 @@ def test_a_preset_s_opacity_curve_moves_onto_the_opacity_field(tmp_path, box, ca
 
 
 def test_more_curves_than_the_gpu_takes_fall_back_to_stored_particles(scene, box):
-    from pbvr.addon import api, opacity_settings
+    from pbvr.addon import api
+    from pbvr.addon.scene import opacity_settings
     from pbvr.addon.core.transfer_function import TransferFunction
     from test_hard_cases import cam_persp
 
@@ -493,7 +500,8 @@ def test_more_curves_than_the_gpu_takes_fall_back_to_stored_particles(scene, box
 def test_streaming_product_with_a_clip_plane_matches_the_clipped_reference(scene, box):
     """A clip plane (issue 11 §5) rejects candidates by position whatever their opacity: the GPU
     product of two fields' curves, clipped, against the clipped combined-opacity reference."""
-    from pbvr.addon import api, clip_objects, opacity_settings
+    from pbvr.addon import api
+    from pbvr.addon.scene import clip_objects, opacity_settings
     from pbvr.addon.core.accumulation import box_filter
     from pbvr.addon.core.clipping import ClipRegion
     from pbvr.addon.core.mesh import read_mesh

@@ -1,4 +1,4 @@
-"""Panels read no file in draw() (addon/panels.py). The bpy module has no window, so Blender's
+"""Panels read no file in draw() (addon/ui/panels.py). The bpy module has no window, so Blender's
 own panel drawing cannot run here: the panels' ``draw`` functions are called with a recording
 stand-in for ``UILayout`` (the same calls, their text kept), while every way to a mesh file is
 made to fail: ``read_mesh`` (all reading goes through it, cached or not), the series range, and
@@ -32,7 +32,7 @@ class Layout:
 
 
 def _draw_everything(obj, scene):
-    from pbvr.addon import panels
+    from pbvr.addon.ui import panels
 
     log = []
     ctx = types.SimpleNamespace(object=obj, active_object=obj, scene=scene, engine="PBVR")
@@ -84,7 +84,8 @@ def _series(tmp_path):
 
 
 def test_draw_reads_no_file_and_shows_the_cached_series(scene, tmp_path, no_reads):
-    from pbvr.addon import api, panels
+    from pbvr.addon import api
+    from pbvr.addon.ui import panels
 
     obj = api.import_volume(_series(tmp_path), field="s")  # the import fills the panel's cache
     api.STATE.file_infos.clear()  # as after reopening a .blend: nothing known about the file yet
@@ -101,7 +102,9 @@ def test_draw_reads_no_file_and_shows_the_cached_series(scene, tmp_path, no_read
 
 
 def test_the_timer_reads_once_and_draw_shows_it(scene, tmp_path, monkeypatch):
-    from pbvr.addon import api, panels, volumes
+    from pbvr.addon import api
+    from pbvr.addon.ui import panels
+    from pbvr.addon.scene import volumes
     from pbvr.addon.core import mesh as mesh_mod
 
     obj = api.import_volume(_series(tmp_path), field="s")
@@ -130,7 +133,8 @@ def test_the_timer_reads_once_and_draw_shows_it(scene, tmp_path, monkeypatch):
 
 
 def test_a_broken_file_is_read_once_and_its_error_shown(scene, tmp_path, monkeypatch):
-    from pbvr.addon import api, panels
+    from pbvr.addon import api
+    from pbvr.addon.ui import panels
     from pbvr.addon.core import mesh as mesh_mod
 
     pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(3, 3, 3))
@@ -160,6 +164,6 @@ def test_a_broken_file_is_read_once_and_its_error_shown(scene, tmp_path, monkeyp
     assert errors, _labels(log)
     assert not any(t.startswith("Time series") for t in _labels(log))
     # the field search (a popup, not draw) answers from the same cache: no read either
-    from pbvr.addon import properties
+    from pbvr.addon.ui import properties
 
     assert properties._field_search(obj.pbvr_volume, None, "") == [] and len(reads) == 1

@@ -54,7 +54,7 @@ def data(tmp_path_factory):
 
 
 def _scene(data, name, seed=3):
-    from pbvr.addon import partitioned as PP
+    from pbvr.addon.cli import partitioned as PP
     from pbvr.addon.core import partition as P
 
     pieces = P.piece_files(str(data["dir"] / name))
@@ -63,7 +63,7 @@ def _scene(data, name, seed=3):
 
 def _plain(data, lr, seed=3):
     """The unpartitioned mesh on the streaming renderer, as the engine sets it up."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import streaming
 
     mesh, cam = data["mesh"], data["cam"]
@@ -124,7 +124,7 @@ def test_partitioner_files_and_the_survey_describe_the_whole_mesh(data, tmp_path
 
 
 def test_one_piece_is_the_plain_render_bit_for_bit(blender, data):
-    from pbvr.addon import partitioned as PP
+    from pbvr.addon.cli import partitioned as PP
 
     lr = 12
     plain, _ = _plain(data, lr)
@@ -136,7 +136,7 @@ def test_one_piece_is_the_plain_render_bit_for_bit(blender, data):
 def test_four_pieces_render_the_unpartitioned_image_and_the_reference(blender, data):
     """Statistically: the pieces' composite is the whole mesh's Poisson process (the ghosts drawn
     by no piece), so the same expected particles and per-pixel agreement within the errors."""
-    from pbvr.addon import partitioned as PP
+    from pbvr.addon.cli import partitioned as PP
     from pbvr.addon.core.accumulation import box_filter
     from pbvr.addon.core.reference import render_reference
 
@@ -184,7 +184,7 @@ def client(data):
 def test_streamed_dask_and_multiblock_give_the_same_pixels(blender, data, client):
     """The same pieces and seed: one machine piece after piece, 2 Dask workers with 1 or 3 pieces per
     task (blocks arrive in any order), and the .vtm of the same split: bit for bit."""
-    from pbvr.addon import partitioned as PP
+    from pbvr.addon.cli import partitioned as PP
 
     lr, block = 10, 4  # blocks [0, 4), [4, 8), [8, 10), merged in order
     scene = _scene(data, "three.pvtu")
@@ -204,7 +204,7 @@ def test_streamed_dask_and_multiblock_give_the_same_pixels(blender, data, client
 def test_command_line_renders_pvtu_and_its_parts_merge(blender, data, tmp_path, capsys):
     import json
 
-    from pbvr.addon import cli
+    from pbvr.addon.cli import main as cli
     from pbvr.addon.core import exr
 
     src = str(data["dir"] / "four.pvtu")
@@ -248,7 +248,7 @@ def test_command_line_dask_surveys_on_the_workers_and_equals_one_machine(blender
     on the client), rendered by tasks per piece and block, and the image is one machine's."""
     import json
 
-    from pbvr.addon import cli
+    from pbvr.addon.cli import main as cli
     from pbvr.addon.core import exr
 
     src = str(data["dir"] / "three.vtm")

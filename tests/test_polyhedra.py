@@ -499,7 +499,7 @@ def test_registry_covers_every_supported_type_and_all_users_agree(tmp_path):
     has a class with its split, classification and bounds; the split keeps the classified volume;
     the sampler, the streaming tables and the reference count the same degenerate and inverted
     cells by the one rule; the streaming node orders are the registry's."""
-    from pbvr.addon import cli
+    from pbvr.addon.cli import main as cli
     from pbvr.addon.core import sampling, streaming
     from pbvr.addon.core.reference import render_reference
 

@@ -38,7 +38,8 @@ CASES = [
 def test_real_file_imports_and_renders_through_operators(scene, tmp_path, name, field, component):
     import bpy
 
-    from pbvr.addon import api, compat
+    from pbvr.addon import api
+    from pbvr.addon.scene import compat
     from pbvr.addon.core import camera as C
 
     path = real_file(name)
@@ -98,7 +99,8 @@ def test_cell_types_agree_with_the_exact_reference(scene, name, field, component
     of the automatic one: these meshes are a few pixels thick, and the finite-radius bias (measured
     on AngularSector: +5.6% of the mean alpha at the automatic radius, +2.2% at half, +0.4% at a
     quarter) is then below the statistical tolerance."""
-    from pbvr.addon import api, compat
+    from pbvr.addon import api
+    from pbvr.addon.scene import compat
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.core.reference import render_reference

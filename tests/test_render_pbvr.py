@@ -183,7 +183,8 @@ def test_target_error_adds_repetitions_until_reached(scene, slab_file):
 def test_operators_on_demo(scene, tmp_path):
     import bpy
 
-    from pbvr.addon import api, compat
+    from pbvr.addon import api
+    from pbvr.addon.scene import compat
     from pbvr.addon.core import camera as C
 
     assert bpy.ops.pbvr.import_volume(filepath=DEMO, field="density") == {"FINISHED"}

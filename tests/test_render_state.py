@@ -1,4 +1,4 @@
-"""The render state (addon/render_state.py): one object owns the last result and error of each
+"""The render state (addon/scene/render_state.py): one object owns the last result and error of each
 scene, the particle and streaming caches and what panels show about a file. Results and errors
 through real renders, the particle cache through ``particles_for`` on a real volume (reused for the
 same inputs, a new set when the TF or the field changes, the old one back when it changes back),
@@ -12,7 +12,7 @@ from conftest import box_tets, save_tets
 
 
 def test_bounded_cache_drops_least_recently_used():
-    from pbvr.addon.render_state import BoundedCache
+    from pbvr.addon.scene.render_state import BoundedCache
 
     c = BoundedCache(2)
     c.put("a", 1)
@@ -26,7 +26,7 @@ def test_bounded_cache_drops_least_recently_used():
 
 
 def test_results_and_errors_lifecycle():
-    from pbvr.addon.render_state import RenderState
+    from pbvr.addon.scene.render_state import RenderState
 
     st = RenderState()
     st.succeed("S", "image 1")
@@ -45,7 +45,7 @@ def test_results_and_errors_lifecycle():
 
 def test_failed_read_is_cached_until_the_file_changes(tmp_path):
     from pbvr.addon.core.errors import PBVRError
-    from pbvr.addon.render_state import RenderState
+    from pbvr.addon.scene.render_state import RenderState
 
     st = RenderState()
     path = str(tmp_path / "broken.vtu")
@@ -71,7 +71,8 @@ def test_failed_read_is_cached_until_the_file_changes(tmp_path):
 
 
 def test_volume_file_info_and_a_broken_file(scene, tmp_path):
-    from pbvr.addon import api, volumes
+    from pbvr.addon import api
+    from pbvr.addon.scene import volumes
 
     pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(3, 3, 3))
     path = save_tets(tmp_path / "v.vtu", pts, tets, point_data={"s": pts[:, 0]})

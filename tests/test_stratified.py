@@ -119,7 +119,7 @@ def test_grouped_error_formula_on_simulated_groups(first, n):
 
 
 def _renderer(mesh, tf, cam, sampling, seed=1, radius=0.0, strata=8, max_tiles=64, ls=1, features=False):
-    from pbvr.addon import ensemble
+    from pbvr.addon.render import ensemble
     from pbvr.addon.core import streaming
 
     vol = streaming.StreamVolume.build(mesh, mesh.scalar_field("s", None), tf)
@@ -133,7 +133,7 @@ def test_each_repetition_cell_counts_are_poisson(blender):
     """Candidates per cell through the kernels (candidates_of), one repetition from each of 48
     groups (all positions in the group used), against R·λ_c: chi-square over cells; and the
     thinning keeps E[particles]."""
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -175,7 +175,7 @@ def test_stratified_ensemble_matches_the_exact_reference(blender):
     """256 stratified repetitions (32 groups of 8) of a jittered blob against the exact reference:
     |z| < 3 for the mean alpha error, and assert_agrees (every channel's mean within 4 SE, 85-99.5%
     of covered pixel channels within 2 estimated SE) with the group-based error."""
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.reference import render_reference
     from pbvr.addon.core.transfer_function import TransferFunction
@@ -197,7 +197,7 @@ def seeds_big_particles(blender):
     """16 seeds × {independent, stratified} × 64 repetitions (8 groups of 8) of a blob drawn with
     particles of radius 0.4 (a fifth of the box): few candidates, each covering many pixels, where
     the stratified counts and positions decide most of a pixel's hits (the regime of PBVR.md §7)."""
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -250,7 +250,7 @@ def test_same_seed_same_image_whatever_the_dispatch_and_range(blender):
     """Stratified renders are bit-equal for other dispatch sizes, and a part [8, 24) equals the same
     part rendered in other dispatches (one with the denoising features, which bind the most
     images); another sampling or seed gives another image."""
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.transfer_function import TransferFunction
 

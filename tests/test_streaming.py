@@ -34,9 +34,9 @@ def gpu_list_splat(view_pos, radius, ids, W, H, half_extent, ortho):
     ids of the exact id pass (and the tentative ids of pass 0)."""
     import gpu
 
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import streaming
-    from pbvr.addon.gpu_renderer import bind_shader
+    from pbvr.addon.render.gpu_renderer import bind_shader
 
     def fn():
         init = ensemble.StreamShaders().init
@@ -159,7 +159,7 @@ def test_gpu_splat_equals_cpu_splat_with_ties_and_offscreen_centres(blender, ort
 
 
 def _renderer(mesh, tf, cam, ls=1, seed=1, radius=0.0, max_tiles=64):
-    from pbvr.addon import ensemble
+    from pbvr.addon.render import ensemble
     from pbvr.addon.core import streaming
 
     vol = streaming.StreamVolume.build(mesh, mesh.scalar_field("s", None), tf)
@@ -170,7 +170,7 @@ def _renderer(mesh, tf, cam, ls=1, seed=1, radius=0.0, max_tiles=64):
 
 def test_cell_choice_matches_lambda_chi_square(blender):
     """Candidates per cell over many repetitions against R·λ_c (Poisson): chi-square over cells."""
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -256,7 +256,7 @@ def test_table_cell_probabilities_are_exact_for_ten_million_cells():
 def test_candidates_are_uniform_in_their_cells_and_thinned_by_the_tf(blender):
     """Barycentric coordinates of the candidates in their cells are uniform (each coordinate's
     marginal is Beta(1, 3)), and accepted fraction per scalar bin follows a(s)/A_c."""
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
     from pbvr.addon.core import camera as C, streaming
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -339,7 +339,7 @@ def _reference_check(image, ref, sigmas=4.5):
 def test_streaming_matches_reference(blender, where):
     """A jittered blob against the exact reference: camera outside, close, and inside the mesh
     (the per-cell radius and culling near the eye)."""
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.reference import render_reference
     from pbvr.addon.core.transfer_function import TransferFunction
@@ -402,7 +402,7 @@ def test_perspective_slab_from_the_eye_to_far_behind(blender, tmp_path, path_kin
 
 
 def test_same_seed_same_image_other_seed_other_image(blender):
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -572,7 +572,7 @@ def test_interior_depth_bounds_are_below_the_true_distance():
 def test_optical_depth_cut_drops_hidden_cells_with_bias_below_its_bound(blender):
     """Opaque on half of the range (α = 1): the cut leaves out cells inside the opaque part, draws
     fewer candidates, and the image equals the uncut one within the noise (bound e^-9.5 < 1e-4)."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import camera as C, streaming
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -663,7 +663,7 @@ def test_optical_depth_cut_on_trilinear_cells_drops_hidden_cells_with_bias_below
     """Pyramids (hexahedra with a repeated apex on the streaming path) opaque on half of the range
     (α = 1): the cut leaves out cells inside the opaque part and the image equals the uncut one
     within the noise (bound e^-9.5)."""
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import camera as C, streaming
     from pbvr.addon.core.transfer_function import TransferFunction
 

@@ -86,7 +86,7 @@ def _legacy_tf(s, lo, hi):
 
 def _tree_tf(s, lo, hi):
     """The TF read from the ramp and the curve themselves (what renders once they are edited)."""
-    from pbvr.addon import tf_nodes
+    from pbvr.addon.scene import tf_nodes
     from pbvr.addon.core.transfer_function import TransferFunction
 
     (cx, rgb), (ox, oa) = tf_nodes.tree_knots(s)
@@ -112,7 +112,8 @@ RAMP_SLACK = 0.05 / 255  # between the map's knots the displayed ramp errs a lit
 
 
 def test_import_makes_a_hidden_node_group_and_renders_the_tf_as_before(scene, boxfile):
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
     from pbvr.addon.core.tf_graph import COLORMAP_RAMP_ERROR
 
     vol = api.import_volume(boxfile[0], field="s", colormap="inferno", opacity_points=[(0.3, 0.0), (0.9, 0.4)],
@@ -194,7 +195,8 @@ def test_paraview_preset_round_trip_through_ramp_and_curve(scene, boxfile, tmp_p
 
 
 def test_curve_with_smooth_handles_is_sampled_as_blender_evaluates_it(scene, boxfile):
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
 
     vol = api.import_volume(boxfile[0], field="s", scalar_range=(0.0, 1.0), opacity_points=[(0, 0.1), (1, 0.5)])
     s = vol.pbvr_volume
@@ -217,7 +219,8 @@ def test_curve_with_smooth_handles_is_sampled_as_blender_evaluates_it(scene, box
 def test_file_saved_with_numeric_points_opens_migrated_and_renders_the_same(scene, boxfile, tmp_path):
     import bpy
 
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
     from pbvr.addon.core.tf_graph import COLORMAP_RAMP_ERROR
 
     vol = api.import_volume(boxfile[0], field="s", colormap="magma",
@@ -248,7 +251,8 @@ def test_file_saved_with_numeric_points_opens_migrated_and_renders_the_same(scen
 
 
 def test_keyframed_ramp_and_settings_evaluate_at_the_frame(scene, boxfile):
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
 
     vol = api.import_volume(boxfile[0], field="s", scalar_range=(0.0, 1.0), opacity=0.2)
     s = vol.pbvr_volume
@@ -270,7 +274,9 @@ def test_keyframed_ramp_and_settings_evaluate_at_the_frame(scene, boxfile):
 
 
 def test_viewport_fingerprint_follows_the_curve(scene, boxfile):
-    from pbvr.addon import api, tf_nodes, viewport
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
+    from pbvr.addon.render import viewport
 
     vol = api.import_volume(boxfile[0], field="s", opacity=0.2)
     a = viewport.fingerprint(scene)
@@ -281,7 +287,8 @@ def test_viewport_fingerprint_follows_the_curve(scene, boxfile):
 def test_histogram_operator_counts_the_field_over_the_tf_range(scene, boxfile):
     import bpy
 
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
     from pbvr.addon.core import tf_graph
 
     vol = api.import_volume(boxfile[0], field="s", scalar_range=(0.4, 0.6))
@@ -307,7 +314,8 @@ def test_keyframed_opacity_curve_renders_each_frame_against_the_reference(scene,
     differ; a render of frame 2 reached by setting frame_current alone (as ``-f 2`` does, the render's
     own depsgraph evaluates it) is the same image bit for bit, and so are the frames of an animation
     render (``-a``: frames 1 and 2 written as EXR)."""
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
     from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.core.transfer_function import TransferFunction
 
@@ -350,7 +358,8 @@ def test_render_reads_the_tf_evaluated_in_its_depsgraph(scene, boxfile):
     """Inside ``api.evaluated_in(depsgraph)`` (what the engine's render does) the TF is the volume as
     evaluated there, not the original data: a change to the original that no depsgraph has seen yet
     is not what renders, the evaluated frame is."""
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
 
     vol = api.import_volume(boxfile[0], field="s", scalar_range=(0.0, 1.0), opacity=0.2)
     pts = vol.pbvr_volume.tf_tree.nodes[tf_nodes.OPACITY_NODE].mapping.curves[0].points
@@ -393,7 +402,9 @@ class _Layout:
 def test_volume_panel_draws_the_ramp_histogram_and_curve(scene, boxfile):
     import bpy
 
-    from pbvr.addon import api, panels, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.ui import panels
+    from pbvr.addon.scene import tf_nodes
 
     vol = api.import_volume(boxfile[0], field="s")
     calls = []
@@ -422,7 +433,8 @@ def test_volume_panel_draws_the_ramp_histogram_and_curve(scene, boxfile):
 def test_keyed_curve_and_ramp_survive_save_and_reopen(scene, boxfile, tmp_path):
     import bpy
 
-    from pbvr.addon import api, tf_nodes
+    from pbvr.addon import api
+    from pbvr.addon.scene import tf_nodes
 
     vol = api.import_volume(boxfile[0], field="s", scalar_range=(0.0, 1.0), opacity=0.2)
     tree = vol.pbvr_volume.tf_tree

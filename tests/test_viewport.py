@@ -1,5 +1,5 @@
 """The live viewport's stepper (issue 11 §1), driven as Blender would drive it, without a window:
-the session of ``addon/viewport.py`` inside a GPU context with a region-like camera (the view and
+the session of ``addon/render/viewport.py`` inside a GPU context with a region-like camera (the view and
 window matrices a ``RegionView3D`` has), and its reset rules through real depsgraph updates."""
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ def _camera(**kw):
 
 @pytest.mark.parametrize("kind", ["persp", "ortho"])
 def test_region_matrices_give_the_camera_back(kind):
-    from pbvr.addon import viewport
+    from pbvr.addon.render import viewport
     from pbvr.addon.core.camera import Camera
 
     cam = (_camera() if kind == "persp" else
@@ -53,7 +53,8 @@ def test_stepped_viewport_ends_on_the_final_render(slab_scene):
     """Time slices of one repetition and more end on exactly the image F12 makes with the same
     camera, seed and settings (the repetitions do not depend on how they are batched), and every
     slice's status says how far it is."""
-    from pbvr.addon import api, engine, gpu_context, viewport
+    from pbvr.addon import api
+    from pbvr.addon.render import engine, gpu_context, viewport
 
     scene, _ = slab_scene
     cam = _camera()
@@ -94,7 +95,7 @@ def test_stepped_viewport_ends_on_the_final_render(slab_scene):
 
 
 def test_moving_view_renders_reduced_then_refines(slab_scene):
-    from pbvr.addon import gpu_context, viewport
+    from pbvr.addon.render import gpu_context, viewport
 
     scene, _ = slab_scene
     scene.pbvr.viewport_divisor = 4
@@ -117,7 +118,7 @@ def test_moving_view_renders_reduced_then_refines(slab_scene):
 
 
 def test_upscale_is_nearest_neighbour():
-    from pbvr.addon import viewport
+    from pbvr.addon.render import viewport
 
     small = np.arange(2 * 3 * 4, dtype=np.float32).reshape(2, 3, 4)
     big = viewport.upscale(small, 6, 4)
@@ -133,7 +134,7 @@ def test_reset_rules_follow_real_depsgraph_updates(slab_scene):
     fingerprint as well (``data_changed``), as here after each change. A selection changes neither."""
     import bpy
 
-    from pbvr.addon import viewport
+    from pbvr.addon.render import viewport
 
     scene, vol = slab_scene
     session = viewport.ViewportSession()
@@ -172,7 +173,7 @@ def test_reset_rules_follow_real_depsgraph_updates(slab_scene):
 
 
 def test_stored_only_scene_says_so_in_the_viewport(slab_scene):
-    from pbvr.addon import gpu_context, viewport
+    from pbvr.addon.render import gpu_context, viewport
 
     scene, _ = slab_scene
     scene.pbvr.render_path = "STORED"
@@ -196,7 +197,7 @@ def test_view_draw_draws_the_running_mean_into_the_region(slab_scene):
     import gpu
     from mathutils import Matrix
 
-    from pbvr.addon import engine, gpu_context
+    from pbvr.addon.render import engine, gpu_context
 
     scene, _ = slab_scene
     scene.pbvr.repetition_level = 4

@@ -1,4 +1,4 @@
-"""The legend in the 3D viewport (issue 11 §4): a POST_PIXEL draw handler (addon/viewport_legend.py)
+"""The legend in the 3D viewport (issue 11 §4): a POST_PIXEL draw handler (addon/ui/viewport_legend.py)
 that draws the scalar bar with gpu and blf from core/legend.py's layout. The bpy module opens no
 window, so Blender's own call of the handler in a 3D view cannot happen here. What is tested: the
 handler is added by register() and removed by unregister(); the layout with blf's text sizes sits in
@@ -23,7 +23,7 @@ def _tf():
 
 
 def test_handler_is_added_by_register_and_removed_by_unregister(blender):
-    from pbvr.addon import viewport_legend
+    from pbvr.addon.ui import viewport_legend
 
     assert viewport_legend._handle is not None  # pbvr.register() (the blender fixture) added it
     old = viewport_legend._handle
@@ -58,7 +58,9 @@ def legend_scene(scene, tmp_path):
 
 
 def test_what_is_drawn_comes_from_renders_and_the_setting_toggles_it(legend_scene):
-    from pbvr.addon import api, rendering, viewport_legend
+    from pbvr.addon import api
+    from pbvr.addon.render import rendering
+    from pbvr.addon.ui import viewport_legend
 
     scene, vol = legend_scene
     api.STATE.legend_sources.clear()
@@ -78,7 +80,7 @@ def test_what_is_drawn_comes_from_renders_and_the_setting_toggles_it(legend_scen
 
 @pytest.mark.parametrize("position", ["top-left", "bottom-right"])
 def test_blf_layout_sits_in_its_corner(blender, position):
-    from pbvr.addon import viewport_legend
+    from pbvr.addon.ui import viewport_legend
     from pbvr.addon.core import legend
 
     W, H = 320, 200
@@ -99,7 +101,8 @@ def test_the_handler_draws_the_layout_into_the_region(legend_scene, monkeypatch)
     import gpu
     from mathutils import Matrix
 
-    from pbvr.addon import gpu_context, rendering, viewport_legend
+    from pbvr.addon.render import gpu_context, rendering
+    from pbvr.addon.ui import viewport_legend
     from pbvr.addon.core import mesh as mesh_mod
 
     scene, vol = legend_scene
@@ -156,7 +159,8 @@ def test_the_handler_draws_the_layout_into_the_region(legend_scene, monkeypatch)
 def test_the_viewport_ensemble_fills_what_the_handler_shows(legend_scene):
     import bpy
 
-    from pbvr.addon import api, gpu_context, viewport
+    from pbvr.addon import api
+    from pbvr.addon.render import gpu_context, viewport
     from pbvr.addon.core.camera import Camera
 
     scene, vol = legend_scene

@@ -100,7 +100,7 @@ MAX_PAIRS = 1 << 30  # pairs per repetition (invocation ids and group ids stay e
 class Method:
     """A way the streaming path draws a volume's cells: its name (the command line's ``--method``,
     lower case; the Method setting's, upper case), its label and description in the interface, and
-    the passes of the ensemble that draw it (names of ``addon/ensemble.py``'s PASSES, in order)."""
+    the passes of the ensemble that draw it (names of ``addon/render/ensemble.py``'s PASSES, in order)."""
 
     name: str
     label: str

@@ -124,7 +124,7 @@ class TextBox:
 class LegendLayout:
     """Where everything of a legend goes, in image pixels (columns from the left, rows from the
     top, end-exclusive boxes), before clipping to the image: what :func:`draw_legend` rasterises
-    and the viewport's draw handler (addon/viewport_legend.py) draws with ``gpu`` and ``blf``."""
+    and the viewport's draw handler (addon/ui/viewport_legend.py) draws with ``gpu`` and ``blf``."""
 
     panel: tuple  # (x0, y0, x1, y1)
     bar: tuple  # (x0, y0, x1, y1)

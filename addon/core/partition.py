@@ -1,6 +1,6 @@
 """Partitioned meshes (issue 14 §3): a mesh split into pieces, rendered piece by piece and
 composited exactly per repetition. No ``bpy`` here: the files, the survey, the partitioner, the
-per-repetition composite and the accumulation; ``addon/partitioned.py`` renders the pieces.
+per-repetition composite and the accumulation; ``addon/cli/partitioned.py`` renders the pieces.
 
 **Why it is exact.** A repetition of PBVR is a Poisson process of opaque particles with density
 ρ(s(x)) over the mesh, and a subpixel shows the nearest particle its centre ray meets (PBVR.md §2).

@@ -1,6 +1,6 @@
-"""Blender's ``gpu`` and ``mathutils`` modules, the part addon/ensemble.py uses, on moderngl.
+"""Blender's ``gpu`` and ``mathutils`` modules, the part addon/render/ensemble.py uses, on moderngl.
 
-With :func:`install`, ``import gpu`` and ``import mathutils`` inside addon/ensemble.py get these
+With :func:`install`, ``import gpu`` and ``import mathutils`` inside addon/render/ensemble.py get these
 stand-ins, so the harness runs the Blender host code itself (``EnsembleRenderer``: its passes, their
 order, dispatch sizes, texture slots, uniform values and the exact-id re-run) on an EGL context,
 and the GLSL is the project's own files as ensemble.py assembles them. What differs from Blender is

@@ -8,7 +8,7 @@ Meshes: n³ hexahedra of the box [−½, ½]³, 6 tetrahedra each (Kuhn split, c
 nodes jittered by ±0.15 h, a smooth point field of two Gaussian blobs; TF viridis with an opacity
 ramp 0 → 0.3 over the field range, unit_length ≈ one cell (VolumeMesh.default_unit_length). The
 camera is camera.frame_bounds' oblique perspective view of the box. Tables come from
-addon/core/streaming.py; the host is addon/ensemble.py's EnsembleRenderer itself, its ``gpu``
+addon/core/streaming.py; the host is addon/render/ensemble.py's EnsembleRenderer itself, its ``gpu``
 calls served by gpu_shim.py on moderngl, and the kernels are gpu_shaders/stream_*.glsl (host.py).
 
 A volume's tables index fewer than 2²⁴ cells (streaming.supported: indices are exact floats), so a
@@ -45,7 +45,7 @@ import gpu_shim  # noqa: E402
 from blob_field import blobs  # noqa: E402
 import host  # noqa: E402
 
-HOST = None  # host.Host, set up by main(): ctx, ensemble (addon/ensemble.py), the core modules
+HOST = None  # host.Host, set up by main(): ctx, ensemble (addon/render/ensemble.py), the core modules
 core = streaming = None
 VTK_TETRA = 10  # cells.VTK_TETRA
 
@@ -355,7 +355,7 @@ def markdown(info: dict, rows: list[dict], meshes: list[dict], note: str = "") -
               "Volumes > 1: the tables index < 2²⁴ cells per volume, so the box is split along x into that many "
               "volumes (whole hexahedra). reps/dispatch: the repetitions per dispatch during the timed batches "
               "(host: as `EnsembleRenderer.step` sizes them, doubling from 1 while a dispatch takes less than half of "
-              "its `DISPATCH_TARGET_S`; K: always K). The host code is addon/ensemble.py itself, run through "
+              "its `DISPATCH_TARGET_S`; K: always K). The host code is addon/render/ensemble.py itself, run through "
               "bench/gpu/gpu_shim.py.", ""]
     return "\n".join(lines)
 

@@ -1,4 +1,4 @@
-"""The Blender host of the streaming kernels (addon/ensemble.py) on a moderngl EGL context.
+"""The Blender host of the streaming kernels (addon/render/ensemble.py) on a moderngl EGL context.
 
 :func:`setup` creates the context, installs the ``gpu``/``mathutils`` stand-ins of gpu_shim.py and
 loads the repository's ``addon`` folder as a package under an alias (the folder on a GPU machine
@@ -73,12 +73,12 @@ def load_addon():
         pkg.__file__ = os.path.join(ADDON_DIR, "__init__.py")
         pkg.__package__ = ALIAS
         sys.modules[ALIAS] = pkg
-    ensemble = importlib.import_module(f"{ALIAS}.ensemble")
+    ensemble = importlib.import_module(f"{ALIAS}.render.ensemble")
     core = {name: importlib.import_module(f"{ALIAS}.core.{name}")
             for name in ("cells", "mesh", "colormaps", "transfer_function", "streaming", "camera")}
     heavy = [m for m in ("bpy", "pyvista", "vtk", "vtkmodules") if m in sys.modules]
     if heavy:
-        raise RuntimeError(f"loading addon/ensemble.py pulled in {', '.join(heavy)}")
+        raise RuntimeError(f"loading addon/render/ensemble.py pulled in {', '.join(heavy)}")
     return ensemble, core
 
 

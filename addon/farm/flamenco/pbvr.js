@@ -106,5 +106,5 @@ function py(s) {
 }
 
 function pythonCall(module, fn, args) {
-    return `import importlib; importlib.import_module(${py(module + ".addon.parts")}).${fn}(${args})`;
+    return `import importlib; importlib.import_module(${py(module + ".addon.render.parts")}).${fn}(${args})`;
 }

@@ -1,0 +1,280 @@
+"""Command line: ``python -m pbvr render|reference|demo|info ...``.
+
+``render`` builds the same Blender scene the UI would (a volume object, a camera, the PBVR
+render settings) in the ``bpy`` module, renders it with the PBVR engine and writes the EXR;
+``reference`` runs the exact renderer of the numerical core (no Blender). Both print, as their last
+line, one JSON object with the run's numbers. Every user error is one line ``pbvr: error: ...``
+and exit code 2; inputs are checked before Blender is even imported.
+
+On a terminal, long work (particle generation, the repetitions, the reference) shows a progress bar
+on stderr (:mod:`.core.terminal`); with stderr not a terminal, or ``--quiet``, nothing is drawn.
+The ``EGL Error`` lines that Mesa prints while Blender creates its GPU context are left out (they
+are harmless: see :class:`.core.terminal.DriverLines`); ``--verbose`` keeps them and adds a line per
+stage.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from . import common
+from . import cycles as cycles_cli, distributed, partitioned
+from .common import EXIT_USAGE, CLIError, Parser, note, prepare  # noqa: F401  (cli.CLIError, cli.prepare)
+from ..core import exr, partition
+from ..core.cells import supported_type_names
+from ..core.ipbr import DEFAULT_METHOD, METHODS
+from ..core.errors import PBVRError, user_message  # noqa: F401  (cli.PBVRError)
+from ..core.mesh import read_mesh
+from ..core.reference import render_reference
+from ..core.terminal import Progress
+
+
+def _add_output_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress bar and no notes on stderr (errors still print); the summary JSON stays")
+    g.add_argument("-v", "--verbose", action="store_true",
+                   help="a line per stage on stderr, and Blender's GPU driver lines (EGL) left in")
+
+
+def _add_scene_options(p: argparse.ArgumentParser) -> None:
+    _add_output_options(p)
+    p.add_argument("input", help="volume mesh file (.vtu, .vtk, ... anything pyvista reads)")
+    p.add_argument("--field", help="scalar field (default: the first array)")
+    p.add_argument("--component", default=None,
+                   help="magnitude (of a tensor: its Frobenius norm), a component index 0, 1, 2, ... (x, y, z "
+                        "for 0, 1, 2), or for tensors von_mises, eigen_max, eigen_mid, eigen_min")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--tf", metavar="PRESET.json", help="ParaView colour/opacity preset (rescaled to the range)")
+    g.add_argument("--colormap", default="viridis",
+                   help="any of matplotlib's colour maps by name, e.g. plasma, twilight_shifted, viridis_r "
+                        "(default viridis)")
+    o = p.add_mutually_exclusive_group()
+    o.add_argument("--opacity", type=float, help="constant opacity per unit length")
+    o.add_argument("--opacity-points", metavar="s0,a0,s1,a1,...",
+                   help="opacity curve knots: scalar value, opacity (data units)")
+    p.add_argument("--opacity-field", metavar="NAME",
+                   help="colour by --field, opacity by this field (ParaView's separate opacity array): the "
+                        "opacity curve spans its data range")
+    p.add_argument("--opacity-component", default=None, help="component of --opacity-field (as --component)")
+    p.add_argument("--opacity-expr", metavar="EXPR",
+                   help="multivariate opacity over the --opacity-curve names, e.g. \"a*b\" or \"0.5*a+0.5*b\" "
+                        "(+ - * / **, min, max; non-decreasing in each curve)")
+    p.add_argument("--opacity-curve", action="append", default=[], metavar="NAME=FIELD:s0,a0,s1,a1,...",
+                   help="a named opacity curve of a field (data units; FIELD[COMPONENT]), repeatable")
+    p.add_argument("--range", nargs=2, type=float, metavar=("MIN", "MAX"), help="scalar range of the TF")
+    p.add_argument("--range-mode", choices=("series", "step"), default="series",
+                   help="time series without --range: the field's range over every step (default: the colours "
+                        "of an animation hold still) or the rendered step's own")
+    p.add_argument("--unit-length", type=float, help="opacity unit length (default: about one cell)")
+    p.add_argument("--camera", metavar="CAMERA.json", help="camera description (default: frame the volume)")
+    p.add_argument("--size", nargs=2, type=int, default=[256, 256], metavar=("W", "H"),
+                   help="image width and height in pixels")
+    p.add_argument("--step", type=int, help="time step index (PVD, Exodus, OpenFOAM, numbered series name_#.vtu)")
+    p.add_argument("--time", type=float, help="time value: the nearest time step")
+    p.add_argument("--block", help="block of a multi-block file ('/'-separated names)")
+    p.add_argument("--nan-policy", choices=("error", "skip"), default="error",
+                   help="non-finite field values: an error (default), or skip the cells touching them")
+    p.add_argument("--shading", choices=("none", "lambert"), default="lambert",
+                   help="Lambert shading by the field's gradient under a headlight (default), or none")
+    p.add_argument("--out", required=True, metavar="OUT.exr",
+                   help="the image to write: float32 EXR, scene-linear, with the error and depth channels")
+    p.add_argument("--png", metavar="OUT.png", help="also write an 8-bit preview")
+    c = p.add_argument_group("clipping: the volume is kept inside every plane and box (the mesh's coordinates)")
+    c.add_argument("--clip-plane", action="append", nargs=6, type=float, default=[],
+                   metavar=("PX", "PY", "PZ", "NX", "NY", "NZ"),
+                   help="keep the side of the plane through P that the normal N points to; repeatable")
+    c.add_argument("--clip-box", action="append", nargs=6, type=float, default=[],
+                   metavar=("XMIN", "XMAX", "YMIN", "YMAX", "ZMIN", "ZMAX"),
+                   help="keep the inside of this axis-aligned box; repeatable")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="pbvr", description="Particle-based volume rendering of unstructured meshes")
+    parser.add_argument("--version", action="version", version=f"pbvr {common.version()}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    r = sub.add_parser("render", help="render with the PBVR engine (Blender, GPU module)")
+    _add_scene_options(r)
+    r.add_argument("--lr", type=int, default=32, help="repetition level Lr")
+    r.add_argument("--ls", type=int, default=2, help="subpixel level Ls")
+    r.add_argument("--radius", type=float, default=0.0, help="particle radius (default: half a subpixel)")
+    r.add_argument("--seed", type=int, default=0, help="random seed: the same seed gives the same image")
+    r.add_argument("--sampling", choices=("independent", "stratified"), default="independent",
+                   help="stratified: repetitions in groups of --strata drawn as a Latin hypercube, each still "
+                        "exact, the error from the spread between groups (streaming path only; it lowers the "
+                        "error of I-PBR's ray events, and of particles only where they are large against their "
+                        "cells' blocks)")
+    r.add_argument("--strata", type=int, default=16, help="repetitions per stratified group G (1..256)")
+    r.add_argument("--device", choices=("auto", "gpu", "cpu"), default=None,
+                   help="streaming path: the GPU's kernels, the CPU engine (numba), or auto: the CPU engine where "
+                        "the GPU is a software rasteriser such as llvmpipe (default: PBVR_DEVICE, else gpu)")
+    r.add_argument("--max-particles", type=int, default=0,
+                   help="budget of expected particles (streaming: candidates) per frame, checked before any work "
+                        "(default: streaming 2e9 candidates, a time bound; stored: tied to free memory)")
+    r.add_argument("--path", choices=("auto", "streaming", "stored"), default="auto",
+                   help="streaming (particles made and drawn on the GPU, tetrahedra), stored particles, or "
+                        "auto: streaming where the mesh allows it; the summary's 'path' says which ran")
+    r.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+                   help="streaming path: object-space particles (opbr, the default), image-space exact ray "
+                        "events per tetrahedron (ipbr), or per cell the cheaper (hybrid: faster where cells are "
+                        "optically thick, O-PBR elsewhere; bench/results/methods.md)")
+    r.add_argument("--target-error", type=float, default=0.0,
+                   help="add repetitions until the RMS standard error is at most this")
+    r.add_argument("--max-repetitions", type=int, default=1024, help="cap for --target-error")
+    r.add_argument("--denoise", action="store_true",
+                   help="denoise in Blender's compositor (Denoise node, OpenImageDenoise, with the Denoising "
+                        "Albedo and Normal passes; alpha by a second node): R G B A are then the denoised image (biased: it can smear "
+                        "thin structures and sharp TF steps), raw.R/G/B/A the render as without --denoise, "
+                        "albedo.* and normal.* the passes; --png shows the denoised image")
+    distributed.add_render_options(r)  # --first-repetition/--repetitions/--stats/--dask/--frames/--chunk
+    partitioned.add_render_options(r)  # --pieces-per-task (.pvtu/.vtm inputs, issue 14 §3)
+    cycles_cli.add_render_options(r)  # --renderer cycles, --samples, --look, --pixel-filter (issue 13)
+    g = r.add_argument_group("surfaces and lines, drawn in the same passes (stochastic transparency)")
+    g.add_argument("--surface", action="append", default=[], metavar="FILE",
+                   help="a surface mesh file (anything pyvista reads), in the volume's coordinates; repeatable")
+    g.add_argument("--surface-opacity", type=float, default=1.0, metavar="A",
+                   help="opacity of --surface meshes (below 1: stochastic transparency)")
+    g.add_argument("--surface-color", nargs=3, type=float, default=[0.8, 0.8, 0.8], metavar=("R", "G", "B"),
+                   help="scene-linear RGB, as Blender's colour fields hold (0.8 shows as 231 of 255)")
+    g.add_argument("--boundary", type=float, metavar="A", help="the volume's external faces at opacity A")
+    g.add_argument("--isosurface", metavar="VALUE[,VALUE]", help="isosurfaces of the field (TF colours)")
+    g.add_argument("--streamlines", action="store_true", help="streamlines of a vector field")
+    g.add_argument("--seeds", type=int, default=100, help="seed count for streamlines (random cell centres)")
+    g.add_argument("--vector", help="vector field for --streamlines (default: the first 3-component one)")
+    g.add_argument("--hyperstreamlines", metavar="TENSOR", help="hyperstreamlines of a symmetric tensor field")
+    g.add_argument("--eigen", choices=("major", "medium", "minor"), default="major",
+                   help="the eigenvector that --hyperstreamlines follow")
+    g.add_argument("--line-width", type=float, default=2.0, help="line width in pixels")
+    g.add_argument("--line-opacity", type=float, default=1.0, help="opacity of the lines")
+    r.add_argument("--view-transform", default="Standard", metavar="NAME",
+                   help="the Blender scene's view transform (default Standard: the PNG shows the colour map's "
+                        "colours as matplotlib draws them; AgX, Filmic, ... change them, and the PNG is then "
+                        "written through it); the EXR stays scene-linear")
+    lg = r.add_argument_group("colour legend, composited into the image")
+    lg.add_argument("--legend", action="store_true", help="draw a scalar bar (field, range, ticks, data time)")
+    lg.add_argument("--legend-position", choices=("top-left", "top-right", "bottom-left", "bottom-right"),
+                    default="top-right", help="the image corner the bar stands in")
+    lg.add_argument("--legend-size", type=float, default=0.4, metavar="F",
+                    help="bar height as a fraction of the image height (default 0.4)")
+    f = sub.add_parser("reference", help="exact emission-absorption reference (no Blender)")
+    _add_scene_options(f)
+    d = sub.add_parser("demo", help="render the bundled demo to out/demo.exr and out/demo.png")
+    _add_output_options(d)
+    d.add_argument("--out-dir", default="out", help="folder of demo.exr and demo.png")
+    d.add_argument("--size", nargs=2, type=int, default=[512, 512], metavar=("W", "H"),
+                   help="image width and height in pixels")
+    distributed.add_merge_parser(sub, _add_output_options)
+    i = sub.add_parser("info", help="list a mesh's cells and fields")
+    _add_output_options(i)
+    i.add_argument("input")
+    return parser
+
+
+# -- commands -----------------------------------------------------------------------------------
+def cmd_render(args) -> dict:
+    if partition.is_partitioned(args.input, args.pieces):  # .pvtu (.vtm with --pieces): piece by piece
+        if getattr(args, "denoise", False):
+            raise CLIError("--denoise cannot be used with a partitioned file (.pvtu/.vtm) yet")
+
+        return partitioned.cmd_render(args)
+    if args.renderer == "cycles":
+        return cycles_cli.cmd_render_cycles(args)
+    if args.dask and args.denoise:
+        raise CLIError("--denoise cannot be used with --dask: the merged parts are not denoised (yet)")
+    if args.dask:
+        return distributed.cmd_render_dask(args)
+    part = distributed.check_part_args(args)  # --repetitions N sets args.lr
+    from . import render as cli_render  # bpy: the reference, info and merge commands run without Blender
+
+    return cli_render.render_here(args, part)
+
+
+def cmd_reference(args) -> dict:
+    mesh, field, tf, cam = prepare(args)
+    t0 = time.perf_counter()
+    image = render_reference(mesh, field, tf, cam, shading=args.shading, progress=common.progress("reference"),
+                             clip=args.clip if len(args.clip) else None)
+    common.finish_progress()
+    dt = time.perf_counter() - t0
+    note(args, f"reference in {dt:.2f} s")
+    image.meta.setdefault("renderer", "reference")
+    image.meta["render_s"] = dt
+    exr.write_exr(args.out, image)
+    if args.png:
+        exr.write_png(args.png, image.rgba)
+    return {"command": "reference", "input": os.path.abspath(args.input), "out": os.path.abspath(args.out),
+            "render_s": round(dt, 4), "width": image.width, "height": image.height, "field": field.name,
+            "shading": args.shading, "alpha_mean": float(image.rgba[..., 3].mean()), "mesh": args.report.as_dict(),
+            "clip_planes": len(args.clip), "clipped_cells": image.meta.get("clipped_cells")}
+
+
+def demo_path() -> str:
+    return os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.realpath(__file__)))), "assets", "demo.vtu")
+
+
+def demo_camera_json(out_dir: str) -> str:
+    path = os.path.join(out_dir, "demo_camera.json")
+    with open(path, "w") as f:
+        json.dump({"type": "persp", "position": [3.4, -4.2, 2.4], "target": [0.0, 0.0, 0.0],
+                   "up": [0.0, 0.0, 1.0], "fov_deg": 32.0}, f)
+    return path
+
+
+def cmd_demo(args) -> dict:
+    os.makedirs(args.out_dir, exist_ok=True)
+    argv = ["render", demo_path(), "--field", "density", "--colormap", "plasma",
+            "--opacity-points", "0.05,0,0.4,0.35,1.2,0.8", "--unit-length", "0.1",
+            "--camera", demo_camera_json(args.out_dir), "--size", str(args.size[0]), str(args.size[1]),
+            "--lr", "64", "--ls", "2", "--out", os.path.join(args.out_dir, "demo.exr"),
+            "--png", os.path.join(args.out_dir, "demo.png")]
+    argv += ["--quiet"] if args.quiet else ["--verbose"] if args.verbose else []
+    return cmd_render(build_parser().parse_args(argv))
+
+
+def cmd_info(args) -> dict:
+    mesh = read_mesh(args.input)
+    b = mesh.bounds
+    # cells as the file has them; polyhedra and prisms also under "decomposed" (split into
+    # tetrahedra about their centroids when read, their centroids added to the points)
+    return {"command": "info", "input": os.path.abspath(args.input), "points": len(mesh.points),
+            "cells": mesh.cell_counts(), "decomposed": mesh.decomposed,
+            "supported_cell_types": supported_type_names(),
+            "ignored_cells": mesh.ignored_cells, "bounds": b.tolist(),
+            "point_fields": {k: list(np.shape(v)[1:]) for k, v in mesh.point_data.items()},
+            "cell_fields": {k: list(np.shape(v)[1:]) for k, v in mesh.cell_data.items()}}
+
+
+def cmd_merge(args) -> dict:
+    return distributed.cmd_merge(args)
+
+
+COMMANDS = {"render": cmd_render, "reference": cmd_reference, "demo": cmd_demo, "info": cmd_info,
+            "merge": cmd_merge}
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        common.PROGRESS = Progress(enabled=False if args.quiet else None)  # draws only on a terminal
+        summary = COMMANDS[args.command](args)
+    except Exception as exc:  # a user error (core/errors.py) is one line and exit 2; a bug a traceback
+        common.finish_progress()  # the error goes on a line of its own
+        msg = user_message(exc, first_line=True)
+        if msg is None:
+            raise
+        print(f"pbvr: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("pbvr: error: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        common.finish_progress()
+    sys.stdout.flush()
+    print(json.dumps(summary))
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,128 @@
+"""Which device renders the streaming path: the GPU's kernels or the CPU engine (core/cpu_engine.py).
+
+``auto`` takes the CPU engine where the GPU is a software rasteriser (Mesa's llvmpipe, lavapipe or
+softpipe, SwiftShader, Microsoft Basic Render Driver) and the scene is one the engine renders, the GPU
+otherwise; ``gpu`` and ``cpu`` ask for one (``cpu`` is an error where the engine cannot render the
+scene, never a silent fallback). The choice and its reason go into the render's meta (``device``,
+``device_reason``: the EXR header's ``pbvr.device``, ``pbvr.device_reason``).
+
+The setting is read from the environment variable ``PBVR_DEVICE`` (auto, gpu, cpu; unset: gpu), so
+that the command line, scripts and tests pick it without a scene property. :class:`CpuRenderer`
+gives the CPU engine the interface of ``ensemble.EnsembleRenderer`` that ``engine.py`` uses; with
+a setting other than gpu, :func:`view_tables` builds the per-camera tables compiled as well.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+from ..core import cpu_engine, streaming
+from ..core.errors import PBVRError
+from .gpu_renderer import RenderCancelled, RenderStats
+
+DEVICES = ("auto", "gpu", "cpu")
+SOFTWARE_RENDERERS = ("llvmpipe", "lavapipe", "softpipe", "swiftshader", "microsoft basic render driver")
+ENV = "PBVR_DEVICE"
+
+
+def requested() -> str:
+    """The device setting: PBVR_DEVICE (auto, gpu or cpu), gpu where it is unset."""
+    v = os.environ.get(ENV, "gpu").strip().lower() or "gpu"
+    if v not in DEVICES:
+        raise PBVRError(f"{ENV} must be one of {', '.join(DEVICES)}, not {v!r}")
+    return v
+
+
+def gpu_renderer_name() -> str:
+    try:
+        import gpu
+
+        return str(gpu.platform.renderer_get())
+    except Exception:  # no GPU module (bpy without a context): only the CPU engine could render
+        return ""
+
+
+def is_software(renderer: str) -> bool:
+    """True for a software rasteriser's renderer string (llvmpipe, lavapipe, SwiftShader, ...)."""
+    r = renderer.lower()
+    return any(s in r for s in SOFTWARE_RENDERERS)
+
+
+def choose(want: str, draws, renderer: str, surfaces=(), sampling: str = "independent", features: bool = False,
+           method: str = "opbr") -> tuple[str, str]:
+    """("gpu" | "cpu", why) for the setting ``want`` and this scene."""
+    if want == "gpu":
+        return "gpu", "the device setting asks for the GPU"
+    why = cpu_engine.unsupported(draws, surfaces, sampling, features, method)
+    if want == "cpu":
+        if why:
+            raise PBVRError(f"the CPU engine cannot render this scene: {why}")
+        return "cpu", "the device setting asks for the CPU engine"
+    if not is_software(renderer):
+        return "gpu", f"auto: a hardware GPU ({renderer or 'unknown'})"
+    if why:
+        return "gpu", f"auto: the GPU is a software rasteriser ({renderer}), but the CPU engine lacks {why}"
+    return "cpu", f"auto: the GPU is a software rasteriser ({renderer})"
+
+
+def view_tables(vol, model_view, half_extent, ortho: bool, width: int, radius: float = 0.0,
+                optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT, clip=None) -> streaming.ViewTables:
+    """A camera's view tables: compiled (cpu_engine.view_tables, the same tables) where the device
+    setting is not gpu, numba imports and there is no clip region; numpy's otherwise."""
+    if requested() != "gpu" and (clip is None or not len(clip)) and cpu_engine.available() is None:
+        return cpu_engine.view_tables(vol, model_view, half_extent, ortho, width, radius, optical_depth_cut)
+    return streaming.view_tables(vol, model_view, half_extent, ortho, width, radius,
+                                 optical_depth_cut=optical_depth_cut, clip=clip)
+
+
+class CpuRenderer:
+    """The CPU engine behind EnsembleRenderer's interface (render, draws, K, resident_bytes, ...)."""
+
+    sampling, strata, method, ipbr = "independent", 0, "opbr", None
+
+    def __init__(self, draws, cam, subpixel_level: int, shading: str, seed: int, reason: str = ""):
+        self.engine = cpu_engine.CpuEngine(draws, cam, subpixel_level, shading=shading, seed=seed)
+        self.draws, self.device, self.device_reason = draws, "cpu", reason
+        self.K = self.engine.K
+        self.first_repetition = 0
+
+    def resident_bytes(self) -> int:
+        e = self.engine
+        tables = sum(d.volume.resident_bytes() + d.view.resident_bytes() for d in self.draws)
+        return int(tables + e.keys.nbytes + e.colimg.nbytes + e.rays.nbytes)
+
+    def render(self, repetition_level: int, target_error: float = 0.0, max_repetitions: int = 1024,
+               progress=None, cancelled=None):
+        e = self.engine
+        e.first_repetition = self.first_repetition
+        t0 = time.perf_counter()
+        try:
+            image, st = e.render(repetition_level, target_error, max_repetitions, progress=progress,
+                                 cancelled=cancelled)
+        except PBVRError as exc:
+            if "cancelled" in str(exc):
+                raise RenderCancelled() from None
+            raise
+        stats = RenderStats(repetitions=st["repetitions"], particles_drawn=st["candidates"],
+                            render_s=time.perf_counter() - t0, per_repetition_s=st["per_repetition_s"],
+                            rms_error=st["rms_error"])
+        target = float(target_error) if target_error and target_error > 0 else 0.0
+        stats.reached_target = bool(target) and stats.rms_error <= target
+        return image, stats
+
+
+def streaming_renderer(draws, cam, settings, surfaces, features: bool, make_gpu):
+    """The renderer of a streaming frame on the chosen device: ``make_gpu()`` builds the GPU's
+    (EnsembleRenderer); its ``device`` and ``device_reason`` say which and why."""
+    sampling, method = settings.sampling.lower(), settings.method.lower()
+    device, why = choose(requested(), draws, gpu_renderer_name(), surfaces, sampling, features, method)
+    if device == "cpu":
+        try:
+            return CpuRenderer(draws, cam, settings.subpixel_level, settings.shading.lower(), settings.seed, why)
+        except streaming.StreamingUnsupported as exc:
+            if requested() == "cpu":
+                raise PBVRError(f"the CPU engine cannot render this scene: {exc}") from None
+            why = f"auto: the CPU engine could not start ({exc})"
+    r = make_gpu()
+    r.device, r.device_reason = "gpu", why
+    return r

@@ -1,0 +1,117 @@
+"""The camera and the light from Blender: the scene camera as a core Camera (and back), the render
+size, objects as a depsgraph evaluates them, and the light direction."""
+from __future__ import annotations
+
+import math
+
+import bpy
+import numpy as np
+
+from ..core import camera as camera_mod
+from ..core.errors import PBVRError
+
+
+def render_size(scene) -> tuple[int, int]:
+    r = scene.render
+    return (max(1, int(r.resolution_x * r.resolution_percentage / 100)),
+            max(1, int(r.resolution_y * r.resolution_percentage / 100)))
+
+
+def evaluated(obj, depsgraph=None):
+    """``obj`` as the depsgraph evaluates it (its animated transform and data at the depsgraph's
+    frame), or ``obj`` itself without one. An animation render (``-a``) moves only the evaluated
+    copies, not the original objects."""
+    return obj.evaluated_get(depsgraph) if depsgraph is not None and obj is not None else obj
+
+
+def camera_from_blender(scene, width: int | None = None, height: int | None = None,
+                        depsgraph=None) -> camera_mod.Camera:
+    """The scene camera as a core Camera (world space; fov and ortho scale along the width), as
+    evaluated in ``depsgraph`` if given."""
+    cam = evaluated(scene.camera, depsgraph)
+    if cam is None:
+        raise PBVRError("the scene has no camera")
+    w0, h0 = render_size(scene)
+    w, h = width or w0, height or h0
+    m = np.array(cam.matrix_world, dtype=np.float64)
+    pos = m[:3, 3]
+    forward = -m[:3, 2] / np.linalg.norm(m[:3, 2])
+    up = m[:3, 1] / np.linalg.norm(m[:3, 1])
+    d = cam.data
+    aspect = (h * scene.render.pixel_aspect_y) / (w * scene.render.pixel_aspect_x)
+    fit = d.sensor_fit
+    horizontal = fit == "HORIZONTAL" or (fit == "AUTO" and aspect <= 1.0)
+    if d.type == "ORTHO":
+        scale = d.ortho_scale if horizontal else d.ortho_scale / aspect
+        return camera_mod.Camera("ortho", pos, pos + forward, up, ortho_scale=scale, width=w, height=h)
+    sensor = d.sensor_height if fit == "VERTICAL" else d.sensor_width
+    tan_half = sensor / (2.0 * d.lens)
+    if not horizontal:
+        tan_half /= aspect
+    fov = math.degrees(2.0 * math.atan(tan_half))
+    return camera_mod.Camera("persp", pos, pos + forward, up, fov_deg=fov, width=w, height=h)
+
+
+def camera_warnings(scene, depsgraph=None, near: float | None = None, far: float | None = None) -> list[str]:
+    """One line for each setting of the scene camera (as ``depsgraph`` evaluates it) and render that
+    PBVR does not draw, so that such a render says how it differs instead of being silently wrong.
+    ``near``/``far``: the depth range the render covers, checked against the camera's clipping."""
+    obj = evaluated(scene.camera, depsgraph)
+    if obj is None or obj.type != "CAMERA":
+        return []
+    d, r = obj.data, scene.render
+    out = []
+    if d.type == "PANO":
+        out.append("Panoramic camera drawn as a perspective one: the image is not the panorama")
+    if d.shift_x or d.shift_y:
+        out.append("Lens shift is ignored: the volume will not line up with other renders of this camera")
+    if getattr(d, "dof", None) is not None and d.dof.use_dof:
+        out.append("Depth of field is not rendered: the image is in focus everywhere")
+    if r.use_motion_blur:
+        out.append("Motion blur is not rendered: the image is the frame's instant")
+    if r.use_multiview:
+        out.append("Stereo and multiview: only one view is rendered")
+    if r.pixel_aspect_x != r.pixel_aspect_y:
+        out.append("Non-square pixel aspect is drawn with square pixels")
+    if near is not None and far is not None and (near < d.clip_start or far > d.clip_end):
+        out.append(f"The camera's clipping range ({d.clip_start:g} to {d.clip_end:g}) is ignored: "
+                   f"the render covers depths {near:.3g} to {far:.3g}")
+    return out
+
+
+def set_scene_camera(scene, cam: camera_mod.Camera, offset=None):
+    """Create (or reuse) the scene camera from a core Camera; ``offset`` is subtracted (recentring)."""
+    from mathutils import Matrix
+
+    off = np.zeros(3) if offset is None else np.asarray(offset, dtype=np.float64)
+    obj = scene.camera
+    if obj is None or obj.type != "CAMERA":
+        data = bpy.data.cameras.new("PBVR Camera")
+        obj = bpy.data.objects.new("PBVR Camera", data)
+        scene.collection.objects.link(obj)
+        scene.camera = obj
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2] = cam.right, cam.true_up, -cam.forward
+    m[:3, 3] = cam.position - off
+    obj.matrix_world = Matrix(m.tolist())
+    d = obj.data
+    d.sensor_fit = "HORIZONTAL"
+    if cam.type == "ortho":
+        d.type = "ORTHO"
+        d.ortho_scale = cam.ortho_scale
+    else:
+        d.type = "PERSP"
+        d.angle = math.radians(cam.fov_deg)
+    scene.render.resolution_x, scene.render.resolution_y = cam.width, cam.height
+    scene.render.resolution_percentage = 100
+    scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
+    return obj
+
+
+def light_direction(scene, cam: camera_mod.Camera, depsgraph=None) -> np.ndarray:
+    """Unit vector towards the light: the first visible sun, else a headlight from the camera."""
+    for o in scene.objects:
+        if o.type == "LIGHT" and o.data.type == "SUN" and not o.hide_render:
+            z = np.array(evaluated(o, depsgraph).matrix_world, dtype=np.float64)[:3, 2]
+            return z / np.linalg.norm(z)
+    return -cam.forward

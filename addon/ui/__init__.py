@@ -1,0 +1,2 @@
+"""The user interface: properties, panels and the viewport legend. Imports ``core``, ``scene`` and
+``render``."""

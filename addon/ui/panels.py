@@ -1,0 +1,239 @@
+"""UI: render settings (Properties > Render, with the Clipping sub-panel), volume settings
+(Properties > Object) and a PBVR tab in the 3D view's sidebar (with PBVR in Cycles).
+
+``draw()`` reads no file: what a panel shows about a volume's file (its time steps, or why it
+cannot be read) comes from the render state's cache (``volumes.file_info``); when it is missing,
+drawing schedules the read on a timer, which runs after the redraw and redraws again. A failed
+read is kept too, so a broken file is not read at every redraw."""
+import functools
+
+import bpy
+
+from ..render import rendering
+from ..scene import volumes
+from .panel_base import RenderPropertiesPanel, SidebarPanel
+
+_PENDING: dict = {}  # volume object name -> its scheduled read (a bpy.app.timers function)
+
+
+def _read_later(name):
+    """Timer: read the file of volume ``name`` into the cache (outside draw()), then redraw."""
+    _PENDING.pop(name, None)
+    obj = bpy.data.objects.get(name)
+    if obj is not None and volumes.is_volume(obj):
+        volumes.read_file_info(obj.pbvr_volume)
+        for window in getattr(bpy.context.window_manager, "windows", ()):
+            for area in window.screen.areas:
+                area.tag_redraw()
+    return None  # once
+
+
+def volume_file_info(obj):
+    """The cached FileInfo of a volume's file for drawing (None: not read yet; its read is then
+    scheduled on a timer, once per volume)."""
+    info = volumes.file_info(obj.pbvr_volume)
+    if info is None and obj.name not in _PENDING:
+        fn = _PENDING[obj.name] = functools.partial(_read_later, obj.name)
+        bpy.app.timers.register(fn, first_interval=0.0)
+    return info
+
+
+class PBVR_PT_render(RenderPropertiesPanel, bpy.types.Panel):
+    bl_label = "PBVR"
+
+    def draw(self, context):
+        s = context.scene.pbvr
+        warning = rendering.view_warning(context.scene)
+        if warning:
+            self.layout.label(text=warning, icon="ERROR")
+        col = self.layout.column(align=True)
+        col.use_property_split = True
+        col.prop(s, "repetition_level")
+        col.prop(s, "subpixel_level")
+        col.label(text=f"Samples per pixel M = Lr·Ls² = {s.repetition_level * s.subpixel_level ** 2}")
+        col.prop(s, "particle_radius")
+        col.prop(s, "seed")
+        col.prop(s, "sampling")
+        if s.sampling == "STRATIFIED":
+            col.prop(s, "strata")
+        col.prop(s, "first_repetition")  # a part of a bigger render (README: Rendering on many machines)
+        col.prop(s, "viewport_divisor")
+        col.prop(s, "shading")
+        col.separator()
+        col.prop(s, "target_error")
+        sub = col.column()
+        sub.enabled = s.target_error > 0
+        sub.prop(s, "max_repetitions")
+        col.prop(s, "max_particles")
+        col.prop(s, "render_path")
+        col.prop(s, "method")
+        col.prop(s, "optical_depth_cut")
+        col.prop(s, "denoise")
+        col.separator()
+        col.prop(s, "legend")
+        sub = col.column()
+        sub.enabled = s.legend
+        sub.prop(s, "legend_position")
+        sub.prop(s, "legend_size")
+
+
+def draw_volume_settings(layout, obj):
+    s = obj.pbvr_volume
+    col = layout.column()
+    col.use_property_split = True
+    col.prop(s, "filepath")
+    col.prop(s, "field")
+    col.prop(s, "component")
+    sub = col.column()
+    sub.enabled = not s.opacity_expression
+    sub.prop(s, "opacity_field")
+    if s.opacity_field:
+        sub.prop(s, "opacity_component")
+    col.prop(s, "opacity_expression")
+    if s.opacity_expression:
+        col.prop(s, "opacity_curves")
+    col.prop(s, "unit_length")
+    col.prop(s, "particle_radius")
+    col.prop(s, "nan_policy")
+    col.prop(s, "block")
+    info = volume_file_info(obj)  # from the cache: draw() reads no file
+    if info is None:
+        col.label(text="Reading the mesh file...", icon="TIME")
+    elif info.error:
+        col.label(text=info.error.splitlines()[0], icon="ERROR")
+    n_steps = info.n_steps if info is not None else 0
+    if n_steps > 1:
+        tbox = layout.box()
+        tbox.label(text=f"Time series: {n_steps} steps")
+        tbox.prop(s, "time_mapping")
+        if s.time_mapping == "FIXED":
+            tbox.prop(s, "time_step")
+        else:
+            tbox.prop(s, "frame_offset")
+            tbox.prop(s, "time_per_frame")
+        tbox.prop(s, "keep_steps")
+        tbox.prop(s, "range_mode")
+        if s.range_mode == "SERIES" and s.series_range_key:
+            tbox.label(text=f"Range over all steps: {s.series_range[0]:.6g} .. {s.series_range[1]:.6g}")
+    box = layout.box()
+    box.label(text="Transfer Function")
+    box.prop(s, "colormap")
+    row = box.row(align=True)
+    row.prop(s, "use_auto_range")
+    sub = row.row(align=True)
+    sub.enabled = not s.use_auto_range
+    sub.prop(s, "range_min")
+    sub.prop(s, "range_max")
+    draw_graphical_tf(box, obj)
+    r = box.row(align=True)
+    r.operator("pbvr.load_preset", icon="IMPORT")
+    r.operator("pbvr.save_preset", icon="EXPORT")
+    layout.operator("pbvr.generate_particles", icon="PARTICLES")
+    geo = layout.box()
+    geo.label(text="Surfaces and Lines")
+    row = geo.row(align=True)
+    row.operator("pbvr.boundary_surface", icon="MESH_CUBE", text="Boundary")
+    row.operator("pbvr.isosurface", icon="SURFACE_DATA", text="Isosurface")
+    row = geo.row(align=True)
+    row.operator("pbvr.streamlines", icon="FORCE_WIND", text="Streamlines")
+    row.operator("pbvr.hyperstreamlines", icon="OUTLINER_DATA_CURVES", text="Hyperstreamlines")
+    if s.particles is not None:
+        layout.label(text=f"Particles: {s.particles.name}")
+
+
+def draw_graphical_tf(box, obj):
+    """The colour ramp, the histogram and the opacity curve of the volume's node group
+    (addon/scene/tf_nodes.py); the numeric points for a volume that has none yet."""
+    from ..scene import tf_nodes
+
+    s = obj.pbvr_volume
+    tree = tf_nodes.tree_of(s)
+    if tree is None:
+        box.operator("pbvr.tf_graph_create", icon="NODETREE")
+        box.label(text="Opacity curve (position in range, opacity per unit length):")
+        for p in s.opacity_points:
+            r = box.row(align=True)
+            r.prop(p, "position", text="")
+            r.prop(p, "alpha", text="")
+        r = box.row(align=True)
+        r.operator("pbvr.opacity_point_add", icon="ADD", text="")
+        r.operator("pbvr.opacity_point_remove", icon="REMOVE", text="")
+        return
+    box.label(text="Colour (x: min to max of the range)")
+    box.template_color_ramp(tree.nodes[tf_nodes.COLOR_NODE], "color_ramp", expand=True)
+    box.label(text="Opacity per unit length (x: min to max)")
+    icon = tf_nodes.histogram_icon(obj)  # computed by the operator: draw() reads no files
+    if icon is not None:
+        box.template_icon(icon_value=icon, scale=5.0)
+    r = box.row(align=True)
+    r.operator("pbvr.histogram", icon="SEQ_HISTOGRAM")
+    r.prop(s, "histogram_log", text="Log")
+    box.template_curve_mapping(tree.nodes[tf_nodes.OPACITY_NODE], "mapping")
+    box.operator("pbvr.keyframe_opacity_curve", icon="KEY_HLT")
+
+
+class PBVR_PT_volume(bpy.types.Panel):
+    bl_label = "PBVR Volume"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "object"
+
+    @classmethod
+    def poll(cls, context):
+        return volumes.is_volume(context.object)
+
+    def draw(self, context):
+        draw_volume_settings(self.layout, context.object)
+
+
+class PBVR_PT_sidebar(SidebarPanel, bpy.types.Panel):
+    bl_label = "PBVR"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.operator("pbvr.import_volume", icon="IMPORT")
+        obj = context.active_object
+        if volumes.is_volume(obj):
+            draw_volume_settings(layout, obj)
+        layout.separator()
+        layout.operator("pbvr.export_exr", icon="IMAGE_DATA")
+        if context.engine != "PBVR":
+            layout.label(text="Set Render Engine to PBVR to render volumes", icon="INFO")
+
+
+class PBVR_PT_clipping(RenderPropertiesPanel, bpy.types.Panel):
+    bl_label = "Clipping"
+    bl_parent_id = "PBVR_PT_render"
+
+    def draw(self, context):
+        layout = self.layout
+        clips = context.scene.pbvr.clip_objects
+        for i, e in enumerate(clips):
+            row = layout.row(align=True)
+            row.prop(e, "enabled", text="")
+            row.prop(e, "object", text="")
+            row.prop(e, "kind", text="")
+            row.operator("pbvr.clip_remove", icon="X", text="").index = i
+        row = layout.row(align=True)
+        row.operator("pbvr.clip_add", icon="EMPTY_SINGLE_ARROW", text="Plane").kind = "PLANE"
+        row.operator("pbvr.clip_add", icon="CUBE", text="Box").kind = "BOX"
+        row.operator("pbvr.clip_add", icon="OBJECT_DATA", text="Active").kind = "ACTIVE"
+        if clips:
+            layout.label(text="The volume is kept inside every enabled plane and box", icon="INFO")
+
+
+class PBVR_PT_cycles(SidebarPanel, bpy.types.Panel):
+    bl_label = "PBVR in Cycles"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.operator("pbvr.setup_cycles", icon="SHADING_RENDERED")
+        rep = context.scene.get("pbvr_cycles_report")
+        if rep:
+            col = layout.column(align=True)
+            col.label(text=f"{int(rep['particles']):,} particles, Lr {int(rep['lr'])}")
+            col.label(text=f"{int(rep['transparent_bounces'])} transparent bounces, {int(rep['samples'])} samples")
+
+
+CLASSES = (PBVR_PT_render, PBVR_PT_clipping, PBVR_PT_volume, PBVR_PT_sidebar, PBVR_PT_cycles)

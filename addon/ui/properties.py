@@ -1,0 +1,252 @@
+"""Settings saved in the .blend: per volume object (``Object.pbvr_volume``) and per scene
+(``Scene.pbvr``). Names follow PBVR.md (repetition_level, subpixel_level, particle_radius,
+unit_length); every one can be keyframed or driven like any Blender property."""
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
+                       PointerProperty, StringProperty)
+
+from ..core import colormaps
+from ..core.ipbr import DEFAULT_METHOD, METHOD_TABLE
+
+_MAP_ITEMS: list = []  # Blender needs a dynamic enum's strings kept alive: built once, kept here
+
+
+def map_items(self=None, context=None) -> list:
+    """Every colour map (matplotlib's, read when a menu first needs them), numbered stably."""
+    if not _MAP_ITEMS:
+        for n in colormaps.names():
+            what = f"matplotlib's {colormaps.ALIASES[n]}" if n in colormaps.ALIASES else f"matplotlib's {n}"
+            _MAP_ITEMS.append((n, n, f"The {what} colour map", "NONE", colormaps.enum_number(n)))
+    return _MAP_ITEMS
+
+
+_COLORMAP_ITEMS: list = []
+
+
+def colormap_items(self=None, context=None) -> list:
+    """:func:`map_items` and Custom (colour knots from a preset or a script)."""
+    if not _COLORMAP_ITEMS:
+        _COLORMAP_ITEMS.extend(map_items())
+        _COLORMAP_ITEMS.append(("CUSTOM", "Custom", "Colour knots loaded from a ParaView preset (scene-linear)",
+                                "NONE", colormaps.LEGACY_NUMBERS["CUSTOM"]))
+    return _COLORMAP_ITEMS
+
+
+COMPONENT_ITEMS = [("magnitude", "Magnitude", "Euclidean norm of a vector, Frobenius norm of a tensor")] + [
+    (str(i), str(i), f"Component {i}") for i in range(9)
+] + [
+    ("von_mises", "von Mises", "von Mises equivalent stress of a symmetric tensor"),
+    ("eigen_max", "Max Eigenvalue", "Largest eigenvalue of a symmetric tensor"),
+    ("eigen_mid", "Mid Eigenvalue", "Middle eigenvalue of a symmetric tensor"),
+    ("eigen_min", "Min Eigenvalue", "Smallest eigenvalue of a symmetric tensor"),
+]
+
+
+def _field_search(self, context, edit_text):
+    from ..scene import volumes
+
+    info = volumes.read_file_info(self)  # cached with the panel's: a broken file is read once
+    return [n for n in info.fields if edit_text.lower() in n.lower()]
+
+
+def _denoise_changed(self, context):  # the compositor's Denoise node on or off (addon/render/denoise.py)
+    from ..render import denoise
+
+    denoise.on_denoise_changed(self, context)
+
+
+def _opacity_changed(self, context):  # the numeric points rewrite the graphical curve (addon/scene/tf_nodes.py)
+    from ..scene import tf_nodes
+
+    tf_nodes.on_opacity_changed(self, context)
+
+
+def _colors_changed(self, context):  # a colour map or preset loads into the graphical ramp
+    from ..scene import tf_nodes
+
+    tf_nodes.on_colors_changed(self, context)
+
+
+class PBVROpacityPoint(bpy.types.PropertyGroup):
+    position: FloatProperty(name="Position", description="Place in the scalar range, 0 = min, 1 = max",
+                            default=0.0, min=0.0, max=1.0, update=_opacity_changed)
+    alpha: FloatProperty(name="Opacity", description="Opacity of a slab of one unit length",
+                         default=0.0, min=0.0, max=1.0, update=_opacity_changed)
+
+
+class PBVRVolumeSettings(bpy.types.PropertyGroup):
+    enabled: BoolProperty(name="PBVR Volume", description="This object stands for a PBVR volume",
+                          default=False)
+    filepath: StringProperty(name="Mesh File", subtype="FILE_PATH",
+                             description="Unstructured volume mesh (.vtu, .vtk, ...) read with pyvista")
+    field: StringProperty(name="Field", description="Scalar field to render", search=_field_search)
+    component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude",
+                            description="Component of a vector or tensor field, or its magnitude")
+    use_auto_range: BoolProperty(name="Auto Range", default=True,
+                                 description="Use the field's data range for the transfer function")
+    range_min: FloatProperty(name="Min", default=0.0, description="Scalar mapped to the start of the TF")
+    range_max: FloatProperty(name="Max", default=1.0, description="Scalar mapped to the end of the TF")
+    range_mode: EnumProperty(name="Range over Time", default="SERIES", items=[
+        ("SERIES", "Whole Series", "Auto range over every time step, computed once and stored: colours hold still"),
+        ("STEP", "Per Step", "Auto range of the time step shown: colours re-range at every step"),
+    ], description="For a time series with Auto Range: one range for all steps, or each step's own")
+    series_range: bpy.props.FloatVectorProperty(name="Series Range", size=2, default=(0.0, 1.0),
+                                                description="Field range over every time step (computed once)")
+    series_range_key: StringProperty(name="Series Range Key", default="",
+                                     description="File, field and component the series range was computed for")
+    colormap: EnumProperty(name="Colour Map", items=colormap_items, default=colormaps.LEGACY_NUMBERS["viridis"],
+                           update=_colors_changed,
+                           description="Colour map, any of matplotlib's (choosing one loads it into the colour ramp)")
+    custom_colors: StringProperty(name="Custom Colours", default="", update=_colors_changed,
+                                  description="JSON [x, r, g, b, ...] on [0, 1], scene-linear colours (a loaded "
+                                              "preset's, converted from its display values)")
+    opacity_points: CollectionProperty(type=PBVROpacityPoint, name="Opacity Curve")
+    tf_tree: PointerProperty(name="Transfer Function Nodes", type=bpy.types.NodeTree,
+                             description="Hidden node group with the colour ramp and the opacity curve "
+                                         "(addon/scene/tf_nodes.py); none in files saved before it existed")
+    histogram_log: BoolProperty(name="Log Histogram", default=False,
+                                description="Histogram bar heights as log10(1 + count)")
+    particle_radius: FloatProperty(name="Particle Radius", default=0.0, min=0.0, precision=6,
+                                   description="This volume's particle radius r in its local units; 0 = the "
+                                               "scene's Particle Radius (or automatic). Overlapping volumes "
+                                               "with different radii fuse exactly")
+    opacity_field: StringProperty(name="Opacity Field", default="", search=_field_search,
+                                  description="Field the opacity curve reads (ParaView's separate opacity "
+                                              "array); empty: the colour field. The curve spans its data range")
+    opacity_component: EnumProperty(name="Opacity Component", items=COMPONENT_ITEMS, default="magnitude",
+                                    description="Component of the opacity field")
+    opacity_expression: StringProperty(name="Opacity Expression", default="",
+                                       description="Multivariate opacity over the named curves below, e.g. a*b "
+                                                   "or 0.5*a + 0.5*b (+ - * / **, min, max; non-decreasing in "
+                                                   "each curve); replaces the opacity field")
+    opacity_curves: StringProperty(name="Opacity Curves", default="",
+                                   description="The expression's curves, ';'-separated: "
+                                               "a=FIELD:s0,a0,s1,a1,... (data units; FIELD[COMPONENT])")
+    unit_length: FloatProperty(name="Unit Length", default=1.0, min=1e-30, soft_min=1e-6,
+                               precision=5,
+                               description="Thickness (world units) of the slab the opacity is given for")
+    center: bpy.props.FloatVectorProperty(name="Centre", size=3, default=(0.0, 0.0, 0.0),
+                                          description="Mesh centre the object's local coordinates start from")
+    offset: bpy.props.FloatVectorProperty(name="Offset", size=3, default=(0.0, 0.0, 0.0),
+                                          description="World offset removed on import (recentred imports)")
+    nan_policy: EnumProperty(name="Non-finite Values", default="error", items=[
+        ("error", "Error", "A field with NaN or inf values is an error naming the field and the count"),
+        ("skip", "Skip Cells", "Leave out the cells touching non-finite values (they are counted)"),
+    ])
+    block: StringProperty(name="Block", default="",
+                          description="Block of a multi-block file ('/'-separated names); empty: the volume blocks")
+    time_mapping: EnumProperty(name="Time Steps", default="HOLD", items=[
+        ("FIXED", "Fixed", "Always the time step given below"),
+        ("HOLD", "Hold", "Each frame shows the latest time step at or before its time"),
+        ("NEAREST", "Nearest", "Each frame shows the time step nearest to its time"),
+    ], description="How scene frames map to the file's time steps")
+    time_step: IntProperty(name="Step", default=0, min=0, description="Time step shown with Fixed mapping")
+    frame_offset: IntProperty(name="First Frame", default=1,
+                              description="Scene frame that shows the first time step")
+    time_per_frame: FloatProperty(name="Time per Frame", default=0.0, min=0.0, precision=6,
+                                  description="Data time per scene frame; 0 = one time step per frame")
+    keep_steps: IntProperty(name="Steps in Memory", default=2, min=1,
+                            description="Most time steps of this file kept in memory (loaded lazily)")
+    center_exact: StringProperty(name="Centre (exact)", default="",
+                                 description="float64 centre of the local coordinates, as JSON")
+    particles: PointerProperty(name="Particles", type=bpy.types.Object,
+                               description="Point cloud holding the generated particles")
+    particles_key: StringProperty(name="Particle Key", default="",
+                                  description="Settings the point cloud's particles were made with")
+
+
+class PBVRClipObject(bpy.types.PropertyGroup):
+    """One clip plane or box of the scene (addon/scene/clip_objects.py, issue 11 §5)."""
+    object: PointerProperty(name="Clip Object", type=bpy.types.Object,
+                            description="Empty: the plane through its origin with normal its local +Z (a box with "
+                                        "Cube display); mesh: its bounding box")
+    kind: EnumProperty(name="Kind", default="AUTO", items=[
+        ("AUTO", "Auto", "Empty: a plane, or a box with Cube display; mesh: its bounding box"),
+        ("PLANE", "Plane", "The plane through the object's origin, keeping the side its local +Z points to"),
+        ("BOX", "Box", "The object's local box (Empty: ±display size; mesh: its bounding box): keep the inside"),
+    ])
+    enabled: BoolProperty(name="Enabled", default=True, description="Clip the volumes with this object")
+
+
+class PBVRRenderSettings(bpy.types.PropertyGroup):
+    repetition_level: IntProperty(name="Repetition Level", default=32, min=1, soft_max=1024,
+                                  description="Lr: independent particle sets averaged per image")
+    subpixel_level: IntProperty(name="Subpixel Level", default=2, min=1, max=8,
+                                description="Ls: each pixel is averaged over Ls×Ls subpixels")
+    particle_radius: FloatProperty(name="Particle Radius", default=0.0, min=0.0, precision=6,
+                                   description="World radius r of a particle; 0 = half a subpixel at the volume")
+    seed: IntProperty(name="Seed", default=0, min=0, description="The same seed gives the same image")
+    sampling: EnumProperty(name="Sampling", default="INDEPENDENT", items=[
+        ("INDEPENDENT", "Independent", "Independent repetitions"),
+        ("STRATIFIED", "Stratified", "Repetitions in groups of Strata drawn as a Latin hypercube (streaming path; "
+                                     "each repetition still exact; lowers the error of I-PBR's ray events, and of "
+                                     "particles only where they are large against their cells' blocks)"),
+    ], description="How the repetitions' random numbers relate")
+    strata: IntProperty(name="Strata", default=16, min=1, max=256,
+                        description="G: repetitions per stratified group; the error comes from the spread "
+                                    "between groups")
+    first_repetition: IntProperty(name="First Repetition", default=0, min=0,
+                                  description="Render repetitions [this, this + Repetition Level) of the seed's "
+                                              "streams: a part of a bigger render, merged exactly by "
+                                              "'python -m pbvr merge' (0: a whole render)")
+    viewport_divisor: IntProperty(name="Viewport Divisor", default=4, min=1, max=16,
+                                  description="While the view moves the viewport renders at 1/this of its "
+                                              "resolution, refined to full resolution when it stops")
+    shading: EnumProperty(name="Shading", default="LAMBERT", items=[
+        ("NONE", "None", "Transfer-function colour only"),
+        ("LAMBERT", "Lambert", "Diffuse shading from the field gradient and the scene's sun"),
+    ])
+    max_particles: IntProperty(name="Max Particles", default=0, min=0,
+                               description="Budget of expected particles (streaming: candidates) per frame, checked "
+                                           "before any work; 0 = the path's default (streaming: a time bound, "
+                                           "stored: tied to free memory)")
+    optical_depth_cut: FloatProperty(
+        name="Optical Depth Cut", default=9.5, min=0.0, soft_max=30.0,
+        description="Streaming: leave out cells that every ray reaches only through more optical depth than "
+                    "this (bias ≤ e^-cut of the brightest colour: 9.5 gives < 1e-4); 0 = off")
+    render_path: EnumProperty(name="Path", default="AUTO", items=[
+        ("AUTO", "Automatic", "Streaming where every volume's cells have a GPU sampler, else stored particles"),
+        ("STREAMING", "Streaming", "Particles made and drawn on the GPU per repetition, never stored (tetrahedra)"),
+        ("STORED", "Stored Particles", "Particles generated on the CPU, stored, uploaded and drawn as point sprites"),
+    ], description="How particles are made and drawn; every render reports the path it took")
+    method: EnumProperty(name="Method", default=DEFAULT_METHOD.upper(), items=[
+        (m.name.upper(), m.label, m.description) for m in METHOD_TABLE.values()
+    ], description="How the streaming path draws tetrahedra; every method converges to the same exact image")
+    target_error: FloatProperty(name="Target Error", default=0.0, min=0.0, precision=5,
+                                description="Add repetitions until the RMS standard error is at most this; 0 = off")
+    max_repetitions: IntProperty(name="Max Repetitions", default=1024, min=1,
+                                 description="Cap on repetitions when a target error is set")
+    legend: BoolProperty(name="Colour Legend", default=False,
+                         description="Composite a scalar bar of the first volume's transfer function into the "
+                                     "Combined pass (field, range, ticks, data time of a series)")
+    legend_position: EnumProperty(name="Legend Position", default="TOP_RIGHT", items=[
+        ("TOP_LEFT", "Top Left", ""), ("TOP_RIGHT", "Top Right", ""),
+        ("BOTTOM_LEFT", "Bottom Left", ""), ("BOTTOM_RIGHT", "Bottom Right", ""),
+    ])
+    legend_size: FloatProperty(name="Legend Size", default=0.4, min=0.05, max=1.0, subtype="FACTOR",
+                               description="Height of the colour bar as a fraction of the image height")
+    denoise: BoolProperty(name="Denoise", default=False, update=_denoise_changed,
+                          description="Also write the Denoising Albedo and Denoising Normal passes and denoise "
+                                      "the render in the compositor (a Denoise node, OpenImageDenoise); biased: "
+                                      "it can smear thin structures and sharp colour steps")
+    clip_objects: CollectionProperty(type=PBVRClipObject, name="Clip Objects",
+                                     description="Planes and boxes that cut every PBVR volume exactly")
+
+
+CLASSES = (PBVROpacityPoint, PBVRVolumeSettings, PBVRClipObject, PBVRRenderSettings)
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Object.pbvr_volume = PointerProperty(type=PBVRVolumeSettings)
+    bpy.types.Scene.pbvr = PointerProperty(type=PBVRRenderSettings)
+
+
+def unregister():
+    del bpy.types.Scene.pbvr
+    del bpy.types.Object.pbvr_volume
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)
