@@ -1,6 +1,6 @@
 /* Opaque particle as a point sprite (PBVR.md §2).
  *
- * Inputs (create-info in addon/gpu_renderer.py):
+ * Inputs (create-info in addon/render/gpu_renderer.py):
  *   pos, color, normal           per particle, object space relative to the volume centre
  *   corner                       (PARTICLE_QUAD only) quad corner in {0,1}²
  *   ModelView                    object -> view space (OpenGL: camera looks down -Z)

@@ -1,7 +1,7 @@
 /* Streaming PBVR: functions shared by the stream_* kernels (issue 9; tables built by
  * addon/core/streaming.py, which explains them). Only this file, tile_lib.glsl (the repetition
  * tiles and the depth/id write) and the kernels' main() bodies hold GLSL; the interface (samplers, images, push constants) is declared by the host: Blender's
- * GPUShaderCreateInfo (addon/ensemble.py) or the moderngl harness (bench/gpu/harness.py).
+ * GPUShaderCreateInfo (addon/render/ensemble.py) or the moderngl harness (bench/gpu/harness.py).
  *
  * Interface used here:
  *   samplers t_nodes (x, y, z, s'), t_cells (4 node ids), t_slots (cell, cumulative fraction,

@@ -3,7 +3,7 @@
  * subpixels, t_mask = 1 for the tiles taking part). Shared by the streaming kernels (stream_*.glsl)
  * and I-PBR's (ipbr_*.glsl): how a kernel finds its tile, and how a hit takes its subpixel
  * (depth_id_write), so particles, I-PBR events and surfaces share the depth and id images.
- * Included before stream_lib.glsl (addon/gpu_resources.py, STREAM_LIBS). */
+ * Included before stream_lib.glsl (addon/render/gpu_resources.py, STREAM_LIBS). */
 #define NO_ID 0xFFFFFFFFu /* an empty subpixel's id */
 #if defined(STREAM_CANDIDATES) || defined(STREAM_SPLAT)
 bool tile_active(int tile)
