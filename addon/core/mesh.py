@@ -7,6 +7,7 @@ connectivity array per VTK cell type, which is the layout every vectorised pass 
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -319,6 +320,26 @@ def _python() -> str:
 _CACHE: dict[tuple, VolumeMesh] = {}
 _TIMES: dict[tuple, list] = {}  # (path, mtime, size, block) -> time values, once a step was read
 _CACHE_LIMIT = 4
+_LOCK = threading.Lock()
+
+
+def series_pattern(paths) -> str | None:
+    """The numbered-series name (``name_#.vtu``) of several files that differ only in one run of
+    digits at the same place (name_0.vtu, name_1.vtu, ...), or None when they do not form one."""
+    import re
+
+    paths = [os.path.abspath(os.fspath(p)) for p in paths]
+    if len(paths) < 2:
+        return None
+    folders = {os.path.dirname(p) for p in paths}
+    parts = [re.fullmatch(r"(.*?)(\d+)(\D*)", os.path.basename(p)) for p in paths]
+    if len(folders) != 1 or not all(parts):
+        return None
+    heads = {(m.group(1), m.group(3)) for m in parts}
+    if len(heads) != 1 or len({int(m.group(2)) for m in parts}) != len(paths):
+        return None
+    head, tail = heads.pop()
+    return os.path.join(folders.pop(), f"{head}#{tail}")
 
 
 def series_files(pattern: str) -> list[str]:
@@ -391,16 +412,17 @@ def read_mesh(path: str | os.PathLike, step: int | None = None, time: float | No
         key = (path, st.st_mtime, st.st_size, step, None, block)
     mesh.step = step if step is not None else 0
     _TIMES[tkey] = mesh.time_values
-    same = [k for k in _CACHE if k[0] == path and k[1:3] != key[1:3]]  # the file changed on disk
-    for old in same:
-        del _CACHE[old]
-    limit = keep_steps if keep_steps else _CACHE_LIMIT
-    mine = [k for k in _CACHE if k[0] == path]
-    while len(mine) >= limit:
-        del _CACHE[mine.pop(0)]
-    while len(_CACHE) >= max(_CACHE_LIMIT, limit):
-        del _CACHE[next(iter(_CACHE))]
-    _CACHE[key] = mesh
+    with _LOCK:  # a series' range may be read on a worker thread while the UI reads steps too
+        same = [k for k in _CACHE if k[0] == path and k[1:3] != key[1:3]]  # the file changed on disk
+        for old in same:
+            del _CACHE[old]
+        limit = keep_steps if keep_steps else _CACHE_LIMIT
+        mine = [k for k in _CACHE if k[0] == path]
+        while len(mine) >= limit:
+            del _CACHE[mine.pop(0)]
+        while len(_CACHE) >= max(_CACHE_LIMIT, limit):
+            del _CACHE[next(iter(_CACHE))]
+        _CACHE[key] = mesh
     return mesh
 
 

@@ -56,6 +56,21 @@ def _select_block(data, block: str | None):
     return data
 
 
+def _is_abaqus(path: str) -> bool:
+    """An Abaqus input deck: ``.inp`` whose first line that is not blank opens with ``*`` (a keyword
+    such as ``*Heading`` or ``*Node``; an AVS UCD ``.inp`` opens with numbers or ``#``)."""
+    if not path.lower().endswith(".inp"):
+        return False
+    try:
+        with open(path, "rb") as f:
+            for line in f:
+                if line.strip():
+                    return line.lstrip().startswith(b"*")
+    except OSError:
+        return False
+    return False
+
+
 def read_grid(path: str, step: int | None = None, time: float | None = None, block: str | None = None,
               select: bool = True):
     """Read one time step of a file quietly: (dataset, time values). VTK's errors become one
@@ -76,10 +91,14 @@ def read_grid(path: str, step: int | None = None, time: float | None = None, blo
             with VtkErrorCatcher(raise_errors=False, send_to_logging=False) as catcher:
                 try:
                     try:
-                        reader = pv.get_reader(path)
+                        reader = None if _is_abaqus(path) else pv.get_reader(path)
                     except ValueError:
                         reader = None
-                    if reader is None:
+                    if _is_abaqus(path):
+                        import meshio  # pyvista's dependency; VTK reads .inp as AVS UCD, not Abaqus
+
+                        grid = pv.from_meshio(meshio.read(path, file_format="abaqus"))
+                    elif reader is None:
                         grid = pv.read(path)
                     else:
                         times = [float(t) for t in (getattr(reader, "time_values", None) or [])]

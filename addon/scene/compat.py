@@ -258,3 +258,10 @@ def register_cli_command(name: str, fn):
 def unregister_cli_command(handle) -> None:
     if handle is not None:
         bpy.utils.unregister_cli_command(handle)
+
+
+# -- properties -----------------------------------------------------------------------------------
+# The options of a file-path StringProperty that may hold a path relative to the .blend (``//...``):
+# Blender 4.5+ warns when such a path is stored in a property without the flag; 4.2 has no flag.
+BLEND_RELATIVE_PATH = ({"PATH_SUPPORTS_BLEND_RELATIVE"}
+                       if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties else set())

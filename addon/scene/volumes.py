@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 
 import bpy
 import numpy as np
@@ -116,6 +117,13 @@ def series_range(settings, store: bool = False) -> tuple[float, float] | None:
     return lo, hi
 
 
+def needs_series_range(settings) -> bool:
+    """Whether an auto-ranged series volume's range over every step is still to be read."""
+    path, block = abspath(settings.filepath), settings.block or None
+    return (settings.use_auto_range and series.step_count(path, block) > 1
+            and settings.series_range_key != series.range_key(path, settings.field, settings.component, block))
+
+
 def auto_range(settings, mesh=None) -> tuple[float, float]:
     """The data range an auto-ranged TF spans: over the whole series (``range_mode`` SERIES, the
     default: an animation's colours hold still) or the shown step's (STEP)."""
@@ -220,7 +228,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
                   scalar_range: tuple[float, float] | None = None, unit_length: float | None = None,
                   tf: TransferFunction | None = None, recenter: bool = False, name: str | None = None,
                   collection=None, nan_policy: str = "error", block: str | None = None,
-                  step: int | None = None):
+                  step: int | None = None, relative: bool = False, series_range_now: bool = True):
     """Read a volume mesh and create the object that stands for it (a bounding-box wireframe).
 
     The cells stay in the in-memory mesh cache (keyed by file and modification time), not in
@@ -228,7 +236,10 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     with ``recenter`` it sits at the world origin instead (for meshes far from the origin, whose
     world coordinates float32 cannot hold), and ``offset`` records the removed translation.
     ``opacity_points`` are (s, α) in data units; everything is validated before anything is
-    created, so a failure leaves the scene as it was.
+    created, so a failure leaves the scene as it was. With ``relative`` the path is stored relative
+    to the .blend (``//...``) where the .blend is saved. A series' range over every step is read
+    here unless ``series_range_now`` is False (the import operator reads it without blocking the
+    UI: :class:`SeriesRangeJob`).
     """
     path = os.path.abspath(filepath)
     # the core's errors are PBVRErrors (core/errors.py): they reach the caller as they are
@@ -255,7 +266,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
         obj.location = center.tolist()
     s = obj.pbvr_volume
     s.enabled = True
-    s.filepath = path
+    s.filepath = bpy.path.relpath(path) if relative and bpy.data.is_saved else path
     s.field = field
     s.component = sf.component if sf.component else "magnitude"
     s.nan_policy = nan_policy
@@ -268,7 +279,7 @@ def import_volume(filepath: str, field: str | None = None, component: str | None
     set_transfer_function(obj, tf, colormap if tf.name == colormap else None)
     if built_here and scalar_range is None and opacity_points is None:
         s.use_auto_range = True  # follows the data range, as ParaView does by default
-    if mesh.time_values and len(mesh.time_values) > 1:
+    if mesh.time_values and len(mesh.time_values) > 1 and series_range_now:
         series_range(s, store=True)  # every step's range, once, kept in the .blend
     (collection or bpy.context.scene.collection).objects.link(obj)
     for layer in bpy.context.scene.view_layers:
@@ -321,3 +332,71 @@ def read_file_info(settings):
         return len(mesh.time_values), mesh.field_names()
 
     return STATE.read_file_info(path, block, read)
+
+
+def set_frame_range(scene, obj, frames_per_step: int = 1) -> tuple[int, int] | None:
+    """Make the scene's frame range show every time step of a series volume, ``frames_per_step``
+    frames each (from the volume's First Frame; with more than one frame per step the volume's Time
+    per Frame becomes the mean step over ``frames_per_step``, exact for evenly spaced steps).
+    Returns the (start, end) set, or None for a volume without time steps (nothing changes)."""
+    s = obj.pbvr_volume
+    times = mesh_mod.read_mesh(abspath(s.filepath), step=None, block=s.block or None,
+                               keep_steps=s.keep_steps).time_values
+    n, k = len(times), max(1, int(frames_per_step))
+    if n <= 1:
+        return None
+    s.time_per_frame = 0.0 if k == 1 else (times[-1] - times[0]) / ((n - 1) * k)
+    start = int(s.frame_offset)
+    scene.frame_start, scene.frame_end = start, start + n * k - 1
+    return scene.frame_start, scene.frame_end
+
+
+class SeriesRangeJob:
+    """A series' range over every step, read on a worker thread (each step in the reader's child
+    process), so that the UI stays live: :meth:`poll` from a timer or a modal operator gives the
+    fraction done and, on the main thread, stores the range in the volume's settings when it is
+    complete; :meth:`cancel` stops it after the step being read (nothing is stored)."""
+
+    class Cancelled(Exception):
+        pass
+
+    def __init__(self, obj):
+        s = obj.pbvr_volume
+        self.obj_name = obj.name
+        self.args = (abspath(s.filepath), s.field, s.component, s.block or None, s.keep_steps)
+        self.key = series.range_key(self.args[0], s.field, s.component, self.args[3])
+        self.fraction, self.result, self.error, self.cancelled = 0.0, None, None, False
+        self.thread = threading.Thread(target=self._run, name="pbvr-series-range", daemon=True)
+        self.thread.start()
+
+    def _progress(self, fraction):
+        if self.cancelled:
+            raise self.Cancelled()
+        self.fraction = fraction
+
+    def _run(self):
+        path, field, component, block, keep = self.args
+        try:
+            self.result = series.series_range(path, field, component, block, keep_steps=keep,
+                                              progress=self._progress)
+        except self.Cancelled:
+            pass
+        except Exception as exc:  # noqa: BLE001 - handed to the main thread by poll()
+            self.error = exc
+
+    def cancel(self) -> None:
+        self.cancelled = True
+        self.thread.join()
+
+    def poll(self) -> float | None:
+        """The fraction done while running; None once finished (the range stored, if it was read
+        and the object still exists). An error while reading is raised here."""
+        if self.thread.is_alive():
+            return self.fraction
+        if self.error is not None:
+            raise self.error
+        obj = bpy.data.objects.get(self.obj_name)
+        if self.result is not None and obj is not None and not self.cancelled:
+            s = obj.pbvr_volume
+            s.series_range, s.series_range_key = self.result, self.key
+        return None

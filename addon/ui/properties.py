@@ -8,6 +8,7 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
                        PointerProperty, StringProperty)
 
 from ..core import colormaps
+from ..scene import compat
 from ..core.ipbr import DEFAULT_METHOD, METHOD_TABLE
 
 _MAP_ITEMS: list = []  # Blender needs a dynamic enum's strings kept alive: built once, kept here
@@ -79,7 +80,7 @@ class PBVROpacityPoint(bpy.types.PropertyGroup):
 class PBVRVolumeSettings(bpy.types.PropertyGroup):
     enabled: BoolProperty(name="PBVR Volume", description="This object stands for a PBVR volume",
                           default=False)
-    filepath: StringProperty(name="Mesh File", subtype="FILE_PATH",
+    filepath: StringProperty(name="Mesh File", subtype="FILE_PATH", options=compat.BLEND_RELATIVE_PATH,
                              description="Unstructured volume mesh (.vtu, .vtk, ...) read with pyvista")
     field: StringProperty(name="Field", description="Scalar field to render", search=_field_search)
     component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude",
