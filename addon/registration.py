@@ -7,7 +7,7 @@ import bpy
 from .. import operators
 from ..operators import import_volume
 from .render import cycles, engine
-from .scene import tf_nodes
+from .scene import surfaces, tf_nodes
 from .ui import panels, properties, viewport_legend
 
 _registered = False
@@ -32,6 +32,7 @@ def register():
         bpy.utils.register_class(cls)
     engine.register()
     tf_nodes.register()  # migrates files saved before the graphical TF on load
+    surfaces.register()  # surfaces and lines of a time series follow the frame's step
     viewport_legend.register()  # the legend's POST_PIXEL draw handler in the 3D view
     cycles.register()  # an animation render of a Cycles-set-up scene redoes the set-up per frame
     bpy.types.TOPBAR_MT_file_import.append(import_volume.menu_func)
@@ -47,6 +48,7 @@ def unregister():
     atexit.unregister(_unregister_at_exit)
     bpy.types.TOPBAR_MT_file_import.remove(import_volume.menu_func)
     viewport_legend.unregister()
+    surfaces.unregister()
     tf_nodes.unregister()
     cycles.unregister()
     engine.unregister()

@@ -179,3 +179,43 @@ def test_abaqus_and_gmsh_files_read_as_the_mesh_they_hold(tmp_path, ext, fmt):
     np.testing.assert_allclose(mesh.bounds, [pts.min(0), pts.max(0)], atol=1e-9)
     if fmt == "gmsh":
         np.testing.assert_allclose(mesh.scalar_field("s").range, (s.min(), s.max()), atol=1e-12)
+
+
+
+
+def test_surfaces_of_a_real_series_follow_the_frame_and_keep_each_step(scene, real):
+    """can.pvd (a crushed can, 3 steps, a moving mesh): the boundary surface and an isosurface made
+    at frame 1 show the geometry of step 0 at frame 1 and of step 2 at frame 3, as the core makes it
+    from that step; back at frame 1 the first data block is swapped in again, not made anew."""
+    import bpy
+
+    from pbvr.addon.core import geometry
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.scene import surfaces, volumes
+
+    path = real("can.pvd")
+    bpy.ops.pbvr.import_volume(filepath=path, field="EQPS", standard_view=False)
+    vol = volumes.volumes(scene)[0]
+    assert (scene.frame_start, scene.frame_end) == (1, 3)
+    scene.frame_set(2)  # step 1: EQPS spans [0, 1.88]; an isosurface at 1.0 exists at steps 1 and 2
+    boundary = surfaces.boundary_surface_object(vol)
+    iso = surfaces.isosurface_object(vol, [1.0])
+    first_boundary, first_iso = boundary.data.name, iso.data.name
+
+    def expected(step):
+        grid = geometry.as_grid(read_mesh(path, step=step))
+        return geometry.boundary_surface(grid), geometry.isosurface(grid, "EQPS", [1.0])
+
+    for frame, step in ((3, 2), (1, 0), (2, 1)):
+        scene.frame_set(frame)
+        want_b, want_i = expected(step)
+        got_b = surfaces.read_triangle_mesh(boundary)
+        assert boundary["pbvr_step"] == step and iso["pbvr_step"] == step
+        np.testing.assert_allclose(np.sort(got_b.vertices, axis=0), np.sort(want_b.vertices, axis=0), atol=1e-4)
+        got_i = surfaces.read_triangle_mesh(iso)
+        assert got_i.n_triangles == want_i.n_triangles
+        if want_i.n_triangles:
+            np.testing.assert_allclose(np.sort(got_i.vertices, axis=0), np.sort(want_i.vertices, axis=0), atol=1e-4)
+    assert expected(0)[1].n_triangles == 0  # step 0 has EQPS = 0 everywhere: an empty isosurface there
+    assert boundary.data.name == first_boundary and iso.data.name == first_iso  # frame 2 again: kept, not remade
+    assert boundary.parent == vol and boundary.material_slots[0].material is not None

@@ -23,8 +23,21 @@ Every object is a child of its volume, with its coordinates in the volume's loca
 Every object carries the custom properties ``pbvr_kind`` ("surface" | "lines"), ``pbvr_opacity``
 (stochastic-transparency opacity, default 1) and ``pbvr_line_width`` (pixels), plus ``pbvr_source``
 (which operator made it) and ``pbvr_color_field``.
+
+Time series: each object also keeps how it was made (``pbvr_recipe``: the function and its
+arguments, seeds included) and the step it shows (``pbvr_step``). On a frame change
+(:func:`follow_frame`, a ``frame_change_pre`` handler, so the viewport and ``-a`` renders alike) an
+object of a series volume whose frame shows another step gets that step's geometry: made again
+from the recipe the first time, then kept as a data block per step (``pbvr_step_data``), so going
+back to a step swaps data without recomputing. The object itself, its transform, materials and
+PBVR properties stay; a step where the recipe finds nothing (an iso value outside that step's
+range, seeds outside the moved mesh) shows an empty object.
 """
 from __future__ import annotations
+
+import functools
+import inspect
+import json
 
 import bpy
 import numpy as np
@@ -424,3 +437,107 @@ def _seeded_lines_object(volume, grid, lines, kind: str, where: str, seeds, colo
                            {"pbvr_source": f"{kind}s", "pbvr_color_field": label, **props})
     obj["pbvr_seed_count"] = int(len(seeds))
     return obj
+
+
+# -- time series: surfaces and lines that follow the frame's step --------------------------------
+_RECIPES: dict = {}  # pbvr_recipe["kind"] -> the unrecorded function that makes such an object
+
+
+def _recorded(fn):
+    """Record on the object ``fn`` makes how it was made (its arguments but the volume, seeds as
+    arrays of numbers) and the step it shows, for :func:`follow_frame`."""
+    sig = inspect.signature(fn)
+    _RECIPES[fn.__name__] = fn
+
+    @functools.wraps(fn)
+    def wrapper(volume, *args, **kwargs):
+        obj = fn(volume, *args, **kwargs)
+        bound = sig.bind(volume, *args, **kwargs)
+        kw = {k: (np.asarray(v, np.float64).tolist() if k == "seeds" and v is not None else v)
+              for k, v in bound.arguments.items() if k not in ("volume", "progress")}
+        obj["pbvr_recipe"] = json.dumps({"kind": fn.__name__, "kwargs": kw},
+                                        default=lambda v: np.asarray(v).tolist())  # numpy values
+        step = volumes.volume_step(volume.pbvr_volume)
+        obj["pbvr_step"] = -1 if step is None else int(step)
+        return obj
+
+    return wrapper
+
+
+boundary_surface_object = _recorded(boundary_surface_object)
+isosurface_object = _recorded(isosurface_object)
+streamlines_object = _recorded(streamlines_object)
+hyperstreamlines_object = _recorded(hyperstreamlines_object)
+
+
+def _step_data(obj, volume, step: int):
+    """The data block of ``obj`` at ``step``: the kept one, or made from the recipe now (an empty
+    one where the recipe finds nothing at this step)."""
+    kept = dict(obj.get("pbvr_step_data", {}))
+    pool = bpy.data.meshes if obj.type == "MESH" else bpy.data.curves
+    name = kept.get(str(step))
+    if name and name in pool:
+        return pool[name]
+    recipe = json.loads(obj["pbvr_recipe"])
+    kw = dict(recipe["kwargs"])
+    if kw.get("seeds") is not None:
+        kw["seeds"] = np.asarray(kw["seeds"], np.float64)
+    try:
+        made = _RECIPES[recipe["kind"]](volume, **kw)
+    except PBVRError as exc:  # nothing at this step: an empty object, and why on the console
+        print(f"PBVR: {obj.name} at step {step}: {exc}")
+        data = bpy.data.meshes.new(obj.name) if obj.type == "MESH" else bpy.data.curves.new(obj.name, "CURVE")
+    else:
+        data = made.data
+        bpy.data.objects.remove(made)
+        for m in list(data.materials):  # the object's own materials are kept, not the new one's
+            if m is not None and m.users == 1:
+                bpy.data.materials.remove(m)
+        data.materials.clear()
+    for m in obj.data.materials:
+        data.materials.append(m)
+    if obj.type != "MESH":
+        for attr in ("dimensions", "bevel_depth", "bevel_resolution", "use_fill_caps"):
+            setattr(data, attr, getattr(obj.data, attr))
+    data.name = f"{obj.name} step {step}"
+    return data
+
+
+def follow_frame(scene) -> int:
+    """Give every surface or line object of a series volume the geometry of the step the scene's
+    current frame shows; the number of objects that changed."""
+    changed = 0
+    for obj in list(scene.objects):
+        if "pbvr_recipe" not in obj or not volumes.is_volume(obj.parent):
+            continue
+        volume = obj.parent
+        step = volumes.volume_step(volume.pbvr_volume, scene.frame_current)
+        if step is None or step == obj.get("pbvr_step", -1):
+            continue
+        old = obj.data
+        kept = dict(obj.get("pbvr_step_data", {}))
+        kept[str(obj.get("pbvr_step", -1))] = old.name
+        old.use_fake_user = True  # kept for its step while another step shows
+        with about(obj.name):
+            data = _step_data(obj, volume, step)
+        data.use_fake_user = True
+        kept[str(step)] = data.name
+        obj.data = data
+        obj["pbvr_step"], obj["pbvr_step_data"] = int(step), kept
+        changed += 1
+    return changed
+
+
+@bpy.app.handlers.persistent
+def _on_frame_change(scene, depsgraph=None):
+    follow_frame(scene)
+
+
+def register():
+    if _on_frame_change not in bpy.app.handlers.frame_change_pre:
+        bpy.app.handlers.frame_change_pre.append(_on_frame_change)
+
+
+def unregister():
+    if _on_frame_change in bpy.app.handlers.frame_change_pre:
+        bpy.app.handlers.frame_change_pre.remove(_on_frame_change)
