@@ -51,7 +51,35 @@ class ProgressBar:
         return False
 
 
-class VolumeOperator:
+def _poll_message(cls, text: str) -> None:
+    if hasattr(cls, "poll_message_set"):
+        cls.poll_message_set(text)
+
+
+class NeedsActiveVolume:
+    """Mixin: the operator is available when the active object is a PBVR volume (or one of its
+    surfaces or line sets)."""
+
+    @classmethod
+    def poll(cls, context):
+        if volumes.volume_of(getattr(context, "active_object", None)) is not None:
+            return True
+        _poll_message(cls, volumes.NO_ACTIVE_VOLUME)
+        return False
+
+
+class NeedsVolume:
+    """Mixin: the operator is available when the scene has a PBVR volume."""
+
+    @classmethod
+    def poll(cls, context):
+        if context.scene is not None and volumes.volumes(context.scene, render_only=False):
+            return True
+        _poll_message(cls, "the scene has no PBVR volume: import one first (File > Import > Volume Mesh for PBVR)")
+        return False
+
+
+class VolumeOperator(NeedsActiveVolume):
     """Mixin of an operator on the active PBVR volume: ``run(context, volume)`` does the work and
     returns the line to report (or None); errors are reported as by :func:`reports_errors`."""
 

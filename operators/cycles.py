@@ -3,10 +3,10 @@ import bpy
 from bpy.props import EnumProperty, IntProperty
 
 from ..addon.render import cycles
-from .common import ProgressBar, reports_errors
+from .common import NeedsVolume, ProgressBar, reports_errors
 
 
-class PBVR_OT_setup_cycles(bpy.types.Operator):
+class PBVR_OT_setup_cycles(NeedsVolume, bpy.types.Operator):
     """Generate every PBVR volume's particles for Lr repetitions as a point cloud with a material that
     is opaque with weight 1/Lr, and set Cycles up to render them exactly (samples, seed, transparent
     bounces); press F12 afterwards"""

@@ -3,12 +3,12 @@ import bpy
 from bpy.props import BoolProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
-from .common import reports_errors
+from .common import NeedsVolume, reports_errors
 from ..addon.scene import render_state
 from ..addon.render import rendering
 
 
-class PBVR_OT_export_exr(bpy.types.Operator, ExportHelper):
+class PBVR_OT_export_exr(NeedsVolume, bpy.types.Operator, ExportHelper):
     """Write the last PBVR render to OpenEXR (R G B A Z error.*), rendering first if needed"""
 
     bl_idname = "pbvr.export_exr"

@@ -3,10 +3,10 @@ import bpy
 from bpy.props import BoolProperty
 
 from ..addon.scene import compat, pointcloud, volumes
-from .common import ProgressBar, reports_errors
+from .common import NeedsVolume, ProgressBar, reports_errors
 
 
-class PBVR_OT_generate_particles(bpy.types.Operator):
+class PBVR_OT_generate_particles(NeedsVolume, bpy.types.Operator):
     """Generate the particles of the active PBVR volume (or of all volumes) into point clouds"""
 
     bl_idname = "pbvr.generate_particles"

@@ -4,11 +4,11 @@ from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..addon.core.transfer_function import TransferFunction
-from .common import reports_errors
+from .common import NeedsActiveVolume, reports_errors
 from ..addon.scene import volumes
 
 
-class PBVR_OT_load_preset(bpy.types.Operator, ImportHelper):
+class PBVR_OT_load_preset(NeedsActiveVolume, bpy.types.Operator, ImportHelper):
     """Load a ParaView colour/opacity preset (JSON) into the active volume's transfer function"""
 
     bl_idname = "pbvr.load_preset"
@@ -29,7 +29,7 @@ class PBVR_OT_load_preset(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
-class PBVR_OT_save_preset(bpy.types.Operator, ExportHelper):
+class PBVR_OT_save_preset(NeedsActiveVolume, bpy.types.Operator, ExportHelper):
     """Save the active volume's transfer function as a ParaView preset (JSON)"""
 
     bl_idname = "pbvr.save_preset"
@@ -45,7 +45,7 @@ class PBVR_OT_save_preset(bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
-class PBVR_OT_opacity_point_add(bpy.types.Operator):
+class PBVR_OT_opacity_point_add(NeedsActiveVolume, bpy.types.Operator):
     """Add a point to the opacity curve"""
 
     bl_idname = "pbvr.opacity_point_add"
@@ -60,7 +60,7 @@ class PBVR_OT_opacity_point_add(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class PBVR_OT_opacity_point_remove(bpy.types.Operator):
+class PBVR_OT_opacity_point_remove(NeedsActiveVolume, bpy.types.Operator):
     """Remove the last point of the opacity curve"""
 
     bl_idname = "pbvr.opacity_point_remove"

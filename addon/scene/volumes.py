@@ -47,11 +47,14 @@ def volume_of(obj):
     return None
 
 
+NO_ACTIVE_VOLUME = "select a PBVR volume first (import one with PBVR > Import Volume)"
+
+
 def active_volume(context):
     """The volume the operators act on: the active object's (:func:`volume_of`), else an error."""
     vol = volume_of(context.active_object)
     if vol is None:
-        raise PBVRError("select a PBVR volume first (import one with PBVR > Import Volume)")
+        raise PBVRError(NO_ACTIVE_VOLUME)
     return vol
 
 
