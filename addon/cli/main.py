@@ -169,9 +169,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--size", nargs=2, type=int, default=[512, 512], metavar=("W", "H"),
                    help="image width and height in pixels")
     distributed.add_merge_parser(sub, _add_output_options)
-    i = sub.add_parser("info", help="list a mesh's cells and fields")
+    i = sub.add_parser("info", help="list a mesh's cells, fields with their ranges, time steps and blocks")
     _add_output_options(i)
-    i.add_argument("input")
+    i.add_argument("input", help="the mesh file (a numbered series as name_#.vtu)")
+    i.add_argument("--json", action="store_true", help="print the information as one JSON object")
     return parser
 
 
@@ -246,7 +247,34 @@ def cmd_info(args) -> dict:
             "supported_cell_types": supported_type_names(),
             "ignored_cells": mesh.ignored_cells, "bounds": b.tolist(),
             "point_fields": {k: list(np.shape(v)[1:]) for k, v in mesh.point_data.items()},
-            "cell_fields": {k: list(np.shape(v)[1:]) for k, v in mesh.cell_data.items()}}
+            "cell_fields": {k: list(np.shape(v)[1:]) for k, v in mesh.cell_data.items()},
+            "fields": mesh.field_table(), "time_steps": max(1, len(mesh.time_values)),
+            "time_values": list(mesh.time_values), "blocks": list(mesh.blocks)}
+
+
+def info_table(info: dict) -> str:
+    """``pbvr info`` for people: cells, bounds, steps and blocks, then one row per field and scalar
+    with its range (``--json`` prints the dictionary itself)."""
+    cells = ", ".join(f"{n:,} {t}" for t, n in info["cells"].items()) or "none"
+    lo, hi = np.asarray(info["bounds"])
+    lines = [info["input"],
+             f"  cells      {sum(info['cells'].values()):,} ({cells}); {info['points']:,} points",
+             "  bounds     " + "   ".join(f"{a} {lo[i]:.6g} .. {hi[i]:.6g}" for i, a in enumerate("xyz"))]
+    times = info["time_values"]
+    steps = f"{info['time_steps']}" + (f" (t = {times[0]:.6g} .. {times[-1]:.6g})" if len(times) > 1 else "")
+    lines.append(f"  time steps {steps}")
+    if info["blocks"]:
+        lines.append("  blocks     " + "\n             ".join(info["blocks"]))
+    if info["ignored_cells"]:
+        lines.append("  ignored    " + ", ".join(f"{n:,} {t}" for t, n in info["ignored_cells"].items()))
+    rows = [("field", "where", "scalar", "range")]
+    for f in info["fields"]:
+        for comp, r in f["ranges"].items():
+            rng = "no finite value" if r is None else f"{r[0]:.6g} .. {r[1]:.6g}"
+            rows.append((f["name"] if comp in ("value", "magnitude") else "", f["association"], comp, rng))
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines += ["  " + "  ".join(c.ljust(w) for c, w in zip(r[:3], widths)) + "  " + r[3] for r in rows]
+    return "\n".join(lines)
 
 
 def cmd_merge(args) -> dict:
@@ -275,6 +303,6 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         common.finish_progress()
     sys.stdout.flush()
-    print(json.dumps(summary))
+    print(info_table(summary) if args.command == "info" and not args.json else json.dumps(summary))
     sys.stdout.flush()
     return 0

@@ -60,6 +60,7 @@ class VolumeMesh:
     source: str = ""
     time_values: list = field(default_factory=list)  # of the file, when it has time steps
     step: int = 0  # the time step these arrays are
+    blocks: list = field(default_factory=list)  # a multi-block file's block names ('/'-separated)
 
     @property
     def n_cells(self) -> int:
@@ -110,6 +111,24 @@ class VolumeMesh:
             ncomp = 1 if arr.ndim == 1 else arr.shape[1]
             parts.append(f"{name} ({where}, {ncomp} component{'s' if ncomp > 1 else ''})")
         return ", ".join(parts) if parts else "none"
+
+    def field_table(self) -> list[dict]:
+        """Every field with where it lives, its component count and the range of each scalar it
+        gives (:func:`.fields.components_of`: the value, or magnitude, components and tensor
+        scalars), non-finite values left out; a component without a finite value has no range."""
+        rows = []
+        for name in self.field_names():
+            arr = self.point_data.get(name, self.cell_data.get(name))
+            ncomp = 1 if arr.ndim == 1 else int(arr.shape[1])
+            ranges = {}
+            for comp in fields.components_of(ncomp):
+                try:
+                    ranges[comp or "value"] = [float(v) for v in self.scalar_field(name, comp or None).range]
+                except (MeshError, ValueError):  # no finite value
+                    ranges[comp or "value"] = None
+            rows.append({"name": name, "association": "point" if name in self.point_data else "cell",
+                         "components": ncomp, "ranges": ranges})
+        return rows
 
     def scalar_field(self, name: str, component: str | int | None = None) -> ScalarField:
         """Pick a scalar: a 1-component array, one component of a vector or tensor, its magnitude,
@@ -402,6 +421,7 @@ def read_mesh(path: str | os.PathLike, step: int | None = None, time: float | No
     child_step = None if series else step
     arrays = read_isolated(file, "arrays", child_step, time, block)
     mesh = from_arrays(arrays, source=file)
+    mesh.blocks = [str(b) for b in arrays.get("meta/blocks", [])]
     times = arrays.get("meta/time_values")
     mesh.time_values = [float(t) for t in times] if times is not None and len(times) else []
     if series:

@@ -71,10 +71,29 @@ def _is_abaqus(path: str) -> bool:
     return False
 
 
+def block_paths(data, prefix: str = "") -> list[str]:
+    """The '/'-separated names of a multi-block dataset's leaf blocks that hold cells (what
+    ``block`` may name); [] for a single dataset."""
+    import pyvista as pv
+
+    if not isinstance(data, pv.MultiBlock):
+        return []
+    out = []
+    for name in data.keys():
+        node = data[name]
+        path = f"{prefix}{name}"
+        if isinstance(node, pv.MultiBlock):
+            out += block_paths(node, path + "/")
+        elif node is not None and node.n_cells:
+            out.append(path)
+    return out
+
+
 def read_grid(path: str, step: int | None = None, time: float | None = None, block: str | None = None,
-              select: bool = True):
+              select: bool = True, blocks: list | None = None):
     """Read one time step of a file quietly: (dataset, time values). VTK's errors become one
-    ReadError with VTK's complaint. ``select=False`` keeps every block (for surfaces)."""
+    ReadError with VTK's complaint. ``select=False`` keeps every block (for surfaces); a list
+    given as ``blocks`` receives the file's block names (:func:`block_paths`)."""
     import logging
     import warnings
 
@@ -110,6 +129,8 @@ def read_grid(path: str, step: int | None = None, time: float | None = None, blo
                         elif step not in (None, 0):
                             raise ReadError(f"time step {step} does not exist; the file has no time steps")
                         grid = reader.read()
+                    if blocks is not None:
+                        blocks.extend(block_paths(grid))
                     grid = _select_block(grid, block) if select else grid
                 except ReadError:
                     raise
@@ -237,9 +258,11 @@ def load_arrays(folder: str) -> dict:
 
 
 def read_arrays(path: str, step: int | None = None, time: float | None = None, block: str | None = None) -> dict:
-    grid, times = read_grid(path, step, time, block)
+    blocks: list[str] = []
+    grid, times = read_grid(path, step, time, block, blocks=blocks)
     arrays = grid_arrays(grid)
     arrays["meta/time_values"] = np.asarray(times, dtype=np.float64)
+    arrays["meta/blocks"] = np.asarray(blocks, dtype=str)
     return arrays
 
 
