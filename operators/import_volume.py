@@ -7,7 +7,7 @@ from bpy.props import BoolProperty, CollectionProperty, EnumProperty, FloatPrope
 from bpy_extras.io_utils import ImportHelper, poll_file_object_drop
 
 from ..addon.render import rendering
-from ..addon.scene import volumes
+from ..addon.scene import file_preview, volumes
 from ..addon.core import colormaps
 from ..addon.core import mesh as mesh_mod
 from ..addon.ui.properties import COMPONENT_ITEMS, map_items
@@ -28,7 +28,9 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
     filter_glob: StringProperty(default=";".join("*" + e for e in EXTENSIONS), options={"HIDDEN"})
     directory: StringProperty(subtype="DIR_PATH", options={"HIDDEN", "SKIP_SAVE"})
     files: CollectionProperty(type=bpy.types.OperatorFileListElement, options={"HIDDEN", "SKIP_SAVE"})
-    field: StringProperty(name="Field", description="Scalar field (empty: the first array in the file)")
+    field: StringProperty(name="Field", description="Scalar field (empty: the first array in the file)",
+                          search=lambda self, context, text: [n for n in file_preview.field_names(self.filepath)
+                                                              if text.lower() in n.lower()])
     component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude")
     colormap: EnumProperty(name="Colour Map", items=map_items, default=colormaps.LEGACY_NUMBERS["viridis"],
                            description="Colour map, any of matplotlib's")
@@ -62,6 +64,20 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
 
     def invoke(self, context, event):
         return self.invoke_popup(context)  # dropped files: a dialog with the options; else the file browser
+
+    def draw(self, context):
+        """The chosen file's summary (read on a worker thread: "Reading" until it is there), then
+        the options."""
+        layout = self.layout
+        paths = self.paths()
+        box = layout.box()
+        if len(paths) != 1:
+            box.label(text=f"{len(paths)} files: one volume each" if paths else "Choose a mesh file", icon="FILE")
+        else:
+            draw_file_summary(box, paths[0])
+        for name in ("field", "component", "colormap", "opacity", "unit_length", "nan_policy", "recenter",
+                     "relative_path", "as_series", "set_frame_range", "frames_per_step", "standard_view"):
+            layout.prop(self, name)
 
     def paths(self) -> list[str]:
         """The files to import: the browser's or the drop's selection, else ``filepath``;
@@ -148,6 +164,30 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
         wm.event_timer_remove(self._timer)
         wm.progress_end()
         context.workspace.status_text_set(None)
+
+
+def draw_file_summary(layout, path: str) -> None:
+    """Cells, steps, blocks and each field's range (its first scalar: the value or magnitude)."""
+    summary = file_preview.info(path)
+    if summary is None:
+        layout.label(text="Reading the file...", icon="TIME")
+        return
+    if "error" in summary:
+        layout.label(text=summary["error"], icon="ERROR")
+        return
+    layout.label(text=f"{summary['cells']:,} cells, {summary['time_steps']} time "
+                      f"step{'s' if summary['time_steps'] > 1 else ''}", icon="MESH_DATA")
+    col = layout.column(align=True)
+    for f in summary["fields"]:
+        comp, r = next(iter(f["ranges"].items()))
+        rng = "no finite value" if r is None else f"{r[0]:.4g} .. {r[1]:.4g}"
+        what = f"{f['components']} comp., {comp}" if f["components"] > 1 else f["association"]
+        col.label(text=f"{f['name']} ({what}): {rng}")
+    if summary["blocks"]:
+        col = layout.column(align=True)
+        col.label(text="Blocks:")
+        for b in summary["blocks"]:
+            col.label(text=f"  {b}")
 
 
 class PBVR_FH_volume(bpy.types.FileHandler):

@@ -195,3 +195,28 @@ def animation_frames(scene, folder, first: int, last: int) -> dict:
         chans, _ = read_exr(os.path.join(str(folder), f"f_{frame:04d}.exr"))
         out[frame] = np.stack([chans[c] for c in "RGBA"], axis=-1)
     return out
+
+
+class RecordingLayout:
+    """Records the UILayout calls of a panel's draw() and checks them against Blender's RNA (the
+    bpy module cannot open a window to draw the real panel)."""
+
+    def __init__(self, calls):
+        import bpy
+
+        self.calls, self.rna = calls, bpy.types.UILayout.bl_rna.functions
+        self.use_property_split, self.enabled = False, True
+
+    def __getattr__(self, name):
+        fn = self.rna.get(name)
+        assert fn is not None, f"UILayout has no {name}"
+        params = {p.identifier for p in fn.parameters}
+
+        def call(*args, **kw):
+            assert set(kw) <= params, (name, set(kw) - params)
+            self.calls.append((name, args, kw))
+            if name in ("prop", "template_color_ramp", "template_curve_mapping") and args:
+                assert args[1] in args[0].bl_rna.properties.keys(), (name, args[1])
+            return RecordingLayout(self.calls) if name in ("row", "column", "box", "split") else None
+
+        return call

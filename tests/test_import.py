@@ -219,3 +219,47 @@ def test_surfaces_of_a_real_series_follow_the_frame_and_keep_each_step(scene, re
     assert expected(0)[1].n_triangles == 0  # step 0 has EQPS = 0 everywhere: an empty isosurface there
     assert boundary.data.name == first_boundary and iso.data.name == first_iso  # frame 2 again: kept, not remade
     assert boundary.parent == vol and boundary.material_slots[0].material is not None
+
+
+def test_the_dialog_summarises_the_chosen_real_file_without_reading_in_draw(scene, real):
+    """The import dialog's box: "Reading" at the first draw (the read runs on a worker thread), then
+    the file's cells, steps and every field with its range; the Field box offers those fields."""
+    import bpy
+
+    from conftest import RecordingLayout
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.scene import file_preview
+    from pbvr.operators.import_volume import draw_file_summary
+
+    path = real("disk_out_ref.ex2")
+    calls = []
+    draw_file_summary(RecordingLayout(calls), path)
+    texts = [c[2].get("text", "") for c in calls if c[0] == "label"]
+    assert texts == ["Reading the file..."]
+    assert file_preview.wait(path) is not None
+    calls.clear()
+    draw_file_summary(RecordingLayout(calls), path)
+    texts = [c[2].get("text", "") for c in calls if c[0] == "label"]
+    mesh = read_mesh(path)
+    assert texts[0] == f"{mesh.n_cells:,} cells, 1 time step"
+    for name in mesh.field_names():
+        lo, hi = mesh.scalar_field(name, "magnitude" if mesh.point_data.get(name, np.zeros(1)).ndim > 1 else None).range
+        assert any(t.startswith(f"{name} (") and t.endswith(f"{lo:.4g} .. {hi:.4g}") for t in texts), (name, texts)
+    assert "Blocks:" in texts and any("Element Blocks/" in t for t in texts)
+    assert sorted(file_preview.field_names(path)) == sorted(mesh.field_names())
+    op_props = bpy.ops.pbvr.import_volume.get_rna_type().properties.keys()
+    for name in ("field", "component", "recenter", "relative_path", "set_frame_range", "frames_per_step"):
+        assert name in op_props
+
+
+def test_the_dialog_says_why_a_file_cannot_be_read(scene, tmp_path):
+    from conftest import RecordingLayout
+    from pbvr.addon.scene import file_preview
+    from pbvr.operators.import_volume import draw_file_summary
+
+    bad = tmp_path / "garbage.vtu"
+    bad.write_bytes(b"not a mesh at all")
+    assert "error" in file_preview.wait(str(bad))
+    calls = []
+    draw_file_summary(RecordingLayout(calls), str(bad))
+    assert [c[2].get("icon") for c in calls if c[0] == "label"] == ["ERROR"]

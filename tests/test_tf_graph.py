@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import animation_frames, box_tets, save_tets
+from conftest import RecordingLayout, animation_frames, box_tets, save_tets
 from test_hard_cases import assert_agrees, cam_persp, reference, small_radius
 
 
@@ -374,31 +374,6 @@ def test_render_reads_the_tf_evaluated_in_its_depsgraph(scene, boxfile):
         assert api.transfer_function(vol.pbvr_volume).alpha(1.0) == pytest.approx(0.5)
 
 
-class _Layout:
-    """Records the UILayout calls of a panel's draw() and checks them against Blender's RNA (the
-    bpy module cannot open a window to draw the real panel)."""
-
-    def __init__(self, calls):
-        import bpy
-
-        self.calls, self.rna = calls, bpy.types.UILayout.bl_rna.functions
-        self.use_property_split, self.enabled = False, True
-
-    def __getattr__(self, name):
-        fn = self.rna.get(name)
-        assert fn is not None, f"UILayout has no {name}"
-        params = {p.identifier for p in fn.parameters}
-
-        def call(*args, **kw):
-            assert set(kw) <= params, (name, set(kw) - params)
-            self.calls.append((name, args, kw))
-            if name in ("prop", "template_color_ramp", "template_curve_mapping") and args:
-                assert args[1] in args[0].bl_rna.properties.keys(), (name, args[1])
-            return _Layout(self.calls) if name in ("row", "column", "box", "split") else None
-
-        return call
-
-
 def test_volume_panel_draws_the_ramp_histogram_and_curve(scene, boxfile):
     import bpy
 
@@ -408,22 +383,22 @@ def test_volume_panel_draws_the_ramp_histogram_and_curve(scene, boxfile):
 
     vol = api.import_volume(boxfile[0], field="s")
     calls = []
-    panels.draw_volume_settings(_Layout(calls), vol)
+    panels.draw_volume_settings(RecordingLayout(calls), vol)
     names = [c[0] for c in calls]
     assert "template_color_ramp" in names and "template_curve_mapping" in names and "template_icon" not in names
     bpy.context.view_layer.objects.active = vol
     assert bpy.ops.pbvr.histogram() == {"FINISHED"}
     calls.clear()
-    panels.draw_volume_settings(_Layout(calls), vol)
+    panels.draw_volume_settings(RecordingLayout(calls), vol)
     assert "template_icon" in [c[0] for c in calls]
     vol.pbvr_volume.histogram_log = not vol.pbvr_volume.histogram_log  # another histogram: compute it again
     calls.clear()
-    panels.draw_volume_settings(_Layout(calls), vol)
+    panels.draw_volume_settings(RecordingLayout(calls), vol)
     assert "template_icon" not in [c[0] for c in calls]
     # a volume without a node group (an old file before its load handler): numeric points and the button
     bpy.data.node_groups.remove(vol.pbvr_volume.tf_tree)
     calls.clear()
-    panels.draw_volume_settings(_Layout(calls), vol)
+    panels.draw_volume_settings(RecordingLayout(calls), vol)
     ops = [c[1][0] for c in calls if c[0] == "operator"]
     assert "pbvr.tf_graph_create" in ops and "template_color_ramp" not in [c[0] for c in calls]
     assert bpy.ops.pbvr.tf_graph_create() == {"FINISHED"} and tf_nodes.tree_of(vol.pbvr_volume) is not None
