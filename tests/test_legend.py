@@ -120,3 +120,32 @@ def test_cli_legend(tmp_path):
     for c in "RGBA":
         assert np.array_equal(a[c][outside], b[c][outside]), c
     assert not np.array_equal(a["A"][~outside], b["A"][~outside])
+
+
+@pytest.mark.parametrize("size, title", [((160, 70), "a long field title"), ((90, 240), "density")])
+def test_a_legend_too_big_for_its_image_is_scaled_down_to_fit(size, title):
+    """Asked for a bar of 0.9 of the image height (short and wide, tall and narrow images), the
+    legend shrinks until its panel, with its margin, is inside the image, the text still legible."""
+    from pbvr.addon.core import legend
+
+    W, H = size
+    lay = legend.legend_layout(W, H, _tf(), title, size=0.9, time_label="t = 12.5")
+    x0, y0, x1, y1 = lay.panel
+    margin = max(2, round(0.03 * min(W, H)))
+    assert x0 >= margin - 1 and y0 >= margin - 1 and x1 <= W and y1 <= H
+    assert lay.font_px >= legend.MIN_FONT_PX
+    assert lay.bar[3] - lay.bar[1] < round(0.9 * H)  # smaller than asked: it was scaled
+    lg = legend.draw_legend(W, H, _tf(), title, size=0.9, time_label="t = 12.5")
+    assert lg.box == lay.panel  # drawn whole, not clipped
+
+
+def test_a_legend_that_cannot_fit_is_an_error_before_the_render(tmp_path):
+    from conftest import run_cli
+    from pbvr.addon.core import legend
+
+    with pytest.raises(legend.LegendError, match=r"needs at least \d+x\d+ pixels.*the image is 32x32"):
+        legend.legend_layout(32, 32, _tf(), "density")
+    out = tmp_path / "small.exr"
+    rc, stdout, stderr = run_cli("render", DEMO, "--field", "density", "--size", 32, 32, "--lr", 2, "--legend",
+                                 "--out", out)
+    assert rc == 2 and "legend needs at least" in stderr and not out.exists(), stderr

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import PBVRError
+
 POSITIONS = ("top-left", "top-right", "bottom-left", "bottom-right")
 PANEL_RGBA = (0.0, 0.0, 0.0, 0.55)  # premultiplied: black at 55 %
 TEXT_RGB = (1.0, 1.0, 1.0)
@@ -143,12 +145,42 @@ def _mask_size(text: str, px: int) -> tuple[int, int]:
     return m.shape[1], m.shape[0]
 
 
+class LegendError(PBVRError):
+    """The legend cannot fit the image even at its smallest (text of MIN_FONT_PX pixels)."""
+
+
+MIN_FONT_PX = 8  # the smallest legible text; a legend smaller than that is refused
+MIN_BAR_PX = 8  # the shortest colour bar
+
+
 def legend_layout(width: int, height: int, tf, title: str, position: str = "top-right", size: float = 0.4,
                   time_label: str = "", n_ticks: int = 5, measure=None) -> LegendLayout:
     """The legend's layout for a ``width`` × ``height`` image. ``size`` is the bar's height as a
     fraction of the image height (the text scales with it); the panel keeps a margin of 3 % of the
     smaller side from the image's edges. ``measure(text, px) -> (w, h)`` sizes a text (default:
-    this module's FreeType raster; the viewport passes ``blf``'s)."""
+    this module's FreeType raster; the viewport passes ``blf``'s). A legend too big for the image
+    is scaled down until it fits; one that does not fit even with the smallest text is a
+    :class:`LegendError` saying how many pixels it needs."""
+    lay = _layout(width, height, tf, title, position, size, time_label, n_ticks, measure)
+    scale = 1.0
+    while not _fits(lay, width, height) and lay.bar[3] - lay.bar[1] > MIN_BAR_PX:
+        scale *= 0.85
+        lay = _layout(width, height, tf, title, position, size * scale, time_label, n_ticks, measure)
+    if not _fits(lay, width, height):
+        x0, y0, x1, y1 = lay.panel
+        margin = max(2, int(round(0.03 * min(width, height))))
+        raise LegendError(f"the colour legend needs at least {x1 - x0 + 2 * margin}x{y1 - y0 + 2 * margin} pixels "
+                          f"(text of {MIN_FONT_PX} px, a bar of {MIN_BAR_PX}), the image is {width}x{height}: render a larger image or "
+                          f"leave the legend out")
+    return lay
+
+
+def _fits(lay: LegendLayout, width: int, height: int) -> bool:
+    x0, y0, x1, y1 = lay.panel
+    return x0 >= 0 and y0 >= 0 and x1 <= width and y1 <= height
+
+
+def _layout(width, height, tf, title, position, size, time_label, n_ticks, measure) -> LegendLayout:
     if position not in POSITIONS:
         raise ValueError(f"legend position must be one of {', '.join(POSITIONS)}, not {position!r}")
     if not 0.0 < size <= 1.0:
@@ -162,8 +194,8 @@ def legend_layout(width: int, height: int, tf, title: str, position: str = "top-
         return int(np.ceil(w)), int(np.ceil(h))
 
     lo, hi = (float(v) for v in tf.scalar_range)
-    bar_h = max(8, int(round(size * height)))
-    font_px = max(8, int(round(bar_h / 9)))
+    bar_h = max(MIN_BAR_PX, int(round(size * height)))
+    font_px = max(MIN_FONT_PX, int(round(bar_h / 9)))
     bar_w = max(4, int(round(font_px * 1.2)))
     pad = max(2, font_px // 2)
     tick_len = max(2, bar_w // 3)
@@ -206,8 +238,8 @@ def legend_layout(width: int, height: int, tf, title: str, position: str = "top-
 
 def draw_legend(width: int, height: int, tf, title: str, position: str = "top-right", size: float = 0.4,
                 time_label: str = "", n_ticks: int = 5) -> Legend:
-    """The legend for a ``width`` × ``height`` image (:func:`legend_layout`), rasterised: its
-    premultiplied patch, clipped to the image if it does not fit."""
+    """The legend for a ``width`` × ``height`` image (:func:`legend_layout`: scaled down to fit,
+    or an error), rasterised: its premultiplied patch."""
     lay = legend_layout(width, height, tf, title, position, size, time_label, n_ticks)
     x0, y0, x1, y1 = lay.panel
     pw, ph = x1 - x0, y1 - y0

@@ -92,6 +92,7 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
 
         try:
             with volumes.evaluated_in(depsgraph):  # TFs (ramp, curve, settings) as evaluated at this frame
+                rendering.check_legend(scene)  # a legend that cannot fit stops the render before it runs
                 image = frame_mod.render_scene(scene, depsgraph, progress=progress, cancelled=self.test_break, status=status)
                 rendering.add_legend(scene, image)  # the colour legend into Combined, when the scene asks for it
         except (gpu_renderer.RenderCancelled, KeyboardInterrupt) as exc:

@@ -116,6 +116,15 @@ def legend_for(scene, width: int, height: int, obj=None):
     return legend.draw_legend(width, height, tf, title, time_label=time_label, **legend_settings(scene))
 
 
+def check_legend(scene) -> None:
+    """Before a render: the legend the scene asks for fits its image (scaled down if need be), or
+    the render stops now with the reason (:class:`.core.legend.LegendError`), not after it ran."""
+    if scene.pbvr.legend:
+        r = scene.render
+        pct = r.resolution_percentage / 100.0
+        legend_for(scene, max(1, int(r.resolution_x * pct)), max(1, int(r.resolution_y * pct)))
+
+
 def add_legend(scene, image) -> None:
     """Composite the legend into ``image.rgba`` when the scene asks for it (``scene.pbvr.legend``);
     the error and depth passes stay as rendered. ``image.meta['legend']`` records where it went."""

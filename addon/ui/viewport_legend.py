@@ -103,7 +103,10 @@ def draw_handler(context=None) -> None:
         return
     source = STATE.legend_sources[context.scene.name]
     region = context.region
-    lay = layout(region.width, region.height, source, **legend_settings(context.scene))
+    try:
+        lay = layout(region.width, region.height, source, **legend_settings(context.scene))
+    except legend_mod.LegendError:  # a region too small for the legend shows none
+        return
     draw(lay, source[0], region.height)
 
 
