@@ -133,8 +133,15 @@ def prepare(args):
     if args.opacity_field or args.opacity_expr or args.opacity_curve:
         tf = opacity.build(tf, mesh, args.opacity_field or "", args.opacity_component or "",
                            args.opacity_expr or "", args.opacity_curve, color_field=field)
+    orbit = (args.azimuth, args.elevation, args.zoom)
+    if args.camera and orbit != (None, None, None):
+        raise CLIError("give --camera or --azimuth/--elevation/--zoom, not both")
     if args.camera:
         cam = cam_mod.Camera.load(args.camera, w, h)
+    elif orbit != (None, None, None):
+        if args.zoom is not None and not args.zoom > 0:
+            raise CLIError(f"--zoom must be positive, not {args.zoom}")
+        cam = cam_mod.orbit_camera(mesh.bounds, w, h, args.azimuth, args.elevation, args.zoom or 1.0)
     else:
         cam = cam_mod.frame_bounds(mesh.bounds, w, h)
     return mesh, field, tf, cam

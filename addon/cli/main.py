@@ -73,6 +73,12 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
                         "of an animation hold still) or the rendered step's own")
     p.add_argument("--unit-length", type=float, help="opacity unit length (default: about one cell)")
     p.add_argument("--camera", metavar="CAMERA.json", help="camera description (default: frame the volume)")
+    p.add_argument("--azimuth", type=float, metavar="DEG",
+                   help="camera about the volume's centre: degrees about +Z from +X (default: an oblique view)")
+    p.add_argument("--elevation", type=float, metavar="DEG",
+                   help="camera about the volume's centre: degrees above the XY plane (default: an oblique view)")
+    p.add_argument("--zoom", type=float, metavar="F",
+                   help="the volume F times larger than framed (the camera F times closer; default: 1)")
     p.add_argument("--size", nargs=2, type=int, default=[256, 256], metavar=("W", "H"),
                    help="image width and height in pixels")
     p.add_argument("--step", type=int, help="time step index (PVD, Exodus, OpenFOAM, numbered series name_#.vtu)")

@@ -214,7 +214,7 @@ def from_view_projection(view: np.ndarray, projection: np.ndarray, width: int, h
 
 
 def frame_bounds(bounds: np.ndarray, width: int = 256, height: int = 256, fov_deg: float = 30.0,
-                 direction: np.ndarray = DEFAULT_VIEW_DIRECTION) -> Camera:
+                 direction: np.ndarray = DEFAULT_VIEW_DIRECTION, up=(0.0, 0.0, 1.0)) -> Camera:
     """A perspective camera looking at the box centre that fits its bounding sphere."""
     bounds = np.asarray(bounds, dtype=np.float64)
     c = 0.5 * (bounds[0] + bounds[1])
@@ -224,8 +224,33 @@ def frame_bounds(bounds: np.ndarray, width: int = 256, height: int = 256, fov_de
     half_min = min(half, math.atan(math.tan(half) * height / width))
     dist = radius / math.sin(half_min) * 1.02
     d = _unit(np.asarray(direction, dtype=np.float64))
-    return Camera("persp", position=c + d * dist, target=c, up=[0.0, 0.0, 1.0], fov_deg=fov_deg,
-                  width=width, height=height)
+    return Camera("persp", position=c + d * dist, target=c, up=up, fov_deg=fov_deg, width=width, height=height)
+
+
+def orbit_direction(azimuth_deg: float | None = None, elevation_deg: float | None = None) -> np.ndarray:
+    """The unit direction from a volume's centre to the eye: ``azimuth`` about the world +Z axis from
+    +X (counter-clockwise seen from above), ``elevation`` above the XY plane, in degrees. Either one
+    left out is the default view direction's."""
+    d = _unit(DEFAULT_VIEW_DIRECTION)
+    az = math.radians(azimuth_deg) if azimuth_deg is not None else math.atan2(d[1], d[0])
+    el = math.radians(elevation_deg) if elevation_deg is not None else math.asin(d[2])
+    return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+def orbit_camera(bounds: np.ndarray, width: int = 256, height: int = 256, azimuth_deg: float | None = None,
+                 elevation_deg: float | None = None, zoom: float = 1.0, fov_deg: float = 30.0) -> Camera:
+    """:func:`frame_bounds` from the direction of :func:`orbit_direction`, ``zoom`` times closer
+    (2: the volume twice as large). Straight above or below, the image's up is the azimuth's way."""
+    if not zoom > 0:
+        raise ValueError(f"zoom must be positive, not {zoom}")
+    d = orbit_direction(azimuth_deg, elevation_deg)
+    up = (0.0, 0.0, 1.0)
+    if abs(d[2]) > 1.0 - 1e-9:  # looking along Z: +Z cannot be up
+        az = math.radians(azimuth_deg or 0.0)
+        up = np.array([-math.cos(az), -math.sin(az), 0.0]) * np.sign(d[2])
+    cam = frame_bounds(bounds, width, height, fov_deg, d, up)
+    cam.position = cam.target + (cam.position - cam.target) / zoom
+    return cam
 
 
 def auto_radius(camera: Camera, bounds: np.ndarray, subpixel_level: int = 1) -> float:
