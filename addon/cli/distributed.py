@@ -49,8 +49,9 @@ def add_render_options(r: argparse.ArgumentParser) -> None:
                    help="split the repetitions (and --frames) across a Dask cluster: a scheduler address "
                         "(tcp://host:8786) or local:N for a local cluster of N worker processes")
     g.add_argument("--frames", metavar="A:B",
-                   help="with --dask: time steps A to B, both included; --out/--png name each frame with its "
-                        "number in place of '#'s (out_####.exr), or with _NNNN before the extension")
+                   help="time steps A to B, both included, one image each (in this process, or spread over the "
+                        "cluster with --dask); --out/--png name each frame with its number in place of '#'s "
+                        "(out_####.exr), or with _NNNN before the extension")
     g.add_argument("--chunk", type=int, default=0, metavar="N",
                    help="with --dask: repetitions per task (default: a frame's repetitions over twice the workers)")
 
@@ -77,8 +78,6 @@ def check_part_args(args) -> bool:
     if part and args.target_error:
         raise CLIError("--target-error cannot be used with a part (--first-repetition/--repetitions): a part "
                        "renders a fixed range of repetitions")
-    if args.frames and not args.dask:
-        raise CLIError("--frames needs --dask (one frame per run otherwise: use --step)")
     return part
 
 
@@ -87,6 +86,14 @@ def _range(text: str, what: str) -> tuple[int, int]:
     if not m:
         raise CLIError(f"{what} must be A:B (integers), not {text!r}")
     return int(m.group(1)), int(m.group(2))
+
+
+def frame_list(text: str) -> list[int]:
+    """The time steps of ``--frames A:B``, both included."""
+    a, b = _range(text, "--frames")
+    if b < a or a < 0:
+        raise CLIError(f"--frames {text}: needs 0 ≤ A ≤ B")
+    return list(range(a, b + 1))
 
 
 def frame_path(pattern: str | None, frame: int | None) -> str | None:
@@ -249,12 +256,7 @@ def render_distributed(args, client, progress=None, on_part=None) -> dict:
     from distributed import as_completed
 
 
-    frames = [args.step]
-    if args.frames:
-        a, b = _range(args.frames, "--frames")
-        if b < a or a < 0:
-            raise CLIError(f"--frames {args.frames}: needs 0 ≤ A ≤ B")
-        frames = list(range(a, b + 1))
+    frames = frame_list(args.frames) if args.frames else [args.step]
     first = args.first_repetition
     total = args.repetitions if args.repetitions is not None else args.lr
     n_workers = max(1, len(client.scheduler_info(n_workers=-1).get("workers", {})))

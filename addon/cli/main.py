@@ -15,6 +15,7 @@ stage.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import sys
@@ -198,7 +199,29 @@ def cmd_render(args) -> dict:
     part = distributed.check_part_args(args)  # --repetitions N sets args.lr
     from . import render as cli_render  # bpy: the reference, info and merge commands run without Blender
 
+    if args.frames:
+        return render_frames_here(args, part, cli_render.render_here)
     return cli_render.render_here(args, part)
+
+
+def render_frames_here(args, part: bool, render_one) -> dict:
+    """``--frames A:B`` without ``--dask``: each time step rendered in this process in turn, into
+    its own numbered output; the summary is the first frame's with every frame's output."""
+    frames = distributed.frame_list(args.frames)
+    if args.step is not None or args.time is not None:
+        raise CLIError("give --frames or --step/--time, not both")
+    steps = max(1, len(read_mesh(args.input, block=args.block).time_values))
+    if frames[-1] >= steps:
+        raise CLIError(f"--frames {args.frames}: {args.input} has {steps} time step{'s' if steps > 1 else ''} "
+                       f"(0..{steps - 1})")
+    summaries = []
+    for f in frames:
+        one = copy.copy(args)
+        one.frames, one.step, one.time = None, f, None
+        one.out, one.png = distributed.frame_path(args.out, f), distributed.frame_path(args.png, f)
+        summaries.append(render_one(one, part))
+    return {**summaries[0], "frames": frames, "outs": [s["out"] for s in summaries],
+            "rms_errors": [s["rms_error"] for s in summaries]}
 
 
 def cmd_reference(args) -> dict:
