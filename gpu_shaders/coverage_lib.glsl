@@ -11,17 +11,19 @@
  * plane (or the eye is inside the particle): there is no such box.
  */
 
-/* Squared distance from c to the ray of the (sub)pixel at ndc ∈ [-1, 1]², half extent he of the
- * image plane (at unit depth, or in world units for ortho), or -1 when the ray does not pass c in
- * front. A cross product, not |c|² − (c·d)², which would lose the disc edge to float32
- * cancellation at large depth. */
-float coverage_d2(vec3 c, vec2 ndc, vec2 he, bool ortho)
+/* Squared distance from c to the ray of the (sub)pixel at ndc ∈ [-1, 1]², or -1 when the ray does
+ * not pass c in front. win = (hx, hy, cx, cy): the image plane's window (at unit depth, or in world
+ * units for ortho) is [cx − hx, cx + hx] × [cy − hy, cy + hy] (core/camera.py: cx, cy the lens
+ * shift), so the ray goes through ndc·(hx, hy) + (cx, cy). A cross product, not |c|² − (c·d)², which
+ * would lose the disc edge to float32 cancellation at large depth. */
+float coverage_d2(vec3 c, vec2 ndc, vec4 win, bool ortho)
 {
+  vec2 q = ndc * win.xy + win.zw;
   if (ortho) {
-    vec2 e = c.xy - ndc * he;
+    vec2 e = c.xy - q;
     return dot(e, e);
   }
-  vec3 d = normalize(vec3(ndc * he, -1.0));
+  vec3 d = normalize(vec3(q, -1.0));
   if (dot(c, d) <= 0.0) {
     return -1.0;
   }

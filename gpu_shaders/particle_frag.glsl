@@ -9,11 +9,10 @@
  */
 void main()
 {
-  float hx = ProjParams.x, hy = ProjParams.y;
   vec2 ndc = gl_FragCoord.xy / ViewParams.xy * 2.0 - 1.0;
   float r = ViewParams.z;
   vec3 c = v_center;
-  float d2 = coverage_d2(c, ndc, vec2(hx, hy), ViewParams.w > 0.5);
+  float d2 = coverage_d2(c, ndc, vec4(ProjParams.xy, ProjShift.xy), ViewParams.w > 0.5);
   if (d2 < 0.0) {
     discard;
   }

@@ -6,6 +6,7 @@
  *   ModelView                    object -> view space (OpenGL: camera looks down -Z)
  *   ProjParams  = (hx, hy, near, far)   half extent of the image plane at unit depth (persp)
  *                                       or in world units (ortho)
+ *   ProjShift   = (cx, cy, 0, 0)        the image plane window's centre (lens shift, core/camera.py)
  *   ViewParams  = (W, H, radius, ortho) framebuffer size in (sub)pixels, particle radius r
  *   LightParams = (lx, ly, lz, shading) light direction in object space; shading 0 none, 1 Lambert
  *
@@ -40,6 +41,7 @@ void main()
   vec4 c4 = ModelView * vec4(pos, 1.0);
   vec3 c = c4.xyz;
   float hx = ProjParams.x, hy = ProjParams.y, near = ProjParams.z, far = ProjParams.w;
+  vec2 cw = ProjShift.xy;
   float W = ViewParams.x, H = ViewParams.y, r = ViewParams.z;
   bool ortho = ViewParams.w > 0.5;
   float depth = -c.z;
@@ -54,8 +56,8 @@ void main()
   else {
     float sn;
     if (!cone_box(c, r, lo, hi, sn)) {
-      lo = vec2(-hx, -hy);
-      hi = vec2(hx, hy);
+      lo = cw - vec2(hx, hy);
+      hi = cw + vec2(hx, hy);
       if (c.z * c.z / max(dot(c, c), 1e-37) - sn <= 1e-7) {
         /* the cone reaches (or nearly reaches) the eye plane: no tangent-plane bounds. It can still
          * reach forward rays, even from a centre behind the eye plane; it reaches the view only if
@@ -63,7 +65,7 @@ void main()
          * since that direction is at least π/2 − θ − 3e-4/cos θ from the axis here, only if
          * θ ≥ (π/2 − ψ)/2 (less a margin). Elsewhere it is behind the eye or out of view. */
         float theta = asin(min(sqrt(sn), 1.0));
-        visible = theta >= 0.5 * (1.5707963 - atan(length(vec2(hx, hy)))) - 0.01;
+        visible = theta >= 0.5 * (1.5707963 - atan(length(abs(cw) + vec2(hx, hy)))) - 0.01;
       }
     }
     float A = -(far + near) / (far - near);
@@ -73,8 +75,8 @@ void main()
   }
   /* to pixels, clipped to the viewport */
   vec2 size = vec2(W, H);
-  vec2 p0 = clamp((lo / vec2(hx, hy) * 0.5 + 0.5) * size, vec2(0.0), size);
-  vec2 p1 = clamp((hi / vec2(hx, hy) * 0.5 + 0.5) * size, vec2(0.0), size);
+  vec2 p0 = clamp(((lo - cw) / vec2(hx, hy) * 0.5 + 0.5) * size, vec2(0.0), size);
+  vec2 p1 = clamp(((hi - cw) / vec2(hx, hy) * 0.5 + 0.5) * size, vec2(0.0), size);
   vec2 ext = p1 - p0;
   if (!visible || ext.x < 0.0 || ext.y < 0.0 || p0.x >= size.x || p0.y >= size.y || p1.x <= 0.0 ||
       p1.y <= 0.0) {

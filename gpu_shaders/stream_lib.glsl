@@ -8,7 +8,8 @@
  *            radius, A_c), t_guide (first slot of each bin), t_blocks (first slot, slots, Λ_b, 0),
  *            t_tf (row 0: s', α, 1 − α; row 2: bounds of a(s) per bin; row 1:
  *            s', r, g, b), t_cellval (s' per cell, cell data only); all TEX_WIDTH-wide, float
- *   ProjParams  = (hx, hy, 0, 0)          half extent of the image plane (persp: at unit depth)
+ *   ProjParams  = (hx, hy, cx, cy)        the image plane's window (persp: at unit depth): half
+ *                                         extent and centre (lens shift), core/camera.py
  *   ViewParams  = (W, H, ortho, celldata)  tile size in subpixels, flags
  *   StreamParams = (seed, first repetition, blocks (splat: runs of blocks), pass)
  *   TileParams  = (tiles per row, tiles, volume index, TF knots)
@@ -490,6 +491,7 @@ void splat(vec3 c, float r, uint id, int tile)
 {
   float depth = -c.z;
   float hx = ProjParams.x, hy = ProjParams.y;
+  vec2 cw = ProjParams.zw;
   vec2 size = ViewParams.xy;
   bool ortho = ViewParams.z > 0.5;
   vec2 lo, hi;
@@ -508,12 +510,12 @@ void splat(vec3 c, float r, uint id, int tile)
     }
     float sn;
     if (!cone_box(c, r, lo, hi, sn)) {
-      lo = vec2(-hx, -hy);
-      hi = vec2(hx, hy);
+      lo = cw - vec2(hx, hy);
+      hi = cw + vec2(hx, hy);
     }
   }
-  vec2 p0 = (lo / vec2(hx, hy) * 0.5 + 0.5) * size - 0.5 - 1e-3;
-  vec2 p1 = (hi / vec2(hx, hy) * 0.5 + 0.5) * size - 0.5 + 1e-3;
+  vec2 p0 = ((lo - cw) / vec2(hx, hy) * 0.5 + 0.5) * size - 0.5 - 1e-3;
+  vec2 p1 = ((hi - cw) / vec2(hx, hy) * 0.5 + 0.5) * size - 0.5 + 1e-3;
   p0 = clamp(ceil(p0), vec2(0.0), size);
   p1 = clamp(floor(p1), vec2(-1.0), size - 1.0);
   ivec2 i0 = ivec2(p0), i1 = ivec2(p1);
@@ -524,7 +526,7 @@ void splat(vec3 c, float r, uint id, int tile)
   for (int y = i0.y; y <= i1.y; y++) {
     for (int x = i0.x; x <= i1.x; x++) {
       vec2 ndc = (vec2(x, y) + 0.5) / size * 2.0 - 1.0;
-      float d2 = coverage_d2(c, ndc, vec2(hx, hy), ortho);
+      float d2 = coverage_d2(c, ndc, ProjParams, ortho);
       if (d2 < 0.0) {
         continue;
       }

@@ -35,20 +35,15 @@ def test_plain_camera_has_no_warnings(slab_scene):
 
 
 @pytest.mark.parametrize("setting, words", [
-    ("shift", "Lens shift is ignored"),
     ("pano", "Panoramic camera"),
     ("dof", "Depth of field is not rendered"),
     ("motion_blur", "Motion blur is not rendered"),
     ("stereo", "only one view is rendered"),
-    ("pixel_aspect", "Non-square pixel aspect"),
-    ("clip_end", "clipping range (0.1 to 2) is ignored"),
 ])
 def test_each_unsupported_setting_is_one_warning(slab_scene, setting, words):
     scene = slab_scene
     cam, r = scene.camera.data, scene.render
-    if setting == "shift":
-        cam.shift_x = 0.1
-    elif setting == "pano":
+    if setting == "pano":
         cam.type = "PANO"
     elif setting == "dof":
         cam.dof.use_dof = True
@@ -56,9 +51,5 @@ def test_each_unsupported_setting_is_one_warning(slab_scene, setting, words):
         r.use_motion_blur = True
     elif setting == "stereo":
         r.use_multiview = True
-    elif setting == "pixel_aspect":
-        r.pixel_aspect_x = 2.0
-    elif setting == "clip_end":
-        cam.clip_start, cam.clip_end = 0.1, 2.0  # the slab is about 3.5 to 4.5 away
     warnings = _warnings(scene)
     assert len(warnings) == 1 and words in warnings[0], warnings

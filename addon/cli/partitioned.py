@@ -161,7 +161,7 @@ def render_piece(scene: PieceScene, piece: int, first: int, count: int) -> parti
     draws = []
     for vol in vols:
         d = StreamDraw(vol, mv, scene.light_world, radius=scene.radius, optical_depth_cut=scene.optical_depth_cut)
-        d.view = streaming.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", cam.width * ls, scene.radius,
+        d.view = streaming.view_tables(vol, mv, cam.window, cam.type == "ortho", cam.width * ls, scene.radius,
                                        z_floor=scene.z_floor, optical_depth_cut=scene.optical_depth_cut)
         draws.append(d)
     tiles = max(1, PIECE_TILE_BYTES // (24 * cam.width * cam.height * ls * ls))

@@ -5,6 +5,19 @@ View space is OpenGL's: the camera looks down −Z, +Y is up, +X right. ``fov_de
 Pixel (row i, column j), row 0 at the top, has its centre at (j + ½, i + ½); its centre ray is
 what both renderers evaluate (PBVR.md §2).
 
+The image plane (at unit depth for perspective, in world units for orthographic) is the window
+[cx − hx, cx + hx] × [cy − hy, cy + hy] (:attr:`Camera.window`): hx from the field of view, hy from
+the image's aspect and the pixel aspect (a pixel is ``pixel_aspect`` times as tall as it is wide),
+(cx, cy) the lens shift (``shift_x``/``shift_y`` in image widths; Blender's shift is in units of the
+fitted sensor dimension, converted by the Blender layer). A shifted perspective camera is an
+off-axis frustum: its rays all start at the eye, only the window moves. Every path (the exact
+reference, the streaming and stored GPU paths, the CPU engine, the culling tables) reads this
+window; functions that take a ``half_extent`` accept (hx, hy) or the window (hx, hy, cx, cy).
+
+The clipping range ``clip_start``/``clip_end`` (view depths, as Blender's and Cycles' planes):
+the volume is cut to it by two clip half-spaces (:meth:`Camera.depth_clip`, the exact clip rule of
+:mod:`.clipping`), surfaces by the raster near and far planes.
+
 All maths is float64. Coordinates are taken relative to a ``center`` (the volume's) before
 anything goes to float32 (PBVR.md §7).
 """
@@ -41,6 +54,11 @@ class Camera:
     ortho_scale: float = 2.0
     width: int = 256
     height: int = 256
+    shift_x: float = 0.0  # window centre offset, in image widths
+    shift_y: float = 0.0  # in image widths too
+    pixel_aspect: float = 1.0  # pixel height / pixel width
+    clip_start: float = 0.0  # view depth; 0 = nothing clipped in front
+    clip_end: float = math.inf
 
     def __post_init__(self):
         self.position = np.asarray(self.position, dtype=np.float64).reshape(3)
@@ -57,6 +75,15 @@ class Camera:
         if int(self.width) < 1 or int(self.height) < 1:
             raise CameraError(f"image size must be positive, not {self.width}x{self.height}")
         self.width, self.height = int(self.width), int(self.height)
+        self.shift_x, self.shift_y = float(self.shift_x), float(self.shift_y)
+        self.pixel_aspect, self.clip_start, self.clip_end = (float(self.pixel_aspect), float(self.clip_start),
+                                                             float(self.clip_end))
+        if not (math.isfinite(self.shift_x) and math.isfinite(self.shift_y)):
+            raise CameraError("lens shift must be finite")
+        if not (math.isfinite(self.pixel_aspect) and self.pixel_aspect > 0):
+            raise CameraError(f"pixel aspect must be positive, not {self.pixel_aspect}")
+        if not (self.clip_start >= 0.0 and self.clip_end > self.clip_start):
+            raise CameraError(f"clipping range {self.clip_start} to {self.clip_end} is empty or negative")
         f = _unit(self.target - self.position)
         r = np.cross(f, self.up)
         if np.linalg.norm(r) < 1e-12:
@@ -79,7 +106,8 @@ class Camera:
 
     @property
     def aspect(self) -> float:
-        return self.height / self.width
+        """Image height / width on the image plane (the pixel aspect included)."""
+        return self.height * self.pixel_aspect / self.width
 
     @property
     def tan_half_x(self) -> float:
@@ -91,6 +119,32 @@ class Camera:
         hx = self.tan_half_x if self.type == "persp" else self.ortho_scale / 2.0
         return hx, hx * self.aspect
 
+    @property
+    def window(self) -> tuple[float, float, float, float]:
+        """(hx, hy, cx, cy): the image plane is [cx − hx, cx + hx] × [cy − hy, cy + hy] (module docstring)."""
+        hx, hy = self.half_extent
+        return hx, hy, 2.0 * hx * self.shift_x, 2.0 * hx * self.shift_y
+
+    @property
+    def clips_depth(self) -> bool:
+        return self.clip_start > 0.0 or math.isfinite(self.clip_end)
+
+    def depth_clip(self, center: np.ndarray | None = None, depth_range: tuple[float, float] | None = None):
+        """The clipping range as a :class:`.clipping.ClipRegion` (world coordinates minus ``center``):
+        view depth ≥ clip_start and ≤ clip_end. Only the planes that cut ``depth_range`` (the view
+        depths the scene spans, if given) are returned; an empty region when none does."""
+        from .clipping import ClipRegion
+
+        c = np.zeros(3) if center is None else np.asarray(center, dtype=np.float64)
+        f, e = self.forward, self.position - c
+        lo, hi = depth_range if depth_range is not None else (-math.inf, math.inf)
+        rows = []
+        if self.clip_start > 0.0 and self.clip_start > lo:
+            rows.append(np.concatenate([f, [-(f @ e) - self.clip_start]]))
+        if math.isfinite(self.clip_end) and self.clip_end < hi:
+            rows.append(np.concatenate([-f, [f @ e + self.clip_end]]))
+        return ClipRegion(np.array(rows)) if rows else ClipRegion()
+
     def view_matrix(self, center: np.ndarray | None = None) -> np.ndarray:
         """World (minus ``center``) to view space, 4×4 float64."""
         c = np.zeros(3) if center is None else np.asarray(center, dtype=np.float64)
@@ -101,23 +155,27 @@ class Camera:
         return m
 
     def projection_matrix(self, near: float, far: float) -> np.ndarray:
-        """OpenGL clip-space projection for this camera (depth −1..1 between near and far)."""
-        hx, hy = self.half_extent
+        """OpenGL clip-space projection for this camera (depth −1..1 between near and far; an
+        off-axis frustum with lens shift)."""
+        hx, hy, cx, cy = self.window
         p = np.zeros((4, 4))
         if self.type == "persp":
             p[0, 0], p[1, 1] = 1.0 / hx, 1.0 / hy
+            p[0, 2], p[1, 2] = cx / hx, cy / hy
             p[2, 2] = -(far + near) / (far - near)
             p[2, 3] = -2.0 * far * near / (far - near)
             p[3, 2] = -1.0
         else:
             p[0, 0], p[1, 1] = 1.0 / hx, 1.0 / hy
+            p[0, 3], p[1, 3] = -cx / hx, -cy / hy
             p[2, 2] = -2.0 / (far - near)
             p[2, 3] = -(far + near) / (far - near)
             p[3, 3] = 1.0
         return p
 
     def clip_range(self, bounds: np.ndarray) -> tuple[float, float]:
-        """Near and far planes that enclose ``bounds`` ((2, 3) box), safe when inside the box."""
+        """Near and far planes that enclose ``bounds`` ((2, 3) box), safe when inside the box (the
+        clipping range not applied: :meth:`clamp_range`)."""
         corners = np.array([[bounds[i][0], bounds[j][1], bounds[k][2]]
                             for i in (0, 1) for j in (0, 1) for k in (0, 1)])
         depth = (corners - self.position) @ self.forward
@@ -130,6 +188,11 @@ class Camera:
             near = max(float(depth.min()) - 0.01 * span, 0.0)
         return near, far
 
+    def clamp_range(self, near: float, far: float) -> tuple[float, float]:
+        """(near, far) cut to the clipping range (kept non-empty)."""
+        near, far = max(near, self.clip_start), min(far, self.clip_end)
+        return near, max(far, near * (1.0 + 1e-6) + 1e-30)
+
     # -- rays ---------------------------------------------------------------------------------
     def pixel_rays(self, rows: np.ndarray | None = None, cols: np.ndarray | None = None,
                    center: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -138,10 +201,10 @@ class Camera:
             rows = np.arange(self.height)
         if cols is None:
             cols = np.arange(self.width)
-        hx, hy = self.half_extent
+        hx, hy, cx, cy = self.window
         nx = (np.asarray(cols, dtype=np.float64) + 0.5) / self.width * 2.0 - 1.0
         ny = 1.0 - (np.asarray(rows, dtype=np.float64) + 0.5) / self.height * 2.0
-        X, Y = np.meshgrid(nx * hx, ny * hy)
+        X, Y = np.meshgrid(nx * hx + cx, ny * hy + cy)
         r, u, f = self._basis
         pos = self.position - (np.zeros(3) if center is None else np.asarray(center, dtype=np.float64))
         if self.type == "persp":
@@ -161,15 +224,20 @@ class Camera:
 
     # -- I/O and helpers ----------------------------------------------------------------------
     def to_dict(self) -> dict:
-        return {"type": self.type, "position": self.position.tolist(), "target": self.target.tolist(),
-                "up": self.up.tolist(), "fov_deg": self.fov_deg, "ortho_scale": self.ortho_scale}
+        d = {"type": self.type, "position": self.position.tolist(), "target": self.target.tolist(),
+             "up": self.up.tolist(), "fov_deg": self.fov_deg, "ortho_scale": self.ortho_scale}
+        for key, default in _OPTIONAL.items():  # only what differs: older descriptions stay the same
+            if getattr(self, key) != default:
+                d[key] = getattr(self, key)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict, width: int = 256, height: int = 256) -> "Camera":
         try:
             return cls(type=str(d.get("type", "persp")), position=d["position"], target=d["target"],
                        up=d.get("up", [0.0, 0.0, 1.0]), fov_deg=float(d.get("fov_deg", 30.0)),
-                       ortho_scale=float(d.get("ortho_scale", 2.0)), width=width, height=height)
+                       ortho_scale=float(d.get("ortho_scale", 2.0)), width=width, height=height,
+                       **{k: float(d.get(k, v)) for k, v in _OPTIONAL.items()})
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, CameraError):
                 raise
@@ -188,29 +256,58 @@ class Camera:
         return replace(self, width=width, height=height)
 
 
+_OPTIONAL = {"shift_x": 0.0, "shift_y": 0.0, "pixel_aspect": 1.0, "clip_start": 0.0, "clip_end": math.inf}
+
+
+def window_of(half_extent) -> tuple[float, float, float, float]:
+    """(hx, hy, cx, cy) from a half extent (hx, hy) (no shift) or a window (hx, hy, cx, cy)."""
+    w = tuple(float(v) for v in half_extent)
+    return w if len(w) == 4 else (w[0], w[1], 0.0, 0.0)
+
+
 DEFAULT_VIEW_DIRECTION = np.array([0.62, -0.74, 0.36])  # oblique: no ray runs along a mesh axis
 
 
 def from_view_projection(view: np.ndarray, projection: np.ndarray, width: int, height: int) -> Camera:
     """The camera of a viewport region: its view matrix (world to view, OpenGL axes) and window
     (projection) matrix, as Blender's ``RegionView3D.view_matrix`` and ``window_matrix`` give them,
-    and its size in pixels. A symmetric frustum is assumed (the off-centre shift of a camera view
-    with lens shift is not represented): the field of view and the orthographic scale are read from
-    the horizontal scale ``projection[0][0]``."""
+    and its size in pixels. The whole frustum is read: the field of view (or orthographic scale)
+    from the horizontal scale ``projection[0][0]``, the pixel aspect from the vertical one, and an
+    off-centre window (a camera view with lens shift) from the off-axis terms, the clipping range
+    from the depth terms (what Blender's viewport clips its meshes to)."""
     view = np.asarray(view, dtype=np.float64).reshape(4, 4)
     projection = np.asarray(projection, dtype=np.float64).reshape(4, 4)
     if not (np.all(np.isfinite(view)) and np.all(np.isfinite(projection))):
         raise CameraError("the viewport's matrices are not finite")
     inv = np.linalg.inv(view)
     pos, up, forward = inv[:3, 3], inv[:3, 1], -inv[:3, 2]
-    sx = float(projection[0, 0])
-    if not sx > 0:
-        raise CameraError(f"the viewport's projection has no horizontal scale ({sx})")
+    sx, sy = float(projection[0, 0]), float(projection[1, 1])
+    if not (sx > 0 and sy > 0):
+        raise CameraError(f"the viewport's projection has no horizontal or vertical scale ({sx}, {sy})")
     target = pos + forward / (np.linalg.norm(forward) or 1.0)
-    if abs(projection[3, 3]) > 0.5:  # orthographic: x_clip = sx · x_view, the width is 2 / sx
-        return Camera("ortho", pos, target, up, ortho_scale=2.0 / sx, width=width, height=height)
-    return Camera("persp", pos, target, up, fov_deg=math.degrees(2.0 * math.atan(1.0 / sx)), width=width,
-                  height=height)
+    hx, hy = 1.0 / sx, 1.0 / sy
+    pixel_aspect = (hy / hx) * width / height
+    a, b = float(projection[2, 2]), float(projection[2, 3])
+    if abs(projection[3, 3]) > 0.5:  # orthographic: x_ndc = sx · x_view + p03, the width is 2 / sx
+        cx, cy = -projection[0, 3] * hx, -projection[1, 3] * hy
+        near, far = ((b + 1.0) / a, (b - 1.0) / a) if a else (0.0, math.inf)  # z_ndc = a·z + b
+        return Camera("ortho", pos, target, up, ortho_scale=2.0 * hx, width=width, height=height,
+                      shift_x=cx / (2.0 * hx), shift_y=cy / (2.0 * hx), pixel_aspect=pixel_aspect,
+                      **_clipping(near, far))
+    cx, cy = projection[0, 2] * hx, projection[1, 2] * hy  # x_ndc = (sx·x + p02·z) / −z
+    near, far = (b / (a - 1.0), b / (a + 1.0)) if a != -1.0 else (0.0, math.inf)  # glFrustum's terms
+    return Camera("persp", pos, target, up, fov_deg=math.degrees(2.0 * math.atan(hx)), width=width,
+                  height=height, shift_x=cx / (2.0 * hx), shift_y=cy / (2.0 * hx), pixel_aspect=pixel_aspect,
+                  **_clipping(near, far))
+
+
+def _clipping(near: float, far: float) -> dict:
+    """A projection's near/far as a clipping range (none where they are not a usable range)."""
+    if math.isfinite(near) and math.isfinite(far) and 0.0 <= near < far:
+        return {"clip_start": near, "clip_end": far}
+    if math.isfinite(near) and near >= 0.0:  # an infinite far plane
+        return {"clip_start": near}
+    return {}
 
 
 def frame_bounds(bounds: np.ndarray, width: int = 256, height: int = 256, fov_deg: float = 30.0,

@@ -32,6 +32,7 @@ import numpy as np
 
 from . import streaming
 from .accumulation import EnsembleImage, rms_error, standard_error
+from .camera import window_of
 from .shading import AMBIENT
 
 NO_HIT_DEPTH = 3.0e38  # the GPU path's "no hit" depth (gpu_renderer.NO_HIT_DEPTH)
@@ -109,7 +110,7 @@ def view_tables(vol, model_view: np.ndarray, half_extent: tuple[float, float], o
     computes it: the same tables, bit for bit (tests/test_cpu_engine.py)."""
     k_ = kernels()
     mv = np.asarray(model_view, dtype=np.float64)
-    hx, _ = half_extent
+    hx = window_of(half_extent)[0]
     s = float(np.cbrt(abs(np.linalg.det(mv[:3, :3])))) or 1.0
     constant = radius > 0
     k = float(radius) * s if constant else hx / float(width)
@@ -146,10 +147,10 @@ def _block_fractions(cum, lam, first, counts, block_lam):
 class _Tables:
     """One volume's tables in the kernels' layout (integers as integers, rows contiguous)."""
 
-    def __init__(self, d, W: int, hx: float, hy: float, ortho: bool):
+    def __init__(self, d, W: int, window, ortho: bool):
         vol = d.volume
         if d.view is None:
-            d.view = streaming.view_tables(vol, d.model_view, (hx, hy), ortho, W, d.radius,
+            d.view = streaming.view_tables(vol, d.model_view, window, ortho, W, d.radius,
                                            optical_depth_cut=d.optical_depth_cut, clip=d.clip)
         v = d.view
         width = 4 if vol.kind == "tet" else 8
@@ -196,13 +197,14 @@ def tf_guide(tf: np.ndarray, n: int, bins: int = TF_GUIDE_BINS) -> tuple[np.ndar
     return guide, scale
 
 
-def subpixel_rays(W: int, H: int, hx: float, hy: float, ortho: bool) -> np.ndarray:
+def subpixel_rays(W: int, H: int, hx: float, hy: float, ortho: bool, wx: float = 0.0, wy: float = 0.0) -> np.ndarray:
     """(H, W, 3) float32 per subpixel (row 0 at the bottom): the unit direction of its centre ray
-    (perspective) or its point on the image plane (orthographic), computed as coverage_d2 does."""
+    (perspective) or its point on the image plane (orthographic), computed as coverage_d2 does;
+    (wx, wy) the window's centre (lens shift)."""
     f = np.float32
     ndx = (np.arange(W, dtype=f) + f(0.5)) / f(W) * f(2.0) - f(1.0)
     ndy = (np.arange(H, dtype=f) + f(0.5)) / f(H) * f(2.0) - f(1.0)
-    X, Y = np.meshgrid(ndx * f(hx), ndy * f(hy))
+    X, Y = np.meshgrid(ndx * f(hx) + f(wx), ndy * f(hy) + f(wy))
     out = np.empty((H, W, 3), np.float32)
     if ortho:
         out[..., 0], out[..., 1], out[..., 2] = X, Y, 0.0
@@ -244,7 +246,7 @@ class CpuEngine:
         self.ls = int(subpixel_level)
         self.w, self.h = camera.width, camera.height
         self.W, self.H = self.w * self.ls, self.h * self.ls
-        self.hx, self.hy = (float(np.float32(x)) for x in camera.half_extent)
+        self.hx, self.hy, self.wx, self.wy = (float(np.float32(x)) for x in camera.window)
         self.ortho = camera.type == "ortho"
         self.lambert = shading == "lambert"
         per_rep = self.W * self.H * 20  # 8 B key + 12 B colour per subpixel
@@ -252,8 +254,8 @@ class CpuEngine:
         self.K = self.R * self.threads  # repetitions per batch
         self.first_repetition = 0
         t0 = time.perf_counter()
-        self.tables = [_Tables(d, self.W, self.hx, self.hy, self.ortho) for d in draws]
-        self.rays = subpixel_rays(self.W, self.H, self.hx, self.hy, self.ortho)
+        self.tables = [_Tables(d, self.W, (self.hx, self.hy, self.wx, self.wy), self.ortho) for d in draws]
+        self.rays = subpixel_rays(self.W, self.H, self.hx, self.hy, self.ortho, self.wx, self.wy)
         self.keys = np.empty((self.K, self.W * self.H), np.uint64)  # depth bits << 32 | id per subpixel
         self.colimg = np.empty((self.K, self.W * self.H, 3), np.float32)  # the winners' colours
         self.setup_s = time.perf_counter() - t0
@@ -314,7 +316,7 @@ class CpuEngine:
                            t.slot_r, t.slot_a, t.guide, t.bfirst, t.bcount, t.tf, t.tfg, t.tfsc, t.n_knots,
                            streaming.TF_BINS, t.mv, t.light, self.lambert, np.float32(float(f"{AMBIENT:.6f}")),
                            self.seed, k0, vi, t.is_hex, self.W, self.H, np.float32(self.hx), np.float32(self.hy),
-                           self.ortho, self.rays, not cleared)
+                           np.float32(self.wx), np.float32(self.wy), self.ortho, self.rays, not cleared)
             cleared = True
         if not cleared:
             keys.fill(np.uint64(kk.EMPTY_KEY))

@@ -310,13 +310,14 @@ def _normal_tet(nodes, i0, i1, i2, i3):
 
 # -- the splat ------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
-def _box(cx, cy, cz, r, fw, fh, sx, sy, ox, oy, hx, hy, kp, ortho):
+def _box(cx, cy, cz, r, fw, fh, sx, sy, ox, oy, hx, hy, wx, wy, kp, ortho):
     """The subpixels [i0x, i1x] × [i0y, i1y] whose centre rays may pass within r of the view-space
     centre c (empty: i0 > i1), grown by 2·10⁻³ subpixel: a bound from c's projection where c is
     more than 2r in front of the eye, else the cone's tangent-plane box (cone_box of
     coverage_lib.glsl); the image-plane box for orthographic views. It only bounds the
     per-subpixel test, which decides; with a margin over the GPU's 10⁻³, rounding differences here
-    change no decision. Subpixel x = p·sx + ox (sx = W/(2·hx), ox = W/2 − ½), likewise y."""
+    change no decision. Subpixel x = p·sx + ox (sx = W/(2·hx), ox = W/2 − ½ − wx·sx), likewise y;
+    (wx, wy) the window's centre (lens shift, core/camera.py)."""
     depth = -cz
     if ortho:
         if not (depth > ZERO):
@@ -358,10 +359,10 @@ def _box(cx, cy, cz, r, fw, fh, sx, sy, ox, oy, hx, hy, kp, ortho):
             loy = (my - dy) * idn
             hiy = (my + dy) * idn
         else:
-            lox = -hx
-            loy = -hy
-            hix = hx
-            hiy = hy
+            lox = wx - hx
+            loy = wy - hy
+            hix = wx + hx
+            hiy = wy + hy
     p0x = min(max(np.ceil(lox * sx + ox - EPS_BOX), ZERO), fw)
     p0y = min(max(np.ceil(loy * sy + oy - EPS_BOX), ZERO), fh)
     p1x = min(max(np.floor(hix * sx + ox + EPS_BOX), F(-1.0)), fw - ONE)
@@ -372,7 +373,7 @@ def _box(cx, cy, cz, r, fw, fh, sx, sy, ox, oy, hx, hy, kp, ortho):
 @njit(cache=True, parallel=True)
 def splat_batch(keys, colimg, off, R, nodes, cells, cellval, slot_cell, slot_frac, slot_r, slot_a, guide,
                 bfirst, bcount, tf, tfg, tfsc, n_knots, bins, mv, light, lambert, ambient, seed, first_rep, volume_index,
-                is_hex, W, H, hx, hy, ortho, dirs, clear):
+                is_hex, W, H, hx, hy, wx, wy, ortho, dirs, clear):
     """The candidates of repetitions first_rep + [0, K) of one volume (K = off.shape[0]) splatted
     into keys[k] (W·H packed keys each), and the colour (r, g, b; α = 1) of the candidate that
     holds a subpixel's key into colimg[k] (one thread per image: no races); tasks of R
@@ -394,12 +395,14 @@ def splat_batch(keys, colimg, off, R, nodes, cells, cellval, slot_cell, slot_fra
         bits_u = bits_f.view(np.uint32)
         fw = F(W)
         fh = F(H)
-        # subpixel coordinate of an image-plane point: (p / h · ½ + ½) · size − ½
+        # subpixel coordinate of an image-plane point: ((p − w) / h · ½ + ½) · size − ½
         sx = HALF * fw / hx
         sy = HALF * fh / hy
-        ox = HALF * fw - HALF
-        oy = HALF * fh - HALF
-        kp = np.sqrt(ONE + hx * hx + hy * hy) * F(1.0001)
+        ox = HALF * fw - HALF - wx * sx
+        oy = HALF * fh - HALF - wy * sy
+        ex = abs(wx) + hx
+        ey = abs(wy) + hy
+        kp = np.sqrt(ONE + ex * ex + ey * ey) * F(1.0001)
         for b in range(nb):
             first = bfirst[b]
             n = bcount[b]
@@ -427,7 +430,7 @@ def splat_batch(keys, colimg, off, R, nodes, cells, cellval, slot_cell, slot_fra
                     vx = mv[0, 0] * px + mv[0, 1] * py + mv[0, 2] * pz + mv[0, 3]
                     vy = mv[1, 0] * px + mv[1, 1] * py + mv[1, 2] * pz + mv[1, 3]
                     vz = mv[2, 0] * px + mv[2, 1] * py + mv[2, 2] * pz + mv[2, 3]
-                    i0x, i0y, i1x, i1y = _box(vx, vy, vz, slot_r[i], fw, fh, sx, sy, ox, oy, hx, hy, kp, ortho)
+                    i0x, i0y, i1x, i1y = _box(vx, vy, vz, slot_r[i], fw, fh, sx, sy, ox, oy, hx, hy, wx, wy, kp, ortho)
                     if i0x > i1x or i0y > i1y:
                         continue
                     # the exact coverage test per subpixel; the key: depth bits << 32 | id

@@ -82,6 +82,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .camera import window_of
 from .transfer_function import MAX_OPACITY, TransferFunction
 
 PAIR_GROUP = 1024  # pairs per work group (64 invocations stride over them)
@@ -177,12 +178,25 @@ class PairTables:
         return int(self.records.nbytes + 4 * len(self.groups))
 
 
+def window_matrix(window, ortho: bool) -> np.ndarray:
+    """The 4×4 map from (ndc, −1, 0) to the subpixel ray's view-space direction (perspective: the
+    window's centre (cx, cy) shifts it, an off-axis frustum) or from (ndc, 0, 1) to its origin
+    (orthographic: the window's centre moves the origin); RayMatrix = ModelView⁻¹ · this."""
+    hx, hy, cx, cy = window_of(window)
+    m = np.diag([hx, hy, 1.0, 1.0])
+    if ortho:
+        m[0, 3], m[1, 3] = cx, cy
+    else:
+        m[0, 2], m[1, 2] = -cx, -cy
+    return m
+
+
 def pixel_boxes(vol, cells: np.ndarray, model_view: np.ndarray, half_extent, ortho: bool, width: int,
                 height: int, ls: int) -> np.ndarray:
     """(n, 4) int64 pixel boxes (x0, y0, x1, y1), inclusive, of the pixels with a subpixel centre
     inside each cell's projection (x1 < x0 where none); row 0 at the bottom, as the GPU images."""
     mv = np.asarray(model_view, dtype=np.float64)
-    hx, hy = half_extent
+    hx, hy, cx, cy = window_of(half_extent)
     W, H = width * ls, height * ls
     conn = vol.cell_nodes[cells].astype(np.int64)
     pv = vol.nodes[:, :3].astype(np.float64) @ mv[:3, :3].T + mv[:3, 3]
@@ -199,8 +213,8 @@ def pixel_boxes(vol, cells: np.ndarray, model_view: np.ndarray, half_extent, ort
         safe = np.where(depth > near, depth, 1.0)
         X, Y = p[..., 0] / safe, p[..., 1] / safe
         behind = depth.max(axis=1) <= 0.0
-    sx = (X / hx * 0.5 + 0.5) * W - 0.5  # subpixel i's centre at sx = i
-    sy = (Y / hy * 0.5 + 0.5) * H - 0.5
+    sx = ((X - cx) / hx * 0.5 + 0.5) * W - 0.5  # subpixel i's centre at sx = i
+    sy = ((Y - cy) / hy * 0.5 + 0.5) * H - 0.5
     with np.errstate(invalid="ignore", over="ignore"):
         i0 = np.ceil(sx.min(axis=1) - BOX_MARGIN)
         i1 = np.floor(sx.max(axis=1) + BOX_MARGIN)

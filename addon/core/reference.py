@@ -82,6 +82,7 @@ from . import cells as cellmod
 from . import reference_cells
 from .accumulation import EnsembleImage
 from .camera import Camera
+from .clipping import ClipRegion
 from .mesh import ScalarField, VolumeMesh
 from .reference_kernels import (  # noqa: F401  (ReferenceRenderError, TETRAHEDRALIZE: imported from here)
     CANDIDATES_PER_BAND, CELLS_PER_PREP_CHUNK, GL_ORDER, OD_PER_SUBPIECE, PiecewiseTF, ReferenceRenderError,
@@ -115,7 +116,7 @@ def render_reference(mesh: VolumeMesh | None, field: ScalarField | None, tf: Tra
 
     ``clip``, if given, is a :class:`.clipping.ClipRegion` in the mesh's frame: the volume is kept
     only inside it (each ray segment clipped to the ray's interval in the region; surfaces are not
-    clipped).
+    clipped). The camera's clipping range (``clip_start``/``clip_end``, view depths) cuts both.
 
     ``progress``, if given, is called with the fraction done (0..1) after each chunk.
     """
@@ -221,6 +222,9 @@ def _render(src: TetSource, tf: TransferFunction | None, camera: Camera, center:
         if len(sp):
             scale = max(scale if len(pts) else 0.0, float(np.abs(sp).max()))
     view = View.build(camera, center, scale)
+    # the camera's clipping range: two more half-spaces for the volume; the surfaces' hits are cut
+    # to it below
+    clip = ClipRegion.combine([clip, camera.depth_clip()])
     clip_given = clip if clip is not None and len(clip) else None
     clip = clip_given.translated(center) if clip_given is not None else None  # relative to the centre
     view.set_clip(clip)
@@ -305,6 +309,9 @@ def _render(src: TetSource, tf: TransferFunction | None, camera: Camera, center:
         hp = np.zeros(0, np.int64)
         if with_surfaces:
             hp, ht, ha, hrgb = band_hits(view, surf, tris, tbox, b0, b1, advance)
+            if camera.clips_depth:  # t is the view depth
+                kh = (ht >= camera.clip_start) & (ht <= camera.clip_end)
+                hp, ht, ha, hrgb = hp[kh], ht[kh], ha[kh], hrgb[kh]
             n_hits += hp.size
         if sel.size == 0 and hp.size == 0 and not curved_sets:
             continue

@@ -37,6 +37,7 @@ from . import cells as cellmod
 from . import reference_kernels as ref
 from .accumulation import EnsembleImage
 from .camera import Camera
+from .clipping import ClipRegion
 from .mesh import ScalarField, VolumeMesh
 from .opacity import opacity_of
 from .transfer_function import TransferFunction
@@ -186,6 +187,7 @@ def render_reference_fields(mesh: VolumeMesh, field: ScalarField, tf: TransferFu
     xyz, vals = _tets(mesh, [field] + op.fields_on(mesh), center)
     scale = float(np.abs(xyz).max()) if xyz.size else 1.0
     view = ref.View.build(camera, center, scale)
+    clip = ClipRegion.combine([clip, camera.depth_clip()])  # with the camera's clipping range
     view.set_clip(clip.translated(center) if clip is not None and len(clip) else None)
     seg = _segments(xyz, vals, op, view, light)
     knots = [np.unique(tf.color_x)] + [op.knots_of_field(i) for i in range(op.n_fields)]

@@ -426,6 +426,8 @@ class View:
     xs: np.ndarray  # (w,) image-plane X of the pixel centres
     ys: np.ndarray  # (h,) image-plane Y, row 0 at the top
     z_near: float
+    cx: float = 0.0  # the window's centre (lens shift, core/camera.py)
+    cy: float = 0.0
     # with a clip region: each pixel ray's interval [clip_lo, clip_hi] inside it (h·w,), row-major
     clip_lo: np.ndarray | None = None
     clip_hi: np.ndarray | None = None
@@ -449,14 +451,14 @@ class View:
 
     @classmethod
     def build(cls, camera: Camera, center: np.ndarray, scale: float) -> "View":
-        hx, hy = camera.half_extent
+        hx, hy, cx, cy = camera.window
         w, h = camera.width, camera.height
         nx = (np.arange(w, dtype=np.float64) + 0.5) / w * 2.0 - 1.0
         ny = 1.0 - (np.arange(h, dtype=np.float64) + 0.5) / h * 2.0
         cam = camera.position - center
         z_near = 1e-10 * max(scale, float(np.linalg.norm(cam)), 1e-300)
         return cls(camera.type == "persp", cam, camera.right.copy(), camera.true_up.copy(),
-                   camera.forward.copy(), hx, hy, w, h, nx * hx, ny * hy, z_near)
+                   camera.forward.copy(), hx, hy, w, h, nx * hx + cx, ny * hy + cy, z_near, cx, cy)
 
 
 def dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -493,10 +495,10 @@ def bbox(view: View, xyz: np.ndarray, edges: np.ndarray = _EDGES) -> tuple[np.nd
         xmin, xmax = np.nanmin(np.where(on[:, None], X, 0.0), axis=1), np.nanmax(np.where(on[:, None], X, 0.0), axis=1)
         ymin, ymax = np.nanmin(np.where(on[:, None], Y, 0.0), axis=1), np.nanmax(np.where(on[:, None], Y, 0.0), axis=1)
     W, H = view.width, view.height
-    jlo = np.clip((xmin / view.hx + 1.0) * (W / 2.0) - 0.5 - PIXEL_MARGIN, -2.0, W + 1.0)
-    jhi = np.clip((xmax / view.hx + 1.0) * (W / 2.0) - 0.5 + PIXEL_MARGIN, -2.0, W + 1.0)
-    ilo = np.clip((1.0 - ymax / view.hy) * (H / 2.0) - 0.5 - PIXEL_MARGIN, -2.0, H + 1.0)
-    ihi = np.clip((1.0 - ymin / view.hy) * (H / 2.0) - 0.5 + PIXEL_MARGIN, -2.0, H + 1.0)
+    jlo = np.clip(((xmin - view.cx) / view.hx + 1.0) * (W / 2.0) - 0.5 - PIXEL_MARGIN, -2.0, W + 1.0)
+    jhi = np.clip(((xmax - view.cx) / view.hx + 1.0) * (W / 2.0) - 0.5 + PIXEL_MARGIN, -2.0, W + 1.0)
+    ilo = np.clip((1.0 - (ymax - view.cy) / view.hy) * (H / 2.0) - 0.5 - PIXEL_MARGIN, -2.0, H + 1.0)
+    ihi = np.clip((1.0 - (ymin - view.cy) / view.hy) * (H / 2.0) - 0.5 + PIXEL_MARGIN, -2.0, H + 1.0)
     j0 = np.maximum(np.ceil(jlo), 0).astype(np.int64)
     j1 = np.minimum(np.floor(jhi), W - 1).astype(np.int64)
     i0 = np.maximum(np.ceil(ilo), 0).astype(np.int64)

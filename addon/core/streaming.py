@@ -124,6 +124,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import cells as cellmod
+from .camera import window_of
 from .errors import PBVRError
 from .mesh import MeshError, ScalarField, VolumeMesh
 from .transfer_function import MAX_OPACITY, TransferFunction
@@ -859,15 +860,17 @@ def interior_depths(vol: "StreamVolume", levels: int = INTERIOR_LEVELS, grid: in
 
 def frustum_distances(pv: np.ndarray, half_extent: tuple[float, float], ortho: bool) -> np.ndarray:
     """(n, 5) signed distances of view-space points outside the 4 side planes and behind the eye
-    plane (positive = outside)."""
-    hx, hy = half_extent
+    plane (positive = outside). ``half_extent``: (hx, hy) or the window (hx, hy, cx, cy) of
+    :attr:`.camera.Camera.window` (a shifted, off-axis frustum)."""
+    hx, hy, cx, cy = window_of(half_extent)
     x, y, z = pv[:, 0], pv[:, 1], pv[:, 2]
     depth = -z
     if ortho:
-        return np.stack([x - hx, -x - hx, y - hy, -y - hy, -depth], axis=1)
-    nx, ny = math.sqrt(1.0 + hx * hx), math.sqrt(1.0 + hy * hy)
-    return np.stack([(x - hx * depth) / nx, (-x - hx * depth) / nx, (y - hy * depth) / ny,
-                     (-y - hy * depth) / ny, -depth], axis=1)
+        return np.stack([x - (cx + hx), (cx - hx) - x, y - (cy + hy), (cy - hy) - y, -depth], axis=1)
+    x1, x0, y1, y0 = cx + hx, cx - hx, cy + hy, cy - hy  # the side planes x = x1·depth, ...
+    return np.stack([(x - x1 * depth) / math.sqrt(1.0 + x1 * x1), (x0 * depth - x) / math.sqrt(1.0 + x0 * x0),
+                     (y - y1 * depth) / math.sqrt(1.0 + y1 * y1), (y0 * depth - y) / math.sqrt(1.0 + y0 * y0),
+                     -depth], axis=1)
 
 
 def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[float, float], ortho: bool,
@@ -892,7 +895,7 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     not counted as culled.
     """
     mv = np.asarray(model_view, dtype=np.float64)
-    hx, hy = half_extent
+    hx = window_of(half_extent)[0]
     ul = vol.tf.unit_length
     # local lengths × s = view lengths (a uniform object scale; the optical model is in local units)
     s = float(np.cbrt(abs(np.linalg.det(mv[:3, :3])))) or 1.0
@@ -1070,11 +1073,11 @@ def splat_cpu(view_pos: np.ndarray, radius: np.ndarray, ids: np.ndarray, width: 
 
     Returns (depth (H, W) float32 bits as uint32, 0x7F7FFFFF where empty; id (H, W) uint32,
     NO_ID where empty); row 0 is the bottom row (GL's convention, as the GPU images)."""
-    hx, hy = half_extent
+    hx, hy, cx, cy = window_of(half_extent)
     depth_img = np.full((height, width), 0x7F7FFFFF, dtype=np.uint32)
     id_img = np.full((height, width), NO_ID, dtype=np.uint32)
-    px = ((np.arange(width) + 0.5) / width * 2.0 - 1.0) * hx
-    py = ((np.arange(height) + 0.5) / height * 2.0 - 1.0) * hy
+    px = ((np.arange(width) + 0.5) / width * 2.0 - 1.0) * hx + cx
+    py = ((np.arange(height) + 0.5) / height * 2.0 - 1.0) * hy + cy
     X, Y = np.meshgrid(px, py)
     for c, r, i in zip(np.asarray(view_pos, dtype=np.float64), np.asarray(radius, dtype=np.float64), ids):
         depth = -c[2]

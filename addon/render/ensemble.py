@@ -124,8 +124,9 @@ class EnsembleRenderer:
             raise streaming.StreamingUnsupported(f"{len(draws)} volumes (the streaming ids hold {streaming.MAX_VOLUMES})")
         lv = np.asarray(light_view if light_view is not None else (0.0, 0.0, 1.0), dtype=np.float64)
         self.surface_light = tuple(float(x) for x in lv / (np.linalg.norm(lv) or 1.0)) + (self.lambert,)
-        self.hx, self.hy = camera.half_extent
+        self.hx, self.hy, self.cx, self.cy = camera.window
         self.ortho = camera.type == "ortho"
+        self.window = (self.hx, self.hy, self.cx, self.cy)
         kinds = sorted({kernel_key(d.volume) for d in draws}) or [("tet", False, ())]
         self.clip = any(d.clip is not None and len(d.clip) for d in draws)
         self.features = bool(features)
@@ -178,7 +179,7 @@ class EnsembleRenderer:
     def _upload(self, d: StreamDraw) -> None:
         vol = d.volume
         if d.view is None:
-            d.view = streaming.view_tables(vol, d.model_view, (self.hx, self.hy), self.ortho, self.W, d.radius,
+            d.view = streaming.view_tables(vol, d.model_view, self.window, self.ortho, self.W, d.radius,
                                            optical_depth_cut=d.optical_depth_cut, clip=d.clip)
         for p in self.passes:
             p.plan(d)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .gpu_renderer import surface_shader
+from .gpu_renderer import projection_params, set_projection, surface_shader
 from .gpu_resources import GROUP, bind_shader, dispatch_groups, kernel_key, table_texture
 
 STAGES = ("surfaces", "splat", "color", "exact_ids", "accumulate")
@@ -86,7 +86,7 @@ class SurfacePass(RenderPass):
             gpu.state.blend_set("NONE")
             gpu.state.face_culling_set("NONE")
             bind_shader(s)
-            s.uniform_float("ProjParams", (r.hx, r.hy, r.near, r.far))
+            set_projection(s, projection_params(r.camera, r.near, r.far))
             s.uniform_float("ViewParams", (float(im.W), float(im.H), 0.0, 1.0 if r.ortho else 0.0))
             s.uniform_float("LightParams", r.surface_light)
             mvs = [mathutils.Matrix(sf.model_view.tolist()) for sf in r.surfaces]
@@ -158,7 +158,7 @@ class ParticlePass(RenderPass):
             s = self._volume_pass("splat", d, vi, k0, tiles, offsets, mvs, d.view.n_groups, pass_)
             s.image("img_depth", r.images.t_depth)
             s.image("img_id", r.images.t_id)
-            s.uniform_float("ProjParams", (r.hx, r.hy, 0.0, 0.0))
+            s.uniform_float("ProjParams", r.window)
             s.uniform_sampler("t_groups", d.textures["t_groups"])
             if r.clip:
                 s.uniform_sampler("t_clip", d.textures["t_clip"])

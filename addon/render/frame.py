@@ -35,7 +35,7 @@ def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=No
         image = _render_stored(scene, frame.vols, frame.placed, **frame.common, **common, clip=frame.clip)
     image.meta.update({"path": frame.path, "path_reason": frame.reason, **frame.counts})
     # what of the camera and the render settings the image does not show (reported by the engine)
-    image.meta["warnings"] = scene_camera.camera_warnings(scene, depsgraph, frame.near, frame.far)
+    image.meta["warnings"] = scene_camera.camera_warnings(scene, depsgraph)
     if frame.clip:  # world-space half-spaces (n, d): n·x + d ≥ 0 is kept
         image.meta.update({"clip_planes": len(frame.clip), "clip": frame.clip.to_list()})
     image.meta.update(parts.identity(scene, frame))  # first repetition, scene hash: core/merge.py
@@ -82,11 +82,15 @@ def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
         near_far.append((float(depth.min()), float(depth.max())))
     near = min(n for n, _ in near_far)
     far = max(f for _, f in near_far)
+    # the camera's clipping range cuts the volumes exactly (two clip half-spaces, only where they
+    # cut the scene) and the surfaces by the raster planes
+    clip = type(clip).combine([clip, cam.depth_clip(depth_range=(near, far))])
     far = far + 0.01 * abs(far) + 1e-9
     if cam.type == "persp":
         near = max(near - 0.01 * abs(near), far * 1e-5)
     else:  # nothing behind the camera plane is seen, as for the reference's rays (t ≥ 0)
         near = max(near - 0.01 * (far - near), 0.0)
+    near, far = cam.clamp_range(near, far)
     path, reason, stream_vols = choose_path(scene, vols)
     return Frame(cam=cam, view=view, near=near, far=far, surfaces=surfaces, light_world=light_world, vols=vols,
                  placed=placed, path=path, reason=reason, stream_vols=stream_vols, counts=counts, clip=clip)
@@ -147,7 +151,7 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
             r = particle_store.radius_setting(obj, scene)
             d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=r,
                                     optical_depth_cut=float(settings.optical_depth_cut), clip=local_clip)
-            d.view = cpu_device.view_tables(vol, d.model_view, cam.half_extent, cam.type == "ortho",
+            d.view = cpu_device.view_tables(vol, d.model_view, cam.window, cam.type == "ortho",
                                             cam.width * settings.subpixel_level, d.radius,
                                             optical_depth_cut=settings.optical_depth_cut, clip=local_clip)
             draws.append(d)

@@ -44,7 +44,7 @@ class RenderCancelled(Exception):
 
 def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=(), features: bool = False):
     """A shader drawing into the repetition buffers: shared push constants (ModelView, ProjParams,
-    ViewParams, LightParams), outputs out_color and out_depth, GLSL from ``gpu_shaders/NAME_*.glsl``.
+    ProjShift, ViewParams, LightParams), outputs out_color and out_depth, GLSL from ``gpu_shaders/NAME_*.glsl``.
     ``varyings`` are (interpolation, type, name), ``inputs`` (type, name) vertex attributes.
     ``features``: also out_albedo and out_normal (the denoiser's passes), with FEATURES defined."""
     import gpu
@@ -56,7 +56,7 @@ def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=(), feature
     info.define("AMBIENT", f"{AMBIENT:.6f}")
     for key, value in defines:
         info.define(key, value)
-    for typ, uniform in (("MAT4", "ModelView"), ("VEC4", "ProjParams"), ("VEC4", "ViewParams"),
+    for typ, uniform in (("MAT4", "ModelView"), ("VEC4", "ProjParams"), ("VEC4", "ProjShift"), ("VEC4", "ViewParams"),
                          ("VEC4", "LightParams")) + tuple(extra_push):
         info.push_constant(typ, uniform)
     for slot, (typ, attr) in enumerate(inputs):
@@ -283,11 +283,23 @@ class RenderStats:
     reached_target: bool = False
 
 
+def projection_params(camera: Camera, near: float, far: float) -> tuple:
+    """The particle and surface shaders' ProjParams (hx, hy, near, far) and ProjShift (cx, cy, 0, 0):
+    the camera's window (core/camera.py) and depth range."""
+    hx, hy, cx, cy = camera.window
+    return (hx, hy, near, far), (cx, cy, 0.0, 0.0)
+
+
+def set_projection(shader, proj) -> None:
+    shader.uniform_float("ProjParams", proj[0])
+    shader.uniform_float("ProjShift", proj[1])
+
+
 def _draw_ranges(shader, proj, volumes, range_of, mvs, lights, views) -> int:
     """Bind ``shader`` and draw ``range_of(v)`` (batch, first element, count; None: nothing) of each
     volume v with its matrix, light and view parameters; the elements drawn."""
     bind_shader(shader)
-    shader.uniform_float("ProjParams", proj)
+    set_projection(shader, proj)
     drawn = 0
     for v, mv, light, vp in zip(volumes, mvs, lights, views):
         rng = range_of(v)
@@ -374,8 +386,7 @@ def render_ensemble(
     img_subvar = gpu.types.GPUTexture((w, h), format="RGBA32F")
     img_subvar.clear(format="FLOAT", value=(0.0, 0.0, 0.0, 0.0))
 
-    hx, hy = camera.half_extent
-    proj = (hx, hy, near, far)
+    proj = projection_params(camera, near, far)
     views = [(float(W), float(H), r, 1.0 if camera.type == "ortho" else 0.0) for r in radii]
     view = views[0] if views else (float(W), float(H), 1.0, 1.0 if camera.type == "ortho" else 0.0)
     lambert = 1.0 if shading == "lambert" else 0.0
@@ -412,7 +423,7 @@ def render_ensemble(
             if surfaces:
                 gpu.state.face_culling_set("NONE")
                 bind_shader(sshader)
-                sshader.uniform_float("ProjParams", proj)
+                set_projection(sshader, proj)
                 sshader.uniform_float("ViewParams", view)
                 sshader.uniform_float("LightParams", slight)
                 for sf, mv in zip(surfaces, smvs):

@@ -79,15 +79,15 @@ class IPBRPass(RenderPass):
         if vol.opacity_nodes is not None:  # opacity from several fields (core/opacity.py): I-PBR's
             return  # closed-form optical depth takes one curve of one field; particles instead
 
-        cells = ipbr.choose_cells(vol, d.view, d.model_view, (r.hx, r.hy), r.ortho, r.w, r.h, r.ls, self.method,
+        cells = ipbr.choose_cells(vol, d.view, d.model_view, r.window, r.ortho, r.w, r.h, r.ls, self.method,
                                   self.kappa)
         if len(cells) == 0:
             return
         exclude = np.zeros(vol.n_cells, dtype=bool)
         exclude[cells] = True
-        d.view = streaming.view_tables(vol, d.model_view, (r.hx, r.hy), r.ortho, r.W, d.radius,
+        d.view = streaming.view_tables(vol, d.model_view, r.window, r.ortho, r.W, d.radius,
                                        optical_depth_cut=d.optical_depth_cut, clip=d.clip, exclude=exclude)
-        d.ipbr = ipbr.pair_tables(vol, cells, d.model_view, (r.hx, r.hy), r.ortho, r.w, r.h, r.ls)
+        d.ipbr = ipbr.pair_tables(vol, cells, d.model_view, r.window, r.ortho, r.w, r.h, r.ls)
         tx = d.textures
         tf_table = ipbr.opacity_table(vol.tf)
         tf_table[0, 2:] = (r.hx, r.hy)  # the image plane's half extent (the colour pass's normals)
@@ -95,7 +95,7 @@ class IPBRPass(RenderPass):
         tx["t_ipbr_rec"] = table_texture(d.ipbr.records)
         tx["t_ipbr_groups"] = table_texture(d.ipbr.groups.astype(np.float64), 1)
         mv = np.asarray(d.model_view, dtype=np.float64)
-        d.ipbr_ray = np.linalg.inv(mv) @ np.diag([r.hx, r.hy, 1.0, 1.0])
+        d.ipbr_ray = np.linalg.inv(mv) @ ipbr.window_matrix(r.window, r.ortho)
 
     # -- per dispatch -------------------------------------------------------------------------------
     def draw(self, block: Block, stage: str) -> None:

@@ -27,7 +27,8 @@ def evaluated(obj, depsgraph=None):
 def camera_from_blender(scene, width: int | None = None, height: int | None = None,
                         depsgraph=None) -> camera_mod.Camera:
     """The scene camera as a core Camera (world space; fov and ortho scale along the width), as
-    evaluated in ``depsgraph`` if given."""
+    evaluated in ``depsgraph`` if given: Blender's view plane (sensor fit, lens shift, pixel
+    aspect, as Cycles reads them) and its clipping range."""
     cam = evaluated(scene.camera, depsgraph)
     if cam is None:
         raise PBVRError("the scene has no camera")
@@ -37,25 +38,26 @@ def camera_from_blender(scene, width: int | None = None, height: int | None = No
     pos = m[:3, 3]
     forward = -m[:3, 2] / np.linalg.norm(m[:3, 2])
     up = m[:3, 1] / np.linalg.norm(m[:3, 1])
-    d = cam.data
-    aspect = (h * scene.render.pixel_aspect_y) / (w * scene.render.pixel_aspect_x)
+    d, r = cam.data, scene.render
+    ycor = r.pixel_aspect_y / r.pixel_aspect_x  # a pixel's height / width
+    # Blender's view plane: the fitted dimension (width, or height × ycor) spans the sensor (or the
+    # orthographic scale); the shift is in units of that dimension
     fit = d.sensor_fit
-    horizontal = fit == "HORIZONTAL" or (fit == "AUTO" and aspect <= 1.0)
+    horizontal = fit == "HORIZONTAL" or (fit == "AUTO" and r.pixel_aspect_x * w >= r.pixel_aspect_y * h)
+    viewfac = w if horizontal else ycor * h
+    extra = dict(width=w, height=h, shift_x=d.shift_x * viewfac / w, shift_y=d.shift_y * viewfac / w,
+                 pixel_aspect=ycor, clip_start=max(float(d.clip_start), 0.0), clip_end=float(d.clip_end))
     if d.type == "ORTHO":
-        scale = d.ortho_scale if horizontal else d.ortho_scale / aspect
-        return camera_mod.Camera("ortho", pos, pos + forward, up, ortho_scale=scale, width=w, height=h)
+        return camera_mod.Camera("ortho", pos, pos + forward, up, ortho_scale=d.ortho_scale * w / viewfac, **extra)
     sensor = d.sensor_height if fit == "VERTICAL" else d.sensor_width
-    tan_half = sensor / (2.0 * d.lens)
-    if not horizontal:
-        tan_half /= aspect
+    tan_half = sensor * w / (2.0 * d.lens * viewfac)
     fov = math.degrees(2.0 * math.atan(tan_half))
-    return camera_mod.Camera("persp", pos, pos + forward, up, fov_deg=fov, width=w, height=h)
+    return camera_mod.Camera("persp", pos, pos + forward, up, fov_deg=fov, **extra)
 
 
-def camera_warnings(scene, depsgraph=None, near: float | None = None, far: float | None = None) -> list[str]:
+def camera_warnings(scene, depsgraph=None) -> list[str]:
     """One line for each setting of the scene camera (as ``depsgraph`` evaluates it) and render that
-    PBVR does not draw, so that such a render says how it differs instead of being silently wrong.
-    ``near``/``far``: the depth range the render covers, checked against the camera's clipping."""
+    PBVR does not draw, so that such a render says how it differs instead of being silently wrong."""
     obj = evaluated(scene.camera, depsgraph)
     if obj is None or obj.type != "CAMERA":
         return []
@@ -63,19 +65,12 @@ def camera_warnings(scene, depsgraph=None, near: float | None = None, far: float
     out = []
     if d.type == "PANO":
         out.append("Panoramic camera drawn as a perspective one: the image is not the panorama")
-    if d.shift_x or d.shift_y:
-        out.append("Lens shift is ignored: the volume will not line up with other renders of this camera")
     if getattr(d, "dof", None) is not None and d.dof.use_dof:
         out.append("Depth of field is not rendered: the image is in focus everywhere")
     if r.use_motion_blur:
         out.append("Motion blur is not rendered: the image is the frame's instant")
     if r.use_multiview:
         out.append("Stereo and multiview: only one view is rendered")
-    if r.pixel_aspect_x != r.pixel_aspect_y:
-        out.append("Non-square pixel aspect is drawn with square pixels")
-    if near is not None and far is not None and (near < d.clip_start or far > d.clip_end):
-        out.append(f"The camera's clipping range ({d.clip_start:g} to {d.clip_end:g}) is ignored: "
-                   f"the render covers depths {near:.3g} to {far:.3g}")
     return out
 
 
