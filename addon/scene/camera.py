@@ -11,6 +11,10 @@ from ..core import camera as camera_mod
 from ..core.errors import PBVRError
 
 
+CLIP_START_MIN = 1e-6
+CLIP_END_MAX = 1e30
+
+
 def render_size(scene) -> tuple[int, int]:
     r = scene.render
     return (max(1, int(r.resolution_x * r.resolution_percentage / 100)),
@@ -90,16 +94,21 @@ def set_scene_camera(scene, cam: camera_mod.Camera, offset=None):
     m[:3, 3] = cam.position - off
     obj.matrix_world = Matrix(m.tolist())
     d = obj.data
-    d.sensor_fit = "HORIZONTAL"
+    d.sensor_fit = "HORIZONTAL"  # the shift is then in image widths, as the core's
     if cam.type == "ortho":
         d.type = "ORTHO"
         d.ortho_scale = cam.ortho_scale
     else:
         d.type = "PERSP"
         d.angle = math.radians(cam.fov_deg)
+    d.shift_x, d.shift_y = cam.shift_x, cam.shift_y
+    # Blender's clipping range starts at 10⁻⁶ at least; an unbounded end is as far as it goes
+    d.clip_start = max(cam.clip_start, CLIP_START_MIN)
+    d.clip_end = min(cam.clip_end, CLIP_END_MAX)
     scene.render.resolution_x, scene.render.resolution_y = cam.width, cam.height
     scene.render.resolution_percentage = 100
-    scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
+    pa = cam.pixel_aspect  # each of Blender's two is at least 1
+    scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = (1.0, pa) if pa >= 1.0 else (1.0 / pa, 1.0)
     return obj
 
 

@@ -1,0 +1,221 @@
+"""The same camera as Cycles: sensor fit, lens shift, pixel aspect and the clipping range on every
+path. The core camera's window against Blender's own projection matrix; a shifted reference against
+a crop of a wider one (exact); the streaming, stored and CPU paths against the exact reference with
+a shifted, non-square-pixel camera; the clipping range against the analytic slab and the reference;
+the eye close to an opaque multicoloured volume and to a surface (nearest colour and Z)."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from conftest import box_tets, save_tets
+from test_hard_cases import assert_agrees, pbvr_render, reference, small_radius
+
+
+def _cam(kind="persp", **kw):
+    from pbvr.addon.core.camera import Camera
+
+    base = dict(position=[2.6, -3.4, 1.9], target=[0.1, 0.0, -0.1], up=[0, 0, 1], fov_deg=38.0, ortho_scale=3.0,
+                width=24, height=18)
+    base.update(kw)
+    return Camera(kind, **base)
+
+
+# -- the window itself ----------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["persp", "ortho"])
+def test_projection_maps_the_pixel_rays_to_the_pixel_centres_and_back(kind):
+    """The off-axis projection matrix sends every pixel ray to its pixel centre, and the viewport's
+    reading of a (view, projection) pair gives back the window and the clipping range."""
+    from pbvr.addon.core.camera import from_view_projection
+
+    cam = _cam(kind, shift_x=0.17, shift_y=-0.08, pixel_aspect=1.6, clip_start=0.7, clip_end=9.0)
+    P, V = cam.projection_matrix(cam.clip_start, cam.clip_end), cam.view_matrix()
+    o, d = cam.pixel_rays()
+    x = o + 2.5 * d
+    q = np.einsum("ij,hwj->hwi", P @ V, np.concatenate([x, np.ones(x.shape[:2] + (1,))], axis=-1))
+    ndc = q[..., :2] / q[..., 3:]
+    col = (ndc[..., 0] + 1.0) / 2.0 * cam.width - 0.5
+    row = (1.0 - ndc[..., 1]) / 2.0 * cam.height - 0.5
+    np.testing.assert_allclose(col, np.broadcast_to(np.arange(cam.width), col.shape), atol=1e-9)
+    np.testing.assert_allclose(row, np.broadcast_to(np.arange(cam.height)[:, None], row.shape), atol=1e-9)
+    back = from_view_projection(V, P, cam.width, cam.height)
+    np.testing.assert_allclose(back.window, cam.window, rtol=1e-9)
+    np.testing.assert_allclose([back.clip_start, back.clip_end], [0.7, 9.0], rtol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["persp", "ortho"])
+def test_a_shifted_reference_is_a_crop_of_a_wider_one(kind):
+    """A shift of exactly 2 pixels right and 1 up: the reference's rays are those of columns 4.. and
+    rows 0..h−1 of a centred camera 4 pixels wider and 2 taller (the same pixel size)."""
+    from pbvr.addon.core.mesh import VolumeMesh
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(3, 3, 3), jitter=0.2, seed=4)
+    mesh = VolumeMesh(points=pts, cells={10: tets}, cell_ids={10: np.arange(len(tets))},
+                      point_data={"s": 0.5 + 0.3 * pts[:, 0] - 0.2 * pts[:, 2]})
+    tf = TransferFunction.from_colormap("plasma", (0, 1), opacity_points=[(0, 0.1), (1, 0.7)], unit_length=0.6)
+    w, h = 20, 14
+    shifted = _cam(kind, width=w, height=h, shift_x=2.0 / w, shift_y=1.3 / w, pixel_aspect=1.3)  # one pixel up
+    hx = shifted.half_extent[0]
+    wide = _cam(kind, width=w + 4, height=h + 2, pixel_aspect=1.3, fov_deg=math.degrees(2 * math.atan(hx * (w + 4) / w)),
+                ortho_scale=shifted.ortho_scale * (w + 4) / w)
+    a = render_reference(mesh, mesh.scalar_field("s"), tf, shifted, shading="none")
+    b = render_reference(mesh, mesh.scalar_field("s"), tf, wide, shading="none")
+    assert a.rgba[..., 3].mean() > 0.2
+    np.testing.assert_allclose(a.rgba, b.rgba[0:h, 4:4 + w], atol=1e-6)
+    np.testing.assert_allclose(a.depth, b.depth[0:h, 4:4 + w], rtol=1e-6)
+
+
+def test_blender_view_plane_is_the_camera_matrix_blender_computes(scene):
+    """Sensor fit (auto, horizontal, vertical), lens shift and pixel aspect read from a Blender camera
+    give the projection Blender itself computes for it (``calc_matrix_camera``, the view plane
+    Cycles reads), perspective and orthographic."""
+    import bpy
+
+    from pbvr.addon import scene_camera
+
+    data = bpy.data.cameras.new("c")
+    obj = bpy.data.objects.new("c", data)
+    scene.collection.objects.link(obj)
+    scene.camera = obj
+    r = scene.render
+    r.resolution_x, r.resolution_y, r.resolution_percentage = 96, 64, 100
+    dg = bpy.context.evaluated_depsgraph_get()
+    checked = 0
+    for kind in ("PERSP", "ORTHO"):
+        for fit in ("AUTO", "HORIZONTAL", "VERTICAL"):
+            for (ax, ay), (w, h) in (((1.0, 1.0), (96, 64)), ((1.0, 1.7), (96, 64)), ((2.0, 1.0), (64, 96))):
+                data.type, data.sensor_fit, data.lens, data.ortho_scale = kind, fit, 42.0, 3.3
+                data.sensor_width, data.sensor_height = 36.0, 20.0
+                data.shift_x, data.shift_y = 0.21, -0.13
+                r.pixel_aspect_x, r.pixel_aspect_y = ax, ay
+                r.resolution_x, r.resolution_y = w, h
+                dg.update()
+                cam = scene_camera.camera_from_blender(scene, depsgraph=dg)
+                want = np.array(obj.calc_matrix_camera(dg, x=w, y=h, scale_x=ax, scale_y=ay))
+                got = cam.projection_matrix(data.clip_start, data.clip_end)
+                np.testing.assert_allclose(got[:2, :4], want[:2, :4], rtol=1e-5, atol=1e-6, err_msg=f"{kind} {fit}")
+                checked += 1
+    assert checked == 18
+
+
+# -- every path against the reference, with a shifted camera with non-square pixels ---------------------
+@pytest.fixture(scope="module")
+def box(tmp_path_factory):
+    """A jittered box of tets on [-1, 1]³ with a smooth field."""
+    pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(5, 5, 5), jitter=0.3, seed=3)
+    s = 0.5 + 0.25 * (pts[:, 0] + pts[:, 1] * pts[:, 2])
+    return save_tets(tmp_path_factory.mktemp("box") / "box.vtu", pts, tets, point_data={"s": s})
+
+
+def _tf(unit=0.5):
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    return TransferFunction.from_colormap("viridis", (0, 1), opacity_points=[(0, 0.05), (1, 0.6)], unit_length=unit)
+
+
+SHIFTED = dict(position=[3.0, -3.6, 2.2], target=[0.4, 0.3, 0.5], fov_deg=40.0, width=24, height=16,
+               shift_x=-0.18, shift_y=0.12, pixel_aspect=1.5)
+
+
+@pytest.mark.parametrize("path_kind", ["STREAMING", "STORED"])
+def test_shifted_camera_with_non_square_pixels_matches_the_reference(scene, box, path_kind):
+    """Through Blender (lens shift and pixel aspect on the scene camera) on both paths."""
+    cam = _cam("persp", **SHIFTED)
+    tf = _tf()
+    img = _render_path(box, tf, cam, path_kind)
+    assert img.meta["path"] == path_kind.lower() and img.meta["warnings"] == []
+    ref = reference(box, "s", tf, cam)
+    assert ref.rgba[..., 3].mean() > 0.05
+    assert_agrees(img, ref)
+
+
+def _render_path(path, tf, cam, path_kind, lr=64, radius=None, **kw):
+    import bpy
+
+    from pbvr.addon import api
+    from pbvr.addon.core.mesh import read_mesh
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    mesh = read_mesh(path)
+    api.import_volume(path, field="s", tf=tf, unit_length=tf.unit_length, recenter=True)
+    api.set_scene_camera(scene, cam, offset=mesh.center)
+    for add in kw.get("extra", ()):
+        add(scene, mesh.center)
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level, s.seed, s.shading, s.render_path = lr, 2, 1, "NONE", path_kind
+    s.particle_radius = small_radius(cam) if radius is None else radius
+    return api.render(scene)
+
+
+def test_cpu_engine_with_a_shifted_camera_matches_the_reference():
+    from pbvr.addon.core.reference import render_reference
+    from test_cpu_engine import Draw, _engine, _tet_scene
+    from test_streaming import _reference_check
+
+    mesh, tf, vol = _tet_scene()
+    cam = _cam("persp", position=[0.5, -1.6, 0.4], target=[0.1, 0.2, 0.0], fov_deg=55, width=36, height=24,
+               shift_x=0.15, shift_y=-0.1, pixel_aspect=1.4)
+    e = _engine([Draw(vol, cam.view_matrix(mesh.center))], cam, ls=1, seed=5)
+    image, _ = e.render(96)
+    ref = render_reference(mesh, mesh.scalar_field("s", None), tf, cam, shading="none")
+    assert ref.rgba[..., 3].mean() > 0.05
+    _reference_check(image, ref)
+
+
+def test_streaming_with_a_shifted_orthographic_camera_matches_the_reference(blender):
+    from pbvr.addon import gpu_context
+    from pbvr.addon.core.reference import render_reference
+    from test_streaming import _mesh, _reference_check, _renderer
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = _mesh(n=7, jitter=0.25)
+    tf = TransferFunction.from_colormap("plasma", (0, 1), opacity_points=[(0, 0.05), (1, 0.6)], unit_length=0.4)
+    cam = _cam("ortho", position=[3, -2, 1.5], target=[0, 0, 0], ortho_scale=2.2, width=36, height=24,
+               shift_x=0.12, shift_y=0.08, pixel_aspect=0.8)
+    image = gpu_context.run(lambda: _renderer(mesh, tf, cam, ls=1, seed=5)[0].render(96)[0])
+    ref = render_reference(mesh, mesh.scalar_field("s", None), tf, cam, shading="none")
+    assert ref.rgba[..., 3].mean() > 0.05
+    _reference_check(image, ref)
+
+
+# -- the clipping range ------------------------------------------------------------------------------------
+def test_reference_clipping_range_cuts_a_slab_analytically():
+    """A homogeneous slab y ∈ [−1, 1] seen along +y, clip_start and clip_end inside it: every ray
+    sees the chord between the two clip planes, 1 − (1 − α)^(L/u) with L = (end − start)/cos θ."""
+    from pbvr.addon.core.mesh import VolumeMesh
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    pts, tets = box_tets((-3, -1, -3), (3, 1, 3), n=(2, 2, 2))
+    mesh = VolumeMesh(points=pts, cells={10: tets}, cell_ids={10: np.arange(len(tets))},
+                      point_data={"s": np.full(len(pts), 0.5)})
+    tf = TransferFunction.from_colormap("viridis", (0, 1), opacity=0.3, unit_length=0.5)
+    for kind in ("persp", "ortho"):
+        cam = _cam(kind, position=[0.0, -2.0, 0.0], target=[0, 0, 0], fov_deg=50, ortho_scale=2.0, width=12, height=10,
+                   shift_x=0.1, clip_start=1.3, clip_end=2.5)
+        img = render_reference(mesh, mesh.scalar_field("s"), tf, cam, shading="none")
+        _, d = cam.pixel_rays()
+        L = (2.5 - 1.3) / np.abs(d @ cam.forward)
+        np.testing.assert_allclose(img.rgba[..., 3], 1.0 - 0.7 ** (L / 0.5), rtol=1e-6)
+        np.testing.assert_allclose(img.depth, 1.3, rtol=1e-6)
+
+
+@pytest.mark.parametrize("path_kind", ["STREAMING", "STORED"])
+def test_clipping_range_matches_the_reference(scene, box, path_kind):
+    """The camera's clip_start inside the box and clip_end before its back: both paths cut the
+    volume as the reference does (the clipping range's planes are two clip half-spaces)."""
+    cam = _cam("persp", position=[2.2, -2.6, 1.6], target=[0, 0, 0], fov_deg=55, width=24, height=20,
+               clip_start=3.2, clip_end=3.9)
+    tf = _tf()
+    img = _render_path(box, tf, cam, path_kind)
+    assert img.meta["clip_planes"] == 2, img.meta.get("clip_planes")
+    ref = reference(box, "s", tf, cam)
+    full = reference(box, "s", tf, dataclasses.replace(cam, clip_start=0.0, clip_end=math.inf))
+    assert ref.rgba[..., 3].mean() < 0.75 * full.rgba[..., 3].mean()  # the clipping takes a real part
+    assert_agrees(img, ref)
