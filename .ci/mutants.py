@@ -17,7 +17,7 @@ error: a mutant cannot go stale silently. The baseline (no mutant) runs the unio
 first and must pass; then each mutant runs its tests (``-x``) and is *caught* when a test fails.
 The exit status is 1 if any mutant survives (or the baseline fails), 2 on a stale patch.
 
-Not part of CI's time: 22 mutants and the baseline in a few minutes on the 2-core llvmpipe machine.
+Not part of CI's time: 23 mutants and the baseline in a few minutes on the 2-core llvmpipe machine.
 """
 from __future__ import annotations
 
@@ -82,6 +82,14 @@ MUTANTS = [
              "  bool visible = depth > 0.0;",
              "  bool visible = depth > 0.1;")],
            ["tests/test_hard_cases.py::test_stored_particles_near_the_eye_cover_exactly"]),
+    Mutant("near_plane_3pct", "the near plane at 3% of the far distance (frame and camera clip range)",
+           [("addon/frame.py",
+             "        near = max(near - 0.01 * abs(near), far * 1e-5)",
+             "        near = max(near - 0.01 * abs(near), far * 0.03)"),
+            ("addon/core/camera.py",
+             "            near = max(float(depth.min()) - 0.01 * span, far * 1e-5)",
+             "            near = max(float(depth.min()) - 0.01 * span, far * 0.03)")],
+           ["tests/test_camera_window.py::test_eye_close_to_an_opaque_volume_and_a_surface_sees_the_nearest_colour_and_depth"]),
     # -- radial instead of planar depth ----------------------------------------------------------
     Mutant("radial_depth_streaming", "Z is the distance along the pixel ray, not the planar view depth",
            [("addon/render/ensemble.py",

@@ -219,3 +219,71 @@ def test_clipping_range_matches_the_reference(scene, box, path_kind):
     full = reference(box, "s", tf, dataclasses.replace(cam, clip_start=0.0, clip_end=math.inf))
     assert ref.rgba[..., 3].mean() < 0.75 * full.rgba[..., 3].mean()  # the clipping takes a real part
     assert_agrees(img, ref)
+
+
+# -- the near plane: the eye close to an opaque volume and to a surface ---------------------------------
+NEAR_EYE = np.array([0.0, -1.03, 0.0])  # 0.03 in front of the slab's face y = −1, 0.02 from the near quad
+
+
+def _quad(x0, x1, z0, z1, y):
+    return np.array([[x0, y, z0], [x1, y, z0], [x1, y, z1], [x0, y, z1]]), np.array([[0, 1, 2], [0, 2, 3]])
+
+
+NEAR_QUADS = [(_quad(-1.0, -0.004, -1.0, 1.0, -1.01), (0.9, 0.1, 0.1)),  # the left third of the view, depth 0.02
+              (_quad(-6.0, 6.0, -6.0, 6.0, 2.0), (0.5, 0.5, 0.5))]  # far behind (depth 3.03): sets the far plane
+
+
+@pytest.fixture(scope="module")
+def opaque_slab(tmp_path_factory):
+    """An opaque slab y ∈ [−1, −0.98], just wider than the view, whose colour changes across the
+    patch the eye sees and with depth."""
+    pts, tets = box_tets((-0.05, -1, -0.035), (0.05, -0.98, 0.035), n=(3, 1, 3))
+    s = 0.5 + 10.0 * pts[:, 0] + 6.0 * pts[:, 2] + 20.0 * (pts[:, 1] + 1.0)
+    return save_tets(tmp_path_factory.mktemp("slab") / "slab.vtu", pts, tets, point_data={"s": s})
+
+
+@pytest.mark.parametrize("path_kind", ["STREAMING", "STORED"])
+def test_eye_close_to_an_opaque_volume_and_a_surface_sees_the_nearest_colour_and_depth(scene, opaque_slab, path_kind):
+    """Nothing between the eye and the scene is lost to a near plane: the surface 0.02 from the eye
+    and the opaque volume 0.03 from it (far plane about 3 away) give the reference's colour, within
+    statistics, and its depth to a fraction of the volume's first particle spacing, on both paths."""
+    import bpy
+
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    tf = TransferFunction.from_colormap("turbo", (0, 1), opacity=0.99, unit_length=0.004)
+    cam = _cam("persp", position=NEAR_EYE, target=NEAR_EYE + [0.0, 1.0, 0.0], fov_deg=70.0, width=24, height=16)
+    mesh = read_mesh(opaque_slab)
+    surfaces = [{"vertices": v, "triangles": t, "colors": np.tile([*col, 1.0], (4, 1))} for (v, t), col in NEAR_QUADS]
+    ls = 2
+    ref = render_reference(mesh, mesh.scalar_field("s"), tf, cam.with_size(cam.width * ls, cam.height * ls),
+                           surfaces=surfaces, shading="none")
+
+    def add_quads(scene, c):
+        for k, ((v, t), col) in enumerate(NEAR_QUADS):
+            me = bpy.data.meshes.new(f"q{k}")
+            me.from_pydata((v - c).tolist(), [], [(0, 1, 2, 3)])
+            obj = bpy.data.objects.new(f"q{k}", me)
+            obj["pbvr_color"], obj["pbvr_opacity"] = list(col), 1.0
+            scene.collection.objects.link(obj)
+
+    # a radius of half a subpixel at the slab's face (the finite-radius blur of the turbo colours
+    # then stays within the statistics)
+    img = _render_path(opaque_slab, tf, cam, path_kind, radius=0.0005, extra=[add_quads])
+    assert img.meta["surfaces"] == 2 and img.meta["path"] == path_kind.lower()
+    blocks = ref.depth.reshape(cam.height, ls, cam.width, ls)
+    on_quad = np.all(np.abs(blocks - 0.02) < 1e-6, axis=(1, 3))  # every subpixel on the quad
+    on_vol = np.all((blocks > 0.0299) & (blocks < 0.0301), axis=(1, 3))  # every subpixel on the volume
+    assert 0.2 < on_quad.mean() < 0.5 and 0.4 < on_vol.mean() < 0.8
+    from pbvr.addon.core.accumulation import box_filter
+
+    ref.rgba = box_filter(ref.rgba, ls)
+    assert np.ptp(ref.rgba[on_vol, 0]) > 0.3 and np.ptp(ref.rgba[on_vol, 1]) > 0.1  # multicoloured
+    np.testing.assert_allclose(img.rgba[on_quad], np.broadcast_to([0.9, 0.1, 0.1, 1.0], img.rgba[on_quad].shape),
+                               atol=1e-5)
+    np.testing.assert_allclose(img.depth[on_quad], 0.02, rtol=1e-4)
+    d = img.depth[on_vol]
+    assert np.all((d >= 0.0299) & (d < 0.0312)), (d.min(), d.max())
+    assert_agrees(img, ref)
