@@ -287,3 +287,111 @@ def test_eye_close_to_an_opaque_volume_and_a_surface_sees_the_nearest_colour_and
     d = img.depth[on_vol]
     assert np.all((d >= 0.0299) & (d < 0.0312)), (d.min(), d.max())
     assert_agrees(img, ref)
+
+
+# -- against Cycles: the silhouette and Z of a box ------------------------------------------------------
+def _cycles_alpha_depth(scene):
+    """Cycles (CPU) of the scene: alpha (coverage, box filter) and the Depth pass, rows top-down."""
+    import os
+    import tempfile
+
+    import bpy
+    import OpenEXR
+
+    r = scene.render
+    r.engine = "CYCLES"
+    c = scene.cycles
+    c.device, c.samples, c.use_adaptive_sampling, c.use_denoising = "CPU", 64, False, False
+    c.pixel_filter_type = "BOX"
+    c.max_bounces = 0
+    r.film_transparent = True
+    scene.view_layers[0].use_pass_z = True
+    with tempfile.TemporaryDirectory() as tmp:
+        if hasattr(r.image_settings, "media_type"):  # Blender 5: multilayer is a media type
+            r.image_settings.media_type = "MULTI_LAYER_IMAGE"
+        r.image_settings.file_format, r.image_settings.color_depth = "OPEN_EXR_MULTILAYER", "32"
+        r.filepath = os.path.join(tmp, "c.exr")
+        bpy.ops.render.render(write_still=True)
+        ch = {}
+        with OpenEXR.File(r.filepath, separate_channels=True) as f:
+            for part in f.parts:
+                ch.update({k: np.array(v.pixels) for k, v in part.channels.items()})
+    return ch["ViewLayer.Combined.A"].astype(np.float64), ch["ViewLayer.Depth.Z"].astype(np.float64)
+
+
+def _profile(alpha, axis):
+    """Per row (axis 1) or column (axis 0): the covered length Σα and the coverage centre Σjα/Σα
+    (for a convex silhouette the line enters it at c − n/2 and leaves at c + n/2, in pixels)."""
+    j = np.arange(alpha.shape[axis], dtype=np.float64)
+    n = alpha.sum(axis=axis)
+    c = (alpha * (j[None, :] if axis == 1 else j[:, None])).sum(axis=axis) / np.maximum(n, 1e-12)
+    return n, c
+
+
+def test_opaque_box_silhouette_and_depth_match_cycles_with_a_shifted_vertical_fit_camera(scene, tmp_path):
+    """An opaque box volume and its own box mesh (the volume object) in the same place, a camera
+    with lens shift, a non-square image and vertical sensor fit: PBVR's silhouette (each row's and
+    column's covered length and centre) and Z match Cycles' render of the mesh within half a pixel."""
+    import bpy
+
+    from pbvr.addon import api, scene_camera
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    lo, hi = np.array([-0.5, -0.4, -0.3]), np.array([0.6, 0.5, 0.4])
+    pts, tets = box_tets(lo, hi, n=(6, 5, 4))
+    path = save_tets(tmp_path / "box.vtu", pts, tets, point_data={"s": 0.3 + 0.5 * (pts[:, 0] - lo[0])})
+    tf = TransferFunction.from_colormap("viridis", (0, 1), opacity=0.99, unit_length=0.02)
+    obj_vol = api.import_volume(path, field="s", tf=tf, unit_length=0.02, recenter=False)
+    data = bpy.data.cameras.new("cam")
+    cam_obj = bpy.data.objects.new("cam", data)
+    scene.collection.objects.link(cam_obj)
+    scene.camera = cam_obj
+    look = _cam("persp", position=[2.4, -3.1, 1.7], target=[0.25, 0.1, -0.05], width=64, height=40)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = look.right, look.true_up, -look.forward, look.position
+    from mathutils import Matrix
+
+    cam_obj.matrix_world = Matrix(m.tolist())
+    data.sensor_fit, data.sensor_height, data.lens = "VERTICAL", 24.0, 60.0
+    data.shift_x, data.shift_y = -0.09, 0.07
+    r = scene.render
+    r.resolution_x, r.resolution_y, r.resolution_percentage = 64, 40, 100
+    st = scene.pbvr
+    st.repetition_level, st.subpixel_level, st.seed, st.shading, st.render_path = 16, 2, 3, "NONE", "STREAMING"
+    cam = scene_camera.camera_from_blender(scene)
+    assert cam.shift_x != 0 and cam.fov_deg > 0
+    img = api.render(scene)
+    assert img.meta["warnings"] == []
+    a_p, z_p = img.rgba[..., 3].astype(np.float64), img.depth.astype(np.float64)
+    # Cycles: the same box as a mesh (the volume object, a PBVR box, is not drawn by Cycles)
+    me = bpy.data.meshes.new("box")
+    corners = [[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    me.from_pydata(corners, [], [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)])
+    scene.collection.objects.link(bpy.data.objects.new("box", me))
+    obj_vol.hide_render = True
+    a_c, z_c = _cycles_alpha_depth(scene)
+    a_c, z_c = a_c.reshape(40, 64), z_c.reshape(40, 64)
+    assert 0.15 < a_c.mean() < 0.6 and a_c[:, 0].max() == 0 and a_c[0].max() == 0  # inside the frame
+    for axis in (0, 1):
+        n_p, c_p = _profile(a_p, axis)
+        n_c, c_c = _profile(a_c, axis)
+        # the lines that cross the silhouette, less two at each end (where an edge runs along the
+        # line rather than across it, and the profile no longer measures where it crosses)
+        lines = np.nonzero(n_c > 0)[0]
+        full = np.zeros_like(n_c, dtype=bool)
+        full[lines[2]:lines[-1] - 1] = True
+        assert full.sum() > 20 and np.all(n_p[~full & (n_c == 0)] == 0)
+        # the two edge crossings of each line, c ∓ n/2, each within half a pixel of Cycles'
+        for sign in (-1.0, 1.0):
+            e = np.abs((c_p + sign * n_p / 2) - (c_c + sign * n_c / 2))[full]
+            assert e.max() <= 0.5, (axis, sign, e.max())
+    inner = (a_c == 1.0) & (a_p > 0.999)
+    inner[1:-1, 1:-1] &= (a_c[:-2, 1:-1] == 1) & (a_c[2:, 1:-1] == 1) & (a_c[1:-1, :-2] == 1) & (a_c[1:-1, 2:] == 1)
+    # half a pixel's change of Cycles' depth towards any neighbour (a ridge of the box included),
+    # and the opaque volume's mean penetration 1/τ, as the nearest hit lies inside the volume
+    zp = np.pad(z_c, 1, mode="edge")
+    step = np.max([np.abs(zp[1 + dy:41 + dy, 1 + dx:65 + dx] - z_c) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
+    tol = 0.5 * step + tf.unit_length / -math.log(1.0 - 0.99)
+    assert inner.sum() > 200
+    bad = np.abs(z_p - z_c)[inner] - tol[inner]
+    assert bad.max() <= 0.0, (bad.max(), np.abs(z_p - z_c)[inner].max())
