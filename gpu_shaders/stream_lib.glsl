@@ -492,6 +492,14 @@ void splat(vec3 c, float r, uint id, int tile)
   float depth = -c.z;
   float hx = ProjParams.x, hy = ProjParams.y;
   vec2 cw = ProjParams.zw;
+#ifdef STREAM_LENS
+  /* depth of field (core/camera.py Lens): this repetition's lens point o in the eye's plane and the
+   * window's move o/F, texel `tile` of t_lens = (o, o/F); the view depth is unchanged */
+  vec4 lens = texelFetch(t_lens, ivec2(tile, 0), 0);
+  c.xy -= lens.xy;
+  cw -= lens.zw;
+#endif
+  vec4 win = vec4(hx, hy, cw);
   vec2 size = ViewParams.xy;
   bool ortho = ViewParams.z > 0.5;
   vec2 lo, hi;
@@ -526,7 +534,7 @@ void splat(vec3 c, float r, uint id, int tile)
   for (int y = i0.y; y <= i1.y; y++) {
     for (int x = i0.x; x <= i1.x; x++) {
       vec2 ndc = (vec2(x, y) + 0.5) / size * 2.0 - 1.0;
-      float d2 = coverage_d2(c, ndc, ProjParams, ortho);
+      float d2 = coverage_d2(c, ndc, win, ortho);
       if (d2 < 0.0) {
         continue;
       }

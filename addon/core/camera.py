@@ -255,6 +255,82 @@ class Camera:
     def with_size(self, width: int, height: int) -> "Camera":
         return replace(self, width=width, height=height)
 
+    def through_lens(self, offset, focus: float) -> "Camera":
+        """The exact camera of one lens point: the eye moved by ``offset`` (view-space x, y) in its
+        own plane, the window moved by −offset/focus so that the plane at view depth ``focus`` is
+        seen through the same window (perspective only: the plane in focus stays sharp)."""
+        if self.type != "persp":
+            raise CameraError("depth of field needs a perspective camera")
+        ox, oy = (float(v) for v in np.asarray(offset, dtype=np.float64).reshape(2))
+        move = ox * self.right + oy * self.true_up
+        w = 2.0 * self.half_extent[0]
+        return replace(self, position=self.position + move, target=self.target + move, up=self.true_up,
+                       shift_x=self.shift_x - ox / (focus * w), shift_y=self.shift_y - oy / (focus * w))
+
+
+@dataclass(frozen=True)
+class Lens:
+    """A thin lens, as Blender's depth of field and Cycles' camera sample it: the aperture (radius
+    in scene units, ``blades`` ≥ 3 a regular polygon with its corners on that radius turned by
+    ``rotation`` radians, else a disc; ``ratio`` > 1 narrows it horizontally, the anamorphic bokeh)
+    and the view depth ``focus`` of the plane in focus.
+
+    Each repetition draws its own lens point o (view-space x, y: the aperture lies in the eye's
+    plane, so every point keeps the view depth of everything); through it the repetition is the
+    exact off-axis perspective whose window at the focal plane is the camera's own
+    (:meth:`Camera.through_lens`). The ensemble's mean over repetitions is then the mean over the
+    aperture of exact images: the depth-of-field image of the emission–absorption integral."""
+
+    radius: float
+    focus: float
+    blades: int = 0
+    rotation: float = 0.0
+    ratio: float = 1.0
+
+    def __post_init__(self):
+        if not (self.radius >= 0.0 and math.isfinite(self.radius)):
+            raise CameraError(f"aperture radius must be finite and not negative, not {self.radius}")
+        if not (self.focus > 0.0 and math.isfinite(self.focus)):
+            raise CameraError(f"focus distance must be positive, not {self.focus}")
+        if not self.ratio > 0.0:
+            raise CameraError(f"aperture ratio must be positive, not {self.ratio}")
+
+    @property
+    def active(self) -> bool:
+        return self.radius > 0.0
+
+    def offsets(self, seed: int, first: int, n: int) -> np.ndarray:
+        """(n, 2) float64 view-space lens points of repetitions first .. first + n − 1: a counter-based
+        stream (Philox keyed by the seed, one counter block per repetition), so a repetition's point
+        does not depend on how the repetitions are batched."""
+        bg = np.random.Philox(key=np.array([int(seed) & 0xFFFFFFFFFFFFFFFF, 0x1E45], dtype=np.uint64))
+        bg.advance(int(first))
+        u = np.random.Generator(bg).random((int(n), 4))  # 4 doubles: one Philox block per repetition
+        return self.aperture_points(u[:, 0], u[:, 1])
+
+    def aperture_points(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Uniform points of the aperture from uniforms u, v in [0, 1) (Cycles' sampling: a disc, or
+        a triangle of the regular polygon chosen by u)."""
+        u, v = np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64)
+        if self.blades >= 3:
+            n = float(self.blades)
+            corner = np.floor(u * n)
+            su = np.sqrt(u * n - corner)  # uniform in the triangle (centre, two corners)
+            a, b = 1.0 - su, v * su
+            half = math.pi / n
+            px, py = (a + b) * math.cos(half), (a - b) * math.sin(half)
+            ang = corner * 2.0 * half + self.rotation
+            x, y = px * np.cos(ang) - py * np.sin(ang), px * np.sin(ang) + py * np.cos(ang)
+        else:
+            rad, ang = np.sqrt(u), 2.0 * math.pi * v
+            x, y = rad * np.cos(ang), rad * np.sin(ang)
+        return np.stack([x / self.ratio, y], axis=1) * self.radius
+
+    def window_offsets(self, offsets: np.ndarray) -> np.ndarray:
+        """(n, 4) per repetition: the lens point (x, y) and the window's move o/F (what the kernels read)."""
+        o = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
+        return np.concatenate([o, o / self.focus], axis=1)
+
 
 _OPTIONAL = {"shift_x": 0.0, "shift_y": 0.0, "pixel_aspect": 1.0, "clip_start": 0.0, "clip_end": math.inf}
 

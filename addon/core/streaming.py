@@ -858,25 +858,30 @@ def interior_depths(vol: "StreamVolume", levels: int = INTERIOR_LEVELS, grid: in
     return vol._interior
 
 
-def frustum_distances(pv: np.ndarray, half_extent: tuple[float, float], ortho: bool) -> np.ndarray:
+def frustum_distances(pv: np.ndarray, half_extent: tuple[float, float], ortho: bool, lens=None) -> np.ndarray:
     """(n, 5) signed distances of view-space points outside the 4 side planes and behind the eye
     plane (positive = outside). ``half_extent``: (hx, hy) or the window (hx, hy, cx, cy) of
-    :attr:`.camera.Camera.window` (a shifted, off-axis frustum)."""
+    :attr:`.camera.Camera.window` (a shifted, off-axis frustum).
+
+    ``lens`` (a :class:`.camera.Lens`, depth of field): planes that hold every lens point's frustum.
+    Through the lens point o (|o| ≤ A) the side x = x1·d becomes x = (x1 − o/F)·d + o, at most
+    x1·d + A·|1 − d/F| ≤ (x1 + A/F)·d + A: that plane bounds them all (and likewise the others)."""
     hx, hy, cx, cy = window_of(half_extent)
     x, y, z = pv[:, 0], pv[:, 1], pv[:, 2]
     depth = -z
     if ortho:
         return np.stack([x - (cx + hx), (cx - hx) - x, y - (cy + hy), (cy - hy) - y, -depth], axis=1)
-    x1, x0, y1, y0 = cx + hx, cx - hx, cy + hy, cy - hy  # the side planes x = x1·depth, ...
-    return np.stack([(x - x1 * depth) / math.sqrt(1.0 + x1 * x1), (x0 * depth - x) / math.sqrt(1.0 + x0 * x0),
-                     (y - y1 * depth) / math.sqrt(1.0 + y1 * y1), (y0 * depth - y) / math.sqrt(1.0 + y0 * y0),
+    a, g = (lens.radius, lens.radius / lens.focus) if lens is not None and lens.active else (0.0, 0.0)
+    x1, x0, y1, y0 = cx + hx + g, cx - hx - g, cy + hy + g, cy - hy - g  # the side planes x = x1·depth + a, ...
+    return np.stack([(x - x1 * depth - a) / math.sqrt(1.0 + x1 * x1), (x0 * depth - a - x) / math.sqrt(1.0 + x0 * x0),
+                     (y - y1 * depth - a) / math.sqrt(1.0 + y1 * y1), (y0 * depth - a - y) / math.sqrt(1.0 + y0 * y0),
                      -depth], axis=1)
 
 
 def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[float, float], ortho: bool,
                 width: int, radius: float = 0.0, z_floor: float | None = None,
                 block_target: float = BLOCK_TARGET, block_cells: int = BLOCK_CELLS,
-                optical_depth_cut: float = OPTICAL_DEPTH_CUT, clip=None, exclude=None) -> ViewTables:
+                optical_depth_cut: float = OPTICAL_DEPTH_CUT, clip=None, exclude=None, lens=None) -> ViewTables:
     """The sampling table of ``vol`` for one camera.
 
     ``model_view`` maps the volume's local coordinates (relative to its centre) to view space;
@@ -893,6 +898,11 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     distance is linear).
     ``exclude`` (n_cells,) bool: cells drawn another way (I-PBR, core/ipbr.py) get λ = 0 and are
     not counted as culled.
+    ``lens`` (a :class:`.camera.Lens`, depth of field): one table for every lens point. Each lens
+    point lies in the eye's plane, so every view depth, and with it the radius rule, is the same
+    through all of them; the culling keeps what any of their frusta sees (:func:`frustum_distances`)
+    and the truncation measures from the nearest lens point (the distance to the eye less the
+    aperture radius), so each repetition's own camera finds every cell it needs.
     """
     mv = np.asarray(model_view, dtype=np.float64)
     hx = window_of(half_extent)[0]
@@ -904,7 +914,8 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     pv = vol.nodes[:, :3].astype(np.float64) @ mv[:3, :3].T + mv[:3, 3]
     conn = vol.cell_nodes.astype(np.int64)
     n = len(conn)
-    dist = frustum_distances(pv, half_extent, ortho)
+    dist = frustum_distances(pv, half_extent, ortho, lens)
+    lens_reach = lens.radius if lens is not None and lens.active else 0.0
     depth = -pv[:, 2]
     if n:
         zmax = depth[conn].max(axis=1)
@@ -942,7 +953,7 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
                 if ortho:  # rays start on the camera plane: the depth is the distance along them
                     e = np.maximum(-pv[conn, 2].min(axis=1), 0.0) / s
                 else:
-                    e = np.maximum(np.linalg.norm(cen, axis=1) - rad, 0.0) / s
+                    e = np.maximum(np.linalg.norm(cen, axis=1) - rad - lens_reach, 0.0) / s
                 r_loc = rc / s
                 hidden = np.zeros(n, dtype=bool)
                 for li, tau in enumerate(taus):

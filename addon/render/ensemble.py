@@ -96,14 +96,16 @@ class EnsembleRenderer:
                  light_view: np.ndarray | None = None, max_tiles: int = MAX_TILES, features: bool = False,
                  method: str = ipbr_core.DEFAULT_METHOD, ipbr_kappa: float | None = None,
                  sampling: str = "independent", strata: int = streaming.DEFAULT_STRATA,
-                 ipbr_subpixel_strata: bool = True):
+                 ipbr_subpixel_strata: bool = True, lens=None):
         """``features``: also average the first hit's albedo and normal (:meth:`image`'s
         ``features``, the denoiser's passes). ``method``: "opbr" (particles), "ipbr" or "hybrid"
         (ray events for some or all tetrahedra, ipbr_pass.py; ``ipbr_kappa`` the hybrid's cost ratio).
         ``sampling``: "independent" repetitions, or "stratified" in groups of ``strata``
         (core/streaming.py: the particles' random numbers; core/ipbr.py: the I-PBR events').
         ``ipbr_subpixel_strata``: the I-PBR events of a pixel's Ls² subpixels stratified (core/ipbr.py;
-        off only to measure what it gains)."""
+        off only to measure what it gains). ``lens`` (a core.camera.Lens, perspective and the
+        particle method only): depth of field, each repetition through its own lens point (one set
+        of view tables for all of them, core/streaming.py view_tables)."""
         self.draws, self.camera, self.seed = draws, camera, int(seed) & 0x7FFFFFFF
         if sampling not in streaming.SAMPLINGS:
             raise ValueError(f"sampling must be one of {', '.join(streaming.SAMPLINGS)}, not {sampling!r}")
@@ -127,11 +129,14 @@ class EnsembleRenderer:
         self.hx, self.hy, self.cx, self.cy = camera.window
         self.ortho = camera.type == "ortho"
         self.window = (self.hx, self.hy, self.cx, self.cy)
+        self.lens = lens if lens is not None and lens.active else None
+        if self.lens is not None and (self.ortho or method != "opbr"):
+            raise ValueError("depth of field needs a perspective camera and the particle method (opbr)")
         kinds = sorted({kernel_key(d.volume) for d in draws}) or [("tet", False, ())]
         self.clip = any(d.clip is not None and len(d.clip) for d in draws)
         self.features = bool(features)
         self.kernels = {k: StreamShaders(k[0], self.clip, self.features, color_field=k[1], strata=self.strata,
-                                         opacity=k[2]) for k in kinds}
+                                         opacity=k[2], lens=self.lens is not None) for k in kinds}
         self.shaders = self.kernels[kinds[0]]  # init and accumulate: the same for every kind
         # the images every pass shares: K repetitions per dispatch, in tiles
         self.images = im = TileImages(self.w, self.h, self.ls, max_tiles, TILE_BUDGET_BYTES, bool(self.surfaces),
@@ -180,7 +185,7 @@ class EnsembleRenderer:
         vol = d.volume
         if d.view is None:
             d.view = streaming.view_tables(vol, d.model_view, self.window, self.ortho, self.W, d.radius,
-                                           optical_depth_cut=d.optical_depth_cut, clip=d.clip)
+                                           optical_depth_cut=d.optical_depth_cut, clip=d.clip, lens=self.lens)
         for p in self.passes:
             p.plan(d)
         tx = d.textures
@@ -211,6 +216,14 @@ class EnsembleRenderer:
         tx["t_guide"] = table_texture(v.guide if len(v.guide) else np.zeros(1), 1)
         tx["t_groups"] = table_texture(v.groups.astype(np.float64), 1)
         tx["t_blocks"] = table_texture(v.blocks if len(v.blocks) else np.zeros((1, 4)))
+
+    def lens_table(self, k0: int, m: int) -> np.ndarray:
+        """(K, 4) per tile of a dispatch of repetitions k0 .. k0 + m − 1: the lens point and the
+        window's move (core/camera.py Lens.window_offsets); zeros without depth of field."""
+        out = np.zeros((self.K, 4))
+        if self.lens is not None:
+            out[:m] = self.lens.window_offsets(self.lens.offsets(self.seed, k0, m))
+        return out
 
     def set_camera(self, model_views: list[np.ndarray]) -> None:
         """A new camera position for the same data and TF (a "next frame"): rebuild the view tables

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .gpu_renderer import projection_params, set_projection, surface_shader
-from .gpu_resources import GROUP, bind_shader, dispatch_groups, kernel_key, table_texture
+from .gpu_resources import GROUP, bind_shader, dispatch_groups, float_texture, kernel_key, table_texture
 
 STAGES = ("surfaces", "splat", "color", "exact_ids", "accumulate")
 
@@ -63,6 +63,14 @@ class RenderPass:
         self.r = None
 
 
+def lens_view(lens_row) -> np.ndarray:
+    """The view-space translation to a lens point (x, y, ...) of Lens.window_offsets: the eye moves
+    there in its own plane, so view space moves by −o."""
+    t = np.eye(4)
+    t[0, 3], t[1, 3] = -lens_row[0], -lens_row[1]
+    return t
+
+
 class SurfacePass(RenderPass):
     """Surfaces and lines, rasterised into the tiles before the volumes (stochastic transparency)."""
 
@@ -86,13 +94,19 @@ class SurfacePass(RenderPass):
             gpu.state.blend_set("NONE")
             gpu.state.face_culling_set("NONE")
             bind_shader(s)
-            set_projection(s, projection_params(r.camera, r.near, r.far))
+            proj = projection_params(r.camera, r.near, r.far)
+            set_projection(s, proj)
             s.uniform_float("ViewParams", (float(im.W), float(im.H), 0.0, 1.0 if r.ortho else 0.0))
             s.uniform_float("LightParams", r.surface_light)
             mvs = [mathutils.Matrix(sf.model_view.tolist()) for sf in r.surfaces]
+            lens = r.lens_table(block.k0, block.m) if r.lens else None
             for t in range(block.m):
                 ox, oy = (t % im.tiles_x) * im.W, (t // im.tiles_x) * im.H
                 gpu.state.viewport_set(ox, oy, im.W, im.H)
+                if lens is not None:  # depth of field: this repetition's lens point (ensemble.lens_table)
+                    mvs = [mathutils.Matrix((lens_view(lens[t]) @ sf.model_view).tolist())
+                           for sf in r.surfaces]
+                    set_projection(s, (proj[0], (proj[1][0] - lens[t, 2], proj[1][1] - lens[t, 3], 0.0, 0.0)))
                 for sf, mv in zip(r.surfaces, mvs):
                     s.uniform_float("ModelView", mv)
                     s.uniform_int("SurfParams", (block.k0 + t, sf.object_id, r.seed, 0))
@@ -121,13 +135,14 @@ class ParticlePass(RenderPass):
                 r.candidates += int(off[:, -1].sum())
                 self.offsets.append(table_texture(off.ravel().astype(np.float64), 1))
             self.mvs = [mathutils.Matrix(d.model_view.tolist()) for d in r.draws]
+            self.lens = float_texture(r.lens_table(block.k0, block.m).astype(np.float32)[None]) if r.lens else None
             self.splat(0, block.k0, tiles, self.offsets, self.mvs)
         elif stage == "exact_ids":
             self.splat(1, block.k0, tiles, self.offsets, self.mvs)
         elif stage == "color":
             self.color(block.k0, tiles, self.offsets, self.mvs)
         elif stage == "accumulate":
-            self.offsets = self.mvs = None
+            self.offsets = self.mvs = self.lens = None
 
     def _volume_pass(self, which: str, d, vi: int, k0: int, tiles, offsets, mvs, count: int, pass_: int = 0):
         """Bind the kernel ``which`` ("splat" or "color") of d's kind with d's tables and uniforms;
@@ -162,6 +177,8 @@ class ParticlePass(RenderPass):
             s.uniform_sampler("t_groups", d.textures["t_groups"])
             if r.clip:
                 s.uniform_sampler("t_clip", d.textures["t_clip"])
+            if r.lens:
+                s.uniform_sampler("t_lens", self.lens)
             gpu.compute.dispatch(s, *dispatch_groups(tiles[1] * d.view.n_groups), 1)
 
     def color(self, k0: int, tiles, offsets, mvs) -> None:

@@ -83,7 +83,7 @@ class StreamShaders:
     """The compiled streaming kernels of one kind of cell ("tet" or "hex"), built once per render."""
 
     def __init__(self, kind: str = "tet", clip: bool = False, features: bool = False, color_field: bool = False,
-                 strata: int = 0, opacity: tuple = ()):
+                 strata: int = 0, opacity: tuple = (), lens: bool = False):
         import gpu
 
         self.kind, self.clip, self.features, self.strata = kind, bool(clip), bool(features), int(strata)
@@ -103,6 +103,9 @@ class StreamShaders:
         # clip planes (issue 11 §5): the splat rejects candidates outside by position; the colour
         # pass makes only stored winners again, so it needs no test
         clip_s, clip_d = ([("FLOAT_2D", "t_clip")], [("STREAM_CLIP", "1")]) if clip else ([], [])
+        # depth of field: each repetition's lens point (texel = tile) moves the splat's view
+        if lens:
+            clip_s, clip_d = clip_s + [("FLOAT_2D", "t_lens")], clip_d + [("STREAM_LENS", "1")]
         view_push = [("VEC4", "ViewParams"), ("IVEC4", "StreamParams"), ("IVEC4", "TileParams")]
         # `precise` keeps a candidate's depth bit-identical between the splat and colour kernels;
         # other backends translate GLSL, so there the colour pass's check may trigger the exact id

@@ -1,0 +1,140 @@
+"""Depth of field from the repetitions: each repetition through its own lens point is an exact
+off-axis perspective with the focal plane fixed, so the ensemble's mean is the mean of exact images
+over the aperture. Tested against the average of exact references over the same lens points, the
+plane in focus against the image without depth of field, and the blur of a small blob against the
+thin-lens circle of confusion."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import box_tets
+from test_streaming import _mesh
+
+
+def _render(mesh, tf, cam, lens, lr, ls=1, seed=5, radius=0.0):
+    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.core import streaming
+
+    def fn():
+        vol = streaming.StreamVolume.build(mesh, mesh.scalar_field("s", None), tf)
+        d = ensemble.StreamDraw(vol, cam.view_matrix(mesh.center), np.array([0.0, 0.0, 1.0]), radius=radius)
+        near, far = cam.clip_range(mesh.bounds)
+        r = ensemble.EnsembleRenderer([d], cam, near, far, ls, shading="none", seed=seed, max_tiles=64, lens=lens)
+        return r.render(lr)[0]
+
+    return gpu_context.run(fn)
+
+
+def test_lens_points_are_uniform_on_the_aperture():
+    """The disc and a rotated anamorphic hexagon: every point inside, mean at the centre, the
+    disc's E[ρ²] = R²/2, and a repetition's point independent of the batch it is drawn in."""
+    from pbvr.addon.core.camera import Lens
+
+    disc = Lens(0.2, 3.0)
+    o = disc.offsets(7, 0, 40000)
+    rho2 = np.sum(o ** 2, axis=1)
+    assert rho2.max() <= 0.04 + 1e-12
+    assert abs(rho2.mean() - 0.02) < 4 * rho2.std() / math.sqrt(len(o))
+    assert np.all(np.abs(o.mean(axis=0)) < 4 * o.std(axis=0) / math.sqrt(len(o)))
+    np.testing.assert_array_equal(disc.offsets(7, 123, 5), o[123:128])
+    hexa = Lens(0.2, 3.0, blades=6, rotation=0.4, ratio=2.0)
+    p = hexa.offsets(7, 0, 20000) * [2.0, 1.0]  # undo the ratio: the regular hexagon
+    ang = np.arctan2(p[:, 1], p[:, 0]) - 0.4
+    apothem = 0.2 * math.cos(math.pi / 6)
+    # inside the hexagon with corners at radius 0.2, turned by 0.4: distance to the centre along
+    # the nearest edge normal within the apothem
+    edge = np.abs(((ang + math.pi / 6) % (math.pi / 3)) - math.pi / 6)
+    assert np.all(np.hypot(p[:, 0], p[:, 1]) * np.cos(edge) <= apothem + 1e-12)
+
+
+def test_mean_equals_the_average_of_exact_references_over_the_same_lens_points(blender):
+    """A jittered blob with a strong aperture (blades, rotation, ratio), focused behind it: the
+    ensemble against the mean of the exact references through the repetitions' own lens points."""
+    from pbvr.addon.core import camera as C
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = _mesh(n=7, jitter=0.25)
+    tf = TransferFunction.from_colormap("plasma", (0, 1), opacity_points=[(0, 0.05), (1, 0.6)], unit_length=0.4)
+    cam = C.Camera("persp", position=[2.2, -2.9, 1.4], target=[0, 0, 0], fov_deg=45, width=32, height=28,
+                   shift_x=0.05)
+    lens = C.Lens(0.35, 5.0, blades=5, rotation=0.3, ratio=1.3)
+    lr, seed = 64, 5
+    image = _render(mesh, tf, cam, lens, lr, seed=seed)
+    offsets = lens.offsets(seed, 0, lr)
+    refs = [render_reference(mesh, mesh.scalar_field("s", None), tf, cam.through_lens(o, lens.focus), shading="none")
+            for o in offsets]
+    mean = np.mean([r.rgba for r in refs], axis=0)
+    sharp = render_reference(mesh, mesh.scalar_field("s", None), tf, cam, shading="none")
+    a, se = image.rgba.astype(np.float64), image.error.astype(np.float64)
+    m = se[..., 3] > 0
+    assert np.abs(mean - sharp.rgba).max() > 0.04  # the aperture blurs visibly
+    for c in range(4):
+        diff = (a[..., c] - mean[..., c])[m]
+        se_mean = math.sqrt(np.mean(se[..., c][m] ** 2) / m.sum())
+        assert abs(diff.mean()) < 4.5 * se_mean + 2e-4, (c, diff.mean(), se_mean)
+    # the error channel holds the lens points' spread too, which the comparison with the same lens
+    # points leaves out: at least the usual share of pixels within 2σ, no upper bound
+    assert np.mean(np.abs(a - mean)[m] <= 2 * se[m]) > 0.88
+
+
+def _thin_slab(z0, z1, field, n=(12, 2, 12), half=1.0):
+    """A slab y ∈ [z0, z1] (the camera looks along +y from the origin), field(x, z)."""
+    from pbvr.addon.core.mesh import VolumeMesh
+
+    pts, tets = box_tets((-half, z0, -half), (half, z1, half), n=n)
+    return VolumeMesh(points=pts, cells={10: tets}, cell_ids={10: np.arange(len(tets))},
+                      point_data={"s": field(pts[:, 0], pts[:, 2])})
+
+
+def test_a_plane_in_focus_stays_sharp_and_one_out_of_focus_blurs(blender):
+    """An opaque thin slab with a steep colour ramp across x at the focal distance renders as it
+    does without depth of field; focused elsewhere, its ramp is visibly blurred."""
+    from pbvr.addon.core import camera as C
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = _thin_slab(2.99, 3.01, lambda x, z: np.clip(0.5 + 2.0 * x, 0.0, 1.0))
+    tf = TransferFunction.from_colormap("viridis", (0, 1), opacity=0.99, unit_length=0.003)
+    cam = C.Camera("persp", position=[0, 0, 0], target=[0, 1, 0], up=[0, 0, 1], fov_deg=30, width=32, height=8)
+    plain = _render(mesh, tf, cam, None, 32)
+    focused = _render(mesh, tf, cam, C.Lens(0.3, 3.0), 32)
+    blurred = _render(mesh, tf, cam, C.Lens(0.3, 1.5), 32)
+    row = lambda img: img.rgba[..., 0].astype(np.float64).mean(axis=0)  # noqa: E731  (red across x)
+    se = lambda img: np.sqrt((img.error[..., 0].astype(np.float64) ** 2).mean(axis=0) / img.rgba.shape[0])  # noqa: E731
+    d_f = np.abs(row(focused) - row(plain))
+    assert np.all(d_f <= 4.0 * np.hypot(se(focused), se(plain)) + 2e-3), d_f.max()
+    assert np.abs(row(blurred) - row(plain)).max() > 0.05
+
+
+def test_blur_radius_at_a_defocus_is_the_thin_lens_circle_of_confusion(blender):
+    """A small opaque square at depth z on the axis, the lens focused at F: the image is its sharp
+    image spread by the disc of confusion, radius A·|z − F|/(z·F) on the image plane (at unit
+    depth), whose E[ρ²] is R²/2: the measured second moment less the sharp one's matches it."""
+    from pbvr.addon.core import camera as C
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    z, F, A = 2.0, 4.0, 0.3
+    mesh = _thin_slab(z - 0.005, z + 0.005, lambda x, zz: np.full_like(x, 0.5), n=(1, 1, 1), half=0.02)
+    tf = TransferFunction.from_colormap("grayscale", (0, 1), opacity=0.99, unit_length=0.002)
+    cam = C.Camera("persp", position=[0, 0, 0], target=[0, 1, 0], up=[0, 0, 1], fov_deg=20, width=48, height=48)
+    px = cam.width / (2.0 * cam.half_extent[0])  # pixels per image-plane unit
+    R = A * abs(z - F) / (z * F) * px
+    assert 6.0 < R < 20.0
+
+    def second_moment(img):
+        a = img.rgba[..., 3].astype(np.float64)
+        j, i = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+        cx, cy = (a * j).sum() / a.sum(), (a * i).sum() / a.sum()
+        return (a * ((j - cx) ** 2 + (i - cy) ** 2)).sum() / a.sum(), a.sum()
+
+    m0, s0 = second_moment(_render(mesh, tf, cam, None, 32, ls=2))
+    m1, s1 = second_moment(_render(mesh, tf, cam, C.Lens(A, F), 256, ls=2))
+    # the blur moves the alpha, it does not add any: the sharp square covers whole subpixels
+    # (9 pixels here), the blurred one its continuous area (side 2.7 pixels plus the radius)
+    assert abs(s1 - s0) < 0.15 * s0, (s0, s1)
+    measured = math.sqrt(2.0 * (m1 - m0))
+    print(f"circle of confusion: measured {measured:.3f} px, thin lens {R:.3f} px")
+    assert abs(measured - R) < 0.05 * R, (measured, R)
