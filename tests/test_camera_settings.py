@@ -36,7 +36,8 @@ def test_plain_camera_has_no_warnings(slab_scene):
 
 @pytest.mark.parametrize("setting, words", [
     ("pano", "Panoramic camera"),
-    ("dof", "Depth of field is not rendered"),
+    ("dof_ortho", "Depth of field is rendered for perspective cameras only"),
+    ("dof_ipbr", "Depth of field is not rendered by the I-PBR and hybrid methods"),
     ("motion_blur", "Motion blur is not rendered"),
     ("stereo", "only one view is rendered"),
 ])
@@ -45,8 +46,10 @@ def test_each_unsupported_setting_is_one_warning(slab_scene, setting, words):
     cam, r = scene.camera.data, scene.render
     if setting == "pano":
         cam.type = "PANO"
-    elif setting == "dof":
-        cam.dof.use_dof = True
+    elif setting == "dof_ortho":
+        cam.type, cam.dof.use_dof = "ORTHO", True
+    elif setting == "dof_ipbr":
+        cam.dof.use_dof, scene.pbvr.method = True, "IPBR"
     elif setting == "motion_blur":
         r.use_motion_blur = True
     elif setting == "stereo":

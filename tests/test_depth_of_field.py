@@ -138,3 +138,54 @@ def test_blur_radius_at_a_defocus_is_the_thin_lens_circle_of_confusion(blender):
     measured = math.sqrt(2.0 * (m1 - m0))
     print(f"circle of confusion: measured {measured:.3f} px, thin lens {R:.3f} px")
     assert abs(measured - R) < 0.05 * R, (measured, R)
+
+
+@pytest.mark.parametrize("path_kind", ["STREAMING", "STORED"])
+def test_blender_depth_of_field_on_both_paths_matches_the_lens_references(scene, tmp_path, path_kind):
+    """Blender's camera depth of field (f-stop, blades, rotation, ratio, a focus object): both paths
+    against the mean of exact references through the same lens points; no warning."""
+    import bpy
+
+    from pbvr.addon import api, scene_camera
+    from pbvr.addon.core.camera import Camera
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+    from conftest import save_tets
+
+    pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(4, 4, 4), jitter=0.25, seed=2)
+    path = save_tets(tmp_path / "blob.vtu", pts, tets, point_data={"s": np.exp(-np.sum(pts ** 2, axis=1))})
+    tf = TransferFunction.from_colormap("plasma", (0, 1), opacity_points=[(0, 0.05), (1, 0.6)], unit_length=0.4)
+    api.import_volume(path, field="s", tf=tf, unit_length=0.4, recenter=False)
+    cam = Camera("persp", position=[2.4, -3.0, 1.5], target=[0, 0, 0], fov_deg=40, width=24, height=20)
+    api.set_scene_camera(scene, cam)
+    focus = bpy.data.objects.new("focus", None)
+    focus.location = (1.0, 1.5, -0.5)  # behind the blob's centre
+    scene.collection.objects.link(focus)
+    dof = scene.camera.data.dof
+    dof.use_dof, dof.focus_object, dof.aperture_fstop = True, focus, 0.03
+    dof.aperture_blades, dof.aperture_rotation, dof.aperture_ratio = 6, 0.2, 1.2
+    bpy.context.view_layer.update()
+    st = scene.pbvr
+    st.repetition_level, st.subpixel_level, st.seed, st.shading, st.render_path = 48, 1, 4, "NONE", path_kind
+    if path_kind == "STORED":
+        st.particle_radius = 0.02
+    lens = scene_camera.lens_from_blender(scene)
+    assert lens.radius == pytest.approx(scene.camera.data.lens * 1e-3 / 0.06)
+    assert lens.focus == pytest.approx(float(cam.forward @ (np.array(focus.location) - cam.position)))
+    img = api.render(scene)
+    assert img.meta["warnings"] == [] and img.meta["path"] == path_kind.lower()
+    mesh = read_mesh(path)
+    cam_b = scene_camera.camera_from_blender(scene)
+    refs = [render_reference(mesh, mesh.scalar_field("s"), tf, cam_b.through_lens(o, lens.focus), shading="none").rgba
+            for o in lens.offsets(4, 0, 48)]
+    mean = np.mean(refs, axis=0)
+    sharp = render_reference(mesh, mesh.scalar_field("s"), tf, cam_b, shading="none").rgba
+    assert np.abs(mean - sharp).max() > 0.04  # visibly out of focus
+    a, se = img.rgba.astype(np.float64), img.error.astype(np.float64)
+    m = se[..., 3] > 0
+    for c in range(4):
+        diff = (a[..., c] - mean[..., c])[m]
+        se_mean = math.sqrt(np.mean(se[..., c][m] ** 2) / m.sum())
+        assert abs(diff.mean()) < 4.5 * se_mean + 2e-4, (c, diff.mean(), se_mean)
+    assert np.mean(np.abs(a - mean)[m] <= 2 * se[m]) > 0.88

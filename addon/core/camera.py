@@ -332,6 +332,14 @@ class Lens:
         return np.concatenate([o, o / self.focus], axis=1)
 
 
+def lens_view(offset) -> np.ndarray:
+    """The 4×4 view-space move to a lens point (x, y, ...: a row of Lens.window_offsets or a point):
+    the eye moves there in its own plane, so view space moves by −o (view depths unchanged)."""
+    t = np.eye(4)
+    t[0, 3], t[1, 3] = -float(offset[0]), -float(offset[1])
+    return t
+
+
 _OPTIONAL = {"shift_x": 0.0, "shift_y": 0.0, "pixel_aspect": 1.0, "clip_start": 0.0, "clip_end": math.inf}
 
 

@@ -66,13 +66,14 @@ def choose(want: str, draws, renderer: str, surfaces=(), sampling: str = "indepe
 
 
 def view_tables(vol, model_view, half_extent, ortho: bool, width: int, radius: float = 0.0,
-                optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT, clip=None) -> streaming.ViewTables:
+                optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT, clip=None, lens=None) -> streaming.ViewTables:
     """A camera's view tables: compiled (cpu_engine.view_tables, the same tables) where the device
-    setting is not gpu, numba imports and there is no clip region; numpy's otherwise."""
-    if requested() != "gpu" and (clip is None or not len(clip)) and cpu_engine.available() is None:
+    setting is not gpu, numba imports and there is no clip region or lens; numpy's otherwise."""
+    if (requested() != "gpu" and (clip is None or not len(clip)) and lens is None
+            and cpu_engine.available() is None):
         return cpu_engine.view_tables(vol, model_view, half_extent, ortho, width, radius, optical_depth_cut)
     return streaming.view_tables(vol, model_view, half_extent, ortho, width, radius,
-                                 optical_depth_cut=optical_depth_cut, clip=clip)
+                                 optical_depth_cut=optical_depth_cut, clip=clip, lens=lens)
 
 
 class CpuRenderer:
@@ -111,11 +112,15 @@ class CpuRenderer:
         return image, stats
 
 
-def streaming_renderer(draws, cam, settings, surfaces, features: bool, make_gpu):
+def streaming_renderer(draws, cam, settings, surfaces, features: bool, make_gpu, lens=None):
     """The renderer of a streaming frame on the chosen device: ``make_gpu()`` builds the GPU's
-    (EnsembleRenderer); its ``device`` and ``device_reason`` say which and why."""
+    (EnsembleRenderer); its ``device`` and ``device_reason`` say which and why. Depth of field
+    (``lens``) renders on the GPU."""
     sampling, method = settings.sampling.lower(), settings.method.lower()
-    device, why = choose(requested(), draws, gpu_renderer_name(), surfaces, sampling, features, method)
+    if lens is not None and requested() == "cpu":
+        raise PBVRError("the CPU engine cannot render this scene: depth of field")
+    device, why = (("gpu", "depth of field renders on the GPU") if lens is not None else
+                   choose(requested(), draws, gpu_renderer_name(), surfaces, sampling, features, method))
     if device == "cpu":
         try:
             return CpuRenderer(draws, cam, settings.subpixel_level, settings.shading.lower(), settings.seed, why)

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .core.camera import lens_view
 from .gpu_renderer import projection_params, set_projection, surface_shader
 from .gpu_resources import GROUP, bind_shader, dispatch_groups, float_texture, kernel_key, table_texture
 
@@ -61,14 +62,6 @@ class RenderPass:
 
     def release(self) -> None:
         self.r = None
-
-
-def lens_view(lens_row) -> np.ndarray:
-    """The view-space translation to a lens point (x, y, ...) of Lens.window_offsets: the eye moves
-    there in its own plane, so view space moves by −o."""
-    t = np.eye(4)
-    t[0, 3], t[1, 3] = -lens_row[0], -lens_row[1]
-    return t
 
 
 class SurfacePass(RenderPass):

@@ -32,10 +32,14 @@ def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=No
     if frame.path == "streaming":
         image = _render_streaming(scene, frame, **common)
     else:
-        image = _render_stored(scene, frame.vols, frame.placed, **frame.common, **common, clip=frame.clip)
+        image = _render_stored(scene, frame.vols, frame.placed, **frame.common, **common, clip=frame.clip,
+                               lens=frame.lens)
     image.meta.update({"path": frame.path, "path_reason": frame.reason, **frame.counts})
     # what of the camera and the render settings the image does not show (reported by the engine)
-    image.meta["warnings"] = scene_camera.camera_warnings(scene, depsgraph)
+    image.meta["warnings"] = scene_camera.camera_warnings(scene, depsgraph, image.meta.get("method", "opbr"))
+    if frame.lens is not None:
+        image.meta["depth_of_field"] = {"aperture_radius": frame.lens.radius, "focus": frame.lens.focus,
+                                        "blades": frame.lens.blades}
     if frame.clip:  # world-space half-spaces (n, d): n·x + d ≥ 0 is kept
         image.meta.update({"clip_planes": len(frame.clip), "clip": frame.clip.to_list()})
     image.meta.update(parts.identity(scene, frame))  # first repetition, scene hash: core/merge.py
@@ -68,6 +72,10 @@ def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
     clip = clip_objects.scene_region(scene, depsgraph)
     # the camera, the sun and the volumes' placement as this depsgraph evaluates them (an animation
     # render moves only the evaluated objects)
+    # depth of field (each repetition through its own lens point): renders through the scene camera,
+    # with the particle method; not in the viewport's own views
+    lens = (scene_camera.lens_from_blender(scene, depsgraph)
+            if cam is None and settings.method.lower() == "opbr" else None)
     cam = cam if cam is not None else scene_camera.camera_from_blender(scene, depsgraph=depsgraph)
     view = cam.view_matrix()
     surfaces, counts = scene_geometry.collect(depsgraph, scene, cam, view, settings.subpixel_level)
@@ -93,7 +101,7 @@ def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
     near, far = cam.clamp_range(near, far)
     path, reason, stream_vols = choose_path(scene, vols)
     return Frame(cam=cam, view=view, near=near, far=far, surfaces=surfaces, light_world=light_world, vols=vols,
-                 placed=placed, path=path, reason=reason, stream_vols=stream_vols, counts=counts, clip=clip)
+                 placed=placed, path=path, reason=reason, stream_vols=stream_vols, counts=counts, clip=clip, lens=lens)
 
 
 def _placement(obj, scene, cam, light_world, depsgraph=None):
@@ -153,7 +161,8 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
                                     optical_depth_cut=float(settings.optical_depth_cut), clip=local_clip)
             d.view = cpu_device.view_tables(vol, d.model_view, cam.window, cam.type == "ortho",
                                             cam.width * settings.subpixel_level, d.radius,
-                                            optical_depth_cut=settings.optical_depth_cut, clip=local_clip)
+                                            optical_depth_cut=settings.optical_depth_cut, clip=local_clip,
+                                            lens=frame.lens)
             draws.append(d)
     expected = sum(d.view.expected_candidates for d in draws)
     budget = settings.max_particles or streaming.DEFAULT_CANDIDATE_BUDGET
@@ -170,7 +179,8 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
     renderer = cpu_device.streaming_renderer(draws, cam, settings, frame.surfaces, features, lambda: ensemble.EnsembleRenderer(
         draws, cam, frame.near, frame.far, settings.subpixel_level, shading=settings.shading.lower(), seed=settings.seed,
         sampling=settings.sampling.lower(), strata=settings.strata, surfaces=frame.surfaces,
-        light_view=view[:3, :3] @ frame.light_world, features=features, method=settings.method.lower()))
+        light_view=view[:3, :3] @ frame.light_world, features=features, method=settings.method.lower(),
+        lens=frame.lens), lens=frame.lens)
     return renderer, time.perf_counter() - t0
 
 
@@ -210,7 +220,7 @@ def _render_streaming(scene, frame: Frame, progress, cancelled, status):
 
 
 def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_world, progress, cancelled,
-                   status, clip=None):
+                   status, clip=None, lens=None):
     settings = scene.pbvr
     draws, gen_s, n_particles, radii = [], 0.0, 0, []
     lr = settings.repetition_level
@@ -244,7 +254,7 @@ def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_wo
         max_repetitions=settings.max_repetitions,
         progress=(lambda f: progress(0.5 + 0.5 * f)) if progress else None, cancelled=cancelled,
         surfaces=surfaces, light_view=view[:3, :3] @ light_world, seed=settings.seed,
-        first_repetition=settings.first_repetition, features=wants_features(scene))
+        first_repetition=settings.first_repetition, features=wants_features(scene), lens=lens)
     render_s = time.perf_counter() - t0
     image.meta.update({
         "renderer": "pbvr", "repetition_level": stats.repetitions, "subpixel_level": settings.subpixel_level,

@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from ..core.accumulation import EnsembleImage, rms_error, standard_error
-from ..core.camera import Camera
+from ..core.camera import Camera, lens_view
 from ..core.sampling import Particles
 from ..core.shading import AMBIENT
 from .gpu_resources import (GROUP, NO_HIT_DEPTH, bind_shader, read_texture,  # noqa: F401  (gpu_renderer.bind_shader)
@@ -84,7 +84,7 @@ def _particle_shader(quad: bool = False, features: bool = False):
     return _pass_shader("particle", varyings, inputs, defines=defines, features=features)
 
 
-def big_particle_distance(camera: Camera, width: int, height: int, radius: float) -> float:
+def big_particle_distance(camera: Camera, width: int, height: int, radius: float, lens=None) -> float:
     """View-space distance from the eye within which a particle's candidate box may be wider than
     a point sprite can be (MAX_POINT_SIZE, with 3 pixels to spare for float32): 0 when no particle
     can be (the box is clipped to the ``width`` × ``height`` viewport), inf when every one can (ortho
@@ -94,16 +94,19 @@ def big_particle_distance(camera: Camera, width: int, height: int, radius: float
     its centre direction is within ψ + θ of the axis (ψ: the angle of the viewport's corner), and
     then its box on the image plane is at most 2 sin θ / (cos²(ψ + θ) − sin²θ) wide (the shader's
     tangent-plane bounds with ch_z² + a² ≤ 1); that bound grows with θ, so the distance is r/sin θ*
-    at the θ* where the bound, in pixels, reaches the largest sprite.
+    at the θ* where the bound, in pixels, reaches the largest sprite. ψ is taken at the window's
+    farthest corner (lens shift); with ``lens`` (depth of field) the window of every lens point (moved
+    by up to A/F) and the eye's move (up to A) are included.
     """
     limit = MAX_POINT_SIZE - 3.0
     if max(width, height) < limit or not radius > 0:
         return 0.0
-    hx, hy = camera.half_extent
+    hx, hy, cx, cy = camera.window
     k = width / (2.0 * hx)  # pixels per image-plane unit (= height / (2 hy))
     if camera.type == "ortho":
         return math.inf if 2.0 * radius * k >= limit else 0.0
-    psi = math.atan(math.hypot(hx, hy))
+    a, g = (lens.radius, lens.radius / lens.focus) if lens is not None and lens.active else (0.0, 0.0)
+    psi = math.atan(math.hypot(abs(cx) + hx + g, abs(cy) + hy + g))
 
     def too_wide(theta):
         den = math.cos(psi + theta) ** 2 - math.sin(theta) ** 2
@@ -113,7 +116,7 @@ def big_particle_distance(camera: Camera, width: int, height: int, radius: float
     for _ in range(80):
         mid = 0.5 * (lo + hi)
         lo, hi = (lo, mid) if too_wide(mid) else (mid, hi)
-    return 1.01 * radius / math.sin(lo) if lo > 0 else math.inf
+    return 1.01 * radius / math.sin(lo) + a if lo > 0 else math.inf
 
 
 def surface_shader(features: bool = False):
@@ -332,6 +335,7 @@ def render_ensemble(
     seed: int = 0,
     first_repetition: int = 0,
     features: bool = False,
+    lens=None,
 ) -> tuple[EnsembleImage, RenderStats]:
     """Run the repetition loop and return the ensemble image (mean, standard error, depth).
 
@@ -344,6 +348,8 @@ def render_ensemble(
     fuse exactly: independent Poisson processes superpose, each drawn with its own radius).
     ``features``: also average the first hit's albedo and normal (the image's ``features``, the
     denoiser's passes: core/accumulation.EnsembleImage); the Combined drawing is unchanged.
+    ``lens`` (a core.camera.Lens, perspective): depth of field, each repetition drawn through its own
+    lens point (the seed's lens stream, as the streaming path's).
     """
     import gpu
     import mathutils
@@ -356,7 +362,7 @@ def render_ensemble(
     radii = [float(r) for r in radius] if np.ndim(radius) else [float(radius)] * len(volumes)
     if len(radii) != len(volumes):
         raise ValueError(f"{len(radii)} radii for {len(volumes)} volumes")
-    bigs = [big_particle_distance(camera, W, H, r) for r in radii]
+    bigs = [big_particle_distance(camera, W, H, r, lens) for r in radii]
     qshader = _particle_shader(quad=True, features=features) if any(b > 0 for b in bigs) else None
     for v, big in zip(volumes, bigs):
         v.big_distance = big
@@ -402,9 +408,17 @@ def render_ensemble(
         rng = v.range_for(first_repetition + k)
         return None if rng is None or rng[2] == 0 else rng
 
+    lens = lens if lens is not None and lens.active else None
+    proj0 = proj
     while k < cap:
         if cancelled is not None and cancelled():
             raise RenderCancelled()
+        if lens is not None:  # depth of field: repetition k through its own lens point (core/camera.py Lens)
+            o = lens.window_offsets(lens.offsets(seed, first_repetition + k, 1))[0]
+            t = lens_view(o)
+            mvs = [mathutils.Matrix((t @ v.model_view).tolist()) for v in volumes]
+            smvs = [mathutils.Matrix((t @ sf.model_view).tolist()) for sf in surfaces]
+            proj = (proj0[0], (proj0[1][0] - o[2], proj0[1][1] - o[3], 0.0, 0.0))
         with fb.bind():
             gpu.state.viewport_set(0, 0, W, H)
             fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)

@@ -93,6 +93,9 @@ def identity(scene, frame) -> dict:
         ident["sampling"] = f"stratified/{int(s.strata)}"
     if getattr(frame, "clip", None):  # clip planes and boxes (issue 11 §5); absent without, as before
         ident["clip"] = _short(frame.clip.to_list())
+    lens = getattr(frame, "lens", None)
+    if lens is not None:  # depth of field; absent without, as before
+        ident["lens"] = _short([lens.radius, lens.focus, lens.blades, lens.rotation, lens.ratio])
     out = {f"id.{k}": v for k, v in ident.items()}
     out["scene_hash"] = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
     out["input_sha256"] = vols[0]["input"] if len(vols) == 1 else ident["input"]

@@ -59,9 +59,32 @@ def camera_from_blender(scene, width: int | None = None, height: int | None = No
     return camera_mod.Camera("persp", pos, pos + forward, up, fov_deg=fov, **extra)
 
 
-def camera_warnings(scene, depsgraph=None) -> list[str]:
+def lens_from_blender(scene, depsgraph=None) -> camera_mod.Lens | None:
+    """The scene camera's depth of field as a core Lens (Cycles' reading: aperture radius
+    lens·10⁻³ / (2·f-stop) scene units, blades, rotation, ratio; the focus object's view depth or
+    the focus distance), or None without depth of field or for a camera that is not perspective."""
+    obj = evaluated(scene.camera, depsgraph)
+    if obj is None or obj.type != "CAMERA":
+        return None
+    d = obj.data
+    dof = getattr(d, "dof", None)
+    if dof is None or not dof.use_dof or d.type != "PERSP":
+        return None
+    radius = d.lens * 1e-3 / (2.0 * max(float(dof.aperture_fstop), 1e-5))
+    focus = float(dof.focus_distance)
+    if dof.focus_object is not None:
+        m = np.array(obj.matrix_world, dtype=np.float64)
+        target = np.array(evaluated(dof.focus_object, depsgraph).matrix_world, dtype=np.float64)[:3, 3]
+        axis = m[:3, 2] / np.linalg.norm(m[:3, 2])
+        focus = abs(float(axis @ (target - m[:3, 3])))
+    return camera_mod.Lens(radius, max(focus, 1e-6), blades=int(dof.aperture_blades),
+                           rotation=float(dof.aperture_rotation), ratio=float(dof.aperture_ratio))
+
+
+def camera_warnings(scene, depsgraph=None, method: str = "opbr") -> list[str]:
     """One line for each setting of the scene camera (as ``depsgraph`` evaluates it) and render that
-    PBVR does not draw, so that such a render says how it differs instead of being silently wrong."""
+    PBVR does not draw, so that such a render says how it differs instead of being silently wrong.
+    ``method``: the render's volume method (depth of field is drawn by the particles only)."""
     obj = evaluated(scene.camera, depsgraph)
     if obj is None or obj.type != "CAMERA":
         return []
@@ -70,7 +93,11 @@ def camera_warnings(scene, depsgraph=None) -> list[str]:
     if d.type == "PANO":
         out.append("Panoramic camera drawn as a perspective one: the image is not the panorama")
     if getattr(d, "dof", None) is not None and d.dof.use_dof:
-        out.append("Depth of field is not rendered: the image is in focus everywhere")
+        if d.type != "PERSP":
+            out.append("Depth of field is rendered for perspective cameras only: the image is in focus everywhere")
+        elif method != "opbr":
+            out.append("Depth of field is not rendered by the I-PBR and hybrid methods: the image is in focus "
+                       "everywhere (use the Particles method)")
     if r.use_motion_blur:
         out.append("Motion blur is not rendered: the image is the frame's instant")
     if r.use_multiview:
