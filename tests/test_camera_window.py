@@ -395,3 +395,21 @@ def test_opaque_box_silhouette_and_depth_match_cycles_with_a_shifted_vertical_fi
     assert inner.sum() > 200
     bad = np.abs(z_p - z_c)[inner] - tol[inner]
     assert bad.max() <= 0.0, (bad.max(), np.abs(z_p - z_c)[inner].max())
+
+
+@pytest.mark.parametrize("kind", ["persp", "ortho"])
+def test_viewport_region_of_a_shifted_camera_gives_its_window_and_clipping_back(kind):
+    """A camera view with lens shift and non-square pixels: the region's matrices (as Blender's
+    RegionView3D holds them) give back the off-axis window and the clipping range, so the viewport
+    draws what the render draws."""
+    from types import SimpleNamespace
+
+    from pbvr.addon import viewport
+
+    cam = _cam(kind, shift_x=-0.21, shift_y=0.13, pixel_aspect=1.25, clip_start=0.3, clip_end=12.0)
+    region = SimpleNamespace(view_matrix=cam.view_matrix(), window_matrix=cam.projection_matrix(0.3, 12.0))
+    got = viewport.region_camera(region, cam.width, cam.height)
+    assert got.type == kind
+    np.testing.assert_allclose(got.projection_matrix(0.5, 9.0), cam.projection_matrix(0.5, 9.0), atol=1e-12)
+    np.testing.assert_allclose(got.window, cam.window, rtol=1e-12)
+    np.testing.assert_allclose([got.clip_start, got.clip_end], [0.3, 12.0], rtol=1e-9)
