@@ -14,7 +14,7 @@ from conftest import box_tets
 from test_streaming import _mesh
 
 
-def _render(mesh, tf, cam, lens, lr, ls=1, seed=5, radius=0.0):
+def _render(mesh, tf, cam, lens, lr, ls=1, seed=5, radius=0.0, sampling="independent"):
     from pbvr.addon import ensemble, gpu_context
     from pbvr.addon.core import streaming
 
@@ -22,8 +22,11 @@ def _render(mesh, tf, cam, lens, lr, ls=1, seed=5, radius=0.0):
         vol = streaming.StreamVolume.build(mesh, mesh.scalar_field("s", None), tf)
         d = ensemble.StreamDraw(vol, cam.view_matrix(mesh.center), np.array([0.0, 0.0, 1.0]), radius=radius)
         near, far = cam.clip_range(mesh.bounds)
-        r = ensemble.EnsembleRenderer([d], cam, near, far, ls, shading="none", seed=seed, max_tiles=64, lens=lens)
-        return r.render(lr)[0]
+        r = ensemble.EnsembleRenderer([d], cam, near, far, ls, shading="none", seed=seed, max_tiles=64, lens=lens,
+                                      sampling=sampling)
+        img = r.render(lr)[0]
+        img.meta["strata"] = r.strata
+        return img
 
     return gpu_context.run(fn)
 
@@ -50,9 +53,11 @@ def test_lens_points_are_uniform_on_the_aperture():
     assert np.all(np.hypot(p[:, 0], p[:, 1]) * np.cos(edge) <= apothem + 1e-12)
 
 
-def test_mean_equals_the_average_of_exact_references_over_the_same_lens_points(blender):
+@pytest.mark.parametrize("sampling", ["independent", "stratified"])
+def test_mean_equals_the_average_of_exact_references_over_the_same_lens_points(blender, sampling):
     """A jittered blob with a strong aperture (blades, rotation, ratio), focused behind it: the
-    ensemble against the mean of the exact references through the repetitions' own lens points."""
+    ensemble against the mean of the exact references through the repetitions' own lens points
+    (stratified repetitions: stratified lens points too)."""
     from pbvr.addon.core import camera as C
     from pbvr.addon.core.reference import render_reference
     from pbvr.addon.core.transfer_function import TransferFunction
@@ -63,8 +68,9 @@ def test_mean_equals_the_average_of_exact_references_over_the_same_lens_points(b
                    shift_x=0.05)
     lens = C.Lens(0.35, 5.0, blades=5, rotation=0.3, ratio=1.3)
     lr, seed = 64, 5
-    image = _render(mesh, tf, cam, lens, lr, seed=seed)
-    offsets = lens.offsets(seed, 0, lr)
+    image = _render(mesh, tf, cam, lens, lr, seed=seed, sampling=sampling)
+    assert (image.meta["strata"] > 1) == (sampling == "stratified")
+    offsets = lens.offsets(seed, 0, lr, image.meta["strata"])
     refs = [render_reference(mesh, mesh.scalar_field("s", None), tf, cam.through_lens(o, lens.focus), shading="none")
             for o in offsets]
     mean = np.mean([r.rgba for r in refs], axis=0)
@@ -189,3 +195,26 @@ def test_blender_depth_of_field_on_both_paths_matches_the_lens_references(scene,
         se_mean = math.sqrt(np.mean(se[..., c][m] ** 2) / m.sum())
         assert abs(diff.mean()) < 4.5 * se_mean + 2e-4, (c, diff.mean(), se_mean)
     assert np.mean(np.abs(a - mean)[m] <= 2 * se[m]) > 0.88
+
+
+def test_stratified_lens_points_are_uniform_per_repetition_and_even_per_group():
+    """Stratified repetitions (groups of G): over many groups, the points of each position in the
+    group are uniform on the aperture (chi-square on an 8×8 grid of the (u, v) square, through the
+    disc's inverse map), every group's G points fall one in each u stratum and one in each v stratum,
+    and a repetition's point is the same however the repetitions are batched."""
+    from pbvr.addon.core.camera import Lens
+
+    G, groups = 16, 4000
+    lens = Lens(1.0, 3.0)
+    o = lens.offsets(11, 0, G * groups, strata=G)
+    np.testing.assert_array_equal(lens.offsets(11, 37, 50, strata=G), o[37:87])
+    u = np.sum(o ** 2, axis=1)  # the disc: ρ² = u, φ = 2πv
+    v = (np.arctan2(o[:, 1], o[:, 0]) / (2 * math.pi)) % 1.0
+    iu, iv = np.floor(u * G).astype(int).reshape(groups, G), np.floor(v * G).astype(int).reshape(groups, G)
+    assert np.all(np.sort(iu, axis=1) == np.arange(G)) and np.all(np.sort(iv, axis=1) == np.arange(G))
+    for pos in (0, 7):
+        cells = np.floor(u.reshape(groups, G)[:, pos] * 8).astype(int) * 8 + np.floor(v.reshape(groups, G)[:, pos] * 8)
+        counts = np.bincount(cells.astype(int), minlength=64)
+        expected = groups / 64
+        chi2 = float(np.sum((counts - expected) ** 2 / expected))
+        assert chi2 < 110.0, chi2  # 63 degrees of freedom: P(χ² > 110) ≈ 2·10⁻⁴

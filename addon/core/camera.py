@@ -299,13 +299,32 @@ class Lens:
     def active(self) -> bool:
         return self.radius > 0.0
 
-    def offsets(self, seed: int, first: int, n: int) -> np.ndarray:
+    def offsets(self, seed: int, first: int, n: int, strata: int = 0) -> np.ndarray:
         """(n, 2) float64 view-space lens points of repetitions first .. first + n − 1: a counter-based
         stream (Philox keyed by the seed, one counter block per repetition), so a repetition's point
-        does not depend on how the repetitions are batched."""
+        does not depend on how the repetitions are batched.
+
+        ``strata`` = G > 1 (stratified repetitions, core/streaming.py): the repetitions of each group
+        of G (k // G) take a Latin hypercube of the aperture's (u, v) square: u in the stratum that a
+        random permutation gives the repetition, jittered inside it, v likewise with its own
+        permutation. Each repetition's point is still uniform on the aperture (exact); a group's
+        points cover it evenly."""
+        first, n = int(first), int(n)
+        if strata and int(strata) > 1:
+            G = int(strata)
+            g0, g1 = first // G, (first + n - 1) // G + 1
+            bg = np.random.Philox(key=np.array([int(seed) & 0xFFFFFFFFFFFFFFFF, 0x1E46], dtype=np.uint64))
+            bg.advance(g0 * G)  # G Philox blocks (4G doubles) per group
+            r = np.random.Generator(bg).random((g1 - g0, 4, G))
+            k = np.arange(first, first + n)
+            g, i = k // G - g0, k % G
+            su, sv = np.argsort(r[:, 0], axis=1), np.argsort(r[:, 1], axis=1)
+            u = (su[g, i] + r[g, 2, i]) / G
+            v = (sv[g, i] + r[g, 3, i]) / G
+            return self.aperture_points(u, v)
         bg = np.random.Philox(key=np.array([int(seed) & 0xFFFFFFFFFFFFFFFF, 0x1E45], dtype=np.uint64))
-        bg.advance(int(first))
-        u = np.random.Generator(bg).random((int(n), 4))  # 4 doubles: one Philox block per repetition
+        bg.advance(first)
+        u = np.random.Generator(bg).random((n, 4))  # 4 doubles: one Philox block per repetition
         return self.aperture_points(u[:, 0], u[:, 1])
 
     def aperture_points(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:

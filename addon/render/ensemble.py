@@ -219,10 +219,11 @@ class EnsembleRenderer:
 
     def lens_table(self, k0: int, m: int) -> np.ndarray:
         """(K, 4) per tile of a dispatch of repetitions k0 .. k0 + m − 1: the lens point and the
-        window's move (core/camera.py Lens.window_offsets); zeros without depth of field."""
+        window's move (core/camera.py Lens.window_offsets; stratified repetitions take stratified
+        lens points); zeros without depth of field."""
         out = np.zeros((self.K, 4))
         if self.lens is not None:
-            out[:m] = self.lens.window_offsets(self.lens.offsets(self.seed, k0, m))
+            out[:m] = self.lens.window_offsets(self.lens.offsets(self.seed, k0, m, self.strata))
         return out
 
     def set_camera(self, model_views: list[np.ndarray]) -> None:
