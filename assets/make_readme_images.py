@@ -14,7 +14,9 @@
 * ``clipped.png``: ``python -m pbvr render ... --clip-plane``;
 * ``two_fields.png``: coloured by the density gradient's x component, opacity from the density
   (``--opacity-expr a --opacity-curve a=density:...``);
-* ``fused.png``: the demo and a rotated, shifted copy of it with its own TF, overlapping.
+* ``fused.png``: the demo and a rotated, shifted copy of it with its own TF, overlapping;
+* ``depth_of_field.png``: three copies of the demo one behind the other, the camera's depth of
+  field focused on the middle one (f-stop 0.05, six blades).
 
 Everything is written to ``assets/readme/`` (256² images and the 320² ``bluntfin.png``, a few hundred
 kB in all). Without the real data, a run of all pictures says so and makes the others.
@@ -135,6 +137,42 @@ def fused(size: int = 256) -> list[str]:
     return [png]
 
 
+def depth_of_field(size: int = 256, lr: int = 96) -> list[str]:
+    """Depth of field from the repetitions: the demo three times along the view, focused on the middle."""
+    import bpy
+    import numpy as np
+
+    import pbvr
+    from pbvr.addon import api
+    from pbvr.addon.core import exr
+    from pbvr.addon.core.camera import Camera
+
+    pbvr.register()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    path = os.path.join(HERE, "demo.vtu")
+    cam = Camera("persp", position=[4.4, -5.0, 3.0], target=[0.0, 0.0, 0.0], up=[0, 0, 1], fov_deg=40,
+                 width=size, height=size)
+    step = -cam.forward * 2.6 + cam.right * 1.3  # each copy farther and to the right
+    for k, cmap in enumerate(("viridis", "plasma", "cividis")):
+        obj = api.import_volume(path, field="density", colormap=cmap, name=f"demo{k}",
+                                opacity_points=[(0.05, 0.0), (0.4, 0.35), (1.2, 0.8)], unit_length=0.1)
+        obj.location = (np.asarray(obj.location) - (k - 1) * step).tolist()
+    api.set_scene_camera(scene, cam)
+    dof = scene.camera.data.dof
+    dof.use_dof, dof.aperture_fstop, dof.aperture_blades = True, 0.05, 6
+    dof.focus_distance = float(np.linalg.norm(cam.position - cam.target))
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level = lr, 2
+    img = api.render(scene)
+    os.makedirs(OUT, exist_ok=True)
+    png = os.path.join(OUT, "depth_of_field.png")
+    exr.write_png(png, img.rgba)
+    print(f"{png}: {img.meta['path']} path, aperture radius {img.meta['depth_of_field']['aperture_radius']:.3g}, "
+          f"focus {img.meta['depth_of_field']['focus']:.3g}, RMS error {img.meta['rms_error']:.3g}")
+    return [png]
+
+
 REAL = os.environ.get("PBVR_REAL_DATA") or os.path.join(os.path.dirname(ROOT), "shared", "data", "real")
 BLUNTFIN = dict(
     opacity=[(0.19, 0.0), (1.0, 0.0), (2.0, 0.12), (3.5, 0.45), (4.98, 0.8)],  # free stream clear
@@ -190,9 +228,10 @@ def bluntfin(size: int = 320, lr: int = 48, cfg: dict | None = None, png: str | 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="*", choices=("bluntfin", "viewport", "legend", "clipped", "two_fields", "fused"))
+    names = ("bluntfin", "viewport", "legend", "clipped", "two_fields", "fused", "depth_of_field")
+    ap.add_argument("--only", nargs="*", choices=names)
     args = ap.parse_args(argv)
-    want = set(args.only or ("bluntfin", "viewport", "legend", "clipped", "two_fields", "fused"))
+    want = set(args.only or names)
     if "bluntfin" in want:
         if args.only or os.path.exists(os.path.join(REAL, "bluntfin_tet.vtu")):
             bluntfin()
@@ -209,6 +248,8 @@ def main(argv=None) -> int:
                 "--opacity-curve", "a=density:0.05,0,0.4,0.35,1.2,0.8", "--unit-length", "0.1"])
     if "fused" in want:
         fused()
+    if "depth_of_field" in want:
+        depth_of_field()
     if "viewport" in want:
         viewport()
     return 0
