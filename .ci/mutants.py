@@ -83,7 +83,7 @@ MUTANTS = [
              "  bool visible = depth > 0.1;")],
            ["tests/test_hard_cases.py::test_stored_particles_near_the_eye_cover_exactly"]),
     Mutant("near_plane_3pct", "the near plane at 3% of the far distance (frame and camera clip range)",
-           [("addon/frame.py",
+           [("addon/render/frame.py",
              "        near = max(near - 0.01 * abs(near), far * 1e-5)",
              "        near = max(near - 0.01 * abs(near), far * 0.03)"),
             ("addon/core/camera.py",

@@ -76,7 +76,7 @@ def test_blender_view_plane_is_the_camera_matrix_blender_computes(scene):
     Cycles reads), perspective and orthographic."""
     import bpy
 
-    from pbvr.addon import scene_camera
+    from pbvr.addon.scene import camera as scene_camera
 
     data = bpy.data.cameras.new("c")
     obj = bpy.data.objects.new("c", data)
@@ -169,7 +169,7 @@ def test_cpu_engine_with_a_shifted_camera_matches_the_reference():
 
 
 def test_streaming_with_a_shifted_orthographic_camera_matches_the_reference(blender):
-    from pbvr.addon import gpu_context
+    from pbvr.addon.render import gpu_context
     from pbvr.addon.core.reference import render_reference
     from test_streaming import _mesh, _reference_check, _renderer
     from pbvr.addon.core.transfer_function import TransferFunction
@@ -334,7 +334,8 @@ def test_opaque_box_silhouette_and_depth_match_cycles_with_a_shifted_vertical_fi
     column's covered length and centre) and Z match Cycles' render of the mesh within half a pixel."""
     import bpy
 
-    from pbvr.addon import api, scene_camera
+    from pbvr.addon import api
+    from pbvr.addon.scene import camera as scene_camera
     from pbvr.addon.core.transfer_function import TransferFunction
 
     lo, hi = np.array([-0.5, -0.4, -0.3]), np.array([0.6, 0.5, 0.4])
@@ -404,7 +405,7 @@ def test_viewport_region_of_a_shifted_camera_gives_its_window_and_clipping_back(
     draws what the render draws."""
     from types import SimpleNamespace
 
-    from pbvr.addon import viewport
+    from pbvr.addon.render import viewport
 
     cam = _cam(kind, shift_x=-0.21, shift_y=0.13, pixel_aspect=1.25, clip_start=0.3, clip_end=12.0)
     region = SimpleNamespace(view_matrix=cam.view_matrix(), window_matrix=cam.projection_matrix(0.3, 12.0))

@@ -15,7 +15,7 @@ from test_streaming import _mesh
 
 
 def _render(mesh, tf, cam, lens, lr, ls=1, seed=5, radius=0.0, sampling="independent"):
-    from pbvr.addon import ensemble, gpu_context
+    from pbvr.addon.render import ensemble, gpu_context
     from pbvr.addon.core import streaming
 
     def fn():
@@ -152,7 +152,8 @@ def test_blender_depth_of_field_on_both_paths_matches_the_lens_references(scene,
     against the mean of exact references through the same lens points; no warning."""
     import bpy
 
-    from pbvr.addon import api, scene_camera
+    from pbvr.addon import api
+    from pbvr.addon.scene import camera as scene_camera
     from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.core.reference import render_reference

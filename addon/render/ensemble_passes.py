@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .core.camera import lens_view
+from ..core.camera import lens_view
 from .gpu_renderer import projection_params, set_projection, surface_shader
 from .gpu_resources import GROUP, bind_shader, dispatch_groups, float_texture, kernel_key, table_texture
 
