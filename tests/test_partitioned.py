@@ -266,3 +266,33 @@ def test_command_line_dask_surveys_on_the_workers_and_equals_one_machine(blender
     for k in ("R", "G", "B", "A", "Z", "error.A"):
         assert np.array_equal(a[k], b[k]), k
     assert a["A"].max() > 0.3
+
+
+def test_pieces_with_a_shifted_clipped_camera_match_the_reference(blender, data):
+    """Lens shift, non-square pixels and a clipping range that cuts the box: four pieces against
+    the exact reference of the same camera."""
+    import dataclasses
+
+    from pbvr.addon.cli import partitioned as PP
+    from pbvr.addon.core import partition as P
+    from pbvr.addon.core.accumulation import box_filter
+    from pbvr.addon.core.reference import render_reference
+
+    base = data["cam"]
+    depth = float((data["mesh"].center - base.position) @ base.forward)
+    cam = dataclasses.replace(base, shift_x=0.08, shift_y=-0.05, pixel_aspect=1.2, clip_start=depth - 0.2,
+                              clip_end=depth + 0.35)
+    pieces = P.piece_files(str(data["dir"] / "four.pvtu"))
+    img, _ = PP.render_streamed(PP.make_scene(P.survey(pieces, "s"), pieces, data["tf"], cam, LS, 3), 96, block=32)
+    ref = render_reference(data["mesh"], data["field"], data["tf"], cam.with_size(SIZE * LS, SIZE * LS))
+    full = render_reference(data["mesh"], data["field"], data["tf"], dataclasses.replace(cam, clip_start=0.0,
+                                                                                        clip_end=math.inf))
+    ref = box_filter(ref.rgba.astype(np.float64), LS)
+    assert ref[..., 3].mean() < 0.8 * full.rgba[..., 3].mean()  # the clipping takes a real part
+    covered = ref[..., 3] > 0.02
+    zr = ((img.rgba - ref) / np.maximum(img.error.astype(np.float64), 1e-6))[covered]
+    assert np.mean(np.abs(zr) < 3) > 0.97 and np.sqrt(np.mean(zr ** 2)) < 1.25, (np.mean(np.abs(zr) < 3),
+                                                                               np.sqrt(np.mean(zr ** 2)))
+    for c in range(4):
+        se = math.sqrt(np.sum(img.error[..., c].astype(np.float64) ** 2)) / zr[..., c].size
+        assert abs(float(np.mean(img.rgba[..., c] - ref[..., c]))) < 3 * se + 1e-4

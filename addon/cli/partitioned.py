@@ -79,7 +79,7 @@ class PieceScene:
 def make_scene(sv: partition.Survey, pieces, tf, cam, ls, seed, shading="lambert", radius=0.0,
                optical_depth_cut=streaming.OPTICAL_DEPTH_CUT, component=None) -> PieceScene:
     b = sv.bounds
-    near, far = cam.clip_range(b)
+    near, far = cam.clamp_range(*cam.clip_range(b))  # within the camera's clipping range
     ext = float(np.ptp(b, axis=0).max())
     return PieceScene(list(pieces), sv.field, component, tf, cam, sv.center, near, far, int(ls), int(seed),
                       shading, float(radius), float(optical_depth_cut), 1e-4 * max(ext, 1e-300))
@@ -158,11 +158,14 @@ def render_piece(scene: PieceScene, piece: int, first: int, count: int) -> parti
     del mesh, field
     cam, ls = scene.camera, scene.subpixel_level
     mv = cam.view_matrix(scene.center)
+    # the camera's clipping range: two clip half-spaces in the pieces' frame (relative to the centre)
+    clip = cam.depth_clip(scene.center) if cam.clips_depth else None
     draws = []
     for vol in vols:
-        d = StreamDraw(vol, mv, scene.light_world, radius=scene.radius, optical_depth_cut=scene.optical_depth_cut)
+        d = StreamDraw(vol, mv, scene.light_world, radius=scene.radius, optical_depth_cut=scene.optical_depth_cut,
+                       clip=clip)
         d.view = streaming.view_tables(vol, mv, cam.window, cam.type == "ortho", cam.width * ls, scene.radius,
-                                       z_floor=scene.z_floor, optical_depth_cut=scene.optical_depth_cut)
+                                       z_floor=scene.z_floor, optical_depth_cut=scene.optical_depth_cut, clip=clip)
         draws.append(d)
     tiles = max(1, PIECE_TILE_BYTES // (24 * cam.width * cam.height * ls * ls))
     r = PieceRenderer(draws, cam, scene.near, scene.far, ls, shading=scene.shading,
