@@ -27,14 +27,20 @@ void main()
   float shade = 1.0;
 #ifdef STREAM_FEATURES
   {
-    /* as stream_color_comp.glsl: the gradient to view space by ModelView's inverse transpose;
-     * RayMatrix = ModelView⁻¹·diag(hx, hy, 1, 1), so that is diag(1/hx, 1/hy, 1)·mat3(RayMatrix)ᵀ
-     * (hx, hy in t_ipbr_tf's header) */
-    vec2 he = texelFetch(t_ipbr_tf, ivec2(0, 0), 0).zw;
+    /* as stream_color_comp.glsl: the gradient to view space by ModelView's inverse transpose n;
+     * mat3(RayMatrix) = mat3(ModelView)⁻¹·W (core/ipbr.py window_matrix: W = [hx 0 −cx; 0 hy −cy;
+     * 0 0 1] in perspective, diag(hx, hy, 1) orthographic), so v = mat3(RayMatrix)ᵀ·g = Wᵀ·n:
+     * n.xy = v.xy / (hx, hy) and, in perspective, n.z = v.z + (cx, cy)·n.xy (hx, hy in
+     * t_ipbr_tf's header, the window's centre cx, cy in its texel after the knots) */
+    vec4 hdr = texelFetch(t_ipbr_tf, ivec2(0, 0), 0);
+    vec2 he = hdr.zw;
+    vec2 cw = texelFetch(t_ipbr_tf, ivec2(int(hdr.x) + 1, 0), 0).xy;
     vec3 g = cell_normal(cell, vec3(0.0));
     vec3 nv = (transpose(mat3(RayMatrix)) * g) / vec3(he, 1.0);
     vec2 ndc = (vec2(sub) + 0.5) / ViewParams.xy * 2.0 - 1.0;
-    vec3 eye = ViewParams.z > 0.5 ? vec3(0.0, 0.0, 1.0) : vec3(-ndc * he, 1.0);
+    bool ortho = ViewParams.z > 0.5;
+    nv.z += ortho ? 0.0 : dot(cw, nv.xy);
+    vec3 eye = ortho ? vec3(0.0, 0.0, 1.0) : vec3(-(ndc * he + cw), 1.0);
     write_features(q, rgb, nv, eye);
   }
 #endif

@@ -3,7 +3,8 @@
  * stream_lib.glsl (with STREAM_CANDIDATES: pcg3d, unit24, tf_lookup, cell_normal) and tile_lib.glsl (tile_active).
  *
  * Interface (besides stream_lib's tables):
- *   samplers t_ipbr_tf (texel 0 = (knots, 1/u, hx, hy), texel 1 + i = (s'_i, α_i, 1 − α_i, 0)),
+ *   samplers t_ipbr_tf (texel 0 = (knots, 1/u, hx, hy), texel 1 + i = (s'_i, α_i, 1 − α_i, 0), then
+ *            (cx, cy, 0, 0): the window's centre),
  *            t_ipbr_rec (per I-PBR cell two texels: (cell, first pair >> 16, first pair & 0xFFFF,
  *            A_c·(longest edge)/u), (x0, y0, box width, A_c) in pixels), t_ipbr_groups (first record of each
  *            group of IPBR_GROUP pairs; the last entry = the number of records)

@@ -441,13 +441,16 @@ def test_cli_method_in_the_summary_and_the_exr_header(tmp_path):
     assert rc == 2 and "--method" in stderr
 
 
-def test_denoising_passes_of_ipbr_events(scene, tmp_path):
+@pytest.mark.parametrize("camera", ["ortho", "shifted_persp"])
+def test_denoising_passes_of_ipbr_events(scene, tmp_path, camera):
     """The denoiser's albedo and normal (issue 13 §2) from I-PBR events, as test_denoise checks
     them for particles: a linear field in a rotated, stretched volume; the normal pass over the hit
-    fraction is M⁻ᵀg turned to the eye in Cycles' camera space; Lambert darkens Combined only."""
+    fraction is M⁻ᵀg turned to the eye in Cycles' camera space; Lambert darkens Combined only.
+    Also through a perspective camera with lens shift (the off-axis ray matrix)."""
     from mathutils import Matrix
 
     from pbvr.addon import api
+    from pbvr.addon.core.camera import Camera
     from pbvr.addon.core.transfer_function import TransferFunction
     from test_denoise import ALPHA, UNIT, _ortho, _slab
 
@@ -456,7 +459,11 @@ def test_denoising_passes_of_ipbr_events(scene, tmp_path):
     obj = api.import_volume(_slab(tmp_path, lambda p: p @ g), field="s", tf=tf, unit_length=UNIT)
     m = Matrix.Rotation(0.5, 4, "Z") @ Matrix.Rotation(0.3, 4, "X") @ Matrix.Diagonal((1.4, 0.8, 1.0, 1.0))
     obj.matrix_world = Matrix.Translation(obj.matrix_world.translation) @ m
-    _ortho(api, scene)
+    if camera == "ortho":
+        _ortho(api, scene)
+    else:
+        api.set_scene_camera(scene, Camera("persp", position=[0, 0, 3.0], target=[0, 0, 0], up=[0, 1, 0],
+                                           fov_deg=12.0, width=32, height=32, shift_x=0.45, shift_y=-0.35))
     st = scene.pbvr
     st.repetition_level, st.render_path, st.denoise, st.method = 4, "STREAMING", True, "IPBR"
     img = api.render(scene)

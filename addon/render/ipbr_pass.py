@@ -91,6 +91,7 @@ class IPBRPass(RenderPass):
         tx = d.textures
         tf_table = ipbr.opacity_table(vol.tf)
         tf_table[0, 2:] = (r.hx, r.hy)  # the image plane's half extent (the colour pass's normals)
+        tf_table = np.vstack([tf_table, [[r.cx, r.cy, 0.0, 0.0]]])  # and the window's centre, after the knots
         tx["t_ipbr_tf"] = float_texture(tf_table[None])
         tx["t_ipbr_rec"] = table_texture(d.ipbr.records)
         tx["t_ipbr_groups"] = table_texture(d.ipbr.groups.astype(np.float64), 1)
