@@ -385,6 +385,8 @@ def test_opaque_box_silhouette_and_depth_match_cycles_with_a_shifted_vertical_fi
         # the two edge crossings of each line, c ∓ n/2, each within half a pixel of Cycles'
         for sign in (-1.0, 1.0):
             e = np.abs((c_p + sign * n_p / 2) - (c_c + sign * n_c / 2))[full]
+            print(f"silhouette vs Cycles: {'columns' if axis == 0 else 'rows'}, {'entry' if sign < 0 else 'exit'} "
+                  f"crossing within {e.max():.3f} px")
             assert e.max() <= 0.5, (axis, sign, e.max())
     inner = (a_c == 1.0) & (a_p > 0.999)
     inner[1:-1, 1:-1] &= (a_c[:-2, 1:-1] == 1) & (a_c[2:, 1:-1] == 1) & (a_c[1:-1, :-2] == 1) & (a_c[1:-1, 2:] == 1)
@@ -395,6 +397,8 @@ def test_opaque_box_silhouette_and_depth_match_cycles_with_a_shifted_vertical_fi
     tol = 0.5 * step + tf.unit_length / -math.log(1.0 - 0.99)
     assert inner.sum() > 200
     bad = np.abs(z_p - z_c)[inner] - tol[inner]
+    print(f"Z vs Cycles on {inner.sum()} inner pixels: max |dZ| {np.abs(z_p - z_c)[inner].max():.4f}, "
+          f"max |dZ|/tolerance {(np.abs(z_p - z_c)[inner] / tol[inner]).max():.2f}")
     assert bad.max() <= 0.0, (bad.max(), np.abs(z_p - z_c)[inner].max())
 
 
