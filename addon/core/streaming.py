@@ -124,6 +124,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import cells as cellmod
+from .camera import window_of
 from .errors import PBVRError
 from .mesh import MeshError, ScalarField, VolumeMesh
 from .transfer_function import MAX_OPACITY, TransferFunction
@@ -857,23 +858,30 @@ def interior_depths(vol: "StreamVolume", levels: int = INTERIOR_LEVELS, grid: in
     return vol._interior
 
 
-def frustum_distances(pv: np.ndarray, half_extent: tuple[float, float], ortho: bool) -> np.ndarray:
+def frustum_distances(pv: np.ndarray, half_extent: tuple[float, float], ortho: bool, lens=None) -> np.ndarray:
     """(n, 5) signed distances of view-space points outside the 4 side planes and behind the eye
-    plane (positive = outside)."""
-    hx, hy = half_extent
+    plane (positive = outside). ``half_extent``: (hx, hy) or the window (hx, hy, cx, cy) of
+    :attr:`.camera.Camera.window` (a shifted, off-axis frustum).
+
+    ``lens`` (a :class:`.camera.Lens`, depth of field): planes that hold every lens point's frustum.
+    Through the lens point o (|o| ≤ A) the side x = x1·d becomes x = (x1 − o/F)·d + o, at most
+    x1·d + A·|1 − d/F| ≤ (x1 + A/F)·d + A: that plane bounds them all (and likewise the others)."""
+    hx, hy, cx, cy = window_of(half_extent)
     x, y, z = pv[:, 0], pv[:, 1], pv[:, 2]
     depth = -z
     if ortho:
-        return np.stack([x - hx, -x - hx, y - hy, -y - hy, -depth], axis=1)
-    nx, ny = math.sqrt(1.0 + hx * hx), math.sqrt(1.0 + hy * hy)
-    return np.stack([(x - hx * depth) / nx, (-x - hx * depth) / nx, (y - hy * depth) / ny,
-                     (-y - hy * depth) / ny, -depth], axis=1)
+        return np.stack([x - (cx + hx), (cx - hx) - x, y - (cy + hy), (cy - hy) - y, -depth], axis=1)
+    a, g = (lens.radius, lens.radius / lens.focus) if lens is not None and lens.active else (0.0, 0.0)
+    x1, x0, y1, y0 = cx + hx + g, cx - hx - g, cy + hy + g, cy - hy - g  # the side planes x = x1·depth + a, ...
+    return np.stack([(x - x1 * depth - a) / math.sqrt(1.0 + x1 * x1), (x0 * depth - a - x) / math.sqrt(1.0 + x0 * x0),
+                     (y - y1 * depth - a) / math.sqrt(1.0 + y1 * y1), (y0 * depth - a - y) / math.sqrt(1.0 + y0 * y0),
+                     -depth], axis=1)
 
 
 def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[float, float], ortho: bool,
                 width: int, radius: float = 0.0, z_floor: float | None = None,
                 block_target: float = BLOCK_TARGET, block_cells: int = BLOCK_CELLS,
-                optical_depth_cut: float = OPTICAL_DEPTH_CUT, clip=None, exclude=None) -> ViewTables:
+                optical_depth_cut: float = OPTICAL_DEPTH_CUT, clip=None, exclude=None, lens=None) -> ViewTables:
     """The sampling table of ``vol`` for one camera.
 
     ``model_view`` maps the volume's local coordinates (relative to its centre) to view space;
@@ -890,9 +898,14 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     distance is linear).
     ``exclude`` (n_cells,) bool: cells drawn another way (I-PBR, core/ipbr.py) get λ = 0 and are
     not counted as culled.
+    ``lens`` (a :class:`.camera.Lens`, depth of field): one table for every lens point. Each lens
+    point lies in the eye's plane, so every view depth, and with it the radius rule, is the same
+    through all of them; the culling keeps what any of their frusta sees (:func:`frustum_distances`)
+    and the truncation measures from the nearest lens point (the distance to the eye less the
+    aperture radius), so each repetition's own camera finds every cell it needs.
     """
     mv = np.asarray(model_view, dtype=np.float64)
-    hx, hy = half_extent
+    hx = window_of(half_extent)[0]
     ul = vol.tf.unit_length
     # local lengths × s = view lengths (a uniform object scale; the optical model is in local units)
     s = float(np.cbrt(abs(np.linalg.det(mv[:3, :3])))) or 1.0
@@ -901,7 +914,8 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
     pv = vol.nodes[:, :3].astype(np.float64) @ mv[:3, :3].T + mv[:3, 3]
     conn = vol.cell_nodes.astype(np.int64)
     n = len(conn)
-    dist = frustum_distances(pv, half_extent, ortho)
+    dist = frustum_distances(pv, half_extent, ortho, lens)
+    lens_reach = lens.radius if lens is not None and lens.active else 0.0
     depth = -pv[:, 2]
     if n:
         zmax = depth[conn].max(axis=1)
@@ -939,7 +953,7 @@ def view_tables(vol: StreamVolume, model_view: np.ndarray, half_extent: tuple[fl
                 if ortho:  # rays start on the camera plane: the depth is the distance along them
                     e = np.maximum(-pv[conn, 2].min(axis=1), 0.0) / s
                 else:
-                    e = np.maximum(np.linalg.norm(cen, axis=1) - rad, 0.0) / s
+                    e = np.maximum(np.linalg.norm(cen, axis=1) - rad - lens_reach, 0.0) / s
                 r_loc = rc / s
                 hidden = np.zeros(n, dtype=bool)
                 for li, tau in enumerate(taus):
@@ -1070,11 +1084,11 @@ def splat_cpu(view_pos: np.ndarray, radius: np.ndarray, ids: np.ndarray, width: 
 
     Returns (depth (H, W) float32 bits as uint32, 0x7F7FFFFF where empty; id (H, W) uint32,
     NO_ID where empty); row 0 is the bottom row (GL's convention, as the GPU images)."""
-    hx, hy = half_extent
+    hx, hy, cx, cy = window_of(half_extent)
     depth_img = np.full((height, width), 0x7F7FFFFF, dtype=np.uint32)
     id_img = np.full((height, width), NO_ID, dtype=np.uint32)
-    px = ((np.arange(width) + 0.5) / width * 2.0 - 1.0) * hx
-    py = ((np.arange(height) + 0.5) / height * 2.0 - 1.0) * hy
+    px = ((np.arange(width) + 0.5) / width * 2.0 - 1.0) * hx + cx
+    py = ((np.arange(height) + 0.5) / height * 2.0 - 1.0) * hy + cy
     X, Y = np.meshgrid(px, py)
     for c, r, i in zip(np.asarray(view_pos, dtype=np.float64), np.asarray(radius, dtype=np.float64), ids):
         depth = -c[2]

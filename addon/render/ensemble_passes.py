@@ -25,8 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .gpu_renderer import surface_shader
-from .gpu_resources import GROUP, bind_shader, dispatch_groups, kernel_key, table_texture
+from ..core.camera import lens_view
+from .gpu_renderer import projection_params, set_projection, surface_shader
+from .gpu_resources import GROUP, bind_shader, dispatch_groups, float_texture, kernel_key, table_texture
 
 STAGES = ("surfaces", "splat", "color", "exact_ids", "accumulate")
 
@@ -86,13 +87,19 @@ class SurfacePass(RenderPass):
             gpu.state.blend_set("NONE")
             gpu.state.face_culling_set("NONE")
             bind_shader(s)
-            s.uniform_float("ProjParams", (r.hx, r.hy, r.near, r.far))
+            proj = projection_params(r.camera, r.near, r.far)
+            set_projection(s, proj)
             s.uniform_float("ViewParams", (float(im.W), float(im.H), 0.0, 1.0 if r.ortho else 0.0))
             s.uniform_float("LightParams", r.surface_light)
             mvs = [mathutils.Matrix(sf.model_view.tolist()) for sf in r.surfaces]
+            lens = r.lens_table(block.k0, block.m) if r.lens else None
             for t in range(block.m):
                 ox, oy = (t % im.tiles_x) * im.W, (t // im.tiles_x) * im.H
                 gpu.state.viewport_set(ox, oy, im.W, im.H)
+                if lens is not None:  # depth of field: this repetition's lens point (ensemble.lens_table)
+                    mvs = [mathutils.Matrix((lens_view(lens[t]) @ sf.model_view).tolist())
+                           for sf in r.surfaces]
+                    set_projection(s, (proj[0], (proj[1][0] - lens[t, 2], proj[1][1] - lens[t, 3], 0.0, 0.0)))
                 for sf, mv in zip(r.surfaces, mvs):
                     s.uniform_float("ModelView", mv)
                     s.uniform_int("SurfParams", (block.k0 + t, sf.object_id, r.seed, 0))
@@ -121,13 +128,14 @@ class ParticlePass(RenderPass):
                 r.candidates += int(off[:, -1].sum())
                 self.offsets.append(table_texture(off.ravel().astype(np.float64), 1))
             self.mvs = [mathutils.Matrix(d.model_view.tolist()) for d in r.draws]
+            self.lens = float_texture(r.lens_table(block.k0, block.m).astype(np.float32)[None]) if r.lens else None
             self.splat(0, block.k0, tiles, self.offsets, self.mvs)
         elif stage == "exact_ids":
             self.splat(1, block.k0, tiles, self.offsets, self.mvs)
         elif stage == "color":
             self.color(block.k0, tiles, self.offsets, self.mvs)
         elif stage == "accumulate":
-            self.offsets = self.mvs = None
+            self.offsets = self.mvs = self.lens = None
 
     def _volume_pass(self, which: str, d, vi: int, k0: int, tiles, offsets, mvs, count: int, pass_: int = 0):
         """Bind the kernel ``which`` ("splat" or "color") of d's kind with d's tables and uniforms;
@@ -158,10 +166,12 @@ class ParticlePass(RenderPass):
             s = self._volume_pass("splat", d, vi, k0, tiles, offsets, mvs, d.view.n_groups, pass_)
             s.image("img_depth", r.images.t_depth)
             s.image("img_id", r.images.t_id)
-            s.uniform_float("ProjParams", (r.hx, r.hy, 0.0, 0.0))
+            s.uniform_float("ProjParams", r.window)
             s.uniform_sampler("t_groups", d.textures["t_groups"])
             if r.clip:
                 s.uniform_sampler("t_clip", d.textures["t_clip"])
+            if r.lens:
+                s.uniform_sampler("t_lens", self.lens)
             gpu.compute.dispatch(s, *dispatch_groups(tiles[1] * d.view.n_groups), 1)
 
     def color(self, k0: int, tiles, offsets, mvs) -> None:

@@ -11,6 +11,10 @@ from ..core import camera as camera_mod
 from ..core.errors import PBVRError
 
 
+CLIP_START_MIN = 1e-6
+CLIP_END_MAX = 1e30
+
+
 def render_size(scene) -> tuple[int, int]:
     r = scene.render
     return (max(1, int(r.resolution_x * r.resolution_percentage / 100)),
@@ -27,7 +31,8 @@ def evaluated(obj, depsgraph=None):
 def camera_from_blender(scene, width: int | None = None, height: int | None = None,
                         depsgraph=None) -> camera_mod.Camera:
     """The scene camera as a core Camera (world space; fov and ortho scale along the width), as
-    evaluated in ``depsgraph`` if given."""
+    evaluated in ``depsgraph`` if given: Blender's view plane (sensor fit, lens shift, pixel
+    aspect, as Cycles reads them) and its clipping range."""
     cam = evaluated(scene.camera, depsgraph)
     if cam is None:
         raise PBVRError("the scene has no camera")
@@ -37,25 +42,49 @@ def camera_from_blender(scene, width: int | None = None, height: int | None = No
     pos = m[:3, 3]
     forward = -m[:3, 2] / np.linalg.norm(m[:3, 2])
     up = m[:3, 1] / np.linalg.norm(m[:3, 1])
-    d = cam.data
-    aspect = (h * scene.render.pixel_aspect_y) / (w * scene.render.pixel_aspect_x)
+    d, r = cam.data, scene.render
+    ycor = r.pixel_aspect_y / r.pixel_aspect_x  # a pixel's height / width
+    # Blender's view plane: the fitted dimension (width, or height × ycor) spans the sensor (or the
+    # orthographic scale); the shift is in units of that dimension
     fit = d.sensor_fit
-    horizontal = fit == "HORIZONTAL" or (fit == "AUTO" and aspect <= 1.0)
+    horizontal = fit == "HORIZONTAL" or (fit == "AUTO" and r.pixel_aspect_x * w >= r.pixel_aspect_y * h)
+    viewfac = w if horizontal else ycor * h
+    extra = dict(width=w, height=h, shift_x=d.shift_x * viewfac / w, shift_y=d.shift_y * viewfac / w,
+                 pixel_aspect=ycor, clip_start=max(float(d.clip_start), 0.0), clip_end=float(d.clip_end))
     if d.type == "ORTHO":
-        scale = d.ortho_scale if horizontal else d.ortho_scale / aspect
-        return camera_mod.Camera("ortho", pos, pos + forward, up, ortho_scale=scale, width=w, height=h)
+        return camera_mod.Camera("ortho", pos, pos + forward, up, ortho_scale=d.ortho_scale * w / viewfac, **extra)
     sensor = d.sensor_height if fit == "VERTICAL" else d.sensor_width
-    tan_half = sensor / (2.0 * d.lens)
-    if not horizontal:
-        tan_half /= aspect
+    tan_half = sensor * w / (2.0 * d.lens * viewfac)
     fov = math.degrees(2.0 * math.atan(tan_half))
-    return camera_mod.Camera("persp", pos, pos + forward, up, fov_deg=fov, width=w, height=h)
+    return camera_mod.Camera("persp", pos, pos + forward, up, fov_deg=fov, **extra)
 
 
-def camera_warnings(scene, depsgraph=None, near: float | None = None, far: float | None = None) -> list[str]:
+def lens_from_blender(scene, depsgraph=None) -> camera_mod.Lens | None:
+    """The scene camera's depth of field as a core Lens (Cycles' reading: aperture radius
+    lens·10⁻³ / (2·f-stop) scene units, blades, rotation, ratio; the focus object's view depth or
+    the focus distance), or None without depth of field or for a camera that is not perspective."""
+    obj = evaluated(scene.camera, depsgraph)
+    if obj is None or obj.type != "CAMERA":
+        return None
+    d = obj.data
+    dof = getattr(d, "dof", None)
+    if dof is None or not dof.use_dof or d.type != "PERSP":
+        return None
+    radius = d.lens * 1e-3 / (2.0 * max(float(dof.aperture_fstop), 1e-5))
+    focus = float(dof.focus_distance)
+    if dof.focus_object is not None:
+        m = np.array(obj.matrix_world, dtype=np.float64)
+        target = np.array(evaluated(dof.focus_object, depsgraph).matrix_world, dtype=np.float64)[:3, 3]
+        axis = m[:3, 2] / np.linalg.norm(m[:3, 2])
+        focus = abs(float(axis @ (target - m[:3, 3])))
+    return camera_mod.Lens(radius, max(focus, 1e-6), blades=int(dof.aperture_blades),
+                           rotation=float(dof.aperture_rotation), ratio=float(dof.aperture_ratio))
+
+
+def camera_warnings(scene, depsgraph=None, method: str = "opbr") -> list[str]:
     """One line for each setting of the scene camera (as ``depsgraph`` evaluates it) and render that
     PBVR does not draw, so that such a render says how it differs instead of being silently wrong.
-    ``near``/``far``: the depth range the render covers, checked against the camera's clipping."""
+    ``method``: the render's volume method (depth of field is drawn by the particles only)."""
     obj = evaluated(scene.camera, depsgraph)
     if obj is None or obj.type != "CAMERA":
         return []
@@ -63,19 +92,16 @@ def camera_warnings(scene, depsgraph=None, near: float | None = None, far: float
     out = []
     if d.type == "PANO":
         out.append("Panoramic camera drawn as a perspective one: the image is not the panorama")
-    if d.shift_x or d.shift_y:
-        out.append("Lens shift is ignored: the volume will not line up with other renders of this camera")
     if getattr(d, "dof", None) is not None and d.dof.use_dof:
-        out.append("Depth of field is not rendered: the image is in focus everywhere")
+        if d.type != "PERSP":
+            out.append("Depth of field is rendered for perspective cameras only: the image is in focus everywhere")
+        elif method != "opbr":
+            out.append("Depth of field is not rendered by the I-PBR and hybrid methods: the image is in focus "
+                       "everywhere (use the Particles method)")
     if r.use_motion_blur:
         out.append("Motion blur is not rendered: the image is the frame's instant")
     if r.use_multiview:
         out.append("Stereo and multiview: only one view is rendered")
-    if r.pixel_aspect_x != r.pixel_aspect_y:
-        out.append("Non-square pixel aspect is drawn with square pixels")
-    if near is not None and far is not None and (near < d.clip_start or far > d.clip_end):
-        out.append(f"The camera's clipping range ({d.clip_start:g} to {d.clip_end:g}) is ignored: "
-                   f"the render covers depths {near:.3g} to {far:.3g}")
     return out
 
 
@@ -95,16 +121,21 @@ def set_scene_camera(scene, cam: camera_mod.Camera, offset=None):
     m[:3, 3] = cam.position - off
     obj.matrix_world = Matrix(m.tolist())
     d = obj.data
-    d.sensor_fit = "HORIZONTAL"
+    d.sensor_fit = "HORIZONTAL"  # the shift is then in image widths, as the core's
     if cam.type == "ortho":
         d.type = "ORTHO"
         d.ortho_scale = cam.ortho_scale
     else:
         d.type = "PERSP"
         d.angle = math.radians(cam.fov_deg)
+    d.shift_x, d.shift_y = cam.shift_x, cam.shift_y
+    # Blender's clipping range starts at 10⁻⁶ at least; an unbounded end is as far as it goes
+    d.clip_start = max(cam.clip_start, CLIP_START_MIN)
+    d.clip_end = min(cam.clip_end, CLIP_END_MAX)
     scene.render.resolution_x, scene.render.resolution_y = cam.width, cam.height
     scene.render.resolution_percentage = 100
-    scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
+    pa = cam.pixel_aspect  # each of Blender's two is at least 1
+    scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = (1.0, pa) if pa >= 1.0 else (1.0 / pa, 1.0)
     return obj
 
 
