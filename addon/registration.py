@@ -8,7 +8,7 @@ from .. import operators
 from ..operators import import_volume
 from .render import cycles, engine
 from .scene import surfaces, tf_nodes
-from .ui import panels, properties, viewport_legend
+from .ui import panels, properties, quality_presets, viewport_legend
 
 _registered = False
 
@@ -28,7 +28,7 @@ def register():
     if _registered:
         return
     properties.register()
-    for cls in operators.CLASSES + panels.CLASSES:
+    for cls in quality_presets.CLASSES + operators.CLASSES + panels.CLASSES:
         bpy.utils.register_class(cls)
     engine.register()
     tf_nodes.register()  # migrates files saved before the graphical TF on load
@@ -52,7 +52,7 @@ def unregister():
     tf_nodes.unregister()
     cycles.unregister()
     engine.unregister()
-    for cls in reversed(operators.CLASSES + panels.CLASSES):
+    for cls in reversed(quality_presets.CLASSES + operators.CLASSES + panels.CLASSES):
         bpy.utils.unregister_class(cls)
     properties.unregister()
     _registered = False

@@ -1,11 +1,13 @@
-"""Transfer-function presets in ParaView's JSON format, both ways."""
+"""Transfer-function presets in ParaView's JSON format, both ways; saving a render-quality preset."""
 import bpy
+from bl_operators.presets import AddPresetBase
 from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..addon.core.transfer_function import TransferFunction
 from .common import NeedsActiveVolume, reports_errors
 from ..addon.scene import volumes
+from ..addon.ui import quality_presets
 
 
 class PBVR_OT_load_preset(NeedsActiveVolume, bpy.types.Operator, ImportHelper):
@@ -75,4 +77,15 @@ class PBVR_OT_opacity_point_remove(NeedsActiveVolume, bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (PBVR_OT_load_preset, PBVR_OT_save_preset, PBVR_OT_opacity_point_add, PBVR_OT_opacity_point_remove)
+class PBVR_OT_quality_preset_add(AddPresetBase, bpy.types.Operator):
+    """Save the render quality settings (repetitions, subpixels, target error) as a preset, or remove one"""
+
+    bl_idname = "pbvr.quality_preset_add"
+    bl_label = "Add Quality Preset"
+    preset_menu = "PBVR_PT_quality_presets"
+    preset_defines = ["scene = bpy.context.scene"]
+    preset_values = list(quality_presets.PRESET_VALUES)
+    preset_subdir = quality_presets.PRESET_SUBDIR
+
+
+CLASSES = (PBVR_OT_quality_preset_add, PBVR_OT_load_preset, PBVR_OT_save_preset, PBVR_OT_opacity_point_add, PBVR_OT_opacity_point_remove)

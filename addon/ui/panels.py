@@ -11,6 +11,7 @@ import bpy
 
 from ..render import rendering
 from ..scene import volumes
+from . import quality_presets
 from .panel_base import RenderPropertiesPanel, SidebarPanel
 
 _PENDING: dict = {}  # volume object name -> its scheduled read (a bpy.app.timers function)
@@ -40,6 +41,9 @@ def volume_file_info(obj):
 
 class PBVR_PT_render(RenderPropertiesPanel, bpy.types.Panel):
     bl_label = "PBVR"
+
+    def draw_header_preset(self, context):
+        quality_presets.PBVR_PT_quality_presets.draw_panel_header(self.layout)
 
     def draw(self, context):
         s = context.scene.pbvr
