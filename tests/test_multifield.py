@@ -338,7 +338,7 @@ def test_cli_render_with_an_opacity_field_matches_its_reference(tmp_path, box, c
 
 
 def test_volume_panel_shows_the_opacity_settings(scene, box):
-    from test_tf_graph import _Layout
+    from conftest import RecordingLayout
 
     from pbvr.addon import api
     from pbvr.addon.scene import opacity_settings
@@ -346,13 +346,13 @@ def test_volume_panel_shows_the_opacity_settings(scene, box):
 
     vol = api.import_volume(box, field="s")
     calls = []
-    panels.draw_volume_settings(_Layout(calls), vol)
+    panels.draw_volume_settings(RecordingLayout(calls), vol)
     props = [c[1][1] for c in calls if c[0] == "prop"]
     assert "opacity_field" in props and "opacity_expression" in props and "opacity_curves" not in props
     opacity_settings.set_opacity(vol, expression="a*b", curves=["a=p:0,0,1,1", "b=q[magnitude]:0,0,1,1"])
     assert vol.pbvr_volume.opacity_curves == "a=p:0,0,1,1; b=q[magnitude]:0,0,1,1"
     calls.clear()
-    panels.draw_volume_settings(_Layout(calls), vol)
+    panels.draw_volume_settings(RecordingLayout(calls), vol)
     assert "opacity_curves" in [c[1][1] for c in calls if c[0] == "prop"]
     tf = api.volume_inputs(vol)[2]
     assert tf.opacity is not None and tf.opacity.expression.text == "a*b"
