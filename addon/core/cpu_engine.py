@@ -104,36 +104,73 @@ def unsupported(draws, surfaces=(), sampling: str = "independent", features: boo
 
 def view_tables(vol, model_view: np.ndarray, half_extent: tuple[float, float], ortho: bool, width: int,
                 radius: float = 0.0, optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT) -> streaming.ViewTables:
-    """:func:`streaming.view_tables` (no clip region, nothing excluded) with the per-cell culling,
-    radius and optical-depth truncation (:func:`cpu_kernels.cell_pass`) and the blocks' fractions
-    and guide tables (:func:`cpu_kernels.block_fractions`) compiled and parallel, the rest as numpy
-    computes it: the same tables, bit for bit (tests/test_cpu_engine.py)."""
+    """:func:`streaming.view_tables` (no clip region, nothing excluded) compiled and parallel: the
+    per-cell frustum culling, radius and optical-depth truncation (:func:`cpu_kernels.cell_pass`),
+    the visible cells' rates and slots (:func:`cpu_kernels.visible_rates`), the blocks
+    (:func:`cpu_kernels.block_starts`) and their fractions and guide tables
+    (:func:`cpu_kernels.block_fractions`); numpy does the node transform and the few sums whose
+    order it fixes (pairwise): the same tables, bit for bit (tests/test_cpu_engine.py). It serves
+    both devices (``cpu_device.view_tables``)."""
     k_ = kernels()
     mv = np.asarray(model_view, dtype=np.float64)
-    hx = window_of(half_extent)[0]
+    hx, hy, cx, cy = window_of(half_extent)
     s = float(np.cbrt(abs(np.linalg.det(mv[:3, :3])))) or 1.0
     constant = radius > 0
     k = float(radius) * s if constant else hx / float(width)
     pv = vol.nodes[:, :3].astype(np.float64) @ mv[:3, :3].T + mv[:3, 3]
-    dist = np.ascontiguousarray(streaming.frustum_distances(pv, half_extent, ortho))
     n = vol.n_cells
-    ext = np.ptp(vol.nodes[:, :3], axis=0).max() if len(vol.nodes) else 1.0
+    ext, od_positive = _volume_constants(vol)
     z_floor = 1e-4 * max(float(ext) * s, 1e-300)
-    truncate = optical_depth_cut > 0 and vol.cell_od_min.max(initial=0.0) > 0
-    taus, dl = streaming.interior_depths(vol) if truncate else (np.zeros(0), np.zeros((n, 0)))
-    truncate = truncate and bool(dl.any())
+    truncate = optical_depth_cut > 0 and od_positive
+    taus, dl = streaming.interior_depths(vol) if truncate else (np.zeros(0), np.zeros((n, 0), np.float32))
+    truncate = truncate and _any_depth(vol, dl)
     state = np.empty(n, np.int8)
     rc = np.empty(n, np.float64)
-    width_nodes = 4 if vol.kind == "tet" else 8
-    conn = np.ascontiguousarray(vol.cell_nodes.reshape(-1, width_nodes).astype(np.int64))
-    k_.cell_pass(pv, dist, conn, k, z_floor, not (constant or ortho), ortho, vol.cell_od,
-                 np.ascontiguousarray(dl, dtype=np.float64), np.asarray(taus, dtype=np.float64),
-                 float(optical_depth_cut), s, truncate, state, rc)
+    conn = vol.cell_nodes.reshape(n, -1)
+    if ortho:  # the side planes as streaming.frustum_distances makes them (no lens)
+        planes = np.array([cx + hx, cx - hx, cy + hy, cy - hy, 1.0, 1.0, 1.0, 1.0])
+    else:
+        x1, x0, y1, y0 = cx + hx, cx - hx, cy + hy, cy - hy
+        planes = np.array([x1, x0, y1, y0, math.sqrt(1.0 + x1 * x1), math.sqrt(1.0 + x0 * x0),
+                           math.sqrt(1.0 + y1 * y1), math.sqrt(1.0 + y0 * y0)])
+    k_.cell_pass(pv, conn, planes, k, z_floor, not (constant or ortho), ortho, vol.cell_od,
+                 dl, np.asarray(taus, dtype=np.float64), float(optical_depth_cut), s, truncate, state, rc)
     vis = np.flatnonzero(state == 0)
     n_truncated = int(np.count_nonzero(state == 2))
     n_culled = int(streaming.n_active_cells(vol) - len(vis) - n_truncated)
     return streaming.sampling_tables(vol, vis, rc, s, k, constant or ortho, n_culled, n_truncated,
-                                     fractions=_block_fractions)
+                                     fractions=_block_fractions, rates=_rates, starts=_starts)
+
+
+def _volume_constants(vol):
+    """(the nodes' largest extent, whether any cell's least optical depth is positive): per volume,
+    kept on it (what view_tables would otherwise reduce over every node and cell per camera)."""
+    c = getattr(vol, "_cpu_view_constants", None)
+    if c is None:
+        ext = np.ptp(vol.nodes[:, :3], axis=0).max() if len(vol.nodes) else 1.0
+        c = (ext, bool(vol.cell_od_min.max(initial=0.0) > 0))
+        vol._cpu_view_constants = c
+    return c
+
+
+def _any_depth(vol, dl) -> bool:
+    c = getattr(vol, "_cpu_any_depth", None)
+    if c is None or c[0] is not dl:
+        c = (dl, bool(dl.any()))
+        vol._cpu_any_depth = c
+    return c[1]
+
+
+def _rates(vol, vis, rc, s):
+    nv = len(vis)
+    slots = np.empty((nv, 4), np.float32)
+    lam = np.empty(nv, np.float64)
+    part = np.empty(nv, np.float64)
+    hexa = vol.kind != "tet"
+    jac = vol.cell_jacobian if hexa else np.zeros(0)
+    kernels().visible_rates(vis, rc, vol.cell_volume, vol.cell_od_mean, vol.cell_od, jac, hexa,
+                            vol.tf.unit_length * math.pi, s, slots, lam, part)
+    return lam, float(np.sum(part)), slots
 
 
 def _block_fractions(cum, lam, first, counts, block_lam):
@@ -142,6 +179,12 @@ def _block_fractions(cum, lam, first, counts, block_lam):
     kernels().block_fractions(cum, lam, np.ascontiguousarray(first, dtype=np.int64),
                               np.ascontiguousarray(counts, dtype=np.int64), block_lam, frac, guide)
     return frac, guide
+
+
+def _starts(lam, block_target, block_cells):
+    cum = np.empty(len(lam), np.float64)
+    first = kernels().block_starts(lam, cum, float(block_target), int(block_cells))
+    return cum, first
 
 
 class _Tables:

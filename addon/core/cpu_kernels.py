@@ -568,31 +568,63 @@ def accumulate(keys32, keysf, colimg, ls, w, h, count0, mean, m2, aux, subvar, e
         aux[py] = ld
 
 
-# -- the per-camera culling (core/streaming.py's view_tables, per cell, in one pass) -----------------
+# -- the per-camera tables (core/streaming.py's view_tables and sampling_tables, compiled) ------------
 @njit(cache=True, parallel=True)
-def cell_pass(pv, dist, conn, k, z_floor, per_cell, ortho, od, dl, taus, cut, s, truncate, out_state, rc):
-    """Per cell: its radius rc (k·max(z_max, (z_max − z_min)/2, z_floor), or k), outside the frustum by more than rc
-    with every node (out_state 1), else hidden behind more optical depth than ``cut`` (2), else
-    visible with A_c > 0 (0) or inactive (3); numpy's float64 operations in numpy's order, so the
-    same decisions as view_tables'. pv, dist: the nodes' view positions and frustum distances."""
+def cell_pass(pv, conn, planes, k, z_floor, per_cell, ortho, od, dl, taus, cut, s, truncate, out_state, rc):
+    """Per cell: its radius rc (k·max(z_max, (z_max − z_min)/2, z_floor), or k), outside the frustum
+    by more than rc with every node (out_state 1), else hidden behind more optical depth than
+    ``cut`` (2), else visible with A_c > 0 (0) or inactive (3); numpy's float64 operations in
+    numpy's order, so the same decisions as view_tables'. pv: the nodes' view positions (numpy's
+    product); conn: the node ids as the volume holds them (float32, exact below 2²⁴); dl: the
+    interior depths (float32, widened as numpy widens them). The frustum distances
+    (streaming.frustum_distances, no lens) are made per node here from ``planes``: the window's
+    side planes x1, x0, y1, y0 (perspective: x = x1·depth, ...; orthographic: x = x1, ...) and
+    the perspective ones' norms √(1 + x1²), ...)."""
     n = conn.shape[0]
     w = conn.shape[1]
     nl = taus.shape[0]
+    x1, x0, y1, y0 = planes[0], planes[1], planes[2], planes[3]
     for c in prange(n):
-        zmax = -pv[conn[c, 0], 2]
-        zlo = zmax
-        for i in range(1, w):
-            zmax = max(zmax, -pv[conn[c, i], 2])
-            zlo = min(zlo, -pv[conn[c, i], 2])
+        # one pass over the nodes: z range, the least distance outside each frustum plane, the centroid
+        zmax = -np.inf
+        zlo = np.inf
+        m0 = m1 = m2 = m3 = m4 = np.inf
+        cx = cy = cz = 0.0
+        for i in range(w):
+            q = int(conn[c, i])
+            x = pv[q, 0]
+            y = pv[q, 1]
+            z = pv[q, 2]
+            depth = -z
+            zmax = max(zmax, depth)
+            zlo = min(zlo, depth)
+            if ortho:
+                m0 = min(m0, x - x1)
+                m1 = min(m1, x0 - x)
+                m2 = min(m2, y - y1)
+                m3 = min(m3, y0 - y)
+            else:  # the numerators: dividing by the norm > 0 after the minimum is the same (monotone rounding)
+                m0 = min(m0, x - x1 * depth)
+                m1 = min(m1, x0 * depth - x)
+                m2 = min(m2, y - y1 * depth)
+                m3 = min(m3, y0 * depth - y)
+            m4 = min(m4, -depth)
+            if i == 0:
+                cx = x
+                cy = y
+                cz = z
+            else:
+                cx += x
+                cy += y
+                cz += z
+        if not ortho:
+            m0 /= planes[4]
+            m1 /= planes[5]
+            m2 /= planes[6]
+            m3 /= planes[7]
         r = k * max(max(zmax, 0.5 * (zmax - zlo)), z_floor) if per_cell else k
         rc[c] = r
-        outside = False
-        for p in range(5):
-            m = dist[conn[c, 0], p]
-            for i in range(1, w):
-                m = min(m, dist[conn[c, i], p])
-            if m > r:
-                outside = True
+        outside = m0 > r or m1 > r or m2 > r or m3 > r or m4 > r
         if outside:
             out_state[c] = 1
             continue
@@ -602,33 +634,73 @@ def cell_pass(pv, dist, conn, k, z_floor, per_cell, ortho, od, dl, taus, cut, s,
         hidden = False
         if truncate:
             if ortho:
-                zmin = pv[conn[c, 0], 2]
-                for i in range(1, w):
-                    zmin = min(zmin, pv[conn[c, i], 2])
-                e = max(-zmin, 0.0) / s
+                e = max(zmax, 0.0) / s  # max(−min z, 0): −min z = max depth
             else:
-                cx = pv[conn[c, 0], 0]
-                cy = pv[conn[c, 0], 1]
-                cz = pv[conn[c, 0], 2]
-                for i in range(1, w):
-                    cx += pv[conn[c, i], 0]
-                    cy += pv[conn[c, i], 1]
-                    cz += pv[conn[c, i], 2]
                 cx /= w
                 cy /= w
                 cz /= w
-                rad = 0.0
+                rad2 = 0.0
                 for i in range(w):
-                    dx = pv[conn[c, i], 0] - cx
-                    dy = pv[conn[c, i], 1] - cy
-                    dz = pv[conn[c, i], 2] - cz
-                    rad = max(rad, math.sqrt(dx * dx + dy * dy + dz * dz))
+                    q = int(conn[c, i])
+                    dx = pv[q, 0] - cx
+                    dy = pv[q, 1] - cy
+                    dz = pv[q, 2] - cz
+                    rad2 = max(rad2, dx * dx + dy * dy + dz * dz)
+                rad = math.sqrt(rad2)  # the largest root is the root of the largest (monotone rounding)
                 e = max(math.sqrt(cx * cx + cy * cy + cz * cz) - rad, 0.0) / s
             r_loc = r / s
             for li in range(nl):
-                if taus[li] * (min(dl[c, li], e) - r_loc) > cut:
+                if taus[li] * (min(float(dl[c, li]), e) - r_loc) > cut:
                     hidden = True
         out_state[c] = 2 if hidden else 0
+
+
+@njit(cache=True, parallel=True)
+def visible_rates(vis, rc, volume, od_mean, od, jac, is_hex, ulpi, s, slots, lam, part):
+    """streaming.sampling_tables per visible cell, numpy's float64 operations: λ_c, the expected
+    particles' terms and the slots' cell, radius and thinning bound columns."""
+    for j in prange(vis.shape[0]):
+        c = vis[j]
+        q = rc[c] / s
+        den = ulpi * (q * q)
+        per_od = volume[c] / den
+        part[j] = od_mean[c] * per_od
+        if is_hex:
+            thin = od[c] * jac[c]
+            lam[j] = thin * (1.0 / den)
+        else:
+            thin = od[c]
+            lam[j] = thin * per_od
+        slots[j, 0] = np.float32(c)
+        slots[j, 2] = np.float32(rc[c])
+        slots[j, 3] = np.float32(thin)
+
+
+@njit(cache=True)
+def block_starts(lam, cum, target, block_cells):
+    """cum = cumsum(λ) (sequential, numpy's order) and the first cell of each block: a new block
+    where floor((cum − λ)/target) changes or every block_cells cells of a run."""
+    n = lam.shape[0]
+    first = np.empty(n, np.int64)
+    nb = 0
+    acc = 0.0
+    prev = -1
+    local = 0
+    for i in range(n):
+        if i == 0:
+            acc = lam[0]
+        else:
+            acc = acc + lam[i]
+        cum[i] = acc
+        key = np.int64(math.floor((acc - lam[i]) / target))
+        if i == 0 or key != prev:
+            local = 0
+        if local % block_cells == 0:
+            first[nb] = i
+            nb += 1
+        local += 1
+        prev = key
+    return first[:nb]
 
 
 @njit(cache=True, parallel=True)

@@ -1001,19 +1001,31 @@ def block_fractions(cum: np.ndarray, lam: np.ndarray, first: np.ndarray, counts:
 
 def sampling_tables(vol: StreamVolume, vis: np.ndarray, rc: np.ndarray, s: float, k: float, constant: bool,
                     n_culled: int, n_truncated: int = 0, n_clipped: int = 0, block_target: float = BLOCK_TARGET,
-                    block_cells: int = BLOCK_CELLS, fractions=None) -> ViewTables:
+                    block_cells: int = BLOCK_CELLS, fractions=None, rates=None, starts=None) -> ViewTables:
     """The view tables from the visible cells ``vis`` (indices, increasing) and every cell's radius
     ``rc`` (view units; s the view's length scale, k the radius scale): each visible cell's λ_c, the
     blocks, cumulative fractions, guide table and work groups (see :func:`view_tables`). Shared by
-    the numpy culling of :func:`view_tables` and the CPU engine's compiled one."""
+    the numpy culling of :func:`view_tables` and the CPU engine's compiled one, which passes its
+    compiled ``rates`` (λ, A_c, E[particles], the slots with their cell, radius and bound columns),
+    ``starts`` (cumsum(λ), the blocks' first cells) and ``fractions`` (see :func:`block_fractions`):
+    the same numbers as the numpy below."""
     ul = vol.tf.unit_length
-    per_od = vol.cell_volume[vis] / (ul * math.pi * (rc[vis] / s) ** 2)
-    expected_particles = float(np.sum(vol.cell_od_mean[vis] * per_od))
-    thin = vol.cell_od[vis] if vol.kind == "tet" else vol.cell_od[vis] * vol.cell_jacobian[vis]
-    # candidates: ρ_max·V (tetrahedra), ρ_max·H over the unit cube of ξ (trilinear cells)
-    lam = thin * (per_od if vol.kind == "tet" else 1.0 / (ul * math.pi * (rc[vis] / s) ** 2))
+    if rates is not None:
+        lam, expected_particles, slots = rates(vol, vis, rc, s)
+    else:
+        per_od = vol.cell_volume[vis] / (ul * math.pi * (rc[vis] / s) ** 2)
+        expected_particles = float(np.sum(vol.cell_od_mean[vis] * per_od))
+        thin = vol.cell_od[vis] if vol.kind == "tet" else vol.cell_od[vis] * vol.cell_jacobian[vis]
+        # candidates: ρ_max·V (tetrahedra), ρ_max·H over the unit cube of ξ (trilinear cells)
+        lam = thin * (per_od if vol.kind == "tet" else 1.0 / (ul * math.pi * (rc[vis] / s) ** 2))
+        slots = np.empty((len(vis), 4), dtype=np.float32)
+        slots[:, 0] = vis
+        slots[:, 2] = rc[vis]
+        slots[:, 3] = thin  # A_c, or A_c·H_c: the thinning bound of the kernel
     # blocks: consecutive visible cells, about block_target expected candidates, ≤ block_cells cells
-    if len(vis):
+    if len(vis) and starts is not None:
+        cum, first = starts(lam, block_target, block_cells)
+    elif len(vis):
         cum = np.cumsum(lam)
         key = np.floor((cum - lam) / block_target).astype(np.int64)
         start = np.ones(len(vis), dtype=bool)
@@ -1023,6 +1035,7 @@ def sampling_tables(vol: StreamVolume, vis: np.ndarray, rc: np.ndarray, s: float
         local = np.arange(len(vis)) - first_of_group[group]
         start |= (local % block_cells) == 0
         first = np.flatnonzero(start)
+    if len(vis):
         counts = np.diff(np.append(first, len(vis)))
         block_lam = np.add.reduceat(lam, first)
         frac, guide = (fractions or block_fractions)(cum, lam, first, counts, block_lam)
@@ -1031,11 +1044,7 @@ def sampling_tables(vol: StreamVolume, vis: np.ndarray, rc: np.ndarray, s: float
         block_lam = np.zeros(0)
         frac = np.zeros(0)
         guide = np.zeros(0, dtype=np.int64)
-    slots = np.empty((len(vis), 4), dtype=np.float32)
-    slots[:, 0] = vis
     slots[:, 1] = frac
-    slots[:, 2] = rc[vis]
-    slots[:, 3] = thin  # A_c, or A_c·H_c: the thinning bound of the kernel
     blocks = np.zeros((len(first), 4), dtype=np.float32)
     blocks[:, 0] = first
     blocks[:, 1] = counts

@@ -8,8 +8,8 @@ scene, never a silent fallback). The choice and its reason go into the render's 
 
 The setting is read from the environment variable ``PBVR_DEVICE`` (auto, gpu, cpu; unset: gpu), so
 that the command line, scripts and tests pick it without a scene property. :class:`CpuRenderer`
-gives the CPU engine the interface of ``ensemble.EnsembleRenderer`` that ``engine.py`` uses; with
-a setting other than gpu, :func:`view_tables` builds the per-camera tables compiled as well.
+gives the CPU engine the interface of ``ensemble.EnsembleRenderer`` that ``engine.py`` uses;
+:func:`view_tables` builds the per-camera tables compiled for both devices.
 """
 from __future__ import annotations
 
@@ -67,10 +67,10 @@ def choose(want: str, draws, renderer: str, surfaces=(), sampling: str = "indepe
 
 def view_tables(vol, model_view, half_extent, ortho: bool, width: int, radius: float = 0.0,
                 optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT, clip=None, lens=None) -> streaming.ViewTables:
-    """A camera's view tables: compiled (cpu_engine.view_tables, the same tables) where the device
-    setting is not gpu, numba imports and there is no clip region or lens; numpy's otherwise."""
-    if (requested() != "gpu" and (clip is None or not len(clip)) and lens is None
-            and cpu_engine.available() is None):
+    """A camera's view tables, for either device: compiled (cpu_engine.view_tables, the same tables
+    bit for bit, several times faster) where numba imports and there is no clip region or lens;
+    numpy's otherwise."""
+    if (clip is None or not len(clip)) and lens is None and cpu_engine.available() is None:
         return cpu_engine.view_tables(vol, model_view, half_extent, ortho, width, radius, optical_depth_cut)
     return streaming.view_tables(vol, model_view, half_extent, ortho, width, radius,
                                  optical_depth_cut=optical_depth_cut, clip=clip, lens=lens)
