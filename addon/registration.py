@@ -6,7 +6,7 @@ import bpy
 
 from .. import operators
 from ..operators import import_volume
-from .render import cycles, engine
+from .render import cpu_device, cycles, engine
 from .scene import surfaces, tf_nodes
 from .ui import panels, properties, quality_presets, viewport_legend
 
@@ -27,6 +27,7 @@ def register():
     global _registered
     if _registered:
         return
+    cpu_device.use_extension_cache(__package__.rpartition(".")[0])  # before the CPU engine's first use
     properties.register()
     for cls in quality_presets.CLASSES + operators.CLASSES + panels.CLASSES:
         bpy.utils.register_class(cls)

@@ -338,3 +338,43 @@ def test_compiled_view_tables_equal_numpys(where):
         for name in ("slots", "guide", "blocks", "block_lambda", "groups"):
             assert np.array_equal(getattr(a, name), getattr(b, name)), (kind, name)
         assert (a.n_culled, a.n_truncated, a.expected_particles) == (b.n_culled, b.n_truncated, b.expected_particles)
+
+
+def test_compiled_kernels_are_cached_in_a_per_user_folder(tmp_path):
+    """Without NUMBA_CACHE_DIR the kernels' numba cache is the per-user folder ($XDG_CACHE_HOME/pbvr/numba
+    here); NUMBA_CACHE_DIR wins; in a process with bpy, use_extension_cache takes the extension's user
+    folder, or the per-user one where the package is no installed extension (bpy as a module here)."""
+    import os
+    import subprocess
+    import sys
+
+    child = """
+import os, sys
+from pbvr.addon.core import cpu_engine
+k = cpu_engine.kernels()
+print(k.splat_batch._cache._cache_path)
+print(k.cell_pass._cache._cache_path)
+"""
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+    out = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, check=True).stdout
+    want = str(tmp_path / "xdg" / "pbvr" / "numba")
+    assert all(line.startswith(want) for line in out.split()), out
+    env["NUMBA_CACHE_DIR"] = str(tmp_path / "mine")
+    out = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, check=True).stdout
+    assert all(line.startswith(str(tmp_path / "mine")) for line in out.split()), out
+    del env["NUMBA_CACHE_DIR"]
+    ext = """
+import bpy
+from pbvr.addon.render import cpu_device
+from pbvr.addon.core import cpu_engine
+print(cpu_device.use_extension_cache("pbvr"))
+print(cpu_engine.kernels().block_counts._cache._cache_path)
+"""
+    r = subprocess.run([sys.executable, "-c", ext], env=env, capture_output=True, text=True)
+    if "No module named 'bpy'" in r.stderr:
+        print("bpy is not in this environment: the extension's folder is not checked")
+        return
+    assert r.returncode == 0, r.stderr[-2000:]
+    folder, path = r.stdout.split()[-2:]
+    assert folder == want and path.startswith(want), r.stdout

@@ -18,14 +18,16 @@ What it does not do (yet): clip regions, surfaces and lines, stratified repetiti
 another field or an expression, the denoiser's feature passes, I-PBR: :func:`unsupported` says
 which, for the caller to fall back with the reason.
 
-The numba cache: :func:`set_cache_dir` (or ``NUMBA_CACHE_DIR``) before the first render puts the
-compiled kernels under the given folder (the extension's user folder), so later processes load
-them instead of compiling. No bpy here.
+The numba cache (``cache=True``): the compiled kernels are kept under ``NUMBA_CACHE_DIR`` where it
+is set, else the folder given to :func:`set_cache_dir` before the first render (in Blender the
+extension's user folder, ``cpu_device.use_extension_cache``), else :func:`default_cache_dir`, so
+later processes load them instead of compiling. No bpy here.
 """
 from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 
 import numpy as np
@@ -43,19 +45,33 @@ IMAGE_BUDGET = 24 << 20
 MAX_REPS_PER_TASK = 32
 COUNT_MODES = ("hash", "gpu")
 TF_GUIDE_BINS = 1024  # bins of the TF knots' guide table
+CACHE_ENV = "NUMBA_CACHE_DIR"
 _KERNELS = None
 
 
-def set_cache_dir(path: str) -> None:
-    """Keep numba's compiled kernels under ``path`` (before the kernels are first imported)."""
-    os.makedirs(path, exist_ok=True)
-    os.environ["NUMBA_CACHE_DIR"] = path
-    try:
-        import numba
+def default_cache_dir() -> str:
+    """The per-user folder for the compiled kernels outside Blender: %LOCALAPPDATA%\\pbvr\\numba
+    (Windows), ~/Library/Caches/pbvr/numba (macOS), $XDG_CACHE_HOME/pbvr/numba or ~/.cache/pbvr/numba."""
+    if sys.platform == "win32":
+        root = os.environ.get("LOCALAPPDATA") or os.path.join(os.path.expanduser("~"), "AppData", "Local")
+    elif sys.platform == "darwin":
+        root = os.path.join(os.path.expanduser("~"), "Library", "Caches")
+    else:
+        root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "pbvr", "numba")
 
-        numba.config.CACHE_DIR = path
-    except ImportError:
-        pass
+
+def set_cache_dir(path: str) -> bool:
+    """Keep numba's compiled kernels under ``path`` (before the kernels are first imported); False
+    (numba's own place kept) where the folder cannot be made."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return False
+    os.environ[CACHE_ENV] = path
+    if "numba" in sys.modules:  # numba reads the variable when imported; later, its config
+        sys.modules["numba"].config.CACHE_DIR = path
+    return True
 
 
 def available() -> str | None:
@@ -71,6 +87,8 @@ def kernels():
     """The compiled kernels module (imported, and compiled or loaded from the cache, on first use)."""
     global _KERNELS
     if _KERNELS is None:
+        if not os.environ.get(CACHE_ENV):  # not set by the user or the extension: the per-user folder
+            set_cache_dir(default_cache_dir())
         from . import cpu_kernels
 
         _KERNELS = cpu_kernels

@@ -25,6 +25,21 @@ SOFTWARE_RENDERERS = ("llvmpipe", "lavapipe", "softpipe", "swiftshader", "micros
 ENV = "PBVR_DEVICE"
 
 
+def use_extension_cache(package: str) -> str | None:
+    """Keep the CPU engine's compiled kernels in the extension's user folder (``numba/``), unless
+    NUMBA_CACHE_DIR is set; where the package is not an installed extension (a legacy add-on, bpy
+    as a Python module), the per-user folder of cpu_engine.default_cache_dir. The folder, or None."""
+    if os.environ.get(cpu_engine.CACHE_ENV):
+        return os.environ[cpu_engine.CACHE_ENV]
+    try:
+        import bpy
+
+        path = bpy.utils.extension_path_user(package, path="numba", create=True)
+    except Exception:  # noqa: BLE001 - not an extension: ValueError; no bpy.utils here: the fallback
+        path = cpu_engine.default_cache_dir()
+    return path if cpu_engine.set_cache_dir(path) else None
+
+
 def requested() -> str:
     """The device setting: PBVR_DEVICE (auto, gpu or cpu), gpu where it is unset."""
     v = os.environ.get(ENV, "gpu").strip().lower() or "gpu"
