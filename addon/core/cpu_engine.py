@@ -235,6 +235,7 @@ class _Tables:
         self.mv = np.ascontiguousarray(np.asarray(d.model_view, dtype=np.float64).astype(np.float32))
         self.light = np.ascontiguousarray(np.asarray(d.light_object, dtype=np.float64).astype(np.float32))
         self.is_hex = vol.kind != "tet"
+        self.shades = np.zeros(0, np.float32)  # per slot Lambert factors (tetrahedra, node data, Lambert)
         if len(self.bfirst) >= 1 << 24:
             raise streaming.StreamingUnsupported(f"{len(self.bfirst):,} blocks (the CPU engine's count streams hold 2²⁴)")
 
@@ -316,6 +317,11 @@ class CpuEngine:
         self.first_repetition = 0
         t0 = time.perf_counter()
         self.tables = [_Tables(d, self.W, (self.hx, self.hy, self.wx, self.wy), self.ortho) for d in draws]
+        self.ambient = ambient = np.float32(float(f"{AMBIENT:.6f}"))
+        for t in self.tables:
+            if self.lambert and not t.is_hex and len(t.cellval) == 0:
+                t.shades = np.empty(len(t.slot_cell), np.float32)
+                self.k.slot_shades(t.nodes, t.cells, t.slot_cell, t.light, ambient, t.shades)
         self.rays = subpixel_rays(self.W, self.H, self.hx, self.hy, self.ortho, self.wx, self.wy)
         self.keys = np.empty((self.K, self.W * self.H), np.uint64)  # depth bits << 32 | id per subpixel
         self.colimg = np.empty((self.K, self.W * self.H, 3), np.float32)  # the winners' colours
@@ -375,9 +381,9 @@ class CpuEngine:
                 continue
             kk.splat_batch(keys, self.colimg, off, R, t.nodes, t.cells, t.cellval, t.slot_cell, t.slot_frac,
                            t.slot_r, t.slot_a, t.guide, t.bfirst, t.bcount, t.tf, t.tfg, t.tfsc, t.n_knots,
-                           streaming.TF_BINS, t.mv, t.light, self.lambert, np.float32(float(f"{AMBIENT:.6f}")),
+                           streaming.TF_BINS, t.mv, t.light, self.lambert, self.ambient,
                            self.seed, k0, vi, t.is_hex, self.W, self.H, np.float32(self.hx), np.float32(self.hy),
-                           np.float32(self.wx), np.float32(self.wy), self.ortho, self.rays, not cleared)
+                           np.float32(self.wx), np.float32(self.wy), self.ortho, self.rays, not cleared, t.shades)
             cleared = True
         if not cleared:
             keys.fill(np.uint64(kk.EMPTY_KEY))

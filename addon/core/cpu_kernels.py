@@ -373,12 +373,13 @@ def _box(cx, cy, cz, r, fw, fh, sx, sy, ox, oy, hx, hy, wx, wy, kp, ortho):
 @njit(cache=True, parallel=True)
 def splat_batch(keys, colimg, off, R, nodes, cells, cellval, slot_cell, slot_frac, slot_r, slot_a, guide,
                 bfirst, bcount, tf, tfg, tfsc, n_knots, bins, mv, light, lambert, ambient, seed, first_rep, volume_index,
-                is_hex, W, H, hx, hy, wx, wy, ortho, dirs, clear):
+                is_hex, W, H, hx, hy, wx, wy, ortho, dirs, clear, shades):
     """The candidates of repetitions first_rep + [0, K) of one volume (K = off.shape[0]) splatted
     into keys[k] (W·H packed keys each), and the colour (r, g, b; α = 1) of the candidate that
     holds a subpixel's key into colimg[k] (one thread per image: no races); tasks of R
     repetitions in parallel, blocks outermost within a task. ``clear`` resets the task's key
-    images first (the first volume of a batch)."""
+    images first (the first volume of a batch). ``shades``: each slot's Lambert factor
+    (:func:`slot_shades`, tetrahedra with node data), or empty (made per winner)."""
     K = off.shape[0]
     nb = bfirst.shape[0]
     ntask = (K + R - 1) // R
@@ -460,7 +461,12 @@ def splat_batch(keys, colimg, off, R, nodes, cells, cellval, slot_cell, slot_fra
                                 if not coloured:  # the colour, made once the candidate wins a subpixel
                                     coloured = True
                                     cr, cg, cb = _tf_lookup(tf, tfg, tfsc, 1, n_knots, sv)
-                                    if lambert and not celldata:
+                                    if lambert and not celldata and shades.shape[0] > 0:
+                                        shade = shades[i]  # the tetrahedron's (slot_shades)
+                                        cr *= shade
+                                        cg *= shade
+                                        cb *= shade
+                                    elif lambert and not celldata:
                                         if not is_hex:
                                             gx, gy, gz = _normal_tet(nodes, cells[cell, 0], cells[cell, 1],
                                                                      cells[cell, 2], cells[cell, 3])
@@ -475,6 +481,21 @@ def splat_batch(keys, colimg, off, R, nodes, cells, cellval, slot_cell, slot_fra
                                 colimg[k, q, 0] = cr
                                 colimg[k, q, 1] = cg
                                 colimg[k, q, 2] = cb
+
+
+@njit(cache=True, parallel=True)
+def slot_shades(nodes, cells, slot_cell, light, ambient, out):
+    """Per slot, the Lambert factor ambient + (1 − ambient)·|n̂·l| of its tetrahedron's field
+    gradient (1 where the gradient is 0), in splat_batch's float32 operations: the factor a
+    winner's colour is multiplied by, made once per camera instead of once per winner."""
+    for i in prange(slot_cell.shape[0]):
+        c = slot_cell[i]
+        gx, gy, gz = _normal_tet(nodes, cells[c, 0], cells[c, 1], cells[c, 2], cells[c, 3])
+        ll = np.sqrt(gx * gx + gy * gy + gz * gz)
+        shade = ONE
+        if ll > ZERO:
+            shade = ambient + (ONE - ambient) * abs(gx / ll * light[0] + gy / ll * light[1] + gz / ll * light[2])
+        out[i] = shade
 
 
 @njit(cache=True, parallel=True)
