@@ -297,10 +297,11 @@ def test_device_setting_picks_the_cpu_engine_and_says_why(scene, tmp_path, monke
         api.render(scene)
 
 
-@pytest.mark.parametrize("where", ["outside", "near", "inside", "node", "ortho", "radius"])
+@pytest.mark.parametrize("where", ["outside", "near", "inside", "ortho", "radius", "node", "shift", "ortho_shift"])
 def test_compiled_view_tables_equal_numpys(where):
     """cpu_engine.view_tables (culling, radius and optical-depth truncation compiled) gives the
-    tables of streaming.view_tables exactly, on an opaque blob where the truncation drops cells."""
+    tables of streaming.view_tables exactly, on an opaque blob where the truncation drops cells;
+    shifted windows (lens shift: off-axis frustum planes) included."""
     from pbvr.addon.core import camera as C
     from pbvr.addon.core import cpu_engine, streaming
     from pbvr.addon.core.transfer_function import TransferFunction
@@ -313,6 +314,10 @@ def test_compiled_view_tables_equal_numpys(where):
                               width=40, height=40),
            "ortho": C.Camera("ortho", position=[3, -2, 1.5], target=[0, 0, 0], ortho_scale=2.6, width=40, height=36),
            "radius": C.frame_bounds(mesh.bounds, 40, 40),
+           "shift": C.Camera("persp", position=[0.4, -1.3, 0.3], target=[0, 0, 0], fov_deg=60, width=40, height=40,
+                             shift_x=0.3, shift_y=-0.2),
+           "ortho_shift": C.Camera("ortho", position=[3, -2, 1.5], target=[0, 0, 0], ortho_scale=2.6, width=40,
+                                   height=36, shift_x=-0.25, shift_y=0.15),
            # the eye exactly on a node (the radius rule of the cells mostly behind the eye)
            "node": None}[where]
     radius = 0.02 if where == "radius" else 0.0
@@ -331,13 +336,16 @@ def test_compiled_view_tables_equal_numpys(where):
             m = mesh
         vol = streaming.StreamVolume.build(m, m.scalar_field("s", None), tf, kind=kind)
         mv = cam.view_matrix(m.center)
-        a = streaming.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", 2 * cam.width, radius)
-        b = cpu_engine.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", 2 * cam.width, radius)
+        a = streaming.view_tables(vol, mv, cam.window, cam.type == "ortho", 2 * cam.width, radius)
+        b = cpu_engine.view_tables(vol, mv, cam.window, cam.type == "ortho", 2 * cam.width, radius)
         # the cut drops cells (not from inside, where every cell is near the eye; the 6³ hexahedra are too few)
         assert a.n_truncated > 0 or kind == "hex" or where in ("inside", "node"), where
         for name in ("slots", "guide", "blocks", "block_lambda", "groups"):
             assert np.array_equal(getattr(a, name), getattr(b, name)), (kind, name)
         assert (a.n_culled, a.n_truncated, a.expected_particles) == (b.n_culled, b.n_truncated, b.expected_particles)
+        if where.endswith("shift"):  # the shift moves the culling (else this case would test nothing new)
+            c = streaming.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", 2 * cam.width, radius)
+            assert c.n_culled != a.n_culled, (kind, c.n_culled)
 
 
 def test_compiled_kernels_are_cached_in_a_per_user_folder(tmp_path):
