@@ -8,8 +8,8 @@ scene, never a silent fallback). The choice and its reason go into the render's 
 
 The setting is read from the environment variable ``PBVR_DEVICE`` (auto, gpu, cpu; unset: gpu), so
 that the command line, scripts and tests pick it without a scene property. :class:`CpuRenderer`
-gives the CPU engine the interface of ``ensemble.EnsembleRenderer`` that ``engine.py`` uses; with
-a setting other than gpu, :func:`view_tables` builds the per-camera tables compiled as well.
+gives the CPU engine the interface of ``ensemble.EnsembleRenderer`` that ``engine.py`` uses;
+:func:`view_tables` builds the per-camera tables compiled for both devices.
 """
 from __future__ import annotations
 
@@ -23,6 +23,21 @@ from .gpu_renderer import RenderCancelled, RenderStats
 DEVICES = ("auto", "gpu", "cpu")
 SOFTWARE_RENDERERS = ("llvmpipe", "lavapipe", "softpipe", "swiftshader", "microsoft basic render driver")
 ENV = "PBVR_DEVICE"
+
+
+def use_extension_cache(package: str) -> str | None:
+    """Keep the CPU engine's compiled kernels in the extension's user folder (``numba/``), unless
+    NUMBA_CACHE_DIR is set; where the package is not an installed extension (a legacy add-on, bpy
+    as a Python module), the per-user folder of cpu_engine.default_cache_dir. The folder, or None."""
+    if os.environ.get(cpu_engine.CACHE_ENV):
+        return os.environ[cpu_engine.CACHE_ENV]
+    try:
+        import bpy
+
+        path = bpy.utils.extension_path_user(package, path="numba", create=True)
+    except Exception:  # noqa: BLE001 - not an extension: ValueError; no bpy.utils here: the fallback
+        path = cpu_engine.default_cache_dir()
+    return path if cpu_engine.set_cache_dir(path) else None
 
 
 def requested() -> str:
@@ -67,10 +82,10 @@ def choose(want: str, draws, renderer: str, surfaces=(), sampling: str = "indepe
 
 def view_tables(vol, model_view, half_extent, ortho: bool, width: int, radius: float = 0.0,
                 optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT, clip=None, lens=None) -> streaming.ViewTables:
-    """A camera's view tables: compiled (cpu_engine.view_tables, the same tables) where the device
-    setting is not gpu, numba imports and there is no clip region or lens; numpy's otherwise."""
-    if (requested() != "gpu" and (clip is None or not len(clip)) and lens is None
-            and cpu_engine.available() is None):
+    """A camera's view tables, for either device: compiled (cpu_engine.view_tables, the same tables
+    bit for bit, several times faster) where numba imports and there is no clip region or lens;
+    numpy's otherwise."""
+    if (clip is None or not len(clip)) and lens is None and cpu_engine.available() is None:
         return cpu_engine.view_tables(vol, model_view, half_extent, ortho, width, radius, optical_depth_cut)
     return streaming.view_tables(vol, model_view, half_extent, ortho, width, radius,
                                  optical_depth_cut=optical_depth_cut, clip=clip, lens=lens)
