@@ -30,3 +30,49 @@ def test_local_frames_render_each_step_like_a_single_step_render(tmp_path):
     assert f1["A"].mean() > f0["A"].mean() + 0.05
     rc, _, err = run_cli(*common, "--frames", "0:2", "--out", tmp_path / "g_#.exr")
     assert rc == 2 and "has 2 time steps (0..1)" in err and not (tmp_path / "g_0.exr").exists()
+
+
+def test_a_saved_blend_renders_as_it_is_frame_by_frame(tmp_path):
+    """``pbvr render scene.blend --frames 1:2``: the saved scene (volume, camera, settings) rendered
+    at each scene frame, the same image as Blender's own background render of that file; scene
+    options given on the command line are refused, not ignored."""
+    import subprocess
+    import sys
+
+    from conftest import DEMO
+    from pbvr.addon.core.exr import read_exr
+
+    blend = tmp_path / "scene.blend"
+    script = f"""
+import bpy, pbvr
+pbvr.register()
+from pbvr.addon import api
+from pbvr.addon.core import camera as C
+bpy.ops.wm.read_factory_settings(use_empty=True)
+vol = api.import_volume({DEMO!r}, field="density", opacity=0.5, unit_length=0.1)
+sc = bpy.context.scene
+api.set_scene_camera(sc, C.frame_bounds(api.volume_mesh(vol.pbvr_volume).bounds, 36, 28))
+sc.render.engine = "PBVR"
+sc.pbvr.repetition_level, sc.pbvr.subpixel_level, sc.pbvr.seed = 3, 1, 9
+vol.rotation_euler = (0, 0, 0)
+vol.keyframe_insert("rotation_euler", frame=1)
+vol.rotation_euler = (0, 0, 1.2)
+vol.keyframe_insert("rotation_euler", frame=2)
+bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
+sc.frame_set(2)
+image = api.render(sc)
+from pbvr.addon.core.exr import write_exr
+write_exr({str(tmp_path / "direct.exr")!r}, image)
+"""
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    rc, out, err = run_cli("render", blend, "--frames", "1:2", "--out", tmp_path / "f_#.exr", "--quiet")
+    assert rc == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["frames"] == [1, 2] and summary["lr"] == 3 and summary["width"] == 36
+    f1, f2, direct = (read_exr(str(tmp_path / n))[0] for n in ("f_1.exr", "f_2.exr", "direct.exr"))
+    for c in "RGBA":
+        assert np.array_equal(f2[c], direct[c]), c
+    assert not np.array_equal(f1["A"], f2["A"])  # the keyframed rotation moved the volume
+    rc, _, err = run_cli("render", blend, "--lr", 8, "--field", "x", "--out", tmp_path / "g.exr")
+    assert rc == 2 and "--field, --lr do not apply to a saved scene" in err, err

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from . import common
+from . import blend, common
 from . import cycles as cycles_cli, distributed, partitioned
 from .common import EXIT_USAGE, CLIError, Parser, note, prepare  # noqa: F401  (cli.CLIError, cli.prepare)
 from ..core import exr, partition
@@ -45,7 +45,8 @@ def _add_output_options(p: argparse.ArgumentParser) -> None:
 
 def _add_scene_options(p: argparse.ArgumentParser) -> None:
     _add_output_options(p)
-    p.add_argument("input", help="volume mesh file (.vtu, .vtk, ... anything pyvista reads)")
+    p.add_argument("input", help="volume mesh file (.vtu, .vtk, ... anything pyvista reads); for render also a "
+                                 "saved scene (.blend), rendered with its own settings (--frames: scene frames)")
     p.add_argument("--field", help="scalar field (default: the first array)")
     p.add_argument("--component", default=None,
                    help="magnitude (of a tensor: its Frobenius norm), a component index 0, 1, 2, ... (x, y, z "
@@ -185,6 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 # -- commands -----------------------------------------------------------------------------------
 def cmd_render(args) -> dict:
+    if blend.is_blend(args.input):  # a saved scene, rendered as it is
+        return blend.render_blend(args, build_parser())
     if partition.is_partitioned(args.input, args.pieces):  # .pvtu (.vtm with --pieces): piece by piece
         if getattr(args, "denoise", False):
             raise CLIError("--denoise cannot be used with a partitioned file (.pvtu/.vtm) yet")
