@@ -9,6 +9,7 @@ import functools
 
 import bpy
 
+from ..core import settings
 from ..render import rendering
 from ..scene import volumes
 from . import quality_presets
@@ -52,33 +53,20 @@ class PBVR_PT_render(RenderPropertiesPanel, bpy.types.Panel):
             self.layout.label(text=warning, icon="ERROR")
         col = self.layout.column(align=True)
         col.use_property_split = True
-        col.prop(s, "repetition_level")
-        col.prop(s, "subpixel_level")
-        col.label(text=f"Samples per pixel M = Lr·Ls² = {s.repetition_level * s.subpixel_level ** 2}")
-        col.prop(s, "particle_radius")
-        col.prop(s, "seed")
-        col.prop(s, "sampling")
-        if s.sampling == "STRATIFIED":
-            col.prop(s, "strata")
-        col.prop(s, "first_repetition")  # a part of a bigger render (README: Rendering on many machines)
-        col.prop(s, "viewport_divisor")
-        col.prop(s, "shading")
-        col.separator()
-        col.prop(s, "target_error")
-        sub = col.column()
-        sub.enabled = s.target_error > 0
-        sub.prop(s, "max_repetitions")
-        col.prop(s, "max_particles")
-        col.prop(s, "render_path")
-        col.prop(s, "method")
-        col.prop(s, "optical_depth_cut")
-        col.prop(s, "denoise")
-        col.separator()
-        col.prop(s, "legend")
-        sub = col.column()
-        sub.enabled = s.legend
-        sub.prop(s, "legend_position")
-        sub.prop(s, "legend_size")
+        section = 0
+        for st in settings.RENDER:  # core/settings.py: the table's order, a separator between sections
+            if st.panel is None or (st.panel == "shown" and not settings.needs_met(st, s)):
+                continue
+            if st.section != section:
+                col.separator()
+                section = st.section
+            row = col
+            if st.panel == "enabled":
+                row = col.column()
+                row.enabled = settings.needs_met(st, s)
+            row.prop(s, st.name)
+            if st.name == "subpixel_level":
+                col.label(text=f"Samples per pixel M = Lr·Ls² = {s.repetition_level * s.subpixel_level ** 2}")
 
 
 def draw_volume_settings(layout, obj):

@@ -7,9 +7,8 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
-from ..core import colormaps
+from ..core import colormaps, settings
 from ..scene import compat
-from ..core.ipbr import DEFAULT_METHOD, METHOD_TABLE
 
 _MAP_ITEMS: list = []  # Blender needs a dynamic enum's strings kept alive: built once, kept here
 
@@ -171,68 +170,29 @@ class PBVRClipObject(bpy.types.PropertyGroup):
     enabled: BoolProperty(name="Enabled", default=True, description="Clip the volumes with this object")
 
 
+_UPDATES = {"denoise": _denoise_changed}  # the settings whose change does more than store the value
+
+
+def blender_property(st: settings.Setting):
+    """The Blender property of a render setting of the table (core/settings.py)."""
+    kw = {"name": st.label, "description": st.help, "default": st.default}
+    for k in ("min", "max", "soft_min", "soft_max", "precision", "subtype"):
+        if getattr(st, k) is not None:
+            kw[k] = getattr(st, k)
+    if st.name in _UPDATES:
+        kw["update"] = _UPDATES[st.name]
+    if st.kind == "enum":
+        kw["items"] = [tuple(i) for i in st.items]
+        if not st.help:
+            del kw["description"]
+    return {"int": IntProperty, "float": FloatProperty, "bool": BoolProperty, "enum": EnumProperty}[st.kind](**kw)
+
+
 class PBVRRenderSettings(bpy.types.PropertyGroup):
-    repetition_level: IntProperty(name="Repetition Level", default=32, min=1, soft_max=1024,
-                                  description="Lr: independent particle sets averaged per image")
-    subpixel_level: IntProperty(name="Subpixel Level", default=2, min=1, max=8,
-                                description="Ls: each pixel is averaged over Ls×Ls subpixels")
-    particle_radius: FloatProperty(name="Particle Radius", default=0.0, min=0.0, precision=6,
-                                   description="World radius r of a particle; 0 = half a subpixel at the volume")
-    seed: IntProperty(name="Seed", default=0, min=0, description="The same seed gives the same image")
-    sampling: EnumProperty(name="Sampling", default="INDEPENDENT", items=[
-        ("INDEPENDENT", "Independent", "Independent repetitions"),
-        ("STRATIFIED", "Stratified", "Repetitions in groups of Strata drawn as a Latin hypercube (streaming path; "
-                                     "each repetition still exact; lowers the error of I-PBR's ray events, and of "
-                                     "particles only where they are large against their cells' blocks)"),
-    ], description="How the repetitions' random numbers relate")
-    strata: IntProperty(name="Strata", default=16, min=1, max=256,
-                        description="G: repetitions per stratified group; the error comes from the spread "
-                                    "between groups")
-    first_repetition: IntProperty(name="First Repetition", default=0, min=0,
-                                  description="Render repetitions [this, this + Repetition Level) of the seed's "
-                                              "streams: a part of a bigger render, merged exactly by "
-                                              "'python -m pbvr merge' (0: a whole render)")
-    viewport_divisor: IntProperty(name="Viewport Divisor", default=4, min=1, max=16,
-                                  description="While the view moves the viewport renders at 1/this of its "
-                                              "resolution, refined to full resolution when it stops")
-    shading: EnumProperty(name="Shading", default="LAMBERT", items=[
-        ("NONE", "None", "Transfer-function colour only"),
-        ("LAMBERT", "Lambert", "Diffuse shading from the field gradient and the scene's sun"),
-    ])
-    max_particles: IntProperty(name="Max Particles", default=0, min=0,
-                               description="Budget of expected particles (streaming: candidates) per frame, checked "
-                                           "before any work; 0 = the path's default (streaming: a time bound, "
-                                           "stored: tied to free memory)")
-    optical_depth_cut: FloatProperty(
-        name="Optical Depth Cut", default=9.5, min=0.0, soft_max=30.0,
-        description="Streaming: leave out cells that every ray reaches only through more optical depth than "
-                    "this (bias ≤ e^-cut of the brightest colour: 9.5 gives < 1e-4); 0 = off")
-    render_path: EnumProperty(name="Path", default="AUTO", items=[
-        ("AUTO", "Automatic", "Streaming where every volume's cells have a GPU sampler, else stored particles"),
-        ("STREAMING", "Streaming", "Particles made and drawn on the GPU per repetition, never stored (tetrahedra)"),
-        ("STORED", "Stored Particles", "Particles generated on the CPU, stored, uploaded and drawn as point sprites"),
-    ], description="How particles are made and drawn; every render reports the path it took")
-    method: EnumProperty(name="Method", default=DEFAULT_METHOD.upper(), items=[
-        (m.name.upper(), m.label, m.description) for m in METHOD_TABLE.values()
-    ], description="How the streaming path draws tetrahedra; every method converges to the same exact image")
-    target_error: FloatProperty(name="Target Error", default=0.0, min=0.0, precision=5,
-                                description="Add repetitions until the RMS standard error is at most this; 0 = off")
-    max_repetitions: IntProperty(name="Max Repetitions", default=1024, min=1,
-                                 description="Cap on repetitions when a target error is set")
-    legend: BoolProperty(name="Colour Legend", default=False,
-                         description="Composite a scalar bar of the first volume's transfer function into the "
-                                     "Combined pass (field, range, ticks, data time of a series)")
-    legend_position: EnumProperty(name="Legend Position", default="TOP_RIGHT", items=[
-        ("TOP_LEFT", "Top Left", ""), ("TOP_RIGHT", "Top Right", ""),
-        ("BOTTOM_LEFT", "Bottom Left", ""), ("BOTTOM_RIGHT", "Bottom Right", ""),
-    ])
-    legend_size: FloatProperty(name="Legend Size", default=0.4, min=0.05, max=1.0, subtype="FACTOR",
-                               description="Height of the colour bar as a fraction of the image height")
-    denoise: BoolProperty(name="Denoise", default=False, update=_denoise_changed,
-                          description="Also write the Denoising Albedo and Denoising Normal passes and denoise "
-                                      "the render in the compositor (a Denoise node, OpenImageDenoise); biased: "
-                                      "it can smear thin structures and sharp colour steps")
-    clip_objects: CollectionProperty(type=PBVRClipObject, name="Clip Objects",
+    """The scene's render settings (``Scene.pbvr``): every one of core/settings.py's table, and the
+    clip objects."""
+    __annotations__ = {st.name: blender_property(st) for st in settings.RENDER}
+    __annotations__["clip_objects"] = CollectionProperty(type=PBVRClipObject, name="Clip Objects",
                                      description="Planes and boxes that cut every PBVR volume exactly")
 
 
