@@ -12,7 +12,7 @@ import sys
 import time
 
 from ..core import camera as cam_mod
-from ..core import opacity
+from ..core import opacity, settings
 from ..core.clipping import parse_cli
 from ..core.errors import PBVRError
 from ..core.mesh import read_mesh
@@ -169,7 +169,62 @@ def check_image_args(args) -> tuple[int, int]:
     return w, h
 
 
-def check_levels(args) -> None:
-    """``--lr`` and ``--ls`` in range."""
-    if args.lr < 1 or args.ls < 1 or args.ls > 8:
-        raise CLIError("--lr must be ≥ 1 and --ls in 1..8")
+# -- the render settings' options (core/settings.py) -----------------------------------------------
+def add_setting_options(parser, group: str = "render") -> None:
+    """The argparse options of the table's settings of ``group`` ("render", "scene", "parts",
+    "legend"): flag, type or choices, default and help from core/settings.py."""
+    for st in settings.FLAGGED:
+        if st.cli_group != group:
+            continue
+        kw = {"help": st.cli_help}
+        if st.kind == "bool":
+            kw["action"] = "store_true"
+        else:
+            kw["default"] = st.cli_default_value
+            if st.kind == "enum":
+                kw["choices"] = st.choices
+            else:
+                kw["type"] = int if st.kind == "int" else float
+        if st.metavar:
+            kw["metavar"] = st.metavar
+        parser.add_argument(st.flag, **kw)
+
+
+def setting_values(args) -> dict:
+    """The table's settings the arguments give (name -> value as core/settings.Options holds it);
+    a flag absent or at None is left out."""
+    return {st.name: st.option(getattr(args, st.dest)) for st in settings.FLAGGED
+            if getattr(args, st.dest, None) is not None}
+
+
+def options_of_args(args) -> settings.Options:
+    """The render options the arguments give (the defaults for the rest)."""
+    return settings.Options(**setting_values(args))
+
+
+def check_settings(args) -> None:
+    """The table's settings in the arguments: each in its range where it matters (``needs``), and
+    none at a value other than its default with ``--path stored`` where the stored path does not
+    take it."""
+    values = setting_values(args)
+    given = argparse.Namespace(**values)
+    stored = values.get("render_path") == "stored"
+    for st in settings.FLAGGED:
+        if st.name not in values or (st.needs and (st.needs[0] not in values or not settings.needs_met(st, given))):
+            continue
+        v = values[st.name]
+        if st.kind in ("int", "float") and not st.in_bounds(v):
+            raise CLIError(f"{st.flag} must be {st.bounds_text()}, not {getattr(args, st.dest)}")
+        if stored and "stored" not in st.paths and v != st.option(st.default):
+            raise CLIError(f"{st.flag} {getattr(args, st.dest)} runs on the streaming path only (not with --path "
+                           f"stored)")
+
+
+def settings_to_scene(args, s, **values) -> None:
+    """The arguments' settings into the scene's (``s``: ``Scene.pbvr``), ``values`` (by setting
+    name) replacing some; a setting whose ``needs`` is not met keeps the scene's value."""
+    vals = {**setting_values(args), **values}
+    for name, v in vals.items():
+        st = settings.BY_NAME[name]
+        if st.needs is None or (st.needs[0] in vals and settings.needs_met(st, argparse.Namespace(**vals))):
+            setattr(s, name, st.blender(v))

@@ -32,7 +32,7 @@ import tempfile
 import threading
 import time
 
-from .common import CLIError, check_levels, check_output, prepare, progress
+from .common import CLIError, add_setting_options, check_output, check_settings, prepare, progress
 from ..core import exr, merge
 from ..core.errors import PBVRError
 
@@ -40,8 +40,7 @@ from ..core.errors import PBVRError
 # -- command line -----------------------------------------------------------------------------------
 def add_render_options(r: argparse.ArgumentParser) -> None:
     g = r.add_argument_group("parts and many machines (docs/farms.md)")
-    g.add_argument("--first-repetition", type=int, default=0, metavar="K",
-                   help="render repetitions [K, K + N) of the seed's streams: a part, merged exactly by 'merge'")
+    add_setting_options(g, "parts")  # --first-repetition
     g.add_argument("--repetitions", type=int, metavar="N", help="the part's repetition count N (default: --lr)")
     g.add_argument("--stats", action="store_true",
                    help="also write the merge channels stat.n/mean/M2/subvar (implied by a part)")
@@ -68,8 +67,7 @@ def add_merge_parser(sub, add_output_options) -> None:
 
 def check_part_args(args) -> bool:
     """Validate the part options; set ``args.lr`` to the part's repetitions. True for a part."""
-    if args.first_repetition < 0:
-        raise CLIError(f"--first-repetition must be ≥ 0, not {args.first_repetition}")
+    check_settings(args)  # --first-repetition ≥ 0, --lr, --ls, ...
     if args.repetitions is not None:
         if args.repetitions < 1:
             raise CLIError(f"--repetitions must be ≥ 1, not {args.repetitions}")
@@ -319,7 +317,6 @@ def render_distributed(args, client, progress=None, on_part=None) -> dict:
 def cmd_render_dask(args) -> dict:
     if args.target_error:
         raise CLIError("--target-error cannot be split across a cluster: give --lr")
-    check_levels(args)
     check_part_args(args)
     if args.frames:
         a, _ = _range(args.frames, "--frames")

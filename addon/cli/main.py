@@ -28,7 +28,6 @@ from . import cycles as cycles_cli, distributed, partitioned
 from .common import EXIT_USAGE, CLIError, Parser, note, prepare  # noqa: F401  (cli.CLIError, cli.prepare)
 from ..core import exr, partition
 from ..core.cells import supported_type_names
-from ..core.ipbr import DEFAULT_METHOD, METHODS
 from ..core.errors import PBVRError, user_message  # noqa: F401  (cli.PBVRError)
 from ..core.mesh import read_mesh
 from ..core.reference import render_reference
@@ -87,8 +86,7 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--block", help="block of a multi-block file ('/'-separated names)")
     p.add_argument("--nan-policy", choices=("error", "skip"), default="error",
                    help="non-finite field values: an error (default), or skip the cells touching them")
-    p.add_argument("--shading", choices=("none", "lambert"), default="lambert",
-                   help="Lambert shading by the field's gradient under a headlight (default), or none")
+    common.add_setting_options(p, "scene")  # --shading
     p.add_argument("--out", required=True, metavar="OUT.exr",
                    help="the image to write: float32 EXR, scene-linear, with the error and depth channels")
     p.add_argument("--png", metavar="OUT.png", help="also write an 8-bit preview")
@@ -107,37 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("render", help="render with the PBVR engine (Blender, GPU module)")
     _add_scene_options(r)
-    r.add_argument("--lr", type=int, default=32, help="repetition level Lr")
-    r.add_argument("--ls", type=int, default=2, help="subpixel level Ls")
-    r.add_argument("--radius", type=float, default=0.0, help="particle radius (default: half a subpixel)")
-    r.add_argument("--seed", type=int, default=0, help="random seed: the same seed gives the same image")
-    r.add_argument("--sampling", choices=("independent", "stratified"), default="independent",
-                   help="stratified: repetitions in groups of --strata drawn as a Latin hypercube, each still "
-                        "exact, the error from the spread between groups (streaming path only; it lowers the "
-                        "error of I-PBR's ray events, and of particles only where they are large against their "
-                        "cells' blocks)")
-    r.add_argument("--strata", type=int, default=16, help="repetitions per stratified group G (1..256)")
+    common.add_setting_options(r)  # --lr, --ls, --radius, --seed, --sampling, ... (core/settings.py)
     r.add_argument("--device", choices=("auto", "gpu", "cpu"), default=None,
                    help="streaming path: the GPU's kernels, the CPU engine (numba), or auto: the CPU engine where "
                         "the GPU is a software rasteriser such as llvmpipe (default: PBVR_DEVICE, else gpu)")
-    r.add_argument("--max-particles", type=int, default=0,
-                   help="budget of expected particles (streaming: candidates) per frame, checked before any work "
-                        "(default: streaming 2e9 candidates, a time bound; stored: tied to free memory)")
-    r.add_argument("--path", choices=("auto", "streaming", "stored"), default="auto",
-                   help="streaming (particles made and drawn on the GPU, tetrahedra), stored particles, or "
-                        "auto: streaming where the mesh allows it; the summary's 'path' says which ran")
-    r.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
-                   help="streaming path: object-space particles (opbr, the default), image-space exact ray "
-                        "events per tetrahedron (ipbr), or per cell the cheaper (hybrid: faster where cells are "
-                        "optically thick, O-PBR elsewhere; bench/results/methods.md)")
-    r.add_argument("--target-error", type=float, default=0.0,
-                   help="add repetitions until the RMS standard error is at most this")
-    r.add_argument("--max-repetitions", type=int, default=1024, help="cap for --target-error")
-    r.add_argument("--denoise", action="store_true",
-                   help="denoise in Blender's compositor (Denoise node, OpenImageDenoise, with the Denoising "
-                        "Albedo and Normal passes; alpha by a second node): R G B A are then the denoised image (biased: it can smear "
-                        "thin structures and sharp TF steps), raw.R/G/B/A the render as without --denoise, "
-                        "albedo.* and normal.* the passes; --png shows the denoised image")
     distributed.add_render_options(r)  # --first-repetition/--repetitions/--stats/--dask/--frames/--chunk
     partitioned.add_render_options(r)  # --pieces-per-task (.pvtu/.vtm inputs, issue 14 §3)
     cycles_cli.add_render_options(r)  # --renderer cycles, --samples, --look, --pixel-filter (issue 13)
@@ -163,11 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "colours as matplotlib draws them; AgX, Filmic, ... change them, and the PNG is then "
                         "written through it); the EXR stays scene-linear")
     lg = r.add_argument_group("colour legend, composited into the image")
-    lg.add_argument("--legend", action="store_true", help="draw a scalar bar (field, range, ticks, data time)")
-    lg.add_argument("--legend-position", choices=("top-left", "top-right", "bottom-left", "bottom-right"),
-                    default="top-right", help="the image corner the bar stands in")
-    lg.add_argument("--legend-size", type=float, default=0.4, metavar="F",
-                    help="bar height as a fraction of the image height (default 0.4)")
+    common.add_setting_options(lg, "legend")
     f = sub.add_parser("reference", help="exact emission-absorption reference (no Blender)")
     _add_scene_options(f)
     d = sub.add_parser("demo", help="render the bundled demo to out/demo.exr and out/demo.png")

@@ -30,13 +30,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import distributed
-from .common import CLIError, check_image_args, check_levels, progress, tf_of_args
+from .common import CLIError, check_image_args, check_settings, progress, setting_values, tf_of_args
 from ..core import camera as cam_mod
-from ..core import exr, merge, partition, streaming
+from ..core import exr, merge, partition, settings, streaming
 from ..core.accumulation import rms_error
 from ..core.camera import Camera
 from ..core.errors import PBVRError
-from ..core.ipbr import DEFAULT_METHOD
 from ..core.transfer_function import TransferFunction, check_range, data_range
 from .distributed import chunks
 from ..render.ensemble import EnsembleRenderer, StreamDraw
@@ -363,28 +362,32 @@ def add_render_options(r) -> None:
 
 
 REFUSED = (("surface", "--surface"), ("boundary", "--boundary"), ("isosurface", "--isosurface"),
-           ("streamlines", "--streamlines"), ("hyperstreamlines", "--hyperstreamlines"), ("legend", "--legend"),
-           ("clip_plane", "--clip-plane"), ("clip_box", "--clip-box"), ("target_error", "--target-error"),
-           ("frames", "--frames"), ("step", "--step"), ("time", "--time"), ("opacity_field", "--opacity-field"),
-           ("opacity_expr", "--opacity-expr"), ("opacity_curve", "--opacity-curve"), ("denoise", "--denoise"))
-# options whose non-default values a partitioned render does not take (yet)
-REFUSED_VALUES = (("sampling", "independent", "--sampling"), ("method", DEFAULT_METHOD, "--method"))
+           ("streamlines", "--streamlines"), ("hyperstreamlines", "--hyperstreamlines"),
+           ("clip_plane", "--clip-plane"), ("clip_box", "--clip-box"), ("frames", "--frames"), ("step", "--step"),
+           ("time", "--time"), ("opacity_field", "--opacity-field"), ("opacity_expr", "--opacity-expr"),
+           ("opacity_curve", "--opacity-curve"))
+# and the render settings that a partitioned render does not take at other values than their
+# defaults (yet): core/settings.py's ``partitioned=False``
+
+
+def _refuse(args, text: str):
+    return CLIError(f"{text} is not supported with a partitioned input ({os.path.basename(args.input)}) yet")
 
 
 def prepare(args, summaries=None):
     """(survey, PieceScene) of a partitioned command line; every check before any GPU work."""
     for attr, flag in REFUSED:
         if getattr(args, attr, None):
-            raise CLIError(f"{flag} is not supported with a partitioned input ({os.path.basename(args.input)}) yet")
-    for attr, default, flag in REFUSED_VALUES:
-        if getattr(args, attr, default) != default:
-            raise CLIError(f"{flag} {getattr(args, attr)} is not supported with a partitioned input "
-                           f"({os.path.basename(args.input)}) yet")
+            raise _refuse(args, flag)
+    values = setting_values(args)
+    for st in settings.refused_on_partitioned():
+        if st.name in values and values[st.name] != st.option(st.default):
+            raise _refuse(args, st.flag if st.kind != "enum" else f"{st.flag} {getattr(args, st.dest)}")
     if getattr(args, "renderer", "pbvr") != "pbvr":
         raise CLIError("a partitioned input renders with the PBVR streaming path only (not --renderer cycles)")
     if args.path == "stored":
         raise CLIError("a partitioned input renders on the streaming path (not --path stored)")
-    check_levels(args)
+    check_settings(args)
     if args.pieces_per_task < 1:
         raise CLIError(f"--pieces-per-task must be ≥ 1, not {args.pieces_per_task}")
     w, h = check_image_args(args)

@@ -16,9 +16,8 @@ from ..scene import clip_objects, camera as scene_camera, surfaces, volumes
 from ..render import denoise, rendering
 from .. import registration
 from ..core import camera as cam_mod
-from ..core import exr, geometry, sampling, streaming
+from ..core import exr, geometry, sampling, settings, streaming
 from ..core.errors import PBVRError
-from ..core.ipbr import DEFAULT_METHOD
 from ..core.terminal import DriverLines
 from ..scene.opacity_settings import set_opacity
 from ..scene.render_state import STATE
@@ -30,7 +29,7 @@ def render_here(args, part: bool) -> dict:
     if args.denoise and (part or args.stats):
         raise common.CLIError("--denoise cannot be used with a part or --stats: denoised parts do not merge (denoise "
                        "the merged image instead)")
-    common.check_levels(args)
+    common.check_settings(args)
     mesh, field, tf, cam = common.prepare(args)
     why = streaming.supported(mesh)
     if why is None:
@@ -71,19 +70,15 @@ def render_here(args, part: bool) -> dict:
     return {"command": "render", "input": os.path.abspath(args.input), "out": os.path.abspath(args.out),
             "png": os.path.abspath(args.png) if args.png else None,
             "particles": m["particles"], "generate_s": round(m["generate_s"], 4),
-            "render_s": round(m["render_s"], 4), "lr": m["repetition_level"], "ls": m["subpixel_level"],
-            "radius": m["particle_radius"], "width": image.width, "height": image.height,
+            "render_s": round(m["render_s"], 4), "width": image.width, "height": image.height,
             "path": m["path"], "path_reason": m["path_reason"], "candidates": m.get("candidates"),
             "per_repetition_s": round(m["per_repetition_s"], 6), "rms_error": m["rms_error"],
-            "target_error": args.target_error or None, "reached_target": m["reached_target"],
-            "seed": args.seed, "sampling": m.get("sampling"), "strata": m.get("strata"),
-            "first_repetition": args.first_repetition, "field": field.name, "alpha_mean": float(image.rgba[..., 3].mean()),
+            "reached_target": m["reached_target"], "field": field.name, "alpha_mean": float(image.rgba[..., 3].mean()),
             "mesh": args.report.as_dict(), "step": mesh.step, "time_steps": len(mesh.time_values),
             "surfaces": m.get("surfaces", 0), "triangles": m.get("triangles", 0),
             "lines": m.get("lines", 0), "legend": m.get("legend"), "clip_planes": len(args.clip),
-            "clipped_cells": m.get("clipped_cells"), "denoised": bool(args.denoise),
-            "method": m.get("method", DEFAULT_METHOD), "device": m.get("device"), "device_reason": m.get("device_reason")}
-
+            "clipped_cells": m.get("clipped_cells"), "device_reason": m.get("device_reason"),
+            **settings.summary_of(m, common.options_of_args(args))}
 
 def denoise_channels(image) -> dict:
     """The EXR channels a --denoise render adds: raw.R/G/B/A (the Combined pass as rendered) and
@@ -121,27 +116,12 @@ def _render_in_blender(args, mesh, field, tf, cam, radius, budget):
     scene = scene_of_args(args, mesh, field, tf, cam)
     add_geometry(args, volumes.volumes(scene)[0], mesh, field)
     s = scene.pbvr
-    s.repetition_level, s.subpixel_level, s.particle_radius = args.lr, args.ls, radius
-    s.seed, s.shading, s.max_particles = args.seed, args.shading.upper(), budget
-    if getattr(args, "sampling", "independent") == "stratified":
-        if not 1 <= args.strata <= 256:
-            raise common.CLIError(f"--strata must be in 1..256, not {args.strata}")
-        if args.path == "stored":
-            raise common.CLIError("--sampling stratified runs on the streaming path only (not with --path stored)")
-        s.sampling, s.strata = "STRATIFIED", args.strata
-    s.first_repetition = getattr(args, "first_repetition", 0)
-    if getattr(args, "device", None):
-        os.environ["PBVR_DEVICE"] = args.device  # read by cpu_device.requested() when the frame renders
-    s.render_path = args.path.upper()
-    s.method = getattr(args, "method", DEFAULT_METHOD).upper()
-    s.target_error, s.max_repetitions = args.target_error, args.max_repetitions
-    if args.legend and not 0.05 <= args.legend_size <= 1.0:
-        raise common.CLIError(f"--legend-size must be in [0.05, 1], not {args.legend_size}")
-    s.legend, s.legend_size = args.legend, args.legend_size
-    s.legend_position = args.legend_position.upper().replace("-", "_")
     if getattr(args, "denoise", False):  # the passes and the compositor's Denoise node
         scene.render.engine = "PBVR"
-        s.denoise = True
+    common.settings_to_scene(args, s, particle_radius=radius, max_particles=budget)  # core/settings.py
+    if getattr(args, "device", None):
+        os.environ["PBVR_DEVICE"] = args.device  # read by cpu_device.requested() when the frame renders
+    if s.denoise:
         denoise.setup_compositor(scene, force=True)  # again, so that a failure is reported here
     bar = common.progress("render")
     labels = {"particles": "particles"}  # the engine's status lines -> the bar's label

@@ -91,6 +91,15 @@ class StreamDraw:
 class EnsembleRenderer:
     """The streaming ensemble for one scene and camera: ``step(n)``, ``reset()``, ``image()``."""
 
+    @classmethod
+    def of(cls, draws: list[StreamDraw], camera: Camera, near: float, far: float, options, **kw) -> "EnsembleRenderer":
+        """The renderer of a scene's render settings (``options``: core.settings.Options: the
+        subpixel level, shading, seed, sampling, strata and method); ``kw``: the rest of
+        :meth:`__init__`'s (surfaces, light, features)."""
+        o = options
+        return cls(draws, camera, near, far, o.subpixel_level, shading=o.shading, seed=o.seed, sampling=o.sampling,
+                   strata=o.strata, method=o.method, **kw)
+
     def __init__(self, draws: list[StreamDraw], camera: Camera, near: float, far: float, subpixel_level: int,
                  shading: str = "lambert", seed: int = 0, surfaces: list[SurfaceDraw] | None = None,
                  light_view: np.ndarray | None = None, max_tiles: int = MAX_TILES, features: bool = False,

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..scene import clip_objects, particle_store, camera as scene_camera, volumes
 from . import cpu_device, ensemble, gpu_renderer, parts, scene_geometry
-from ..core import errors, streaming
+from ..core import errors, settings as settings_table, streaming
 from ..core.clipping import filter_particles
 
 
@@ -29,11 +29,8 @@ def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=No
     GPU loop, the EnsembleImage (its meta says which path was taken and why)."""
     frame = prepare_frame(scene, depsgraph)
     common = dict(progress=progress, cancelled=cancelled, status=status)
-    if frame.path == "streaming":
-        image = _render_streaming(scene, frame, **common)
-    else:
-        image = _render_stored(scene, frame.vols, frame.placed, **frame.common, **common, clip=frame.clip,
-                               lens=frame.lens)
+    render = _render_streaming if frame.path == "streaming" else _render_stored
+    image = render(scene, frame, **common)
     image.meta.update({"path": frame.path, "path_reason": frame.reason, **frame.counts})
     # what of the camera and the render settings the image does not show (reported by the engine)
     image.meta["warnings"] = scene_camera.camera_warnings(scene, depsgraph, image.meta.get("method", "opbr"))
@@ -52,20 +49,16 @@ class Frame:
     """What a render of one scene through one camera needs before its first repetition: the
     volumes and their placement, the surfaces and lines in view space, the clip range, the light,
     the clip planes and boxes (``clip``: a core.clipping.ClipRegion in world space, empty without
-    clip objects) and the path (streaming or stored particles). Built by :func:`prepare_frame`."""
+    clip objects), the path (streaming or stored particles) and the render settings (``options``:
+    core.settings.Options, read once from the scene). Built by :func:`prepare_frame`."""
 
     def __init__(self, **kw):
         self.__dict__.update(kw)
 
-    @property
-    def common(self) -> dict:
-        return dict(cam=self.cam, view=self.view, near=self.near, far=self.far, surfaces=self.surfaces,
-                    light_world=self.light_world)
-
 
 def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
     """The scene through ``cam`` (default: the scene camera at the render size)."""
-    settings = scene.pbvr
+    options = settings_table.options_of(scene.pbvr)
     vols = volumes.volumes(scene)
     depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()
     # world space, as this depsgraph evaluates the clip objects; each volume takes it into its own frame
@@ -75,10 +68,10 @@ def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
     # depth of field (each repetition through its own lens point): renders through the scene camera,
     # with the particle method; not in the viewport's own views
     lens = (scene_camera.lens_from_blender(scene, depsgraph)
-            if cam is None and settings.method.lower() == "opbr" else None)
+            if cam is None and options.method == "opbr" else None)
     cam = cam if cam is not None else scene_camera.camera_from_blender(scene, depsgraph=depsgraph)
     view = cam.view_matrix()
-    surfaces, counts = scene_geometry.collect(depsgraph, scene, cam, view, settings.subpixel_level)
+    surfaces, counts = scene_geometry.collect(depsgraph, scene, cam, view, options.subpixel_level)
     if not vols and not surfaces:
         raise errors.PBVRError("nothing to render: import a volume first (PBVR > Import Volume)")
     light_world = scene_camera.light_direction(scene, cam, depsgraph)
@@ -101,7 +94,8 @@ def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
     near, far = cam.clamp_range(near, far)
     path, reason, stream_vols = choose_path(scene, vols)
     return Frame(cam=cam, view=view, near=near, far=far, surfaces=surfaces, light_world=light_world, vols=vols,
-                 placed=placed, path=path, reason=reason, stream_vols=stream_vols, counts=counts, clip=clip, lens=lens)
+                 placed=placed, path=path, reason=reason, stream_vols=stream_vols, counts=counts, clip=clip, lens=lens,
+                 options=options)
 
 
 def _placement(obj, scene, cam, light_world, depsgraph=None):
@@ -145,7 +139,7 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
     """The :class:`ensemble.EnsembleRenderer` of a streaming frame (view tables built, tables
     uploaded), after the candidate budget check; and the seconds that took. ``features``: it also
     averages the denoiser's albedo and normal."""
-    settings = scene.pbvr
+    o = frame.options
     vols, placed, tables, cam, view = frame.vols, frame.placed, frame.stream_vols, frame.cam, frame.view
     draws = []
     t0 = time.perf_counter()
@@ -157,16 +151,16 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
         local_clip = clip.transformed(m) if clip else None  # the volume's local frame (issue 11 §5)
         for vol in kinds:  # tetrahedra and trilinear cells of one volume are drawn as two tables
             r = particle_store.radius_setting(obj, scene)
-            d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=r,
-                                    optical_depth_cut=float(settings.optical_depth_cut), clip=local_clip)
+            d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=r, optical_depth_cut=o.optical_depth_cut,
+                                    clip=local_clip)
             d.view = cpu_device.view_tables(vol, d.model_view, cam.window, cam.type == "ortho",
-                                            cam.width * settings.subpixel_level, d.radius,
-                                            optical_depth_cut=settings.optical_depth_cut, clip=local_clip,
+                                            cam.width * o.subpixel_level, d.radius,
+                                            optical_depth_cut=o.optical_depth_cut, clip=local_clip,
                                             lens=frame.lens)
             draws.append(d)
     expected = sum(d.view.expected_candidates for d in draws)
-    budget = settings.max_particles or streaming.DEFAULT_CANDIDATE_BUDGET
-    lr = settings.repetition_level
+    budget = o.max_particles or streaming.DEFAULT_CANDIDATE_BUDGET
+    lr = o.repetition_level
     if expected * lr > budget:
         raise errors.PBVRError(
             f"about {int(math.ceil(expected * lr)):,} candidates would be drawn ({lr} repetitions), over the "
@@ -176,42 +170,38 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
     if status:
         status(f"streaming {expected:,.0f} candidates per repetition")
     # the GPU's kernels or the CPU engine (PBVR_DEVICE, cpu_device.py)
-    renderer = cpu_device.streaming_renderer(draws, cam, settings, frame.surfaces, features, lambda: ensemble.EnsembleRenderer(
-        draws, cam, frame.near, frame.far, settings.subpixel_level, shading=settings.shading.lower(), seed=settings.seed,
-        sampling=settings.sampling.lower(), strata=settings.strata, surfaces=frame.surfaces,
-        light_view=view[:3, :3] @ frame.light_world, features=features, method=settings.method.lower(),
-        lens=frame.lens), lens=frame.lens)
+    renderer = cpu_device.streaming_renderer(draws, cam, o, frame.surfaces, features, lambda: ensemble.EnsembleRenderer.of(
+        draws, cam, frame.near, frame.far, o, surfaces=frame.surfaces, light_view=view[:3, :3] @ frame.light_world,
+        features=features, lens=frame.lens), lens=frame.lens)
     return renderer, time.perf_counter() - t0
 
 
 def _render_streaming(scene, frame: Frame, progress, cancelled, status):
-    settings = scene.pbvr
+    o = frame.options
     renderer, setup_s = streaming_renderer(scene, frame, status, features=wants_features(scene))
-    renderer.first_repetition = settings.first_repetition
+    renderer.first_repetition = o.first_repetition
     draws = renderer.draws
-    image, stats = renderer.render(settings.repetition_level, settings.target_error, settings.max_repetitions,
+    image, stats = renderer.render(o.repetition_level, o.target_error, o.max_repetitions,
                                    progress=progress, cancelled=cancelled)
     d0 = draws[0] if draws else None
-    radius = float(settings.particle_radius) if settings.particle_radius > 0 else (
+    radius = o.particle_radius if o.particle_radius > 0 else (
         streaming.nominal_radius(d0.view, d0.model_view) if d0 else 0.0)
+    image.meta.update(settings_table.meta_of(o, "streaming"))  # the settings as set; what the render did:
     image.meta.update({
-        "renderer": "pbvr", "repetition_level": stats.repetitions, "subpixel_level": settings.subpixel_level,
-        "particle_radius": radius,
-        "radius_mode": "constant" if settings.particle_radius > 0 else "per cell: half a subpixel at its far side",
+        "renderer": "pbvr", "repetition_level": stats.repetitions, "particle_radius": radius,
+        "radius_mode": "constant" if o.particle_radius > 0 else "per cell: half a subpixel at its far side",
         "particles": int(round(sum(d.view.expected_particles for d in draws) * stats.repetitions)),
         "particles_counted": "expected (streaming particles are not stored or counted)",
-        "candidates": int(stats.particles_drawn), "seed": settings.seed, "sampling": renderer.sampling,
+        "candidates": int(stats.particles_drawn), "sampling": renderer.sampling,
         **({"strata": renderer.strata} if renderer.strata else {}),
         "generate_s": setup_s, "render_s": stats.render_s, "per_repetition_s": stats.per_repetition_s,
-        "rms_error": stats.rms_error, "target_error": settings.target_error,
-        "reached_target": bool(stats.reached_target), "shading": settings.shading.lower(),
+        "rms_error": stats.rms_error, "reached_target": bool(stats.reached_target),
         "repetitions_per_dispatch": renderer.K, "resident_bytes": renderer.resident_bytes(),
         "culled_cells": int(sum(d.view.n_culled for d in draws)),
         "truncated_cells": int(sum(d.view.n_truncated for d in draws)),
         "clipped_cells": int(sum(d.view.n_clipped for d in draws)),
-        "optical_depth_cut": float(settings.optical_depth_cut),
         "depth": "view z (distance along the camera axis)",
-        "method": renderer.method,  # issue 12: opbr, ipbr or hybrid (I-PBR cells and pairs below)
+        "method": renderer.method,  # opbr, ipbr or hybrid (I-PBR cells and pairs below)
         "device": renderer.device, "device_reason": renderer.device_reason,
         "ipbr_cells": int(sum(d.ipbr.n_cells for d in draws if d.ipbr is not None)),
         "ipbr_pairs": int(renderer.ipbr.pairs) if renderer.ipbr is not None else 0,
@@ -219,26 +209,25 @@ def _render_streaming(scene, frame: Frame, progress, cancelled, status):
     return image
 
 
-def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_world, progress, cancelled,
-                   status, clip=None, lens=None):
-    settings = scene.pbvr
+def _render_stored(scene, frame: Frame, progress, cancelled, status):
+    o, vols, placed, clip, cam, view = frame.options, frame.vols, frame.placed, frame.clip, frame.cam, frame.view
     draws, gen_s, n_particles, radii = [], 0.0, 0, []
-    lr = settings.repetition_level
+    lr = o.repetition_level
     for i, (obj, (m, light_obj, _)) in enumerate(zip(vols, placed)):
         if status:
             status(f"particles for {obj.name}")
         p, sampler, dt = particle_store.particles_for(
-            obj, scene, cam, first=settings.first_repetition,
+            obj, scene, cam, first=o.first_repetition,
             progress=(lambda f, i=i: progress(0.5 * (i + f) / len(vols))) if progress else None)
         gen_s += dt
         radii.append(p.radius)
-        # clipping (issue 11 §5): the particles outside the region are rejected by position at draw
-        # time (the cache and the point cloud keep them all, so a moved clip object costs no generation)
+        # clipping: the particles outside the region are rejected by position at draw time (the
+        # cache and the point cloud keep them all, so a moved clip object costs no generation)
         local_clip = clip.transformed(m) if clip else None
         p = filter_particles(p, local_clip)
         n_particles += p.count
 
-        def more(k, sampler=sampler, seed=settings.seed, block=max(8, lr // 2), local_clip=local_clip):
+        def more(k, sampler=sampler, seed=o.seed, block=max(8, lr // 2), local_clip=local_clip):
             return filter_particles(sampler.generate(range(k, k + block), seed=seed), local_clip)
 
         draws.append(gpu_renderer.VolumeDraw(p, view @ m, light_obj, more=more))
@@ -249,21 +238,20 @@ def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_wo
         status(f"{n_particles:,} particles, rendering")
     t0 = time.perf_counter()
     image, stats = gpu_renderer.render_ensemble(
-        draws, cam, near, far, settings.repetition_level, settings.subpixel_level, radii[:len(draws)] or radii[0],
-        shading=settings.shading.lower(), target_error=settings.target_error,
-        max_repetitions=settings.max_repetitions,
+        draws, cam, frame.near, frame.far, lr, o.subpixel_level, radii[:len(draws)] or radii[0],
+        shading=o.shading, target_error=o.target_error, max_repetitions=o.max_repetitions,
         progress=(lambda f: progress(0.5 + 0.5 * f)) if progress else None, cancelled=cancelled,
-        surfaces=surfaces, light_view=view[:3, :3] @ light_world, seed=settings.seed,
-        first_repetition=settings.first_repetition, features=wants_features(scene), lens=lens)
+        surfaces=frame.surfaces, light_view=view[:3, :3] @ frame.light_world, seed=o.seed,
+        first_repetition=o.first_repetition, features=wants_features(scene), lens=frame.lens)
     render_s = time.perf_counter() - t0
+    image.meta.update(settings_table.meta_of(o, "stored"))  # the settings as set; what the render did:
     image.meta.update({
-        "renderer": "pbvr", "repetition_level": stats.repetitions, "subpixel_level": settings.subpixel_level,
+        "renderer": "pbvr", "repetition_level": stats.repetitions,
         "particle_radius": float(radii[0]), "particle_radii": [float(r) for r in radii],
         "radius_mode": "constant", "particles": int(stats.particles_drawn),
-        "seed": settings.seed, "sampling": "independent",  # stratified: the streaming path only
+        "sampling": "independent",  # stratified: the streaming path only
         "generate_s": gen_s, "render_s": render_s, "per_repetition_s": stats.per_repetition_s,
-        "rms_error": stats.rms_error, "target_error": settings.target_error,
-        "reached_target": bool(stats.reached_target), "shading": settings.shading.lower(),
+        "rms_error": stats.rms_error, "reached_target": bool(stats.reached_target),
         "depth": "view z (distance along the camera axis)",
         "method": "opbr",  # stored particles only (I-PBR runs on the streaming path)
     })

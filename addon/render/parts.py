@@ -17,7 +17,7 @@ import numpy as np
 
 from . import rendering
 from ..scene import volumes
-from ..core import exr, merge
+from ..core import exr, merge, settings
 
 _FILE_HASHES: dict[tuple, str] = {}
 
@@ -54,8 +54,9 @@ def _arrays_hash(arrays) -> str:
 def identity(scene, frame) -> dict:
     """Meta entries of a render of ``scene`` through ``frame`` (engine.prepare_frame): its first
     repetition, the scene hash and the identity's pieces (``id.input``, ``id.field``, ``id.tf``,
-    ``id.camera``, ``id.size``, ``id.ls``, ``id.seed``, ``id.radius``, ...)."""
-    s = scene.pbvr
+    ``id.camera``, ``id.size``, and the settings of core/settings.py's table: ``id.ls``, ``id.seed``,
+    ``id.radius``, ...)."""
+    o = frame.options
     vols = []
     for obj in frame.vols:
         v = obj.pbvr_volume
@@ -77,21 +78,15 @@ def identity(scene, frame) -> dict:
         "placement": _short([x["placement"] for x in vols]),
         "camera": _short(cam.to_dict()),
         "size": f"{cam.width}x{cam.height}",
-        "ls": int(s.subpixel_level),
-        "seed": int(s.seed),
-        "radius": repr(float(s.particle_radius)),
-        "shading": s.shading.lower(),
+        **settings.identity_of(o, frame.path),
         "path": frame.path,
-        "optical_depth_cut": repr(float(s.optical_depth_cut)),
         "light": _short(np.asarray(frame.light_world, dtype=np.float64).round(12).tolist()),
         "surfaces": _arrays_hash([a for sf in frame.surfaces for a in
                                   (sf.positions, sf.normals, sf.colors, sf.triangles, sf.model_view,
                                    np.array([sf.object_id]))]),
         "frame": int(scene.frame_current),
     }
-    if s.sampling == "STRATIFIED" and frame.path == "streaming":  # issue 12; absent without, as before
-        ident["sampling"] = f"stratified/{int(s.strata)}"
-    if getattr(frame, "clip", None):  # clip planes and boxes (issue 11 §5); absent without, as before
+    if getattr(frame, "clip", None):  # clip planes and boxes; absent without, as before
         ident["clip"] = _short(frame.clip.to_list())
     lens = getattr(frame, "lens", None)
     if lens is not None:  # depth of field; absent without, as before
@@ -99,7 +94,7 @@ def identity(scene, frame) -> dict:
     out = {f"id.{k}": v for k, v in ident.items()}
     out["scene_hash"] = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
     out["input_sha256"] = vols[0]["input"] if len(vols) == 1 else ident["input"]
-    out["first_repetition"] = int(s.first_repetition)
+    out["first_repetition"] = int(o.first_repetition)
     return out
 
 
