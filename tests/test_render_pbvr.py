@@ -127,6 +127,39 @@ def test_same_seed_same_pixels_and_other_seed_differs(scene, slab_file):
     assert not np.array_equal(a, c)
 
 
+def test_device_is_a_scene_setting_that_the_environment_overrides(scene, slab_file, tmp_path, monkeypatch):
+    """The Device setting (saved in the scene) picks the streaming path's renderer: the CPU engine's
+    slab has the GPU's mean alpha within their standard errors; PBVR_DEVICE, where set, overrides
+    the setting; ``--device`` sets it from the command line (the summary and the EXR header say
+    which device rendered)."""
+    import json
+
+    from conftest import run_cli
+    from pbvr.addon.core import cpu_engine, exr
+
+    monkeypatch.delenv("PBVR_DEVICE", raising=False)
+    cam = ortho_down(24)
+    gpu = render_file(slab_file, cam, lr=8)
+    assert scene.pbvr.device == "GPU" and gpu.meta["device"] == "gpu"
+    why = cpu_engine.available()
+    if why is not None:
+        print(f"\nthe CPU engine is not available here ({why}): the setting's CPU renders not checked")
+        return
+    scene.pbvr.device = "CPU"
+    cpu = render_file(slab_file, cam, lr=8)
+    assert cpu.meta["device"] == "cpu" and "setting" in cpu.meta["device_reason"]
+    se = math.sqrt((np.mean(gpu.error[..., 3].astype(np.float64) ** 2) + np.mean(cpu.error[..., 3] ** 2)) / 24 ** 2)
+    assert abs(float(cpu.rgba[..., 3].mean()) - float(gpu.rgba[..., 3].mean())) < 4 * se + 1e-6
+    monkeypatch.setenv("PBVR_DEVICE", "gpu")  # the environment overrides the scene's setting
+    assert render_file(slab_file, cam, lr=8).meta["device"] == "gpu"
+    monkeypatch.delenv("PBVR_DEVICE")
+    out = tmp_path / "cli.exr"
+    rc, stdout, stderr = run_cli("render", slab_file, "--field", "s", "--size", 16, 16, "--lr", 2, "--device", "cpu",
+                                 "--out", out, "--quiet")
+    assert rc == 0, stderr
+    assert json.loads(stdout.splitlines()[-1])["device"] == "cpu" == exr.read_exr(str(out))[1]["pbvr.device"]
+
+
 def test_depth_is_view_z_of_nearest_hit(scene, slab_file):
     cam = ortho_down(size=32, height=5.0)
     image = render_file(slab_file, cam, lr=8, ls=1, opacity=0.9)

@@ -106,9 +106,6 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="render with the PBVR engine (Blender, GPU module)")
     _add_scene_options(r)
     common.add_setting_options(r)  # --lr, --ls, --radius, --seed, --sampling, ... (core/settings.py)
-    r.add_argument("--device", choices=("auto", "gpu", "cpu"), default=None,
-                   help="streaming path: the GPU's kernels, the CPU engine (numba), or auto: the CPU engine where "
-                        "the GPU is a software rasteriser such as llvmpipe (default: PBVR_DEVICE, else gpu)")
     distributed.add_render_options(r)  # --first-repetition/--repetitions/--stats/--dask/--frames/--chunk
     partitioned.add_render_options(r)  # --pieces-per-task (.pvtu/.vtm inputs, issue 14 §3)
     cycles_cli.add_render_options(r)  # --renderer cycles, --samples, --look, --pixel-filter (issue 13)

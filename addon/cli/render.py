@@ -119,8 +119,6 @@ def _render_in_blender(args, mesh, field, tf, cam, radius, budget):
     if getattr(args, "denoise", False):  # the passes and the compositor's Denoise node
         scene.render.engine = "PBVR"
     common.settings_to_scene(args, s, particle_radius=radius, max_particles=budget)  # core/settings.py
-    if getattr(args, "device", None):
-        os.environ["PBVR_DEVICE"] = args.device  # read by cpu_device.requested() when the frame renders
     if s.denoise:
         denoise.setup_compositor(scene, force=True)  # again, so that a failure is reported here
     bar = common.progress("render")

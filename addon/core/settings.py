@@ -187,6 +187,16 @@ RENDER: tuple[Setting, ...] = (
             cli_help="streaming path: object-space particles (opbr, the default), image-space exact ray events per "
                      "tetrahedron (ipbr), or per cell the cheaper (hybrid: faster where cells are optically thick, "
                      "O-PBR elsewhere; bench/results/methods.md)"),
+    Setting("device", "enum", "GPU", "Device",
+            "Which device renders the streaming path (the environment variable PBVR_DEVICE, where set, "
+            "overrides it)", items=(
+                ("AUTO", "Automatic", "The CPU engine where the GPU is a software rasteriser (such as llvmpipe) "
+                                      "and the engine renders the scene, else the GPU"),
+                ("GPU", "GPU", "The GPU's kernels"),
+                ("CPU", "CPU", "The CPU engine (numba); an error where it cannot render the scene"),
+            ), section=1, flag="--device", cli_default=None, paths=STREAMING, summary="device",
+            cli_help="streaming path: the GPU's kernels, the CPU engine (numba), or auto: the CPU engine where the "
+                     "GPU is a software rasteriser such as llvmpipe (default: PBVR_DEVICE, else gpu)"),
     Setting("optical_depth_cut", "float", OPTICAL_DEPTH_CUT, "Optical Depth Cut",
             "Streaming: leave out cells that every ray reaches only through more optical depth than this (bias "
             "≤ e^-cut of the brightest colour: 9.5 gives < 1e-4); 0 = off", min=0.0, soft_max=30.0, section=1,

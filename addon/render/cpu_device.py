@@ -6,8 +6,9 @@ otherwise; ``gpu`` and ``cpu`` ask for one (``cpu`` is an error where the engine
 scene, never a silent fallback). The choice and its reason go into the render's meta (``device``,
 ``device_reason``: the EXR header's ``pbvr.device``, ``pbvr.device_reason``).
 
-The setting is read from the environment variable ``PBVR_DEVICE`` (auto, gpu, cpu; unset: gpu), so
-that the command line, scripts and tests pick it without a scene property. :class:`CpuRenderer`
+The setting is the scene's Device (``scene.pbvr.device``, ``--device``); the environment variable
+``PBVR_DEVICE`` (auto, gpu, cpu), where set, overrides it, so that scripts and tests pick it
+without touching the scene. :class:`CpuRenderer`
 gives the CPU engine the interface of ``ensemble.EnsembleRenderer`` that ``engine.py`` uses; with
 a setting other than gpu, :func:`view_tables` builds the per-camera tables compiled as well.
 """
@@ -25,9 +26,10 @@ SOFTWARE_RENDERERS = ("llvmpipe", "lavapipe", "softpipe", "swiftshader", "micros
 ENV = "PBVR_DEVICE"
 
 
-def requested() -> str:
-    """The device setting: PBVR_DEVICE (auto, gpu or cpu), gpu where it is unset."""
-    v = os.environ.get(ENV, "gpu").strip().lower() or "gpu"
+def requested(setting: str = "gpu") -> str:
+    """The device setting: PBVR_DEVICE (auto, gpu or cpu) where it is set, else ``setting`` (the
+    scene's)."""
+    v = os.environ.get(ENV, "").strip().lower() or setting.lower()
     if v not in DEVICES:
         raise PBVRError(f"{ENV} must be one of {', '.join(DEVICES)}, not {v!r}")
     return v
@@ -66,10 +68,11 @@ def choose(want: str, draws, renderer: str, surfaces=(), sampling: str = "indepe
 
 
 def view_tables(vol, model_view, half_extent, ortho: bool, width: int, radius: float = 0.0,
-                optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT, clip=None, lens=None) -> streaming.ViewTables:
+                optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT, clip=None, lens=None,
+                device: str = "gpu") -> streaming.ViewTables:
     """A camera's view tables: compiled (cpu_engine.view_tables, the same tables) where the device
     setting is not gpu, numba imports and there is no clip region or lens; numpy's otherwise."""
-    if (requested() != "gpu" and (clip is None or not len(clip)) and lens is None
+    if (requested(device) != "gpu" and (clip is None or not len(clip)) and lens is None
             and cpu_engine.available() is None):
         return cpu_engine.view_tables(vol, model_view, half_extent, ortho, width, radius, optical_depth_cut)
     return streaming.view_tables(vol, model_view, half_extent, ortho, width, radius,
@@ -117,15 +120,16 @@ def streaming_renderer(draws, cam, settings, surfaces, features: bool, make_gpu,
     (EnsembleRenderer); its ``device`` and ``device_reason`` say which and why. Depth of field
     (``lens``) renders on the GPU."""
     sampling, method = settings.sampling.lower(), settings.method.lower()
-    if lens is not None and requested() == "cpu":
+    if lens is not None and requested(settings.device) == "cpu":
         raise PBVRError("the CPU engine cannot render this scene: depth of field")
     device, why = (("gpu", "depth of field renders on the GPU") if lens is not None else
-                   choose(requested(), draws, gpu_renderer_name(), surfaces, sampling, features, method))
+                   choose(requested(settings.device), draws, gpu_renderer_name(), surfaces, sampling, features,
+                          method))
     if device == "cpu":
         try:
             return CpuRenderer(draws, cam, settings.subpixel_level, settings.shading.lower(), settings.seed, why)
         except streaming.StreamingUnsupported as exc:
-            if requested() == "cpu":
+            if requested(settings.device) == "cpu":
                 raise PBVRError(f"the CPU engine cannot render this scene: {exc}") from None
             why = f"auto: the CPU engine could not start ({exc})"
     r = make_gpu()

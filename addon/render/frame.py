@@ -156,7 +156,7 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
             d.view = cpu_device.view_tables(vol, d.model_view, cam.window, cam.type == "ortho",
                                             cam.width * o.subpixel_level, d.radius,
                                             optical_depth_cut=o.optical_depth_cut, clip=local_clip,
-                                            lens=frame.lens)
+                                            lens=frame.lens, device=o.device)
             draws.append(d)
     expected = sum(d.view.expected_candidates for d in draws)
     budget = o.max_particles or streaming.DEFAULT_CANDIDATE_BUDGET
@@ -169,7 +169,7 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
             f"repetition level or the opacity, or raise Max Particles")
     if status:
         status(f"streaming {expected:,.0f} candidates per repetition")
-    # the GPU's kernels or the CPU engine (PBVR_DEVICE, cpu_device.py)
+    # the GPU's kernels or the CPU engine (the Device setting or PBVR_DEVICE, cpu_device.py)
     renderer = cpu_device.streaming_renderer(draws, cam, o, frame.surfaces, features, lambda: ensemble.EnsembleRenderer.of(
         draws, cam, frame.near, frame.far, o, surfaces=frame.surfaces, light_view=view[:3, :3] @ frame.light_world,
         features=features, lens=frame.lens), lens=frame.lens)
