@@ -218,11 +218,21 @@ def test_operator_sets_up_cycles_and_warns(scene, tmp_path):
     c = scene.cycles
     assert scene.render.engine == "CYCLES" and c.samples == 1 and not c.use_adaptive_sampling
     assert c.transparent_max_bounces == c.min_transparent_bounces == scene["pbvr_cycles_report"]["transparent_bounces"]
-    assert clouds[0].data.materials[0].node_tree.nodes["Mix Shader"].inputs["Fac"].default_value == pytest.approx(0.25)
     scene.render.filepath = str(tmp_path / "f12.exr")
     scene.render.image_settings.file_format = "OPEN_EXR"
+    scene.render.film_transparent = True  # the alpha: what the particles' weight (the Mix's Fac) sets
     bpy.ops.render.render(write_still=True)
     assert (tmp_path / "f12.exr").exists()
+    from pbvr.addon.core import exr
+
+    # each of the N particles on a ray is opaque with weight Fac = 1/Lr, N ~ Poisson(Lr·T), T the
+    # slab's optical depth: the mean alpha is 1 − e^(−Lr·T·Fac) = 1 − e^−T, the exact slab's (0.51);
+    # a Fac of 2/Lr would give 0.76, one of 1/(2 Lr) 0.30, both over 7 standard errors away
+    a = exr.read_exr(str(tmp_path / "f12.exr"))[0]["A"].astype(np.float64)
+    exact = 1 - (1 - ALPHA) ** (L / UNIT)
+    T = -math.log(1 - exact)
+    se = math.sqrt(math.exp(-2 * T) * math.expm1(T / 4) / a.size)  # the particle sets' spread per pixel
+    assert abs(a.mean() - exact) < 4 * se, (a.mean(), exact, se)
     from pbvr.addon.render import cycles
 
     rep = cycles.setup(scene, lr=400, samples=1)

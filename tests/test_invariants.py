@@ -194,9 +194,9 @@ def test_slab_alpha_and_colour_to_a_fraction_of_a_percent(scene, tmp_path, rende
 def test_lambert_shade_of_a_constant_gradient(scene, tmp_path, render_path):
     """s = 0.5 + 0.2(x sin φ + z cos φ) with a constant colour and opacity: every particle's normal
     is ±(sin φ, 0, cos φ), the headlight is l = (0, 0, 1), so every hit is shaded
-    AMBIENT + (1 − AMBIENT)|cos φ| = 0.625 at φ = 60° (0.70 with an ambient term of 0.40) and
-    R/A = 0.8·0.625 exactly, in the mean and in every pixel."""
-    from pbvr.addon.core.shading import AMBIENT
+    0.25 + 0.75|cos φ| = 0.625 at φ = 60° (the model's ambient term 0.25; 0.70 with 0.40, 0.55 with
+    0.10) and R/A = 0.8·0.625 exactly, in the mean and in every pixel; the same particles unshaded
+    give 0.8, so the shaded image is 0.625 times the unshaded one, pixel by pixel."""
     from pbvr.addon.core.transfer_function import TransferFunction
 
     phi = math.radians(60.0)
@@ -204,7 +204,6 @@ def test_lambert_shade_of_a_constant_gradient(scene, tmp_path, render_path):
     rgb = np.array([0.8, 0.6, 0.4])
     tf = TransferFunction([0.0, 1.0], np.array([rgb, rgb]), [0.0, 1.0], [0.4, 0.4], unit_length=UNIT)
     img = render(path, tf, _ortho(32), lr=8, ls=1, shading="LAMBERT", render_path=render_path)
-    assert AMBIENT == 0.25
     shade = 0.25 + 0.75 * abs(math.cos(phi))
     a = img.rgba[..., 3].astype(np.float64)
     assert a.mean() > 0.2
@@ -213,3 +212,10 @@ def test_lambert_shade_of_a_constant_gradient(scene, tmp_path, render_path):
     # and without shading the same particles give the unshaded colour
     plain = render(path, tf, _ortho(32), lr=8, ls=1, shading="NONE", render_path=render_path)
     assert np.abs(plain.rgba[..., 0] - rgb[0] * plain.rgba[..., 3]).max() < 2e-5
+    # the shaded image is the unshaded one times the shade factor: an ambient term 0.05 off would
+    # move the ratio by 0.05·(1 − cos φ) = 0.025, 250 times the tolerance (and every pixel above by
+    # 0.8·0.025·A, a thousand times its tolerance)
+    hit = plain.rgba[..., 3] > 0.05
+    assert np.array_equal(plain.rgba[..., 3], img.rgba[..., 3])  # the same particles
+    ratio = img.rgba[..., :3][hit] / plain.rgba[..., :3][hit].astype(np.float64)
+    assert np.abs(ratio - shade).max() < 1e-4
