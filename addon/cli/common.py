@@ -1,7 +1,8 @@
 """The command line's shared pieces, at the bottom of its modules: the error (:class:`CLIError`) and
-the parser class, the progress bar and ``--verbose`` notes, the checks of sizes, levels and output
-paths, and the scene options every subcommand reads (mesh, field, transfer function, camera:
-:func:`prepare`). The subcommands (:mod:`.cli` and its render, Dask, partitioned and Cycles parts)
+the parser class, the progress bar and ``--verbose`` notes, the checks of sizes, output paths and
+part options, the render settings' options, checks and copy into the scene (from
+``core/settings.py``'s table), and the scene options every subcommand reads (mesh, field, transfer
+function, camera: :func:`prepare`). The subcommands (:mod:`.cli` and its render, Dask, partitioned and Cycles parts)
 import this module and never each other's helpers.
 """
 from __future__ import annotations
@@ -228,3 +229,17 @@ def settings_to_scene(args, s, **values) -> None:
         st = settings.BY_NAME[name]
         if st.needs is None or (st.needs[0] in vals and settings.needs_met(st, argparse.Namespace(**vals))):
             setattr(s, name, st.blender(v))
+
+
+def check_part_args(args) -> bool:
+    """Validate the part options; set ``args.lr`` to the part's repetitions. True for a part."""
+    check_settings(args)  # --first-repetition ≥ 0, --lr, --ls, ...
+    if args.repetitions is not None:
+        if args.repetitions < 1:
+            raise CLIError(f"--repetitions must be ≥ 1, not {args.repetitions}")
+        args.lr = args.repetitions
+    part = args.first_repetition > 0 or args.repetitions is not None
+    if part and args.target_error:
+        raise CLIError("--target-error cannot be used with a part (--first-repetition/--repetitions): a part "
+                       "renders a fixed range of repetitions")
+    return part

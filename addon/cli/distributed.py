@@ -32,7 +32,7 @@ import tempfile
 import threading
 import time
 
-from .common import CLIError, add_setting_options, check_output, check_settings, prepare, progress
+from .common import CLIError, add_setting_options, check_output, check_part_args, prepare, progress
 from ..core import exr, merge
 from ..core.errors import PBVRError
 
@@ -63,20 +63,6 @@ def add_merge_parser(sub, add_output_options) -> None:
     m.add_argument("--png", metavar="OUT.png", help="also write an 8-bit preview")
     m.add_argument("--expect", metavar="K:L", help="refuse unless the parts hold exactly repetitions [K, L)")
     m.add_argument("--stats", action="store_true", help="keep the merge channels in OUT (to merge it again)")
-
-
-def check_part_args(args) -> bool:
-    """Validate the part options; set ``args.lr`` to the part's repetitions. True for a part."""
-    check_settings(args)  # --first-repetition ≥ 0, --lr, --ls, ...
-    if args.repetitions is not None:
-        if args.repetitions < 1:
-            raise CLIError(f"--repetitions must be ≥ 1, not {args.repetitions}")
-        args.lr = args.repetitions
-    part = args.first_repetition > 0 or args.repetitions is not None
-    if part and args.target_error:
-        raise CLIError("--target-error cannot be used with a part (--first-repetition/--repetitions): a part "
-                       "renders a fixed range of repetitions")
-    return part
 
 
 def _range(text: str, what: str) -> tuple[int, int]:

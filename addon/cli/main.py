@@ -160,7 +160,7 @@ def cmd_render(args) -> dict:
         raise CLIError("--denoise cannot be used with --dask: the merged parts are not denoised (yet)")
     if args.dask:
         return distributed.cmd_render_dask(args)
-    part = distributed.check_part_args(args)  # --repetitions N sets args.lr
+    part = common.check_part_args(args)  # --repetitions N sets args.lr
     from . import render as cli_render  # bpy: the reference, info and merge commands run without Blender
 
     if args.frames:

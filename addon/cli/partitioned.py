@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import distributed
-from .common import CLIError, check_image_args, check_settings, progress, setting_values, tf_of_args
+from .common import CLIError, check_image_args, check_part_args, check_settings, progress, setting_values, tf_of_args
 from ..core import camera as cam_mod
 from ..core import exr, merge, partition, settings, streaming
 from ..core.accumulation import rms_error
@@ -410,7 +410,7 @@ def prepare(args, summaries=None):
 
 def cmd_render(args) -> dict:
     """``python -m pbvr render FILE.pvtu ...`` (and ``--dask``): the summary JSON."""
-    part = distributed.check_part_args(args)
+    part = check_part_args(args)
     client = cluster = None
     try:
         if args.dask:
