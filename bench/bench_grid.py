@@ -46,7 +46,7 @@ import bench_methods as bm  # noqa: E402
 import bench_streaming as bs  # noqa: E402
 from bench_report import _results_json, fit_slope, t_within  # noqa: E402
 from bench_sampling import measure  # noqa: E402
-from common import RESULTS, commit, gpu_renderer, load, load_span, machine, save, table  # noqa: E402
+from common import RESULTS, commit, gpu_renderer, load, load_span, machine, machine_text, save, table  # noqa: E402
 
 SEED = 1
 SIZE, SIZE_BIG = 64, 48
@@ -351,7 +351,7 @@ def summary_rows(rep):
 def markdown(rep):
     mc = rep["machine"]
     L = ["# Method × sampling against the exact reference, every data set (issue 12 §5)", "",
-         f"Machine: {mc['cpu']}, {mc['cores']} cores, {mc['memory_gib']} GiB, GPU: {mc.get('gpu', 'llvmpipe')}; "
+         f"Machine: {machine_text(mc)}, GPU: {mc.get('gpu', 'llvmpipe')}; "
          f"Python {mc['python']}. Commit {rep['commit']}, run {rep['started']}, {rep['minutes']:.1f} min; load "
          f"average (1/5/15 min) {load_span(rep)} (a shared 2-core machine: times are "
          "noisy by up to ±50%, errors are deterministic for the seed). Reproduce: `.venv/bin/python "

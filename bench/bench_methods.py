@@ -38,7 +38,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
-from common import RESULTS, commit, load, load_span, machine, table  # noqa: E402
+from common import RESULTS, commit, load, load_span, machine, machine_text, table  # noqa: E402
 
 METHODS = ("opbr", "ipbr", "hybrid")
 SEED = 1
@@ -256,7 +256,7 @@ def main(argv=None):
 def write_md(rep):
     mc = rep["machine"]
     lines = ["# O-PBR, I-PBR and the hybrid against the exact reference (issue 12 §5)", "",
-             f"Machine: {mc['cpu']}, {mc['cores']} cores, {mc['memory_gib']} GiB, no GPU: llvmpipe (Mesa) through "
+             f"Machine: {machine_text(mc)}, no GPU: llvmpipe (Mesa) through "
              f"Blender 5.0.1's gpu module; Python {mc['python']}. Run {mc['date']}, {rep['minutes']:.1f} min; load "
              f"average (1/5/15 min) {load_span(rep)} (a 2-core machine shared with other "
              f"agents: timings are noisy, ratios within one case are the measurement). Code: {rep['commit']}. "

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import pbvr_scene, REAL, ROOT, machine, median_time, save, table  # noqa: E402
+from common import pbvr_scene, REAL, ROOT, machine, machine_text, median_time, save, table  # noqa: E402
 
 CASES = [
     ("demo", os.path.join(ROOT, "assets", "demo.vtu"), "density", [(0.05, 0.0), (0.4, 0.35), (1.2, 0.8)], 0.1),
@@ -76,8 +76,7 @@ def main():
     m = machine()
     cols = ["data", "cells", "active cells", "radius", "particles/rep", "prepare s", "generate particles/s",
             "generate cells/s", "bytes/particle", "render s (Lr=32)", "render s/rep", "fixed s", "load"]
-    md = (f"# Pipeline benchmark ({SIZE}², Ls = 1)\n\nMachine: {m['cpu']}, {m['cores']} cores, "
-          f"{m['memory_gib']} GiB; GPU: {gpu_name}; {m['date']}.\n\n" + table(rows, cols) + "\n\n"
+    md = (f"# Pipeline benchmark ({SIZE}², Ls = 1)\n\nMachine: {machine_text(m)}; GPU: {gpu_name}; {m['date']}.\n\n" + table(rows, cols) + "\n\n"
           "Generation is repetition 0..31 of Poisson thinning (median of 3); cells/s counts every cell of "
           "the mesh once per repetition. Render time per repetition is the slope between Lr = 8 and 32 "
           "(median of 3 each, particles already generated), so it holds the clear, the ranged draw and "

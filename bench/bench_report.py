@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import REAL, RESULTS, ROOT, commit, load, load_span, machine, table  # noqa: E402
+from common import REAL, RESULTS, ROOT, commit, load, load_span, machine, machine_text, save, table  # noqa: E402
 
 OUT = os.path.join(ROOT, "bench", "out")
 SEED = 1
@@ -665,10 +665,7 @@ def main(argv=None):
     report["load_end"] = os.getloadavg()
     log(f"total {report['seconds']:.0f} s")
     if args.quick:
-        with open(os.path.join(OUT, "report_quick.json"), "w") as f:
-            json.dump(report, f, indent=1, default=float)
-        with open(os.path.join(OUT, "report_quick.md"), "w") as f:
-            f.write(markdown(report))
+        save("report_quick", report, markdown(report), OUT)
         return report
     os.makedirs(RESULTS, exist_ok=True)
     if args.data and os.path.exists(os.path.join(RESULTS, "report.json")):
@@ -705,7 +702,7 @@ def markdown(rep: dict) -> str:
     m = rep["machine"]
     L = []
     L.append("# Speed against error: PBVR and VTK's unstructured volume mappers vs the exact reference\n")
-    L.append(f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB, no GPU: every renderer draws on "
+    L.append(f"Machine: {machine_text(m)}, no GPU: every renderer draws on "
              f"{rep['gpu']} (Blender 5.0.1 as a module for PBVR, VTK 9.7.2 for the peers); Python {m['python']}. "
              f"Run {m['date']}, {rep['seconds'] / 60:.1f} min in all; load average (1/5/15 min) "
              f"{load_span(rep)} (every timing's load is in "

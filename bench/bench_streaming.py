@@ -48,7 +48,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import REAL, ROOT, commit, load, machine, save, table  # noqa: E402
+from common import REAL, ROOT, commit, load, machine, machine_text, save, table  # noqa: E402
 
 sys.path.append(os.path.join(os.path.dirname(os.path.abspath(__file__)), "gpu"))  # blob_field only
 from blob_field import blobs  # noqa: E402
@@ -414,7 +414,7 @@ def markdown(rep: dict) -> str:
     m = rep["machine"]
     pairs = pair_rows(rep["rows"])
     L = [f"# Streaming against stored particles (issue 9 §6)\n",
-         f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB; GPU: {rep['gpu']}; Python {m['python']}; "
+         f"Machine: {machine_text(m)}; GPU: {rep['gpu']}; Python {m['python']}; "
          f"{m['date']}; commit {rep['commit']}. Load (1-min average) {rep['load_start'][0]:.2f} at the start, "
          f"{rep['load_end'][0]:.2f} at the end, {rep['load_min']:.2f}–{rep['load_max']:.2f} over the rows "
          f"(the machine is shared; per-row loads in the tables); {rep['seconds'] / 60:.1f} min in all.\n",
@@ -590,10 +590,7 @@ def main(argv=None):
     rep["load_end"] = list(os.getloadavg())
     log(f"total {rep['seconds']:.0f} s")
     if args.quick:
-        with open(os.path.join(TMP, "streaming_quick.json"), "w") as f:
-            json.dump(rep, f, indent=1, default=float)
-        with open(os.path.join(TMP, "streaming_quick.md"), "w") as f:
-            f.write(markdown(rep))
+        save("streaming_quick", rep, markdown(rep), TMP)
         print(markdown(rep))
         return
     save("streaming", rep, markdown(rep))

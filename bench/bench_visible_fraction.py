@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import pbvr_scene, machine, median_time, save, table  # noqa: E402
+from common import pbvr_scene, machine, machine_text, median_time, save, table  # noqa: E402
 
 N = 56  # 6·56³ ≈ 1.05M tetrahedra
 
@@ -66,7 +66,7 @@ def main():
     m = machine()
     cols = list(rows[0].keys())
     md = (f"# Cost against the visible part of the mesh\n\n{n_cells:,} tetrahedra, 256², Lr = 16, Ls = 1, "
-          f"radius {r:.4g}. Machine: {m['cpu']}, {m['cores']} cores; GPU: llvmpipe; {m['date']}.\n\n"
+          f"radius {r:.4g}. Machine: {machine_text(m, memory=False)}; GPU: llvmpipe; {m['date']}.\n\n"
           + table(rows, cols) + "\n\nThe sampler's preparation (per-cell scalar bounds and ρ_max over all cells) is "
           "the only cost that grows with the whole mesh; generation and rendering follow the active cells and "
           "the particles (Poisson candidates are drawn only in cells with ρ_max > 0).\n")

@@ -79,12 +79,18 @@ def table(rows: list[dict], cols: list[str]) -> str:
     return "\n".join(lines)
 
 
-def save(name: str, data: dict, markdown: str) -> None:
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, name + ".json"), "w") as f:
+def save(name: str, data: dict, markdown: str, folder: str = RESULTS) -> None:
+    """``folder``/NAME.json (floats as JSON numbers) and ``folder``/NAME.md."""
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, name + ".json"), "w") as f:
         json.dump(data, f, indent=1, default=float)
-    with open(os.path.join(RESULTS, name + ".md"), "w") as f:
+    with open(os.path.join(folder, name + ".md"), "w") as f:
         f.write(markdown)
+
+
+def machine_text(m: dict, memory: bool = True) -> str:
+    """The machine of :func:`machine` in a results file's words: CPU, cores (and memory)."""
+    return f"{m['cpu']}, {m['cores']} cores" + (f", {m['memory_gib']} GiB" if memory else "")
 
 
 def pbvr_scene(path: str, field: str, tf, cam, center, lr: int, ls: int = 1, radius: float = 0.0,

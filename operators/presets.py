@@ -47,34 +47,37 @@ class PBVR_OT_save_preset(NeedsActiveVolume, bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
-class PBVR_OT_opacity_point_add(NeedsActiveVolume, bpy.types.Operator):
+class _OpacityPointOperator(NeedsActiveVolume):
+    """An edit of the active volume's numeric opacity points (``change``), undoable."""
+
+    bl_options = {"REGISTER", "UNDO"}
+
+    @reports_errors
+    def execute(self, context):
+        self.change(volumes.active_volume(context).pbvr_volume.opacity_points)
+        return {"FINISHED"}
+
+
+class PBVR_OT_opacity_point_add(_OpacityPointOperator, bpy.types.Operator):
     """Add a point to the opacity curve"""
 
     bl_idname = "pbvr.opacity_point_add"
     bl_label = "Add Opacity Point"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @reports_errors
-    def execute(self, context):
-        s = volumes.active_volume(context).pbvr_volume
-        p = s.opacity_points.add()
+    def change(self, points):
+        p = points.add()
         p.position, p.alpha = 0.5, 0.05
-        return {"FINISHED"}
 
 
-class PBVR_OT_opacity_point_remove(NeedsActiveVolume, bpy.types.Operator):
+class PBVR_OT_opacity_point_remove(_OpacityPointOperator, bpy.types.Operator):
     """Remove the last point of the opacity curve"""
 
     bl_idname = "pbvr.opacity_point_remove"
     bl_label = "Remove Opacity Point"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @reports_errors
-    def execute(self, context):
-        s = volumes.active_volume(context).pbvr_volume
-        if len(s.opacity_points) > 1:
-            s.opacity_points.remove(len(s.opacity_points) - 1)
-        return {"FINISHED"}
+    def change(self, points):
+        if len(points) > 1:
+            points.remove(len(points) - 1)
 
 
 class PBVR_OT_quality_preset_add(AddPresetBase, bpy.types.Operator):

@@ -23,6 +23,11 @@ def _select_only(context, obj):
     return obj
 
 
+def _triangles_report(context, obj, at: str = "") -> str:
+    _select_only(context, obj)
+    return f"{obj.name}: {len(obj.data.polygons):,} triangles{at}"
+
+
 def _lines_report(context, obj) -> str:
     _select_only(context, obj)
     return f"{obj.name}: {len(obj.data.splines):,} lines from {obj['pbvr_seed_count']:,} seeds"
@@ -75,9 +80,8 @@ class PBVR_OT_boundary_surface(VolumeOperator, bpy.types.Operator, _ColorProps):
     bl_label = "Boundary Surface"
 
     def run(self, context, volume):
-        obj = _select_only(context, boundary_surface_object(volume, self.color_field, self.color_component,
-                                                            self.opacity))
-        return f"{obj.name}: {len(obj.data.polygons):,} triangles"
+        return _triangles_report(context, boundary_surface_object(volume, self.color_field, self.color_component,
+                                                                  self.opacity))
 
 
 class PBVR_OT_isosurface(VolumeOperator, bpy.types.Operator, _ColorProps):
@@ -92,9 +96,9 @@ class PBVR_OT_isosurface(VolumeOperator, bpy.types.Operator, _ColorProps):
     component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude")
 
     def run(self, context, volume):
-        obj = _select_only(context, isosurface_object(volume, self.values, self.field, self.component,
-                                                      self.color_field, self.color_component, self.opacity))
-        return f"{obj.name}: {len(obj.data.polygons):,} triangles at {', '.join(f'{v:g}' for v in obj['pbvr_values'])}"
+        obj = isosurface_object(volume, self.values, self.field, self.component, self.color_field,
+                                self.color_component, self.opacity)
+        return _triangles_report(context, obj, f" at {', '.join(f'{v:g}' for v in obj['pbvr_values'])}")
 
 
 class PBVR_OT_streamlines(VolumeOperator, bpy.types.Operator, _LineProps):

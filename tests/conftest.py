@@ -3,6 +3,7 @@ a Blender session reset to a factory scene around each test that uses it."""
 from __future__ import annotations
 
 import gc
+import math
 import os
 import subprocess
 import sys
@@ -220,3 +221,75 @@ class RecordingLayout:
             return RecordingLayout(self.calls) if name in ("row", "column", "box", "split") else None
 
         return call
+
+
+# -- shared pieces of several test files ----------------------------------------------------------
+def bit_flipped_post_vtk(tmp_path) -> str:
+    """The real post.vtk with 1 to 40 bits flipped (seed 0): a corrupted binary legacy file that
+    makes vtkUnstructuredGridReader segfault (found by tests/test_bad_input.py's fuzz)."""
+    import random
+
+    data = bytearray(open(real_file("post.vtk"), "rb").read())  # a loud skip without ../shared
+    rng = random.Random(0)
+    for _ in range(rng.randint(1, 40)):
+        data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+    bad = tmp_path / "flipped.vtk"
+    bad.write_bytes(bytes(data))
+    return str(bad)
+
+
+def two_quads() -> list[dict]:
+    """Two axis-aligned squares of surfaces (a red one at opacity 0.5 inside a box of half-size 1,
+    a larger blue opaque one below it) as the renderers' surface dicts."""
+    quads = [((0.0, 0.0, 0.15), 1.3, (0.9, 0.1, 0.1), 0.5), ((0.0, 0.0, -0.9), 1.8, (0.1, 0.2, 0.9), 1.0)]
+    surfaces = []
+    for (cx, cy, cz), h, col, a in quads:
+        v = np.array([[cx - h, cy - h, cz], [cx + h, cy - h, cz], [cx + h, cy + h, cz], [cx - h, cy + h, cz]])
+        surfaces.append({"vertices": v, "triangles": np.array([[0, 1, 2], [0, 2, 3]]),
+                         "colors": np.tile([*col, a], (4, 1))})
+    return surfaces
+
+
+def add_quad_objects(scene, center) -> None:
+    """:func:`two_quads` as mesh objects of ``scene`` (with their PBVR colour and opacity), moved
+    by −``center`` (a scene recentred on the mesh)."""
+    import bpy
+
+    for k, q in enumerate(two_quads()):
+        me = bpy.data.meshes.new(f"q{k}")
+        me.from_pydata([tuple(v) for v in q["vertices"] - np.asarray(center)], [], [(0, 1, 2, 3)])
+        obj = bpy.data.objects.new(f"q{k}", me)
+        obj["pbvr_color"], obj["pbvr_opacity"] = [float(x) for x in q["colors"][0, :3]], float(q["colors"][0, 3])
+        scene.collection.objects.link(obj)
+
+
+def table_lambda(view, n_cells: int) -> np.ndarray:
+    """λ_c, the expected particles per repetition of each cell, read back from a view table's block
+    slots (streaming.ViewTables: the cumulative fractions of each block's λ)."""
+    slots = view.slots[:, 0].astype(np.int64)
+    frac = view.slots[:, 1].astype(np.float64)
+    first, nb = view.blocks[:, 0].astype(np.int64), view.blocks[:, 1].astype(np.int64)
+    prev = np.concatenate([[0.0], frac[:-1]])
+    prev[first] = 0.0
+    lam = np.zeros(n_cells)
+    lam[slots] = (frac - prev) * np.repeat(view.block_lambda, nb)
+    return lam
+
+
+def assert_uniform_alpha(image, expect: float) -> None:
+    """An image of uniform expected alpha ``expect``: its mean within 4.5 standard errors, and
+    88 to 99.5 % of the pixels within 2 of their own."""
+    a, se = image.rgba[..., 3].astype(np.float64), image.error[..., 3].astype(np.float64)
+    se_mean = math.sqrt(np.mean(se ** 2) / a.size)
+    assert abs(a.mean() - expect) < 4.5 * se_mean, (a.mean(), expect, se_mean)
+    assert 0.88 < np.mean(np.abs(a - expect) <= 2 * se) < 0.995
+
+
+def assert_same_mean(a, b, k: float = 4.0, atol: float = 1e-4) -> None:
+    """Two images of one expectation: every channel's whole-image mean difference within ``k``
+    standard errors (pixels correlated only over a particle's footprint, about a pixel) + ``atol``."""
+    diff = a.rgba.astype(np.float64) - b.rgba
+    se = np.sqrt(a.error.astype(np.float64) ** 2 + b.error.astype(np.float64) ** 2)
+    for c in range(4):
+        se_mean = math.sqrt(np.mean(se[..., c] ** 2) / se[..., c].size)
+        assert abs(diff[..., c].mean()) < k * se_mean + atol, (c, diff[..., c].mean(), se_mean)

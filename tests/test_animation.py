@@ -9,16 +9,25 @@ import numpy as np
 from conftest import animation_frames, box_tets, save_tets
 
 
-def test_animation_render_follows_a_keyframed_camera_and_volume(scene, tmp_path):
+def _slab_scene(scene, tmp_path, n: int, seed: int, size: int):
+    """A jittered slab (n × n × 2 blocks, s = 0.5 + 0.4x, viridis) seen by a perspective camera at a
+    size × size render: the volume object."""
     from pbvr.addon import api
     from pbvr.addon.core.camera import Camera
 
-    pts, tets = box_tets((-1, -1, -0.5), (1, 1, 0.5), n=(4, 4, 2), jitter=0.2, seed=6)
+    pts, tets = box_tets((-1, -1, -0.5), (1, 1, 0.5), n=(n, n, 2), jitter=0.2, seed=seed)
     path = save_tets(tmp_path / "slab.vtu", pts, tets, point_data={"s": 0.5 + 0.4 * pts[:, 0]})
     vol = api.import_volume(path, field="s", colormap="viridis", opacity_points=[(0.1, 0.1), (0.9, 0.7)])
     api.set_scene_camera(scene, Camera("persp", position=[2.5, -3.0, 2.0], target=[0, 0, 0], up=[0, 0, 1],
-                                       fov_deg=40, width=24, height=24))
-    scene.render.resolution_x = scene.render.resolution_y = 24
+                                       fov_deg=40, width=size, height=size))
+    scene.render.resolution_x = scene.render.resolution_y = size
+    return vol
+
+
+def test_animation_render_follows_a_keyframed_camera_and_volume(scene, tmp_path):
+    from pbvr.addon import api
+
+    vol = _slab_scene(scene, tmp_path, n=4, seed=6, size=24)
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.seed = 8, 1, 3
     cam = scene.camera
@@ -42,14 +51,8 @@ def test_frames_whose_camera_alone_moves_reuse_the_volume_textures(scene, tmp_pa
     cells, TF) once; the later frames reuse those textures and equal stills from a fresh upload."""
     from pbvr.addon import api
     from pbvr.addon.render import ensemble
-    from pbvr.addon.core.camera import Camera
 
-    pts, tets = box_tets((-1, -1, -0.5), (1, 1, 0.5), n=(4, 4, 2), jitter=0.2, seed=8)
-    path = save_tets(tmp_path / "slab.vtu", pts, tets, point_data={"s": 0.5 + 0.4 * pts[:, 0]})
-    api.import_volume(path, field="s", colormap="viridis", opacity_points=[(0.1, 0.1), (0.9, 0.7)])
-    api.set_scene_camera(scene, Camera("persp", position=[2.5, -3.0, 2.0], target=[0, 0, 0], up=[0, 0, 1],
-                                       fov_deg=40, width=24, height=24))
-    scene.render.resolution_x = scene.render.resolution_y = 24
+    _slab_scene(scene, tmp_path, n=4, seed=8, size=24)
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.seed = 8, 1, 5
     cam = scene.camera
@@ -81,14 +84,8 @@ def test_stored_path_animation_takes_the_radius_at_each_frame(scene, tmp_path):
     """Stored particles under -a: the automatic radius (half a subpixel at the volume) is taken
     where the frame puts the volume, so each frame equals the still render of that frame."""
     from pbvr.addon import api
-    from pbvr.addon.core.camera import Camera
 
-    pts, tets = box_tets((-1, -1, -0.5), (1, 1, 0.5), n=(3, 3, 2), jitter=0.2, seed=4)
-    path = save_tets(tmp_path / "slab.vtu", pts, tets, point_data={"s": 0.5 + 0.4 * pts[:, 0]})
-    vol = api.import_volume(path, field="s", colormap="viridis", opacity_points=[(0.1, 0.1), (0.9, 0.7)])
-    api.set_scene_camera(scene, Camera("persp", position=[2.5, -3.0, 2.0], target=[0, 0, 0], up=[0, 0, 1],
-                                       fov_deg=40, width=20, height=20))
-    scene.render.resolution_x = scene.render.resolution_y = 20
+    vol = _slab_scene(scene, tmp_path, n=3, seed=4, size=20)
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.seed, s.render_path = 4, 1, 2, "STORED"
     vol.keyframe_insert("location", frame=1)

@@ -12,7 +12,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from conftest import DEMO, real_file, run_cli
+from conftest import DEMO, bit_flipped_post_vtk, real_file, run_cli
 
 
 def _one_error_line(rc, stderr):
@@ -123,15 +123,7 @@ def test_fuzz_import_of_corrupted_real_files(tmp_path):
 def test_regression_bit_flipped_legacy_file_that_segfaults_vtk(tmp_path):
     """Found by the fuzz above (post.vtk, seed 0, 'flip'): this corrupted binary legacy file makes
     vtkUnstructuredGridReader segfault. Read in a child process, it is a clear error instead."""
-    import random
-
-    src = real_file("post.vtk")
-    data = bytearray(open(src, "rb").read())
-    rng = random.Random(0)
-    for _ in range(rng.randint(1, 40)):
-        data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
-    bad = tmp_path / "flipped.vtk"
-    bad.write_bytes(bytes(data))
+    bad = bit_flipped_post_vtk(tmp_path)
     line = _one_error_line(*run_cli("render", bad, "--out", tmp_path / "o.exr")[::2])
     assert "flipped.vtk" in line
 

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import box_tets, save_tets
+from conftest import assert_uniform_alpha, box_tets, save_tets
 from test_streaming import _box_cells, _mesh, _read_uint, _reference_check
 
 pytest.importorskip("numba", reason="numba is not installed (the CPU engine needs it)")
@@ -114,10 +114,7 @@ def test_cpu_trilinear_cells_give_the_analytic_alpha(kind):
     e = _engine([Draw(v, cam.view_matrix(mesh.center)) for v in vols], cam, ls=1, seed=3)
     image, _ = e.render(32)
     expect = 1.0 - (1.0 - alpha) ** (2.0 / unit)
-    a, se = image.rgba[..., 3].astype(np.float64), image.error[..., 3].astype(np.float64)
-    se_mean = math.sqrt(np.mean(se ** 2) / a.size)
-    assert abs(a.mean() - expect) < 4.5 * se_mean, (a.mean(), expect, se_mean)
-    assert 0.88 < np.mean(np.abs(a - expect) <= 2 * se) < 0.995
+    assert_uniform_alpha(image, expect)
 
 
 def test_block_counts_are_poisson():

@@ -27,6 +27,45 @@ def _ortho(api, scene, w=32):
     api.set_scene_camera(scene, cam)
 
 
+def _linear_field_volume(scene, tmp_path, cam=None):
+    """s = g·x (g points away from the eye: the normal pass flips it) in a volume rotated and
+    stretched by its object matrix M, seen by ``cam`` (None: :func:`_ortho`'s): the object and the normal pass's
+    direction, M⁻ᵀg turned towards the eye at +z, in Cycles' camera space ((x, y, z) → (x, y, −z))."""
+    from mathutils import Matrix
+
+    from pbvr.addon import api
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    g = np.array([0.3, -0.2, -0.6])
+    tf = TransferFunction.from_colormap("grayscale", (-2, 2), opacity=ALPHA, unit_length=UNIT)
+    obj = api.import_volume(_slab(tmp_path, lambda p: p @ g), field="s", tf=tf, unit_length=UNIT)
+    m = Matrix.Rotation(0.5, 4, "Z") @ Matrix.Rotation(0.3, 4, "X") @ Matrix.Diagonal((1.4, 0.8, 1.0, 1.0))
+    obj.matrix_world = Matrix.Translation(obj.matrix_world.translation) @ m
+    if cam is None:
+        _ortho(api, scene)
+    else:
+        api.set_scene_camera(scene, cam)
+    m3 = np.array(m, dtype=np.float64)[:3, :3]
+    n = np.linalg.solve(m3.T, g)
+    n /= np.linalg.norm(n)
+    n = -n if n[2] < 0 else n  # towards the eye at +z
+    return obj, np.array([n[0], n[1], -n[2]])
+
+
+def _assert_normal_and_albedo(img, want) -> None:
+    """The passes of :func:`_linear_field_volume`'s render: the normal over the hit fraction is
+    ``want``; Lambert shading darkens Combined below the albedo (grayscale: every colour channel
+    alike)."""
+    a = img.rgba[..., 3]
+    hit = a > 0
+    assert hit.mean() > 0.5
+    got = img.features["normal"][..., :3][hit] / a[hit][:, None]
+    np.testing.assert_allclose(got, np.broadcast_to(want, got.shape), atol=2e-3)
+    alb = img.features["albedo"][..., :3][hit]
+    assert np.all(img.rgba[..., :3][hit] <= alb + 1e-6)
+    assert (img.rgba[..., 0][hit].sum() / alb[:, 0].sum()) < 0.99
+
+
 @pytest.mark.parametrize("path", PATHS)
 def test_albedo_of_a_constant_slab(scene, tmp_path, path):
     """A slab of constant s: per pixel the albedo is c(s) times the hit fraction, which is Combined's
@@ -73,34 +112,12 @@ def test_normal_of_a_linear_field(scene, tmp_path, path):
     M⁻ᵀ g; the normal pass divided by the hit fraction is that direction, turned towards the eye,
     in Cycles' camera space (the ortho camera looks down −z: (x, y, z) → (x, y, −z)); the albedo is
     the TF colour of the first hit, not Combined's shaded one."""
-    from mathutils import Matrix
-
     from pbvr.addon import api
-    from pbvr.addon.core.transfer_function import TransferFunction
 
-    g = np.array([0.3, -0.2, -0.6])  # points away from the eye: the pass flips it
-    tf = TransferFunction.from_colormap("grayscale", (-2, 2), opacity=ALPHA, unit_length=UNIT)
-    obj = api.import_volume(_slab(tmp_path, lambda p: p @ g), field="s", tf=tf, unit_length=UNIT)
-    m = Matrix.Rotation(0.5, 4, "Z") @ Matrix.Rotation(0.3, 4, "X") @ Matrix.Diagonal((1.4, 0.8, 1.0, 1.0))
-    obj.matrix_world = Matrix.Translation(obj.matrix_world.translation) @ m
-    _ortho(api, scene)
+    obj, want = _linear_field_volume(scene, tmp_path)
     st = scene.pbvr
     st.repetition_level, st.render_path, st.denoise = 4, path, True
-    img = api.render(scene)
-    a = img.rgba[..., 3]
-    hit = a > 0
-    assert hit.mean() > 0.5
-    m3 = np.array(m, dtype=np.float64)[:3, :3]
-    n = np.linalg.solve(m3.T, g)
-    n /= np.linalg.norm(n)
-    n = -n if n[2] < 0 else n  # towards the eye at +z
-    want = np.array([n[0], n[1], -n[2]])
-    got = img.features["normal"][..., :3][hit] / a[hit][:, None]
-    np.testing.assert_allclose(got, np.broadcast_to(want, got.shape), atol=2e-3)
-    # Lambert shading darkens Combined below the albedo (grayscale: every colour channel alike)
-    alb = img.features["albedo"][..., :3][hit]
-    assert np.all(img.rgba[..., :3][hit] <= alb + 1e-6)
-    assert (img.rgba[..., 0][hit].sum() / alb[:, 0].sum()) < 0.99
+    _assert_normal_and_albedo(api.render(scene), want)
 
 
 @pytest.mark.parametrize("path", PATHS)

@@ -9,7 +9,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from conftest import box_tets, save_tets
+from conftest import add_quad_objects, box_tets, save_tets, two_quads
 
 
 def _mesh(pts, tets, values):
@@ -284,28 +284,12 @@ def test_mixed_volume_and_surfaces_match_the_sorted_reference(scene, box):
     path = box[0]
     tf = _tf(unit=0.5)
     cam = cam_persp([3.0, -3.6, 2.2])
-    quads = [((0.0, 0.0, 0.15), 1.3, (0.9, 0.1, 0.1), 0.5), ((0.0, 0.0, -0.9), 1.8, (0.1, 0.2, 0.9), 1.0)]
-    surfaces = []
-    for (cx, cy, cz), h, col, a in quads:
-        v = np.array([[cx - h, cy - h, cz], [cx + h, cy - h, cz], [cx + h, cy + h, cz], [cx - h, cy + h, cz]])
-        surfaces.append({"vertices": v, "triangles": np.array([[0, 1, 2], [0, 2, 3]]),
-                         "colors": np.tile([*col, a], (4, 1))})
+    surfaces = two_quads()
     mesh = read_mesh(path)
     ls = 2
     ref = render_reference(mesh, mesh.scalar_field("s"), tf, cam.with_size(cam.width * ls, cam.height * ls),
                            surfaces=surfaces, shading="none")
     ref.rgba = box_filter(ref.rgba, ls)
-
-    def add_quads():
-        for k, ((cx, cy, cz), h, col, a) in enumerate(quads):
-            me = bpy.data.meshes.new(f"q{k}")
-            c = mesh.center  # the PBVR scene is recentred on the mesh
-            me.from_pydata([(cx - h - c[0], cy - h - c[1], cz - c[2]), (cx + h - c[0], cy - h - c[1], cz - c[2]),
-                            (cx + h - c[0], cy + h - c[1], cz - c[2]), (cx - h - c[0], cy + h - c[1], cz - c[2])],
-                           [], [(0, 1, 2, 3)])
-            obj = bpy.data.objects.new(f"q{k}", me)
-            obj["pbvr_color"], obj["pbvr_opacity"] = list(col), a
-            bpy.context.scene.collection.objects.link(obj)
 
     from pbvr.addon import api
 
@@ -313,7 +297,7 @@ def test_mixed_volume_and_surfaces_match_the_sorted_reference(scene, box):
     scene = bpy.context.scene
     api.import_volume(path, field="s", tf=tf, unit_length=tf.unit_length, recenter=True)
     api.set_scene_camera(scene, cam, offset=mesh.center)
-    add_quads()
+    add_quad_objects(scene, mesh.center)  # the PBVR scene is recentred on the mesh
     s = scene.pbvr
     s.repetition_level, s.subpixel_level, s.seed, s.shading = 64, ls, 1, "NONE"
     s.particle_radius = small_radius(cam)

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import box_tets, run_cli, save_tets
+from conftest import add_quad_objects, box_tets, run_cli, save_tets, two_quads
 from test_hard_cases import assert_agrees
 
 
@@ -393,27 +393,14 @@ def test_ipbr_mixes_with_surfaces_through_blender(scene, tmp_path):
     mesh = _mesh(pts, tets, s)
     tf = _tf([(0.0, 0.05), (1.0, 0.6)], unit=0.5)
     cam = Camera("persp", position=[3.0, -3.6, 2.2], target=[0, 0, 0], up=[0, 0, 1], fov_deg=35, width=24, height=24)
-    quads = [((0.0, 0.0, 0.15), 1.3, (0.9, 0.1, 0.1), 0.5), ((0.0, 0.0, -0.9), 1.8, (0.1, 0.2, 0.9), 1.0)]
-    surfaces = []
-    for (cx, cy, cz), h, col, a in quads:
-        v = np.array([[cx - h, cy - h, cz], [cx + h, cy - h, cz], [cx + h, cy + h, cz], [cx - h, cy + h, cz]])
-        surfaces.append({"vertices": v, "triangles": np.array([[0, 1, 2], [0, 2, 3]]),
-                         "colors": np.tile([*col, a], (4, 1))})
+    surfaces = two_quads()
     ls = 2
     ref = render_reference(mesh, mesh.scalar_field("s", None), tf, cam.with_size(24 * ls, 24 * ls),
                            surfaces=surfaces, shading="none")
     ref.rgba = box_filter(ref.rgba, ls)
     api.import_volume(path, field="s", tf=tf, unit_length=tf.unit_length, recenter=True)
     api.set_scene_camera(scene, cam, offset=mesh.center)
-    for k, ((cx, cy, cz), h, col, a) in enumerate(quads):
-        me = bpy.data.meshes.new(f"q{k}")
-        c = mesh.center
-        me.from_pydata([(cx - h - c[0], cy - h - c[1], cz - c[2]), (cx + h - c[0], cy - h - c[1], cz - c[2]),
-                        (cx + h - c[0], cy + h - c[1], cz - c[2]), (cx - h - c[0], cy + h - c[1], cz - c[2])],
-                       [], [(0, 1, 2, 3)])
-        obj = bpy.data.objects.new(f"q{k}", me)
-        obj["pbvr_color"], obj["pbvr_opacity"] = list(col), a
-        scene.collection.objects.link(obj)
+    add_quad_objects(scene, mesh.center)
     st = scene.pbvr
     st.repetition_level, st.subpixel_level, st.seed, st.shading, st.method = 32, ls, 1, "NONE", "IPBR"
     img = api.render(scene)
@@ -447,36 +434,15 @@ def test_denoising_passes_of_ipbr_events(scene, tmp_path, camera):
     them for particles: a linear field in a rotated, stretched volume; the normal pass over the hit
     fraction is M⁻ᵀg turned to the eye in Cycles' camera space; Lambert darkens Combined only.
     Also through a perspective camera with lens shift (the off-axis ray matrix)."""
-    from mathutils import Matrix
-
     from pbvr.addon import api
     from pbvr.addon.core.camera import Camera
-    from pbvr.addon.core.transfer_function import TransferFunction
-    from test_denoise import ALPHA, UNIT, _ortho, _slab
+    from test_denoise import _assert_normal_and_albedo, _linear_field_volume
 
-    g = np.array([0.3, -0.2, -0.6])
-    tf = TransferFunction.from_colormap("grayscale", (-2, 2), opacity=ALPHA, unit_length=UNIT)
-    obj = api.import_volume(_slab(tmp_path, lambda p: p @ g), field="s", tf=tf, unit_length=UNIT)
-    m = Matrix.Rotation(0.5, 4, "Z") @ Matrix.Rotation(0.3, 4, "X") @ Matrix.Diagonal((1.4, 0.8, 1.0, 1.0))
-    obj.matrix_world = Matrix.Translation(obj.matrix_world.translation) @ m
-    if camera == "ortho":
-        _ortho(api, scene)
-    else:
-        api.set_scene_camera(scene, Camera("persp", position=[0, 0, 3.0], target=[0, 0, 0], up=[0, 1, 0],
-                                           fov_deg=12.0, width=32, height=32, shift_x=0.45, shift_y=-0.35))
+    cam = None if camera == "ortho" else Camera("persp", position=[0, 0, 3.0], target=[0, 0, 0], up=[0, 1, 0],
+                                                fov_deg=12.0, width=32, height=32, shift_x=0.45, shift_y=-0.35)
+    obj, want = _linear_field_volume(scene, tmp_path, cam)
     st = scene.pbvr
     st.repetition_level, st.render_path, st.denoise, st.method = 4, "STREAMING", True, "IPBR"
     img = api.render(scene)
     assert img.meta["method"] == "ipbr" and img.meta["candidates"] == 0
-    a = img.rgba[..., 3]
-    hit = a > 0
-    assert hit.mean() > 0.5
-    m3 = np.array(m, dtype=np.float64)[:3, :3]
-    n = np.linalg.solve(m3.T, g)
-    n /= np.linalg.norm(n)
-    n = -n if n[2] < 0 else n
-    got = img.features["normal"][..., :3][hit] / a[hit][:, None]
-    np.testing.assert_allclose(got, np.broadcast_to([n[0], n[1], -n[2]], got.shape), atol=2e-3)
-    alb = img.features["albedo"][..., :3][hit]
-    assert np.all(img.rgba[..., :3][hit] <= alb + 1e-6)
-    assert (img.rgba[..., 0][hit].sum() / alb[:, 0].sum()) < 0.99
+    _assert_normal_and_albedo(img, want)

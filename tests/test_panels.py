@@ -31,6 +31,21 @@ class Layout:
         object.__setattr__(self, name, value)
 
 
+def _count_reads(monkeypatch) -> list:
+    """The mesh reads from now on (each call's path), reading as before."""
+    from pbvr.addon.core import mesh as mesh_mod
+
+    real = mesh_mod.read_mesh
+    reads = []
+
+    def counting(*a, **kw):
+        reads.append(a[:1])
+        return real(*a, **kw)
+
+    monkeypatch.setattr(mesh_mod, "read_mesh", counting)
+    return reads
+
+
 def _draw_everything(obj, scene):
     from pbvr.addon.ui import panels
 
@@ -105,19 +120,11 @@ def test_the_timer_reads_once_and_draw_shows_it(scene, tmp_path, monkeypatch):
     from pbvr.addon import api
     from pbvr.addon.ui import panels
     from pbvr.addon.scene import volumes
-    from pbvr.addon.core import mesh as mesh_mod
 
     obj = api.import_volume(_series(tmp_path), field="s")
     api.STATE.file_infos.clear()
     panels._PENDING.clear()
-    real = mesh_mod.read_mesh
-    reads = []
-
-    def counting(*a, **kw):
-        reads.append(a[:1])
-        return real(*a, **kw)
-
-    monkeypatch.setattr(mesh_mod, "read_mesh", counting)
+    reads = _count_reads(monkeypatch)
     log = _draw_everything(obj, scene)
     assert reads == [] and "Reading the mesh file..." in _labels(log)
     fn = panels._PENDING[obj.name]
@@ -135,7 +142,6 @@ def test_the_timer_reads_once_and_draw_shows_it(scene, tmp_path, monkeypatch):
 def test_a_broken_file_is_read_once_and_its_error_shown(scene, tmp_path, monkeypatch):
     from pbvr.addon import api
     from pbvr.addon.ui import panels
-    from pbvr.addon.core import mesh as mesh_mod
 
     pts, tets = box_tets((-1, -1, -1), (1, 1, 1), n=(3, 3, 3))
     obj = api.import_volume(save_tets(tmp_path / "v.vtu", pts, tets, point_data={"s": pts[:, 0]}), field="s")
@@ -143,14 +149,7 @@ def test_a_broken_file_is_read_once_and_its_error_shown(scene, tmp_path, monkeyp
     bad.write_text("<VTKFile> not a mesh")
     obj.pbvr_volume.filepath = str(bad)
     panels._PENDING.clear()
-    real = mesh_mod.read_mesh
-    reads = []
-
-    def counting(*a, **kw):
-        reads.append(a[:1])
-        return real(*a, **kw)
-
-    monkeypatch.setattr(mesh_mod, "read_mesh", counting)
+    reads = _count_reads(monkeypatch)
     _draw_everything(obj, scene)
     fn = panels._PENDING[obj.name]
     bpy.app.timers.unregister(fn)

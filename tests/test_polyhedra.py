@@ -18,7 +18,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from conftest import box_tets, real_file
+from conftest import assert_uniform_alpha, box_tets, real_file
 from pbvr.addon.core import cells
 from pbvr.addon.core.camera import Camera
 from pbvr.addon.core.mesh import from_arrays, from_pyvista, read_mesh
@@ -303,10 +303,7 @@ def test_polyhedral_slab_pbvr_paths(scene, tmp_path, path):
     image = api.render(scene)
     assert image.meta["path"] == path.lower()
     expect = 1.0 - (1.0 - alpha) ** (1.0 / unit)
-    a, se = image.rgba[..., 3].astype(np.float64), image.error[..., 3].astype(np.float64)
-    se_mean = math.sqrt(np.mean(se ** 2) / a.size)
-    assert abs(a.mean() - expect) < 4.5 * se_mean, (a.mean(), expect, se_mean)
-    assert 0.88 < np.mean(np.abs(a - expect) <= 2 * se) < 0.995
+    assert_uniform_alpha(image, expect)
 
 
 def test_polyhedral_copy_of_a_hexahedral_mesh_renders_like_it():

@@ -5,12 +5,11 @@ that crashes VTK is an error instead of a crashed Blender."""
 from __future__ import annotations
 
 import os
-import random
 
 import numpy as np
 import pytest
 
-from conftest import DEMO, real_file, run_cli
+from conftest import DEMO, bit_flipped_post_vtk, run_cli
 
 from pbvr.addon.core import geometry as G
 from pbvr.addon.core.errors import PBVRError
@@ -73,14 +72,7 @@ def test_malformed_surface_is_a_clean_error(tmp_path):
 
 def _crashing_file(tmp_path):
     """tests/test_bad_input.py's bit-flipped post.vtk, which makes vtkUnstructuredGridReader segfault."""
-    src = real_file("post.vtk")  # a loud skip without ../shared, a failure if the file is missing
-    data = bytearray(open(src, "rb").read())
-    rng = random.Random(0)
-    for _ in range(rng.randint(1, 40)):
-        data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
-    bad = tmp_path / "flipped.vtk"
-    bad.write_bytes(bytes(data))
-    return str(bad)
+    return bit_flipped_post_vtk(tmp_path)  # a loud skip without ../shared, a failure if the file is missing
 
 
 def test_surface_and_grid_of_a_file_that_crashes_vtk_are_errors(tmp_path):

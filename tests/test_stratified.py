@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 
+from conftest import table_lambda
 from test_hard_cases import assert_agrees
 from test_streaming import _mesh
 
@@ -146,13 +147,7 @@ def test_each_repetition_cell_counts_are_poisson(blender):
     def fn():
         r, vol, d = _renderer(mesh, tf, cam, "stratified", strata=G)
         v = d.view
-        slots = v.slots[:, 0].astype(np.int64)
-        frac = v.slots[:, 1].astype(np.float64)
-        first, nb = v.blocks[:, 0].astype(np.int64), v.blocks[:, 1].astype(np.int64)
-        prev = np.concatenate([[0.0], frac[:-1]])
-        prev[first] = 0.0
-        lam = np.zeros(vol.n_cells)
-        lam[slots] = (frac - prev) * np.repeat(v.block_lambda, nb)
+        lam = table_lambda(v, vol.n_cells)
         counts = np.zeros(vol.n_cells)
         accepted = 0
         for g in range(reps):  # repetition g·G + (g mod G): independent of each other, every i used

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import box_tets, save_tets
+from conftest import assert_same_mean, box_tets, save_tets, table_lambda
 
 NO_ID = 0xFFFFFFFF
 EMPTY = 0x7F7FFFFF
@@ -183,14 +183,8 @@ def test_cell_choice_matches_lambda_chi_square(blender):
         r, vol, d = _renderer(mesh, tf, cam)
         reps = 40
         counts = np.zeros(vol.n_cells)
-        lam = np.zeros(vol.n_cells)
         v = d.view
-        slots = v.slots[:, 0].astype(np.int64)
-        frac = v.slots[:, 1].astype(np.float64)
-        first, nb = v.blocks[:, 0].astype(np.int64), v.blocks[:, 1].astype(np.int64)
-        prev = np.concatenate([[0.0], frac[:-1]])
-        prev[first] = 0.0
-        lam[slots] = (frac - prev) * np.repeat(v.block_lambda, nb)  # the table's λ_c
+        lam = table_lambda(v, vol.n_cells)  # the table's λ_c
         cells_seen, accepted, total = [], 0, 0
         for k in range(reps):
             c = r.candidates_of(k)
@@ -594,12 +588,7 @@ def test_optical_depth_cut_drops_hidden_cells_with_bias_below_its_bound(blender)
     (cut_img, n_trunc, cand_cut), (full_img, n0, cand_full) = gpu_context.run(fn)
     assert n0 == 0 and n_trunc > 0.05 * mesh.n_cells  # cells deeper than ~1 cell in the opaque half
     assert cand_cut < 0.9 * cand_full
-    diff = cut_img.rgba.astype(np.float64) - full_img.rgba
-    se = np.sqrt(cut_img.error.astype(np.float64) ** 2 + full_img.error.astype(np.float64) ** 2)
-    # whole-image means (pixels are correlated only over a particle's footprint, ≤ 1 pixel here)
-    for c in range(4):
-        se_mean = math.sqrt(np.mean(se[..., c] ** 2) / se[..., c].size)
-        assert abs(diff[..., c].mean()) < 4 * se_mean + 1e-4, (c, diff[..., c].mean(), se_mean)
+    assert_same_mean(cut_img, full_img)  # whole-image means (pixels correlated over ≤ 1 pixel here)
 
 
 def _trilinear_mesh(kind, n, field):
@@ -687,11 +676,7 @@ def test_optical_depth_cut_on_trilinear_cells_drops_hidden_cells_with_bias_below
     (cut_img, n_trunc, cand_cut, n_cells), (full_img, n0, cand_full, _) = gpu_context.run(fn)
     assert n0 == 0 and n_trunc > 0.05 * n_cells, (n_trunc, n_cells)
     assert cand_cut < 0.9 * cand_full
-    diff = cut_img.rgba.astype(np.float64) - full_img.rgba
-    se = np.sqrt(cut_img.error.astype(np.float64) ** 2 + full_img.error.astype(np.float64) ** 2)
-    for c in range(4):
-        se_mean = math.sqrt(np.mean(se[..., c] ** 2) / se[..., c].size)
-        assert abs(diff[..., c].mean()) < 4 * se_mean + 1e-4, (c, diff[..., c].mean(), se_mean)
+    assert_same_mean(cut_img, full_img)
 
 
 def test_new_transfer_function_keeps_the_mesh_tables(scene, tmp_path):
