@@ -43,7 +43,7 @@ import time
 import bpy
 import numpy as np
 
-from ..scene import clip_objects, compat, particle_store, pointcloud, camera as scene_camera, volumes
+from ..scene import app_handlers, clip_objects, compat, particle_store, pointcloud, camera as scene_camera, volumes
 from . import rendering
 from ..core import camera as camera_mod
 from ..core import sampling
@@ -303,13 +303,11 @@ def _on_frame(scene, depsgraph=None):
 
 
 def register():
-    if _on_frame not in bpy.app.handlers.frame_change_post:
-        bpy.app.handlers.frame_change_post.append(_on_frame)
+    app_handlers.add("frame_change_post", _on_frame)
 
 
 def unregister():
-    if _on_frame in bpy.app.handlers.frame_change_post:
-        bpy.app.handlers.frame_change_post.remove(_on_frame)
+    app_handlers.remove("frame_change_post", _on_frame)
 
 
 def _clip(scene, p, m, depsgraph=None):

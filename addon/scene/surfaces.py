@@ -42,7 +42,7 @@ import json
 import bpy
 import numpy as np
 
-from . import compat, volumes
+from . import app_handlers, compat, volumes
 from ..core import geometry
 from ..core.errors import PBVRError, about
 from .volumes import volume_of  # noqa: F401  (surfaces.volume_of: the volume a surface belongs to)
@@ -534,10 +534,8 @@ def _on_frame_change(scene, depsgraph=None):
 
 
 def register():
-    if _on_frame_change not in bpy.app.handlers.frame_change_pre:
-        bpy.app.handlers.frame_change_pre.append(_on_frame_change)
+    app_handlers.add("frame_change_pre", _on_frame_change)
 
 
 def unregister():
-    if _on_frame_change in bpy.app.handlers.frame_change_pre:
-        bpy.app.handlers.frame_change_pre.remove(_on_frame_change)
+    app_handlers.remove("frame_change_pre", _on_frame_change)

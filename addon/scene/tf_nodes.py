@@ -61,7 +61,7 @@ import json
 import bpy
 import numpy as np
 
-from . import compat
+from . import app_handlers, compat
 from ..core import tf_graph
 from ..core import colormaps
 
@@ -411,14 +411,12 @@ def migrate_on_load(*_args):
 
 
 def register():
-    if migrate_on_load not in bpy.app.handlers.load_post:
-        bpy.app.handlers.load_post.append(migrate_on_load)
+    app_handlers.add("load_post", migrate_on_load)
 
 
 def unregister():
     global _previews
-    if migrate_on_load in bpy.app.handlers.load_post:
-        bpy.app.handlers.load_post.remove(migrate_on_load)
+    app_handlers.remove("load_post", migrate_on_load)
     if _previews is not None:
         bpy.utils.previews.remove(_previews)
         _previews = None
