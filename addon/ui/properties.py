@@ -191,8 +191,11 @@ def blender_property(st: settings.Setting):
 class PBVRRenderSettings(bpy.types.PropertyGroup):
     """The scene's render settings (``Scene.pbvr``): every one of core/settings.py's table, and the
     clip objects."""
-    __annotations__ = {st.name: blender_property(st) for st in settings.RENDER}
-    __annotations__["clip_objects"] = CollectionProperty(type=PBVRClipObject, name="Clip Objects",
+    # as text, evaluated by Blender when the class registers (what ``from __future__ import
+    # annotations`` makes of the other classes' annotations): Blender 4.2's bpy module crashes at
+    # exit when a registered class still holds a property with an update function
+    __annotations__ = {st.name: f"blender_property(settings.BY_NAME[{st.name!r}])" for st in settings.RENDER}
+    clip_objects: CollectionProperty(type=PBVRClipObject, name="Clip Objects",
                                      description="Planes and boxes that cut every PBVR volume exactly")
 
 
