@@ -76,3 +76,24 @@ write_exr({str(tmp_path / "direct.exr")!r}, image)
     assert not np.array_equal(f1["A"], f2["A"])  # the keyframed rotation moved the volume
     rc, _, err = run_cli("render", blend, "--lr", 8, "--field", "x", "--out", tmp_path / "g.exr")
     assert rc == 2 and "--field, --lr do not apply to a saved scene" in err, err
+
+
+def test_save_blend_writes_the_scene_the_render_built(tmp_path):
+    """``--save-blend``: the scene a command-line render builds, saved; rendered again from the
+    .blend it gives the same image."""
+    from conftest import DEMO
+    from pbvr.addon.core.exr import read_exr
+
+    saved = tmp_path / "built.blend"
+    rc, _, err = run_cli("render", DEMO, "--field", "density", "--size", 30, 24, "--lr", 3, "--ls", 1, "--seed", 2,
+                         "--opacity", 0.4, "--save-blend", saved, "--out", tmp_path / "a.exr", "--quiet")
+    assert rc == 0 and saved.is_file(), err
+    rc, _, err = run_cli("render", saved, "--out", tmp_path / "b.exr", "--quiet")
+    assert rc == 0, err
+    a, b = read_exr(str(tmp_path / "a.exr"))[0], read_exr(str(tmp_path / "b.exr"))[0]
+    assert a["A"].max() > 0.1
+    for c in "RGBA":
+        assert np.array_equal(a[c], b[c]), c
+    rc, _, err = run_cli("render", DEMO, "--field", "density", "--save-blend", tmp_path / "nope" / "x.blend",
+                         "--out", tmp_path / "c.exr")
+    assert rc == 2 and "does not exist" in err

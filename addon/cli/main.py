@@ -127,6 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the eigenvector that --hyperstreamlines follow")
     g.add_argument("--line-width", type=float, default=2.0, help="line width in pixels")
     g.add_argument("--line-opacity", type=float, default=1.0, help="opacity of the lines")
+    r.add_argument("--save-blend", metavar="SCENE.blend",
+                   help="also save the Blender scene this render builds, to open in Blender or render again "
+                        "with 'pbvr render SCENE.blend'")
     r.add_argument("--view-transform", default="Standard", metavar="NAME",
                    help="the Blender scene's view transform (default Standard: the PNG shows the colour map's "
                         "colours as matplotlib draws them; AgX, Filmic, ... change them, and the PNG is then "

@@ -30,6 +30,8 @@ def render_here(args, part: bool) -> dict:
         raise common.CLIError("--denoise cannot be used with a part or --stats: denoised parts do not merge (denoise "
                        "the merged image instead)")
     common.check_settings(args)
+    if getattr(args, "save_blend", None):
+        common.check_output(args.save_blend)
     mesh, field, tf, cam = common.prepare(args)
     why = streaming.supported(mesh)
     if why is None:
@@ -121,6 +123,10 @@ def _render_in_blender(args, mesh, field, tf, cam, radius, budget):
     common.settings_to_scene(args, s, particle_radius=radius, max_particles=budget)  # core/settings.py
     if s.denoise:
         denoise.setup_compositor(scene, force=True)  # again, so that a failure is reported here
+    if getattr(args, "save_blend", None):  # the scene as built, before it renders
+        import bpy
+
+        bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(args.save_blend), copy=True)
     bar = common.progress("render")
     labels = {"particles": "particles"}  # the engine's status lines -> the bar's label
 
