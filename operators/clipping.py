@@ -43,6 +43,7 @@ class PBVR_OT_clip_add(bpy.types.Operator):
                 if clip_objects.is_clip_object(scene, obj):
                     raise ClipError(f"{obj.name!r} already clips the scene")
                 clip_objects.register_clip(scene, obj, "AUTO")
+                scene.pbvr.clip_objects_index = len(scene.pbvr.clip_objects) - 1
                 return {"FINISHED"}
             box = _volume_box(context)
             centre, half = box if box is not None else (np.zeros(3), np.ones(3))
@@ -54,6 +55,7 @@ class PBVR_OT_clip_add(bpy.types.Operator):
         except ClipError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        scene.pbvr.clip_objects_index = len(scene.pbvr.clip_objects) - 1  # the new entry is the list's active one
         return {"FINISHED"}
 
 
@@ -71,6 +73,8 @@ class PBVR_OT_clip_remove(bpy.types.Operator):
         if self.index >= len(clips):
             return {"CANCELLED"}
         clips.remove(self.index)
+        s = context.scene.pbvr
+        s.clip_objects_index = max(0, min(s.clip_objects_index, len(clips) - 1))
         return {"FINISHED"}
 
 

@@ -218,6 +218,10 @@ class RecordingLayout:
             self.calls.append((name, args, kw))
             if name in ("prop", "template_color_ramp", "template_curve_mapping") and args:
                 assert args[1] in args[0].bl_rna.properties.keys(), (name, args[1])
+            if name == "operator":  # its properties are set on what it returns
+                import types
+
+                return types.SimpleNamespace()
             return RecordingLayout(self.calls) if name in ("row", "column", "box", "split") else None
 
         return call

@@ -166,3 +166,66 @@ def test_a_broken_file_is_read_once_and_its_error_shown(scene, tmp_path, monkeyp
     from pbvr.addon.ui import properties
 
     assert properties._field_search(obj.pbvr_volume, None, "") == [] and len(reads) == 1
+
+
+def test_render_settings_are_split_into_closed_sub_panels_each_row_once(scene):
+    """Render Properties > PBVR: the basics in the panel, Sampling, Performance, Colour Legend,
+    Farm and Debug as closed sub-panels; every setting of the table drawn exactly once (a header
+    checkbox or a row), in Blender's idiom (lengths in scene units, fractions as factors)."""
+    import bpy
+
+    from conftest import RecordingLayout
+    from pbvr.addon.core import settings
+    from pbvr.addon.ui import panels
+
+    ctx = types.SimpleNamespace(scene=scene, engine="PBVR")
+    drawn = {}
+    calls = []
+    panels.PBVR_PT_render.draw(types.SimpleNamespace(layout=RecordingLayout(calls)), ctx)
+    drawn["basics"] = [c[1][1] for c in calls if c[0] == "prop"]
+    scene.pbvr.sampling = "STRATIFIED"  # strata shows only then
+    for cls in panels.SETTINGS_SUBPANELS:
+        assert cls.bl_parent_id == "PBVR_PT_render" and "DEFAULT_CLOSED" in cls.bl_options
+        calls = []
+        holder = types.SimpleNamespace(layout=RecordingLayout(calls), group=cls.group)
+        cls.draw_header(holder, ctx)
+        cls.draw(holder, ctx)
+        drawn[cls.group] = [c[1][1] for c in calls if c[0] == "prop"]
+    assert [label for _, label in settings.GROUPS[1:]] == [c.bl_label for c in panels.SETTINGS_SUBPANELS] == \
+        ["Sampling", "Performance", "Colour Legend", "Farm", "Debug"]
+    flat = [n for names in drawn.values() for n in names]
+    assert sorted(flat) == sorted(s.name for s in settings.RENDER)  # each once
+    assert {"repetition_level", "subpixel_level", "target_error", "denoise"} <= set(drawn["basics"])
+    assert {"first_repetition"} == set(drawn["farm"]) and {"optical_depth_cut"} == set(drawn["debug"])
+    assert drawn["legend"][0] == "legend"  # the header's checkbox
+    rna = bpy.types.Scene.bl_rna.properties["pbvr"].fixed_type.properties
+    assert rna["particle_radius"].subtype == "DISTANCE" and rna["particle_radius"].unit == "LENGTH"
+    assert rna["legend_size"].subtype == "FACTOR"
+    vol = bpy.types.Object.bl_rna.properties["pbvr_volume"].fixed_type.properties
+    assert vol["unit_length"].unit == "LENGTH"
+    point = vol["opacity_points"].fixed_type.properties
+    assert point["alpha"].subtype == "FACTOR" and point["position"].subtype == "FACTOR"
+
+
+def test_clip_objects_are_a_list_with_add_and_remove(scene, tmp_path):
+    import bpy
+
+    from conftest import RecordingLayout
+    from pbvr.addon.ui import panels
+
+    assert bpy.ops.pbvr.clip_add(kind="PLANE") == {"FINISHED"}
+    assert bpy.ops.pbvr.clip_add(kind="BOX") == {"FINISHED"}
+    s = scene.pbvr
+    assert len(s.clip_objects) == 2 and s.clip_objects_index == 1  # the new entry is the active one
+    calls = []
+    panels.PBVR_PT_clipping.draw(types.SimpleNamespace(layout=RecordingLayout(calls)),
+                                 types.SimpleNamespace(scene=scene))
+    lists = [c for c in calls if c[0] == "template_list"]
+    assert len(lists) == 1 and lists[0][1][0] == "PBVR_UL_clip_objects" and lists[0][1][3:] == ("clip_objects", s,
+                                                                                               "clip_objects_index")
+    item_calls = []
+    panels.PBVR_UL_clip_objects.draw_item(None, bpy.context, RecordingLayout(item_calls), s, s.clip_objects[0], 0,
+                                          s, "clip_objects_index", 0)
+    assert [c[1][1] for c in item_calls if c[0] == "prop"] == ["enabled", "object", "kind"]
+    assert bpy.ops.pbvr.clip_remove(index=1) == {"FINISHED"}
+    assert len(s.clip_objects) == 1 and s.clip_objects_index == 0

@@ -31,8 +31,9 @@ class Setting:
     (identifier, label, description); the command line takes the identifiers in lower case, "_" as
     "-"). ``needs``: (another setting, its value; None: any value but off) without which this one
     does nothing: the panel greys the row out (``panel="enabled"``) or hides it (``"shown"``), the
-    command line checks the value only then. ``section``: rows of one section stand together in the
-    panel (a separator between sections). ``paths``: the paths that accept a value other than the
+    command line checks the value only then; ``panel="header"``: the row is the sub-panel's header
+    checkbox. ``group``: the Render panel's sub-panel it stands in (:data:`GROUPS`; "basics": the
+    panel itself). ``unit``: Blender's unit of a float (``LENGTH``). ``paths``: the paths that accept a value other than the
     default (the command line refuses it with ``--path stored`` otherwise); ``partitioned``: whether
     the partitioned path accepts it. ``meta``: the render meta's key (None: not recorded by this
     table); ``summary``: the command line summary's key (None: not in it); ``identity``: a part's
@@ -58,7 +59,8 @@ class Setting:
     metavar: str | None = None
     needs: tuple | None = None
     panel: str | None = "row"
-    section: int = 0
+    group: str = "basics"
+    unit: str | None = None
     paths: tuple = BOTH
     partitioned: bool = True
     meta: str | None = None
@@ -125,10 +127,10 @@ RENDER: tuple[Setting, ...] = (
     Setting("particle_radius", "float", 0.0, "Particle Radius",
             "World radius r of a particle; 0 = half a subpixel at the volume", min=0.0, precision=6,
             flag="--radius", cli_help="particle radius (default: half a subpixel)", meta="particle_radius",
-            summary="radius", identity="radius"),
+            summary="radius", identity="radius", group="sampling", subtype="DISTANCE"),
     Setting("seed", "int", 0, "Seed", "The same seed gives the same image", min=0, flag="--seed",
             cli_help="random seed: the same seed gives the same image", meta="seed", summary="seed",
-            identity="seed"),
+            identity="seed", group="sampling"),
     Setting("sampling", "enum", "INDEPENDENT", "Sampling", "How the repetitions' random numbers relate", items=(
         ("INDEPENDENT", "Independent", "Independent repetitions"),
         ("STRATIFIED", "Stratified", "Repetitions in groups of Strata drawn as a Latin hypercube (streaming path; "
@@ -138,19 +140,19 @@ RENDER: tuple[Setting, ...] = (
         identity="sampling+strata",
         cli_help="stratified: repetitions in groups of --strata drawn as a Latin hypercube, each still exact, the "
                  "error from the spread between groups (streaming path only; it lowers the error of I-PBR's ray "
-                 "events, and of particles only where they are large against their cells' blocks)"),
+                 "events, and of particles only where they are large against their cells' blocks)", group="sampling"),
     Setting("strata", "int", DEFAULT_STRATA, "Strata",
             "G: repetitions per stratified group; the error comes from the spread between groups",
             min=1, max=MAX_STRATA, flag="--strata", cli_help="repetitions per stratified group G (1..256)",
-            needs=("sampling", "stratified"), panel="shown", paths=STREAMING, meta="strata", summary="strata"),
+            needs=("sampling", "stratified"), panel="shown", paths=STREAMING, meta="strata", summary="strata", group="sampling"),
     Setting("first_repetition", "int", 0, "First Repetition",
             "Render repetitions [this, this + Repetition Level) of the seed's streams: a part of a bigger "
             "render, merged exactly by 'python -m pbvr merge' (0: a whole render)", min=0,
             flag="--first-repetition", metavar="K", cli_group="parts", summary="first_repetition",
-            cli_help="render repetitions [K, K + N) of the seed's streams: a part, merged exactly by 'merge'"),
+            cli_help="render repetitions [K, K + N) of the seed's streams: a part, merged exactly by 'merge'", group="farm"),
     Setting("viewport_divisor", "int", 4, "Viewport Divisor",
             "While the view moves the viewport renders at 1/this of its resolution, refined to full "
-            "resolution when it stops", min=1, max=16),
+            "resolution when it stops", min=1, max=16, group="performance"),
     Setting("shading", "enum", "LAMBERT", "Shading", "", items=(
         ("NONE", "None", "Transfer-function colour only"),
         ("LAMBERT", "Lambert", "Diffuse shading from the field gradient and the scene's sun"),
@@ -158,18 +160,18 @@ RENDER: tuple[Setting, ...] = (
         cli_help="Lambert shading by the field's gradient under a headlight (default), or none"),
     Setting("target_error", "float", 0.0, "Target Error",
             "Add repetitions until the RMS standard error is at most this; 0 = off", min=0.0, precision=5,
-            section=1, flag="--target-error", partitioned=False, meta="target_error", summary="target_error",
+            flag="--target-error", partitioned=False, meta="target_error", summary="target_error",
             zero_is_off=True,
             cli_help="add repetitions until the RMS standard error is at most this"),
     Setting("max_repetitions", "int", 1024, "Max Repetitions", "Cap on repetitions when a target error is set",
-            min=1, section=1, needs=("target_error", None), panel="enabled", flag="--max-repetitions",
+            min=1, needs=("target_error", None), panel="enabled", flag="--max-repetitions",
             cli_help="cap for --target-error"),
     Setting("max_particles", "int", 0, "Max Particles",
             "Budget of expected particles (streaming: candidates) per frame, checked before any work; 0 = the "
-            "path's default (streaming: a time bound, stored: tied to free memory)", min=0, section=1,
+            "path's default (streaming: a time bound, stored: tied to free memory)", min=0,
             flag="--max-particles",
             cli_help="budget of expected particles (streaming: candidates) per frame, checked before any work "
-                     "(default: streaming 2e9 candidates, a time bound; stored: tied to free memory)"),
+                     "(default: streaming 2e9 candidates, a time bound; stored: tied to free memory)", group="performance"),
     Setting("render_path", "enum", "AUTO", "Path", "How particles are made and drawn; every render reports the "
             "path it took", items=(
                 ("AUTO", "Automatic", "Streaming where every volume's cells have a GPU sampler, else stored particles"),
@@ -177,16 +179,16 @@ RENDER: tuple[Setting, ...] = (
                                            "(tetrahedra)"),
                 ("STORED", "Stored Particles", "Particles generated on the CPU, stored, uploaded and drawn as point "
                                                "sprites"),
-            ), section=1, flag="--path",
+            ), flag="--path",
             cli_help="streaming (particles made and drawn on the GPU, tetrahedra), stored particles, or auto: "
-                     "streaming where the mesh allows it; the summary's 'path' says which ran"),
+                     "streaming where the mesh allows it; the summary's 'path' says which ran", group="performance"),
     Setting("method", "enum", DEFAULT_METHOD.upper(), "Method",
             "How the streaming path draws tetrahedra; every method converges to the same exact image",
-            items=tuple((m.name.upper(), m.label, m.description) for m in METHOD_TABLE.values()), section=1,
+            items=tuple((m.name.upper(), m.label, m.description) for m in METHOD_TABLE.values()),
             flag="--method", paths=STREAMING, partitioned=False, meta="method", summary="method",
             cli_help="streaming path: object-space particles (opbr, the default), image-space exact ray events per "
                      "tetrahedron (ipbr), or per cell the cheaper (hybrid: faster where cells are optically thick, "
-                     "O-PBR elsewhere; bench/results/methods.md)"),
+                     "O-PBR elsewhere; bench/results/methods.md)", group="performance"),
     Setting("device", "enum", "GPU", "Device",
             "Which device renders the streaming path (the environment variable PBVR_DEVICE, where set, "
             "overrides it)", items=(
@@ -194,36 +196,39 @@ RENDER: tuple[Setting, ...] = (
                                       "and the engine renders the scene, else the GPU"),
                 ("GPU", "GPU", "The GPU's kernels"),
                 ("CPU", "CPU", "The CPU engine (numba); an error where it cannot render the scene"),
-            ), section=1, flag="--device", cli_default=None, paths=STREAMING, summary="device",
+            ), flag="--device", cli_default=None, paths=STREAMING, summary="device",
             cli_help="streaming path: the GPU's kernels, the CPU engine (numba), or auto: the CPU engine where the "
-                     "GPU is a software rasteriser such as llvmpipe (default: PBVR_DEVICE, else gpu)"),
+                     "GPU is a software rasteriser such as llvmpipe (default: PBVR_DEVICE, else gpu)", group="performance"),
     Setting("optical_depth_cut", "float", OPTICAL_DEPTH_CUT, "Optical Depth Cut",
             "Streaming: leave out cells that every ray reaches only through more optical depth than this (bias "
-            "≤ e^-cut of the brightest colour: 9.5 gives < 1e-4); 0 = off", min=0.0, soft_max=30.0, section=1,
-            paths=STREAMING, meta="optical_depth_cut", identity="optical_depth_cut"),
+            "≤ e^-cut of the brightest colour: 9.5 gives < 1e-4); 0 = off", min=0.0, soft_max=30.0,
+            paths=STREAMING, meta="optical_depth_cut", identity="optical_depth_cut", group="debug"),
     Setting("denoise", "bool", False, "Denoise",
             "Also write the Denoising Albedo and Denoising Normal passes and denoise the render in the "
             "compositor (a Denoise node, OpenImageDenoise); biased: it can smear thin structures and sharp "
-            "colour steps", section=1, flag="--denoise", partitioned=False, summary="denoised",
+            "colour steps", flag="--denoise", partitioned=False, summary="denoised",
             cli_help="denoise in Blender's compositor (Denoise node, OpenImageDenoise, with the Denoising Albedo and "
                      "Normal passes; alpha by a second node): R G B A are then the denoised image (biased: it can "
                      "smear thin structures and sharp TF steps), raw.R/G/B/A the render as without --denoise, "
                      "albedo.* and normal.* the passes; --png shows the denoised image"),
     Setting("legend", "bool", False, "Colour Legend",
             "Composite a scalar bar of the first volume's transfer function into the Combined pass (field, range, "
-            "ticks, data time of a series)", section=2, flag="--legend", cli_group="legend", partitioned=False,
-            cli_help="draw a scalar bar (field, range, ticks, data time)"),
+            "ticks, data time of a series)", flag="--legend", cli_group="legend", partitioned=False,
+            cli_help="draw a scalar bar (field, range, ticks, data time)", group="legend", panel="header"),
     Setting("legend_position", "enum", "TOP_RIGHT", "Legend Position", "", items=(
         ("TOP_LEFT", "Top Left", ""), ("TOP_RIGHT", "Top Right", ""),
         ("BOTTOM_LEFT", "Bottom Left", ""), ("BOTTOM_RIGHT", "Bottom Right", ""),
-    ), section=2, needs=("legend", None), panel="enabled", flag="--legend-position", cli_group="legend",
-        cli_help="the image corner the bar stands in"),
+    ), needs=("legend", None), panel="enabled", flag="--legend-position", cli_group="legend",
+        cli_help="the image corner the bar stands in", group="legend"),
     Setting("legend_size", "float", 0.4, "Legend Size", "Height of the colour bar as a fraction of the image height",
-            min=0.05, max=1.0, subtype="FACTOR", section=2, needs=("legend", None), panel="enabled",
+            min=0.05, max=1.0, subtype="FACTOR", needs=("legend", None), panel="enabled",
             flag="--legend-size", metavar="F", cli_group="legend",
-            cli_help="bar height as a fraction of the image height (default 0.4)"),
+            cli_help="bar height as a fraction of the image height (default 0.4)", group="legend"),
 )
 BY_NAME = {s.name: s for s in RENDER}
+# the Render panel's sub-panels, in order (the basics stand in the panel itself, open; the rest closed)
+GROUPS = (("basics", "PBVR"), ("sampling", "Sampling"), ("performance", "Performance"), ("legend", "Colour Legend"),
+          ("farm", "Farm"), ("debug", "Debug"))
 FLAGGED = tuple(s for s in RENDER if s.flag)
 
 Options = dataclasses.make_dataclass(

@@ -51,22 +51,46 @@ class PBVR_PT_render(RenderPropertiesPanel, bpy.types.Panel):
         warning = rendering.view_warning(context.scene)
         if warning:
             self.layout.label(text=warning, icon="ERROR")
-        col = self.layout.column(align=True)
-        col.use_property_split = True
-        section = 0
-        for st in settings.RENDER:  # core/settings.py: the table's order, a separator between sections
-            if st.panel is None or (st.panel == "shown" and not settings.needs_met(st, s)):
-                continue
-            if st.section != section:
-                col.separator()
-                section = st.section
-            row = col
-            if st.panel == "enabled":
-                row = col.column()
-                row.enabled = settings.needs_met(st, s)
-            row.prop(s, st.name)
-            if st.name == "subpixel_level":
-                col.label(text=f"Samples per pixel M = Lr·Ls² = {s.repetition_level * s.subpixel_level ** 2}")
+        draw_settings(self.layout, s, "basics")
+
+
+def draw_settings(layout, s, group: str) -> None:
+    """The rows of one group of the settings table (core/settings.py), in its order: a row greyed
+    out or hidden while the setting it needs is off (``needs``); the header checkbox is not a row."""
+    col = layout.column(align=True)
+    col.use_property_split = True
+    for st in settings.RENDER:
+        if st.group != group or st.panel in (None, "header") or (st.panel == "shown" and not settings.needs_met(st, s)):
+            continue
+        row = col
+        if st.panel == "enabled":
+            row = col.column()
+            row.enabled = settings.needs_met(st, s)
+        row.prop(s, st.name)
+        if st.name == "subpixel_level":
+            col.label(text=f"Samples per pixel M = Lr·Ls² = {s.repetition_level * s.subpixel_level ** 2}")
+
+
+class SettingsSubPanel(RenderPropertiesPanel):
+    """A closed sub-panel of Render Properties > PBVR with one group of the settings table; a
+    setting of the group with ``panel="header"`` is its header's checkbox."""
+
+    bl_parent_id = "PBVR_PT_render"
+    bl_options = {"DEFAULT_CLOSED"}
+    group = ""
+
+    def draw_header(self, context):
+        head = next((st for st in settings.RENDER if st.group == self.group and st.panel == "header"), None)
+        if head is not None:
+            self.layout.prop(context.scene.pbvr, head.name, text="")
+
+    def draw(self, context):
+        draw_settings(self.layout, context.scene.pbvr, self.group)
+
+
+SETTINGS_SUBPANELS = tuple(
+    type(f"PBVR_PT_render_{group}", (SettingsSubPanel, bpy.types.Panel), {"bl_label": label, "group": group})
+    for group, label in settings.GROUPS[1:])
 
 
 def draw_volume_settings(layout, obj):
@@ -193,24 +217,34 @@ class PBVR_PT_sidebar(SidebarPanel, bpy.types.Panel):
             layout.label(text="Set Render Engine to PBVR to render volumes", icon="INFO")
 
 
+class PBVR_UL_clip_objects(bpy.types.UIList):
+    """The scene's clip objects: on/off, the object and how it clips."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.prop(item, "enabled", text="")
+        row.prop(item, "object", text="", emboss=False)
+        row.prop(item, "kind", text="")
+
+
 class PBVR_PT_clipping(RenderPropertiesPanel, bpy.types.Panel):
     bl_label = "Clipping"
     bl_parent_id = "PBVR_PT_render"
 
     def draw(self, context):
         layout = self.layout
-        clips = context.scene.pbvr.clip_objects
-        for i, e in enumerate(clips):
-            row = layout.row(align=True)
-            row.prop(e, "enabled", text="")
-            row.prop(e, "object", text="")
-            row.prop(e, "kind", text="")
-            row.operator("pbvr.clip_remove", icon="X", text="").index = i
-        row = layout.row(align=True)
-        row.operator("pbvr.clip_add", icon="EMPTY_SINGLE_ARROW", text="Plane").kind = "PLANE"
-        row.operator("pbvr.clip_add", icon="CUBE", text="Box").kind = "BOX"
-        row.operator("pbvr.clip_add", icon="OBJECT_DATA", text="Active").kind = "ACTIVE"
-        if clips:
+        s = context.scene.pbvr
+        row = layout.row()
+        row.template_list("PBVR_UL_clip_objects", "", s, "clip_objects", s, "clip_objects_index", rows=3)
+        col = row.column(align=True)
+        col.operator("pbvr.clip_add", icon="EMPTY_SINGLE_ARROW", text="").kind = "PLANE"
+        col.operator("pbvr.clip_add", icon="CUBE", text="").kind = "BOX"
+        col.operator("pbvr.clip_add", icon="OBJECT_DATA", text="").kind = "ACTIVE"
+        col.separator()
+        remove = col.column()
+        remove.enabled = 0 <= s.clip_objects_index < len(s.clip_objects)
+        remove.operator("pbvr.clip_remove", icon="REMOVE", text="").index = s.clip_objects_index
+        if s.clip_objects:
             layout.label(text="The volume is kept inside every enabled plane and box", icon="INFO")
 
 
@@ -228,4 +262,5 @@ class PBVR_PT_cycles(SidebarPanel, bpy.types.Panel):
             col.label(text=f"{int(rep['transparent_bounces'])} transparent bounces, {int(rep['samples'])} samples")
 
 
-CLASSES = (PBVR_PT_render, PBVR_PT_clipping, PBVR_PT_volume, PBVR_PT_sidebar, PBVR_PT_cycles)
+CLASSES = (PBVR_UL_clip_objects, PBVR_PT_render) + SETTINGS_SUBPANELS + (PBVR_PT_clipping, PBVR_PT_volume, PBVR_PT_sidebar,
+                                                          PBVR_PT_cycles)

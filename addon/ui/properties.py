@@ -71,9 +71,9 @@ def _colors_changed(self, context):  # a colour map or preset loads into the gra
 
 class PBVROpacityPoint(bpy.types.PropertyGroup):
     position: FloatProperty(name="Position", description="Place in the scalar range, 0 = min, 1 = max",
-                            default=0.0, min=0.0, max=1.0, update=_opacity_changed)
+                            default=0.0, min=0.0, max=1.0, subtype="FACTOR", update=_opacity_changed)
     alpha: FloatProperty(name="Opacity", description="Opacity of a slab of one unit length",
-                         default=0.0, min=0.0, max=1.0, update=_opacity_changed)
+                         default=0.0, min=0.0, max=1.0, subtype="FACTOR", update=_opacity_changed)
 
 
 class PBVRVolumeSettings(bpy.types.PropertyGroup):
@@ -108,7 +108,7 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
                                          "(addon/scene/tf_nodes.py); none in files saved before it existed")
     histogram_log: BoolProperty(name="Log Histogram", default=False,
                                 description="Histogram bar heights as log10(1 + count)")
-    particle_radius: FloatProperty(name="Particle Radius", default=0.0, min=0.0, precision=6,
+    particle_radius: FloatProperty(name="Particle Radius", default=0.0, min=0.0, precision=6, subtype="DISTANCE",
                                    description="This volume's particle radius r in its local units; 0 = the "
                                                "scene's Particle Radius (or automatic). Overlapping volumes "
                                                "with different radii fuse exactly")
@@ -125,7 +125,7 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
                                    description="The expression's curves, ';'-separated: "
                                                "a=FIELD:s0,a0,s1,a1,... (data units; FIELD[COMPONENT])")
     unit_length: FloatProperty(name="Unit Length", default=1.0, min=1e-30, soft_min=1e-6,
-                               precision=5,
+                               precision=5, subtype="DISTANCE",
                                description="Thickness (world units) of the slab the opacity is given for")
     center: bpy.props.FloatVectorProperty(name="Centre", size=3, default=(0.0, 0.0, 0.0),
                                           description="Mesh centre the object's local coordinates start from")
@@ -176,7 +176,7 @@ _UPDATES = {"denoise": _denoise_changed}  # the settings whose change does more 
 def blender_property(st: settings.Setting):
     """The Blender property of a render setting of the table (core/settings.py)."""
     kw = {"name": st.label, "description": st.help, "default": st.default}
-    for k in ("min", "max", "soft_min", "soft_max", "precision", "subtype"):
+    for k in ("min", "max", "soft_min", "soft_max", "precision", "subtype", "unit"):
         if getattr(st, k) is not None:
             kw[k] = getattr(st, k)
     if st.name in _UPDATES:
@@ -197,6 +197,8 @@ class PBVRRenderSettings(bpy.types.PropertyGroup):
     __annotations__ = {st.name: f"blender_property(settings.BY_NAME[{st.name!r}])" for st in settings.RENDER}
     clip_objects: CollectionProperty(type=PBVRClipObject, name="Clip Objects",
                                      description="Planes and boxes that cut every PBVR volume exactly")
+    clip_objects_index: IntProperty(name="Active Clip Object", default=0, min=0,
+                                    description="The clip object selected in the Clipping list")
 
 
 CLASSES = (PBVROpacityPoint, PBVRVolumeSettings, PBVRClipObject, PBVRRenderSettings)
