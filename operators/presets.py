@@ -6,7 +6,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..addon.core.transfer_function import TransferFunction
 from .common import NeedsActiveVolume, reports_errors
-from ..addon.scene import volumes
+from ..addon.scene import opacity_settings, volumes
 from ..addon.ui import quality_presets
 
 
@@ -80,6 +80,33 @@ class PBVR_OT_opacity_point_remove(_OpacityPointOperator, bpy.types.Operator):
             points.remove(len(points) - 1)
 
 
+class PBVR_OT_opacity_curve_add(NeedsActiveVolume, bpy.types.Operator):
+    """Add a curve to the opacity expression, on the volume's field, with its own curve widget"""
+
+    bl_idname = "pbvr.opacity_curve_add"
+    bl_label = "Add Opacity Curve"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @reports_errors
+    def execute(self, context):
+        opacity_settings.add_curve(volumes.active_volume(context))
+        return {"FINISHED"}
+
+
+class PBVR_OT_opacity_curve_remove(NeedsActiveVolume, bpy.types.Operator):
+    """Remove the selected curve of the opacity expression"""
+
+    bl_idname = "pbvr.opacity_curve_remove"
+    bl_label = "Remove Opacity Curve"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @reports_errors
+    def execute(self, context):
+        obj = volumes.active_volume(context)
+        opacity_settings.remove_curve(obj, obj.pbvr_volume.opacity_curve_index)
+        return {"FINISHED"}
+
+
 class PBVR_OT_quality_preset_add(AddPresetBase, bpy.types.Operator):
     """Save the render quality settings (repetitions, subpixels, target error) as a preset, or remove one"""
 
@@ -91,4 +118,5 @@ class PBVR_OT_quality_preset_add(AddPresetBase, bpy.types.Operator):
     preset_subdir = quality_presets.PRESET_SUBDIR
 
 
-CLASSES = (PBVR_OT_quality_preset_add, PBVR_OT_load_preset, PBVR_OT_save_preset, PBVR_OT_opacity_point_add, PBVR_OT_opacity_point_remove)
+CLASSES = (PBVR_OT_quality_preset_add, PBVR_OT_load_preset, PBVR_OT_save_preset, PBVR_OT_opacity_point_add,
+           PBVR_OT_opacity_point_remove, PBVR_OT_opacity_curve_add, PBVR_OT_opacity_curve_remove)

@@ -64,7 +64,7 @@ def pytest_terminal_summary(terminalreporter):
 BLENDER_FACING = {
     "test_render_pbvr", "test_viewport", "test_viewport_legend", "test_panels", "test_tf_graph",
     "test_denoise", "test_cycles", "test_blend", "test_cli", "test_extension_package", "test_animation",
-    "test_colour", "test_camera_settings", "test_eye_on_node", "test_line_colors", "test_import", "test_operator_poll", "test_cli_frames", "test_quality_presets",
+    "test_colour", "test_camera_settings", "test_eye_on_node", "test_line_colors", "test_import", "test_operator_poll", "test_cli_frames", "test_quality_presets", "test_opacity_curves",
 }
 
 

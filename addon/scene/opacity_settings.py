@@ -12,7 +12,7 @@ Scripts set them with :func:`set_opacity`; renders read them through
 """
 from __future__ import annotations
 
-from . import volumes
+from . import tf_nodes, volumes
 from ..core import opacity as core_opacity
 
 
@@ -35,3 +35,31 @@ def set_opacity(obj, field: str = "", component: str = "", expression: str = "",
 def _spec(c: core_opacity.OpacityCurve) -> str:
     fld = f"{c.field}[{c.component}]" if c.component else c.field
     return f"{c.name}={fld}:" + ",".join(repr(float(v)) for v in c.describe()["points"])
+
+
+def add_curve(obj, name: str = "", field: str = "", component: str = "", x=(0.0, 1.0), a=(0.0, 0.5)):
+    """A new curve of the volume's opacity expression, with its curve widget: ``name`` (default the
+    first free letter), on ``field`` (default the volume's field), knots ``x`` on [0, 1] of the
+    field's data range with opacities ``a``. The new item, made the list's active one."""
+    s = obj.pbvr_volume
+    taken = {c.name for c in s.opacity_curve_list}
+    name = name or next(ch for ch in "abcdefghijklmnopqrstuvwxyz" if ch not in taken)
+    if name in taken:
+        raise core_opacity.OpacityExpressionError(f"the volume already has an opacity curve named {name!r}")
+    core_opacity.OpacityCurve(name, field or s.field, component, [0.0, 1.0], [0.0, 0.0])  # checks the name
+    item = s.opacity_curve_list.add()
+    item.name, item.field = name, field or s.field
+    item.component = core_opacity.fields.normalize_component(component) or "magnitude" if component else s.component
+    tf_nodes.add_curve_node(obj, item, x, a)
+    s.opacity_curve_index = len(s.opacity_curve_list) - 1
+    return item
+
+
+def remove_curve(obj, index: int) -> None:
+    """Remove curve ``index`` of the volume's list, and its widget's node."""
+    s = obj.pbvr_volume
+    if not 0 <= index < len(s.opacity_curve_list):
+        return
+    tf_nodes.remove_curve_node(s, s.opacity_curve_list[index])
+    s.opacity_curve_list.remove(index)
+    s.opacity_curve_index = max(0, min(s.opacity_curve_index, len(s.opacity_curve_list) - 1))

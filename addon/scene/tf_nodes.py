@@ -421,3 +421,49 @@ def unregister():
         bpy.utils.previews.remove(_previews)
         _previews = None
     HISTOGRAMS.clear()
+
+
+# -- the opacity expression's curves, one curve widget each ---------------------------------------
+CURVE_NODE_PREFIX = "Opacity Curve "
+
+
+def curve_node(settings, item):
+    """The Float Curve node of one of the volume's opacity-expression curves (None: none yet)."""
+    tree = tree_of(settings)
+    return tree.nodes.get(item.node) if tree is not None and item.node else None
+
+
+def add_curve_node(obj, item, x=(0.0, 1.0), a=(0.0, 0.5)) -> None:
+    """Give a curve item its node in the volume's node group: knots (x on [0, 1] of the field's
+    data range, opacity a)."""
+    tree = ensure_tree(obj)
+    node = tree.nodes.new("ShaderNodeFloatCurve")
+    node.name = node.label = CURVE_NODE_PREFIX + item.name
+    node.location = (300.0, -300.0 * len([n for n in tree.nodes if n.name.startswith(CURVE_NODE_PREFIX)]))
+    item.node = node.name
+    write_curve(node, x, a)
+
+
+def remove_curve_node(settings, item) -> None:
+    node = curve_node(settings, item)
+    if node is not None:
+        node.id_data.nodes.remove(node)
+
+
+def curve_list_specs(settings, mesh) -> list[str]:
+    """The opacity curves of the volume's curve list as specs (``name=FIELD[COMPONENT]:s0,a0,...``
+    in data units): each widget's knots on [0, 1] spread over its field's data range on ``mesh``."""
+    from ..core.transfer_function import data_range
+
+    specs = []
+    for item in settings.opacity_curve_list:
+        node = curve_node(settings, item)
+        if node is None:
+            continue
+        sf = mesh.scalar_field(item.field, item.component or None)
+        lo, hi = data_range(*sf.range)
+        x, a = read_curve(node)
+        pts = ",".join(f"{lo + float(xi) * (hi - lo)!r},{float(ai)!r}" for xi, ai in zip(x, a))
+        fld = f"{sf.name}[{sf.component}]" if sf.component else sf.name
+        specs.append(f"{item.name}={fld}:{pts}")
+    return specs

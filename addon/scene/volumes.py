@@ -312,8 +312,17 @@ def settings_opacity(settings, mesh, field, tf):
     if not expr and not ofield:
         return tf
     comp = settings.opacity_component if ofield else ""
-    return opacity_mod.build(tf, mesh, ofield if not expr else "", comp, expr,
-                              opacity_mod.split_curves(settings.opacity_curves), color_field=field)
+    return opacity_mod.build(tf, mesh, ofield if not expr else "", comp, expr, opacity_curves(settings, mesh),
+                              color_field=field)
+
+
+def opacity_curves(settings, mesh) -> list[str]:
+    """The opacity expression's curves: those typed in ``opacity_curves`` and those of the curve
+    list (one curve widget each); a listed curve takes the place of a typed one of its name."""
+    listed = tf_nodes.curve_list_specs(settings, mesh)
+    names = {c.split("=", 1)[0].strip() for c in listed}
+    typed = [c for c in opacity_mod.split_curves(settings.opacity_curves) if c.split("=", 1)[0].strip() not in names]
+    return typed + listed
 
 
 def file_info(settings):

@@ -11,7 +11,7 @@ import bpy
 
 from ..core import settings
 from ..render import rendering
-from ..scene import volumes
+from ..scene import tf_nodes, volumes
 from . import quality_presets
 from .panel_base import RenderPropertiesPanel, SidebarPanel
 
@@ -93,6 +93,31 @@ SETTINGS_SUBPANELS = tuple(
     for group, label in settings.GROUPS[1:])
 
 
+class PBVR_UL_opacity_curves(bpy.types.UIList):
+    """The opacity expression's curves: the name the expression uses, the field and component."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.prop(item, "name", text="", emboss=False)
+        row.prop(item, "field", text="")
+        row.prop(item, "component", text="")
+
+
+def draw_opacity_curves(layout, obj) -> None:
+    """The list of the expression's curves with + and -, and the active one's curve widget (x over
+    its field's data range, opacity up)."""
+    s = obj.pbvr_volume
+    row = layout.row()
+    row.template_list("PBVR_UL_opacity_curves", "", s, "opacity_curve_list", s, "opacity_curve_index", rows=2)
+    col = row.column(align=True)
+    col.operator("pbvr.opacity_curve_add", icon="ADD", text="")
+    col.operator("pbvr.opacity_curve_remove", icon="REMOVE", text="")
+    if 0 <= s.opacity_curve_index < len(s.opacity_curve_list):
+        node = tf_nodes.curve_node(s, s.opacity_curve_list[s.opacity_curve_index])
+        if node is not None:
+            layout.template_curve_mapping(node, "mapping")
+
+
 def draw_volume_settings(layout, obj):
     s = obj.pbvr_volume
     col = layout.column()
@@ -107,7 +132,13 @@ def draw_volume_settings(layout, obj):
         sub.prop(s, "opacity_component")
     col.prop(s, "opacity_expression")
     if s.opacity_expression:
-        col.prop(s, "opacity_curves")
+        draw_opacity_curves(layout, obj)
+        if s.opacity_curves:  # curves typed as text (scripts, older files)
+            col = layout.column()
+            col.use_property_split = True
+            col.prop(s, "opacity_curves")
+        col = layout.column()
+        col.use_property_split = True
     col.prop(s, "unit_length")
     col.prop(s, "particle_radius")
     col.prop(s, "nan_policy")
@@ -160,8 +191,6 @@ def draw_volume_settings(layout, obj):
 def draw_graphical_tf(box, obj):
     """The colour ramp, the histogram and the opacity curve of the volume's node group
     (addon/scene/tf_nodes.py); the numeric points for a volume that has none yet."""
-    from ..scene import tf_nodes
-
     s = obj.pbvr_volume
     tree = tf_nodes.tree_of(s)
     if tree is None:
@@ -262,5 +291,5 @@ class PBVR_PT_cycles(SidebarPanel, bpy.types.Panel):
             col.label(text=f"{int(rep['transparent_bounces'])} transparent bounces, {int(rep['samples'])} samples")
 
 
-CLASSES = (PBVR_UL_clip_objects, PBVR_PT_render) + SETTINGS_SUBPANELS + (PBVR_PT_clipping, PBVR_PT_volume, PBVR_PT_sidebar,
+CLASSES = (PBVR_UL_clip_objects, PBVR_UL_opacity_curves, PBVR_PT_render) + SETTINGS_SUBPANELS + (PBVR_PT_clipping, PBVR_PT_volume, PBVR_PT_sidebar,
                                                           PBVR_PT_cycles)

@@ -51,6 +51,10 @@ def _field_search(self, context, edit_text):
     return [n for n in info.fields if edit_text.lower() in n.lower()]
 
 
+def _curve_field_search(self, context, edit_text):  # an opacity curve's field: its volume's fields
+    return _field_search(self.id_data.pbvr_volume, context, edit_text)
+
+
 def _denoise_changed(self, context):  # the compositor's Denoise node on or off (addon/render/denoise.py)
     from ..render import denoise
 
@@ -74,6 +78,18 @@ class PBVROpacityPoint(bpy.types.PropertyGroup):
                             default=0.0, min=0.0, max=1.0, subtype="FACTOR", update=_opacity_changed)
     alpha: FloatProperty(name="Opacity", description="Opacity of a slab of one unit length",
                          default=0.0, min=0.0, max=1.0, subtype="FACTOR", update=_opacity_changed)
+
+
+class PBVROpacityCurve(bpy.types.PropertyGroup):
+    """One curve of the opacity expression: its name in the expression, the field it reads, and a
+    curve widget (a node of the volume's transfer-function node group) over that field's range."""
+
+    name: StringProperty(name="Name", default="a", description="The curve's name in the opacity expression")
+    field: StringProperty(name="Field", default="", search=_curve_field_search, description="The field the curve reads")
+    component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude",
+                            description="Component of the field")
+    node: StringProperty(name="Curve Node", default="", options={"HIDDEN"},
+                         description="The curve's node in the transfer-function node group")
 
 
 class PBVRVolumeSettings(bpy.types.PropertyGroup):
@@ -122,8 +138,13 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
                                                    "or 0.5*a + 0.5*b (+ - * / **, min, max; non-decreasing in "
                                                    "each curve); replaces the opacity field")
     opacity_curves: StringProperty(name="Opacity Curves", default="",
-                                   description="The expression's curves, ';'-separated: "
-                                               "a=FIELD:s0,a0,s1,a1,... (data units; FIELD[COMPONENT])")
+                                   description="The expression's curves as text, ';'-separated: "
+                                               "a=FIELD:s0,a0,s1,a1,... (data units; FIELD[COMPONENT]); a curve "
+                                               "of the list below takes the place of one of its name")
+    opacity_curve_list: CollectionProperty(type=PBVROpacityCurve, name="Opacity Curves",
+                                           description="The expression's curves, each with a curve widget")
+    opacity_curve_index: IntProperty(name="Active Opacity Curve", default=0, min=0,
+                                     description="The curve shown in the widget")
     unit_length: FloatProperty(name="Unit Length", default=1.0, min=1e-30, soft_min=1e-6,
                                precision=5, subtype="DISTANCE",
                                description="Thickness (world units) of the slab the opacity is given for")
@@ -201,7 +222,7 @@ class PBVRRenderSettings(bpy.types.PropertyGroup):
                                     description="The clip object selected in the Clipping list")
 
 
-CLASSES = (PBVROpacityPoint, PBVRVolumeSettings, PBVRClipObject, PBVRRenderSettings)
+CLASSES = (PBVROpacityPoint, PBVROpacityCurve, PBVRVolumeSettings, PBVRClipObject, PBVRRenderSettings)
 
 
 def register():
