@@ -80,31 +80,35 @@ class PBVR_OT_opacity_point_remove(_OpacityPointOperator, bpy.types.Operator):
             points.remove(len(points) - 1)
 
 
-class PBVR_OT_opacity_curve_add(NeedsActiveVolume, bpy.types.Operator):
+class _OpacityCurveOperator(NeedsActiveVolume):
+    """An edit of the active volume's list of opacity-expression curves (``change``), undoable."""
+
+    bl_options = {"REGISTER", "UNDO"}
+
+    @reports_errors
+    def execute(self, context):
+        self.change(volumes.active_volume(context))
+        return {"FINISHED"}
+
+
+class PBVR_OT_opacity_curve_add(_OpacityCurveOperator, bpy.types.Operator):
     """Add a curve to the opacity expression, on the volume's field, with its own curve widget"""
 
     bl_idname = "pbvr.opacity_curve_add"
     bl_label = "Add Opacity Curve"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @reports_errors
-    def execute(self, context):
-        opacity_settings.add_curve(volumes.active_volume(context))
-        return {"FINISHED"}
+    def change(self, obj):
+        opacity_settings.add_curve(obj)
 
 
-class PBVR_OT_opacity_curve_remove(NeedsActiveVolume, bpy.types.Operator):
+class PBVR_OT_opacity_curve_remove(_OpacityCurveOperator, bpy.types.Operator):
     """Remove the selected curve of the opacity expression"""
 
     bl_idname = "pbvr.opacity_curve_remove"
     bl_label = "Remove Opacity Curve"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @reports_errors
-    def execute(self, context):
-        obj = volumes.active_volume(context)
+    def change(self, obj):
         opacity_settings.remove_curve(obj, obj.pbvr_volume.opacity_curve_index)
-        return {"FINISHED"}
 
 
 class PBVR_OT_quality_preset_add(AddPresetBase, bpy.types.Operator):
