@@ -1,4 +1,4 @@
-/* Image-space PBVR (I-PBR, issue 12 §2): the event of one subpixel-centre ray in one tetrahedron
+/* Image-space PBVR (I-PBR): the event of one subpixel-centre ray in one tetrahedron
  * (addon/core/ipbr.py explains the method and the tables). Included after coverage_lib.glsl and
  * stream_lib.glsl (with STREAM_CANDIDATES: pcg3d, unit24, tf_lookup, cell_normal) and tile_lib.glsl (tile_active).
  *

@@ -32,7 +32,7 @@
  * renderer selects them on the CPU). They are also drawn as points, which is harmless: the same
  * opaque fragment twice.
  *
- * With FEATURES (the denoiser's passes, issue 13 §2): v_albedo is the unshaded TF colour and
+ * With FEATURES (the denoiser's passes): v_albedo is the unshaded TF colour and
  * v_fnormal the gradient direction turned to face the eye, in Cycles' camera space (x right, y up,
  * z into the view: OpenGL view space with z negated); the view direction where the gradient is 0.
  */

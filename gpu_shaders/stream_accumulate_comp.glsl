@@ -12,7 +12,7 @@
  * miss is 0) are box-filtered and averaged the same way, mean only, into img_feat_albedo and
  * img_feat_normal: the Denoising Albedo and Denoising Normal passes.
  *
- * With STRATA = G (stratified repetitions, issue 12 §1) it also keeps the group means' Welford
+ * With STRATA = G (stratified repetitions) it also keeps the group means' Welford
  * state in img_group (3w x h: at x the sum of the current group's repetitions, at x + w the mean
  * of the complete groups' means, at x + 2w their M2): the absolute repetition index is
  * StrataParams.x + count - 1, groups of G counted from 0, and a group lying whole in the

@@ -4,7 +4,7 @@
  * A particle made again whose depth is not the subpixel's depth (a raced write of pass 0) is
  * counted in img_flags.y, and the host runs the exact id pass.
  *
- * With STREAM_FEATURES (the denoiser's passes, issue 13 §2) it also writes the winner's unshaded
+ * With STREAM_FEATURES (the denoiser's passes) it also writes the winner's unshaded
  * TF colour (img_albedo) and its normal (img_normal): the cell's gradient direction turned to face
  * the eye, in Cycles' camera space (x right, y up, z into the view: OpenGL view space with z
  * negated), the view direction where the gradient is zero; w = 1 marks a particle. */

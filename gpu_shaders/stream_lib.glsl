@@ -1,4 +1,4 @@
-/* Streaming PBVR: functions shared by the stream_* kernels (issue 9; tables built by
+/* Streaming PBVR: functions shared by the stream_* kernels (tables built by
  * addon/core/streaming.py, which explains them). Only this file, tile_lib.glsl (the repetition
  * tiles and the depth/id write) and the kernels' main() bodies hold GLSL; the interface (samplers, images, push constants) is declared by the host: Blender's
  * GPUShaderCreateInfo (addon/render/ensemble.py) or the moderngl harness (bench/gpu/harness.py).
@@ -18,7 +18,7 @@
  * The host defines STREAM_CANDIDATES (make_candidate and the TF) and STREAM_SPLAT (splat) for the
  * kernels that use them, and PRECISE as `precise` where the backend has it (so that the depth of
  * a candidate made again in another kernel has the same bits). With STREAM_CLIP (clip planes and
- * boxes, issue 11 §5) make_candidate also rejects candidates outside the clip region by position:
+ * boxes) make_candidate also rejects candidates outside the clip region by position:
  * sampler t_clip, texel 0 = (number of half-spaces, 0, 0, 0), texel i = (n, d) of half-space i,
  * kept where n·p + d >= 0, p in the volume's local frame relative to its centre.
  * With COLOR_FIELD (the colour pass of a volume whose opacity reads another field, core/opacity.py)
@@ -66,7 +66,7 @@ uint pow2_mask(uint l)
   return w;
 }
 
-/* Stratified repetitions (issue 12 §1, core/streaming.py explains them): STRATA = G repetitions
+/* Stratified repetitions (core/streaming.py explains them): STRATA = G repetitions
  * per group; I-PBR also stratifies the subpixels of a pixel (ipbr_lib.glsl). permute() is
  * Kensler's hashed permutation of [0, l) ("Correlated Multi-Jittered Sampling", Pixar 2013): a
  * bijection of [0, 2^⌈log2 l⌉) by invertible mixing of the masked bits, cycle-walked until it

@@ -28,7 +28,7 @@ void main()
   out_color = vec4(v_color.rgb * shade, 1.0);
   out_depth = vec4(v_depth, 0.0, 0.0, 0.0);
 #ifdef FEATURES
-  /* the denoiser's passes (issue 13 §2): the surface colour, and its normal facing the camera
+  /* the denoiser's passes: the surface colour, and its normal facing the camera
    * axis in Cycles' camera space (z into the view) */
   vec3 nv = dot(v_normal, v_normal) > 0.0 ? normalize(v_normal) : vec3(0.0, 0.0, 1.0);
   nv = nv.z < 0.0 ? -nv : nv;

@@ -1,4 +1,4 @@
-/* Repetition tiles (issue 9): a dispatch draws K repetitions, repetition k of it into tile k of the
+/* Repetition tiles: a dispatch draws K repetitions, repetition k of it into tile k of the
  * tiled images (TileParams = (tiles per row, tiles, ...), ViewParams.xy = a tile's size in
  * subpixels, t_mask = 1 for the tiles taking part). Shared by the streaming kernels (stream_*.glsl)
  * and I-PBR's (ipbr_*.glsl): how a kernel finds its tile, and how a hit takes its subpixel

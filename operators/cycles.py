@@ -1,4 +1,4 @@
-"""PBVR > Set Up Cycles: path-traced PBVR (issue 13 §1; addon/render/cycles.py) from the UI."""
+"""PBVR > Set Up Cycles: path-traced PBVR (addon/render/cycles.py) from the UI."""
 import bpy
 from bpy.props import EnumProperty, IntProperty
 

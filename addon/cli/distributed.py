@@ -1,4 +1,4 @@
-"""Rendering on many machines (issue 14 §1–§2): partial renders on the command line, their merge,
+"""Rendering on many machines: partial renders on the command line, their merge,
 and a render split across a Dask cluster.
 
 - ``python -m pbvr render ... --first-repetition K --repetitions N`` renders repetitions

@@ -108,8 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scene_options(r)
     common.add_setting_options(r)  # --lr, --ls, --radius, --seed, --sampling, ... (core/settings.py)
     distributed.add_render_options(r)  # --first-repetition/--repetitions/--stats/--dask/--frames/--chunk
-    partitioned.add_render_options(r)  # --pieces-per-task (.pvtu/.vtm inputs, issue 14 §3)
-    cycles_cli.add_render_options(r)  # --renderer cycles, --samples, --look, --pixel-filter (issue 13)
+    partitioned.add_render_options(r)  # --pieces-per-task (.pvtu/.vtm inputs)
+    cycles_cli.add_render_options(r)  # --renderer cycles, --samples, --look, --pixel-filter
     g = r.add_argument_group("surfaces and lines, drawn in the same passes (stochastic transparency)")
     g.add_argument("--surface", action="append", default=[], metavar="FILE",
                    help="a surface mesh file (anything pyvista reads), in the volume's coordinates; repeatable")

@@ -1,4 +1,4 @@
-"""Meshes bigger than one machine (issue 14 §3): a partitioned mesh (``.pvtu`` pieces or a ``.vtm``
+"""Meshes bigger than one machine: a partitioned mesh (``.pvtu`` pieces or a ``.vtm``
 multi-block file) rendered piece by piece on the streaming path and composited exactly per
 repetition (the maths and the exactness argument: ``core/partition.py``).
 

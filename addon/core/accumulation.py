@@ -37,7 +37,7 @@ class EnsembleImage:
     # the ensemble's Welford state per pixel and channel, for merging partial renders
     # (core/merge.py): {"n", "mean", "M2", "subvar"}, each (h, w, 4); None for the reference
     stats: dict | None = None
-    # the denoiser's passes, averaged over the repetitions like rgba (issue 13 §2), or None:
+    # the denoiser's passes, averaged over the repetitions like rgba, or None:
     # {"albedo": (h, w, 4) first hit's unshaded TF colour (rgb; a: P(hit)), 0 where nothing is hit;
     #  "normal": (h, w, 4) first hit's normal facing the eye in Cycles' camera space (x right, y up,
     #  z into the view), 0 where nothing is hit; a: P(hit)}

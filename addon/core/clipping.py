@@ -1,4 +1,4 @@
-"""Clip planes and clip boxes (issue 11 §5): the volume cut exactly by half-spaces.
+"""Clip planes and clip boxes: the volume cut exactly by half-spaces.
 
 A clip region is the intersection of half-spaces ``n·x + d ≥ 0`` ("keep the side the normal points
 to"); a box is six of them, several planes and boxes together are all of theirs. The region is

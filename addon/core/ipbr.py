@@ -1,5 +1,5 @@
 """Image-space PBVR (I-PBR: Koyamada and Sakamoto's stochastic projected tetrahedra) and the hybrid
-with object-space particles (issue 12 §2–§3). Tables for the GPU kernels ``gpu_shaders/ipbr_*``;
+with object-space particles. Tables for the GPU kernels ``gpu_shaders/ipbr_*``;
 no ``bpy`` import.
 
 **The event per ray and cell.** For one repetition, every subpixel-centre ray (the rays of the

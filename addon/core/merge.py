@@ -1,4 +1,4 @@
-"""Partial renders and their exact merge (issue 14 §1).
+"""Partial renders and their exact merge.
 
 A render of repetitions [K, K + N) (``--first-repetition K --repetitions N``, the render setting
 *First Repetition* with the repetition level N) draws exactly the particles that one render of all
@@ -27,7 +27,7 @@ error = √(M2/((n − 1)·n)) for n ≥ 2; for n = 1 (one part of one repetitio
 with Ls = 1. The subpixel variance kept is that of the merged ensemble's first repetition (the
 part with the lowest K), as a single run keeps it; the depth is the nearest over the parts.
 
-Stratified parts (``pbvr.sampling`` stratified, issue 12 §1) merge the same way: a part's
+Stratified parts (``pbvr.sampling`` stratified) merge the same way: a part's
 repetitions are those of one longer render, since the groups of G are counted from repetition 0.
 The group means' statistics do not travel with the parts, so the merged error is the
 per-repetition formula above, which correlated repetitions only inflate (conservative; a single

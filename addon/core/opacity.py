@@ -1,4 +1,4 @@
-"""Opacity over more than one field (issue 16 §2): colour by one field, opacity by others.
+"""Opacity over more than one field: colour by one field, opacity by others.
 
 A :class:`CombinedOpacity` is a small expression over named opacity *curves*; each curve is a
 piecewise-linear α(v) of one field's scalar v (a field of the same mesh, picked by name and

@@ -1,4 +1,4 @@
-"""Partitioned meshes (issue 14 §3): a mesh split into pieces, rendered piece by piece and
+"""Partitioned meshes: a mesh split into pieces, rendered piece by piece and
 composited exactly per repetition. No ``bpy`` here: the files, the survey, the partitioner, the
 per-repetition composite and the accumulation; ``addon/cli/partitioned.py`` renders the pieces.
 

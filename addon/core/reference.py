@@ -62,7 +62,7 @@ Algorithm
    first non-zero extinction and the first hit (hits of opacity 0 are dropped). With no surfaces
    nothing of this runs and the volume path is unchanged.
 
-8. Clipping (``clip=``, a :class:`.clipping.ClipRegion`: planes and boxes, issue 11 §5). The
+8. Clipping (``clip=``, a :class:`.clipping.ClipRegion`: planes and boxes). The
    region is convex, so each pixel ray meets it in one interval [t_lo, t_hi] (``reference_kernels.View.set_clip``);
    every segment is cut to it before anything else (:func:`clip_segments`: s is linear in t, so it
    is interpolated at the cut exactly), the curved cells' pieces likewise, and cells with every

@@ -772,7 +772,7 @@ def _chunk_records(view, ptf, light, cs: CellSet, idx, i0, i1, j0, j1, b0, hits,
     group_key = iv_of * (hits[1].max() + 2 if hits is not None and len(hits[1]) else 1) + (hit_cum - base)
     long_ = p_tb > p_ta
     p_sub, p_ta, p_tb, group_key = p_sub[long_], p_ta[long_], p_tb[long_], group_key[long_]
-    if view.clip_lo is not None:  # clipping (issue 11 §5): each piece cut to its ray's clip interval
+    if view.clip_lo is not None:  # clipping: each piece cut to its ray's clip interval
         cpix = row[iv_pair[sub_iv[p_sub]]] * W + col[iv_pair[sub_iv[p_sub]]]
         p_ta = np.maximum(p_ta, view.clip_lo[cpix])
         p_tb = np.minimum(p_tb, view.clip_hi[cpix])

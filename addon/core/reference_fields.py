@@ -1,4 +1,4 @@
-"""The exact reference of a volume coloured by one field with its opacity from others (issue 16 §2).
+"""The exact reference of a volume coloured by one field with its opacity from others.
 
 With a combined opacity (:mod:`.opacity`) the extinction at a point is
 τ = −ln(1 − min(α, 1 − ε))/u, α = clip(f(α₁(v₁), …), 0, 1), and the colour c(s) comes from the

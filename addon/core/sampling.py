@@ -167,7 +167,7 @@ class ParticleSampler:
     def __init__(self, mesh: VolumeMesh, field: ScalarField, tf: TransferFunction, radius: float,
                  center: np.ndarray | None = None):
         self.tf = tf
-        # opacity from other fields (issue 16 §2): ρ from the combined α of those fields' values,
+        # opacity from other fields: ρ from the combined α of those fields' values,
         # ρ_max from its proven per-cell bound (CombinedOpacity.max_alpha); colour from ``field``
         self.opacity = opacity_of(tf)
         self._ofields = self.opacity.fields_on(mesh) if self.opacity is not None else []

@@ -1,4 +1,4 @@
-"""Tables for streaming PBVR: particles made and splatted on the GPU, never stored (issue 9).
+"""Tables for streaming PBVR: particles made and splatted on the GPU, never stored.
 
 The GPU kernels (``gpu_shaders/stream_*.glsl``) draw every candidate of a repetition from these
 tables; this module builds them with numpy and has no ``bpy`` import.
@@ -75,7 +75,7 @@ projection and the exact coverage splat (nearest particle by an atomic minimum o
 then the smallest candidate id among equal depths; the winner's colour and normal are made again
 from its id by the colour pass).
 
-**Stratified repetitions** (``sampling="stratified"``, issue 12 §1, PBVR.md §7). Repetitions are
+**Stratified repetitions** (``sampling="stratified"``, PBVR.md §7). Repetitions are
 taken in groups of G (``strata``, default 16, at most 256): repetition k is position i = k mod G
 of group g = ⌊k/G⌋, groups counted from repetition 0 (so a part [K, K + N) of a render draws the
 particles one longer render draws for those repetitions, whatever G and K; G does not follow Lr).
@@ -152,7 +152,7 @@ DEFAULT_CANDIDATE_BUDGET = 2_000_000_000
 OPTICAL_DEPTH_CUT = 9.5  # e^-9.5 = 7.5e-5: the truncation bias is below 1e-4 of the brightest colour
 INTERIOR_LEVELS = 3  # extinction levels τ_max, τ_max/4, τ_max/16 of the truncation
 INTERIOR_GRID = 128  # at most this many voxels along the longest axis
-# issue 12 §1: repetitions independent, or stratified over groups of G (see the module docstring)
+# repetitions independent, or stratified over groups of G (see the module docstring)
 SAMPLINGS = ("independent", "stratified")
 DEFAULT_STRATA = 16  # G: repetitions per stratified group
 MIN_GROUPS = 2  # complete groups for the group-based standard error (with fewer: the independent formula)
@@ -545,7 +545,7 @@ class ViewTables:
     n_culled: int  # outside the frustum
     unit_length: float
     n_truncated: int = 0  # behind optical depth > the cut (see interior_depths)
-    n_clipped: int = 0  # every node beyond one clip plane (issue 11 §5)
+    n_clipped: int = 0  # every node beyond one clip plane
     _poisson: "PoissonTables | None" = None  # built on the first stratified offsets
 
     @property
@@ -600,7 +600,7 @@ class ViewTables:
         return out
 
 
-# -- stratified repetitions (issue 12 §1) --------------------------------------------------------
+# -- stratified repetitions --------------------------------------------------------
 _TAIL_SD, _TAIL_ADD = 10.0, 20.0  # Poisson tables span λ ± (10√λ + 20): tails below 1e-20 are cut
 
 

@@ -1,4 +1,4 @@
-"""Input checks that turn bad data into clear answers before any rendering (issue 5).
+"""Input checks that turn bad data into clear answers before any rendering.
 
 - Non-finite field values (NaN, ±inf) are an error by default that names the field and the count;
   with the ``skip`` policy the cells touching them are left out (the sampler and the reference

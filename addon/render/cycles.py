@@ -1,4 +1,4 @@
-"""Path-traced PBVR in Cycles (issue 13 §1).
+"""Path-traced PBVR in Cycles.
 
 A volume's particles for Lr repetitions together (a Poisson process of Lr times the one-repetition
 density ρ) are stored as a PointCloud that Cycles renders as spheres of radius r, with a material

@@ -1,4 +1,4 @@
-"""Denoising PBVR renders with Blender's compositor (issue 13 §2).
+"""Denoising PBVR renders with Blender's compositor.
 
 With ``scene.pbvr.denoise`` on, the engine also writes the two passes Blender's Denoise node
 (OpenImageDenoise) takes, averaged over the repetitions like Combined:

@@ -1,4 +1,4 @@
-"""Streaming PBVR on the GPU: :class:`EnsembleRenderer`, the render loop (issue 9).
+"""Streaming PBVR on the GPU: :class:`EnsembleRenderer`, the render loop.
 
 Set up once for a scene and a camera, it keeps the volumes' tables (``core/streaming.py``) and
 the ensemble's mean, M2 and depth images on the GPU (:class:`~.gpu_resources.TileImages`, shared
@@ -13,7 +13,7 @@ by its passes, :mod:`.ensemble_passes`; the kernels and textures: :mod:`.gpu_res
 3. the colour pass makes each winner again from its id and writes its shaded colour;
 4. the accumulate pass folds the K tiles into the running mean and M2 (Welford), in order.
 
-``sampling="stratified"`` (issue 12 §1) draws the repetitions of each group of ``strata`` as a
+``sampling="stratified"`` draws the repetitions of each group of ``strata`` as a
 Latin hypercube (``core/streaming.py`` explains it; each repetition is still exactly a Poisson
 process); the accumulate pass then also keeps the Welford state of the group means, and the
 standard error comes from the spread between groups (:func:`streaming.grouped_standard_error`).
@@ -83,7 +83,7 @@ class StreamDraw:
     view: streaming.ViewTables | None = None
     textures: dict = field(default_factory=dict)
     # the clip region (core/clipping.ClipRegion) in the volume's local frame, relative to its
-    # centre: candidates outside it are rejected by position (issue 11 §5); None: no clipping
+    # centre: candidates outside it are rejected by position; None: no clipping
     clip: object = None
     ipbr: object = None  # core.ipbr.PairTables of the cells drawn by I-PBR (method ipbr/hybrid), else None
 
@@ -204,7 +204,7 @@ class EnsembleRenderer:
             tx["t_clip"] = float_texture(np.concatenate([head, planes]).astype(np.float32)[None])
         cached = getattr(vol, "gpu_tables", None)
         if "t_nodes" not in tx and cached:  # an earlier renderer's upload of this volume: a next frame
-            tx.update(cached)  # whose camera alone moved (issue 11 §3) reuses the static textures
+            tx.update(cached)  # whose camera alone moved reuses the static textures
             self.reused_tables += 1
         if "t_nodes" not in tx:
             tx["t_nodes"] = table_texture(vol.nodes)

@@ -148,7 +148,7 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
                             f"most {streaming.MAX_VOLUMES} at once")
     clip = getattr(frame, "clip", None)
     for obj, (m, light_obj, _), kinds in zip(vols, placed, tables):
-        local_clip = clip.transformed(m) if clip else None  # the volume's local frame (issue 11 §5)
+        local_clip = clip.transformed(m) if clip else None  # the volume's local frame
         for vol in kinds:  # tetrahedra and trilinear cells of one volume are drawn as two tables
             r = particle_store.radius_setting(obj, scene)
             d = ensemble.StreamDraw(vol, view @ m, light_obj, radius=r, optical_depth_cut=o.optical_depth_cut,

@@ -27,7 +27,7 @@ def shader_source(name: str) -> str:
 
 
 def bind_shader(shader) -> None:
-    """``shader.bind()``, safe against a freed shader that was still bound (issue 9's race).
+    """``shader.bind()``, safe against a freed shader that was still bound.
 
     Blender's GPU context remembers the bound shader by its address and skips the program switch
     when asked to bind that address again; freeing a GPUShader while it is bound (as every render
@@ -94,13 +94,13 @@ class StreamShaders:
         # the curves and the expression at each candidate, in every kernel that makes candidates
         color_s += opacity_samplers(opacity)
         color_d += opacity_defines(opacity)
-        # the denoiser's albedo and normal per winner (issue 13 §2): extra images, compiled in only
+        # the denoiser's albedo and normal per winner: extra images, compiled in only
         # when asked for, so the Combined kernels stay as they are
         feat_d = [("STREAM_FEATURES", "1")] if features else []
         feat_w = [("RGBA32F", "FLOAT_2D", "img_albedo", {"WRITE"}), ("RGBA32F", "FLOAT_2D", "img_normal", {"WRITE"})]
         # stratified repetitions in groups of `strata` (0: independent repetitions)
         cell = ([("CELL_HEX", "1")] if kind == "hex" else []) + ([("STRATA", str(self.strata))] if strata else [])
-        # clip planes (issue 11 §5): the splat rejects candidates outside by position; the colour
+        # clip planes: the splat rejects candidates outside by position; the colour
         # pass makes only stored winners again, so it needs no test
         clip_s, clip_d = ([("FLOAT_2D", "t_clip")], [("STREAM_CLIP", "1")]) if clip else ([], [])
         # depth of field: each repetition's lens point (texel = tile) moves the splat's view

@@ -1,4 +1,4 @@
-"""The I-PBR pass of the streaming ensemble (issue 12 §2–§3): :class:`IPBRPass`, run by
+"""The I-PBR pass of the streaming ensemble: :class:`IPBRPass`, run by
 :class:`ensemble.EnsembleRenderer` next to its particle splat when its ``method`` is "ipbr" or
 "hybrid". Per volume of tetrahedra it chooses the cells it draws (``core/ipbr.py``: all visible
 ones, or by the hybrid's cost rule), takes them out of the particles' view tables, and per
@@ -56,7 +56,7 @@ class IPBRPass(RenderPass):
             "ipbr_splat_comp.glsl", TABLE_SAMPLERS + own + clip_s,
             [("R32UI", "UINT_2D", "img_depth", RW), ("R32UI", "UINT_2D", "img_id", RW), flags], push,
             defines + [("IPBR_SPLAT", "1")])
-        feats = getattr(renderer, "features", False)  # the denoiser's albedo and normal (issue 13 §2)
+        feats = getattr(renderer, "features", False)  # the denoiser's albedo and normal
         feat_w = [("RGBA32F", "FLOAT_2D", "img_albedo", {"WRITE"}), ("RGBA32F", "FLOAT_2D", "img_normal", {"WRITE"})]
         self.color_shader = _shader(
             "ipbr_color_comp.glsl", TABLE_SAMPLERS + own + clip_s + [("UINT_2D", "t_id"), ("UINT_2D", "t_depth")],

@@ -1,4 +1,4 @@
-"""Partial renders in Blender (issue 14): the scene identity a merge checks, and the functions a
+"""Partial renders in Blender: the scene identity a merge checks, and the functions a
 render-farm task calls (Flamenco's ``--python-expr``, ``addon/farm/flamenco/pbvr.js``).
 
 A part renders repetitions [K, K + N) of the seed's streams: ``scene.pbvr.first_repetition = K``

@@ -61,7 +61,7 @@ def relevant_update(update, scene) -> bool:
         vol = getattr(obj, "pbvr_volume", None)
         if vol is not None and vol.enabled:
             return True
-        if clip_objects.is_clip_object(scene, obj):  # a clip plane or box moved (issue 11 §5)
+        if clip_objects.is_clip_object(scene, obj):  # a clip plane or box moved
             return True
         return obj.type in ("MESH", "CURVE", "LIGHT") and (update.is_updated_transform or update.is_updated_geometry
                                                           or update.is_updated_shading)

@@ -1,4 +1,4 @@
-"""A volume's opacity from other fields (issue 16 §2): its settings ↔ the core's combined opacity
+"""A volume's opacity from other fields: its settings ↔ the core's combined opacity
 (:mod:`.core.opacity`). The settings live on ``Object.pbvr_volume``:
 
 - ``opacity_field`` / ``opacity_component``: colour by the volume's Field, opacity by this one (the

@@ -1,4 +1,4 @@
-"""The graphical transfer function (issue 11 §2): per volume a hidden node group
+"""The graphical transfer function: per volume a hidden node group
 ``.PBVR TF <object>`` (a ShaderNodeTree in ``bpy.data.node_groups`` with a fake user, pointed to by
 ``pbvr_volume.tf_tree``) holding a ColorRamp (``ShaderNodeValToRGB``, node "Color Map") and an opacity
 curve (``ShaderNodeFloatCurve``, node "Opacity"), drawn in the volume panel with

@@ -179,7 +179,7 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
 
 
 class PBVRClipObject(bpy.types.PropertyGroup):
-    """One clip plane or box of the scene (addon/scene/clip_objects.py, issue 11 §5)."""
+    """One clip plane or box of the scene (addon/scene/clip_objects.py)."""
     object: PointerProperty(name="Clip Object", type=bpy.types.Object,
                             description="Empty: the plane through its origin with normal its local +Z (a box with "
                                         "Cube display); mesh: its bounding box")

@@ -1,6 +1,6 @@
 // SPDX-License-Identifier: GPL-3.0-or-later
 //
-// Flamenco job type "PBVR Render" (issue 14 §4): every frame's repetitions are split into chunks,
+// Flamenco job type "PBVR Render": every frame's repetitions are split into chunks,
 // each rendered by one `blender-render` task (repetitions [K, K + N) of the seed's streams, written
 // with the merge channels), and one merge task per frame, depending on that frame's chunks, merges
 // them exactly into the frame's EXR (and PNG). See README "Rendering on many machines".
