@@ -20,12 +20,12 @@ class PBVR_OT_setup_cycles(NeedsVolume, bpy.types.Operator):
                                          "(0: the scene's PBVR Repetition Level)")
     samples: IntProperty(name="Samples", default=16, min=1, max=1 << 20, description="Cycles samples per pixel")
     look: EnumProperty(name="Look", default="EMISSION", items=(
-        ("EMISSION", "Emission", "The transfer-function colour emitted: the PBVR engine's look (its Shading)"),
-        ("DIFFUSE", "Diffuse", "The transfer-function colour as diffuse albedo: lit by the scene's lights, "
+        ("EMISSION", "Emission", "The transfer-function color emitted: the PBVR engine's look (its Shading)"),
+        ("DIFFUSE", "Diffuse", "The transfer-function color as diffuse albedo: lit by the scene's lights, "
                                "casting and receiving shadows")))
     pixel_filter: EnumProperty(name="Pixel Filter", default="box", items=(
         ("box", "Box", "Cycles' one-pixel box filter (the limit of the PBVR engine's Ls box filter)"),
-        ("center", "Pixel Centre", "One ray through each pixel centre (the PBVR engine at Subpixel Level 1)")))
+        ("center", "Pixel Center", "One ray through each pixel center (the PBVR engine at Subpixel Level 1)")))
 
     @reports_errors
     def execute(self, context):

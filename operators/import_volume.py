@@ -32,8 +32,8 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
                           search=lambda self, context, text: [n for n in file_preview.field_names(self.filepath)
                                                               if text.lower() in n.lower()])
     component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude")
-    colormap: EnumProperty(name="Colour Map", items=map_items, default=colormaps.LEGACY_NUMBERS["viridis"],
-                           description="Colour map, any of matplotlib's")
+    colormap: EnumProperty(name="Color Map", items=map_items, default=colormaps.LEGACY_NUMBERS["viridis"],
+                           description="Color map, any of matplotlib's")
     opacity: FloatProperty(name="Max Opacity", default=0.1, min=0.0, max=1.0,
                            description="The opacity ramp rises linearly from 0 to this over the range")
     unit_length: FloatProperty(name="Unit Length", default=0.0, min=0.0,

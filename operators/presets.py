@@ -11,7 +11,7 @@ from ..addon.ui import quality_presets
 
 
 class PBVR_OT_load_preset(NeedsActiveVolume, bpy.types.Operator, ImportHelper):
-    """Load a ParaView colour/opacity preset (JSON) into the active volume's transfer function"""
+    """Load a ParaView color/opacity preset (JSON) into the active volume's transfer function"""
 
     bl_idname = "pbvr.load_preset"
     bl_label = "Load ParaView Preset"

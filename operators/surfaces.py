@@ -34,10 +34,10 @@ def _lines_report(context, obj) -> str:
 
 
 class _ColorProps:
-    color_field: StringProperty(name="Colour By", default="",
-                                description="Field the transfer-function colour is taken from "
+    color_field: StringProperty(name="Color By", default="",
+                                description="Field the transfer-function color is taken from "
                                             "(empty: the volume's field)")
-    color_component: EnumProperty(name="Colour Component", items=COMPONENT_ITEMS, default="magnitude")
+    color_component: EnumProperty(name="Color Component", items=COMPONENT_ITEMS, default="magnitude")
     opacity: FloatProperty(name="Opacity", default=1.0, min=0.0, max=1.0,
                            description="Opacity in the PBVR render (stochastic transparency)")
 
@@ -46,8 +46,8 @@ class _LineProps(_ColorProps):
     seed_type: EnumProperty(name="Seeds", items=SEED_TYPES, default="LINE")
     seed_count: IntProperty(name="Seed Count", default=100, min=1, soft_max=10000,
                             description="Number of seeds (a plane uses round(√n)² of them)")
-    seed_center: FloatVectorProperty(name="Seed Centre", size=3, default=(0.0, 0.0, 0.0), subtype="XYZ",
-                                     description="Centre of the seed source in the volume's local coordinates")
+    seed_center: FloatVectorProperty(name="Seed Center", size=3, default=(0.0, 0.0, 0.0), subtype="XYZ",
+                                     description="Center of the seed source in the volume's local coordinates")
     seed_direction: FloatVectorProperty(name="Seed Direction", size=3, default=(1.0, 0.0, 0.0),
                                         subtype="XYZ", description="Direction of the line, normal of the plane")
     seed_size: FloatProperty(name="Seed Size", default=0.0, min=0.0,

@@ -7,7 +7,7 @@ from .common import VolumeOperator
 
 
 class PBVR_OT_tf_graph_create(VolumeOperator, bpy.types.Operator):
-    """Make the active volume's colour ramp and opacity curve from its colour map and opacity points"""
+    """Make the active volume's color ramp and opacity curve from its color map and opacity points"""
 
     bl_idname = "pbvr.tf_graph_create"
     bl_label = "Create Graphical TF"

@@ -169,7 +169,7 @@ def test_a_broken_file_is_read_once_and_its_error_shown(scene, tmp_path, monkeyp
 
 
 def test_render_settings_are_split_into_closed_sub_panels_each_row_once(scene):
-    """Render Properties > PBVR: the basics in the panel, Sampling, Performance, Colour Legend,
+    """Render Properties > PBVR: the basics in the panel, Sampling, Performance, Color Legend,
     Farm and Debug as closed sub-panels; every setting of the table drawn exactly once (a header
     checkbox or a row), in Blender's idiom (lengths in scene units, fractions as factors)."""
     import bpy
@@ -192,7 +192,7 @@ def test_render_settings_are_split_into_closed_sub_panels_each_row_once(scene):
         cls.draw(holder, ctx)
         drawn[cls.group] = [c[1][1] for c in calls if c[0] == "prop"]
     assert [label for _, label in settings.GROUPS[1:]] == [c.bl_label for c in panels.SETTINGS_SUBPANELS] == \
-        ["Sampling", "Performance", "Colour Legend", "Farm", "Debug"]
+        ["Sampling", "Performance", "Color Legend", "Farm", "Debug"]
     flat = [n for names in drawn.values() for n in names]
     assert sorted(flat) == sorted(s.name for s in settings.RENDER)  # each once
     assert {"repetition_level", "subpixel_level", "target_error", "denoise"} <= set(drawn["basics"])

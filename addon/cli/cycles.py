@@ -26,11 +26,11 @@ def add_render_options(r: argparse.ArgumentParser) -> None:
                         "cloud, each opaque with weight 1/Lr per path")
     g.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel (default 16)")
     g.add_argument("--look", choices=("emission", "diffuse"), default="emission",
-                   help="emission: the TF colour emitted (the PBVR engine's look, with --shading); diffuse: the TF "
-                        "colour as albedo under a sun from the camera's upper left (lit, shadowed)")
+                   help="emission: the TF color emitted (the PBVR engine's look, with --shading); diffuse: the TF "
+                        "color as albedo under a sun from the camera's upper left (lit, shadowed)")
     g.add_argument("--pixel-filter", choices=("box", "center"), default="box",
                    help="box: Cycles' one-pixel box filter (the limit of the engine's Ls box filter); center: "
-                        "pixel-centre rays (the engine at --ls 1, the reference)")
+                        "pixel-center rays (the engine at --ls 1, the reference)")
 
 
 def _check(args) -> None:

@@ -51,16 +51,16 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
                    help="magnitude (of a tensor: its Frobenius norm), a component index 0, 1, 2, ... (x, y, z "
                         "for 0, 1, 2), or for tensors von_mises, eigen_max, eigen_mid, eigen_min")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--tf", metavar="PRESET.json", help="ParaView colour/opacity preset (rescaled to the range)")
+    g.add_argument("--tf", metavar="PRESET.json", help="ParaView color/opacity preset (rescaled to the range)")
     g.add_argument("--colormap", default="viridis",
-                   help="any of matplotlib's colour maps by name, e.g. plasma, twilight_shifted, viridis_r "
+                   help="any of matplotlib's color maps by name, e.g. plasma, twilight_shifted, viridis_r "
                         "(default viridis)")
     o = p.add_mutually_exclusive_group()
     o.add_argument("--opacity", type=float, help="constant opacity per unit length")
     o.add_argument("--opacity-points", metavar="s0,a0,s1,a1,...",
                    help="opacity curve knots: scalar value, opacity (data units)")
     p.add_argument("--opacity-field", metavar="NAME",
-                   help="colour by --field, opacity by this field (ParaView's separate opacity array): the "
+                   help="color by --field, opacity by this field (ParaView's separate opacity array): the "
                         "opacity curve spans its data range")
     p.add_argument("--opacity-component", default=None, help="component of --opacity-field (as --component)")
     p.add_argument("--opacity-expr", metavar="EXPR",
@@ -70,14 +70,14 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
                    help="a named opacity curve of a field (data units; FIELD[COMPONENT]), repeatable")
     p.add_argument("--range", nargs=2, type=float, metavar=("MIN", "MAX"), help="scalar range of the TF")
     p.add_argument("--range-mode", choices=("series", "step"), default="series",
-                   help="time series without --range: the field's range over every step (default: the colours "
+                   help="time series without --range: the field's range over every step (default: the colors "
                         "of an animation hold still) or the rendered step's own")
     p.add_argument("--unit-length", type=float, help="opacity unit length (default: about one cell)")
     p.add_argument("--camera", metavar="CAMERA.json", help="camera description (default: frame the volume)")
     p.add_argument("--azimuth", type=float, metavar="DEG",
-                   help="camera about the volume's centre: degrees about +Z from +X (default: an oblique view)")
+                   help="camera about the volume's center: degrees about +Z from +X (default: an oblique view)")
     p.add_argument("--elevation", type=float, metavar="DEG",
-                   help="camera about the volume's centre: degrees above the XY plane (default: an oblique view)")
+                   help="camera about the volume's center: degrees above the XY plane (default: an oblique view)")
     p.add_argument("--zoom", type=float, metavar="F",
                    help="the volume F times larger than framed (the camera F times closer; default: 1)")
     p.add_argument("--size", nargs=2, type=int, default=[256, 256], metavar=("W", "H"),
@@ -116,11 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--surface-opacity", type=float, default=1.0, metavar="A",
                    help="opacity of --surface meshes (below 1: stochastic transparency)")
     g.add_argument("--surface-color", nargs=3, type=float, default=[0.8, 0.8, 0.8], metavar=("R", "G", "B"),
-                   help="scene-linear RGB, as Blender's colour fields hold (0.8 shows as 231 of 255)")
+                   help="scene-linear RGB, as Blender's color fields hold (0.8 shows as 231 of 255)")
     g.add_argument("--boundary", type=float, metavar="A", help="the volume's external faces at opacity A")
-    g.add_argument("--isosurface", metavar="VALUE[,VALUE]", help="isosurfaces of the field (TF colours)")
+    g.add_argument("--isosurface", metavar="VALUE[,VALUE]", help="isosurfaces of the field (TF colors)")
     g.add_argument("--streamlines", action="store_true", help="streamlines of a vector field")
-    g.add_argument("--seeds", type=int, default=100, help="seed count for streamlines (random cell centres)")
+    g.add_argument("--seeds", type=int, default=100, help="seed count for streamlines (random cell centers)")
     g.add_argument("--vector", help="vector field for --streamlines (default: the first 3-component one)")
     g.add_argument("--hyperstreamlines", metavar="TENSOR", help="hyperstreamlines of a symmetric tensor field")
     g.add_argument("--eigen", choices=("major", "medium", "minor"), default="major",
@@ -131,8 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also save the Blender scene this render builds, to open in Blender or render again "
                         "with 'pbvr render SCENE.blend'")
     r.add_argument("--view-transform", default="Standard", metavar="NAME",
-                   help="the Blender scene's view transform (default Standard: the PNG shows the colour map's "
-                        "colours as matplotlib draws them; AgX, Filmic, ... change them, and the PNG is then "
+                   help="the Blender scene's view transform (default Standard: the PNG shows the color map's "
+                        "colors as matplotlib draws them; AgX, Filmic, ... change them, and the PNG is then "
                         "written through it); the EXR stays scene-linear")
     lg = r.add_argument_group("colour legend, composited into the image")
     common.add_setting_options(lg, "legend")

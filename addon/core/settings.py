@@ -154,7 +154,7 @@ RENDER: tuple[Setting, ...] = (
             "While the view moves the viewport renders at 1/this of its resolution, refined to full "
             "resolution when it stops", min=1, max=16, group="performance"),
     Setting("shading", "enum", "LAMBERT", "Shading", "", items=(
-        ("NONE", "None", "Transfer-function colour only"),
+        ("NONE", "None", "Transfer-function color only"),
         ("LAMBERT", "Lambert", "Diffuse shading from the field gradient and the scene's sun"),
     ), flag="--shading", cli_group="scene", meta="shading", identity="shading",
         cli_help="Lambert shading by the field's gradient under a headlight (default), or none"),
@@ -192,7 +192,7 @@ RENDER: tuple[Setting, ...] = (
     Setting("device", "enum", "GPU", "Device",
             "Which device renders the streaming path (the environment variable PBVR_DEVICE, where set, "
             "overrides it)", items=(
-                ("AUTO", "Automatic", "The CPU engine where the GPU is a software rasteriser (such as llvmpipe) "
+                ("AUTO", "Automatic", "The CPU engine where the GPU is a software rasterizer (such as llvmpipe) "
                                       "and the engine renders the scene, else the GPU"),
                 ("GPU", "GPU", "The GPU's kernels"),
                 ("CPU", "CPU", "The CPU engine (numba); an error where it cannot render the scene"),
@@ -201,17 +201,17 @@ RENDER: tuple[Setting, ...] = (
                      "GPU is a software rasteriser such as llvmpipe (default: PBVR_DEVICE, else gpu)", group="performance"),
     Setting("optical_depth_cut", "float", OPTICAL_DEPTH_CUT, "Optical Depth Cut",
             "Streaming: leave out cells that every ray reaches only through more optical depth than this (bias "
-            "≤ e^-cut of the brightest colour: 9.5 gives < 1e-4); 0 = off", min=0.0, soft_max=30.0,
+            "≤ e^-cut of the brightest color: 9.5 gives < 1e-4); 0 = off", min=0.0, soft_max=30.0,
             paths=STREAMING, meta="optical_depth_cut", identity="optical_depth_cut", group="debug"),
     Setting("denoise", "bool", False, "Denoise",
             "Also write the Denoising Albedo and Denoising Normal passes and denoise the render in the "
             "compositor (a Denoise node, OpenImageDenoise); biased: it can smear thin structures and sharp "
-            "colour steps", flag="--denoise", partitioned=False, summary="denoised",
+            "color steps", flag="--denoise", partitioned=False, summary="denoised",
             cli_help="denoise in Blender's compositor (Denoise node, OpenImageDenoise, with the Denoising Albedo and "
                      "Normal passes; alpha by a second node): R G B A are then the denoised image (biased: it can "
                      "smear thin structures and sharp TF steps), raw.R/G/B/A the render as without --denoise, "
                      "albedo.* and normal.* the passes; --png shows the denoised image"),
-    Setting("legend", "bool", False, "Colour Legend",
+    Setting("legend", "bool", False, "Color Legend",
             "Composite a scalar bar of the first volume's transfer function into the Combined pass (field, range, "
             "ticks, data time of a series)", flag="--legend", cli_group="legend", partitioned=False,
             cli_help="draw a scalar bar (field, range, ticks, data time)", group="legend", panel="header"),
@@ -220,14 +220,14 @@ RENDER: tuple[Setting, ...] = (
         ("BOTTOM_LEFT", "Bottom Left", ""), ("BOTTOM_RIGHT", "Bottom Right", ""),
     ), needs=("legend", None), panel="enabled", flag="--legend-position", cli_group="legend",
         cli_help="the image corner the bar stands in", group="legend"),
-    Setting("legend_size", "float", 0.4, "Legend Size", "Height of the colour bar as a fraction of the image height",
+    Setting("legend_size", "float", 0.4, "Legend Size", "Height of the color bar as a fraction of the image height",
             min=0.05, max=1.0, subtype="FACTOR", needs=("legend", None), panel="enabled",
             flag="--legend-size", metavar="F", cli_group="legend",
             cli_help="bar height as a fraction of the image height (default 0.4)", group="legend"),
 )
 BY_NAME = {s.name: s for s in RENDER}
 # the Render panel's sub-panels, in order (the basics stand in the panel itself, open; the rest closed)
-GROUPS = (("basics", "PBVR"), ("sampling", "Sampling"), ("performance", "Performance"), ("legend", "Colour Legend"),
+GROUPS = (("basics", "PBVR"), ("sampling", "Sampling"), ("performance", "Performance"), ("legend", "Color Legend"),
           ("farm", "Farm"), ("debug", "Debug"))
 FLAGGED = tuple(s for s in RENDER if s.flag)
 

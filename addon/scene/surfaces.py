@@ -309,7 +309,7 @@ def isosurface_object(volume, values, field: str = "", component: str = "", colo
 
 
 SEED_TYPES = [
-    ("LINE", "Line", "Evenly spaced points on a segment through the centre along the direction"),
+    ("LINE", "Line", "Evenly spaced points on a segment through the center along the direction"),
     ("PLANE", "Plane", "A square grid of points across the direction (the plane's normal)"),
     ("SPHERE", "Sphere", "Random points in a ball (reproducible from the seed)"),
     ("CELLS", "Random Cells", "Centroids of randomly chosen cells"),

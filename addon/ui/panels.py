@@ -204,7 +204,7 @@ def draw_graphical_tf(box, obj):
         r.operator("pbvr.opacity_point_add", icon="ADD", text="")
         r.operator("pbvr.opacity_point_remove", icon="REMOVE", text="")
         return
-    box.label(text="Colour (x: min to max of the range)")
+    box.label(text="Color (x: min to max of the range)")
     box.template_color_ramp(tree.nodes[tf_nodes.COLOR_NODE], "color_ramp", expand=True)
     box.label(text="Opacity per unit length (x: min to max)")
     icon = tf_nodes.histogram_icon(obj)  # computed by the operator: draw() reads no files

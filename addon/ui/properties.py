@@ -105,22 +105,22 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
     range_min: FloatProperty(name="Min", default=0.0, description="Scalar mapped to the start of the TF")
     range_max: FloatProperty(name="Max", default=1.0, description="Scalar mapped to the end of the TF")
     range_mode: EnumProperty(name="Range over Time", default="SERIES", items=[
-        ("SERIES", "Whole Series", "Auto range over every time step, computed once and stored: colours hold still"),
-        ("STEP", "Per Step", "Auto range of the time step shown: colours re-range at every step"),
+        ("SERIES", "Whole Series", "Auto range over every time step, computed once and stored: colors hold still"),
+        ("STEP", "Per Step", "Auto range of the time step shown: colors re-range at every step"),
     ], description="For a time series with Auto Range: one range for all steps, or each step's own")
     series_range: bpy.props.FloatVectorProperty(name="Series Range", size=2, default=(0.0, 1.0),
                                                 description="Field range over every time step (computed once)")
     series_range_key: StringProperty(name="Series Range Key", default="",
                                      description="File, field and component the series range was computed for")
-    colormap: EnumProperty(name="Colour Map", items=colormap_items, default=colormaps.LEGACY_NUMBERS["viridis"],
+    colormap: EnumProperty(name="Color Map", items=colormap_items, default=colormaps.LEGACY_NUMBERS["viridis"],
                            update=_colors_changed,
-                           description="Colour map, any of matplotlib's (choosing one loads it into the colour ramp)")
-    custom_colors: StringProperty(name="Custom Colours", default="", update=_colors_changed,
-                                  description="JSON [x, r, g, b, ...] on [0, 1], scene-linear colours (a loaded "
+                           description="Color map, any of matplotlib's (choosing one loads it into the color ramp)")
+    custom_colors: StringProperty(name="Custom Colors", default="", update=_colors_changed,
+                                  description="JSON [x, r, g, b, ...] on [0, 1], scene-linear colors (a loaded "
                                               "preset's, converted from its display values)")
     opacity_points: CollectionProperty(type=PBVROpacityPoint, name="Opacity Curve")
     tf_tree: PointerProperty(name="Transfer Function Nodes", type=bpy.types.NodeTree,
-                             description="Hidden node group with the colour ramp and the opacity curve "
+                             description="Hidden node group with the color ramp and the opacity curve "
                                          "(addon/scene/tf_nodes.py); none in files saved before it existed")
     histogram_log: BoolProperty(name="Log Histogram", default=False,
                                 description="Histogram bar heights as log10(1 + count)")
@@ -130,7 +130,7 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
                                                "with different radii fuse exactly")
     opacity_field: StringProperty(name="Opacity Field", default="", search=_field_search,
                                   description="Field the opacity curve reads (ParaView's separate opacity "
-                                              "array); empty: the colour field. The curve spans its data range")
+                                              "array); empty: the color field. The curve spans its data range")
     opacity_component: EnumProperty(name="Opacity Component", items=COMPONENT_ITEMS, default="magnitude",
                                     description="Component of the opacity field")
     opacity_expression: StringProperty(name="Opacity Expression", default="",
@@ -148,10 +148,10 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
     unit_length: FloatProperty(name="Unit Length", default=1.0, min=1e-30, soft_min=1e-6,
                                precision=5, subtype="DISTANCE",
                                description="Thickness (world units) of the slab the opacity is given for")
-    center: bpy.props.FloatVectorProperty(name="Centre", size=3, default=(0.0, 0.0, 0.0),
-                                          description="Mesh centre the object's local coordinates start from")
+    center: bpy.props.FloatVectorProperty(name="Center", size=3, default=(0.0, 0.0, 0.0),
+                                          description="Mesh center the object's local coordinates start from")
     offset: bpy.props.FloatVectorProperty(name="Offset", size=3, default=(0.0, 0.0, 0.0),
-                                          description="World offset removed on import (recentred imports)")
+                                          description="World offset removed on import (recentered imports)")
     nan_policy: EnumProperty(name="Non-finite Values", default="error", items=[
         ("error", "Error", "A field with NaN or inf values is an error naming the field and the count"),
         ("skip", "Skip Cells", "Leave out the cells touching non-finite values (they are counted)"),
@@ -170,8 +170,8 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
                                   description="Data time per scene frame; 0 = one time step per frame")
     keep_steps: IntProperty(name="Steps in Memory", default=2, min=1,
                             description="Most time steps of this file kept in memory (loaded lazily)")
-    center_exact: StringProperty(name="Centre (exact)", default="",
-                                 description="float64 centre of the local coordinates, as JSON")
+    center_exact: StringProperty(name="Center (exact)", default="",
+                                 description="float64 center of the local coordinates, as JSON")
     particles: PointerProperty(name="Particles", type=bpy.types.Object,
                                description="Point cloud holding the generated particles")
     particles_key: StringProperty(name="Particle Key", default="",
