@@ -178,11 +178,17 @@ def draw_file_summary(layout, path: str) -> None:
     layout.label(text=f"{summary['cells']:,} cells, {summary['time_steps']} time "
                       f"step{'s' if summary['time_steps'] > 1 else ''}", icon="MESH_DATA")
     col = layout.column(align=True)
+
+    def rng(r):
+        return "no finite value" if r is None else f"{r[0]:.4g} .. {r[1]:.4g}"
+
     for f in summary["fields"]:
-        comp, r = next(iter(f["ranges"].items()))
-        rng = "no finite value" if r is None else f"{r[0]:.4g} .. {r[1]:.4g}"
+        scalars = list(f["ranges"].items())
+        comp, r = scalars[0]
         what = f"{f['components']} comp., {comp}" if f["components"] > 1 else f["association"]
-        col.label(text=f"{f['name']} ({what}): {rng}")
+        col.label(text=f"{f['name']} ({what}): {rng(r)}")
+        for comp, r in scalars[1:]:  # each component and tensor scalar the Component menu offers
+            col.label(text=f"      {comp}: {rng(r)}")
     if summary["blocks"]:
         col = layout.column(align=True)
         col.label(text="Blocks:")

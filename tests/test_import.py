@@ -246,6 +246,9 @@ def test_the_dialog_summarises_the_chosen_real_file_without_reading_in_draw(scen
         lo, hi = mesh.scalar_field(name, "magnitude" if mesh.point_data.get(name, np.zeros(1)).ndim > 1 else None).range
         assert any(t.startswith(f"{name} (") and t.endswith(f"{lo:.4g} .. {hi:.4g}") for t in texts), (name, texts)
     assert "Blocks:" in texts and any("Element Blocks/" in t for t in texts)
+    v = mesh.point_data["V"]  # a vector field: each component's range on a line of its own
+    for k in range(3):
+        assert f"      {k}: {v[:, k].min():.4g} .. {v[:, k].max():.4g}" in texts
     assert sorted(file_preview.field_names(path)) == sorted(mesh.field_names())
     op_props = bpy.ops.pbvr.import_volume.get_rna_type().properties.keys()
     for name in ("field", "component", "recenter", "relative_path", "set_frame_range", "frames_per_step"):
