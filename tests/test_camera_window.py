@@ -153,6 +153,7 @@ def _render_path(path, tf, cam, path_kind, lr=64, radius=None, **kw):
     return api.render(scene)
 
 
+@pytest.mark.xdist_group("cpu-engine")  # with the CPU engine's other tests: one compile
 def test_cpu_engine_with_a_shifted_camera_matches_the_reference():
     from pbvr.addon.core.reference import render_reference
     from test_cpu_engine import Draw, _engine, _tet_scene

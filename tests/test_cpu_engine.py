@@ -22,6 +22,9 @@ from conftest import assert_uniform_alpha, box_tets, save_tets
 from test_streaming import _box_cells, _mesh, _read_uint, _reference_check
 
 pytest.importorskip("numba", reason="numba is not installed (the CPU engine needs it)")
+# One worker runs every test of the CPU engine, so that its kernels are compiled (a minute on first
+# use, then cached) once per test run, not once per worker.
+pytestmark = pytest.mark.xdist_group("cpu-engine")
 
 
 class Draw:

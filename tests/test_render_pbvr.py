@@ -127,6 +127,7 @@ def test_same_seed_same_pixels_and_other_seed_differs(scene, slab_file):
     assert not np.array_equal(a, c)
 
 
+@pytest.mark.xdist_group("cpu-engine")  # with the CPU engine's other tests: one compile
 def test_device_is_a_scene_setting_that_the_environment_overrides(scene, slab_file, tmp_path, monkeypatch):
     """The Device setting (saved in the scene) picks the streaming path's renderer: the CPU engine's
     slab has the GPU's mean alpha within their standard errors; PBVR_DEVICE, where set, overrides
