@@ -95,3 +95,32 @@ def test_cycles_depth_composite_matches_mixed_pbvr(scene, tmp_path, where):
         assert abs(d[..., c].mean()) < 5 * se + 5e-3, (where, c, d[..., c].mean(), se)
     if where == "front":  # in front, the opaque plane hides the volume completely
         assert np.allclose(comp[20:, :, 3], 1.0) and np.allclose(mixed.rgba[20:, 8:24, 3], 1.0)
+
+
+def test_semi_transparent_surfaces_draw_the_same_whatever_order_the_scene_lists_them(scene, tmp_path):
+    """Two half-transparent planes over a slab, created in one order and then in the other: the
+    depsgraph lists them in creation order, and the image is bit for bit the same (each object's
+    stochastic-transparency draws are keyed by its name, not by its place in the list)."""
+    import bpy
+
+    from pbvr.addon import api
+    from pbvr.addon.core.camera import Camera
+
+    pts, tets = box_tets((-0.8, -0.8, -0.25), (0.8, 0.8, 0.25), n=(4, 4, 2))
+    path = save_tets(tmp_path / "slab.vtu", pts, tets, point_data={"s": pts[:, 0]})
+    cam = Camera("persp", position=[0, 0, 3.0], target=[0, 0, 0], up=[0, 1, 0], fov_deg=30.0, width=24, height=24)
+    images = []
+    for order in ((0.6, 0.4), (0.4, 0.6)):
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        sc = bpy.context.scene
+        api.import_volume(path, field="s", opacity=ALPHA, unit_length=UNIT)
+        for z in order:
+            obj = _plane(bpy, z, (0.2 + z, 0.3, 0.5))
+            obj.name = f"plane at {z}"
+            obj["pbvr_opacity"] = 0.5
+        api.set_scene_camera(sc, cam)
+        sc.pbvr.repetition_level, sc.pbvr.subpixel_level, sc.pbvr.seed = 6, 1, 3
+        assert [o.name for o in sc.objects if o.type == "MESH" and "plane" in o.name] == [f"plane at {z}" for z in order]
+        images.append(api.render(sc).rgba.copy())
+    assert images[0][..., 3].max() > 0.3
+    assert np.array_equal(images[0], images[1])

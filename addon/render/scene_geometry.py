@@ -10,6 +10,8 @@ transparency in the fragment shader.
 """
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 
 from ..scene import clip_objects, volumes
@@ -101,14 +103,22 @@ def _ribbons(p_view: np.ndarray, edges: np.ndarray, rgba: np.ndarray, cam: Camer
     return verts, col, tris[keep]
 
 
+def object_key(name: str) -> int:
+    """The number an object's stochastic-transparency draws are keyed by: from its name (31 bits)."""
+    return zlib.crc32(name.encode("utf-8")) & 0x7FFFFFFF
+
+
 def collect(depsgraph, scene, cam: Camera, view: np.ndarray, subpixel_level: int) -> tuple[list, dict]:
     """SurfaceDraw list for the scene's surfaces and lines, and counts for the summary."""
     draws, counts = [], {"surfaces": 0, "triangles": 0, "lines": 0, "line_segments": 0}
     fb_width = cam.width * subpixel_level
-    for inst_id, obj_eval in enumerate(depsgraph.objects):
+    # in the order of their names, each keyed by its name: the stochastic transparency's draws of an
+    # object do not depend on the order the depsgraph happens to list the objects in
+    for obj_eval in sorted(depsgraph.objects, key=lambda o: o.name):
         if obj_eval.type not in ("MESH", "CURVE"):
             continue
         obj = obj_eval.original
+        inst_id = object_key(obj.name)
         if volumes.is_volume(obj) or obj.hide_render or clip_objects.is_clip_object(scene, obj):
             continue  # a clip box's mesh cuts the volume, it is not drawn
         me = obj_eval.to_mesh()
