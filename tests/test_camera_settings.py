@@ -39,7 +39,7 @@ def test_plain_camera_has_no_warnings(slab_scene):
     ("dof_ortho", "Depth of field is rendered for perspective cameras only"),
     ("dof_ipbr", "Depth of field is not rendered by the I-PBR and hybrid methods"),
     ("motion_blur", "Motion blur is not rendered"),
-    ("stereo", "only one view is rendered"),
+    ("multiview", "Multiview with a camera per view is not rendered"),
 ])
 def test_each_unsupported_setting_is_one_warning(slab_scene, setting, words):
     scene = slab_scene
@@ -52,7 +52,7 @@ def test_each_unsupported_setting_is_one_warning(slab_scene, setting, words):
         cam.dof.use_dof, scene.pbvr.method = True, "IPBR"
     elif setting == "motion_blur":
         r.use_motion_blur = True
-    elif setting == "stereo":
-        r.use_multiview = True
+    elif setting == "multiview":
+        r.use_multiview, r.views_format = True, "MULTIVIEW"
     warnings = _warnings(scene)
     assert len(warnings) == 1 and words in warnings[0], warnings

@@ -359,6 +359,15 @@ def lens_view(offset) -> np.ndarray:
     return t
 
 
+def view_seed(seed: int, view: int) -> int:
+    """The seed of view ``view`` of a multiview (stereo) render: view 0 keeps the render's seed (a
+    stereo render's first view is the plain render's image), each other view its own stream."""
+    seed, view = int(seed) & 0x7FFFFFFF, int(view)
+    if view == 0:
+        return seed
+    return int((seed * 0x9E3779B1 + view * 0x85EBCA6B + 0x27D4EB2F) % 0x7FFFFFFF)
+
+
 _OPTIONAL = {"shift_x": 0.0, "shift_y": 0.0, "pixel_aspect": 1.0, "clip_start": 0.0, "clip_end": math.inf}
 
 

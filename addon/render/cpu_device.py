@@ -112,10 +112,10 @@ class CpuRenderer:
         return image, stats
 
 
-def streaming_renderer(draws, cam, settings, surfaces, features: bool, make_gpu, lens=None):
+def streaming_renderer(draws, cam, settings, surfaces, features: bool, make_gpu, lens=None, seed=None):
     """The renderer of a streaming frame on the chosen device: ``make_gpu()`` builds the GPU's
     (EnsembleRenderer); its ``device`` and ``device_reason`` say which and why. Depth of field
-    (``lens``) renders on the GPU."""
+    (``lens``) renders on the GPU. ``seed``: in place of the scene's (a stereo render's view)."""
     sampling, method = settings.sampling.lower(), settings.method.lower()
     if lens is not None and requested() == "cpu":
         raise PBVRError("the CPU engine cannot render this scene: depth of field")
@@ -123,7 +123,8 @@ def streaming_renderer(draws, cam, settings, surfaces, features: bool, make_gpu,
                    choose(requested(), draws, gpu_renderer_name(), surfaces, sampling, features, method))
     if device == "cpu":
         try:
-            return CpuRenderer(draws, cam, settings.subpixel_level, settings.shading.lower(), settings.seed, why)
+            return CpuRenderer(draws, cam, settings.subpixel_level, settings.shading.lower(),
+                               settings.seed if seed is None else seed, why)
         except streaming.StreamingUnsupported as exc:
             if requested() == "cpu":
                 raise PBVRError(f"the CPU engine cannot render this scene: {exc}") from None

@@ -14,7 +14,7 @@ import bpy
 import numpy as np
 
 from . import denoise, gpu_renderer, rendering, viewport
-from ..scene import render_state, volumes
+from ..scene import camera as scene_camera, render_state, volumes
 from . import frame as frame_mod
 from ..core import errors
 from .frame import Frame, prepare_frame, render_scene, streaming_renderer  # noqa: F401  (engine.render_scene, ...)
@@ -93,8 +93,17 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
         try:
             with volumes.evaluated_in(depsgraph):  # TFs (ramp, curve, settings) as evaluated at this frame
                 rendering.check_legend(scene)  # a legend that cannot fit stops the render before it runs
-                image = frame_mod.render_scene(scene, depsgraph, progress=progress, cancelled=self.test_break, status=status)
-                rendering.add_legend(scene, image)  # the colour legend into Combined, when the scene asks for it
+                images = {}
+                views = self._views(scene)  # [""] without multiview, else the result's views (left, right)
+                for i, name in enumerate(views):
+                    eye = self._eye(scene, name) if name else None
+                    n, share = len(views), (lambda f, i=i: progress((i + f) / len(views)))
+                    image = frame_mod.render_scene(scene, depsgraph, progress=share if n > 1 else progress,
+                                                   cancelled=self.test_break, status=status, eye=eye, view_index=i)
+                    rendering.add_legend(scene, image)  # the colour legend into Combined, when the scene asks for it
+                    if name:
+                        image.meta["view"] = name
+                    images[name] = image
         except (gpu_renderer.RenderCancelled, KeyboardInterrupt) as exc:
             # nothing was written to the scene: particles live in the cache, results only on success
             render_state.STATE.fail(scene.name, "interrupted" if isinstance(exc, KeyboardInterrupt) else "render cancelled")
@@ -109,11 +118,35 @@ class PBVRRenderEngine(bpy.types.RenderEngine):
             render_state.STATE.fail(scene.name, msg)
             self.report({"ERROR"}, msg)
             return
-        render_state.STATE.succeed(scene.name, image)
-        for warning in image.meta.get("warnings", ()):
+        first = next(iter(images.values()))
+        render_state.STATE.succeed(scene.name, first, views=images if len(images) > 1 else None)
+        for warning in first.meta.get("warnings", ()):
             self.report({"WARNING"}, warning)
+        for name, image in images.items():
+            self._write(image, name)
+
+    def _views(self, scene) -> list[str]:
+        """The views this render draws: Blender's views of the render result with multiview on
+        (Stereo 3D: left and right), else the one unnamed view."""
+        if not scene.render.use_multiview:
+            return [""]
+        w, h = scene_camera.render_size(scene)
+        probe = self.begin_result(0, 0, w, h)
+        names = [v.name for v in probe.views]
+        self.end_result(probe, cancel=True, do_merge_results=False)
+        return names or [""]
+
+    def _eye(self, scene, name: str):
+        """The scene camera's (model matrix, shift_x) for view ``name``, as Blender computes them for
+        the active view (the convergence mode, interocular and convergence distances, pivot)."""
+        self.active_view_set(name)
+        m = self.camera_model_matrix(scene.camera, use_spherical_stereo=False)
+        return np.array(m, dtype=np.float64), float(self.camera_shift_x(scene.camera, use_spherical_stereo=False))
+
+    def _write(self, image, view: str = "") -> None:
+        """The image's passes into the render result (of view ``view``)."""
         h, w = image.height, image.width
-        result = self.begin_result(0, 0, w, h)
+        result = self.begin_result(0, 0, w, h, view=view)
         layer = result.layers[0]
         # render results are bottom-up; the EnsembleImage is top-down
         layer.passes["Combined"].rect = image.rgba[::-1].reshape(-1, 4)

@@ -15,6 +15,7 @@ import numpy as np
 from ..scene import clip_objects, particle_store, camera as scene_camera, volumes
 from . import cpu_device, ensemble, gpu_renderer, parts, scene_geometry
 from ..core import errors, streaming
+from ..core.camera import view_seed
 from ..core.clipping import filter_particles
 
 
@@ -24,16 +25,17 @@ def wants_features(scene) -> bool:
     return bool(getattr(s, "denoise", False))
 
 
-def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=None):
+def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=None, eye=None, view_index: int = 0):
     """Everything one render does, in a GPU context: the path (streaming or stored particles), the
-    GPU loop, the EnsembleImage (its meta says which path was taken and why)."""
-    frame = prepare_frame(scene, depsgraph)
+    GPU loop, the EnsembleImage (its meta says which path was taken and why). ``eye`` and ``view_index``:
+    one view of a stereo render (:func:`prepare_frame`)."""
+    frame = prepare_frame(scene, depsgraph, eye=eye, view_index=view_index)
     common = dict(progress=progress, cancelled=cancelled, status=status)
     if frame.path == "streaming":
         image = _render_streaming(scene, frame, **common)
     else:
         image = _render_stored(scene, frame.vols, frame.placed, **frame.common, **common, clip=frame.clip,
-                               lens=frame.lens)
+                               lens=frame.lens, seed=frame.seed)
     image.meta.update({"path": frame.path, "path_reason": frame.reason, **frame.counts})
     # what of the camera and the render settings the image does not show (reported by the engine)
     image.meta["warnings"] = scene_camera.camera_warnings(scene, depsgraph, image.meta.get("method", "opbr"))
@@ -63,8 +65,11 @@ class Frame:
                     light_world=self.light_world)
 
 
-def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
-    """The scene through ``cam`` (default: the scene camera at the render size)."""
+def prepare_frame(scene, depsgraph=None, cam=None, eye=None, view_index: int = 0) -> Frame:
+    """The scene through ``cam`` (default: the scene camera at the render size). ``eye``: the
+    (model matrix, shift_x) of the scene camera's view number ``view_index`` in a stereo render (the
+    render engine's, scene/camera.camera_from_blender); that view draws its own seed stream
+    (core/camera.view_seed)."""
     settings = scene.pbvr
     vols = volumes.volumes(scene)
     depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()
@@ -76,7 +81,7 @@ def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
     # with the particle method; not in the viewport's own views
     lens = (scene_camera.lens_from_blender(scene, depsgraph)
             if cam is None and settings.method.lower() == "opbr" else None)
-    cam = cam if cam is not None else scene_camera.camera_from_blender(scene, depsgraph=depsgraph)
+    cam = cam if cam is not None else scene_camera.camera_from_blender(scene, depsgraph=depsgraph, eye=eye)
     view = cam.view_matrix()
     surfaces, counts = scene_geometry.collect(depsgraph, scene, cam, view, settings.subpixel_level)
     if not vols and not surfaces:
@@ -101,7 +106,8 @@ def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
     near, far = cam.clamp_range(near, far)
     path, reason, stream_vols = choose_path(scene, vols)
     return Frame(cam=cam, view=view, near=near, far=far, surfaces=surfaces, light_world=light_world, vols=vols,
-                 placed=placed, path=path, reason=reason, stream_vols=stream_vols, counts=counts, clip=clip, lens=lens)
+                 placed=placed, path=path, reason=reason, stream_vols=stream_vols, counts=counts, clip=clip, lens=lens,
+                 seed=view_seed(settings.seed, view_index), view_index=int(view_index))
 
 
 def _placement(obj, scene, cam, light_world, depsgraph=None):
@@ -177,10 +183,10 @@ def streaming_renderer(scene, frame: Frame, status=None, features: bool = False)
         status(f"streaming {expected:,.0f} candidates per repetition")
     # the GPU's kernels or the CPU engine (PBVR_DEVICE, cpu_device.py)
     renderer = cpu_device.streaming_renderer(draws, cam, settings, frame.surfaces, features, lambda: ensemble.EnsembleRenderer(
-        draws, cam, frame.near, frame.far, settings.subpixel_level, shading=settings.shading.lower(), seed=settings.seed,
+        draws, cam, frame.near, frame.far, settings.subpixel_level, shading=settings.shading.lower(), seed=frame.seed,
         sampling=settings.sampling.lower(), strata=settings.strata, surfaces=frame.surfaces,
         light_view=view[:3, :3] @ frame.light_world, features=features, method=settings.method.lower(),
-        lens=frame.lens), lens=frame.lens)
+        lens=frame.lens), lens=frame.lens, seed=frame.seed)
     return renderer, time.perf_counter() - t0
 
 
@@ -200,7 +206,7 @@ def _render_streaming(scene, frame: Frame, progress, cancelled, status):
         "radius_mode": "constant" if settings.particle_radius > 0 else "per cell: half a subpixel at its far side",
         "particles": int(round(sum(d.view.expected_particles for d in draws) * stats.repetitions)),
         "particles_counted": "expected (streaming particles are not stored or counted)",
-        "candidates": int(stats.particles_drawn), "seed": settings.seed, "sampling": renderer.sampling,
+        "candidates": int(stats.particles_drawn), "seed": frame.seed, "sampling": renderer.sampling,
         **({"strata": renderer.strata} if renderer.strata else {}),
         "generate_s": setup_s, "render_s": stats.render_s, "per_repetition_s": stats.per_repetition_s,
         "rms_error": stats.rms_error, "target_error": settings.target_error,
@@ -220,15 +226,16 @@ def _render_streaming(scene, frame: Frame, progress, cancelled, status):
 
 
 def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_world, progress, cancelled,
-                   status, clip=None, lens=None):
+                   status, clip=None, lens=None, seed=None):
     settings = scene.pbvr
+    seed = settings.seed if seed is None else seed
     draws, gen_s, n_particles, radii = [], 0.0, 0, []
     lr = settings.repetition_level
     for i, (obj, (m, light_obj, _)) in enumerate(zip(vols, placed)):
         if status:
             status(f"particles for {obj.name}")
         p, sampler, dt = particle_store.particles_for(
-            obj, scene, cam, first=settings.first_repetition,
+            obj, scene, cam, first=settings.first_repetition, seed=seed,
             progress=(lambda f, i=i: progress(0.5 * (i + f) / len(vols))) if progress else None)
         gen_s += dt
         radii.append(p.radius)
@@ -238,7 +245,7 @@ def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_wo
         p = filter_particles(p, local_clip)
         n_particles += p.count
 
-        def more(k, sampler=sampler, seed=settings.seed, block=max(8, lr // 2), local_clip=local_clip):
+        def more(k, sampler=sampler, seed=seed, block=max(8, lr // 2), local_clip=local_clip):
             return filter_particles(sampler.generate(range(k, k + block), seed=seed), local_clip)
 
         draws.append(gpu_renderer.VolumeDraw(p, view @ m, light_obj, more=more))
@@ -253,14 +260,14 @@ def _render_stored(scene, vols, placed, cam, view, near, far, surfaces, light_wo
         shading=settings.shading.lower(), target_error=settings.target_error,
         max_repetitions=settings.max_repetitions,
         progress=(lambda f: progress(0.5 + 0.5 * f)) if progress else None, cancelled=cancelled,
-        surfaces=surfaces, light_view=view[:3, :3] @ light_world, seed=settings.seed,
+        surfaces=surfaces, light_view=view[:3, :3] @ light_world, seed=seed,
         first_repetition=settings.first_repetition, features=wants_features(scene), lens=lens)
     render_s = time.perf_counter() - t0
     image.meta.update({
         "renderer": "pbvr", "repetition_level": stats.repetitions, "subpixel_level": settings.subpixel_level,
         "particle_radius": float(radii[0]), "particle_radii": [float(r) for r in radii],
         "radius_mode": "constant", "particles": int(stats.particles_drawn),
-        "seed": settings.seed, "sampling": "independent",  # stratified: the streaming path only
+        "seed": seed, "sampling": "independent",  # stratified: the streaming path only
         "generate_s": gen_s, "render_s": render_s, "per_repetition_s": stats.per_repetition_s,
         "rms_error": stats.rms_error, "target_error": settings.target_error,
         "reached_target": bool(stats.reached_target), "shading": settings.shading.lower(),

@@ -78,7 +78,7 @@ def identity(scene, frame) -> dict:
         "camera": _short(cam.to_dict()),
         "size": f"{cam.width}x{cam.height}",
         "ls": int(s.subpixel_level),
-        "seed": int(s.seed),
+        "seed": int(getattr(frame, "seed", s.seed)),  # a stereo render's view: its own stream
         "radius": repr(float(s.particle_radius)),
         "shading": s.shading.lower(),
         "path": frame.path,

@@ -29,16 +29,19 @@ def evaluated(obj, depsgraph=None):
 
 
 def camera_from_blender(scene, width: int | None = None, height: int | None = None,
-                        depsgraph=None) -> camera_mod.Camera:
+                        depsgraph=None, eye=None) -> camera_mod.Camera:
     """The scene camera as a core Camera (world space; fov and ortho scale along the width), as
     evaluated in ``depsgraph`` if given: Blender's view plane (sensor fit, lens shift, pixel
-    aspect, as Cycles reads them) and its clipping range."""
+    aspect, as Cycles reads them) and its clipping range. ``eye``: (model matrix, shift_x) of one
+    view of a stereo render, as the render engine gives them for its active view
+    (``RenderEngine.camera_model_matrix`` and ``camera_shift_x``: Blender's convergence mode,
+    interocular and convergence distances and pivot), in place of the camera's own."""
     cam = evaluated(scene.camera, depsgraph)
     if cam is None:
         raise PBVRError("the scene has no camera")
     w0, h0 = render_size(scene)
     w, h = width or w0, height or h0
-    m = np.array(cam.matrix_world, dtype=np.float64)
+    m = np.array(cam.matrix_world if eye is None else eye[0], dtype=np.float64)
     pos = m[:3, 3]
     forward = -m[:3, 2] / np.linalg.norm(m[:3, 2])
     up = m[:3, 1] / np.linalg.norm(m[:3, 1])
@@ -49,7 +52,8 @@ def camera_from_blender(scene, width: int | None = None, height: int | None = No
     fit = d.sensor_fit
     horizontal = fit == "HORIZONTAL" or (fit == "AUTO" and r.pixel_aspect_x * w >= r.pixel_aspect_y * h)
     viewfac = w if horizontal else ycor * h
-    extra = dict(width=w, height=h, shift_x=d.shift_x * viewfac / w, shift_y=d.shift_y * viewfac / w,
+    shift_x = d.shift_x if eye is None else float(eye[1])
+    extra = dict(width=w, height=h, shift_x=shift_x * viewfac / w, shift_y=d.shift_y * viewfac / w,
                  pixel_aspect=ycor, clip_start=max(float(d.clip_start), 0.0), clip_end=float(d.clip_end))
     if d.type == "ORTHO":
         return camera_mod.Camera("ortho", pos, pos + forward, up, ortho_scale=d.ortho_scale * w / viewfac, **extra)
@@ -100,8 +104,10 @@ def camera_warnings(scene, depsgraph=None, method: str = "opbr") -> list[str]:
                        "everywhere (use the Particles method)")
     if r.use_motion_blur:
         out.append("Motion blur is not rendered: the image is the frame's instant")
-    if r.use_multiview:
-        out.append("Stereo and multiview: only one view is rendered")
+    if r.use_multiview and r.views_format != "STEREO_3D":
+        out.append("Multiview with a camera per view is not rendered: every view shows the scene camera")
+    elif r.use_multiview and d.type == "PANO":
+        out.append("Stereo panoramas are rendered from two eye points, not as spherical stereo")
     return out
 
 

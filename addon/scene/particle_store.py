@@ -66,27 +66,30 @@ def particle_key(obj, tf: TransferFunction, radius: float, repetitions: int, see
 
 
 def particles_for(obj, scene, cam: camera_mod.Camera, repetitions: int | None = None,
-                  progress=None, first: int = 0) -> tuple[sampling.Particles, sampling.ParticleSampler, float]:
+                  progress=None, first: int = 0,
+                  seed: int | None = None) -> tuple[sampling.Particles, sampling.ParticleSampler, float]:
     """The particles of a volume for this scene's settings: from the in-memory cache, from the
     volume's point cloud when its key matches (e.g. after reopening a .blend), or generated.
+    ``seed``: in place of the scene's (a stereo render's other view).
 
     Returns the particles, the sampler (for further repetitions) and the generation time.
     """
     settings = scene.pbvr
+    seed = settings.seed if seed is None else int(seed)
     lr = int(repetitions or settings.repetition_level)
     mesh, field, tf = volume_inputs(obj, scene.frame_current)
     center = volume_center(obj.pbvr_volume, mesh)
     radius = volume_radius(obj, scene, cam)
-    key = particle_key(obj, tf, radius, lr, settings.seed, mesh.step, first=first)
+    key = particle_key(obj, tf, radius, lr, seed, mesh.step, first=first)
     sampler = None
     t0 = time.perf_counter()
     p = STATE.particles.get(key)
     if p is None and obj.pbvr_volume.particles_key == key and obj.pbvr_volume.particles is not None:
-        p = particles_from_pointcloud(obj.pbvr_volume.particles, center, radius, settings.seed)
+        p = particles_from_pointcloud(obj.pbvr_volume.particles, center, radius, seed)
     if p is None:
         sampler = sampling.ParticleSampler(mesh, field, tf, radius, center=center)
         sampler.check_budget(lr, settings.max_particles or sampling.default_particle_budget())
-        p = sampler.generate(range(first, first + lr), seed=settings.seed, progress=progress)
+        p = sampler.generate(range(first, first + lr), seed=seed, progress=progress)
     STATE.particles.put(key, p)
     if sampler is None:
         sampler = _LazySampler(mesh, field, tf, radius, center)

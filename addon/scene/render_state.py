@@ -86,6 +86,7 @@ def file_key(path: str, block: str = "") -> tuple:
 class RenderState:
     def __init__(self, cache_limit: int = CACHE_LIMIT):
         self.results: dict = {}  # scene name -> the last EnsembleImage of that scene
+        self.view_results: dict = {}  # scene name -> {view name: EnsembleImage} of a multiview render
         self.errors: dict[str, str] = {}  # scene name -> why its last render made no image
         self.particles = BoundedCache(cache_limit)  # particle key -> sampling.Particles
         self.stream_volumes = BoundedCache(cache_limit)  # field+TF key -> [StreamVolume]
@@ -102,8 +103,11 @@ class RenderState:
         self.results.pop(scene_name, None)
         self.errors.pop(scene_name, None)
 
-    def succeed(self, scene_name: str, image) -> None:
+    def succeed(self, scene_name: str, image, views: dict | None = None) -> None:
+        """``image``: the render (a multiview render's first view); ``views``: each view's image by
+        its name (a multiview render), else None."""
         self.results[scene_name] = image
+        self.view_results[scene_name] = views
         self.errors.pop(scene_name, None)
 
     def fail(self, scene_name: str, message: str) -> None:
@@ -112,6 +116,10 @@ class RenderState:
 
     def result(self, scene_name: str):
         return self.results.get(scene_name)
+
+    def view_result(self, scene_name: str) -> dict | None:
+        """Each view's image of the scene's last multiview render, by view name (None otherwise)."""
+        return self.view_results.get(scene_name) if scene_name in self.results else None
 
     def error(self, scene_name: str) -> str | None:
         return self.errors.get(scene_name)
@@ -156,6 +164,7 @@ class RenderState:
 
     def clear(self) -> None:
         self.results.clear()
+        self.view_results.clear()
         self.errors.clear()
         self.clear_caches()
 
