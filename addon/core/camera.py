@@ -18,6 +18,17 @@ The clipping range ``clip_start``/``clip_end`` (view depths, as Blender's and Cy
 the volume is cut to it by two clip half-spaces (:meth:`Camera.depth_clip`, the exact clip rule of
 :mod:`.clipping`), surfaces by the raster near and far planes.
 
+A panoramic camera (``type`` "pano", as Blender's and Cycles' *Panoramic* cameras) maps each pixel
+to a direction from the eye (:meth:`Camera.pano_directions`): ``panorama`` "equirectangular"
+(longitude across the width, latitude up the height, the ranges ``longitude_min/max``,
+``latitude_min/max`` in radians, the image centre looking forward), "fisheye_equidistant" (the angle
+from the axis grows linearly with the distance from the image centre: ``fisheye_fov`` across the
+image width; a circle, pixels outside it see nothing) or "fisheye_equisolid" (a real fisheye lens:
+r = 2·lens·sin(θ/2) on a sensor ``sensor_width`` mm wide, ``fisheye_lens`` mm, cut at
+``fisheye_fov``). Every ray still starts at the eye, so a particle of radius r at distance d covers
+a pixel exactly when the angle between the pixel's ray and the particle's direction is at most
+asin(r/d).
+
 All maths is float64. Coordinates are taken relative to a ``center`` (the volume's) before
 anything goes to float32 (PBVR.md §7).
 """
@@ -46,7 +57,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Camera:
-    type: str = "persp"  # "persp" | "ortho"
+    type: str = "persp"  # "persp" | "ortho" | "pano"
     position: np.ndarray = field(default_factory=lambda: np.array([0.0, -5.0, 0.0]))
     target: np.ndarray = field(default_factory=lambda: np.zeros(3))
     up: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
@@ -59,13 +70,27 @@ class Camera:
     pixel_aspect: float = 1.0  # pixel height / pixel width
     clip_start: float = 0.0  # view depth; 0 = nothing clipped in front
     clip_end: float = math.inf
+    panorama: str = "equirectangular"  # "pano": "equirectangular" | "fisheye_equidistant" | "fisheye_equisolid"
+    fisheye_fov: float = math.pi  # radians
+    fisheye_lens: float = 10.5  # mm (equisolid)
+    sensor_width: float = 36.0  # mm (equisolid)
+    longitude_min: float = -math.pi
+    longitude_max: float = math.pi
+    latitude_min: float = -math.pi / 2
+    latitude_max: float = math.pi / 2
 
     def __post_init__(self):
         self.position = np.asarray(self.position, dtype=np.float64).reshape(3)
         self.target = np.asarray(self.target, dtype=np.float64).reshape(3)
         self.up = np.asarray(self.up, dtype=np.float64).reshape(3)
-        if self.type not in ("persp", "ortho"):
-            raise CameraError(f"camera type must be 'persp' or 'ortho', not {self.type!r}")
+        if self.type not in ("persp", "ortho", "pano"):
+            raise CameraError(f"camera type must be 'persp', 'ortho' or 'pano', not {self.type!r}")
+        if self.type == "pano" and self.panorama not in PANORAMAS:
+            raise CameraError(f"panorama must be one of {', '.join(PANORAMAS)}, not {self.panorama!r}")
+        if self.type == "pano" and not (0.0 < self.fisheye_fov <= 2.0 * math.pi and self.fisheye_lens > 0
+                                        and self.sensor_width > 0 and self.longitude_max > self.longitude_min
+                                        and self.latitude_max > self.latitude_min):
+            raise CameraError("panoramic camera: the field of view, lens, sensor and ranges must be positive")
         if not np.all(np.isfinite(np.concatenate([self.position, self.target, self.up]))):
             raise CameraError("camera position, target and up must be finite")
         if self.type == "persp" and not 0.0 < self.fov_deg < 179.0:
@@ -201,6 +226,11 @@ class Camera:
             rows = np.arange(self.height)
         if cols is None:
             cols = np.arange(self.width)
+        if self.type == "pano":  # every ray from the eye; a pixel that sees nothing has D = 0
+            pos = self.position - (np.zeros(3) if center is None else np.asarray(center, dtype=np.float64))
+            d, ok = self.pano_directions(rows, cols)
+            world = d[..., 0:1] * self.right + d[..., 1:2] * self.true_up - d[..., 2:3] * self.forward
+            return np.broadcast_to(pos, world.shape).copy(), np.where(ok[..., None], world, 0.0)
         hx, hy, cx, cy = self.window
         nx = (np.asarray(cols, dtype=np.float64) + 0.5) / self.width * 2.0 - 1.0
         ny = 1.0 - (np.asarray(rows, dtype=np.float64) + 0.5) / self.height * 2.0
@@ -216,6 +246,34 @@ class Camera:
             d = np.broadcast_to(f, o.shape).copy()
         return o, d
 
+    def pano_directions(self, rows=None, cols=None) -> tuple[np.ndarray, np.ndarray]:
+        """Unit view-space directions (OpenGL axes: −Z forward) of the pixel centres of a panoramic
+        camera, (h, w, 3), and the mask of the pixels that see anything (a fisheye's circle)."""
+        rows = np.arange(self.height) if rows is None else np.asarray(rows)
+        cols = np.arange(self.width) if cols is None else np.asarray(cols)
+        u = (np.asarray(cols, dtype=np.float64) + 0.5) / self.width
+        v = (np.asarray(rows, dtype=np.float64) + 0.5) / self.height
+        U, V = np.meshgrid(u, v)
+        if self.panorama == "equirectangular":
+            lon = self.longitude_min + U * (self.longitude_max - self.longitude_min)
+            lat = self.latitude_max - V * (self.latitude_max - self.latitude_min)
+            d = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), -np.cos(lat) * np.cos(lon)], axis=-1)
+            return d, np.ones(U.shape, dtype=bool)
+        x, y = 2.0 * U - 1.0, (1.0 - 2.0 * V) * self.aspect  # the width spans [-1, 1]
+        r = np.hypot(x, y)
+        if self.panorama == "fisheye_equidistant":
+            theta = r * self.fisheye_fov / 2.0
+            ok = r <= 1.0
+        else:  # equisolid: r_mm = 2·lens·sin(θ/2), the sensor's width across the image
+            q = r * self.sensor_width / (4.0 * self.fisheye_lens)
+            theta = 2.0 * np.arcsin(np.minimum(q, 1.0))
+            ok = (q <= 1.0) & (theta <= self.fisheye_fov / 2.0)
+        ok &= theta <= math.pi
+        psi = np.arctan2(y, x)
+        st = np.sin(theta)
+        d = np.stack([st * np.cos(psi), st * np.sin(psi), -np.cos(theta)], axis=-1)
+        return d, ok
+
     def footprint(self, depth: float, subpixel_level: int = 1) -> float:
         """World size of one (sub)pixel at view depth ``depth`` (along the viewing axis)."""
         hx, _ = self.half_extent
@@ -226,6 +284,8 @@ class Camera:
     def to_dict(self) -> dict:
         d = {"type": self.type, "position": self.position.tolist(), "target": self.target.tolist(),
              "up": self.up.tolist(), "fov_deg": self.fov_deg, "ortho_scale": self.ortho_scale}
+        if self.type == "pano":
+            d["panorama"] = self.panorama
         for key, default in _OPTIONAL.items():  # only what differs: older descriptions stay the same
             if getattr(self, key) != default:
                 d[key] = getattr(self, key)
@@ -237,6 +297,7 @@ class Camera:
             return cls(type=str(d.get("type", "persp")), position=d["position"], target=d["target"],
                        up=d.get("up", [0.0, 0.0, 1.0]), fov_deg=float(d.get("fov_deg", 30.0)),
                        ortho_scale=float(d.get("ortho_scale", 2.0)), width=width, height=height,
+                       panorama=str(d.get("panorama", "equirectangular")),
                        **{k: float(d.get(k, v)) for k, v in _OPTIONAL.items()})
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, CameraError):
@@ -368,7 +429,10 @@ def view_seed(seed: int, view: int) -> int:
     return int((seed * 0x9E3779B1 + view * 0x85EBCA6B + 0x27D4EB2F) % 0x7FFFFFFF)
 
 
-_OPTIONAL = {"shift_x": 0.0, "shift_y": 0.0, "pixel_aspect": 1.0, "clip_start": 0.0, "clip_end": math.inf}
+_OPTIONAL = {"shift_x": 0.0, "shift_y": 0.0, "pixel_aspect": 1.0, "clip_start": 0.0, "clip_end": math.inf,
+             "fisheye_fov": math.pi, "fisheye_lens": 10.5, "sensor_width": 36.0, "longitude_min": -math.pi,
+             "longitude_max": math.pi, "latitude_min": -math.pi / 2, "latitude_max": math.pi / 2}
+PANORAMAS = ("equirectangular", "fisheye_equidistant", "fisheye_equisolid")
 
 
 def window_of(half_extent) -> tuple[float, float, float, float]:

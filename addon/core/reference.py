@@ -75,6 +75,7 @@ or (n,) cell values).
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -98,7 +99,7 @@ from .transfer_function import TransferFunction
 # ---------------------------------------------------------------------------------------------
 def render_reference(mesh: VolumeMesh | None, field: ScalarField | None, tf: TransferFunction | None,
                      camera: Camera, center=None, progress=None, surfaces=None, shading: str = "lambert",
-                     light=None, clip=None) -> EnsembleImage:
+                     light=None, clip=None, _view=None) -> EnsembleImage:
     """Exact emission–absorption image of ``field`` on ``mesh`` (premultiplied RGBA, transparent
     background), the depth of the first non-zero extinction, zero error channels.
 
@@ -119,7 +120,13 @@ def render_reference(mesh: VolumeMesh | None, field: ScalarField | None, tf: Tra
     clipped). The camera's clipping range (``clip_start``/``clip_end``, view depths) cuts both.
 
     ``progress``, if given, is called with the fraction done (0..1) after each chunk.
+
+    A panoramic camera (``camera.type == "pano"``) casts its own pixel rays from the eye
+    (:meth:`Camera.pano_directions`): :func:`render_panorama`.
     """
+    if camera.type == "pano":
+        return render_panorama(mesh, field, tf, camera, center=center, progress=progress, surfaces=surfaces,
+                               shading=shading, light=light, clip=clip)
     if getattr(tf, "opacity", None) is not None:  # opacity from other fields (core/opacity.py)
         if surfaces:
             raise ReferenceRenderError("the reference of a combined opacity takes no surfaces yet")
@@ -136,12 +143,12 @@ def render_reference(mesh: VolumeMesh | None, field: ScalarField | None, tf: Tra
         if surf_src is not None:
             surf_src = surf_src.recentred(center)
         src = TetSource(np.zeros((0, 3)), np.zeros((0, 4), np.int64), np.zeros(0), None)
-        return _render(src, tf, camera, center, progress, surf_src, light, clip=clip)
+        return _render(src, tf, camera, center, progress, surf_src, light, clip=clip, view_of=_view)
     center = mesh.center if center is None else np.asarray(center, dtype=np.float64).reshape(3)
     surf_src = surface_source(surfaces, center)
     if field is None:  # the mesh only sets the centre: surfaces only
         src = TetSource(np.zeros((0, 3)), np.zeros((0, 4), np.int64), np.zeros(0), None)
-        return _render(src, tf, camera, center, progress, surf_src, light, clip=clip)
+        return _render(src, tf, camera, center, progress, surf_src, light, clip=clip, view_of=_view)
     n_expected = mesh.n_source_cells if field.association == "cell" else len(mesh.points)
     if len(field.values) < n_expected:
         raise ReferenceRenderError(f"field {field.name!r} has {len(field.values)} values; the mesh needs "
@@ -154,10 +161,78 @@ def render_reference(mesh: VolumeMesh | None, field: ScalarField | None, tf: Tra
     src = TetSource(points=np.asarray(mesh.points, dtype=np.float64) - center, conn=conn,
                     point_values=values if field.association == "point" else None,
                     cell_values=values[cid] if field.association == "cell" else None)
-    image = _render(src, tf, camera, center, progress, surf_src, light, curved, clip=clip)
+    image = _render(src, tf, camera, center, progress, surf_src, light, curved, clip=clip, view_of=_view)
     image.meta["field"] = field.name + (f"[{field.component}]" if field.component else "")
     image.meta["association"] = field.association
     return image
+
+
+def render_panorama(mesh, field, tf, camera: Camera, center=None, progress=None, surfaces=None,
+                    shading: str = "lambert", light=None, clip=None) -> EnsembleImage:
+    """The exact reference through a panoramic camera: its pixel rays, all from the eye, are split
+    among the six faces of a cube about the eye (each ray to the face its direction points
+    through); a face's rays are written as the perspective rays O + t·(X·r + Y·u + f) of that
+    face's 90° camera, a list of rays (:class:`View` with ``ycol``) in place of a pixel grid, and
+    rendered by the same exact integration. Depth is the distance from the eye along the ray
+    (where the ray first meets extinction). The camera's clipping range is not applied."""
+    if getattr(tf, "opacity", None) is not None:
+        raise ReferenceRenderError("the reference of a combined opacity takes no panoramic camera yet")
+    H, W = camera.height, camera.width
+    c = mesh.center if center is None and mesh is not None else np.asarray(
+        center if center is not None else np.zeros(3), dtype=np.float64).reshape(3)
+    _, d = camera.pixel_rays()
+    d = d.reshape(-1, 3)
+    ok = np.any(d != 0.0, axis=1)
+    basis = np.array([camera.right, camera.true_up, camera.forward])
+    local = d @ basis.T  # (right, up, forward) components
+    axis = np.argmax(np.abs(local), axis=1)
+    sign = np.sign(local[np.arange(len(local)), axis])
+    light = light_of(shading, light, camera)  # the headlight of the panoramic camera itself
+    rgba = np.zeros((H * W, 4), np.float32)
+    depth = np.full(H * W, np.inf, np.float32)
+    metas = []
+    faces = [(a, sgn) for a in range(3) for sgn in (1.0, -1.0)]
+    for n, (a, sgn) in enumerate(faces):
+        pix = np.nonzero(ok & (axis == a) & (sign == sgn))[0]
+        if pix.size == 0:
+            continue
+        fw = sgn * basis[a]
+        up = basis[2] if a == 1 else basis[1]
+        face = Camera("persp", camera.position, camera.position + fw, up, fov_deg=90.0, width=2, height=2)
+        dd = d[pix]
+        den = dd @ face.forward
+        X, Y = (dd @ face.right) / den, (dd @ face.true_up) / den
+        order = np.argsort(X, kind="stable")
+        pix, X, Y = pix[order], X[order], Y[order]
+        sub = (lambda f, n=n: progress((n + f) / 6.0)) if progress is not None else None
+        img = _reference_of_rays(mesh, field, tf, face, c, sub, surfaces, light, clip, X, Y)
+        rgba[pix] = img.rgba.reshape(-1, 4)
+        depth[pix] = img.depth.reshape(-1) * np.sqrt(1.0 + X ** 2 + Y ** 2)
+        metas.append(img.meta)
+    meta = dict(metas[0]) if metas else {"renderer": "reference"}
+    for key in ("candidates", "segments", "active_cells"):
+        if metas and key in meta:
+            meta[key] = int(sum(m.get(key, 0) for m in metas))
+    meta.update({"camera_type": "pano", "panorama": camera.panorama, "width": W, "height": H,
+                 "depth": "distance from the eye along the ray"})
+    if progress is not None:
+        progress(1.0)
+    return EnsembleImage(rgba=rgba.reshape(H, W, 4), error=np.zeros((H, W, 4), np.float32),
+                         depth=depth.reshape(H, W), meta=meta)
+
+
+def _reference_of_rays(mesh, field, tf, face: Camera, center, progress, surfaces, light, clip, X, Y):
+    """The reference of the rays (X, Y) (sorted by X) of the perspective camera ``face``: a one-row
+    image, one column per ray."""
+    def view_of(cam, c, scale):
+        v = View.build(cam, c, scale)
+        v.width, v.height, v.xs, v.ys, v.ycol = len(X), 1, X, np.zeros(1), Y
+        return v
+
+    face = replace(face, width=len(X), height=1)
+    return render_reference(mesh, field, tf, face, center=center, progress=progress, surfaces=surfaces,
+                            shading="lambert" if light is not None else "none",
+                            light=light if light is not None else None, clip=clip, _view=view_of)
 
 
 def _cells_of(ctype, mesh: VolumeMesh, field: ScalarField, vtk_type, conn, center):
@@ -209,7 +284,9 @@ def render_tetrahedra(xyz: np.ndarray, values: np.ndarray, tf: TransferFunction 
 
 def _render(src: TetSource, tf: TransferFunction | None, camera: Camera, center: np.ndarray, progress,
             surf: TriSource | None = None, light: np.ndarray | None = None, curved=None,
-            clip=None) -> EnsembleImage:
+            clip=None, view_of=None) -> EnsembleImage:
+    """``view_of(camera, center, scale)``: the rays in place of the camera's pixel grid (a
+    panorama's face: :func:`render_panorama`)."""
     t_start = time.perf_counter()
     H, W = camera.height, camera.width
     pts = src.points
@@ -221,7 +298,7 @@ def _render(src: TetSource, tf: TransferFunction | None, camera: Camera, center:
         sp = surf.points[np.all(np.isfinite(surf.points), axis=1)]
         if len(sp):
             scale = max(scale if len(pts) else 0.0, float(np.abs(sp).max()))
-    view = View.build(camera, center, scale)
+    view = View.build(camera, center, scale) if view_of is None else view_of(camera, center, scale)
     # the camera's clipping range: two more half-spaces for the volume; the surfaces' hits are cut
     # to it below
     clip = ClipRegion.combine([clip, camera.depth_clip()])
@@ -335,7 +412,7 @@ def _render(src: TetSource, tf: TransferFunction | None, camera: Camera, center:
                 parent, t_in, t_out, s_in, s_out = split_at_hits(t_in, t_out, s_in, s_out, hfirst[loc],
                                                                   hcount[loc], ht)
                 cell, row, col = cell[parent], row[parent], col[parent]
-            dlen = np.sqrt(1.0 + view.xs[col] ** 2 + view.ys[row] ** 2) if view.persp else np.ones(row.size)
+            dlen = view.dlen(row, col) if view.persp else np.ones(row.size)
             keep, od, rgb, z = integrate_segments(ptf, t_in, t_out, s_in, s_out, dlen)
             if light is not None:  # the shade is constant on a tetrahedron: it scales ∫ c τ T
                 rgb = rgb * coef["shade"][cell][:, None]

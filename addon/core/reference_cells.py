@@ -574,7 +574,7 @@ def _chunk_records(view, ptf, light, cs: CellSet, idx, i0, i1, j0, j1, b0, hits,
     xyz, vals = cs.xyz[idx], cs.vals[idx]
     ev = _Cells(cs.cls, xyz, vals)
     cell, row, col = ref.expand(i0, i1, j0, j1)
-    X, Y = view.xs[col], view.ys[row]
+    X, Y = view.xy(row, col)
     # rays: origin O, direction D (t is the view depth)
     if view.persp:
         O = np.broadcast_to(view.cam, (cell.size, 3))

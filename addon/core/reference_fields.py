@@ -101,7 +101,7 @@ def _segments(xyz, vals, op, view, light) -> dict:
             out["t_out"].append(t1)
             out["S_in"].append(S0)
             out["S_out"].append(S1)
-            out["dlen"].append(np.sqrt(1.0 + view.xs[col] ** 2 + view.ys[row] ** 2) if view.persp
+            out["dlen"].append(view.dlen(row, col) if view.persp
                                else np.ones(keep.size))
             out["shade"].append(coefs[0]["shade"][cell[keep]] if light is not None else np.ones(keep.size))
     empty = {"pix": np.zeros(0, np.int64), "S_in": np.zeros((0, F)), "S_out": np.zeros((0, F))}

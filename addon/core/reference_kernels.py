@@ -431,6 +431,18 @@ class View:
     # with a clip region: each pixel ray's interval [clip_lo, clip_hi] inside it (h·w,), row-major
     clip_lo: np.ndarray | None = None
     clip_hi: np.ndarray | None = None
+    # a list of rays in place of the pixel grid (one row; the rays of a panoramic camera that fall
+    # in one cube face, ``xs`` sorted): each column's own image-plane Y
+    ycol: np.ndarray | None = None
+
+    def xy(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Image-plane (X, Y) of the rays of pixels (row, col)."""
+        return self.xs[col], (self.ys[row] if self.ycol is None else self.ycol[col])
+
+    def dlen(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """|D| of the rays (perspective: D = X·r + Y·u + f, so that t is the view depth)."""
+        X, Y = self.xy(row, col)
+        return np.sqrt(1.0 + X ** 2 + Y ** 2)
 
     def set_clip(self, region) -> None:
         """The pixel rays' intervals in ``region`` (a ClipRegion relative to the centre)."""
@@ -438,7 +450,7 @@ class View:
             self.clip_lo = self.clip_hi = None
             return
         X = np.tile(self.xs, self.height)
-        Y = np.repeat(self.ys, self.width)
+        Y = np.repeat(self.ys, self.width) if self.ycol is None else self.ycol
         if self.persp:
             O = self.cam
             D = X[:, None] * self.r + Y[:, None] * self.u + self.f
@@ -495,6 +507,12 @@ def bbox(view: View, xyz: np.ndarray, edges: np.ndarray = _EDGES) -> tuple[np.nd
         xmin, xmax = np.nanmin(np.where(on[:, None], X, 0.0), axis=1), np.nanmax(np.where(on[:, None], X, 0.0), axis=1)
         ymin, ymax = np.nanmin(np.where(on[:, None], Y, 0.0), axis=1), np.nanmax(np.where(on[:, None], Y, 0.0), axis=1)
     W, H = view.width, view.height
+    if view.ycol is not None:  # a ray list: the columns whose X is in the cell's range (any Y)
+        j0 = np.searchsorted(view.xs, xmin - PIXEL_MARGIN * 2.0 * view.hx / max(W, 1), side="left")
+        j1 = np.searchsorted(view.xs, xmax + PIXEL_MARGIN * 2.0 * view.hx / max(W, 1), side="right") - 1
+        zero = np.zeros(len(j0), np.int64)
+        on &= j0 <= j1
+        return zero, zero, j0.astype(np.int64), j1.astype(np.int64), on
     jlo = np.clip(((xmin - view.cx) / view.hx + 1.0) * (W / 2.0) - 0.5 - PIXEL_MARGIN, -2.0, W + 1.0)
     jhi = np.clip(((xmax - view.cx) / view.hx + 1.0) * (W / 2.0) - 0.5 + PIXEL_MARGIN, -2.0, W + 1.0)
     ilo = np.clip((1.0 - (ymax - view.cy) / view.hy) * (H / 2.0) - 0.5 - PIXEL_MARGIN, -2.0, H + 1.0)
@@ -547,7 +565,7 @@ def prepare_tets(view: View, xyz: np.ndarray, vals: np.ndarray, light: np.ndarra
 
 def clip_candidates(view: View, coef: dict, cell: np.ndarray, row: np.ndarray, col: np.ndarray):
     """Exact ray/tetrahedron clipping of candidate (cell, pixel) pairs: (valid, t_in, t_out, s_in, s_out)."""
-    X, Y = view.xs[col], view.ys[row]
+    X, Y = view.xy(row, col)
     m = len(cell)
     t_lo = np.zeros(m)
     t_hi = np.full(m, np.inf)
@@ -673,7 +691,7 @@ def hit_candidates(view: View, coef: dict, cols: np.ndarray, tri: np.ndarray, ro
 
     ``cols`` (k, 3, 4) the triangles' vertex RGBA, interpolated barycentrically at the hit (the
     oriented edge functions are proportional to the barycentric coordinates, in perspective too)."""
-    X, Y = view.xs[col], view.ys[row]
+    X, Y = view.xy(row, col)
     E = [coef["E0"][tri, k] + coef["Er"][tri, k] * X + coef["Eu"][tri, k] * Y for k in range(3)]
     S = [np.where(e != 0, np.sign(e), coef["tie"][tri, k]) for k, e in enumerate(E)]
     inside = (S[0] != 0) & (S[0] == S[1]) & (S[1] == S[2])

@@ -11,6 +11,8 @@ from ..core import camera as camera_mod
 from ..core.errors import PBVRError
 
 
+PANORAMA_TYPES = {"EQUIRECTANGULAR": "equirectangular", "FISHEYE_EQUIDISTANT": "fisheye_equidistant",
+                  "FISHEYE_EQUISOLID": "fisheye_equisolid"}  # Blender's panorama types the core draws
 CLIP_START_MIN = 1e-6
 CLIP_END_MAX = 1e30
 
@@ -29,13 +31,15 @@ def evaluated(obj, depsgraph=None):
 
 
 def camera_from_blender(scene, width: int | None = None, height: int | None = None,
-                        depsgraph=None, eye=None) -> camera_mod.Camera:
+                        depsgraph=None, eye=None, panorama: bool = False) -> camera_mod.Camera:
     """The scene camera as a core Camera (world space; fov and ortho scale along the width), as
     evaluated in ``depsgraph`` if given: Blender's view plane (sensor fit, lens shift, pixel
     aspect, as Cycles reads them) and its clipping range. ``eye``: (model matrix, shift_x) of one
     view of a stereo render, as the render engine gives them for its active view
     (``RenderEngine.camera_model_matrix`` and ``camera_shift_x``: Blender's convergence mode,
-    interocular and convergence distances and pivot), in place of the camera's own."""
+    interocular and convergence distances and pivot), in place of the camera's own. ``panorama``:
+    a panoramic camera (equirectangular, equidistant or equisolid fisheye) as a core panoramic
+    Camera (without, the render paths' reading: a perspective one, which camera_warnings names)."""
     cam = evaluated(scene.camera, depsgraph)
     if cam is None:
         raise PBVRError("the scene has no camera")
@@ -55,6 +59,13 @@ def camera_from_blender(scene, width: int | None = None, height: int | None = No
     shift_x = d.shift_x if eye is None else float(eye[1])
     extra = dict(width=w, height=h, shift_x=shift_x * viewfac / w, shift_y=d.shift_y * viewfac / w,
                  pixel_aspect=ycor, clip_start=max(float(d.clip_start), 0.0), clip_end=float(d.clip_end))
+    if panorama and d.type == "PANO" and d.panorama_type in PANORAMA_TYPES:
+        return camera_mod.Camera("pano", pos, pos + forward, up, width=w, height=h, pixel_aspect=ycor,
+                                 panorama=PANORAMA_TYPES[d.panorama_type], fisheye_fov=float(d.fisheye_fov),
+                                 fisheye_lens=float(d.fisheye_lens), sensor_width=float(
+                                     d.sensor_height if fit == "VERTICAL" else d.sensor_width) * w / viewfac,
+                                 longitude_min=float(d.longitude_min), longitude_max=float(d.longitude_max),
+                                 latitude_min=float(d.latitude_min), latitude_max=float(d.latitude_max))
     if d.type == "ORTHO":
         return camera_mod.Camera("ortho", pos, pos + forward, up, ortho_scale=d.ortho_scale * w / viewfac, **extra)
     sensor = d.sensor_height if fit == "VERTICAL" else d.sensor_width

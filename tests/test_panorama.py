@@ -1,0 +1,155 @@
+"""Panoramic cameras (equirectangular, equidistant and equisolid fisheye): the pixel rays, all from
+the eye, and the exact reference casting them (each ray through the cube face it points at, as a
+ray list of that face's perspective camera). Tested against the analytic chord of a homogeneous
+slab, against the same rays split among other faces on a real mesh, and Blender's camera settings
+read into the core camera."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import box_tets
+
+PANORAMAS = ("equirectangular", "fisheye_equidistant", "fisheye_equisolid")
+
+
+def _pano(kind, position, target, up=(0, 0, 1), w=64, h=None, **kw):
+    from pbvr.addon.core.camera import Camera
+
+    h = h or (w // 2 if kind == "equirectangular" else w)
+    return Camera("pano", position, target, up, width=w, height=h, panorama=kind, **kw)
+
+
+def test_pixel_directions_follow_each_projection():
+    """Equirectangular: the centre looks forward, longitude across the width, latitude up the
+    height. Equidistant fisheye: the angle from the axis is r·fov/2, nothing outside the circle.
+    Equisolid: r on the sensor is 2·lens·sin(θ/2), cut at the field of view."""
+    eq = _pano("equirectangular", [0, 0, 0], [0, 1, 0], w=8, h=4)
+    d, ok = eq.pano_directions()
+    assert ok.all()
+    lon = np.arctan2(d[..., 0], -d[..., 2])
+    lat = np.arcsin(d[..., 1])
+    np.testing.assert_allclose(lon[0], -math.pi + (np.arange(8) + 0.5) * math.pi / 4, atol=1e-12)
+    np.testing.assert_allclose(lat[:, 0], math.pi / 2 - (np.arange(4) + 0.5) * math.pi / 4, atol=1e-12)
+    o, wd = eq.pixel_rays()
+    np.testing.assert_allclose(np.linalg.norm(wd, axis=-1), 1.0, atol=1e-12)
+    # pixel (row 1, col 4): just right of and above the centre; forward is world +Y, up +Z
+    assert wd[1, 4, 1] > 0.8 and wd[1, 4, 0] > 0 and wd[1, 4, 2] > 0
+
+    fe = _pano("fisheye_equidistant", [0, 0, 0], [0, 1, 0], w=32, fisheye_fov=math.radians(180))
+    d, ok = fe.pano_directions()
+    x = (np.arange(32) + 0.5) / 16 - 1.0
+    r = np.hypot(*np.meshgrid(x, -x))
+    theta = np.arccos(np.clip(-d[..., 2], -1, 1))
+    np.testing.assert_allclose(theta[ok], (r * math.pi / 2)[ok], atol=1e-12)
+    np.testing.assert_array_equal(ok, r <= 1.0)
+
+    fs = _pano("fisheye_equisolid", [0, 0, 0], [0, 1, 0], w=32, fisheye_lens=8.0, sensor_width=30.0,
+               fisheye_fov=math.radians(150))
+    d, ok = fs.pano_directions()
+    theta = np.arccos(np.clip(-d[..., 2], -1, 1))
+    r_mm = r * 15.0
+    np.testing.assert_allclose(r_mm[ok], (2 * 8.0 * np.sin(theta / 2))[ok], atol=1e-12)
+    assert np.all(theta[ok] <= math.radians(75) + 1e-12)
+    assert not ok[0, 0] and ok[16, 16]
+
+
+def tau_of(alpha: float, unit_length: float) -> float:
+    """The extinction of a constant opacity α per unit length."""
+    return -math.log(1.0 - alpha) / unit_length
+
+
+def _slab_mesh():
+    from pbvr.addon.core.mesh import VolumeMesh
+
+    pts, tets = box_tets((-3, -3, -0.5), (3, 3, 0.5), n=(6, 6, 2), jitter=0.2)
+    return VolumeMesh(points=pts, cells={10: tets}, cell_ids={10: np.arange(len(tets))},
+                      point_data={"s": np.full(len(pts), 0.5)})
+
+
+@pytest.mark.parametrize("kind", PANORAMAS)
+def test_reference_of_a_homogeneous_slab_is_the_analytic_chord(kind):
+    """An eye 1 above a homogeneous slab (jittered tetrahedra, 6 × 6 wide, 1 thick), looking
+    obliquely down: every ray that leaves through the bottom has A = 1 − exp(−τ·L), L = 1/|d_z|
+    its chord, and depth the distance to the top face; the rays that go up see nothing."""
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = _slab_mesh()
+    tf = TransferFunction.from_colormap("viridis", (0, 1), opacity_points=[(0, 0.3), (1, 0.3)], unit_length=0.5)
+    eye = np.array([0.1, 0.2, 1.5])
+    cam = _pano(kind, eye, eye + [0.3, 1.0, -0.2])
+    img = render_reference(mesh, mesh.scalar_field("s", None), tf, cam, shading="none")
+    assert img.meta["camera_type"] == "pano"
+    _, d = cam.pixel_rays()
+    dz = d[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        t_top, t_bottom = (eye[2] - 0.5) / -dz, (eye[2] + 0.5) / -dz
+        exit_xy = eye[:2] + d[..., :2] * t_bottom[..., None]
+        expected = 1.0 - np.exp(-tau_of(0.3, 0.5) * (t_bottom - t_top))
+    through = (dz < -1e-9) & np.all(np.abs(exit_xy) < 2.99, axis=-1)
+    A = img.rgba[..., 3].astype(np.float64)
+    err = np.abs(A - expected)[through].max()
+    print(f"{kind}: {through.sum()} rays through the slab, max |A - analytic| {err:.2e}")
+    assert through.sum() > 300 and err < 1e-6
+    np.testing.assert_allclose(img.depth[through], t_top[through], rtol=1e-6)
+    up = (dz > 0) | ~np.any(d != 0, axis=-1)
+    assert up.sum() > 100 and A[up].max() == 0.0 and np.all(np.isinf(img.depth[up]))
+    rgb = img.rgba[..., :3][through] / A[through][:, None]  # one colour everywhere
+    np.testing.assert_allclose(rgb, np.broadcast_to(rgb[0], rgb.shape), atol=1e-5)
+
+
+def test_reference_of_a_real_mesh_does_not_depend_on_the_cube_faces(real):
+    """The same world rays split among other cube faces (the equirectangular camera turned by 45°
+    about its up axis and its longitude range turned back): the same image, on a real mesh seen
+    from inside it, with Lambert shading."""
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = read_mesh(real("bluntfin_tet.vtu"))
+    f = mesh.scalar_field("Density")
+    lo, hi = f.range
+    size = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
+    tf = TransferFunction.from_colormap("plasma", (lo, hi), opacity_points=[(lo, 0.0), (hi, 0.5)],
+                                        unit_length=size / 20)
+    eye = mesh.center + 0.1 * (mesh.bounds[1] - mesh.bounds[0])
+    fw = np.array([1.0, 0.2, 0.0])  # level: the camera's up is +Z
+    a = math.radians(45)
+    turned = np.array([fw[0] * math.cos(a) - fw[1] * math.sin(a), fw[0] * math.sin(a) + fw[1] * math.cos(a), fw[2]])
+    kw = dict(w=48, h=24, up=(0, 0, 1))
+    one = render_reference(mesh, f, tf, _pano("equirectangular", eye, eye + fw, **kw), light=np.array([0.0, 0.0, 1.0]))
+    # turned left by 45° about +Z (the up axis), a world ray's longitude grows by 45°: the same rays
+    other = render_reference(mesh, f, tf, _pano("equirectangular", eye, eye + turned, longitude_min=-math.pi + a,
+                                                longitude_max=math.pi + a, **kw), light=np.array([0.0, 0.0, 1.0]))
+    assert one.rgba[..., 3].max() > 0.2 and (one.rgba[..., 3] > 0.01).mean() > 0.5
+    diff = np.abs(one.rgba.astype(np.float64) - other.rgba).max()
+    print(f"max |difference| over {one.meta['candidates']} candidates: {diff:.2e}")
+    assert diff < 1e-5
+
+
+def test_blender_panoramic_camera_reads_into_the_core(scene):
+    """Blender's panorama type, field of view, lens, sensor and ranges, read into a core panoramic
+    camera (pixel rays from the camera's position along its axes)."""
+    from pbvr.addon import api
+    from pbvr.addon.core.camera import Camera
+    from pbvr.addon.scene.camera import camera_from_blender
+
+    api.set_scene_camera(scene, Camera("persp", position=[1, 2, 3], target=[1, 3, 3], up=[0, 0, 1], width=40,
+                                       height=20))
+    d = scene.camera.data
+    d.type = "PANO"
+    d.panorama_type, d.latitude_min, d.longitude_max = "EQUIRECTANGULAR", -1.0, 2.5
+    cam = camera_from_blender(scene, panorama=True)
+    assert (cam.type, cam.panorama, cam.width, cam.height) == ("pano", "equirectangular", 40, 20)
+    assert math.isclose(cam.latitude_min, -1.0, rel_tol=1e-6) and math.isclose(cam.longitude_max, 2.5, rel_tol=1e-6)
+    np.testing.assert_allclose(cam.position, [1, 2, 3], atol=1e-6)
+    np.testing.assert_allclose(cam.forward, [0, 1, 0], atol=1e-6)
+    d.panorama_type, d.fisheye_fov, d.fisheye_lens, d.sensor_width = "FISHEYE_EQUISOLID", 2.5, 7.0, 30.0
+    cam = camera_from_blender(scene, panorama=True)
+    assert cam.panorama == "fisheye_equisolid"
+    assert math.isclose(cam.fisheye_fov, 2.5, rel_tol=1e-6) and math.isclose(cam.fisheye_lens, 7.0, rel_tol=1e-6)
+    assert math.isclose(cam.sensor_width, 30.0, rel_tol=1e-6)
+    assert camera_from_blender(scene).type == "persp"  # the render paths' reading (named in the warnings)
