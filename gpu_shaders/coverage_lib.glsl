@@ -52,3 +52,99 @@ bool cone_box(vec3 c, float r, out vec2 lo, out vec2 hi, out float sn)
   hi = (m + disc) / den;
   return true;
 }
+
+#ifdef PANORAMA
+/* Panoramic cameras (core/camera.py Camera.pano_directions), view space with −Z forward:
+ * PanoParams = (kind, fov, 4·lens/sensor, aspect), kind 0 equirectangular, 1 equidistant fisheye,
+ * 2 equisolid fisheye; PanoRange = (longitude min, max, latitude min, max). uv: the image position
+ * in [0, 1]², v from the top. Returns false where the pixel sees nothing (outside a fisheye). */
+bool pano_dir(vec2 uv, out vec3 d)
+{
+  int kind = int(PanoParams.x + 0.5);
+  d = vec3(0.0, 0.0, -1.0);
+  if (kind == 0) {
+    float lon = mix(PanoRange.x, PanoRange.y, uv.x);
+    float lat = PanoRange.w - uv.y * (PanoRange.w - PanoRange.z);
+    d = vec3(cos(lat) * sin(lon), sin(lat), -cos(lat) * cos(lon));
+    return true;
+  }
+  vec2 xy = vec2(2.0 * uv.x - 1.0, (1.0 - 2.0 * uv.y) * PanoParams.w);
+  float r = length(xy);
+  vec2 e = r > 0.0 ? xy / r : vec2(1.0, 0.0);
+  if (kind == 1) {
+    float theta = r * PanoParams.y * 0.5;
+    if (r > 1.0 || theta > 3.14159265) {
+      return false;
+    }
+    d = vec3(sin(theta) * e, -cos(theta));
+    return true;
+  }
+  /* equisolid: sin(θ/2) = q, no inverse trigonometry (its float32 error would move the rays) */
+  float q = r / PanoParams.z;
+  if (q > 1.0) {
+    return false;
+  }
+  float cq = sqrt(max(1.0 - q * q, 0.0));
+  float ct = 1.0 - 2.0 * q * q;
+  if (ct < cos(PanoParams.y * 0.5)) {
+    return false;
+  }
+  d = vec3(2.0 * q * cq * e, -ct);
+  return true;
+}
+
+/* A fisheye's image radius (x units: the width spans [−1, 1]) of the angle θ from the axis. */
+float pano_radius(float theta)
+{
+  return int(PanoParams.x + 0.5) == 1 ? theta / (0.5 * PanoParams.y) : PanoParams.z * sin(0.5 * theta);
+}
+
+/* The box [lo, hi] in image units (uv, v from the top) holding every direction within the angle
+ * alpha of the unit direction ch: the spherical cap's latitude and longitude ranges
+ * (equirectangular; the whole width across the seam or a pole), or the fisheye's sector
+ * (|P − Pc| ≤ max(R2 − Rc, Rc − R1) + Rc·Δψ, the image radius R monotone in θ). */
+void pano_box(vec3 ch, float alpha, out vec2 lo, out vec2 hi)
+{
+  int kind = int(PanoParams.x + 0.5);
+  if (alpha >= 1.5707) {
+    lo = vec2(0.0);
+    hi = vec2(1.0);
+    return;
+  }
+  if (kind == 0) {
+    float lat = asin(clamp(ch.y, -1.0, 1.0));
+    float span = PanoRange.y - PanoRange.x;
+    float lon = atan(ch.x, -ch.z);
+    lon = PanoRange.x + mod(lon - PanoRange.x, 6.28318531);
+    float la0 = lat - alpha, la1 = lat + alpha;
+    float v0 = (PanoRange.w - la1) / (PanoRange.w - PanoRange.z);
+    float v1 = (PanoRange.w - la0) / (PanoRange.w - PanoRange.z);
+    lo = vec2(0.0, v0);
+    hi = vec2(1.0, v1);
+    if (la1 < 1.5707 && la0 > -1.5707) {
+      float dl = asin(min(sin(alpha) / cos(lat), 1.0)) + 1e-4;
+      if (lon - dl > PanoRange.x && lon + dl < PanoRange.x + 6.28318531) {
+        lo.x = (lon - dl - PanoRange.x) / span;
+        hi.x = (lon + dl - PanoRange.x) / span;
+      }
+    }
+    return;
+  }
+  float theta = acos(clamp(-ch.z, -1.0, 1.0));
+  float R2 = pano_radius(min(theta + alpha, 3.14159265));
+  vec2 pc, h;
+  if (theta <= alpha) {
+    pc = vec2(0.0);
+    h = vec2(R2);
+  }
+  else {
+    float Rc = pano_radius(theta), R1 = pano_radius(theta - alpha);
+    float dpsi = sin(alpha) >= sin(theta) ? 3.14159265 : asin(sin(alpha) / sin(theta));
+    pc = Rc * normalize(ch.xy);
+    h = vec2(max(R2 - Rc, Rc - R1) + Rc * dpsi + 1e-4);
+  }
+  /* x units to uv: u = (x + 1)/2, v = (1 − y/aspect)/2 */
+  lo = vec2((pc.x - h.x + 1.0) * 0.5, (1.0 - (pc.y + h.y) / PanoParams.w) * 0.5);
+  hi = vec2((pc.x + h.x + 1.0) * 0.5, (1.0 - (pc.y - h.y) / PanoParams.w) * 0.5);
+}
+#endif

@@ -45,6 +45,19 @@ void main()
   float W = ViewParams.x, H = ViewParams.y, r = ViewParams.z;
   bool ortho = ViewParams.w > 0.5;
   float depth = -c.z;
+#ifdef PANORAMA
+  /* every ray from the eye: the directions within asin(r/|c|) of the centre's (pano_box); depth
+   * the distance |c|, between near and far distances */
+  float L = length(c);
+  bool visible = L > 0.0;
+  vec2 size = vec2(W, H);
+  vec2 ulo, uhi;
+  pano_box(c / max(L, 1e-37), r >= L ? 1.5708 : asin(r / L), ulo, uhi);
+  /* uv (v from the top) to framebuffer pixels (y from the bottom), one pixel to spare */
+  vec2 p0 = clamp(vec2(ulo.x, 1.0 - uhi.y) * size - 1.0, vec2(0.0), size);
+  vec2 p1 = clamp(vec2(uhi.x, 1.0 - ulo.y) * size + 1.0, vec2(0.0), size);
+  float z_ndc = clamp(2.0 * (L - near) / (far - near) - 1.0, -1.0, 1.0);
+#else
   vec2 lo, hi; /* candidate box in image-plane units: unit depth (persp) or world (ortho) */
   float z_ndc;
   bool visible = depth > 0.0;
@@ -77,6 +90,7 @@ void main()
   vec2 size = vec2(W, H);
   vec2 p0 = clamp(((lo - cw) / vec2(hx, hy) * 0.5 + 0.5) * size, vec2(0.0), size);
   vec2 p1 = clamp(((hi - cw) / vec2(hx, hy) * 0.5 + 0.5) * size, vec2(0.0), size);
+#endif
   vec2 ext = p1 - p0;
   if (!visible || ext.x < 0.0 || ext.y < 0.0 || p0.x >= size.x || p0.y >= size.y || p1.x <= 0.0 ||
       p1.y <= 0.0) {

@@ -153,3 +153,51 @@ def test_blender_panoramic_camera_reads_into_the_core(scene):
     assert math.isclose(cam.fisheye_fov, 2.5, rel_tol=1e-6) and math.isclose(cam.fisheye_lens, 7.0, rel_tol=1e-6)
     assert math.isclose(cam.sensor_width, 30.0, rel_tol=1e-6)
     assert camera_from_blender(scene).type == "persp"  # the render paths' reading (named in the warnings)
+
+
+def _exact_pano_coverage(cam, centers, r):
+    """Each pixel's fraction of the particles (one per repetition) whose centre its ray passes
+    within r of, in front of the eye (the angle test), float64."""
+    _, d = cam.pixel_rays()
+    c = np.asarray(centers, np.float64) - cam.position
+    dot = np.einsum("hwk,nk->nhw", d, c)
+    cr = np.cross(c[:, None, None, :], d[None])
+    hit = (dot > 0) & (np.sum(cr ** 2, axis=-1) <= r * r) & np.any(d != 0, axis=-1)[None]
+    return hit.mean(axis=0)
+
+
+@pytest.mark.parametrize("kind", PANORAMAS)
+def test_stored_particles_cover_exactly_through_a_panoramic_camera(blender, kind):
+    """Particles all around the eye (the poles and the longitude seam, the eye inside some of
+    them, 0.01 to 3 away), one per repetition, drawn by the stored-particle path through a
+    panoramic camera: each pixel's covered fraction equals the exact angle test of its ray."""
+    from pbvr.addon.core.sampling import Particles
+    from pbvr.addon.render import gpu_context, gpu_renderer
+
+    rng = np.random.default_rng(4)
+    eye = np.array([0.2, -0.1, 0.3])
+    cam = _pano(kind, eye, eye + [0.0, 1.0, 0.0], w=64, fisheye_fov=math.radians(200) if kind != "equirectangular"
+                else math.pi)
+    n, r = 160, 0.06
+    u = rng.normal(size=(n, 3))
+    u[:8] = [[0, 0, 1]] * 4 + [[0, 0, -1]] * 4  # the poles
+    u[8:16] = [[0, -1, 0.1 * k] for k in range(-4, 4)]  # behind: the equirectangular seam
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    centers = (eye + u * np.geomspace(0.01, 3.0, n)[rng.permutation(n)][:, None]).astype(np.float32)
+    p = Particles(positions=centers, values=np.zeros(n, np.float32), colors=np.ones((n, 3), np.float32),
+                  normals=np.zeros((n, 3), np.float32), offsets=np.arange(n + 1, dtype=np.int64), radius=r,
+                  center=np.zeros(3), seed=0)
+
+    def draw():
+        v = gpu_renderer.VolumeDraw(p, cam.view_matrix(), np.array([0.0, 0.0, 1.0]))
+        v.upload(p)
+        return gpu_renderer.render_ensemble([v], cam, 0.0, 4.0, n, 1, r, shading="none")[0]
+
+    img = gpu_context.run(draw)
+    want = _exact_pano_coverage(cam, centers, r)
+    got = img.rgba[..., 3].astype(np.float64)
+    bad = np.abs(got - want) > 0.5 / n
+    print(f"{kind}: mean coverage {want.mean():.4f}, {bad.sum()} of {bad.size} pixels differ, "
+          f"max |diff| {np.abs(got - want).max():.4f}")
+    assert want.mean() > 0.02
+    assert bad.sum() == 0

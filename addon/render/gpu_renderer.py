@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from ..core.accumulation import EnsembleImage, rms_error, standard_error
-from ..core.camera import Camera, lens_view
+from ..core.camera import Camera, CameraError, lens_view
 from ..core.sampling import Particles
 from ..core.shading import AMBIENT
 from .gpu_resources import (GROUP, NO_HIT_DEPTH, bind_shader, read_texture,  # noqa: F401  (gpu_renderer.bind_shader)
@@ -74,14 +74,17 @@ def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=(), feature
     return gpu.shader.create_from_info(info)
 
 
-def _particle_shader(quad: bool = False, features: bool = False):
-    """Point sprites, or (``quad``) the same candidate boxes as triangles with a ``corner`` input."""
+def _particle_shader(quad: bool = False, features: bool = False, pano: bool = False):
+    """Point sprites, or (``quad``) the same candidate boxes as triangles with a ``corner`` input.
+    ``pano``: through a panoramic camera (PANORAMA: each fragment's own ray, the angle test)."""
     inputs = [("VEC3", "pos"), ("VEC3", "color"), ("VEC3", "normal")] + ([("VEC2", "corner")] if quad else [])
     defines = [("MAX_POINT_SIZE", f"{MAX_POINT_SIZE:.1f}")] + ([("PARTICLE_QUAD", "1")] if quad else [])
+    defines += [("PANORAMA", "1")] if pano else []
+    extra = (("VEC4", "PanoParams"), ("VEC4", "PanoRange")) if pano else ()
     varyings = [("flat", "VEC3", "v_center"), ("flat", "VEC3", "v_color")]
     if features:
         varyings += [("flat", "VEC3", "v_albedo"), ("flat", "VEC3", "v_fnormal")]
-    return _pass_shader("particle", varyings, inputs, defines=defines, features=features)
+    return _pass_shader("particle", varyings, inputs, extra_push=extra, defines=defines, features=features)
 
 
 def big_particle_distance(camera: Camera, width: int, height: int, radius: float, lens=None) -> float:
@@ -288,14 +291,25 @@ class RenderStats:
 
 def projection_params(camera: Camera, near: float, far: float) -> tuple:
     """The particle and surface shaders' ProjParams (hx, hy, near, far) and ProjShift (cx, cy, 0, 0):
-    the camera's window (core/camera.py) and depth range."""
+    the camera's window (core/camera.py) and depth range. A panoramic camera: near and far are
+    distances from the eye, and PanoParams (kind, fov, 4·lens/sensor, aspect) and PanoRange
+    (longitudes, latitudes) follow (coverage_lib.glsl pano_dir)."""
+    if camera.type == "pano":
+        kind = ("equirectangular", "fisheye_equidistant", "fisheye_equisolid").index(camera.panorama)
+        return ((1.0, 1.0, near, far), (0.0, 0.0, 0.0, 0.0),
+                (float(kind), camera.fisheye_fov, 4.0 * camera.fisheye_lens / camera.sensor_width, camera.aspect),
+                (camera.longitude_min, camera.longitude_max, camera.latitude_min, camera.latitude_max))
     hx, hy, cx, cy = camera.window
     return (hx, hy, near, far), (cx, cy, 0.0, 0.0)
 
 
 def set_projection(shader, proj) -> None:
     shader.uniform_float("ProjParams", proj[0])
-    shader.uniform_float("ProjShift", proj[1])
+    if len(proj) <= 2:  # (a panoramic camera has no window)
+        shader.uniform_float("ProjShift", proj[1])
+    else:
+        shader.uniform_float("PanoParams", proj[2])
+        shader.uniform_float("PanoRange", proj[3])
 
 
 def _draw_ranges(shader, proj, volumes, range_of, mvs, lights, views) -> int:
@@ -357,13 +371,20 @@ def render_ensemble(
     t0 = time.perf_counter()
     w, h, ls = camera.width, camera.height, int(subpixel_level)
     W, H = w * ls, h * ls
-    pshader = _particle_shader(features=features)
+    pano = camera.type == "pano"
+    if pano and (surfaces or (lens is not None and lens.active)):
+        raise CameraError("a panoramic camera renders volumes only, without depth of field (surfaces, lines "
+                          "and the lens need a perspective camera)")
+    pshader = _particle_shader(features=features, pano=pano)
     cshader = _accumulate_shader(features)
     radii = [float(r) for r in radius] if np.ndim(radius) else [float(radius)] * len(volumes)
     if len(radii) != len(volumes):
         raise ValueError(f"{len(radii)} radii for {len(volumes)} volumes")
-    bigs = [big_particle_distance(camera, W, H, r, lens) for r in radii]
-    qshader = _particle_shader(quad=True, features=features) if any(b > 0 for b in bigs) else None
+    if pano:  # a box wider than a point sprite can be anywhere (the poles, the seam): all as quads too
+        bigs = [math.inf if max(W, H) >= MAX_POINT_SIZE - 3.0 else 0.0 for _ in radii]
+    else:
+        bigs = [big_particle_distance(camera, W, H, r, lens) for r in radii]
+    qshader = _particle_shader(quad=True, features=features, pano=pano) if any(b > 0 for b in bigs) else None
     for v, big in zip(volumes, bigs):
         v.big_distance = big
         if big > 0 and v.particles is not None and any(b[0] == v.particles.first_repetition for b in v.blocks):
