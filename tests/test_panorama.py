@@ -201,3 +201,83 @@ def test_stored_particles_cover_exactly_through_a_panoramic_camera(blender, kind
           f"max |diff| {np.abs(got - want).max():.4f}")
     assert want.mean() > 0.02
     assert bad.sum() == 0
+
+
+def _stored_render(mesh, field, tf, cam, radius, lr, seed=1, light=None):
+    """The stored-particle path through ``cam``: lr repetitions of the sampler's particles."""
+    from pbvr.addon.core import sampling
+    from pbvr.addon.render import gpu_context, gpu_renderer
+
+    p = sampling.ParticleSampler(mesh, field, tf, radius, center=mesh.center).generate(lr, seed=seed)
+    lv = np.array([0.0, 0.0, 1.0]) if light is None else light
+    far = float(np.max(np.linalg.norm(np.array(np.meshgrid(*mesh.bounds.T)).reshape(3, -1).T - cam.position, axis=1)))
+
+    def draw():
+        v = gpu_renderer.VolumeDraw(p, cam.view_matrix(mesh.center), lv)
+        v.upload(p)
+        return gpu_renderer.render_ensemble([v], cam, 0.0, 1.01 * far, lr, 1, radius,
+                                            shading="lambert" if light is not None else "none")[0]
+
+    return gpu_context.run(draw), p.count
+
+
+def _agrees(img, ref, label, lr):
+    """Within statistics: the pixels' differences against 5 standard errors (at least the binomial
+    one of the reference's alpha over lr repetitions: a pixel that every repetition, or none, hits
+    has an estimated error of 0), and the image-wide mean difference against its own standard error."""
+    a, b = img.rgba.astype(np.float64), ref.rgba.astype(np.float64)
+    A = b[..., 3:4]
+    se = np.maximum(img.error.astype(np.float64), np.sqrt(A * (1.0 - A) / lr))
+    d = a - b
+    ok = np.abs(d) <= 5.0 * se + 2e-3
+    lit = b[..., 3] > 0.01
+    z = d[lit].mean() / (np.sqrt(np.sum(se[lit] ** 2)) / d[lit].size)
+    print(f"{label}: {ok.mean():.4f} of values within 5 se, mean diff {d[lit].mean():+.2e} "
+          f"(z = {z:+.2f}), max |diff| {np.abs(d).max():.3f}, ref alpha mean {b[..., 3].mean():.3f}")
+    assert lit.mean() > 0.1
+    assert ok.mean() > 0.995 and abs(z) < 5.0
+
+
+@pytest.mark.parametrize("kind", ["equirectangular", "fisheye_equidistant"])
+def test_stored_path_panorama_of_a_slab_matches_the_reference(blender, kind):
+    """A slab with a varying field seen from above through an equirectangular camera and a 180°
+    dome fisheye: the stored-particle render against the exact reference within statistics."""
+    from pbvr.addon.core.mesh import VolumeMesh
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    pts, tets = box_tets((-3, -3, -0.5), (3, 3, 0.5), n=(6, 6, 2), jitter=0.2)
+    s = 0.5 + 0.5 * np.sin(pts[:, 0]) * np.cos(pts[:, 1])
+    mesh = VolumeMesh(points=pts, cells={10: tets}, cell_ids={10: np.arange(len(tets))}, point_data={"s": s})
+    f = mesh.scalar_field("s", None)
+    tf = TransferFunction.from_colormap("viridis", (0, 1), opacity_points=[(0, 0.1), (1, 0.7)], unit_length=0.4)
+    eye = np.array([0.1, 0.2, 1.2])
+    if kind == "equirectangular":
+        cam = _pano(kind, eye, eye + [0.0, 1.0, 0.0], w=64)
+    else:  # a dome master looking straight down
+        cam = _pano(kind, eye, eye + [0.0, 0.0, -1.0], up=(0, 1, 0), w=48)
+    ref = render_reference(mesh, f, tf, cam, shading="none")
+    img, count = _stored_render(mesh, f, tf, cam, 0.02, 48)
+    _agrees(img, ref, f"{kind} slab ({count:,} particles)", 48)
+
+
+def test_stored_path_fisheye_inside_a_real_mesh_matches_the_reference(blender, real):
+    """Inside bluntfin (a real tetrahedral mesh), an equisolid fisheye with Lambert shading: the
+    stored-particle render against the exact reference within statistics."""
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+
+    mesh = read_mesh(real("bluntfin_tet.vtu"))
+    f = mesh.scalar_field("Density")
+    lo, hi = f.range
+    size = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
+    tf = TransferFunction.from_colormap("plasma", (lo, hi), opacity_points=[(lo, 0.0), (hi, 0.6)],
+                                        unit_length=size / 15)
+    eye = mesh.center + 0.1 * (mesh.bounds[1] - mesh.bounds[0])
+    cam = _pano("fisheye_equisolid", eye, eye + [1.0, 0.3, 0.1], w=48, fisheye_lens=6.0,
+                fisheye_fov=math.radians(220))
+    light = np.array([0.3, 0.2, 0.93])
+    ref = render_reference(mesh, f, tf, cam, light=light)
+    img, count = _stored_render(mesh, f, tf, cam, size / 300, 32, light=light)
+    _agrees(img, ref, f"bluntfin equisolid ({count:,} particles)", 32)
