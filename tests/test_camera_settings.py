@@ -35,7 +35,7 @@ def test_plain_camera_has_no_warnings(slab_scene):
 
 
 @pytest.mark.parametrize("setting, words", [
-    ("pano", "Panoramic camera"),
+    ("pano", "Panoramic camera (Mirror Ball) drawn as a perspective one"),
     ("dof_ortho", "Depth of field is rendered for perspective cameras only"),
     ("dof_ipbr", "Depth of field is not rendered by the I-PBR and hybrid methods"),
     ("motion_blur", "Motion blur is not rendered"),
@@ -45,7 +45,7 @@ def test_each_unsupported_setting_is_one_warning(slab_scene, setting, words):
     scene = slab_scene
     cam, r = scene.camera.data, scene.render
     if setting == "pano":
-        cam.type = "PANO"
+        cam.type, cam.panorama_type = "PANO", "MIRRORBALL"
     elif setting == "dof_ortho":
         cam.type, cam.dof.use_dof = "ORTHO", True
     elif setting == "dof_ipbr":

@@ -281,3 +281,40 @@ def test_stored_path_fisheye_inside_a_real_mesh_matches_the_reference(blender, r
     ref = render_reference(mesh, f, tf, cam, light=light)
     img, count = _stored_render(mesh, f, tf, cam, size / 300, 32, light=light)
     _agrees(img, ref, f"bluntfin equisolid ({count:,} particles)", 32)
+
+
+@pytest.mark.parametrize("kind", ["EQUIRECTANGULAR", "FISHEYE_EQUIDISTANT"])
+def test_engine_renders_blenders_panoramic_camera_on_the_stored_path(scene, tmp_path, kind):
+    """F12 with Blender's panoramic camera (equirectangular; a dome-master fisheye looking down):
+    the stored-particle path (the automatic Path falls back to it, saying why), no warning, and the
+    image against the exact reference through the same camera within statistics."""
+    from conftest import save_tets
+
+    from pbvr.addon import api
+    from pbvr.addon.core.camera import Camera
+    from pbvr.addon.core.mesh import read_mesh
+    from pbvr.addon.core.reference import render_reference
+    from pbvr.addon.core.transfer_function import TransferFunction
+    from pbvr.addon.scene.camera import camera_from_blender
+
+    pts, tets = box_tets((-3, -3, -0.5), (3, 3, 0.5), n=(6, 6, 2), jitter=0.2)
+    s = 0.5 + 0.5 * np.sin(pts[:, 0]) * np.cos(pts[:, 1])
+    path = save_tets(tmp_path / "slab.vtu", pts, tets, point_data={"s": s})
+    tf = TransferFunction.from_colormap("viridis", (0, 1), opacity_points=[(0, 0.1), (1, 0.7)], unit_length=0.4)
+    api.import_volume(path, field="s", tf=tf)
+    eye = [0.1, 0.2, 1.2]
+    target = [0.1, 1.2, 1.2] if kind == "EQUIRECTANGULAR" else [0.1, 0.2, 0.2]
+    api.set_scene_camera(scene, Camera("persp", position=eye, target=target, up=[0, 0, 1] if kind[0] == "E" else
+                                       [0, 1, 0], width=48 if kind[0] == "E" else 40, height=24 if kind[0] == "E"
+                                       else 40))
+    d = scene.camera.data
+    d.type, d.panorama_type = "PANO", kind
+    scene.pbvr.repetition_level, scene.pbvr.subpixel_level, scene.pbvr.shading = 32, 1, "NONE"
+    scene.pbvr.particle_radius = 0.02
+    img = api.render(scene)
+    assert img.meta["path"] == "stored" and "panoramic" in img.meta["path_reason"], img.meta["path_reason"]
+    assert img.meta["warnings"] == []
+    cam = camera_from_blender(scene, panorama=True)
+    mesh = read_mesh(str(path))
+    ref = render_reference(mesh, mesh.scalar_field("s", None), tf, cam, shading="none")
+    _agrees(img, ref, f"engine {kind.lower()}", 32)

@@ -203,6 +203,8 @@ class Camera:
         clipping range not applied: :meth:`clamp_range`)."""
         corners = np.array([[bounds[i][0], bounds[j][1], bounds[k][2]]
                             for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        if self.type == "pano":  # distances from the eye, every direction seen
+            return 0.0, max(float(np.linalg.norm(corners - self.position, axis=1).max()) * 1.01, 1e-300)
         depth = (corners - self.position) @ self.forward
         span = max(float(depth.max() - depth.min()), 1e-300)
         far = float(depth.max()) + 0.01 * span
@@ -275,7 +277,13 @@ class Camera:
         return d, ok
 
     def footprint(self, depth: float, subpixel_level: int = 1) -> float:
-        """World size of one (sub)pixel at view depth ``depth`` (along the viewing axis)."""
+        """World size of one (sub)pixel at view depth ``depth`` (along the viewing axis; a panoramic
+        camera: at that distance, the pixel's angle at the image centre)."""
+        if self.type == "pano":
+            span = {"equirectangular": self.longitude_max - self.longitude_min,
+                    "fisheye_equidistant": self.fisheye_fov}.get(self.panorama,
+                                                                  2.0 * self.sensor_width / (2.0 * self.fisheye_lens))
+            return span / (self.width * subpixel_level) * depth
         hx, _ = self.half_extent
         w = 2.0 * hx / (self.width * subpixel_level)
         return w * depth if self.type == "persp" else w
@@ -536,7 +544,9 @@ def auto_radius(camera: Camera, bounds: np.ndarray, subpixel_level: int = 1) -> 
     bounds = np.asarray(bounds, dtype=np.float64)
     c = 0.5 * (bounds[0] + bounds[1])
     radius = 0.5 * float(np.linalg.norm(bounds[1] - bounds[0]))
-    depth = max(float((c - camera.position) @ camera.forward), 0.25 * radius, 1e-300)
+    ahead = (float(np.linalg.norm(c - camera.position)) if camera.type == "pano"
+             else float((c - camera.position) @ camera.forward))
+    depth = max(ahead, 0.25 * radius, 1e-300)
     return 0.5 * camera.footprint(depth, subpixel_level)
 
 

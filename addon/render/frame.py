@@ -81,7 +81,8 @@ def prepare_frame(scene, depsgraph=None, cam=None, eye=None, view_index: int = 0
     # with the particle method; not in the viewport's own views
     lens = (scene_camera.lens_from_blender(scene, depsgraph)
             if cam is None and settings.method.lower() == "opbr" else None)
-    cam = cam if cam is not None else scene_camera.camera_from_blender(scene, depsgraph=depsgraph, eye=eye)
+    cam = cam if cam is not None else scene_camera.camera_from_blender(scene, depsgraph=depsgraph, eye=eye,
+                                                                       panorama=True)
     view = cam.view_matrix()
     surfaces, counts = scene_geometry.collect(depsgraph, scene, cam, view, settings.subpixel_level)
     if not vols and not surfaces:
@@ -101,10 +102,11 @@ def prepare_frame(scene, depsgraph=None, cam=None, eye=None, view_index: int = 0
     far = far + 0.01 * abs(far) + 1e-9
     if cam.type == "persp":
         near = max(near - 0.01 * abs(near), far * 1e-5)
-    else:  # nothing behind the camera plane is seen, as for the reference's rays (t ≥ 0)
+    else:  # nothing behind the camera plane is seen, as for the reference's rays (t ≥ 0); a
+        # panorama's are distances from the eye
         near = max(near - 0.01 * (far - near), 0.0)
     near, far = cam.clamp_range(near, far)
-    path, reason, stream_vols = choose_path(scene, vols)
+    path, reason, stream_vols = choose_path(scene, vols, cam)
     return Frame(cam=cam, view=view, near=near, far=far, surfaces=surfaces, light_world=light_world, vols=vols,
                  placed=placed, path=path, reason=reason, stream_vols=stream_vols, counts=counts, clip=clip, lens=lens,
                  seed=view_seed(settings.seed, view_index), view_index=int(view_index))
@@ -124,11 +126,17 @@ def _placement(obj, scene, cam, light_world, depsgraph=None):
     return m, light_obj, cam.clip_range(np.array([world.min(0), world.max(0)]))
 
 
-def choose_path(scene, vols):
-    """("streaming" | "stored", why, streaming tables or None) for the scene's Path setting."""
+def choose_path(scene, vols, cam=None):
+    """("streaming" | "stored", why, streaming tables or None) for the scene's Path setting (and
+    the camera: a panoramic one renders on the stored-particle path)."""
     want = scene.pbvr.render_path
     if want == "STORED":
         return "stored", "the Path setting asks for stored particles", None
+    if cam is not None and cam.type == "pano":
+        if want == "STREAMING":
+            raise errors.PBVRError("the streaming path cannot render a panoramic camera: set Path to Stored "
+                                   "(or Automatic)")
+        return "stored", "a panoramic camera renders on the stored-particle path", None
     tables, why = [], None
     try:
         if len(vols) > streaming.MAX_VOLUMES:

@@ -105,8 +105,12 @@ def camera_warnings(scene, depsgraph=None, method: str = "opbr") -> list[str]:
         return []
     d, r = obj.data, scene.render
     out = []
-    if d.type == "PANO":
-        out.append("Panoramic camera drawn as a perspective one: the image is not the panorama")
+    if d.type == "PANO" and d.panorama_type not in PANORAMA_TYPES:
+        name = d.bl_rna.properties["panorama_type"].enum_items[d.panorama_type].name
+        out.append(f"Panoramic camera ({name}) drawn as a perspective one: the image is not the panorama "
+                   "(Equirectangular and the equidistant and equisolid fisheyes are drawn)")
+    elif d.type == "PANO" and getattr(scene, "pbvr", None) is not None and scene.pbvr.method.lower() != "opbr":
+        out.append("Panoramic cameras are drawn by the Particles method: the I-PBR and hybrid methods are not used")
     if getattr(d, "dof", None) is not None and d.dof.use_dof:
         if d.type != "PERSP":
             out.append("Depth of field is rendered for perspective cameras only: the image is in focus everywhere")
