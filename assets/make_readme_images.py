@@ -16,7 +16,8 @@
   (``--opacity-expr a --opacity-curve a=density:...``);
 * ``fused.png``: the demo and a rotated, shifted copy of it with its own TF, overlapping;
 * ``depth_of_field.png``: three copies of the demo one behind the other, the camera's depth of
-  field focused on the middle one (f-stop 0.05, six blades).
+  field focused on the middle one (f-stop 0.05, six blades);
+* ``dome_master.png``: a dome master, the 180° equidistant fisheye from inside the demo, looking up.
 
 Everything is written to ``assets/readme/`` (256² images and the 320² ``bluntfin.png``, a few hundred
 kB in all). Without the real data, a run of all pictures says so and makes the others.
@@ -173,6 +174,38 @@ def depth_of_field(size: int = 256, lr: int = 96) -> list[str]:
     return [png]
 
 
+def dome_master(size: int = 256, lr: int = 48) -> list[str]:
+    """A dome master: a 180° equidistant fisheye from inside the demo, looking up."""
+    import bpy
+    import math
+
+    import pbvr
+    from pbvr.addon import api
+    from pbvr.addon.core import exr
+    from pbvr.addon.core.camera import Camera
+
+    pbvr.register()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    vol = api.import_volume(os.path.join(HERE, "demo.vtu"), field="density", colormap="plasma",
+                            opacity_points=[(0.05, 0.0), (0.4, 0.35), (1.2, 0.8)], unit_length=0.1)
+    c = list(vol.location)
+    eye = [c[0], c[1], c[2] - 0.25]
+    api.set_scene_camera(scene, Camera("persp", position=eye, target=[eye[0], eye[1], eye[2] + 1.0], up=[0, 1, 0],
+                                       width=size, height=size))
+    d = scene.camera.data
+    d.type, d.panorama_type, d.fisheye_fov = "PANO", "FISHEYE_EQUIDISTANT", math.pi
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level = lr, 1
+    img = api.render(scene)
+    os.makedirs(OUT, exist_ok=True)
+    png = os.path.join(OUT, "dome_master.png")
+    exr.write_png(png, img.rgba)
+    print(f"{png}: {img.meta['path']} path ({img.meta['path_reason']}), {img.meta['particles']:,} particles, "
+          f"RMS error {img.meta['rms_error']:.3g}, {img.meta['render_s']:.1f} s")
+    return [png]
+
+
 REAL = os.environ.get("PBVR_REAL_DATA") or os.path.join(os.path.dirname(ROOT), "shared", "data", "real")
 BLUNTFIN = dict(
     opacity=[(0.19, 0.0), (1.0, 0.0), (2.0, 0.12), (3.5, 0.45), (4.98, 0.8)],  # free stream clear
@@ -228,7 +261,7 @@ def bluntfin(size: int = 320, lr: int = 48, cfg: dict | None = None, png: str | 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    names = ("bluntfin", "viewport", "legend", "clipped", "two_fields", "fused", "depth_of_field")
+    names = ("bluntfin", "viewport", "legend", "clipped", "two_fields", "fused", "depth_of_field", "dome_master")
     ap.add_argument("--only", nargs="*", choices=names)
     args = ap.parse_args(argv)
     want = set(args.only or names)
@@ -250,6 +283,8 @@ def main(argv=None) -> int:
         fused()
     if "depth_of_field" in want:
         depth_of_field()
+    if "dome_master" in want:
+        dome_master()
     if "viewport" in want:
         viewport()
     return 0

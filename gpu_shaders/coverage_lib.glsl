@@ -54,17 +54,20 @@ bool cone_box(vec3 c, float r, out vec2 lo, out vec2 hi, out float sn)
 }
 
 #ifdef PANORAMA
-/* Panoramic cameras (core/camera.py Camera.pano_directions), view space with −Z forward:
- * PanoParams = (kind, fov, 4·lens/sensor, aspect), kind 0 equirectangular, 1 equidistant fisheye,
- * 2 equisolid fisheye; PanoRange = (longitude min, max, latitude min, max). uv: the image position
- * in [0, 1]², v from the top. Returns false where the pixel sees nothing (outside a fisheye). */
+/* Panoramic cameras (core/camera.py Camera.pano_directions), view space with −Z forward. A panorama
+ * has no window: its parameters take ProjShift's place (push constants stay within 128 bytes),
+ * PanoParams = (kind, fov, 4·lens/sensor, aspect) for kind 1 (equidistant fisheye) and 2
+ * (equisolid), (0, longitude min, longitude max, 0) for kind 0 (equirectangular), whose latitude
+ * range is ProjParams.xy (gpu_renderer.projection_params). uv: the image position in [0, 1]², v
+ * from the top. Returns false where the pixel sees nothing (outside a fisheye). */
+#define PanoParams ProjShift
 bool pano_dir(vec2 uv, out vec3 d)
 {
   int kind = int(PanoParams.x + 0.5);
   d = vec3(0.0, 0.0, -1.0);
   if (kind == 0) {
-    float lon = mix(PanoRange.x, PanoRange.y, uv.x);
-    float lat = PanoRange.w - uv.y * (PanoRange.w - PanoRange.z);
+    float lon = mix(PanoParams.y, PanoParams.z, uv.x);
+    float lat = ProjParams.y - uv.y * (ProjParams.y - ProjParams.x);
     d = vec3(cos(lat) * sin(lon), sin(lat), -cos(lat) * cos(lon));
     return true;
   }
@@ -113,19 +116,19 @@ void pano_box(vec3 ch, float alpha, out vec2 lo, out vec2 hi)
   }
   if (kind == 0) {
     float lat = asin(clamp(ch.y, -1.0, 1.0));
-    float span = PanoRange.y - PanoRange.x;
+    float span = PanoParams.z - PanoParams.y;
     float lon = atan(ch.x, -ch.z);
-    lon = PanoRange.x + mod(lon - PanoRange.x, 6.28318531);
+    lon = PanoParams.y + mod(lon - PanoParams.y, 6.28318531);
     float la0 = lat - alpha, la1 = lat + alpha;
-    float v0 = (PanoRange.w - la1) / (PanoRange.w - PanoRange.z);
-    float v1 = (PanoRange.w - la0) / (PanoRange.w - PanoRange.z);
+    float v0 = (ProjParams.y - la1) / (ProjParams.y - ProjParams.x);
+    float v1 = (ProjParams.y - la0) / (ProjParams.y - ProjParams.x);
     lo = vec2(0.0, v0);
     hi = vec2(1.0, v1);
     if (la1 < 1.5707 && la0 > -1.5707) {
       float dl = asin(min(sin(alpha) / cos(lat), 1.0)) + 1e-4;
-      if (lon - dl > PanoRange.x && lon + dl < PanoRange.x + 6.28318531) {
-        lo.x = (lon - dl - PanoRange.x) / span;
-        hi.x = (lon + dl - PanoRange.x) / span;
+      if (lon - dl > PanoParams.y && lon + dl < PanoParams.y + 6.28318531) {
+        lo.x = (lon - dl - PanoParams.y) / span;
+        hi.x = (lon + dl - PanoParams.y) / span;
       }
     }
     return;

@@ -166,19 +166,22 @@ def _exact_pano_coverage(cam, centers, r):
     return hit.mean(axis=0)
 
 
-@pytest.mark.parametrize("kind", PANORAMAS)
-def test_stored_particles_cover_exactly_through_a_panoramic_camera(blender, kind):
+@pytest.mark.parametrize("kind, w", [(k, 64) for k in PANORAMAS] + [("equirectangular", 288),
+                                                                    ("fisheye_equisolid", 272)])
+def test_stored_particles_cover_exactly_through_a_panoramic_camera(blender, kind, w):
     """Particles all around the eye (the poles and the longitude seam, the eye inside some of
     them, 0.01 to 3 away), one per repetition, drawn by the stored-particle path through a
-    panoramic camera: each pixel's covered fraction equals the exact angle test of its ray."""
+    panoramic camera: each pixel's covered fraction equals the exact angle test of its ray. Wider
+    than the largest point sprite (288 and 272 pixels), the particles whose box may be wider are
+    drawn as quads too (gpu_renderer.pano_big)."""
     from pbvr.addon.core.sampling import Particles
     from pbvr.addon.render import gpu_context, gpu_renderer
 
     rng = np.random.default_rng(4)
     eye = np.array([0.2, -0.1, 0.3])
-    cam = _pano(kind, eye, eye + [0.0, 1.0, 0.0], w=64, fisheye_fov=math.radians(200) if kind != "equirectangular"
+    cam = _pano(kind, eye, eye + [0.0, 1.0, 0.0], w=w, fisheye_fov=math.radians(200) if kind != "equirectangular"
                 else math.pi)
-    n, r = 160, 0.06
+    n, r = (160, 0.06) if w == 64 else (48, 0.03)
     u = rng.normal(size=(n, 3))
     u[:8] = [[0, 0, 1]] * 4 + [[0, 0, -1]] * 4  # the poles
     u[8:16] = [[0, -1, 0.1 * k] for k in range(-4, 4)]  # behind: the equirectangular seam

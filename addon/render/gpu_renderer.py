@@ -74,17 +74,60 @@ def _pass_shader(name: str, varyings, inputs, extra_push=(), defines=(), feature
     return gpu.shader.create_from_info(info)
 
 
+def pano_big(camera: Camera, width: int, height: int, radius: float) -> Callable:
+    """The particles whose sprite through a panoramic camera may be wider than a point sprite can be
+    (MAX_POINT_SIZE): a function of view-space centres (n, 3), float32, giving their mask. It
+    bounds the shader's box (coverage_lib.glsl pano_box) from above, with half of the largest
+    sprite to spare: the eye inside or near a particle (its cap over a quarter turn), an
+    equirectangular cap reaching a pole or the longitude seam, or wider than that in either
+    direction; a fisheye's sector bound."""
+    limit = 0.5 * (MAX_POINT_SIZE - 3.0)
+    two_pi = 2.0 * math.pi
+
+    def select(c):
+        c = np.asarray(c, dtype=np.float64)
+        L = np.linalg.norm(c, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(L > radius, radius / np.maximum(L, 1e-300), 1.0)
+            alpha = np.arcsin(np.minimum(s, 1.0)) + 1e-4
+            ch = c / np.maximum(L, 1e-300)[:, None]
+            big = alpha >= 1.5
+            if camera.panorama == "equirectangular":
+                lat = np.arcsin(np.clip(ch[:, 1], -1.0, 1.0))
+                lat_span = camera.latitude_max - camera.latitude_min
+                lon_span = camera.longitude_max - camera.longitude_min
+                lon = camera.longitude_min + np.mod(np.arctan2(ch[:, 0], -ch[:, 2]) - camera.longitude_min, two_pi)
+                pole = np.abs(lat) + alpha >= 0.5 * math.pi - 1e-3
+                dl = np.arcsin(np.minimum(np.sin(alpha) / np.maximum(np.cos(lat), 1e-300), 1.0)) + 1e-4
+                seam = (lon - dl <= camera.longitude_min) | (lon + dl >= camera.longitude_min + two_pi)
+                wide = (2.0 * dl / lon_span * width + 2.0 >= limit) | (2.0 * alpha / lat_span * height + 2.0 >= limit)
+                big |= pole | seam | wide
+            else:
+                theta = np.arccos(np.clip(-ch[:, 2], -1.0, 1.0))
+                if camera.panorama == "fisheye_equidistant":
+                    R = lambda t: t / (0.5 * camera.fisheye_fov)  # noqa: E731
+                else:
+                    R = lambda t: 4.0 * camera.fisheye_lens / camera.sensor_width * np.sin(0.5 * t)  # noqa: E731
+                R2, Rc, R1 = R(np.minimum(theta + alpha, math.pi)), R(theta), R(np.maximum(theta - alpha, 0.0))
+                dpsi = np.where(np.sin(alpha) >= np.sin(theta), math.pi,
+                                np.arcsin(np.minimum(np.sin(alpha) / np.maximum(np.sin(theta), 1e-300), 1.0)))
+                h = np.where(theta <= alpha, R2 + Rc, np.maximum(R2 - Rc, Rc - R1) + Rc * dpsi) + 1e-4
+                big |= 2.0 * h * 0.5 * max(width, height / max(camera.aspect, 1e-300)) + 2.0 >= limit
+        return big
+
+    return select
+
+
 def _particle_shader(quad: bool = False, features: bool = False, pano: bool = False):
     """Point sprites, or (``quad``) the same candidate boxes as triangles with a ``corner`` input.
     ``pano``: through a panoramic camera (PANORAMA: each fragment's own ray, the angle test)."""
     inputs = [("VEC3", "pos"), ("VEC3", "color"), ("VEC3", "normal")] + ([("VEC2", "corner")] if quad else [])
     defines = [("MAX_POINT_SIZE", f"{MAX_POINT_SIZE:.1f}")] + ([("PARTICLE_QUAD", "1")] if quad else [])
     defines += [("PANORAMA", "1")] if pano else []
-    extra = (("VEC4", "PanoParams"), ("VEC4", "PanoRange")) if pano else ()
     varyings = [("flat", "VEC3", "v_center"), ("flat", "VEC3", "v_color")]
     if features:
         varyings += [("flat", "VEC3", "v_albedo"), ("flat", "VEC3", "v_fnormal")]
-    return _pass_shader("particle", varyings, inputs, extra_push=extra, defines=defines, features=features)
+    return _pass_shader("particle", varyings, inputs, defines=defines, features=features)
 
 
 def big_particle_distance(camera: Camera, width: int, height: int, radius: float, lens=None) -> float:
@@ -169,6 +212,8 @@ class VolumeDraw:
     # render_ensemble (big_particle_distance); big_blocks maps first_rep to (batch, offsets) of them.
     big_distance: float = 0.0
     big_blocks: dict = field(default_factory=dict)
+    # a panoramic camera's (pano_big): view-space centres (n, 3) -> the mask of those drawn as quads
+    big_select: Callable | None = None
 
     def upload(self, particles: Particles) -> None:
         import gpu
@@ -192,7 +237,7 @@ class VolumeDraw:
         """Indices of the particles within big_distance of the eye (in chunks: no n×3 float64 copy)."""
         if not self.big_distance > 0 or particles.count == 0:
             return np.zeros(0, np.int64)
-        if math.isinf(self.big_distance):
+        if math.isinf(self.big_distance) and self.big_select is None:
             return np.arange(particles.count)
         rot = self.model_view[:3, :3].astype(np.float32)
         t = self.model_view[:3, 3].astype(np.float32)
@@ -201,7 +246,8 @@ class VolumeDraw:
         step = 1 << 20
         for i in range(0, particles.count, step):
             c = particles.positions[i:i + step] @ rot.T + t
-            found.append(i + np.flatnonzero(np.einsum("ij,ij->i", c, c) < d2))
+            near = self.big_select(c) if self.big_select is not None else np.einsum("ij,ij->i", c, c) < d2
+            found.append(i + np.flatnonzero(near))
         return np.concatenate(found)
 
     def upload_big(self, particles: Particles) -> None:
@@ -292,24 +338,23 @@ class RenderStats:
 def projection_params(camera: Camera, near: float, far: float) -> tuple:
     """The particle and surface shaders' ProjParams (hx, hy, near, far) and ProjShift (cx, cy, 0, 0):
     the camera's window (core/camera.py) and depth range. A panoramic camera: near and far are
-    distances from the eye, and PanoParams (kind, fov, 4·lens/sensor, aspect) and PanoRange
-    (longitudes, latitudes) follow (coverage_lib.glsl pano_dir)."""
+    distances from the eye, its parameters in place of the window (coverage_lib.glsl pano_dir):
+    equirectangular (lat min, lat max, near, far), (0, lon min, lon max, 0); a fisheye
+    (0, 0, near, far), (kind, fov, 4·lens/sensor, aspect)."""
     if camera.type == "pano":
-        kind = ("equirectangular", "fisheye_equidistant", "fisheye_equisolid").index(camera.panorama)
-        return ((1.0, 1.0, near, far), (0.0, 0.0, 0.0, 0.0),
-                (float(kind), camera.fisheye_fov, 4.0 * camera.fisheye_lens / camera.sensor_width, camera.aspect),
-                (camera.longitude_min, camera.longitude_max, camera.latitude_min, camera.latitude_max))
+        if camera.panorama == "equirectangular":
+            return ((camera.latitude_min, camera.latitude_max, near, far),
+                    (0.0, camera.longitude_min, camera.longitude_max, 0.0))
+        kind = 1.0 if camera.panorama == "fisheye_equidistant" else 2.0
+        return ((0.0, 0.0, near, far),
+                (kind, camera.fisheye_fov, 4.0 * camera.fisheye_lens / camera.sensor_width, camera.aspect))
     hx, hy, cx, cy = camera.window
     return (hx, hy, near, far), (cx, cy, 0.0, 0.0)
 
 
 def set_projection(shader, proj) -> None:
     shader.uniform_float("ProjParams", proj[0])
-    if len(proj) <= 2:  # (a panoramic camera has no window)
-        shader.uniform_float("ProjShift", proj[1])
-    else:
-        shader.uniform_float("PanoParams", proj[2])
-        shader.uniform_float("PanoRange", proj[3])
+    shader.uniform_float("ProjShift", proj[1])
 
 
 def _draw_ranges(shader, proj, volumes, range_of, mvs, lights, views) -> int:
@@ -380,13 +425,14 @@ def render_ensemble(
     radii = [float(r) for r in radius] if np.ndim(radius) else [float(radius)] * len(volumes)
     if len(radii) != len(volumes):
         raise ValueError(f"{len(radii)} radii for {len(volumes)} volumes")
-    if pano:  # a box wider than a point sprite can be anywhere (the poles, the seam): all as quads too
+    if pano:  # a box wider than a point sprite can be anywhere (the poles, the seam): pano_big selects them
         bigs = [math.inf if max(W, H) >= MAX_POINT_SIZE - 3.0 else 0.0 for _ in radii]
     else:
         bigs = [big_particle_distance(camera, W, H, r, lens) for r in radii]
     qshader = _particle_shader(quad=True, features=features, pano=pano) if any(b > 0 for b in bigs) else None
-    for v, big in zip(volumes, bigs):
+    for v, big, r in zip(volumes, bigs, radii):
         v.big_distance = big
+        v.big_select = pano_big(camera, W, H, r) if pano and big > 0 else None
         if big > 0 and v.particles is not None and any(b[0] == v.particles.first_repetition for b in v.blocks):
             v.upload_big(v.particles)
     surfaces = [sf for sf in (surfaces or []) if len(sf.triangles)]
