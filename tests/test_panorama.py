@@ -152,7 +152,14 @@ def test_blender_panoramic_camera_reads_into_the_core(scene):
     assert cam.panorama == "fisheye_equisolid"
     assert math.isclose(cam.fisheye_fov, 2.5, rel_tol=1e-6) and math.isclose(cam.fisheye_lens, 7.0, rel_tol=1e-6)
     assert math.isclose(cam.sensor_width, 30.0, rel_tol=1e-6)
-    assert camera_from_blender(scene).type == "persp"  # the render paths' reading (named in the warnings)
+    assert camera_from_blender(scene).type == "persp"  # without panorama=True: a perspective reading
+    # and back: a core panoramic camera into Blender's
+    fe = _pano("fisheye_equidistant", [0, 0, 1], [0, 0, 2], up=(0, 1, 0), w=32, fisheye_fov=3.0)
+    api.set_scene_camera(scene, fe)
+    back = camera_from_blender(scene, panorama=True)
+    assert (back.type, back.panorama, back.width, back.height) == ("pano", "fisheye_equidistant", 32, 32)
+    assert math.isclose(back.fisheye_fov, 3.0, rel_tol=1e-6)
+    np.testing.assert_allclose(back.pixel_rays()[1], fe.pixel_rays()[1], atol=1e-6)
 
 
 def _exact_pano_coverage(cam, centers, r):

@@ -146,6 +146,12 @@ def set_scene_camera(scene, cam: camera_mod.Camera, offset=None):
     if cam.type == "ortho":
         d.type = "ORTHO"
         d.ortho_scale = cam.ortho_scale
+    elif cam.type == "pano":
+        d.type = "PANO"
+        d.panorama_type = {v: k for k, v in PANORAMA_TYPES.items()}[cam.panorama]
+        d.fisheye_fov, d.fisheye_lens, d.sensor_width = cam.fisheye_fov, cam.fisheye_lens, cam.sensor_width
+        d.longitude_min, d.longitude_max = cam.longitude_min, cam.longitude_max
+        d.latitude_min, d.latitude_max = cam.latitude_min, cam.latitude_max
     else:
         d.type = "PERSP"
         d.angle = math.radians(cam.fov_deg)
