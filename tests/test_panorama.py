@@ -101,21 +101,28 @@ def test_reference_of_a_homogeneous_slab_is_the_analytic_chord(kind):
     np.testing.assert_allclose(rgb, np.broadcast_to(rgb[0], rgb.shape), atol=1e-5)
 
 
-def test_reference_of_a_real_mesh_does_not_depend_on_the_cube_faces(real):
-    """The same world rays split among other cube faces (the equirectangular camera turned by 45°
-    about its up axis and its longitude range turned back): the same image, on a real mesh seen
-    from inside it, with Lambert shading."""
+def _bluntfin(real, alpha: float, unit: float):
+    """bluntfin_tet.vtu's mesh, its Density, a plasma TF (opacity 0 to ``alpha``, unit length the
+    mesh's diagonal / ``unit``) and an eye inside it."""
     from pbvr.addon.core.mesh import read_mesh
-    from pbvr.addon.core.reference import render_reference
     from pbvr.addon.core.transfer_function import TransferFunction
 
     mesh = read_mesh(real("bluntfin_tet.vtu"))
     f = mesh.scalar_field("Density")
     lo, hi = f.range
     size = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
-    tf = TransferFunction.from_colormap("plasma", (lo, hi), opacity_points=[(lo, 0.0), (hi, 0.5)],
-                                        unit_length=size / 20)
-    eye = mesh.center + 0.1 * (mesh.bounds[1] - mesh.bounds[0])
+    tf = TransferFunction.from_colormap("plasma", (lo, hi), opacity_points=[(lo, 0.0), (hi, alpha)],
+                                        unit_length=size / unit)
+    return mesh, f, tf, mesh.center + 0.1 * (mesh.bounds[1] - mesh.bounds[0]), size
+
+
+def test_reference_of_a_real_mesh_does_not_depend_on_the_cube_faces(real):
+    """The same world rays split among other cube faces (the equirectangular camera turned by 45°
+    about its up axis and its longitude range turned back): the same image, on a real mesh seen
+    from inside it, with Lambert shading."""
+    from pbvr.addon.core.reference import render_reference
+
+    mesh, f, tf, eye, _ = _bluntfin(real, 0.5, 20)
     fw = np.array([1.0, 0.2, 0.0])  # level: the camera's up is +Z
     a = math.radians(45)
     turned = np.array([fw[0] * math.cos(a) - fw[1] * math.sin(a), fw[0] * math.sin(a) + fw[1] * math.cos(a), fw[2]])
@@ -274,17 +281,9 @@ def test_stored_path_panorama_of_a_slab_matches_the_reference(blender, kind):
 def test_stored_path_fisheye_inside_a_real_mesh_matches_the_reference(blender, real):
     """Inside bluntfin (a real tetrahedral mesh), an equisolid fisheye with Lambert shading: the
     stored-particle render against the exact reference within statistics."""
-    from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.core.reference import render_reference
-    from pbvr.addon.core.transfer_function import TransferFunction
 
-    mesh = read_mesh(real("bluntfin_tet.vtu"))
-    f = mesh.scalar_field("Density")
-    lo, hi = f.range
-    size = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
-    tf = TransferFunction.from_colormap("plasma", (lo, hi), opacity_points=[(lo, 0.0), (hi, 0.6)],
-                                        unit_length=size / 15)
-    eye = mesh.center + 0.1 * (mesh.bounds[1] - mesh.bounds[0])
+    mesh, f, tf, eye, size = _bluntfin(real, 0.6, 15)
     cam = _pano("fisheye_equisolid", eye, eye + [1.0, 0.3, 0.1], w=48, fisheye_lens=6.0,
                 fisheye_fov=math.radians(220))
     light = np.array([0.3, 0.2, 0.93])
