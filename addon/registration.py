@@ -6,9 +6,9 @@ import bpy
 
 from .. import operators
 from ..operators import import_volume
-from .render import cycles, engine
+from .render import cpu_device, cycles, engine
 from .scene import surfaces, tf_nodes
-from .ui import panels, properties, viewport_legend
+from .ui import panels, properties, quality_presets, viewport_legend
 
 _registered = False
 
@@ -27,8 +27,9 @@ def register():
     global _registered
     if _registered:
         return
+    cpu_device.use_extension_cache(__package__.rpartition(".")[0])  # before the CPU engine's first use
     properties.register()
-    for cls in operators.CLASSES + panels.CLASSES:
+    for cls in quality_presets.CLASSES + operators.CLASSES + panels.CLASSES:
         bpy.utils.register_class(cls)
     engine.register()
     tf_nodes.register()  # migrates files saved before the graphical TF on load
@@ -52,7 +53,7 @@ def unregister():
     tf_nodes.unregister()
     cycles.unregister()
     engine.unregister()
-    for cls in reversed(operators.CLASSES + panels.CLASSES):
+    for cls in reversed(quality_presets.CLASSES + operators.CLASSES + panels.CLASSES):
         bpy.utils.unregister_class(cls)
     properties.unregister()
     _registered = False

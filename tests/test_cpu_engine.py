@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import box_tets, save_tets
+from conftest import assert_uniform_alpha, box_tets, save_tets
 from test_streaming import _box_cells, _mesh, _read_uint, _reference_check
 
 pytest.importorskip("numba", reason="numba is not installed (the CPU engine needs it)")
@@ -114,10 +114,7 @@ def test_cpu_trilinear_cells_give_the_analytic_alpha(kind):
     e = _engine([Draw(v, cam.view_matrix(mesh.center)) for v in vols], cam, ls=1, seed=3)
     image, _ = e.render(32)
     expect = 1.0 - (1.0 - alpha) ** (2.0 / unit)
-    a, se = image.rgba[..., 3].astype(np.float64), image.error[..., 3].astype(np.float64)
-    se_mean = math.sqrt(np.mean(se ** 2) / a.size)
-    assert abs(a.mean() - expect) < 4.5 * se_mean, (a.mean(), expect, se_mean)
-    assert 0.88 < np.mean(np.abs(a - expect) <= 2 * se) < 0.995
+    assert_uniform_alpha(image, expect)
 
 
 def test_block_counts_are_poisson():
@@ -297,10 +294,11 @@ def test_device_setting_picks_the_cpu_engine_and_says_why(scene, tmp_path, monke
         api.render(scene)
 
 
-@pytest.mark.parametrize("where", ["outside", "near", "inside", "node", "ortho", "radius"])
+@pytest.mark.parametrize("where", ["outside", "near", "inside", "ortho", "radius", "node", "shift", "ortho_shift"])
 def test_compiled_view_tables_equal_numpys(where):
     """cpu_engine.view_tables (culling, radius and optical-depth truncation compiled) gives the
-    tables of streaming.view_tables exactly, on an opaque blob where the truncation drops cells."""
+    tables of streaming.view_tables exactly, on an opaque blob where the truncation drops cells;
+    shifted windows (lens shift: off-axis frustum planes) included."""
     from pbvr.addon.core import camera as C
     from pbvr.addon.core import cpu_engine, streaming
     from pbvr.addon.core.transfer_function import TransferFunction
@@ -313,6 +311,10 @@ def test_compiled_view_tables_equal_numpys(where):
                               width=40, height=40),
            "ortho": C.Camera("ortho", position=[3, -2, 1.5], target=[0, 0, 0], ortho_scale=2.6, width=40, height=36),
            "radius": C.frame_bounds(mesh.bounds, 40, 40),
+           "shift": C.Camera("persp", position=[0.4, -1.3, 0.3], target=[0, 0, 0], fov_deg=60, width=40, height=40,
+                             shift_x=0.3, shift_y=-0.2),
+           "ortho_shift": C.Camera("ortho", position=[3, -2, 1.5], target=[0, 0, 0], ortho_scale=2.6, width=40,
+                                   height=36, shift_x=-0.25, shift_y=0.15),
            # the eye exactly on a node (the radius rule of the cells mostly behind the eye)
            "node": None}[where]
     radius = 0.02 if where == "radius" else 0.0
@@ -331,10 +333,53 @@ def test_compiled_view_tables_equal_numpys(where):
             m = mesh
         vol = streaming.StreamVolume.build(m, m.scalar_field("s", None), tf, kind=kind)
         mv = cam.view_matrix(m.center)
-        a = streaming.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", 2 * cam.width, radius)
-        b = cpu_engine.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", 2 * cam.width, radius)
+        a = streaming.view_tables(vol, mv, cam.window, cam.type == "ortho", 2 * cam.width, radius)
+        b = cpu_engine.view_tables(vol, mv, cam.window, cam.type == "ortho", 2 * cam.width, radius)
         # the cut drops cells (not from inside, where every cell is near the eye; the 6³ hexahedra are too few)
         assert a.n_truncated > 0 or kind == "hex" or where in ("inside", "node"), where
         for name in ("slots", "guide", "blocks", "block_lambda", "groups"):
             assert np.array_equal(getattr(a, name), getattr(b, name)), (kind, name)
         assert (a.n_culled, a.n_truncated, a.expected_particles) == (b.n_culled, b.n_truncated, b.expected_particles)
+        if where.endswith("shift"):  # the shift moves the culling (else this case would test nothing new)
+            c = streaming.view_tables(vol, mv, cam.half_extent, cam.type == "ortho", 2 * cam.width, radius)
+            assert c.n_culled != a.n_culled, (kind, c.n_culled)
+
+
+def test_compiled_kernels_are_cached_in_a_per_user_folder(tmp_path):
+    """Without NUMBA_CACHE_DIR the kernels' numba cache is the per-user folder ($XDG_CACHE_HOME/pbvr/numba
+    here); NUMBA_CACHE_DIR wins; in a process with bpy, use_extension_cache takes the extension's user
+    folder, or the per-user one where the package is no installed extension (bpy as a module here)."""
+    import os
+    import subprocess
+    import sys
+
+    child = """
+import os, sys
+from pbvr.addon.core import cpu_engine
+k = cpu_engine.kernels()
+print(k.splat_batch._cache._cache_path)
+print(k.cell_pass._cache._cache_path)
+"""
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+    out = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, check=True).stdout
+    want = str(tmp_path / "xdg" / "pbvr" / "numba")
+    assert all(line.startswith(want) for line in out.split()), out
+    env["NUMBA_CACHE_DIR"] = str(tmp_path / "mine")
+    out = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, check=True).stdout
+    assert all(line.startswith(str(tmp_path / "mine")) for line in out.split()), out
+    del env["NUMBA_CACHE_DIR"]
+    ext = """
+import bpy
+from pbvr.addon.render import cpu_device
+from pbvr.addon.core import cpu_engine
+print(cpu_device.use_extension_cache("pbvr"))
+print(cpu_engine.kernels().block_counts._cache._cache_path)
+"""
+    r = subprocess.run([sys.executable, "-c", ext], env=env, capture_output=True, text=True)
+    if "No module named 'bpy'" in r.stderr:
+        print("bpy is not in this environment: the extension's folder is not checked")
+        return
+    assert r.returncode == 0, r.stderr[-2000:]
+    folder, path = r.stdout.split()[-2:]
+    assert folder == want and path.startswith(want), r.stdout

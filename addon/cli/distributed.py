@@ -1,4 +1,4 @@
-"""Rendering on many machines (issue 14 §1–§2): partial renders on the command line, their merge,
+"""Rendering on many machines: partial renders on the command line, their merge,
 and a render split across a Dask cluster.
 
 - ``python -m pbvr render ... --first-repetition K --repetitions N`` renders repetitions
@@ -32,7 +32,7 @@ import tempfile
 import threading
 import time
 
-from .common import CLIError, check_levels, check_output, prepare, progress
+from .common import CLIError, add_setting_options, check_output, check_part_args, prepare, progress
 from ..core import exr, merge
 from ..core.errors import PBVRError
 
@@ -40,8 +40,7 @@ from ..core.errors import PBVRError
 # -- command line -----------------------------------------------------------------------------------
 def add_render_options(r: argparse.ArgumentParser) -> None:
     g = r.add_argument_group("parts and many machines (docs/farms.md)")
-    g.add_argument("--first-repetition", type=int, default=0, metavar="K",
-                   help="render repetitions [K, K + N) of the seed's streams: a part, merged exactly by 'merge'")
+    add_setting_options(g, "parts")  # --first-repetition
     g.add_argument("--repetitions", type=int, metavar="N", help="the part's repetition count N (default: --lr)")
     g.add_argument("--stats", action="store_true",
                    help="also write the merge channels stat.n/mean/M2/subvar (implied by a part)")
@@ -64,21 +63,6 @@ def add_merge_parser(sub, add_output_options) -> None:
     m.add_argument("--png", metavar="OUT.png", help="also write an 8-bit preview")
     m.add_argument("--expect", metavar="K:L", help="refuse unless the parts hold exactly repetitions [K, L)")
     m.add_argument("--stats", action="store_true", help="keep the merge channels in OUT (to merge it again)")
-
-
-def check_part_args(args) -> bool:
-    """Validate the part options; set ``args.lr`` to the part's repetitions. True for a part."""
-    if args.first_repetition < 0:
-        raise CLIError(f"--first-repetition must be ≥ 0, not {args.first_repetition}")
-    if args.repetitions is not None:
-        if args.repetitions < 1:
-            raise CLIError(f"--repetitions must be ≥ 1, not {args.repetitions}")
-        args.lr = args.repetitions
-    part = args.first_repetition > 0 or args.repetitions is not None
-    if part and args.target_error:
-        raise CLIError("--target-error cannot be used with a part (--first-repetition/--repetitions): a part "
-                       "renders a fixed range of repetitions")
-    return part
 
 
 def _range(text: str, what: str) -> tuple[int, int]:
@@ -319,7 +303,6 @@ def render_distributed(args, client, progress=None, on_part=None) -> dict:
 def cmd_render_dask(args) -> dict:
     if args.target_error:
         raise CLIError("--target-error cannot be split across a cluster: give --lr")
-    check_levels(args)
     check_part_args(args)
     if args.frames:
         a, _ = _range(args.frames, "--frames")

@@ -18,14 +18,16 @@ What it does not do (yet): clip regions, surfaces and lines, stratified repetiti
 another field or an expression, the denoiser's feature passes, I-PBR: :func:`unsupported` says
 which, for the caller to fall back with the reason.
 
-The numba cache: :func:`set_cache_dir` (or ``NUMBA_CACHE_DIR``) before the first render puts the
-compiled kernels under the given folder (the extension's user folder), so later processes load
-them instead of compiling. No bpy here.
+The numba cache (``cache=True``): the compiled kernels are kept under ``NUMBA_CACHE_DIR`` where it
+is set, else the folder given to :func:`set_cache_dir` before the first render (in Blender the
+extension's user folder, ``cpu_device.use_extension_cache``), else :func:`default_cache_dir`, so
+later processes load them instead of compiling. No bpy here.
 """
 from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 
 import numpy as np
@@ -43,19 +45,33 @@ IMAGE_BUDGET = 24 << 20
 MAX_REPS_PER_TASK = 32
 COUNT_MODES = ("hash", "gpu")
 TF_GUIDE_BINS = 1024  # bins of the TF knots' guide table
+CACHE_ENV = "NUMBA_CACHE_DIR"
 _KERNELS = None
 
 
-def set_cache_dir(path: str) -> None:
-    """Keep numba's compiled kernels under ``path`` (before the kernels are first imported)."""
-    os.makedirs(path, exist_ok=True)
-    os.environ["NUMBA_CACHE_DIR"] = path
-    try:
-        import numba
+def default_cache_dir() -> str:
+    """The per-user folder for the compiled kernels outside Blender: %LOCALAPPDATA%\\pbvr\\numba
+    (Windows), ~/Library/Caches/pbvr/numba (macOS), $XDG_CACHE_HOME/pbvr/numba or ~/.cache/pbvr/numba."""
+    if sys.platform == "win32":
+        root = os.environ.get("LOCALAPPDATA") or os.path.join(os.path.expanduser("~"), "AppData", "Local")
+    elif sys.platform == "darwin":
+        root = os.path.join(os.path.expanduser("~"), "Library", "Caches")
+    else:
+        root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "pbvr", "numba")
 
-        numba.config.CACHE_DIR = path
-    except ImportError:
-        pass
+
+def set_cache_dir(path: str) -> bool:
+    """Keep numba's compiled kernels under ``path`` (before the kernels are first imported); False
+    (numba's own place kept) where the folder cannot be made."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return False
+    os.environ[CACHE_ENV] = path
+    if "numba" in sys.modules:  # numba reads the variable when imported; later, its config
+        sys.modules["numba"].config.CACHE_DIR = path
+    return True
 
 
 def available() -> str | None:
@@ -71,6 +87,8 @@ def kernels():
     """The compiled kernels module (imported, and compiled or loaded from the cache, on first use)."""
     global _KERNELS
     if _KERNELS is None:
+        if not os.environ.get(CACHE_ENV):  # not set by the user or the extension: the per-user folder
+            set_cache_dir(default_cache_dir())
         from . import cpu_kernels
 
         _KERNELS = cpu_kernels
@@ -104,36 +122,73 @@ def unsupported(draws, surfaces=(), sampling: str = "independent", features: boo
 
 def view_tables(vol, model_view: np.ndarray, half_extent: tuple[float, float], ortho: bool, width: int,
                 radius: float = 0.0, optical_depth_cut: float = streaming.OPTICAL_DEPTH_CUT) -> streaming.ViewTables:
-    """:func:`streaming.view_tables` (no clip region, nothing excluded) with the per-cell culling,
-    radius and optical-depth truncation (:func:`cpu_kernels.cell_pass`) and the blocks' fractions
-    and guide tables (:func:`cpu_kernels.block_fractions`) compiled and parallel, the rest as numpy
-    computes it: the same tables, bit for bit (tests/test_cpu_engine.py)."""
+    """:func:`streaming.view_tables` (no clip region, nothing excluded) compiled and parallel: the
+    per-cell frustum culling, radius and optical-depth truncation (:func:`cpu_kernels.cell_pass`),
+    the visible cells' rates and slots (:func:`cpu_kernels.visible_rates`), the blocks
+    (:func:`cpu_kernels.block_starts`) and their fractions and guide tables
+    (:func:`cpu_kernels.block_fractions`); numpy does the node transform and the few sums whose
+    order it fixes (pairwise): the same tables, bit for bit (tests/test_cpu_engine.py). It serves
+    both devices (``cpu_device.view_tables``)."""
     k_ = kernels()
     mv = np.asarray(model_view, dtype=np.float64)
-    hx = window_of(half_extent)[0]
+    hx, hy, cx, cy = window_of(half_extent)
     s = float(np.cbrt(abs(np.linalg.det(mv[:3, :3])))) or 1.0
     constant = radius > 0
     k = float(radius) * s if constant else hx / float(width)
     pv = vol.nodes[:, :3].astype(np.float64) @ mv[:3, :3].T + mv[:3, 3]
-    dist = np.ascontiguousarray(streaming.frustum_distances(pv, half_extent, ortho))
     n = vol.n_cells
-    ext = np.ptp(vol.nodes[:, :3], axis=0).max() if len(vol.nodes) else 1.0
+    ext, od_positive = _volume_constants(vol)
     z_floor = 1e-4 * max(float(ext) * s, 1e-300)
-    truncate = optical_depth_cut > 0 and vol.cell_od_min.max(initial=0.0) > 0
-    taus, dl = streaming.interior_depths(vol) if truncate else (np.zeros(0), np.zeros((n, 0)))
-    truncate = truncate and bool(dl.any())
+    truncate = optical_depth_cut > 0 and od_positive
+    taus, dl = streaming.interior_depths(vol) if truncate else (np.zeros(0), np.zeros((n, 0), np.float32))
+    truncate = truncate and _any_depth(vol, dl)
     state = np.empty(n, np.int8)
     rc = np.empty(n, np.float64)
-    width_nodes = 4 if vol.kind == "tet" else 8
-    conn = np.ascontiguousarray(vol.cell_nodes.reshape(-1, width_nodes).astype(np.int64))
-    k_.cell_pass(pv, dist, conn, k, z_floor, not (constant or ortho), ortho, vol.cell_od,
-                 np.ascontiguousarray(dl, dtype=np.float64), np.asarray(taus, dtype=np.float64),
-                 float(optical_depth_cut), s, truncate, state, rc)
+    conn = vol.cell_nodes.reshape(n, -1)
+    if ortho:  # the side planes as streaming.frustum_distances makes them (no lens)
+        planes = np.array([cx + hx, cx - hx, cy + hy, cy - hy, 1.0, 1.0, 1.0, 1.0])
+    else:
+        x1, x0, y1, y0 = cx + hx, cx - hx, cy + hy, cy - hy
+        planes = np.array([x1, x0, y1, y0, math.sqrt(1.0 + x1 * x1), math.sqrt(1.0 + x0 * x0),
+                           math.sqrt(1.0 + y1 * y1), math.sqrt(1.0 + y0 * y0)])
+    k_.cell_pass(pv, conn, planes, k, z_floor, not (constant or ortho), ortho, vol.cell_od,
+                 dl, np.asarray(taus, dtype=np.float64), float(optical_depth_cut), s, truncate, state, rc)
     vis = np.flatnonzero(state == 0)
     n_truncated = int(np.count_nonzero(state == 2))
     n_culled = int(streaming.n_active_cells(vol) - len(vis) - n_truncated)
     return streaming.sampling_tables(vol, vis, rc, s, k, constant or ortho, n_culled, n_truncated,
-                                     fractions=_block_fractions)
+                                     fractions=_block_fractions, rates=_rates, starts=_starts)
+
+
+def _volume_constants(vol):
+    """(the nodes' largest extent, whether any cell's least optical depth is positive): per volume,
+    kept on it (what view_tables would otherwise reduce over every node and cell per camera)."""
+    c = getattr(vol, "_cpu_view_constants", None)
+    if c is None:
+        ext = np.ptp(vol.nodes[:, :3], axis=0).max() if len(vol.nodes) else 1.0
+        c = (ext, bool(vol.cell_od_min.max(initial=0.0) > 0))
+        vol._cpu_view_constants = c
+    return c
+
+
+def _any_depth(vol, dl) -> bool:
+    c = getattr(vol, "_cpu_any_depth", None)
+    if c is None or c[0] is not dl:
+        c = (dl, bool(dl.any()))
+        vol._cpu_any_depth = c
+    return c[1]
+
+
+def _rates(vol, vis, rc, s):
+    nv = len(vis)
+    slots = np.empty((nv, 4), np.float32)
+    lam = np.empty(nv, np.float64)
+    part = np.empty(nv, np.float64)
+    hexa = vol.kind != "tet"
+    jac = vol.cell_jacobian if hexa else np.zeros(0)
+    kernels().visible_rates(vis, rc, vol.cell_volume, vol.cell_od_mean, vol.cell_od, jac, hexa,
+                            vol.tf.unit_length * math.pi, s, slots, lam, part)
+    return lam, float(np.sum(part)), slots
 
 
 def _block_fractions(cum, lam, first, counts, block_lam):
@@ -142,6 +197,12 @@ def _block_fractions(cum, lam, first, counts, block_lam):
     kernels().block_fractions(cum, lam, np.ascontiguousarray(first, dtype=np.int64),
                               np.ascontiguousarray(counts, dtype=np.int64), block_lam, frac, guide)
     return frac, guide
+
+
+def _starts(lam, block_target, block_cells):
+    cum = np.empty(len(lam), np.float64)
+    first = kernels().block_starts(lam, cum, float(block_target), int(block_cells))
+    return cum, first
 
 
 class _Tables:
@@ -174,6 +235,7 @@ class _Tables:
         self.mv = np.ascontiguousarray(np.asarray(d.model_view, dtype=np.float64).astype(np.float32))
         self.light = np.ascontiguousarray(np.asarray(d.light_object, dtype=np.float64).astype(np.float32))
         self.is_hex = vol.kind != "tet"
+        self.shades = np.zeros(0, np.float32)  # per slot Lambert factors (tetrahedra, node data, Lambert)
         if len(self.bfirst) >= 1 << 24:
             raise streaming.StreamingUnsupported(f"{len(self.bfirst):,} blocks (the CPU engine's count streams hold 2²⁴)")
 
@@ -255,6 +317,11 @@ class CpuEngine:
         self.first_repetition = 0
         t0 = time.perf_counter()
         self.tables = [_Tables(d, self.W, (self.hx, self.hy, self.wx, self.wy), self.ortho) for d in draws]
+        self.ambient = ambient = np.float32(float(f"{AMBIENT:.6f}"))
+        for t in self.tables:
+            if self.lambert and not t.is_hex and len(t.cellval) == 0:
+                t.shades = np.empty(len(t.slot_cell), np.float32)
+                self.k.slot_shades(t.nodes, t.cells, t.slot_cell, t.light, ambient, t.shades)
         self.rays = subpixel_rays(self.W, self.H, self.hx, self.hy, self.ortho, self.wx, self.wy)
         self.keys = np.empty((self.K, self.W * self.H), np.uint64)  # depth bits << 32 | id per subpixel
         self.colimg = np.empty((self.K, self.W * self.H, 3), np.float32)  # the winners' colours
@@ -314,9 +381,9 @@ class CpuEngine:
                 continue
             kk.splat_batch(keys, self.colimg, off, R, t.nodes, t.cells, t.cellval, t.slot_cell, t.slot_frac,
                            t.slot_r, t.slot_a, t.guide, t.bfirst, t.bcount, t.tf, t.tfg, t.tfsc, t.n_knots,
-                           streaming.TF_BINS, t.mv, t.light, self.lambert, np.float32(float(f"{AMBIENT:.6f}")),
+                           streaming.TF_BINS, t.mv, t.light, self.lambert, self.ambient,
                            self.seed, k0, vi, t.is_hex, self.W, self.H, np.float32(self.hx), np.float32(self.hy),
-                           np.float32(self.wx), np.float32(self.wy), self.ortho, self.rays, not cleared)
+                           np.float32(self.wx), np.float32(self.wy), self.ortho, self.rays, not cleared, t.shades)
             cleared = True
         if not cleared:
             keys.fill(np.uint64(kk.EMPTY_KEY))

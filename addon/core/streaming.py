@@ -1,4 +1,4 @@
-"""Tables for streaming PBVR: particles made and splatted on the GPU, never stored (issue 9).
+"""Tables for streaming PBVR: particles made and splatted on the GPU, never stored.
 
 The GPU kernels (``gpu_shaders/stream_*.glsl``) draw every candidate of a repetition from these
 tables; this module builds them with numpy and has no ``bpy`` import.
@@ -75,7 +75,7 @@ projection and the exact coverage splat (nearest particle by an atomic minimum o
 then the smallest candidate id among equal depths; the winner's colour and normal are made again
 from its id by the colour pass).
 
-**Stratified repetitions** (``sampling="stratified"``, issue 12 §1, PBVR.md §7). Repetitions are
+**Stratified repetitions** (``sampling="stratified"``, PBVR.md §7). Repetitions are
 taken in groups of G (``strata``, default 16, at most 256): repetition k is position i = k mod G
 of group g = ⌊k/G⌋, groups counted from repetition 0 (so a part [K, K + N) of a render draws the
 particles one longer render draws for those repetitions, whatever G and K; G does not follow Lr).
@@ -152,7 +152,7 @@ DEFAULT_CANDIDATE_BUDGET = 2_000_000_000
 OPTICAL_DEPTH_CUT = 9.5  # e^-9.5 = 7.5e-5: the truncation bias is below 1e-4 of the brightest colour
 INTERIOR_LEVELS = 3  # extinction levels τ_max, τ_max/4, τ_max/16 of the truncation
 INTERIOR_GRID = 128  # at most this many voxels along the longest axis
-# issue 12 §1: repetitions independent, or stratified over groups of G (see the module docstring)
+# repetitions independent, or stratified over groups of G (see the module docstring)
 SAMPLINGS = ("independent", "stratified")
 DEFAULT_STRATA = 16  # G: repetitions per stratified group
 MIN_GROUPS = 2  # complete groups for the group-based standard error (with fewer: the independent formula)
@@ -545,7 +545,7 @@ class ViewTables:
     n_culled: int  # outside the frustum
     unit_length: float
     n_truncated: int = 0  # behind optical depth > the cut (see interior_depths)
-    n_clipped: int = 0  # every node beyond one clip plane (issue 11 §5)
+    n_clipped: int = 0  # every node beyond one clip plane
     _poisson: "PoissonTables | None" = None  # built on the first stratified offsets
 
     @property
@@ -600,7 +600,7 @@ class ViewTables:
         return out
 
 
-# -- stratified repetitions (issue 12 §1) --------------------------------------------------------
+# -- stratified repetitions --------------------------------------------------------
 _TAIL_SD, _TAIL_ADD = 10.0, 20.0  # Poisson tables span λ ± (10√λ + 20): tails below 1e-20 are cut
 
 
@@ -1001,19 +1001,31 @@ def block_fractions(cum: np.ndarray, lam: np.ndarray, first: np.ndarray, counts:
 
 def sampling_tables(vol: StreamVolume, vis: np.ndarray, rc: np.ndarray, s: float, k: float, constant: bool,
                     n_culled: int, n_truncated: int = 0, n_clipped: int = 0, block_target: float = BLOCK_TARGET,
-                    block_cells: int = BLOCK_CELLS, fractions=None) -> ViewTables:
+                    block_cells: int = BLOCK_CELLS, fractions=None, rates=None, starts=None) -> ViewTables:
     """The view tables from the visible cells ``vis`` (indices, increasing) and every cell's radius
     ``rc`` (view units; s the view's length scale, k the radius scale): each visible cell's λ_c, the
     blocks, cumulative fractions, guide table and work groups (see :func:`view_tables`). Shared by
-    the numpy culling of :func:`view_tables` and the CPU engine's compiled one."""
+    the numpy culling of :func:`view_tables` and the CPU engine's compiled one, which passes its
+    compiled ``rates`` (λ, A_c, E[particles], the slots with their cell, radius and bound columns),
+    ``starts`` (cumsum(λ), the blocks' first cells) and ``fractions`` (see :func:`block_fractions`):
+    the same numbers as the numpy below."""
     ul = vol.tf.unit_length
-    per_od = vol.cell_volume[vis] / (ul * math.pi * (rc[vis] / s) ** 2)
-    expected_particles = float(np.sum(vol.cell_od_mean[vis] * per_od))
-    thin = vol.cell_od[vis] if vol.kind == "tet" else vol.cell_od[vis] * vol.cell_jacobian[vis]
-    # candidates: ρ_max·V (tetrahedra), ρ_max·H over the unit cube of ξ (trilinear cells)
-    lam = thin * (per_od if vol.kind == "tet" else 1.0 / (ul * math.pi * (rc[vis] / s) ** 2))
+    if rates is not None:
+        lam, expected_particles, slots = rates(vol, vis, rc, s)
+    else:
+        per_od = vol.cell_volume[vis] / (ul * math.pi * (rc[vis] / s) ** 2)
+        expected_particles = float(np.sum(vol.cell_od_mean[vis] * per_od))
+        thin = vol.cell_od[vis] if vol.kind == "tet" else vol.cell_od[vis] * vol.cell_jacobian[vis]
+        # candidates: ρ_max·V (tetrahedra), ρ_max·H over the unit cube of ξ (trilinear cells)
+        lam = thin * (per_od if vol.kind == "tet" else 1.0 / (ul * math.pi * (rc[vis] / s) ** 2))
+        slots = np.empty((len(vis), 4), dtype=np.float32)
+        slots[:, 0] = vis
+        slots[:, 2] = rc[vis]
+        slots[:, 3] = thin  # A_c, or A_c·H_c: the thinning bound of the kernel
     # blocks: consecutive visible cells, about block_target expected candidates, ≤ block_cells cells
-    if len(vis):
+    if len(vis) and starts is not None:
+        cum, first = starts(lam, block_target, block_cells)
+    elif len(vis):
         cum = np.cumsum(lam)
         key = np.floor((cum - lam) / block_target).astype(np.int64)
         start = np.ones(len(vis), dtype=bool)
@@ -1023,6 +1035,7 @@ def sampling_tables(vol: StreamVolume, vis: np.ndarray, rc: np.ndarray, s: float
         local = np.arange(len(vis)) - first_of_group[group]
         start |= (local % block_cells) == 0
         first = np.flatnonzero(start)
+    if len(vis):
         counts = np.diff(np.append(first, len(vis)))
         block_lam = np.add.reduceat(lam, first)
         frac, guide = (fractions or block_fractions)(cum, lam, first, counts, block_lam)
@@ -1031,11 +1044,7 @@ def sampling_tables(vol: StreamVolume, vis: np.ndarray, rc: np.ndarray, s: float
         block_lam = np.zeros(0)
         frac = np.zeros(0)
         guide = np.zeros(0, dtype=np.int64)
-    slots = np.empty((len(vis), 4), dtype=np.float32)
-    slots[:, 0] = vis
     slots[:, 1] = frac
-    slots[:, 2] = rc[vis]
-    slots[:, 3] = thin  # A_c, or A_c·H_c: the thinning bound of the kernel
     blocks = np.zeros((len(first), 4), dtype=np.float32)
     blocks[:, 0] = first
     blocks[:, 1] = counts

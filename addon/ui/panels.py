@@ -9,8 +9,10 @@ import functools
 
 import bpy
 
+from ..core import settings
 from ..render import rendering
-from ..scene import volumes
+from ..scene import tf_nodes, volumes
+from . import quality_presets
 from .panel_base import RenderPropertiesPanel, SidebarPanel
 
 _PENDING: dict = {}  # volume object name -> its scheduled read (a bpy.app.timers function)
@@ -41,40 +43,79 @@ def volume_file_info(obj):
 class PBVR_PT_render(RenderPropertiesPanel, bpy.types.Panel):
     bl_label = "PBVR"
 
+    def draw_header_preset(self, context):
+        quality_presets.PBVR_PT_quality_presets.draw_panel_header(self.layout)
+
     def draw(self, context):
         s = context.scene.pbvr
         warning = rendering.view_warning(context.scene)
         if warning:
             self.layout.label(text=warning, icon="ERROR")
-        col = self.layout.column(align=True)
-        col.use_property_split = True
-        col.prop(s, "repetition_level")
-        col.prop(s, "subpixel_level")
-        col.label(text=f"Samples per pixel M = Lr·Ls² = {s.repetition_level * s.subpixel_level ** 2}")
-        col.prop(s, "particle_radius")
-        col.prop(s, "seed")
-        col.prop(s, "sampling")
-        if s.sampling == "STRATIFIED":
-            col.prop(s, "strata")
-        col.prop(s, "first_repetition")  # a part of a bigger render (README: Rendering on many machines)
-        col.prop(s, "viewport_divisor")
-        col.prop(s, "shading")
-        col.separator()
-        col.prop(s, "target_error")
-        sub = col.column()
-        sub.enabled = s.target_error > 0
-        sub.prop(s, "max_repetitions")
-        col.prop(s, "max_particles")
-        col.prop(s, "render_path")
-        col.prop(s, "method")
-        col.prop(s, "optical_depth_cut")
-        col.prop(s, "denoise")
-        col.separator()
-        col.prop(s, "legend")
-        sub = col.column()
-        sub.enabled = s.legend
-        sub.prop(s, "legend_position")
-        sub.prop(s, "legend_size")
+        draw_settings(self.layout, s, "basics")
+
+
+def draw_settings(layout, s, group: str) -> None:
+    """The rows of one group of the settings table (core/settings.py), in its order: a row greyed
+    out or hidden while the setting it needs is off (``needs``); the header checkbox is not a row."""
+    col = layout.column(align=True)
+    col.use_property_split = True
+    for st in settings.RENDER:
+        if st.group != group or st.panel in (None, "header") or (st.panel == "shown" and not settings.needs_met(st, s)):
+            continue
+        row = col
+        if st.panel == "enabled":
+            row = col.column()
+            row.enabled = settings.needs_met(st, s)
+        row.prop(s, st.name)
+        if st.name == "subpixel_level":
+            col.label(text=f"Samples per pixel M = Lr·Ls² = {s.repetition_level * s.subpixel_level ** 2}")
+
+
+class SettingsSubPanel(RenderPropertiesPanel):
+    """A closed sub-panel of Render Properties > PBVR with one group of the settings table; a
+    setting of the group with ``panel="header"`` is its header's checkbox."""
+
+    bl_parent_id = "PBVR_PT_render"
+    bl_options = {"DEFAULT_CLOSED"}
+    group = ""
+
+    def draw_header(self, context):
+        head = next((st for st in settings.RENDER if st.group == self.group and st.panel == "header"), None)
+        if head is not None:
+            self.layout.prop(context.scene.pbvr, head.name, text="")
+
+    def draw(self, context):
+        draw_settings(self.layout, context.scene.pbvr, self.group)
+
+
+SETTINGS_SUBPANELS = tuple(
+    type(f"PBVR_PT_render_{group}", (SettingsSubPanel, bpy.types.Panel), {"bl_label": label, "group": group})
+    for group, label in settings.GROUPS[1:])
+
+
+class PBVR_UL_opacity_curves(bpy.types.UIList):
+    """The opacity expression's curves: the name the expression uses, the field and component."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.prop(item, "name", text="", emboss=False)
+        row.prop(item, "field", text="")
+        row.prop(item, "component", text="")
+
+
+def draw_opacity_curves(layout, obj) -> None:
+    """The list of the expression's curves with + and -, and the active one's curve widget (x over
+    its field's data range, opacity up)."""
+    s = obj.pbvr_volume
+    row = layout.row()
+    row.template_list("PBVR_UL_opacity_curves", "", s, "opacity_curve_list", s, "opacity_curve_index", rows=2)
+    col = row.column(align=True)
+    col.operator("pbvr.opacity_curve_add", icon="ADD", text="")
+    col.operator("pbvr.opacity_curve_remove", icon="REMOVE", text="")
+    if 0 <= s.opacity_curve_index < len(s.opacity_curve_list):
+        node = tf_nodes.curve_node(s, s.opacity_curve_list[s.opacity_curve_index])
+        if node is not None:
+            layout.template_curve_mapping(node, "mapping")
 
 
 def draw_volume_settings(layout, obj):
@@ -91,7 +132,13 @@ def draw_volume_settings(layout, obj):
         sub.prop(s, "opacity_component")
     col.prop(s, "opacity_expression")
     if s.opacity_expression:
-        col.prop(s, "opacity_curves")
+        draw_opacity_curves(layout, obj)
+        if s.opacity_curves:  # curves typed as text (scripts, older files)
+            col = layout.column()
+            col.use_property_split = True
+            col.prop(s, "opacity_curves")
+        col = layout.column()
+        col.use_property_split = True
     col.prop(s, "unit_length")
     col.prop(s, "particle_radius")
     col.prop(s, "nan_policy")
@@ -144,8 +191,6 @@ def draw_volume_settings(layout, obj):
 def draw_graphical_tf(box, obj):
     """The colour ramp, the histogram and the opacity curve of the volume's node group
     (addon/scene/tf_nodes.py); the numeric points for a volume that has none yet."""
-    from ..scene import tf_nodes
-
     s = obj.pbvr_volume
     tree = tf_nodes.tree_of(s)
     if tree is None:
@@ -201,24 +246,34 @@ class PBVR_PT_sidebar(SidebarPanel, bpy.types.Panel):
             layout.label(text="Set Render Engine to PBVR to render volumes", icon="INFO")
 
 
+class PBVR_UL_clip_objects(bpy.types.UIList):
+    """The scene's clip objects: on/off, the object and how it clips."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.prop(item, "enabled", text="")
+        row.prop(item, "object", text="", emboss=False)
+        row.prop(item, "kind", text="")
+
+
 class PBVR_PT_clipping(RenderPropertiesPanel, bpy.types.Panel):
     bl_label = "Clipping"
     bl_parent_id = "PBVR_PT_render"
 
     def draw(self, context):
         layout = self.layout
-        clips = context.scene.pbvr.clip_objects
-        for i, e in enumerate(clips):
-            row = layout.row(align=True)
-            row.prop(e, "enabled", text="")
-            row.prop(e, "object", text="")
-            row.prop(e, "kind", text="")
-            row.operator("pbvr.clip_remove", icon="X", text="").index = i
-        row = layout.row(align=True)
-        row.operator("pbvr.clip_add", icon="EMPTY_SINGLE_ARROW", text="Plane").kind = "PLANE"
-        row.operator("pbvr.clip_add", icon="CUBE", text="Box").kind = "BOX"
-        row.operator("pbvr.clip_add", icon="OBJECT_DATA", text="Active").kind = "ACTIVE"
-        if clips:
+        s = context.scene.pbvr
+        row = layout.row()
+        row.template_list("PBVR_UL_clip_objects", "", s, "clip_objects", s, "clip_objects_index", rows=3)
+        col = row.column(align=True)
+        col.operator("pbvr.clip_add", icon="EMPTY_SINGLE_ARROW", text="").kind = "PLANE"
+        col.operator("pbvr.clip_add", icon="CUBE", text="").kind = "BOX"
+        col.operator("pbvr.clip_add", icon="OBJECT_DATA", text="").kind = "ACTIVE"
+        col.separator()
+        remove = col.column()
+        remove.enabled = 0 <= s.clip_objects_index < len(s.clip_objects)
+        remove.operator("pbvr.clip_remove", icon="REMOVE", text="").index = s.clip_objects_index
+        if s.clip_objects:
             layout.label(text="The volume is kept inside every enabled plane and box", icon="INFO")
 
 
@@ -236,4 +291,5 @@ class PBVR_PT_cycles(SidebarPanel, bpy.types.Panel):
             col.label(text=f"{int(rep['transparent_bounces'])} transparent bounces, {int(rep['samples'])} samples")
 
 
-CLASSES = (PBVR_PT_render, PBVR_PT_clipping, PBVR_PT_volume, PBVR_PT_sidebar, PBVR_PT_cycles)
+CLASSES = (PBVR_UL_clip_objects, PBVR_UL_opacity_curves, PBVR_PT_render) + SETTINGS_SUBPANELS + (PBVR_PT_clipping, PBVR_PT_volume, PBVR_PT_sidebar,
+                                                          PBVR_PT_cycles)

@@ -7,9 +7,8 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
-from ..core import colormaps
+from ..core import colormaps, settings
 from ..scene import compat
-from ..core.ipbr import DEFAULT_METHOD, METHOD_TABLE
 
 _MAP_ITEMS: list = []  # Blender needs a dynamic enum's strings kept alive: built once, kept here
 
@@ -52,6 +51,10 @@ def _field_search(self, context, edit_text):
     return [n for n in info.fields if edit_text.lower() in n.lower()]
 
 
+def _curve_field_search(self, context, edit_text):  # an opacity curve's field: its volume's fields
+    return _field_search(self.id_data.pbvr_volume, context, edit_text)
+
+
 def _denoise_changed(self, context):  # the compositor's Denoise node on or off (addon/render/denoise.py)
     from ..render import denoise
 
@@ -72,9 +75,21 @@ def _colors_changed(self, context):  # a colour map or preset loads into the gra
 
 class PBVROpacityPoint(bpy.types.PropertyGroup):
     position: FloatProperty(name="Position", description="Place in the scalar range, 0 = min, 1 = max",
-                            default=0.0, min=0.0, max=1.0, update=_opacity_changed)
+                            default=0.0, min=0.0, max=1.0, subtype="FACTOR", update=_opacity_changed)
     alpha: FloatProperty(name="Opacity", description="Opacity of a slab of one unit length",
-                         default=0.0, min=0.0, max=1.0, update=_opacity_changed)
+                         default=0.0, min=0.0, max=1.0, subtype="FACTOR", update=_opacity_changed)
+
+
+class PBVROpacityCurve(bpy.types.PropertyGroup):
+    """One curve of the opacity expression: its name in the expression, the field it reads, and a
+    curve widget (a node of the volume's transfer-function node group) over that field's range."""
+
+    name: StringProperty(name="Name", default="a", description="The curve's name in the opacity expression")
+    field: StringProperty(name="Field", default="", search=_curve_field_search, description="The field the curve reads")
+    component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude",
+                            description="Component of the field")
+    node: StringProperty(name="Curve Node", default="", options={"HIDDEN"},
+                         description="The curve's node in the transfer-function node group")
 
 
 class PBVRVolumeSettings(bpy.types.PropertyGroup):
@@ -109,7 +124,7 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
                                          "(addon/scene/tf_nodes.py); none in files saved before it existed")
     histogram_log: BoolProperty(name="Log Histogram", default=False,
                                 description="Histogram bar heights as log10(1 + count)")
-    particle_radius: FloatProperty(name="Particle Radius", default=0.0, min=0.0, precision=6,
+    particle_radius: FloatProperty(name="Particle Radius", default=0.0, min=0.0, precision=6, subtype="DISTANCE",
                                    description="This volume's particle radius r in its local units; 0 = the "
                                                "scene's Particle Radius (or automatic). Overlapping volumes "
                                                "with different radii fuse exactly")
@@ -123,10 +138,15 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
                                                    "or 0.5*a + 0.5*b (+ - * / **, min, max; non-decreasing in "
                                                    "each curve); replaces the opacity field")
     opacity_curves: StringProperty(name="Opacity Curves", default="",
-                                   description="The expression's curves, ';'-separated: "
-                                               "a=FIELD:s0,a0,s1,a1,... (data units; FIELD[COMPONENT])")
+                                   description="The expression's curves as text, ';'-separated: "
+                                               "a=FIELD:s0,a0,s1,a1,... (data units; FIELD[COMPONENT]); a curve "
+                                               "of the list below takes the place of one of its name")
+    opacity_curve_list: CollectionProperty(type=PBVROpacityCurve, name="Opacity Curves",
+                                           description="The expression's curves, each with a curve widget")
+    opacity_curve_index: IntProperty(name="Active Opacity Curve", default=0, min=0,
+                                     description="The curve shown in the widget")
     unit_length: FloatProperty(name="Unit Length", default=1.0, min=1e-30, soft_min=1e-6,
-                               precision=5,
+                               precision=5, subtype="DISTANCE",
                                description="Thickness (world units) of the slab the opacity is given for")
     center: bpy.props.FloatVectorProperty(name="Centre", size=3, default=(0.0, 0.0, 0.0),
                                           description="Mesh centre the object's local coordinates start from")
@@ -159,7 +179,7 @@ class PBVRVolumeSettings(bpy.types.PropertyGroup):
 
 
 class PBVRClipObject(bpy.types.PropertyGroup):
-    """One clip plane or box of the scene (addon/scene/clip_objects.py, issue 11 §5)."""
+    """One clip plane or box of the scene (addon/scene/clip_objects.py)."""
     object: PointerProperty(name="Clip Object", type=bpy.types.Object,
                             description="Empty: the plane through its origin with normal its local +Z (a box with "
                                         "Cube display); mesh: its bounding box")
@@ -171,72 +191,38 @@ class PBVRClipObject(bpy.types.PropertyGroup):
     enabled: BoolProperty(name="Enabled", default=True, description="Clip the volumes with this object")
 
 
+_UPDATES = {"denoise": _denoise_changed}  # the settings whose change does more than store the value
+
+
+def blender_property(st: settings.Setting):
+    """The Blender property of a render setting of the table (core/settings.py)."""
+    kw = {"name": st.label, "description": st.help, "default": st.default}
+    for k in ("min", "max", "soft_min", "soft_max", "precision", "subtype", "unit"):
+        if getattr(st, k) is not None:
+            kw[k] = getattr(st, k)
+    if st.name in _UPDATES:
+        kw["update"] = _UPDATES[st.name]
+    if st.kind == "enum":
+        kw["items"] = [tuple(i) for i in st.items]
+        if not st.help:
+            del kw["description"]
+    return {"int": IntProperty, "float": FloatProperty, "bool": BoolProperty, "enum": EnumProperty}[st.kind](**kw)
+
+
 class PBVRRenderSettings(bpy.types.PropertyGroup):
-    repetition_level: IntProperty(name="Repetition Level", default=32, min=1, soft_max=1024,
-                                  description="Lr: independent particle sets averaged per image")
-    subpixel_level: IntProperty(name="Subpixel Level", default=2, min=1, max=8,
-                                description="Ls: each pixel is averaged over Ls×Ls subpixels")
-    particle_radius: FloatProperty(name="Particle Radius", default=0.0, min=0.0, precision=6,
-                                   description="World radius r of a particle; 0 = half a subpixel at the volume")
-    seed: IntProperty(name="Seed", default=0, min=0, description="The same seed gives the same image")
-    sampling: EnumProperty(name="Sampling", default="INDEPENDENT", items=[
-        ("INDEPENDENT", "Independent", "Independent repetitions"),
-        ("STRATIFIED", "Stratified", "Repetitions in groups of Strata drawn as a Latin hypercube (streaming path; "
-                                     "each repetition still exact; lowers the error of I-PBR's ray events, and of "
-                                     "particles only where they are large against their cells' blocks)"),
-    ], description="How the repetitions' random numbers relate")
-    strata: IntProperty(name="Strata", default=16, min=1, max=256,
-                        description="G: repetitions per stratified group; the error comes from the spread "
-                                    "between groups")
-    first_repetition: IntProperty(name="First Repetition", default=0, min=0,
-                                  description="Render repetitions [this, this + Repetition Level) of the seed's "
-                                              "streams: a part of a bigger render, merged exactly by "
-                                              "'python -m pbvr merge' (0: a whole render)")
-    viewport_divisor: IntProperty(name="Viewport Divisor", default=4, min=1, max=16,
-                                  description="While the view moves the viewport renders at 1/this of its "
-                                              "resolution, refined to full resolution when it stops")
-    shading: EnumProperty(name="Shading", default="LAMBERT", items=[
-        ("NONE", "None", "Transfer-function colour only"),
-        ("LAMBERT", "Lambert", "Diffuse shading from the field gradient and the scene's sun"),
-    ])
-    max_particles: IntProperty(name="Max Particles", default=0, min=0,
-                               description="Budget of expected particles (streaming: candidates) per frame, checked "
-                                           "before any work; 0 = the path's default (streaming: a time bound, "
-                                           "stored: tied to free memory)")
-    optical_depth_cut: FloatProperty(
-        name="Optical Depth Cut", default=9.5, min=0.0, soft_max=30.0,
-        description="Streaming: leave out cells that every ray reaches only through more optical depth than "
-                    "this (bias ≤ e^-cut of the brightest colour: 9.5 gives < 1e-4); 0 = off")
-    render_path: EnumProperty(name="Path", default="AUTO", items=[
-        ("AUTO", "Automatic", "Streaming where every volume's cells have a GPU sampler, else stored particles"),
-        ("STREAMING", "Streaming", "Particles made and drawn on the GPU per repetition, never stored (tetrahedra)"),
-        ("STORED", "Stored Particles", "Particles generated on the CPU, stored, uploaded and drawn as point sprites"),
-    ], description="How particles are made and drawn; every render reports the path it took")
-    method: EnumProperty(name="Method", default=DEFAULT_METHOD.upper(), items=[
-        (m.name.upper(), m.label, m.description) for m in METHOD_TABLE.values()
-    ], description="How the streaming path draws tetrahedra; every method converges to the same exact image")
-    target_error: FloatProperty(name="Target Error", default=0.0, min=0.0, precision=5,
-                                description="Add repetitions until the RMS standard error is at most this; 0 = off")
-    max_repetitions: IntProperty(name="Max Repetitions", default=1024, min=1,
-                                 description="Cap on repetitions when a target error is set")
-    legend: BoolProperty(name="Colour Legend", default=False,
-                         description="Composite a scalar bar of the first volume's transfer function into the "
-                                     "Combined pass (field, range, ticks, data time of a series)")
-    legend_position: EnumProperty(name="Legend Position", default="TOP_RIGHT", items=[
-        ("TOP_LEFT", "Top Left", ""), ("TOP_RIGHT", "Top Right", ""),
-        ("BOTTOM_LEFT", "Bottom Left", ""), ("BOTTOM_RIGHT", "Bottom Right", ""),
-    ])
-    legend_size: FloatProperty(name="Legend Size", default=0.4, min=0.05, max=1.0, subtype="FACTOR",
-                               description="Height of the colour bar as a fraction of the image height")
-    denoise: BoolProperty(name="Denoise", default=False, update=_denoise_changed,
-                          description="Also write the Denoising Albedo and Denoising Normal passes and denoise "
-                                      "the render in the compositor (a Denoise node, OpenImageDenoise); biased: "
-                                      "it can smear thin structures and sharp colour steps")
+    """The scene's render settings (``Scene.pbvr``): every one of core/settings.py's table, and the
+    clip objects."""
+    # as text, evaluated by Blender when the class registers (what ``from __future__ import
+    # annotations`` makes of the other classes' annotations): Blender 4.2's bpy module crashes at
+    # exit when a registered class still holds a property with an update function
+    __annotations__ = {st.name: f"blender_property(settings.BY_NAME[{st.name!r}])" for st in settings.RENDER}
     clip_objects: CollectionProperty(type=PBVRClipObject, name="Clip Objects",
                                      description="Planes and boxes that cut every PBVR volume exactly")
+    clip_objects_index: IntProperty(name="Active Clip Object", default=0, min=0,
+                                    description="The clip object selected in the Clipping list")
 
 
-CLASSES = (PBVROpacityPoint, PBVRVolumeSettings, PBVRClipObject, PBVRRenderSettings)
+CLASSES = (PBVROpacityPoint, PBVROpacityCurve, PBVRVolumeSettings, PBVRClipObject, PBVRRenderSettings)
 
 
 def register():
