@@ -15,6 +15,7 @@ import numpy as np
 from ..scene import clip_objects, particle_store, camera as scene_camera, volumes
 from . import cpu_device, ensemble, gpu_renderer, parts, scene_geometry
 from ..core import errors, settings as settings_table, streaming
+from ..core.camera import view_seed
 from ..core.clipping import filter_particles
 
 
@@ -24,10 +25,11 @@ def wants_features(scene) -> bool:
     return bool(getattr(s, "denoise", False))
 
 
-def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=None):
+def render_scene(scene, depsgraph=None, progress=None, cancelled=None, status=None, eye=None, view_index: int = 0):
     """Everything one render does, in a GPU context: the path (streaming or stored particles), the
-    GPU loop, the EnsembleImage (its meta says which path was taken and why)."""
-    frame = prepare_frame(scene, depsgraph)
+    GPU loop, the EnsembleImage (its meta says which path was taken and why). ``eye`` and
+    ``view_index``: one view of a stereo render (:func:`prepare_frame`)."""
+    frame = prepare_frame(scene, depsgraph, eye=eye, view_index=view_index)
     common = dict(progress=progress, cancelled=cancelled, status=status)
     render = _render_streaming if frame.path == "streaming" else _render_stored
     image = render(scene, frame, **common)
@@ -56,9 +58,14 @@ class Frame:
         self.__dict__.update(kw)
 
 
-def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
-    """The scene through ``cam`` (default: the scene camera at the render size)."""
+def prepare_frame(scene, depsgraph=None, cam=None, eye=None, view_index: int = 0) -> Frame:
+    """The scene through ``cam`` (default: the scene camera at the render size). ``eye``: the
+    (model matrix, shift_x) of the scene camera's view number ``view_index`` in a stereo render (the
+    render engine's, scene/camera.camera_from_blender); that view draws its own seed stream
+    (core/camera.view_seed: the options' seed)."""
     options = settings_table.options_of(scene.pbvr)
+    if view_index:
+        options = settings_table.options_of(scene.pbvr, seed=view_seed(options.seed, view_index))
     vols = volumes.volumes(scene)
     depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()
     # world space, as this depsgraph evaluates the clip objects; each volume takes it into its own frame
@@ -69,7 +76,8 @@ def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
     # with the particle method; not in the viewport's own views
     lens = (scene_camera.lens_from_blender(scene, depsgraph)
             if cam is None and options.method == "opbr" else None)
-    cam = cam if cam is not None else scene_camera.camera_from_blender(scene, depsgraph=depsgraph)
+    cam = cam if cam is not None else scene_camera.camera_from_blender(scene, depsgraph=depsgraph, eye=eye,
+                                                                       panorama=True)
     view = cam.view_matrix()
     surfaces, counts = scene_geometry.collect(depsgraph, scene, cam, view, options.subpixel_level)
     if not vols and not surfaces:
@@ -89,13 +97,14 @@ def prepare_frame(scene, depsgraph=None, cam=None) -> Frame:
     far = far + 0.01 * abs(far) + 1e-9
     if cam.type == "persp":
         near = max(near - 0.01 * abs(near), far * 1e-5)
-    else:  # nothing behind the camera plane is seen, as for the reference's rays (t ≥ 0)
+    else:  # nothing behind the camera plane is seen, as for the reference's rays (t ≥ 0); a
+        # panorama's are distances from the eye
         near = max(near - 0.01 * (far - near), 0.0)
     near, far = cam.clamp_range(near, far)
-    path, reason, stream_vols = choose_path(scene, vols)
+    path, reason, stream_vols = choose_path(scene, vols, cam)
     return Frame(cam=cam, view=view, near=near, far=far, surfaces=surfaces, light_world=light_world, vols=vols,
                  placed=placed, path=path, reason=reason, stream_vols=stream_vols, counts=counts, clip=clip, lens=lens,
-                 options=options)
+                 options=options, view_index=int(view_index))
 
 
 def _placement(obj, scene, cam, light_world, depsgraph=None):
@@ -112,11 +121,17 @@ def _placement(obj, scene, cam, light_world, depsgraph=None):
     return m, light_obj, cam.clip_range(np.array([world.min(0), world.max(0)]))
 
 
-def choose_path(scene, vols):
-    """("streaming" | "stored", why, streaming tables or None) for the scene's Path setting."""
+def choose_path(scene, vols, cam=None):
+    """("streaming" | "stored", why, streaming tables or None) for the scene's Path setting (and
+    the camera: a panoramic one renders on the stored-particle path)."""
     want = scene.pbvr.render_path
     if want == "STORED":
         return "stored", "the Path setting asks for stored particles", None
+    if cam is not None and cam.type == "pano":
+        if want == "STREAMING":
+            raise errors.PBVRError("the streaming path cannot render a panoramic camera: set Path to Stored "
+                                   "(or Automatic)")
+        return "stored", "a panoramic camera renders on the stored-particle path", None
     tables, why = [], None
     try:
         if len(vols) > streaming.MAX_VOLUMES:
@@ -217,7 +232,7 @@ def _render_stored(scene, frame: Frame, progress, cancelled, status):
         if status:
             status(f"particles for {obj.name}")
         p, sampler, dt = particle_store.particles_for(
-            obj, scene, cam, first=o.first_repetition,
+            obj, scene, cam, first=o.first_repetition, seed=o.seed,
             progress=(lambda f, i=i: progress(0.5 * (i + f) / len(vols))) if progress else None)
         gen_s += dt
         radii.append(p.radius)

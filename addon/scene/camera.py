@@ -11,6 +11,8 @@ from ..core import camera as camera_mod
 from ..core.errors import PBVRError
 
 
+PANORAMA_TYPES = {"EQUIRECTANGULAR": "equirectangular", "FISHEYE_EQUIDISTANT": "fisheye_equidistant",
+                  "FISHEYE_EQUISOLID": "fisheye_equisolid"}  # Blender's panorama types the core draws
 CLIP_START_MIN = 1e-6
 CLIP_END_MAX = 1e30
 
@@ -29,16 +31,21 @@ def evaluated(obj, depsgraph=None):
 
 
 def camera_from_blender(scene, width: int | None = None, height: int | None = None,
-                        depsgraph=None) -> camera_mod.Camera:
+                        depsgraph=None, eye=None, panorama: bool = False) -> camera_mod.Camera:
     """The scene camera as a core Camera (world space; fov and ortho scale along the width), as
     evaluated in ``depsgraph`` if given: Blender's view plane (sensor fit, lens shift, pixel
-    aspect, as Cycles reads them) and its clipping range."""
+    aspect, as Cycles reads them) and its clipping range. ``eye``: (model matrix, shift_x) of one
+    view of a stereo render, as the render engine gives them for its active view
+    (``RenderEngine.camera_model_matrix`` and ``camera_shift_x``: Blender's convergence mode,
+    interocular and convergence distances and pivot), in place of the camera's own. ``panorama``:
+    a panoramic camera (equirectangular, equidistant or equisolid fisheye) as a core panoramic
+    Camera (without, the render paths' reading: a perspective one, which camera_warnings names)."""
     cam = evaluated(scene.camera, depsgraph)
     if cam is None:
         raise PBVRError("the scene has no camera")
     w0, h0 = render_size(scene)
     w, h = width or w0, height or h0
-    m = np.array(cam.matrix_world, dtype=np.float64)
+    m = np.array(cam.matrix_world if eye is None else eye[0], dtype=np.float64)
     pos = m[:3, 3]
     forward = -m[:3, 2] / np.linalg.norm(m[:3, 2])
     up = m[:3, 1] / np.linalg.norm(m[:3, 1])
@@ -49,8 +56,16 @@ def camera_from_blender(scene, width: int | None = None, height: int | None = No
     fit = d.sensor_fit
     horizontal = fit == "HORIZONTAL" or (fit == "AUTO" and r.pixel_aspect_x * w >= r.pixel_aspect_y * h)
     viewfac = w if horizontal else ycor * h
-    extra = dict(width=w, height=h, shift_x=d.shift_x * viewfac / w, shift_y=d.shift_y * viewfac / w,
+    shift_x = d.shift_x if eye is None else float(eye[1])
+    extra = dict(width=w, height=h, shift_x=shift_x * viewfac / w, shift_y=d.shift_y * viewfac / w,
                  pixel_aspect=ycor, clip_start=max(float(d.clip_start), 0.0), clip_end=float(d.clip_end))
+    if panorama and d.type == "PANO" and d.panorama_type in PANORAMA_TYPES:
+        return camera_mod.Camera("pano", pos, pos + forward, up, width=w, height=h, pixel_aspect=ycor,
+                                 panorama=PANORAMA_TYPES[d.panorama_type], fisheye_fov=float(d.fisheye_fov),
+                                 fisheye_lens=float(d.fisheye_lens), sensor_width=float(
+                                     d.sensor_height if fit == "VERTICAL" else d.sensor_width) * w / viewfac,
+                                 longitude_min=float(d.longitude_min), longitude_max=float(d.longitude_max),
+                                 latitude_min=float(d.latitude_min), latitude_max=float(d.latitude_max))
     if d.type == "ORTHO":
         return camera_mod.Camera("ortho", pos, pos + forward, up, ortho_scale=d.ortho_scale * w / viewfac, **extra)
     sensor = d.sensor_height if fit == "VERTICAL" else d.sensor_width
@@ -90,8 +105,12 @@ def camera_warnings(scene, depsgraph=None, method: str = "opbr") -> list[str]:
         return []
     d, r = obj.data, scene.render
     out = []
-    if d.type == "PANO":
-        out.append("Panoramic camera drawn as a perspective one: the image is not the panorama")
+    if d.type == "PANO" and d.panorama_type not in PANORAMA_TYPES:
+        name = d.bl_rna.properties["panorama_type"].enum_items[d.panorama_type].name
+        out.append(f"Panoramic camera ({name}) drawn as a perspective one: the image is not the panorama "
+                   "(Equirectangular and the equidistant and equisolid fisheyes are drawn)")
+    elif d.type == "PANO" and getattr(scene, "pbvr", None) is not None and scene.pbvr.method.lower() != "opbr":
+        out.append("Panoramic cameras are drawn by the Particles method: the I-PBR and hybrid methods are not used")
     if getattr(d, "dof", None) is not None and d.dof.use_dof:
         if d.type != "PERSP":
             out.append("Depth of field is rendered for perspective cameras only: the image is in focus everywhere")
@@ -100,8 +119,10 @@ def camera_warnings(scene, depsgraph=None, method: str = "opbr") -> list[str]:
                        "everywhere (use the Particles method)")
     if r.use_motion_blur:
         out.append("Motion blur is not rendered: the image is the frame's instant")
-    if r.use_multiview:
-        out.append("Stereo and multiview: only one view is rendered")
+    if r.use_multiview and r.views_format != "STEREO_3D":
+        out.append("Multiview with a camera per view is not rendered: every view shows the scene camera")
+    elif r.use_multiview and d.type == "PANO":
+        out.append("Stereo panoramas are rendered from two eye points, not as spherical stereo")
     return out
 
 
@@ -125,6 +146,12 @@ def set_scene_camera(scene, cam: camera_mod.Camera, offset=None):
     if cam.type == "ortho":
         d.type = "ORTHO"
         d.ortho_scale = cam.ortho_scale
+    elif cam.type == "pano":
+        d.type = "PANO"
+        d.panorama_type = {v: k for k, v in PANORAMA_TYPES.items()}[cam.panorama]
+        d.fisheye_fov, d.fisheye_lens, d.sensor_width = cam.fisheye_fov, cam.fisheye_lens, cam.sensor_width
+        d.longitude_min, d.longitude_max = cam.longitude_min, cam.longitude_max
+        d.latitude_min, d.latitude_max = cam.latitude_min, cam.latitude_max
     else:
         d.type = "PERSP"
         d.angle = math.radians(cam.fov_deg)
