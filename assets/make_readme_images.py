@@ -145,7 +145,6 @@ def depth_of_field(size: int = 256, lr: int = 96) -> list[str]:
 
     import pbvr
     from pbvr.addon import api
-    from pbvr.addon.core import exr
     from pbvr.addon.core.camera import Camera
 
     pbvr.register()
@@ -163,15 +162,24 @@ def depth_of_field(size: int = 256, lr: int = 96) -> list[str]:
     dof = scene.camera.data.dof
     dof.use_dof, dof.aperture_fstop, dof.aperture_blades = True, 0.05, 6
     dof.focus_distance = float(np.linalg.norm(cam.position - cam.target))
-    s = scene.pbvr
-    s.repetition_level, s.subpixel_level = lr, 2
-    img = api.render(scene)
-    os.makedirs(OUT, exist_ok=True)
-    png = os.path.join(OUT, "depth_of_field.png")
-    exr.write_png(png, img.rgba)
+    png, img = _render_png(scene, "depth_of_field", lr, 2)
     print(f"{png}: {img.meta['path']} path, aperture radius {img.meta['depth_of_field']['aperture_radius']:.3g}, "
           f"focus {img.meta['depth_of_field']['focus']:.3g}, RMS error {img.meta['rms_error']:.3g}")
     return [png]
+
+
+def _render_png(scene, name: str, lr: int, ls: int):
+    """Render the scene at Lr, Ls with the PBVR engine into OUT/name.png: (path, the image)."""
+    from pbvr.addon import api
+    from pbvr.addon.core import exr
+
+    s = scene.pbvr
+    s.repetition_level, s.subpixel_level = lr, ls
+    img = api.render(scene)
+    os.makedirs(OUT, exist_ok=True)
+    png = os.path.join(OUT, f"{name}.png")
+    exr.write_png(png, img.rgba)
+    return png, img
 
 
 def dome_master(size: int = 256, lr: int = 48) -> list[str]:
@@ -181,7 +189,6 @@ def dome_master(size: int = 256, lr: int = 48) -> list[str]:
 
     import pbvr
     from pbvr.addon import api
-    from pbvr.addon.core import exr
     from pbvr.addon.core.camera import Camera
 
     pbvr.register()
@@ -195,12 +202,7 @@ def dome_master(size: int = 256, lr: int = 48) -> list[str]:
                                        width=size, height=size))
     d = scene.camera.data
     d.type, d.panorama_type, d.fisheye_fov = "PANO", "FISHEYE_EQUIDISTANT", math.pi
-    s = scene.pbvr
-    s.repetition_level, s.subpixel_level = lr, 1
-    img = api.render(scene)
-    os.makedirs(OUT, exist_ok=True)
-    png = os.path.join(OUT, "dome_master.png")
-    exr.write_png(png, img.rgba)
+    png, img = _render_png(scene, "dome_master", lr, 1)
     print(f"{png}: {img.meta['path']} path ({img.meta['path_reason']}), {img.meta['particles']:,} particles, "
           f"RMS error {img.meta['rms_error']:.3g}, {img.meta['render_s']:.1f} s")
     return [png]
