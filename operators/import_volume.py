@@ -32,6 +32,10 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
                           search=lambda self, context, text: [n for n in file_preview.field_names(self.filepath)
                                                               if text.lower() in n.lower()])
     component: EnumProperty(name="Component", items=COMPONENT_ITEMS, default="magnitude")
+    block: StringProperty(name="Block", default="",
+                          description="Block of a multi-block file ('/'-separated names); empty: the volume blocks",
+                          search=lambda self, context, text: [b for b in file_preview.block_names(self.filepath)
+                                                              if text.lower() in b.lower()])
     colormap: EnumProperty(name="Color Map", items=map_items, default=colormaps.LEGACY_NUMBERS["viridis"],
                            description="Color map, any of matplotlib's")
     opacity: FloatProperty(name="Max Opacity", default=0.1, min=0.0, max=1.0,
@@ -75,7 +79,7 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
             box.label(text=f"{len(paths)} files: one volume each" if paths else "Choose a mesh file", icon="FILE")
         else:
             draw_file_summary(box, paths[0])
-        for name in ("field", "component", "colormap", "opacity", "unit_length", "nan_policy", "recenter",
+        for name in ("field", "component", "block", "colormap", "opacity", "unit_length", "nan_policy", "recenter",
                      "relative_path", "as_series", "set_frame_range", "frames_per_step", "standard_view"):
             layout.prop(self, name)
 
@@ -123,7 +127,7 @@ class PBVR_OT_import_volume(bpy.types.Operator, ImportHelper):
         obj = volumes.import_volume(
             path, field=self.field or None, component=self.component,
             colormap=self.colormap, opacity_points=None, unit_length=self.unit_length or None,
-            nan_policy=self.nan_policy, recenter=self.recenter, relative=self.relative_path,
+            nan_policy=self.nan_policy, block=self.block or None, recenter=self.recenter, relative=self.relative_path,
             series_range_now=not interactive)
         s = obj.pbvr_volume
         s.opacity_points.clear()

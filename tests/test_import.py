@@ -229,6 +229,7 @@ def test_the_dialog_summarises_the_chosen_real_file_without_reading_in_draw(scen
     from conftest import RecordingLayout
     from pbvr.addon.core.mesh import read_mesh
     from pbvr.addon.scene import file_preview
+    from pbvr.addon.scene import volumes as volumes_mod
     from pbvr.operators.import_volume import draw_file_summary
 
     path = real("disk_out_ref.ex2")
@@ -251,8 +252,17 @@ def test_the_dialog_summarises_the_chosen_real_file_without_reading_in_draw(scen
         assert f"      {k}: {v[:, k].min():.4g} .. {v[:, k].max():.4g}" in texts
     assert sorted(file_preview.field_names(path)) == sorted(mesh.field_names())
     op_props = bpy.ops.pbvr.import_volume.get_rna_type().properties.keys()
-    for name in ("field", "component", "recenter", "relative_path", "set_frame_range", "frames_per_step"):
+    for name in ("field", "component", "block", "recenter", "relative_path", "set_frame_range", "frames_per_step"):
         assert name in op_props
+    assert file_preview.block_names(path) == mesh.blocks and mesh.blocks  # what the Block box offers
+    side_set = next(b for b in mesh.blocks if b.startswith("Side Sets/"))
+    element = next(b for b in mesh.blocks if b.startswith("Element Blocks/"))
+    assert bpy.ops.pbvr.import_volume(filepath=path, block=element, standard_view=False) == {"FINISHED"}
+    vol = bpy.context.view_layer.objects.active
+    assert vol.pbvr_volume.block == element and volumes_mod.volume_mesh(vol.pbvr_volume).n_cells == mesh.n_cells
+    assert side_set  # a side set is a surface: importing it as a volume is an error, named
+    with pytest.raises(RuntimeError):
+        bpy.ops.pbvr.import_volume(filepath=path, block=side_set, standard_view=False)
 
 
 def test_the_dialog_says_why_a_file_cannot_be_read(scene, tmp_path):

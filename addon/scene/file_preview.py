@@ -87,3 +87,9 @@ def field_names(path: str) -> list[str]:
     """The fields of ``path`` as far as they are known now ([] while it is being read)."""
     summary = info(path) or {}
     return [f["name"] for f in summary.get("fields", ())]
+
+
+def block_names(path: str) -> list[str]:
+    """The blocks of ``path`` as far as they are known now ([] while it is being read, or for a
+    file without blocks)."""
+    return list((info(path) or {}).get("blocks", ()))
