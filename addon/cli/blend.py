@@ -56,7 +56,6 @@ def render_blend(args, parser) -> dict:
             bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
         except RuntimeError as exc:
             raise CLIError(f"{args.input}: cannot open it as a .blend file ({exc})") from None
-        registration.register()  # opening a file keeps the add-on's classes; this is a no-op then
         scene = bpy.context.scene
         if not volumes.volumes(scene):
             raise CLIError(f"{args.input}: its scene {scene.name!r} has no PBVR volume to render")

@@ -55,7 +55,8 @@ def _redraw_when_read():
 def info(path: str) -> dict | None:
     """The summary of ``path`` (a file, or a numbered series ``name_#.vtu``), or None while it is
     being read (the read starts now if it had not)."""
-    probe = mesh_mod.series_files(path)[0] if "#" in os.path.basename(path) and mesh_mod.series_files(path) else path
+    series = mesh_mod.series_files(path) if "#" in os.path.basename(path) else []
+    probe = series[0] if series else path  # a series: its first file stands for it
     key = _key(probe)
     if key is None or os.path.isdir(probe):
         return None
